@@ -1,0 +1,190 @@
+"""The ``flo`` command. Generic subcommands live here; each service package may add its own in
+``services/<name>/cli.py`` with ``register(subparsers)``."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from common import __version__
+from common.bus import BusConfig, DEFAULT_ROUTER, add_bus_args, bus_config_from, free_tcp_endpoint, open_session
+from common.keys import SERVICES, Keys
+from common.launcher import Mesh, specs_for
+from common.service import configure_logging, install_signal_handlers, request_all
+
+log = logging.getLogger("flo")
+
+
+class AliveWatcher:
+    """Tracks ``flo/alive/**`` tokens; events arrive through a queue (the Zenoh callback only enqueues)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+        self.keys = keys
+        self.events: queue.Queue[tuple[str, str, bool]] = queue.Queue()
+        self.alive: set[tuple[str, str]] = set()
+        self._sub = session.liveliness().declare_subscriber(keys.alive_all(), self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        service, instance = self.keys.parse_alive(str(sample.key_expr))
+        self.events.put((service, instance, sample.kind == zenoh.SampleKind.PUT))
+
+    def next_event(self, timeout: float) -> tuple[str, str, bool] | None:
+        try:
+            service, instance, up = self.events.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        (self.alive.add if up else self.alive.discard)((service, instance))
+        return service, instance, up
+
+    def wait_for(self, services: list[str], timeout: float, on_event: Callable[[str, str, bool], None] | None = None) -> bool:
+        """Wait until every named service (with multiplicity) has an instance alive."""
+        deadline = time.monotonic() + timeout
+        while True:
+            names = [s for s, _ in self.alive]
+            if all(names.count(n) >= services.count(n) for n in set(services)):
+                return True
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            event = self.next_event(min(remaining, 0.2))
+            if event and on_event:
+                on_event(*event)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def _print_event(service: str, instance: str, up: bool) -> None:
+    print(f"{'alive' if up else 'gone '}  {service}/{instance}", flush=True)
+
+
+def _print_infos(session: zenoh.Session, keys: Keys) -> int:
+    infos = [r for r in request_all(session, keys.info_all()) if r.get("ok")]
+    for info in sorted(infos, key=lambda r: (r["name"], r["instance"])):
+        print(
+            f"info   {info['name']}/{info['instance']}: version {info['version']}, up {info['uptime_s']:.1f} s, "
+            f"pid {info['pid']}, config {info['config']}",
+            flush=True,
+        )
+    return len(infos)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    services = _parse_services(args.services)
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    bus = bus_config_from(args)
+    connect = tuple(bus.connect)  # an existing router (flag or FLO_ZENOH_CONNECT): no embedded one
+    listen = tuple(bus.listen) or (DEFAULT_ROUTER,)
+    mesh = Mesh(specs_for(services, actors=args.actors), listen=listen, connect=connect, procs=args.procs, prefix=bus.prefix, stop=stop)
+    with mesh, open_session(mesh.client_bus) as session:
+        watcher = AliveWatcher(session, mesh.client_bus.keys)
+        print(f"flo up: {', '.join(services)} ({'processes' if args.procs else 'threads'}) via {(connect or listen)[0]}", flush=True)
+        while not stop.is_set():
+            event = watcher.next_event(0.2)
+            if event:
+                _print_event(*event)
+            if not mesh.alive():
+                log.error("a service exited; stopping")
+                break
+        watcher.close()
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Start the embedded router and all four services in one process, show them alive, query each."""
+    services = list(SERVICES)
+    endpoint = args.listen or free_tcp_endpoint()
+    mesh = Mesh(specs_for(services), listen=(endpoint,))
+    print(f"demo: embedded router on {endpoint}; starting {', '.join(services)}", flush=True)
+    with mesh, open_session(mesh.client_bus) as session:
+        watcher = AliveWatcher(session, mesh.client_bus.keys)
+        if not watcher.wait_for(services, timeout=30.0, on_event=_print_event):
+            missing = set(services) - {s for s, _ in watcher.alive}
+            print(f"demo: services did not come alive: {sorted(missing)}", file=sys.stderr)
+            return 1
+        count = _print_infos(session, mesh.client_bus.keys)
+        watcher.close()
+        if count < len(services):
+            print(f"demo: only {count} of {len(services)} services answered info", file=sys.stderr)
+            return 1
+    print("demo: all services alive and answering; stopped cleanly", flush=True)
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    """List the services alive on a running mesh and their info."""
+    bus = bus_config_from(args)
+    with open_session(bus) as session:
+        watcher = AliveWatcher(session, bus.keys)
+        while watcher.next_event(0.5):
+            pass
+        for service, instance in sorted(watcher.alive):
+            print(f"alive  {service}/{instance}")
+        _print_infos(session, bus.keys)
+        watcher.close()
+    return 0
+
+
+def _parse_services(text: str) -> list[str]:
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    unknown = [n for n in names if n not in SERVICES]
+    if unknown or not names:
+        raise SystemExit(f"flo: unknown services {unknown}; choose from {', '.join(SERVICES)}")
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="flo", description="Few-shot learned objectives for robots, on a Zenoh bus.")
+    parser.add_argument("--version", action="version", version=f"flo {__version__}")
+    parser.add_argument("--log-level", default=os.environ.get("FLO_LOG_LEVEL", "WARNING"))
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    up = sub.add_parser("up", help="start the embedded router and services; run until SIGINT/SIGTERM")
+    up.add_argument("--services", default=",".join(SERVICES), help="comma-separated services to start")
+    up.add_argument("--procs", action="store_true", help="one process per service (default: threads of one process)")
+    up.add_argument("--actors", type=int, default=1, help="number of actor instances")
+    add_bus_args(up)
+    up.set_defaults(func=cmd_up)
+
+    demo = sub.add_parser("demo", help="start everything in-process, show it alive, query it, exit")
+    demo.add_argument("--listen", help="embedded router endpoint (default: a free loopback port)")
+    demo.set_defaults(func=cmd_demo)
+
+    status = sub.add_parser("status", help="show the services alive on a running mesh")
+    add_bus_args(status)
+    status.set_defaults(func=cmd_status)
+
+    for name in SERVICES:
+        try:
+            module = importlib.import_module(f"services.{name}.cli")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"services.{name}.cli":
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    configure_logging(args.log_level)
+    result: int = args.func(args)
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["AliveWatcher", "BusConfig", "main"]

@@ -1,0 +1,163 @@
+"""Start the embedded router and the services, as threads of one process or as separate processes.
+
+Tests use :class:`Mesh` to start services in-process; ``flo up`` uses it for real runs. Processes are started
+with ``spawn`` and open their sessions only after they start (Zenoh runs on tokio, which does not survive
+``fork``). Each child asks the kernel to send it SIGTERM when its parent dies, so a killed launcher leaves no
+orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import importlib
+import logging
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from common.bus import BusConfig, EmbeddedRouter
+from common.keys import SERVICES
+from common.service import Service, configure_logging, install_signal_handlers, run_service
+
+log = logging.getLogger(__name__)
+
+SERVICE_CLASSES = {name: f"services.{name}.service" for name in SERVICES}
+STOP_TIMEOUT_S = 5.0
+
+
+def service_class(name: str) -> type[Service]:
+    if name not in SERVICE_CLASSES:
+        raise ValueError(f"unknown service {name!r}; expected some of {', '.join(SERVICES)}")
+    cls: type[Service] = importlib.import_module(SERVICE_CLASSES[name]).SERVICE
+    return cls
+
+
+@dataclass
+class ServiceSpec:
+    """One service instance to start."""
+
+    name: str
+    config: Any = None
+    instance: str | None = None
+
+
+@dataclass
+class Mesh:
+    """A running set of services (and, unless ``connect`` is given, the embedded router they use)."""
+
+    specs: list[ServiceSpec]
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    procs: bool = False
+    prefix: str = "flo"
+    stop: threading.Event = field(default_factory=threading.Event)
+    _router: EmbeddedRouter | None = field(default=None, init=False)
+    _threads: list[threading.Thread] = field(default_factory=list, init=False)
+    _procs: list[multiprocessing.process.BaseProcess] = field(default_factory=list, init=False)
+
+    @property
+    def client_bus(self) -> BusConfig:
+        return BusConfig(mode="client", connect=self.connect or self.listen, prefix=self.prefix)
+
+    def start(self) -> Mesh:
+        if not self.connect:
+            self._router = EmbeddedRouter(listen=self.listen, prefix=self.prefix).__enter__()
+        bus = self.client_bus
+        for spec in self.specs:
+            cls = service_class(spec.name)
+            config = spec.config if spec.config is not None else cls.Config()
+            if self.procs:
+                ctx = multiprocessing.get_context("spawn")
+                proc = ctx.Process(
+                    target=_process_main,
+                    # plain dicts cross the process boundary, so children rebuild typed configs themselves
+                    args=(spec.name, bus.to_dict(), _as_dict(config), spec.instance, logging.getLogger().level),
+                    name=f"flo-{spec.name}",
+                )
+                proc.start()
+                self._procs.append(proc)
+            else:
+                thread = threading.Thread(
+                    target=_thread_main, args=(cls, bus, config, self.stop, spec.instance), name=f"flo-{spec.name}", daemon=True
+                )
+                thread.start()
+                self._threads.append(thread)
+        return self
+
+    def alive(self) -> bool:
+        return all(t.is_alive() for t in self._threads) and all(p.is_alive() for p in self._procs)
+
+    def close(self) -> None:
+        self.stop.set()
+        for proc in self._procs:
+            if proc.is_alive() and proc.pid is not None:
+                os.kill(proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for thread in self._threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
+        for proc in self._procs:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                log.warning("%s did not stop within %.0f s; killing it", proc.name, STOP_TIMEOUT_S)
+                proc.kill()
+                proc.join()
+        stuck = [t.name for t in self._threads if t.is_alive()]
+        if stuck:
+            log.warning("service threads still running after stop: %s", stuck)
+        if self._router is not None:
+            self._router.__exit__(None, None, None)
+            self._router = None
+
+    def __enter__(self) -> Mesh:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _thread_main(cls: type[Service], bus: BusConfig, config: Any, stop: threading.Event, instance: str | None) -> None:
+    try:
+        run_service(cls, bus, config, stop, instance)
+    except Exception:
+        log.exception("service %s crashed", cls.name)
+        raise
+
+
+def _process_main(name: str, bus: dict[str, Any], config: dict[str, Any] | None, instance: str | None, log_level: int) -> None:
+    _die_with_parent()
+    configure_logging(logging.getLevelName(log_level or logging.INFO))
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    cls = service_class(name)
+    typed = cls.Config(**config) if config is not None else cls.Config()
+    run_service(cls, BusConfig.from_dict(bus), typed, stop, instance)
+
+
+def _as_dict(config: Any) -> dict[str, Any] | None:
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) and not isinstance(config, type) else None
+
+
+def _die_with_parent() -> None:
+    """Linux: SIGTERM this process when its parent exits (PR_SET_PDEATHSIG), so no orphan outlives a kill -9."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except OSError:
+        return
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def specs_for(services: list[str], actors: int = 1, configs: dict[str, Any] | None = None) -> list[ServiceSpec]:
+    configs = configs or {}
+    specs: list[ServiceSpec] = []
+    for name in services:
+        service_class(name)  # validate early, with a clear message
+        count = actors if name == "actors" else 1
+        specs.extend(ServiceSpec(name, configs.get(name)) for _ in range(count))
+    return specs

@@ -1,0 +1,27 @@
+"""The paper's three domains as gymnasium environments, registered as ``flo/<Name>-v0``."""
+
+from __future__ import annotations
+
+import gymnasium
+
+DOMAINS = {
+    "rope": "flo/Rope-v0",
+    "arrange": "flo/Arrange-v0",
+    "nav": "flo/Navigate-v0",
+}
+
+_ENTRY_POINTS = {
+    "flo/Rope-v0": "services.actors.envs.rope:RopeEnv",
+    "flo/Arrange-v0": "services.actors.envs.arrange:ArrangeEnv",
+    "flo/Navigate-v0": "services.actors.envs.navigate:NavigateEnv",
+}
+
+
+def register_all() -> None:
+    """Register every domain with gymnasium (idempotent)."""
+    for env_id, entry_point in _ENTRY_POINTS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry_point)
+
+
+register_all()

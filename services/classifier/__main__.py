@@ -1,0 +1,9 @@
+"""`python -m services.classifier`: run one classifier service instance on the bus."""
+
+import sys
+
+from common.service import service_main
+from services.classifier.service import SERVICE
+
+if __name__ == "__main__":
+    sys.exit(service_main(SERVICE))

@@ -1,0 +1,24 @@
+"""The learner service: CEM (rope) and DQN (navigation) on rewarded transitions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from common.service import Service
+
+
+@dataclass
+class LearnerConfig:
+    """Learner service settings."""
+
+    algorithm: str = field(default="dqn", metadata={"help": "learning algorithm: cem or dqn"})
+
+
+class LearnerService(Service):
+    """Learns policies from transitions rewarded by the goal classifier."""
+
+    name = "learner"
+    Config = LearnerConfig
+
+
+SERVICE = LearnerService
