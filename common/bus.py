@@ -28,8 +28,8 @@ MODES = ("peer", "client", "router")
 class BusConfig:
     """How a process joins the bus."""
 
-    mode: str = "client"
-    """Zenoh mode: ``client`` (through a router), ``peer`` or ``router``."""
+    mode: str | None = None
+    """Zenoh mode: ``client`` (through a router), ``peer`` or ``router``; unset: the config file's, else client."""
     connect: tuple[str, ...] = ()
     """Endpoints to connect to; a client with none connects to the local router, ``tcp/127.0.0.1:7447``."""
     listen: tuple[str, ...] = ()
@@ -44,7 +44,7 @@ class BusConfig:
     """Zenoh's shared-memory transport between processes of one machine."""
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
+        if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"invalid bus mode {self.mode!r}; expected one of {MODES}")
         Keys(self.prefix)  # validates
 
@@ -54,8 +54,10 @@ class BusConfig:
 
     def to_zenoh(self) -> zenoh.Config:
         conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
-        conf.insert_json5("mode", json.dumps(self.mode))
-        connect = list(self.connect) or ([DEFAULT_ROUTER] if self.mode == "client" else [])
+        mode = self.mode or (json.loads(conf.get_json("mode")) if self.config_file else "client")
+        conf.insert_json5("mode", json.dumps(mode))
+        file_connect = json.loads(conf.get_json("connect/endpoints")) if self.config_file else []
+        connect = list(self.connect) or ([] if file_connect else [DEFAULT_ROUTER] if mode == "client" else [])
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
         if self.listen:

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import zenoh
 
 from common import __version__
-from common.bus import BusConfig, DEFAULT_ROUTER, add_bus_args, bus_config_from, free_tcp_endpoint, open_session
+from common.bus import DEFAULT_ROUTER, BusConfig, add_bus_args, bus_config_from, free_tcp_endpoint, open_session
 from common.keys import SERVICES, Keys
 from common.launcher import Mesh, specs_for
 from common.service import configure_logging, install_signal_handlers, request_all
@@ -45,7 +45,9 @@ class AliveWatcher:
         (self.alive.add if up else self.alive.discard)((service, instance))
         return service, instance, up
 
-    def wait_for(self, services: list[str], timeout: float, on_event: Callable[[str, str, bool], None] | None = None) -> bool:
+    def wait_for(
+        self, services: list[str], timeout: float, on_event: Callable[[str, str, bool], None] | None = None
+    ) -> bool:
         """Wait until every named service (with multiplicity) has an instance alive."""
         deadline = time.monotonic() + timeout
         while True:
@@ -85,10 +87,20 @@ def cmd_up(args: argparse.Namespace) -> int:
     bus = bus_config_from(args)
     connect = tuple(bus.connect)  # an existing router (flag or FLO_ZENOH_CONNECT): no embedded one
     listen = tuple(bus.listen) or (DEFAULT_ROUTER,)
-    mesh = Mesh(specs_for(services, actors=args.actors), listen=listen, connect=connect, procs=args.procs, prefix=bus.prefix, stop=stop)
+    mesh = Mesh(
+        specs_for(services, actors=args.actors),
+        listen=listen,
+        connect=connect,
+        procs=args.procs,
+        prefix=bus.prefix,
+        stop=stop,
+    )
     with mesh, open_session(mesh.client_bus) as session:
         watcher = AliveWatcher(session, mesh.client_bus.keys)
-        print(f"flo up: {', '.join(services)} ({'processes' if args.procs else 'threads'}) via {(connect or listen)[0]}", flush=True)
+        print(
+            f"flo up: {', '.join(services)} ({'processes' if args.procs else 'threads'}) via {(connect or listen)[0]}",
+            flush=True,
+        )
         while not stop.is_set():
             event = watcher.next_event(0.2)
             if event:

@@ -89,7 +89,9 @@ def array_from_wire(value: dict[str, Any]) -> np.ndarray:
     if count > MAX_ARRAY_ELEMENTS:
         raise CodecError(f"array of {count} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
     if len(data) != count * dtype.itemsize:
-        raise CodecError(f"array data is {len(data)} bytes, shape {shape} of {dtype_str} needs {count * dtype.itemsize}")
+        raise CodecError(
+            f"array data is {len(data)} bytes, shape {shape} of {dtype_str} needs {count * dtype.itemsize}"
+        )
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 

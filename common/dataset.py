@@ -61,9 +61,7 @@ class Dataset:
         self._tasks = {
             split: [_task_from_json(t) for t in manifest["tasks"] if t["split"] == split] for split in SPLITS
         }
-        self._pools = {
-            split: np.asarray(manifest["pools"].get(split, []), dtype=np.int64) for split in SPLITS
-        }
+        self._pools = {split: np.asarray(manifest["pools"].get(split, []), dtype=np.int64) for split in SPLITS}
         self._split_positives = {
             split: np.unique(np.concatenate([t.positives for t in tasks] or [np.zeros(0, np.int64)]))
             for split, tasks in self._tasks.items()

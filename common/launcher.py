@@ -83,7 +83,10 @@ class Mesh:
                 self._procs.append(proc)
             else:
                 thread = threading.Thread(
-                    target=_thread_main, args=(cls, bus, config, self.stop, spec.instance), name=f"flo-{spec.name}", daemon=True
+                    target=_thread_main,
+                    args=(cls, bus, config, self.stop, spec.instance),
+                    name=f"flo-{spec.name}",
+                    daemon=True,
                 )
                 thread.start()
                 self._threads.append(thread)
@@ -128,7 +131,9 @@ def _thread_main(cls: type[Service], bus: BusConfig, config: Any, stop: threadin
         raise
 
 
-def _process_main(name: str, bus: dict[str, Any], config: dict[str, Any] | None, instance: str | None, log_level: int) -> None:
+def _process_main(
+    name: str, bus: dict[str, Any], config: dict[str, Any] | None, instance: str | None, log_level: int
+) -> None:
     _die_with_parent()
     configure_logging(logging.getLevelName(log_level or logging.INFO))
     stop = threading.Event()

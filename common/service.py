@@ -75,6 +75,7 @@ def error(code: str, message: str) -> Reply:
 
 @dataclass
 class _Endpoint:
+    key: str
     handler: Callable[..., Any]
     batch: bool
 
@@ -125,22 +126,20 @@ class Service:
     # ---- declarations ------------------------------------------------------------------------------
     def queryable(self, key: str, handler: QueryHandler) -> None:
         """Answer queries on ``key`` with ``handler(request) -> reply fields``."""
-        self._declare_queryable(key, _Endpoint(handler, batch=False))
+        self._declare_queryable(key, _Endpoint(key, handler, batch=False))
 
     def batch_queryable(self, key: str, handler: BatchQueryHandler) -> None:
         """Answer queries on ``key`` in batches: all requests waiting in the inbox go to one call."""
-        self._declare_queryable(key, _Endpoint(handler, batch=True))
+        self._declare_queryable(key, _Endpoint(key, handler, batch=True))
 
     def subscribe(self, key: str, handler: SampleHandler) -> None:
         """Call ``handler(message, key)`` in the service loop for each sample on ``key``."""
         tag = f"sub:{key}"
-        self._endpoints[tag] = _Endpoint(handler, batch=False)
+        self._endpoints[tag] = _Endpoint(key, handler, batch=False)
         self._declared.append(self.session.declare_subscriber(key, self._enqueuer(tag)))
 
     def publisher(self, key: str, delivery: Delivery) -> zenoh.Publisher:
-        pub = self.session.declare_publisher(
-            key, congestion_control=delivery.congestion, priority=delivery.priority
-        )
+        pub = self.session.declare_publisher(key, congestion_control=delivery.congestion, priority=delivery.priority)
         self._declared.append(pub)
         return pub
 
@@ -213,7 +212,7 @@ class Service:
             reply = self._call(endpoint.handler, _request_of(query))
         except Exception as exc:  # noqa: BLE001 - turned into an error reply, see _error_reply
             reply = self._error_reply(exc)
-        _send(query, reply)
+        _send(query, endpoint.key, reply)
 
     def _handle_batch(self, endpoint: _Endpoint, queries: list[zenoh.Query]) -> None:
         requests: list[Request | None] = []
@@ -236,7 +235,7 @@ class Service:
                 result = next(it)
                 replies[i] = self._error_reply(result) if isinstance(result, Exception) else ok(**result)
         for query, reply in zip(queries, replies, strict=True):
-            _send(query, reply or error(INTERNAL, "no reply produced"))
+            _send(query, endpoint.key, reply or error(INTERNAL, "no reply produced"))
 
     def _call(self, handler: QueryHandler, request: Request) -> Reply:
         return ok(**handler(request))
@@ -277,13 +276,14 @@ def _request_of(query: zenoh.Query) -> Request:
         raise RequestError(BAD_REQUEST, str(exc)) from exc
 
 
-def _send(query: zenoh.Query, reply: Reply) -> None:
+def _send(query: zenoh.Query, key: str, reply: Reply) -> None:
+    """Reply under the endpoint's own key, so replies to a wildcard query stay distinct."""
     try:
         payload = codec.encode(reply)
     except codec.CodecError as exc:
         payload = codec.encode(error(INTERNAL, f"reply could not be encoded: {exc}"))
     try:
-        query.reply(query.key_expr, payload)
+        query.reply(key, payload)
     finally:
         query.drop()
 
@@ -291,7 +291,7 @@ def _send(query: zenoh.Query, reply: Reply) -> None:
 def _quietly(fn: Callable[[], Any]) -> None:
     try:
         fn()
-    except Exception:  # noqa: BLE001 - best-effort cleanup at shutdown
+    except Exception:
         log.debug("cleanup step failed", exc_info=True)
 
 
@@ -320,7 +320,8 @@ def request(session: zenoh.Session, key: str, message: Request | None = None, ti
     payload = codec.encode(message or {})
     for reply in session.get(key, payload=payload, timeout=timeout, priority=QUERY_PRIORITY):
         if reply.ok is None:
-            raise ServiceError(UNAVAILABLE, f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+            detail = reply.err.payload.to_bytes().decode(errors="replace") if reply.err else "no reply"
+            raise ServiceError(UNAVAILABLE, f"{key}: {detail}")
         answer = codec.decode(reply.ok.payload.to_bytes())
         if not answer.get("ok"):
             err = answer.get("error") or {}
@@ -357,10 +358,14 @@ def add_config_args(parser: argparse.ArgumentParser, config_cls: type) -> None:
         default = f.default if f.default is not dataclasses.MISSING else None
         help_text = f.metadata.get("help", "")
         if isinstance(default, bool):
-            group.add_argument(flag, dest=f"cfg_{f.name}", action=argparse.BooleanOptionalAction, default=None, help=help_text)
+            group.add_argument(
+                flag, dest=f"cfg_{f.name}", action=argparse.BooleanOptionalAction, default=None, help=help_text
+            )
         else:
             kind = type(default) if default is not None else str
-            group.add_argument(flag, dest=f"cfg_{f.name}", type=kind, default=None, help=f"{help_text} (default {default})")
+            group.add_argument(
+                flag, dest=f"cfg_{f.name}", type=kind, default=None, help=f"{help_text} (default {default})"
+            )
 
 
 def config_from_args(config_cls: type, args: argparse.Namespace) -> Any:
@@ -381,7 +386,9 @@ def install_signal_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handle)
 
 
-def run_service(service_cls: type[Service], bus: BusConfig, config: Any, stop: threading.Event, instance: str | None = None) -> None:
+def run_service(
+    service_cls: type[Service], bus: BusConfig, config: Any, stop: threading.Event, instance: str | None = None
+) -> None:
     """Open a session, run one service in it until ``stop``, close the session."""
     with open_session(bus) as session:
         service_cls(session, config, stop, bus=bus, instance=instance).run()
