@@ -144,7 +144,8 @@ def run() -> None:
     b50, b99 = np.percentile(b_lat, [50, 99])
     print(f"query round trip in-process queue: p50 {q50:.3f} ms p99 {q99:.3f} ms")
     print(
-        f"query round trip via router:       p50 {b50:.3f} ms p99 {b99:.3f} ms  ratio p50 {b50 / q50:.1f}x p99 {b99 / q99:.1f}x"
+        f"query round trip via router:       p50 {b50:.3f} ms p99 {b99:.3f} ms  "
+        f"ratio p50 {b50 / q50:.1f}x p99 {b99 / q99:.1f}x"
     )
 
 

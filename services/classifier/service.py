@@ -11,7 +11,9 @@ from common.service import Service
 class ClassifierConfig:
     """Classifier service settings."""
 
-    checkpoint_dir: str = field(default="runs/classifier", metadata={"help": "meta-trained checkpoints, one per domain"})
+    checkpoint_dir: str = field(
+        default="runs/classifier", metadata={"help": "meta-trained checkpoints, one per domain"}
+    )
     goals_dir: str = field(default="runs/goals", metadata={"help": "where adapted goals are persisted"})
 
 
