@@ -1,10 +1,34 @@
-"""The actor service: owns MuJoCo environments and streams image rollouts on the bus."""
+"""The actor service: owns MuJoCo environments, runs episodes under the learner's policy and streams them.
+
+Per instance:
+
+- ``flo/rollouts/<instance>``: one :class:`~common.records.RolloutStep` per environment step, BLOCK, with a
+  per-instance ``seq`` that increases by one, so a consumer can tell a gap. Episodes run only while someone
+  subscribes (Zenoh's matching status), so an idle mesh costs nothing.
+- ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy;
+  every step reports the version it was acted with (version 0 is uniform random actions).
+- ``flo/actors/evaluate`` (any instance) and ``flo/actors/<instance>/evaluate``: roll out given action sequences
+  from a given initial scene and return frames, states and the domain's metrics (for CEM and for planning).
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import Any
 
-from common.service import Service
+import gymnasium
+import numpy as np
+
+from common.keys import RELIABLE_BULK
+from common.records import PolicyUpdate, RolloutStep
+from common.service import BAD_REQUEST, RequestError, Service
+from services.actors.envs import DOMAINS
+
+MAX_EVAL_ROLLOUTS = 256
+MAX_EVAL_STEPS = 64
+# Per-step info entries worth streaming and returning (scalars only; images and states travel separately).
+METRIC_KEYS = ("success", "rope_distance", "relation_distance", "target_distance")
 
 
 @dataclass
@@ -12,14 +36,218 @@ class ActorConfig:
     """Actor service settings."""
 
     domain: str = field(default="rope", metadata={"help": "environment domain: rope, arrange or nav"})
-    num_envs: int = field(default=1, metadata={"help": "environments owned by this actor"})
+    num_envs: int = field(default=1, metadata={"help": "environments this actor steps in turn"})
+    seed: int = field(default=0, metadata={"help": "base seed of this actor's episodes"})
+    stream: bool = field(default=True, metadata={"help": "run episodes and stream them while someone subscribes"})
+
+
+@dataclass
+class _Slot:
+    """One environment and where its current episode stands."""
+
+    env: gymnasium.Env[Any, Any]
+    episode: int = -1
+    step: int = 0
+    needs_reset: bool = True
+    obs: Any = None
+
+
+class Policy:
+    """What the actor acts with: random until the learner publishes weights."""
+
+    def __init__(self, space: gymnasium.Space[Any], rng: np.random.Generator) -> None:
+        self.space = space
+        self.rng = rng
+        self.version = 0
+        self.layers: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def update(self, update: PolicyUpdate) -> None:
+        if update.kind == "random":
+            layers: list[tuple[np.ndarray, np.ndarray]] = []
+        elif update.kind == "mlp":
+            weights = [np.asarray(w, dtype=np.float32) for w in update.weights]
+            if len(weights) % 2 or not weights:
+                raise ValueError("mlp weights must be [W0, b0, W1, b1, ...]")
+            layers = list(zip(weights[0::2], weights[1::2], strict=True))
+        else:
+            raise ValueError(f"unknown policy kind {update.kind!r}")
+        self.layers = layers
+        self.version = update.version
+
+    def act(self, obs: np.ndarray) -> Any:
+        if not self.layers:
+            return self.space.sample()
+        x = np.asarray(obs, dtype=np.float32).reshape(-1)
+        if np.asarray(obs).dtype == np.uint8:
+            x = x / 255.0
+        for i, (w, b) in enumerate(self.layers):
+            x = x @ w + b
+            if i < len(self.layers) - 1:
+                x = np.maximum(x, 0.0)
+        if isinstance(self.space, gymnasium.spaces.Discrete):
+            return np.int64(int(np.argmax(x)))
+        return np.tanh(x).astype(np.float32).reshape(self.space.shape)
 
 
 class ActorService(Service):
-    """Runs episodes in MuJoCo environments and streams rollouts."""
+    """Runs episodes in MuJoCo environments, streams rollouts, evaluates action sequences on request."""
 
     name = "actors"
     Config = ActorConfig
+
+    def setup(self) -> None:
+        cfg: ActorConfig = self.config
+        if cfg.domain not in DOMAINS:
+            raise ValueError(f"unknown domain {cfg.domain!r}; expected one of {sorted(DOMAINS)}")
+        # Environments are built here, in the thread that runs them: a GL context is current on one thread.
+        self.slots = [_Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))]
+        self.eval_env = gymnasium.make(DOMAINS[cfg.domain]).unwrapped
+        self.rng = np.random.default_rng([cfg.seed, hash(self.instance) % (1 << 31)])
+        self.policy = Policy(self.slots[0].env.action_space, self.rng)
+        for slot in self.slots:
+            slot.env.action_space.seed(int(self.rng.integers(1 << 31)))
+        self.seq = 0
+        self.episodes = 0
+        self.next_slot = 0
+        self.obs_is_image = isinstance(self.slots[0].env.observation_space, gymnasium.spaces.Box) and (
+            self.slots[0].env.observation_space.dtype == np.uint8
+        )
+        self.rollouts = self.publisher(self.keys.rollouts(self.instance), RELIABLE_BULK)
+        self.subscribe(self.keys.policy(), self.on_policy)
+        self.queryable(self.keys.endpoint("actors", "evaluate"), self.evaluate)
+        self.queryable(f"{self.keys.prefix}/actors/{self.instance}/evaluate", self.evaluate)
+
+    def teardown(self) -> None:
+        for slot in getattr(self, "slots", []):
+            slot.env.close()
+        if hasattr(self, "eval_env"):
+            self.eval_env.close()
+
+    def summary(self) -> dict[str, Any]:
+        return {**super().summary(), "policy_version": getattr(self, "policy", None) and self.policy.version}
+
+    # ---- streaming ----------------------------------------------------------------------------------
+    def poll(self) -> bool:
+        # (zenoh-python's stub says bool; at run time it is a MatchingStatus)
+        if not self.config.stream or not self.rollouts.matching_status.matching:  # type: ignore[attr-defined]
+            return False
+        slot = self.slots[self.next_slot]
+        self.next_slot = (self.next_slot + 1) % len(self.slots)
+        if slot.needs_reset:
+            slot.episode = self.episodes
+            self.episodes += 1
+            slot.step = 0
+            obs, info = slot.env.reset(seed=int(self.rng.integers(1 << 31)))
+            slot.obs = obs
+            slot.needs_reset = False
+            self._publish(slot, obs, info, np.zeros(0, np.float32), False, False)
+            return True
+        action = self.policy.act(slot.obs)
+        obs, _reward, terminated, truncated, info = slot.env.step(action)
+        slot.step += 1
+        slot.obs = obs
+        slot.needs_reset = bool(terminated or truncated)
+        self._publish(slot, obs, info, np.asarray(action), bool(terminated), bool(truncated))
+        return True
+
+    def _publish(
+        self, slot: _Slot, obs: Any, info: dict[str, Any], action: np.ndarray, term: bool, trunc: bool
+    ) -> None:
+        image = obs if self.obs_is_image else info["image"]
+        record = RolloutStep(
+            actor=self.instance,
+            domain=self.config.domain,
+            seq=self.seq,
+            episode=slot.episode,
+            step=slot.step,
+            image=np.asarray(image, dtype=np.uint8),
+            obs=np.zeros(0, np.float32) if self.obs_is_image else np.asarray(obs, dtype=np.float32),
+            action=action,
+            state=np.asarray(info["state"], dtype=np.float32),
+            terminated=term,
+            truncated=trunc,
+            policy_version=self.policy.version,
+            info=_metrics(info),
+        )
+        self.rollouts.put(record.encode())
+        self.seq += 1
+
+    def on_policy(self, message: dict[str, Any], _key: str) -> None:
+        try:
+            update = PolicyUpdate.from_wire(message)
+            if update.domain != self.config.domain:
+                return
+            self.policy.update(update)
+        except ValueError as exc:  # CodecError is a ValueError
+            self.log.warning("ignoring malformed policy update: %s", exc)
+            return
+        self.log.info("acting with policy version %d", update.version)
+
+    # ---- evaluation ---------------------------------------------------------------------------------
+    def evaluate(self, request: dict[str, Any]) -> dict[str, Any]:
+        """``{domain, actions [B,T,...] or [T,...], init?, goal?, seed?, images?: bool}`` ->
+        ``{images uint8 [B,T+1,64,64,3], states float32 [B,T+1,D], metrics {name: [B,T+1]}}``."""
+        domain = request.get("domain", self.config.domain)
+        if domain != self.config.domain:
+            raise RequestError(BAD_REQUEST, f"this actor runs {self.config.domain!r}, not {domain!r}")
+        actions = request.get("actions")
+        if not isinstance(actions, np.ndarray):
+            raise RequestError(BAD_REQUEST, "actions must be an array [B, T, action dims] or [T, action dims]")
+        space = self.eval_env.action_space
+        action_shape = tuple(space.shape or ())
+        if actions.ndim == len(action_shape) + 1:
+            actions = actions[None]
+        if actions.ndim != len(action_shape) + 2 or tuple(actions.shape[2:]) != action_shape:
+            raise RequestError(BAD_REQUEST, f"actions shape {list(actions.shape)} does not fit action space {space}")
+        batch, steps = actions.shape[:2]
+        if not (0 < batch <= MAX_EVAL_ROLLOUTS and 0 < steps <= MAX_EVAL_STEPS):
+            raise RequestError(BAD_REQUEST, f"at most {MAX_EVAL_ROLLOUTS} rollouts of {MAX_EVAL_STEPS} steps")
+        if actions.dtype.kind == "f" and not np.all(np.isfinite(actions)):
+            raise RequestError(BAD_REQUEST, "actions contain NaN or infinity")
+        options = {k: request[k] for k in ("init", "goal") if request.get(k) is not None}
+        seed = request.get("seed", 0)
+        if not isinstance(seed, int):
+            raise RequestError(BAD_REQUEST, "seed must be an int")
+        want_images = bool(request.get("images", True))
+        images, states, metrics = [], [], []
+        for b in range(batch):
+            try:
+                obs, info = self.eval_env.reset(seed=seed, options=options or None)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
+            frames, st, mt = [self._image(obs, info)], [info["state"]], [_metrics(info)]
+            for t in range(steps):
+                action = actions[b, t]
+                if isinstance(space, gymnasium.spaces.Discrete):
+                    action = np.int64(action)
+                    if not space.contains(action):
+                        raise RequestError(BAD_REQUEST, f"action {int(action)} outside {space}")
+                elif isinstance(space, gymnasium.spaces.Box):
+                    action = np.clip(action.astype(np.float32), space.low, space.high)
+                obs, _r, _term, _trunc, info = self.eval_env.step(action)
+                frames.append(self._image(obs, info))
+                st.append(info["state"])
+                mt.append(_metrics(info))
+            if want_images:
+                images.append(np.stack(frames))
+            states.append(np.stack(st).astype(np.float32))
+            metrics.append(mt)
+        names = sorted({k for per_rollout in metrics for m in per_rollout for k in m})
+        reply: dict[str, Any] = {
+            "states": np.stack(states),
+            "metrics": {k: np.array([[m.get(k, math.nan) for m in r] for r in metrics], np.float32) for k in names},
+            "policy_version": self.policy.version,
+        }
+        if want_images:
+            reply["images"] = np.stack(images)
+        return reply
+
+    def _image(self, obs: Any, info: dict[str, Any]) -> np.ndarray:
+        return np.asarray(obs if self.obs_is_image else info["image"], dtype=np.uint8)
+
+
+def _metrics(info: dict[str, Any]) -> dict[str, float]:
+    return {k: float(info[k]) for k in METRIC_KEYS if k in info and np.ndim(info[k]) == 0}
 
 
 SERVICE = ActorService

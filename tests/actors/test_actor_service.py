@@ -1,0 +1,129 @@
+"""The actor service on a real bus: whole rollouts, policy versions, evaluation, a killed actor replaced."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.bus import BusConfig
+from common.cli import AliveWatcher
+from common.keys import RELIABLE
+from common.launcher import Mesh, ServiceSpec
+from common.records import PolicyUpdate, RolloutStep
+from common.service import BAD_REQUEST, ServiceError, request
+from services.actors.service import ActorConfig
+
+
+@pytest.fixture
+def nav_actor(router) -> Iterator[tuple[BusConfig, zenoh.Session]]:
+    spec = ServiceSpec("actors", ActorConfig(domain="nav", seed=1), instance="a1")
+    with Mesh([spec], connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        watcher = AliveWatcher(s, mesh.client_bus.keys)
+        assert watcher.wait_for(["actors"], timeout=30)
+        watcher.close()
+        yield mesh.client_bus, s
+
+
+def receive(sub: zenoh.Subscriber, count: int, timeout: float = 30) -> list[RolloutStep]:
+    steps: list[RolloutStep] = []
+    deadline = time.monotonic() + timeout
+    while len(steps) < count and time.monotonic() < deadline:
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.001)
+            continue
+        steps.append(RolloutStep.decode(sample.payload.to_bytes()))
+    return steps
+
+
+def test_rollouts_arrive_whole_with_no_gap(nav_actor) -> None:
+    bus, s = nav_actor
+    sub = s.declare_subscriber(bus.keys.rollouts("a1"), zenoh.handlers.FifoChannel(8))
+    steps = receive(sub, 100)
+    sub.undeclare()
+    assert len(steps) == 100
+    seqs = [st.seq for st in steps]
+    assert seqs == list(range(seqs[0], seqs[0] + 100)), "gap in the rollout stream"
+    first_reset = next(i for i, st in enumerate(steps) if st.step == 0)
+    episode = steps[first_reset : first_reset + 31]
+    assert [st.step for st in episode] == list(range(31))
+    assert episode[-1].truncated and not any(st.truncated for st in episode[:-1])
+    assert {st.episode for st in episode} == {episode[0].episode}
+    for st in steps:
+        assert st.image.shape == (64, 64, 3) and st.image.dtype == np.uint8
+        assert st.obs.shape == (4,) and st.state.ndim == 1 and st.policy_version == 0
+
+
+def test_actor_acts_with_the_published_policy_version(nav_actor) -> None:
+    bus, s = nav_actor
+    sub = s.declare_subscriber(bus.keys.rollouts("a1"), zenoh.handlers.FifoChannel(8))
+    # An MLP whose output always prefers "turn left" (action 1): the policy is observable in the actions.
+    weights = [np.zeros((4, 4), np.float32), np.array([0, 5, 0, 0], np.float32)]
+    pub = s.declare_publisher(bus.keys.policy(), congestion_control=RELIABLE.congestion, priority=RELIABLE.priority)
+    pub.put(PolicyUpdate(version=3, domain="nav", kind="mlp", weights=weights).encode())
+    deadline = time.monotonic() + 20
+    acted: list[RolloutStep] = []
+    while time.monotonic() < deadline and len(acted) < 10:
+        acted += [st for st in receive(sub, 1, timeout=1) if st.policy_version == 3 and st.step > 0]
+    sub.undeclare()
+    pub.undeclare()
+    assert len(acted) >= 10
+    assert all(int(st.action) == 1 for st in acted)
+
+
+def test_evaluate_action_sequences_and_bad_requests(nav_actor) -> None:
+    bus, s = nav_actor
+    key = bus.keys.endpoint("actors", "evaluate")
+    actions = np.array([[0, 0, 0], [1, 1, 1]], dtype=np.int64)
+    reply = request(s, key, {"domain": "nav", "actions": actions, "seed": 3})
+    assert reply["images"].shape == (2, 4, 64, 64, 3)
+    assert reply["states"].shape[:2] == (2, 4)
+    # Same start, different actions: the first frames agree, the last ones differ.
+    np.testing.assert_array_equal(reply["images"][0, 0], reply["images"][1, 0])
+    assert not np.array_equal(reply["images"][0, -1], reply["images"][1, -1])
+    for bad in (
+        {"domain": "rope", "actions": actions},
+        {"domain": "nav", "actions": "forward"},
+        {"domain": "nav", "actions": np.zeros((2, 3, 5))},
+        {"domain": "nav", "actions": np.full((1, 2), 9, np.int64)},
+        {"domain": "nav", "actions": np.zeros((1, 1000), np.int64)},
+    ):
+        with pytest.raises(ServiceError) as err:
+            request(s, key, bad)
+        assert err.value.code == BAD_REQUEST
+    assert request(s, key, {"actions": actions[:1]})["states"].shape[:2] == (1, 4)
+
+
+def test_killed_actor_is_noticed_and_a_replacement_joins(router, session: zenoh.Session) -> None:
+    bus = router.client_config()
+    watcher = AliveWatcher(session, bus.keys)
+    env = {**os.environ, "FLO_ZENOH_CONNECT": router.listen[0], "FLO_INSTANCE": "doomed"}
+    cmd = [sys.executable, "-m", "services.actors", "--domain", "nav"]
+    proc = subprocess.Popen(cmd, env=env)
+    replacement = None
+    try:
+        assert watcher.wait_for(["actors"], timeout=60)
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 5
+        while ("actors", "doomed") in watcher.alive and time.monotonic() < deadline:
+            watcher.next_event(0.1)
+        assert ("actors", "doomed") not in watcher.alive
+        replacement = subprocess.Popen(cmd, env={**env, "FLO_INSTANCE": "fresh"})
+        assert watcher.wait_for(["actors"], timeout=60)
+        sub = session.declare_subscriber(bus.keys.rollouts("fresh"), zenoh.handlers.FifoChannel(8))
+        assert len(receive(sub, 5)) == 5
+        sub.undeclare()
+    finally:
+        proc.kill()
+        if replacement:
+            replacement.terminate()
+            replacement.wait(10)
+        watcher.close()
