@@ -1,0 +1,130 @@
+"""Rope datagen on real MuJoCo: the plan, and labels checked against the ground-truth pearl positions."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.dataset import Dataset
+from services.actors.datagen import runner
+from services.actors.datagen.rope import FREEZE_DISPLACEMENT, GENERATOR, MIN_BEND, bend
+from services.actors.datagen.runner import Unit, UnitResult
+from services.actors.envs.rope import NUM_PEARLS, PEARL_SPACING, PLACE_HALF, RopeEnv, rope_distance
+
+TINY = {
+    "train_tasks": 3,
+    "positives": 6,
+    "pool_negatives": 12,
+    "val_tasks": 1,
+    "val_pool_negatives": 0,
+    "test_tasks": 2,
+    "test_pool_negatives": 0,
+}
+
+
+def pearls_of(states: np.ndarray) -> np.ndarray:
+    return states.reshape(len(states), NUM_PEARLS, 2)
+
+
+@pytest.fixture(scope="module")
+def units() -> list[Unit]:
+    return GENERATOR.plan(TINY, seed=0)
+
+
+@pytest.fixture(scope="module")
+def task_result(units: list[Unit]) -> UnitResult:
+    return GENERATOR.run(next(u for u in units if u.split == "train" and u.kind == "task"))
+
+
+@pytest.fixture(scope="module")
+def pool_result(units: list[Unit]) -> UnitResult:
+    return GENERATOR.run(next(u for u in units if u.split == "train" and u.kind == "pool"))
+
+
+@pytest.fixture(scope="module")
+def env() -> Iterator[RopeEnv]:
+    e = RopeEnv()
+    yield e
+    e.close()
+
+
+def test_plan_counts_ids_and_disjoint_seeds(units: list[Unit]) -> None:
+    tasks = [u for u in units if u.kind == "task"]
+    assert [sum(u.split == s for u in tasks) for s in ("train", "val", "test")] == [3, 1, 2]
+    assert sum(u.params["count"] for u in units if u.kind == "pool") == 12
+    assert len({u.unit_id for u in units}) == len(units)
+    assert len({u.seed for u in units}) == len(units)
+    # Adding training tasks must not change the test tasks: each split has its own seed stream.
+    bigger = GENERATOR.plan({**TINY, "train_tasks": 10}, seed=0)
+    assert [u for u in bigger if u.split == "test"] == [u for u in units if u.split == "test"]
+    assert GENERATOR.plan(TINY, seed=1)[0].seed != units[0].seed
+
+
+def test_default_plan_has_the_papers_training_set() -> None:
+    units = GENERATOR.plan(dict(GENERATOR.defaults), seed=0)
+    train = [u for u in units if u.split == "train"]
+    positives = GENERATOR.defaults["positives"] * sum(u.kind == "task" for u in train)
+    pool = sum(u.params["count"] for u in train if u.kind == "pool")
+    assert (positives, pool, positives + pool) == (10_800, 1000, 11_800)
+    assert len({u.seed for u in units}) == len(units)
+
+
+def test_task_positives_are_the_goal_shape_anywhere(task_result: UnitResult) -> None:
+    (task,) = task_result.tasks
+    images, states = task_result.images, task_result.states
+    assert images.dtype == np.uint8 and images.shape == (6, 64, 64, 3)
+    assert states.dtype == np.float32 and states.shape == (6, GENERATOR.state_dim)
+    assert task["positives"] == list(range(6)) and task["negatives"] == []
+    goal = np.asarray(task["goal"]["pearls"])
+    np.testing.assert_allclose(goal.mean(axis=0), 0.0, atol=1e-5)  # the goal is a centred shape
+    assert bend(goal) >= MIN_BEND
+    assert task["meta"]["max_displacement"] > FREEZE_DISPLACEMENT
+    pearls = pearls_of(states)
+    distances = [rope_distance(p, goal) for p in pearls]
+    assert max(distances) < 0.025 and np.mean(distances) < 0.012  # the same shape, slightly perturbed
+    for p in pearls:
+        assert np.abs(p).max() <= PLACE_HALF + 1e-6
+        np.testing.assert_allclose(np.linalg.norm(np.diff(p, axis=0), axis=1), PEARL_SPACING, atol=0.005)
+    centres = pearls.mean(axis=1)
+    assert np.ptp(centres, axis=0).max() > 0.1  # spread around the table, not in one place
+    assert len({im.tobytes() for im in images}) == len(images)
+
+
+def test_pool_negatives_are_not_the_task_shape(task_result: UnitResult, pool_result: UnitResult) -> None:
+    assert pool_result.tasks == []
+    assert pool_result.images.shape == (12, 64, 64, 3)
+    goal = np.asarray(task_result.tasks[0]["goal"]["pearls"])
+    positive = max(rope_distance(p, goal) for p in pearls_of(task_result.states))
+    negatives = np.array([rope_distance(p, goal) for p in pearls_of(pool_result.states)])
+    assert np.median(negatives) > 2 * positive
+
+
+def test_init_restores_in_the_env(units: list[Unit], env: RopeEnv) -> None:
+    test_unit = next(u for u in units if u.split == "test")
+    (task,) = GENERATOR.run(test_unit).tasks
+    _, info = env.reset(options={"init": task["init"], "goal": task["goal"]})
+    np.testing.assert_allclose(info["state"].reshape(NUM_PEARLS, 2), task["init"]["pearls"], atol=1e-6)
+    assert info["colour"] == task["init"]["colour"]
+    assert info["rope_distance"] == pytest.approx(task["meta"]["start_distance"], abs=1e-5)
+    assert info["rope_distance"] > 0.01  # the test task starts away from its goal
+
+
+def test_run_is_deterministic(units: list[Unit], task_result: UnitResult) -> None:
+    again = GENERATOR.run(next(u for u in units if u.split == "train" and u.kind == "task"))
+    np.testing.assert_array_equal(again.images, task_result.images)
+    np.testing.assert_array_equal(again.states, task_result.states)
+    assert again.tasks == task_result.tasks
+
+
+def test_runner_writes_a_readable_dataset(tmp_path: Path) -> None:
+    counts = {**TINY, "train_tasks": 2, "positives": 3, "pool_negatives": 4, "val_tasks": 0, "test_tasks": 1}
+    out = runner.generate("rope", tmp_path / "rope", counts=counts, seed=0, workers=1, progress=False)
+    ds = Dataset.open(out)
+    assert len(ds.images) == 2 * 3 + 4 + 3
+    (first, second) = ds.tasks("train")
+    # Rope tasks are exclusive: the other task's positives and the pool are this task's negatives.
+    assert set(ds.negatives(first)) == set(second.positives) | set(ds.pool("train"))
+    assert ds.tasks("test")[0].init is not None
