@@ -20,6 +20,7 @@ from services.actors.envs.navigate import (
     HALF_ROOM,
     KINDS,
     NOOP,
+    OBJECT_CENTRE,
     SHAPES,
     TURN_LEFT,
     TURN_RIGHT,
@@ -30,7 +31,6 @@ from services.actors.envs.navigate import (
     target_view_uv,
 )
 
-RED_BALL = KINDS.index("red-ball")
 # The target at the origin; distractors (no red among them) in the corners.
 LAYOUT = {
     "target": {"kind": "red-ball", "pos": [0.0, 0.0]},
@@ -112,13 +112,14 @@ def test_truncates_at_30_steps(env: NavigateEnv) -> None:
 
 
 @pytest.mark.parametrize(
-    ("distance", "bearing", "offset"), [(80, 0, 0), (70, 120, 25), (60, -70, -20), (120, 30, 0)]
+    ("distance", "bearing", "offset"),
+    [(80, 0, 0), (70, 120, 25), (60, -70, -20), (120, 30, 0)],
 )
 def test_projection_matches_render(env: NavigateEnv, distance: float, bearing: float, offset: float) -> None:
     """The pure projection puts the target where MuJoCo draws it (centroid of the red pixels)."""
     _, info = env.reset(options={"init": {**LAYOUT, "agent": facing(distance, bearing, offset)}})
     x, y, yaw = info["state"][:3]
-    uv = target_view_uv(float(x), float(y), float(yaw), 0.0, 0.0, SHAPES["ball"][2])
+    uv = target_view_uv(float(x), float(y), float(yaw), 0.0, 0.0, OBJECT_CENTRE)
     assert uv is not None
     rows, cols = np.nonzero(red_mask(info["image"]))
     assert len(rows) > 10
@@ -143,7 +144,7 @@ def test_projection_matches_render(env: NavigateEnv, distance: float, bearing: f
 def test_success_is_target_in_lower_third(distance: float, offset: float, expected: bool) -> None:
     pose = facing(distance, 37.0, offset)
     (x, y), yaw = pose["pos"], pose["yaw"]
-    assert in_lower_third(x, y, yaw, RED_BALL, 0.0, 0.0) is expected
+    assert in_lower_third(x, y, yaw, 0.0, 0.0) is expected
 
 
 def test_success_in_info_and_reward(env: NavigateEnv) -> None:
@@ -188,9 +189,8 @@ def test_init_restores_layout_and_pose(env: NavigateEnv) -> None:
     _, restored = other.reset(seed=99, options={"init": init})
     _, again = env.reset(options={"init": init})
     assert np.array_equal(restored["image"], again["image"])
-    assert np.allclose(restored["state"][3:], info["state"][3:]) and restored["state"][2] == pytest.approx(
-        0.5
-    )
+    assert np.allclose(restored["state"][3:], info["state"][3:])
+    assert restored["state"][2] == pytest.approx(0.5)
     assert Layout.from_json(init).to_json() == env.layout.to_json()
     # a goal makes that object the target
     goal: dict[str, Any] = {"kind": "blue-ball", "pos": [10.0, -20.0]}

@@ -44,14 +44,15 @@ OBJECT_SEPARATION = 60.0  # min distance between object centres
 START_DISTANCE = (150.0, 300.0)  # a random start pose's distance to the target
 FORWARD, TURN_LEFT, TURN_RIGHT, NOOP = range(4)
 
-# Object catalogue: kind = shape index * len(COLOURS) + colour index. Each shape: (MuJoCo geom type, size in
-# units, height of its centre above the floor in units; the centre is the point success projects).
-SHAPES: dict[str, tuple[int, tuple[float, float, float], float]] = {
-    "ball": (mujoco.mjtGeom.mjGEOM_SPHERE, (12.0, 0.0, 0.0), 12.0),
-    "cube": (mujoco.mjtGeom.mjGEOM_BOX, (11.0, 11.0, 11.0), 11.0),
-    "drum": (mujoco.mjtGeom.mjGEOM_CYLINDER, (14.0, 8.0, 0.0), 8.0),
-    "pill": (mujoco.mjtGeom.mjGEOM_CAPSULE, (8.0, 10.0, 0.0), 18.0),
-    "pillar": (mujoco.mjtGeom.mjGEOM_BOX, (5.0, 5.0, 22.0), 22.0),
+# Object catalogue: kind = shape index * len(COLOURS) + colour index. Every shape is 24 units tall, so every
+# object's centre (the point success projects) is OBJECT_CENTRE above the floor. Shape: (geom type, size).
+OBJECT_CENTRE = 12.0
+SHAPES: dict[str, tuple[int, tuple[float, float, float]]] = {
+    "ball": (mujoco.mjtGeom.mjGEOM_SPHERE, (12.0, 0.0, 0.0)),
+    "cube": (mujoco.mjtGeom.mjGEOM_BOX, (11.0, 11.0, 12.0)),
+    "drum": (mujoco.mjtGeom.mjGEOM_CYLINDER, (16.0, 12.0, 0.0)),
+    "pill": (mujoco.mjtGeom.mjGEOM_CAPSULE, (8.0, 4.0, 0.0)),
+    "pillar": (mujoco.mjtGeom.mjGEOM_BOX, (5.0, 5.0, 12.0)),
 }
 COLOURS: dict[str, tuple[float, float, float]] = {
     "red": (0.9, 0.1, 0.1),
@@ -139,9 +140,10 @@ def target_view_uv(
     return 0.5 - 0.5 * left / scale, 0.5 - 0.5 * up / scale
 
 
-def in_lower_third(agent_x: float, agent_y: float, agent_yaw: float, kind: int, x: float, y: float) -> bool:
-    """The paper's success: the object's centre is in view and in the lower third of the image."""
-    uv = target_view_uv(agent_x, agent_y, agent_yaw, x, y, SHAPES[KINDS[kind].split("-")[1]][2])
+def in_lower_third(agent_x: float, agent_y: float, agent_yaw: float, x: float, y: float) -> bool:
+    """The paper's success: the centre of the object at (x, y) is in view and in the lower third of the image
+    (geometry only: an object in between does not hide it)."""
+    uv = target_view_uv(agent_x, agent_y, agent_yaw, x, y, OBJECT_CENTRE)
     return uv is not None and 0.0 <= uv[0] <= 1.0 and 2.0 / 3.0 <= uv[1] <= 1.0
 
 
@@ -206,11 +208,14 @@ class NavigateEnv(gymnasium.Env[np.ndarray, np.int64]):
     as the target. Without options: a random layout and start from the seed.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012  (gymnasium's own type)
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
-        self, image_size: int = IMAGE_SIZE, render_mode: str | None = "rgb_array", max_steps: int = 30
-    ):
+        self,
+        image_size: int = IMAGE_SIZE,
+        render_mode: str | None = "rgb_array",
+        max_steps: int = 30,
+    ) -> None:
         self.image_size = image_size
         self.render_mode = render_mode
         self.max_steps = max_steps
@@ -230,13 +235,13 @@ class NavigateEnv(gymnasium.Env[np.ndarray, np.int64]):
         self.layout = layout
         for slot, (kind, (x, y)) in enumerate(zip(layout.kinds, layout.xy)):
             colour, shape = KINDS[kind].split("-")
-            gtype, size, centre = SHAPES[shape]
+            gtype, size = SHAPES[shape]
             g = self._slot_geoms[slot]
             self.model.geom_type[g] = gtype
             self.model.geom_size[g] = [_m(v) for v in size]
             self.model.geom_rgba[g] = [*COLOURS[colour], 1.0]
             self.model.geom_rbound[g] = _m(max(size) * 2)
-            self.data.mocap_pos[self.model.body(f"obj{slot}").mocapid[0]] = [_m(x), _m(y), _m(centre)]
+            self.data.mocap_pos[self.model.body(f"obj{slot}").mocapid[0]] = [_m(x), _m(y), _m(OBJECT_CENTRE)]
 
     def set_pose(self, x: float, y: float, yaw: float) -> np.ndarray:
         """Move the agent and return the rendered frame."""
@@ -254,7 +259,7 @@ class NavigateEnv(gymnasium.Env[np.ndarray, np.int64]):
 
     def success(self) -> bool:
         tx, ty = self.layout.xy[0]
-        return in_lower_third(*self.pose, self.layout.kinds[0], float(tx), float(ty))
+        return in_lower_third(*self.pose, float(tx), float(ty))
 
     def random_start(self, rng: np.random.Generator) -> tuple[float, float, float]:
         """A free pose 150-300 units from the target, random yaw, target not already in the lower third."""
@@ -262,7 +267,7 @@ class NavigateEnv(gymnasium.Env[np.ndarray, np.int64]):
         while True:
             d, bearing, yaw = rng.uniform(*START_DISTANCE), *rng.uniform(-math.pi, math.pi, size=2)
             x, y = tx + d * math.cos(bearing), ty + d * math.sin(bearing)
-            if pose_free(self.layout, x, y) and not in_lower_third(x, y, yaw, self.layout.kinds[0], tx, ty):
+            if pose_free(self.layout, x, y) and not in_lower_third(x, y, yaw, tx, ty):
                 return float(x), float(y), float(yaw)
 
     # -- gymnasium API --
