@@ -7,8 +7,11 @@ instead of kinked. The pearls are visual-only spheres on the flex's vertex bodie
 
 Units are metres. The table, which is also exactly the top-down camera's view, is 1 m x 1 m centred on the
 origin (x, y in [-0.5, 0.5]); pearls are 5 cm apart, so the rope is 0.55 m long. :func:`rope_distance` is in
-metres too: two unrelated random shapes are typically 0.05-0.15 m apart. The paper does not give its units or
-table size, so its 0.16-0.59 figures compare with ours only in ratio (e.g. to the distance at the start).
+metres too: in the default dataset two tasks' goals are a median 0.11 m apart and a test task starts a median
+0.04 m from its goal. The paper gives neither its units nor its table size, so its 0.16-0.59 figures compare
+with ours only in ratio (e.g. to the distance at the start).
+
+A primitive is 160 physics steps at dt=0.005 plus a frame: ~100-110 primitives per CPU-second.
 """
 
 from __future__ import annotations
