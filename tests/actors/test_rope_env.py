@@ -1,4 +1,4 @@
-"""The rope env on real MuJoCo physics and rendering: API checks, determinism, the paper's metric, primitives."""
+"""The rope env on real MuJoCo physics and rendering: API checks, determinism, the metric, primitives."""
 
 from __future__ import annotations
 
@@ -153,7 +153,8 @@ def test_init_and_goal_restore(env: RopeEnv) -> None:
     assert info["colour"] == 4
     assert info["rope_distance"] == pytest.approx(rope_distance(start, goal))
     # The goal shape itself, placed elsewhere, is at distance 0 and reward 0.
-    _, info = env.reset(options={"init": init(goal + np.array([0.2, -0.1])), "goal": {"pearls": goal.tolist()}})
+    elsewhere = init(goal + np.array([0.2, -0.1]))
+    _, info = env.reset(options={"init": elsewhere, "goal": {"pearls": goal.tolist()}})
     assert info["rope_distance"] == pytest.approx(0.0, abs=1e-6)
     _, reward, _, _, info = env.step(np.array([-1, -1, 0, 0], dtype=np.float32))  # grasps nothing
     assert info["grasped"] == -1 and reward == pytest.approx(0.0, abs=1e-6)
@@ -212,7 +213,8 @@ def test_helpers_translate_and_colour(env: RopeEnv) -> None:
     before = env.pearl_positions()
     env.translate(np.array([0.05, -0.02]))
     after = env.pearl_positions()
-    np.testing.assert_allclose(after[:, :2] - before[:, :2], np.tile([0.05, -0.02], (NUM_PEARLS, 1)), atol=1e-9)
+    shift = np.tile([0.05, -0.02], (NUM_PEARLS, 1))
+    np.testing.assert_allclose(after[:, :2] - before[:, :2], shift, atol=1e-9)
     env.set_colour(3)
     assert env.colour == 3
     for i in range(NUM_PEARLS):

@@ -150,7 +150,8 @@ class RopeGenerator(DomainGenerator):
             return self._pool(env, rng, int(unit.params["count"]))
         start, frozen, count = find_task_shape(env, rng)
         goal = frozen - frozen.mean(axis=0)
-        images, states = zip(*(render_shape(env, goal, rng) for _ in range(int(unit.params["positives"]))), strict=True)
+        positives = [render_shape(env, goal, rng) for _ in range(int(unit.params["positives"]))]
+        images, states = zip(*positives, strict=True)
         init_pearls = random_translation(start, rng)
         task: dict[str, Any] = {
             "name": f"rope shape {unit.unit_id}",
