@@ -62,10 +62,6 @@ class Dataset:
             split: [_task_from_json(t) for t in manifest["tasks"] if t["split"] == split] for split in SPLITS
         }
         self._pools = {split: np.asarray(manifest["pools"].get(split, []), dtype=np.int64) for split in SPLITS}
-        self._split_positives = {
-            split: np.unique(np.concatenate([t.positives for t in tasks] or [np.zeros(0, np.int64)]))
-            for split, tasks in self._tasks.items()
-        }
 
     @classmethod
     def open(cls, path: str | Path) -> Dataset:
@@ -97,12 +93,18 @@ class Dataset:
 
     def negatives(self, task: Task) -> np.ndarray:
         """All failures for ``task``: its own negatives, its split's pool and, where the domain's tasks are
-        exclusive, the positives of the other tasks of its split."""
+        exclusive, the positives of the other tasks of its split, except tasks of the same ``meta["concept"]``
+        (navigation: the same target object in another room is the same goal)."""
         parts = [task.negatives, self._pools[task.split]]
         if OTHER_POSITIVES_ARE_NEGATIVES.get(self.domain, False):
-            others = self._split_positives[task.split]
-            parts.append(others[~np.isin(others, task.positives)])
-        return np.unique(np.concatenate(parts))
+            concept = task.meta.get("concept")
+            parts += [
+                other.positives
+                for other in self._tasks[task.split]
+                if other.task_id != task.task_id and (concept is None or other.meta.get("concept") != concept)
+            ]
+        negatives = np.unique(np.concatenate(parts))
+        return negatives[~np.isin(negatives, task.positives)]
 
     def __repr__(self) -> str:
         counts = {s: len(t) for s, t in self._tasks.items()}

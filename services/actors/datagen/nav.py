@@ -197,6 +197,8 @@ class NavGenerator(DomainGenerator):
             "goal": scene["target"],
             "init": {**scene, "agent": {"pos": [x, y], "yaw": yaw}},
             "meta": {
+                # Tasks with the same target kind are one concept: their positives are not this task's failures.
+                "concept": KINDS[kinds[0]],
                 "target_kind": KINDS[kinds[0]],
                 "distractor_kinds": [KINDS[k] for k in kinds[1:]],
                 "held_out_pair": bool(held_out(kinds[0]) & set(kinds[1:])),
