@@ -1,0 +1,133 @@
+"""Arrangement datagen: plan splits and counts, labels checked by the ground truth, runner integration."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+from common import dataset as fmt
+from services.actors.datagen.arrange import GENERATOR, unit_images
+from services.actors.datagen.runner import UnitResult, generate
+from services.actors.envs.arrange import (
+    STATE_DIM,
+    TEST_OBJECTS,
+    TRAIN_OBJECTS,
+    ArrangeEnv,
+    relation_holds,
+)
+
+TINY = {
+    "train_tasks": 3,
+    "val_tasks": 2,
+    "test_tasks": 2,
+    "test_pairs": 1,
+    "relations_per_pair": 2,
+    "positives": 4,
+    "negatives": 7,
+}
+
+
+def _pair(unit) -> frozenset:
+    return frozenset((unit.params["a"], unit.params["b"]))
+
+
+def test_default_plan_matches_the_paper() -> None:
+    units = GENERATOR.plan(dict(GENERATOR.defaults), seed=0)
+    by_split = {s: [u for u in units if u.split == s] for s in ("train", "val", "test")}
+    tasks = {s: sum(len(u.params["relations"]) for u in us) for s, us in by_split.items()}
+    assert tasks == {"train": 122, "val": 16, "test": 20}
+    assert sum(unit_images(u.params) for u in by_split["train"]) == 5490  # the paper's unique image count
+    assert len({_pair(u) for u in by_split["test"]}) == 10
+    for u in by_split["test"]:
+        assert {u.params["a"], u.params["b"], *u.params["distractors"]} <= set(TEST_OBJECTS)
+    for u in by_split["train"] + by_split["val"]:
+        assert {u.params["a"], u.params["b"], *u.params["distractors"]} <= set(TRAIN_OBJECTS)
+        assert len(set(u.params["relations"])) == len(u.params["relations"])
+    assert not {_pair(u) for u in by_split["val"]} & {_pair(u) for u in by_split["train"]}
+    seeds = {s: {u.seed for u in us} for s, us in by_split.items()}
+    assert not seeds["train"] & seeds["test"] and not seeds["train"] & seeds["val"]
+    assert len({u.unit_id for u in units}) == len(units)
+    assert GENERATOR.plan(dict(GENERATOR.defaults), seed=0) == units
+    assert GENERATOR.plan(dict(GENERATOR.defaults), seed=1) != units
+
+
+@pytest.fixture(scope="module")
+def results() -> list:
+    units = GENERATOR.plan(dict(TINY), seed=3)
+    return [(u, GENERATOR.run(u)) for u in units]
+
+
+def test_labels_agree_with_the_predicate(results) -> None:
+    for unit, res in results:
+        assert isinstance(res, UnitResult)
+        assert res.images.dtype == np.uint8 and res.images.shape[1:] == (64, 64, 3)
+        assert res.states.shape == (len(res.images), STATE_DIM) and res.states.dtype == np.float32
+        assert len(res.images) == unit_images(unit.params)
+        assert len(res.tasks) == len(unit.params["relations"])
+        for task in res.tasks:
+            rel = task["goal"]["relation"]
+            assert task["goal"] == {"relation": rel, "a": unit.params["a"], "b": unit.params["b"]}
+            assert len(task["positives"]) == TINY["positives"]
+            assert len(task["negatives"]) == TINY["negatives"]
+            assert not set(task["positives"]) & set(task["negatives"])
+            for i in task["positives"]:
+                assert relation_holds(rel, res.states[i, 0:2], res.states[i, 2:4])
+            for i in task["negatives"]:
+                assert not relation_holds(rel, res.states[i, 0:2], res.states[i, 2:4])
+        # Each task's negatives come from the same unit's images: the pair in its other relations included
+        # (with these counts 7 negatives from 6 negative-only images and 4 of the other relation's positives).
+        if len(res.tasks) > 1:
+            assert set(res.tasks[0]["negatives"]) & set(res.tasks[1]["positives"])
+
+
+def test_images_show_the_recorded_scene_and_arm_pose_varies(results) -> None:
+    _, res = results[0]
+    # Arm poses are random: pusher xy spreads over the table.
+    assert np.ptp(res.states[:, 10]) > 0.2 and np.ptp(res.states[:, 11]) > 0.2
+    assert len({img.tobytes() for img in res.images}) == len(res.images)
+    unit, again = results[0][0], GENERATOR.run(results[0][0])
+    assert np.array_equal(again.images, res.images) and again.tasks == res.tasks  # a unit is reproducible
+    assert unit.split == "train" and all(t["init"] is None for t in res.tasks)
+
+
+def test_test_tasks_start_where_the_relation_does_not_hold(results) -> None:
+    env = ArrangeEnv()
+    tested = 0
+    for unit, res in results:
+        if unit.split == "train":
+            continue
+        for task in res.tasks:
+            _, info = env.reset(options={"init": task["init"], "goal": task["goal"]})
+            assert not info["success"] and info["goal_distance"] > 0
+            ids = [o["id"] for o in task["init"]["objects"]]
+            assert ids[:2] == [unit.params["a"], unit.params["b"]]
+            if unit.split == "test":
+                assert set(ids) <= set(TEST_OBJECTS)
+            tested += 1
+    env.close()
+    assert tested == TINY["val_tasks"] + TINY["test_tasks"]
+
+
+def test_distractors_in_about_a_third_of_images() -> None:
+    counts = {**TINY, "train_tasks": 4, "relations_per_pair": 4, "positives": 25, "negatives": 45}
+    unit = GENERATOR.plan(counts, seed=5)[0]
+    res = GENERATOR.run(unit)
+    with_distractors = float(np.mean(res.states[:, -1] > 0))
+    assert len(res.images) == 180 and 0.22 < with_distractors < 0.45
+    assert {len(t["positives"]) for t in res.tasks} == {25}
+
+
+def test_runner_assembles_a_dataset(tmp_path) -> None:
+    counts = {**TINY, "val_tasks": 0}
+    out = generate("arrange", tmp_path / "ds", counts=counts, seed=0, workers=1, progress=False)
+    ds = fmt.Dataset.open(out)
+    train, test = ds.tasks("train"), ds.tasks("test")
+    assert len(train) == 3 and len(test) == 2
+    for task in train + test:
+        states = ds.states[task.positives]
+        assert all(relation_holds(task.goal["relation"], s[0:2], s[2:4]) for s in states)
+    assert all(t.init is not None for t in test)
