@@ -29,6 +29,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -42,7 +43,7 @@ log = logging.getLogger(__name__)
 
 Request = dict[str, Any]
 Reply = dict[str, Any]
-QueryHandler = Callable[[Request], Reply]
+QueryHandler = Callable[[Request], "Reply | Future[Reply]"]
 BatchQueryHandler = Callable[[list[Request]], list[Reply | Exception]]
 SampleHandler = Callable[[dict[str, Any], str], None]
 
@@ -125,7 +126,7 @@ class Service:
 
     # ---- declarations ------------------------------------------------------------------------------
     def queryable(self, key: str, handler: QueryHandler) -> None:
-        """Answer queries on ``key`` with ``handler(request) -> reply fields``."""
+        """Answer queries on ``key`` with ``handler(request) -> reply fields`` (or a Future of them)."""
         self._declare_queryable(key, _Endpoint(key, handler, batch=False))
 
     def batch_queryable(self, key: str, handler: BatchQueryHandler) -> None:
@@ -209,10 +210,20 @@ class Service:
 
     def _handle_query(self, endpoint: _Endpoint, query: zenoh.Query) -> None:
         try:
-            reply = self._call(endpoint.handler, _request_of(query))
+            result = endpoint.handler(_request_of(query))
         except Exception as exc:  # noqa: BLE001 - turned into an error reply, see _error_reply
-            reply = self._error_reply(exc)
-        _send(query, endpoint.key, reply)
+            _send(query, endpoint.key, self._error_reply(exc))
+            return
+        if isinstance(result, Future):
+            # Long work on another thread (e.g. a classifier's adaptation): reply when it is done, and keep
+            # serving other requests meanwhile.
+            result.add_done_callback(lambda done: _send(query, endpoint.key, self._reply_of(done)))
+            return
+        _send(query, endpoint.key, ok(**result))
+
+    def _reply_of(self, done: Future[Reply]) -> Reply:
+        exc = done.exception()
+        return self._error_reply(exc) if exc is not None else ok(**done.result())
 
     def _handle_batch(self, endpoint: _Endpoint, queries: list[zenoh.Query]) -> None:
         requests: list[Request | None] = []
@@ -236,9 +247,6 @@ class Service:
                 replies[i] = self._error_reply(result) if isinstance(result, Exception) else ok(**result)
         for query, reply in zip(queries, replies, strict=True):
             _send(query, endpoint.key, reply or error(INTERNAL, "no reply produced"))
-
-    def _call(self, handler: QueryHandler, request: Request) -> Reply:
-        return ok(**handler(request))
 
     def _error_reply(self, exc: BaseException) -> Reply:
         if isinstance(exc, RequestError):
