@@ -80,6 +80,8 @@ def test_labels_agree_with_the_predicate(results) -> None:
                 assert not relation_holds(rel, res.states[i, 0:2], res.states[i, 2:4])
         # Each task's negatives come from the same unit's images: the pair in its other relations included
         # (with these counts 7 negatives from 6 negative-only images and 4 of the other relation's positives).
+        used = set().union(*(set(t["positives"]) | set(t["negatives"]) for t in res.tasks))
+        assert used == set(range(len(res.images)))  # every rendered image serves some task
         if len(res.tasks) > 1:
             assert set(res.tasks[0]["negatives"]) & set(res.tasks[1]["positives"])
 

@@ -134,12 +134,17 @@ class ArrangeGenerator(DomainGenerator):
             images.append(env.render())
             states.append(env.state())
         state_arr = np.stack(states)
-        tasks = []
+        shares = np.array_split(len(relations) * n_pos + rng.permutation(n_extra), len(relations))
+        tasks: list[dict[str, Any]] = []
         for r in relations:
             holds = np.array([relation_holds(r, s[0:2], s[2:4]) for s in state_arr])
             positives = np.flatnonzero(holds)
-            pool = np.flatnonzero(~holds)
-            negatives = np.sort(rng.choice(pool, size=min(n_neg, len(pool)), replace=False))
+            # This task's share of the negative-only images (so that every image serves some task), then
+            # random others from the unit: the same pair in the other relations, other tasks' shares.
+            own = shares[len(tasks)][~holds[shares[len(tasks)]]][:n_neg]
+            rest = np.setdiff1d(np.flatnonzero(~holds), own)
+            fill = rng.choice(rest, size=min(n_neg - len(own), len(rest)), replace=False)
+            negatives = np.sort(np.concatenate([own, fill]).astype(np.int64))
             goal = {"relation": r, "a": p["a"], "b": p["b"]}
             tasks.append(
                 {
