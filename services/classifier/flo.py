@@ -1,0 +1,118 @@
+"""The test-time FLO classifier: adapt meta-learned parameters to K goal images, then score images.
+
+This is what the classifier service calls. ``adapt`` runs the inner loop without building a
+meta-gradient graph (plain ``torch.autograd.grad`` on ``functional_call``, channels-last tensors: about
+twice as fast on CPU as the differentiable ``torch.func`` version used for meta-training, same
+arithmetic). Adapted parameters are a fresh dict; the meta parameters are never modified, so one
+``FloClassifier`` can serve many goals and threads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.func import functional_call
+
+from services.classifier.checkpoint import load_tensors
+from services.classifier.maml import InnerConfig
+from services.classifier.model import GoalNet, NetConfig, Params, to_input
+from services.classifier.reward import thresholded_reward
+
+
+def _fast(t: Tensor) -> Tensor:
+    return t.contiguous(memory_format=torch.channels_last) if t.ndim == 4 else t
+
+
+def fast_adapt(
+    net: GoalNet, params: Params, images: np.ndarray | Tensor, steps: int, inner: InnerConfig
+) -> Params:
+    """``steps`` clipped gradient steps on the positives ``images`` (uint8 [K,H,W,3]); no meta-graph."""
+    x = _fast(to_input(images))
+    target = torch.ones(x.shape[0], dtype=torch.long)
+    names = list(params)
+    cur = [_fast(params[k].detach()) for k in names]
+    for _ in range(steps):
+        leaves = [p.requires_grad_(True) for p in cur]
+        with torch.enable_grad():
+            logits = functional_call(net, dict(zip(names, leaves, strict=True)), (x,))
+            loss = F.cross_entropy(logits, target, reduction=inner.reduction)
+            grads = torch.autograd.grad(loss, leaves)
+        with torch.no_grad():
+            if inner.clip > 0:
+                grads = tuple(g.clamp_(-inner.clip, inner.clip) for g in grads)
+            cur = [p.detach() - inner.lr * g for p, g in zip(leaves, grads, strict=True)]
+    return {k: p.detach() for k, p in zip(names, cur, strict=True)}
+
+
+def goal_probs(net: GoalNet, params: Params, images: np.ndarray | Tensor, batch: int = 256) -> np.ndarray:
+    """P(goal) for uint8 images [N,H,W,3] as float32 [N]."""
+    n = len(images)
+    out = np.empty(n, dtype=np.float32)
+    with torch.inference_mode():
+        for i in range(0, n, batch):
+            x = _fast(to_input(images[i : i + batch]))
+            logits = functional_call(net, params, (x,))
+            out[i : i + batch] = torch.softmax(logits, dim=1)[:, 1].numpy()
+    return out
+
+
+@dataclass
+class FloClassifier:
+    """Meta-learned parameters plus how to adapt them, the reward threshold and provenance."""
+
+    net: GoalNet
+    params: Params
+    inner: InnerConfig = field(default_factory=InnerConfig)
+    test_steps: int = 10
+    """Inner steps at test time (authors: 10)."""
+    threshold: float = 0.5
+    """Reward threshold chosen on validation tasks."""
+    meta: dict[str, Any] = field(default_factory=dict)
+    """The checkpoint's metadata (dataset version, training config, ...)."""
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path) -> FloClassifier:
+        tensors, meta = load_tensors(path)
+        net_cfg = NetConfig(**{**meta["net"], "fc": tuple(meta["net"]["fc"])})
+        net = GoalNet(net_cfg)
+        expected = set(dict(net.named_parameters()))
+        if set(tensors) != expected:
+            raise ValueError(
+                f"{path}: parameter names {sorted(tensors)} do not match the net {sorted(expected)}"
+            )
+        net.load_state_dict(tensors, strict=False)
+        net.eval().requires_grad_(False)
+        return cls(
+            net=net,
+            params={k: v for k, v in tensors.items()},
+            inner=InnerConfig(**meta["inner"]),
+            test_steps=int(meta["test_steps"]),
+            threshold=float(meta["threshold"]),
+            meta=meta,
+        )
+
+    def adapt(self, images: np.ndarray, steps: int | None = None) -> Params:
+        """Adapted parameters for the goal shown by ``images`` (uint8 [K,64,64,3])."""
+        if len(images) == 0:
+            raise ValueError("adapt needs at least one goal image")
+        return fast_adapt(
+            self.net, self.params, images, self.test_steps if steps is None else steps, self.inner
+        )
+
+    def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:
+        """P(goal) under ``adapted`` for uint8 images [N,64,64,3] (float32 [N])."""
+        return goal_probs(self.net, adapted, images)
+
+    def reward(self, probs: np.ndarray) -> np.ndarray:
+        """Sec. 4.2: 0 below the threshold, the probability above it."""
+        return thresholded_reward(probs, self.threshold)
+
+    def fires(self, probs: np.ndarray) -> np.ndarray:
+        """Whether each image is classified as the goal (probability at or above the threshold)."""
+        return np.asarray(probs) >= self.threshold

@@ -1,0 +1,187 @@
+"""The FLO goal-classifier networks (paper Appendix A) and their image preprocessing.
+
+Both nets map uint8 RGB images to two logits (not-goal, goal). They are ordinary ``nn.Module``s; MAML
+treats their parameters as a plain ``dict[str, Tensor]`` and runs them with
+``torch.func.functional_call``, so nothing here knows about adaptation.
+
+- ``SimNet`` (rope, nav): 3 conv layers of 16 3x3 filters, stride 2, each followed by layer norm and ReLU,
+  flattened, then three fully connected layers of 50 units with ReLU and a linear 2-way output.
+- ``ArrangeNet`` (arrange): 3 conv layers of 32 filters with layer norm and ReLU, a spatial soft-argmax
+  (expected x, y per channel, no temperature), one fully connected layer of 50 units with ReLU and a
+  linear 2-way output.
+
+"Layer norm" after a conv is TF's ``layer_norm`` over (C, H, W) with per-channel scale and shift, which is
+``F.group_norm`` with one group.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+Params = dict[str, Tensor]
+
+IMAGE_SIZE = 64
+ARCHS = ("sim", "arrange")
+DOMAIN_ARCH = {"rope": "sim", "nav": "sim", "arrange": "arrange"}
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Architecture of a goal classifier."""
+
+    arch: str = "sim"
+    """'sim' (flatten + 3 FC; rope, nav) or 'arrange' (spatial soft-argmax + 1 FC)."""
+    filters: int = 16
+    """Filters in each of the three conv layers (paper: 16 simulated, 32 arrangement)."""
+    fc: tuple[int, ...] = field(default=(50, 50, 50))
+    """Hidden fully connected widths before the linear 2-way output."""
+    image_size: int = IMAGE_SIZE
+    """Square input size in pixels."""
+
+    @staticmethod
+    def for_domain(domain: str) -> NetConfig:
+        """Appendix A's net for a domain."""
+        arch = DOMAIN_ARCH[domain]
+        if arch == "arrange":
+            return NetConfig(arch="arrange", filters=32, fc=(50,))
+        return NetConfig(arch="sim", filters=16, fc=(50, 50, 50))
+
+
+def to_input(images: np.ndarray | Tensor) -> Tensor:
+    """uint8 [N,H,W,3] images (numpy or torch) -> float32 [N,3,H,W] in [0, 1]."""
+    if isinstance(images, Tensor):
+        x = images.float().div(255.0) if images.dtype == torch.uint8 else images
+    else:
+        a = np.asarray(images)  # may be a read-only memory map: convert (one copy) before handing to torch
+        x = torch.from_numpy(a.astype(np.float32) / np.float32(255.0) if a.dtype == np.uint8 else np.array(a))
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"expected images [N,H,W,3], got shape {tuple(x.shape)}")
+    return x.permute(0, 3, 1, 2).contiguous()
+
+
+class ConvLN(nn.Module):
+    """3x3 stride-2 conv, layer norm over (C,H,W) with per-channel affine, ReLU."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
+        self.norm = nn.GroupNorm(1, c_out)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(self.norm(self.conv(x)))
+
+
+def spatial_soft_argmax(x: Tensor) -> Tensor:
+    """[N,C,H,W] -> [N,2C]: per channel the softmax-weighted mean (x, y) position in [-1, 1]."""
+    n, c, h, w = x.shape
+    weights = torch.softmax(x.reshape(n, c, h * w), dim=-1).reshape(n, c, h, w)
+    ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype, device=x.device)
+    xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype, device=x.device)
+    ex = (weights.sum(dim=2) * xs).sum(dim=-1)
+    ey = (weights.sum(dim=3) * ys).sum(dim=-1)
+    return torch.cat([ex, ey], dim=1)
+
+
+class GoalNet(nn.Module):
+    """uint8-derived float images [N,3,H,W] -> logits [N,2] (column 1 = goal)."""
+
+    def __init__(self, config: NetConfig) -> None:
+        super().__init__()
+        if config.arch not in ARCHS:
+            raise ValueError(f"unknown arch {config.arch!r}; expected one of {ARCHS}")
+        self.config = config
+        f = config.filters
+        self.convs = nn.Sequential(ConvLN(3, f), ConvLN(f, f), ConvLN(f, f))
+        side = config.image_size
+        for _ in range(3):
+            side = (side + 1) // 2
+        width = f * side * side if config.arch == "sim" else 2 * f
+        layers: list[nn.Module] = []
+        for hidden in config.fc:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        layers.append(nn.Linear(width, 2))
+        self.head = nn.Sequential(*layers)
+
+    @property
+    def first_conv(self) -> nn.Conv2d:
+        block = self.convs[0]
+        assert isinstance(block, ConvLN)
+        return block.conv
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.convs(x)
+        h = h.flatten(1) if self.config.arch == "sim" else spatial_soft_argmax(h)
+        return self.head(h)
+
+
+def build(config: NetConfig, seed: int = 0, vgg_path: str | Path | None = None) -> GoalNet:
+    """A freshly initialised net; its first conv optionally from VGG-16 (see ``load_vgg_conv1``)."""
+    gen_state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        net = GoalNet(config)
+    finally:
+        torch.random.set_rng_state(gen_state)
+    if vgg_path is not None:
+        weight, bias = load_vgg_conv1(vgg_path, config.filters)
+        conv = net.first_conv
+        with torch.no_grad():
+            conv.weight.copy_(weight)
+            if bias is not None and conv.bias is not None:
+                conv.bias.copy_(bias)
+    return net
+
+
+def load_vgg_conv1(path: str | Path, filters: int, key: str | None = None) -> tuple[Tensor, Tensor | None]:
+    """First ``filters`` filters of VGG-16's conv1 from a local ``.safetensors`` or ``.npz`` file.
+
+    Nothing is downloaded: point this at a file you have. The weight is the one tensor of shape
+    [64,3,3,3] (PyTorch layout, e.g. torchvision's ``features.0.weight``) or [3,3,3,64] (TF/Keras layout,
+    transposed here), or the one named ``key``. A bias of shape [64] is taken from ``<key minus
+    'weight'>bias`` when present. VGG expects mean-subtracted inputs while ours are in [0, 1]; the layer
+    norm right after conv1 removes the scale, so the filters are used as they are.
+    """
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        from safetensors.numpy import load_file
+
+        arrays = load_file(str(path))
+    elif path.suffix == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    else:
+        raise ValueError(f"VGG weights must be .safetensors or .npz, got {path}")
+    if key is None:
+        candidates = [k for k, a in arrays.items() if a.shape in ((64, 3, 3, 3), (3, 3, 3, 64))]
+        if len(candidates) != 1:
+            raise ValueError(f"{path}: expected one [64,3,3,3] conv1 tensor, found {candidates}; pass key=")
+        key = candidates[0]
+    w = np.asarray(arrays[key], dtype=np.float32)
+    if w.shape == (3, 3, 3, 64):
+        w = w.transpose(3, 2, 0, 1)
+    if w.shape != (64, 3, 3, 3):
+        raise ValueError(f"{path}:{key} has shape {w.shape}, expected [64,3,3,3]")
+    if filters > 64:
+        raise ValueError(f"VGG-16 conv1 has 64 filters, {filters} requested")
+    bias_key = key[: -len("weight")] + "bias" if key.endswith("weight") else None
+    bias = arrays.get(bias_key) if bias_key else None
+    b = torch.from_numpy(np.asarray(bias, dtype=np.float32)[:filters].copy()) if bias is not None else None
+    return torch.from_numpy(w[:filters].copy()), b
+
+
+def params_of(net: nn.Module) -> Params:
+    """The net's parameters as a name -> tensor dict (the form MAML works on)."""
+    return {k: v for k, v in net.named_parameters()}
+
+
+def count_params(params: Params | Sequence[Tensor]) -> int:
+    values = params.values() if isinstance(params, dict) else params
+    return sum(int(v.numel()) for v in values)

@@ -1,0 +1,303 @@
+"""``flo meta-train DOMAIN``: meta-train a FLO goal classifier (CAML) on a generated dataset.
+
+Each iteration draws a meta-batch of training tasks, augments the images, adapts on each task's K
+positives (``train_steps`` inner steps) and takes one Adam step on the initial parameters with the query
+loss. Every ``val_every`` iterations it measures few-shot AUC on validation tasks (adapting with
+``test_steps``). Training state (parameters, Adam, RNGs, iteration) is saved atomically every
+``checkpoint_every`` iterations and when stopped, and a rerun with the same ``out_dir`` resumes from it. At
+the end the reward threshold is chosen on validation tasks and the classifier checkpoint is written.
+
+Files in ``out_dir``: ``state.pt`` (resume), ``flo.safetensors`` (the result), ``tb/`` (TensorBoard).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from common.dataset import Dataset
+from services.classifier.baselines import FloMetric
+from services.classifier.checkpoint import CheckpointError, load_state, save_state, save_tensors
+from services.classifier.episodes import EpisodeSampler, gather
+from services.classifier.evaluate import EpisodeScores, pooled_auc, score_episodes, task_aucs
+from services.classifier.flo import FloClassifier
+from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss
+from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
+from services.classifier.reward import choose_threshold
+
+log = logging.getLogger(__name__)
+
+STATE_FILE = "state.pt"
+CHECKPOINT_FILE = "flo.safetensors"
+# Fields that may change between a run and its resumption (they do not change what is being learned).
+RESUMABLE_CHANGES = {"iterations", "val_every", "checkpoint_every", "log_every", "num_threads"}
+
+
+@dataclass(frozen=True)
+class MetaTrainConfig:
+    """Meta-training settings; defaults follow the authors' code (shared/FACTS.md)."""
+
+    iterations: int = 50_000
+    """Meta-iterations (Adam steps on the initial parameters)."""
+    meta_batch: int = 8
+    """Tasks per meta-iteration."""
+    k_shot: int = 5
+    """Support positives per task (the inner loop sees only these)."""
+    query_positives: int = 5
+    """Held-out positives in each task's query set."""
+    query_negatives: int | None = None
+    """Negatives in each query set, drawn from the task's failures; None = as many as query positives."""
+    inner_lr: float = 0.2
+    """Inner step size on the loss reduced by ``inner_reduction`` (see ``InnerConfig.lr``)."""
+    inner_reduction: str = "mean"
+    """'mean' or 'sum' (authors, with step size 1.0) of the inner cross-entropy over the K positives."""
+    inner_clip: float = 80.0
+    """Element-wise clamp of inner gradients; 0 = none."""
+    train_steps: int = 1
+    """Inner gradient steps during meta-training."""
+    test_steps: int = 10
+    """Inner gradient steps at validation and test time (stored in the checkpoint)."""
+    first_order: bool = False
+    """Drop second-order terms (treat inner gradients as constants)."""
+    meta_lr: float = 1e-3
+    """Adam learning rate on the initial parameters."""
+    brightness: tuple[float, float] = (0.5, 1.5)
+    """Range of the per-image brightness factor (augmentation); equal ends disable it."""
+    translate: int = 8
+    """Maximum random translation in pixels (augmentation); 0 disables it."""
+    net: NetConfig | None = None
+    """Architecture; None = Appendix A's net for the dataset's domain."""
+    vgg_path: str | None = None
+    """Local VGG-16 weights (.safetensors/.npz) to initialise the first conv from; None = random."""
+    use_vmap: bool = True
+    """Batch the tasks of a meta-batch with ``vmap`` (else a Python loop; same result)."""
+    seed: int = 0
+    """Seed of initialisation, task sampling and augmentation."""
+    val_every: int = 500
+    """Iterations between validations (few-shot AUC on val tasks); 0 = only at the end."""
+    val_episodes: int = 1
+    """Episodes per validation task."""
+    checkpoint_every: int = 500
+    """Iterations between saves of the resumable training state."""
+    log_every: int = 50
+    """Iterations between TensorBoard scalars."""
+    threshold_criterion: str = "balanced_accuracy"
+    """What the reward threshold maximises on validation tasks ('balanced_accuracy' or 'f1')."""
+    threshold_episodes: int = 3
+    """Episodes per validation task used to choose the threshold."""
+    num_threads: int = 1
+    """torch intra-op threads (the machines are shared)."""
+
+    @property
+    def inner(self) -> InnerConfig:
+        return InnerConfig(lr=self.inner_lr, reduction=self.inner_reduction, clip=self.inner_clip)
+
+    def to_json(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> MetaTrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(doc) - known
+        if unknown:
+            raise ValueError(f"unknown meta-train config fields {sorted(unknown)}")
+        doc = dict(doc)
+        if doc.get("net") is not None:
+            doc["net"] = NetConfig(**{**doc["net"], "fc": tuple(doc["net"]["fc"])})
+        if "brightness" in doc:
+            doc["brightness"] = tuple(doc["brightness"])
+        return cls(**doc)
+
+
+@dataclass
+class MetaTrainResult:
+    iteration: int
+    """Iterations done in total (across resumptions)."""
+    completed: bool
+    """False when stopped early; the state file then resumes the run."""
+    checkpoint: Path | None
+    """The classifier checkpoint (only when completed)."""
+    val_auc: float | None = None
+    """Last validation mean per-task AUC."""
+    threshold: float | None = None
+    history: list[dict[str, float]] = field(default_factory=list)
+    """Validation records of this call: iteration, val_auc, val_pooled_auc."""
+
+
+def validate(
+    net: GoalNet,
+    params: dict[str, torch.Tensor],
+    ds: Dataset,
+    sampler: EpisodeSampler,
+    config: MetaTrainConfig,
+    episodes: int,
+    seed: int,
+) -> EpisodeScores:
+    """Few-shot scores on ``sampler``'s tasks with fixed episodes (same ``seed`` = same episodes)."""
+    clf = FloClassifier(net, {k: v.detach() for k, v in params.items()}, config.inner, config.test_steps)
+    metric = FloMetric(clf)
+    eps = sampler.eval_episodes(np.random.default_rng([config.seed, seed]), episodes)
+    return score_episodes(lambda _t: metric, ds.images, eps, {})
+
+
+def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset) -> None:
+    if saved["dataset_version"] != ds.version:
+        raise CheckpointError(
+            f"state was trained on dataset {saved['dataset_version']}, this is {ds.version}"
+        )
+    old = MetaTrainConfig.from_json(json.loads(saved["config"]))
+    diff = [f.name for f in fields(config) if getattr(old, f.name) != getattr(config, f.name)]
+    bad = [d for d in diff if d not in RESUMABLE_CHANGES]
+    if bad:
+        raise CheckpointError(f"cannot resume with changed settings {bad}; use another out_dir")
+
+
+def meta_train(
+    dataset_dir: str | Path,
+    out_dir: str | Path,
+    config: MetaTrainConfig = MetaTrainConfig(),
+    stop_event: threading.Event | None = None,
+    progress: bool = True,
+) -> MetaTrainResult:
+    """Meta-train (or resume) into ``out_dir``; see the module docstring."""
+    torch.set_num_threads(config.num_threads)
+    ds = Dataset.open(dataset_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    train = EpisodeSampler(ds, ds.tasks("train"), config.k_shot)
+    val = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
+    if train.skipped or val.skipped:
+        log.warning("skipping %d train / %d val tasks with <= K positives", train.skipped, val.skipped)
+    net_cfg = config.net or NetConfig.for_domain(ds.domain)
+    net_cfg = NetConfig(net_cfg.arch, net_cfg.filters, net_cfg.fc, int(ds.images.shape[1]))
+    net = build(net_cfg, seed=config.seed, vgg_path=config.vgg_path)
+    opt = torch.optim.Adam(net.parameters(), lr=config.meta_lr)
+    rng = np.random.default_rng(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    start = 0
+    state_path = out / STATE_FILE
+    if state_path.exists():
+        saved = load_state(state_path)
+        _check_resume(saved, config, ds)
+        net.load_state_dict(saved["params"])
+        opt.load_state_dict(saved["optimizer"])
+        rng.bit_generator.state = json.loads(saved["numpy_rng"])
+        gen.set_state(saved["torch_rng"])
+        start = int(saved["iteration"])
+        log.info("resuming %s at iteration %d", out, start)
+
+    def save(iteration: int) -> None:
+        save_state(
+            state_path,
+            {
+                "iteration": iteration,
+                "params": net.state_dict(),
+                "optimizer": opt.state_dict(),
+                "numpy_rng": json.dumps(rng.bit_generator.state),
+                "torch_rng": gen.get_state(),
+                "config": json.dumps(config.to_json()),
+                "dataset_version": ds.version,
+            },
+        )
+
+    n_query_neg = config.query_negatives if config.query_negatives is not None else config.query_positives
+    inner = config.inner
+    writer = SummaryWriter(str(out / "tb"), purge_step=start)
+    result = MetaTrainResult(iteration=start, completed=False, checkpoint=None)
+    bar = tqdm(total=config.iterations, initial=start, desc=f"meta-train {ds.domain}", disable=not progress)
+    it = start
+    try:
+        while it < config.iterations:
+            if stop_event is not None and stop_event.is_set():
+                break
+            t0 = time.perf_counter()
+            eps = train.meta_batch(config.meta_batch, config.query_positives, n_query_neg, rng)
+            support = np.stack([e.support for e in eps])
+            query = np.stack([e.query for e in eps])
+            t, k, q = len(eps), support.shape[1], query.shape[1]
+            x = to_input(
+                gather(ds.images, np.concatenate([support, query], axis=1)).reshape(-1, *ds.images.shape[1:])
+            )
+            x = augment(x, gen, config.brightness, config.translate).reshape(t, k + q, *x.shape[1:])
+            batch = MetaBatch(x[:, :k], x[:, k:], torch.from_numpy(np.stack([e.labels for e in eps])))
+            loss, acc = meta_loss(
+                net, params_of(net), batch, config.train_steps, inner, config.first_order, config.use_vmap
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            it += 1
+            bar.update(1)
+            if it % config.log_every == 0 or it == start + 1:
+                writer.add_scalar("train/query_loss", loss.item(), it)
+                writer.add_scalar("train/query_accuracy", acc.item(), it)
+                writer.add_scalar("train/seconds_per_iteration", time.perf_counter() - t0, it)
+                bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc.item():.2f}")
+            if config.val_every and it % config.val_every == 0:
+                _record_val(net, ds, val, config, it, writer, result, bar)
+            if config.checkpoint_every and it % config.checkpoint_every == 0:
+                save(it)
+        result.iteration = it
+        save(it)
+        if it < config.iterations:
+            return result
+        if not result.history or result.history[-1]["iteration"] != it:
+            _record_val(net, ds, val, config, it, writer, result, bar)
+        v = validate(net, params_of(net), ds, val, config, config.threshold_episodes, seed=2)
+        choice = choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed)
+        writer.add_scalar("val/threshold", choice.threshold, it)
+        writer.add_scalar(f"val/{choice.criterion}_cv", choice.cv_score, it)
+        meta = {
+            "domain": ds.domain,
+            "dataset_version": ds.version,
+            "net": asdict(net_cfg),
+            "inner": asdict(inner),
+            "test_steps": config.test_steps,
+            "threshold": choice.threshold,
+            "threshold_criterion": choice.criterion,
+            "threshold_cv_score": choice.cv_score,
+            "iteration": it,
+            "val_auc": result.val_auc,
+            "train": config.to_json(),
+        }
+        result.checkpoint = save_tensors(out / CHECKPOINT_FILE, params_of(net), meta)
+        result.threshold = choice.threshold
+        result.completed = True
+        return result
+    finally:
+        bar.close()
+        writer.close()
+
+
+def _record_val(
+    net: GoalNet,
+    ds: Dataset,
+    val: EpisodeSampler,
+    config: MetaTrainConfig,
+    it: int,
+    writer: SummaryWriter,
+    result: MetaTrainResult,
+    bar: tqdm,
+) -> None:
+    v = validate(net, params_of(net), ds, val, config, config.val_episodes, seed=1)
+    auc = float(np.mean(task_aucs(v)))
+    pooled = pooled_auc(v)
+    writer.add_scalar("val/mean_task_auc", auc, it)
+    writer.add_scalar("val/pooled_auc", pooled, it)
+    result.val_auc = auc
+    result.history.append({"iteration": it, "val_auc": auc, "val_pooled_auc": pooled})
+    message = f"iteration {it}: val few-shot AUC {auc:.3f} (pooled {pooled:.3f})"
+    if bar.disable:
+        log.info(message)
+    else:
+        bar.write(message)

@@ -1,0 +1,107 @@
+"""Checkpoint files: round trips, refusal of foreign files, atomic writes, no pickle."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from services.classifier.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    load_state,
+    load_tensors,
+    save_state,
+    save_tensors,
+)
+from services.classifier.flo import FloClassifier
+from services.classifier.maml import InnerConfig
+from services.classifier.model import NetConfig, build, params_of
+
+
+def _meta(net_cfg: NetConfig) -> dict[str, object]:
+    return {
+        "domain": "rope",
+        "dataset_version": "rope-g1-s0-abcdef12",
+        "net": {
+            "arch": net_cfg.arch,
+            "filters": net_cfg.filters,
+            "fc": list(net_cfg.fc),
+            "image_size": net_cfg.image_size,
+        },
+        "inner": {"lr": 0.3, "reduction": "mean", "clip": 80.0},
+        "test_steps": 4,
+        "threshold": 0.8,
+        "train": {"k_shot": 5},
+    }
+
+
+def test_classifier_checkpoint_round_trip_gives_identical_predictions(tmp_path: Path) -> None:
+    cfg = NetConfig("sim", 8, (16, 16), 32)
+    net = build(cfg, seed=5)
+    path = save_tensors(tmp_path / "flo.safetensors", params_of(net), _meta(cfg))
+    clf = FloClassifier.from_checkpoint(path)
+    assert clf.threshold == 0.8 and clf.test_steps == 4 and clf.inner == InnerConfig(0.3, "mean", 80.0)
+    assert clf.meta["dataset_version"] == "rope-g1-s0-abcdef12"
+    images = np.random.default_rng(0).integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
+    reference = FloClassifier(net, {k: v.detach() for k, v in params_of(net).items()}, clf.inner, 4, 0.8)
+    a, b = clf.adapt(images[:5]), reference.adapt(images[:5])
+    np.testing.assert_allclose(clf.score(a, images), reference.score(b, images), rtol=1e-6)
+    assert [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_foreign_and_damaged_files_are_refused(tmp_path: Path) -> None:
+    plain = tmp_path / "plain.safetensors"
+    save_file({"w": torch.zeros(2)}, str(plain))
+    with pytest.raises(CheckpointError, match="metadata"):
+        load_tensors(plain)
+    other = save_tensors(tmp_path / "ae.safetensors", {"w": torch.zeros(2)}, {}, kind="flo-autoencoder")
+    with pytest.raises(CheckpointError, match="format"):
+        load_tensors(other)
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError):
+        load_tensors(junk)
+
+
+def test_training_state_round_trips_through_weights_only_load(tmp_path: Path) -> None:
+    net = build(NetConfig("arrange", 4, (8,), 16))
+    opt = torch.optim.Adam(net.parameters())
+    net(torch.rand(2, 3, 16, 16)).sum().backward()
+    opt.step()
+    rng = np.random.default_rng(3)
+    state = {
+        "iteration": 7,
+        "params": net.state_dict(),
+        "optimizer": opt.state_dict(),
+        "numpy_rng": json.dumps(rng.bit_generator.state),
+        "torch_rng": torch.Generator().manual_seed(1).get_state(),
+    }
+    path = save_state(tmp_path / "state.pt", state)
+    back = load_state(path)
+    assert back["iteration"] == 7
+    for k, v in net.state_dict().items():
+        assert torch.equal(back["params"][k], v)
+    opt2 = torch.optim.Adam(build(NetConfig("arrange", 4, (8,), 16)).parameters())
+    opt2.load_state_dict(back["optimizer"])
+    rng2 = np.random.default_rng()
+    rng2.bit_generator.state = json.loads(back["numpy_rng"])
+    assert rng2.integers(1 << 30) == rng.integers(1 << 30)
+
+
+def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path: Path) -> None:
+    target = tmp_path / "x.bin"
+    target.write_bytes(b"old")
+
+    def fail(tmp: str) -> None:
+        Path(tmp).write_bytes(b"half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        atomic_write(target, fail)
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.bin"]

@@ -1,0 +1,79 @@
+"""Appendix A's networks: shapes, the spatial soft-argmax, VGG first-layer initialisation from local files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import save_file
+
+from services.classifier.model import (
+    NetConfig,
+    build,
+    count_params,
+    load_vgg_conv1,
+    params_of,
+    spatial_soft_argmax,
+    to_input,
+)
+
+
+@pytest.mark.parametrize("domain", ["rope", "nav", "arrange"])
+def test_domain_nets_map_uint8_images_to_two_logits(domain: str) -> None:
+    cfg = NetConfig.for_domain(domain)
+    net = build(cfg, seed=0)
+    images = np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+    logits = net(to_input(images))
+    assert logits.shape == (3, 2) and logits.dtype == torch.float32
+    assert net.first_conv.out_channels == (32 if domain == "arrange" else 16)
+    linears = [m for m in net.head if isinstance(m, torch.nn.Linear)]
+    assert [m.out_features for m in linears] == ([50, 2] if domain == "arrange" else [50, 50, 50, 2])
+    # Same seed, same net; the global RNG is left alone.
+    state = torch.random.get_rng_state()
+    again = build(cfg, seed=0)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    assert all(torch.equal(a, b) for a, b in zip(params_of(net).values(), params_of(again).values()))
+    assert count_params(params_of(net)) > 1000
+
+
+def test_spatial_soft_argmax_finds_a_peak() -> None:
+    x = torch.full((1, 2, 5, 9), -50.0)
+    x[0, 0, 0, 8] = 50.0  # top right: x = +1, y = -1
+    x[0, 1, 2, 4] = 50.0  # centre
+    out = spatial_soft_argmax(x)
+    torch.testing.assert_close(out, torch.tensor([[1.0, 0.0, -1.0, 0.0]]), atol=1e-4, rtol=0)
+
+
+def test_to_input_rejects_channels_first() -> None:
+    with pytest.raises(ValueError, match="H,W,3"):
+        to_input(np.zeros((2, 3, 64, 64), np.uint8))
+
+
+@pytest.mark.parametrize("layout", ["torch-safetensors", "keras-npz"])
+def test_first_conv_initialised_from_a_local_vgg_file(tmp_path: Path, layout: str) -> None:
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(64, 3, 3, 3)).astype(np.float32)
+    bias = rng.normal(size=64).astype(np.float32)
+    if layout == "torch-safetensors":
+        path = tmp_path / "vgg16.safetensors"
+        other = rng.normal(size=(64, 64, 3, 3)).astype(np.float32)
+        save_file({"features.0.weight": w, "features.0.bias": bias, "features.2.weight": other}, str(path))
+    else:
+        path = tmp_path / "vgg16.npz"
+        np.savez(path, block1_conv1_weight=w.transpose(2, 3, 1, 0), block1_conv1_bias=bias)
+    net = build(NetConfig.for_domain("arrange"), seed=0, vgg_path=path)
+    conv = net.first_conv
+    np.testing.assert_array_equal(conv.weight.detach().numpy(), w[:32])
+    assert conv.bias is not None
+    np.testing.assert_array_equal(conv.bias.detach().numpy(), bias[:32])
+    weight, _ = load_vgg_conv1(path, 16)
+    assert weight.shape == (16, 3, 3, 3)
+
+
+def test_vgg_file_without_a_conv1_tensor_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "bad.npz"
+    np.savez(path, x=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="conv1"):
+        load_vgg_conv1(path, 16)

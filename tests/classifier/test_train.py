@@ -1,0 +1,101 @@
+"""Meta-training on a tiny real dataset: it learns (held-out tasks beat chance), resumes exactly, stops on
+request, and its checkpoint feeds the evaluation table."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from services.classifier.checkpoint import CheckpointError, load_state
+from services.classifier.evaluate import eval_classifier, format_table
+from services.classifier.flo import FloClassifier
+from services.classifier.model import NetConfig
+from services.classifier.train import (
+    CHECKPOINT_FILE,
+    STATE_FILE,
+    MetaTrainConfig,
+    MetaTrainResult,
+    meta_train,
+)
+
+TINY = MetaTrainConfig(
+    iterations=120,
+    meta_batch=4,
+    translate=0,  # the squares' tasks are places: shifting the image would change the label
+    net=NetConfig("sim", 8, (32, 32), 32),
+    test_steps=5,
+    val_every=60,
+    checkpoint_every=50,
+    threshold_episodes=2,
+)
+
+
+@pytest.fixture(scope="module")
+def trained(squares: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, MetaTrainResult]:
+    out = tmp_path_factory.mktemp("flo-run")
+    return out, meta_train(squares, out, TINY, progress=False)
+
+
+def test_short_meta_training_beats_chance_on_held_out_test_tasks(
+    trained: tuple[Path, MetaTrainResult], squares: Path
+) -> None:
+    out, result = trained
+    assert result.completed and result.iteration == 120
+    assert [h["iteration"] for h in result.history] == [60, 120]
+    rows = {
+        r.method: r
+        for r in eval_classifier("arrange", out / CHECKPOINT_FILE, squares, seed=0, include_oracle=False)
+    }
+    print(format_table(list(rows.values())))
+    flo = rows["flo"]
+    assert flo.episodes == 18 and flo.tasks == 6
+    assert flo.auc > 0.75 and flo.mean_task_auc > 0.75
+    assert flo.accuracy > 0.65
+    assert "pixel" in rows and 0.0 <= rows["pixel"].fpr <= 1.0
+    assert (out / "flo-roc.png").stat().st_size > 1000
+    assert any((out / "tb").iterdir())
+
+
+def test_checkpoint_holds_weights_config_threshold_and_dataset_version(
+    trained: tuple[Path, MetaTrainResult], squares: Path
+) -> None:
+    from common.dataset import Dataset
+
+    out, result = trained
+    clf = FloClassifier.from_checkpoint(out / CHECKPOINT_FILE)
+    assert clf.meta["dataset_version"] == Dataset.open(squares).version
+    assert clf.meta["train"]["iterations"] == 120 and clf.test_steps == 5
+    assert 0.0 < clf.threshold < 1.0 and clf.threshold == pytest.approx(result.threshold)
+    assert MetaTrainConfig.from_json(clf.meta["train"]) == TINY
+    probs = clf.score(
+        clf.adapt(np.asarray(Dataset.open(squares).images[:5])), np.asarray(Dataset.open(squares).images[:20])
+    )
+    assert probs.dtype == np.float32 and probs.shape == (20,) and ((probs >= 0) & (probs <= 1)).all()
+
+
+def test_interrupted_run_resumes_to_the_same_weights(squares: Path, tmp_path: Path) -> None:
+    cfg = replace(TINY, iterations=12, val_every=0, checkpoint_every=5)
+    straight = meta_train(squares, tmp_path / "a", cfg, progress=False)
+    first = meta_train(squares, tmp_path / "b", replace(cfg, iterations=7), progress=False)
+    assert first.completed and load_state(tmp_path / "b" / STATE_FILE)["iteration"] == 7
+    resumed = meta_train(squares, tmp_path / "b", cfg, progress=False)
+    assert straight.iteration == resumed.iteration == 12
+    a = load_state(tmp_path / "a" / STATE_FILE)
+    b = load_state(tmp_path / "b" / STATE_FILE)
+    for k, v in a["params"].items():
+        torch.testing.assert_close(b["params"][k], v, rtol=0, atol=1e-6)
+
+
+def test_stop_event_saves_state_and_changed_settings_are_refused(squares: Path, tmp_path: Path) -> None:
+    stop = threading.Event()
+    stop.set()
+    result = meta_train(squares, tmp_path, replace(TINY, iterations=5), stop_event=stop, progress=False)
+    assert not result.completed and result.checkpoint is None and result.iteration == 0
+    assert (tmp_path / STATE_FILE).exists() and not (tmp_path / CHECKPOINT_FILE).exists()
+    with pytest.raises(CheckpointError, match="meta_lr"):
+        meta_train(squares, tmp_path, replace(TINY, iterations=5, meta_lr=3e-4), progress=False)
