@@ -299,8 +299,9 @@ class ArrangeEnv(gymnasium.Env):
     Action: Box(-1, 1, (4,)) = one short push. The finger lifts above the objects, travels to the start
     point ``a[:2] * PUSH_REACH`` (m, table frame), lowers (resting on an object if one is under it), and
     sweeps by ``a[2:] * push_length`` (default up to 0.1 m per axis), then the scene settles: 53 physics steps
-    of 10 ms at most, plus one rendered frame. A push that passes clear of every object while all are at
-    rest is not simulated: the finger is set at its end point (nothing else would change).
+    of 10 ms at most, plus one rendered frame. While every object is still, the part of a push before the
+    finger nears an object is not simulated (the finger just follows its path), nor is a push that misses
+    everything. Reward: 1.0 while the goal holds; episodes never terminate, they truncate at ``max_steps``.
 
     ``info["state"]`` (float32, STATE_DIM = 14): xy of object a, xy of object b, xy of 3 distractor slots
     (zeros where absent), pusher xyz, number of distractors. ``info["success"]`` and
@@ -455,7 +456,10 @@ class ArrangeEnv(gymnasium.Env):
     def _push(self, start: np.ndarray, end: np.ndarray) -> None:
         m, d = self.model, self.data
         d.qvel[self._pusher_dof] = 0.0
-        if self._misses_everything(start, end):
+        s = np.arange(1, PUSH_STEPS + 1) / PUSH_STEPS
+        path = start + (s * s * (3 - 2 * s))[:, None] * (end - start)  # smoothstep: slows before stopping
+        first = self._first_contact(path)
+        if first == PUSH_STEPS:
             # Nothing moves and the finger touches nothing: the outcome is known without simulating it.
             d.qpos[self._pusher_qpos] = d.ctrl[:] = [end[0], end[1], Z_LOW]
             mujoco.mj_forward(m, d)
@@ -468,25 +472,26 @@ class ArrangeEnv(gymnasium.Env):
         if top is not None:  # something is under the finger: let it come to rest on top, physically
             for _ in range(DESCEND_STEPS):
                 mujoco.mj_step(m, d)
-        for k in range(1, PUSH_STEPS + 1):
-            s = k / PUSH_STEPS
-            s = s * s * (3 - 2 * s)  # smoothstep: the finger slows down instead of flinging objects
-            d.ctrl[:2] = start + s * (end - start)
+        elif first > 0:
+            # Until the finger nears an object, it only tracks its path: start the simulation there, with the
+            # path's velocity (about 40% of a push aimed at an object from 6 cm is skipped this way).
+            d.qpos[self._pusher_qpos[:2]] = path[first - 1]
+            d.qvel[self._pusher_dof[:2]] = (path[first - 1] - (path[first - 2] if first > 1 else start)) / TIMESTEP
+        for k in range(first, PUSH_STEPS):  # first is 0 when the finger starts on an object
+            d.ctrl[:2] = path[k]
             mujoco.mj_step(m, d)
         for _ in range(SETTLE_STEPS):
             mujoco.mj_step(m, d)
 
-    def _misses_everything(self, start: np.ndarray, end: np.ndarray) -> bool:
-        seg = end - start
-        t_den = max(float(seg @ seg), 1e-12)
+    def _first_contact(self, path: np.ndarray) -> int:
+        """Index of the first path point near an object (len(path) if none); 0 unless all objects are still."""
+        near = np.zeros(len(path), bool)
         for object_id, i in self._slot_of.items():
             if np.abs(self.data.qvel[self._slot_dof[i] : self._slot_dof[i] + 6]).max() > AT_REST:
-                return False
+                return 0
             xy = self.data.qpos[self._slot_qpos[i] : self._slot_qpos[i] + 2]
-            nearest = start + float(np.clip((xy - start) @ seg / t_den, 0.0, 1.0)) * seg
-            if np.linalg.norm(xy - nearest) < object_shape(object_id).bound + PUSHER_RADIUS + 0.005:
-                return False
-        return True
+            near |= np.linalg.norm(path - xy, axis=1) < object_shape(object_id).bound + PUSHER_RADIUS + 0.01
+        return int(np.argmax(near)) if near.any() else len(path)
 
     def _top_under(self, xy: np.ndarray) -> float | None:
         """Height of the highest object top under a finger at ``xy`` (None when the table is free)."""
