@@ -18,8 +18,13 @@ SECONDS = 5.0
 
 def bus_steps_per_second(domain: str, actors: int, procs: bool) -> float:
     """Steps/s summed over ``actors`` actor instances, counted at one subscriber of every rollout stream."""
-    specs = [ServiceSpec("actors", ActorConfig(domain=domain, seed=i), instance=f"bench{i}") for i in range(actors)]
-    with Mesh(specs, listen=(free_tcp_endpoint(),), procs=procs) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+    specs = [
+        ServiceSpec("actors", ActorConfig(domain=domain, seed=i), instance=f"bench{i}") for i in range(actors)
+    ]
+    with (
+        Mesh(specs, listen=(free_tcp_endpoint(),), procs=procs) as mesh,
+        zenoh.open(mesh.client_bus.to_zenoh()) as s,
+    ):
         sub = s.declare_subscriber(mesh.client_bus.keys.rollouts(), zenoh.handlers.FifoChannel(256))
         count, start = 0, None
         deadline = time.monotonic() + 60

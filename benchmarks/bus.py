@@ -51,7 +51,9 @@ def bus_images(endpoint: str, image: np.ndarray) -> float:
 
         def consume() -> None:
             while count[0] < IMAGES:
-                codec.decode(sub.recv().payload.to_bytes())
+                sample = sub.recv()
+                assert sample is not None
+                codec.decode(sample.payload.to_bytes())
                 count[0] += 1
             done.set()
 
@@ -104,7 +106,7 @@ def bus_queries(endpoint: str) -> np.ndarray:
                     query = inbox.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                req = codec.decode(query.payload.to_bytes())
+                req = codec.decode(query.payload.to_bytes() if query.payload else b"")
                 query.reply(query.key_expr, codec.encode({"ok": True, "echo": req["x"]}))
                 query.drop()
 
@@ -115,6 +117,7 @@ def bus_queries(endpoint: str) -> np.ndarray:
         for i in range(QUERIES):
             start = time.perf_counter()
             for reply in client_s.get("bench/echo", payload=codec.encode({"x": i}), priority=QUERY_PRIORITY):
+                assert reply.ok is not None
                 codec.decode(reply.ok.payload.to_bytes())
             lat[i] = time.perf_counter() - start
         stop.set()
@@ -139,7 +142,9 @@ def run() -> None:
         q_lat = queue_queries() * 1e3
         b_lat = bus_queries(endpoint) * 1e3
     print(f"images 64x64x3 in-process queue: {q_rate:9.0f} msg/s {q_rate * mb:7.1f} MB/s")
-    print(f"images 64x64x3 pub->router->sub: {b_rate:9.0f} msg/s {b_rate * mb:7.1f} MB/s  ratio {b_rate / q_rate:.2f}")
+    print(
+        f"images 64x64x3 pub->router->sub: {b_rate:9.0f} msg/s {b_rate * mb:7.1f} MB/s  ratio {b_rate / q_rate:.2f}"
+    )
     q50, q99 = np.percentile(q_lat, [50, 99])
     b50, b99 = np.percentile(b_lat, [50, 99])
     print(f"query round trip in-process queue: p50 {q50:.3f} ms p99 {q99:.3f} ms")

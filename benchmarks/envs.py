@@ -34,7 +34,9 @@ def raw_steps_per_second(domain: str, seconds: float = SECONDS) -> float:
 def run() -> None:
     for domain, goal in GOALS.items():
         rate = raw_steps_per_second(domain)
-        print(f"{domain:8s} raw env steps/s with a frame: {rate:8.1f}   goal {goal:.0f}   ratio {rate / goal:.2f}")
+        print(
+            f"{domain:8s} raw env steps/s with a frame: {rate:8.1f}   goal {goal:.0f}   ratio {rate / goal:.2f}"
+        )
 
 
 if __name__ == "__main__":

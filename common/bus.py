@@ -92,7 +92,9 @@ def add_bus_args(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--multicast", action="store_true", default=None, help="enable multicast scouting")
 
 
-def bus_config_from(args: argparse.Namespace | None = None, env: Mapping[str, str] | None = None) -> BusConfig:
+def bus_config_from(
+    args: argparse.Namespace | None = None, env: Mapping[str, str] | None = None
+) -> BusConfig:
     """Resolve the bus settings: flags over environment over defaults (the JSON5 file is applied first)."""
     env = os.environ if env is None else env
     flags = vars(args) if args is not None else {}

@@ -16,7 +16,14 @@ from collections.abc import Callable
 import zenoh
 
 from common import __version__
-from common.bus import DEFAULT_ROUTER, BusConfig, add_bus_args, bus_config_from, free_tcp_endpoint, open_session
+from common.bus import (
+    DEFAULT_ROUTER,
+    BusConfig,
+    add_bus_args,
+    bus_config_from,
+    free_tcp_endpoint,
+    open_session,
+)
 from common.keys import SERVICES, Keys
 from common.launcher import Mesh, specs_for
 from common.service import configure_logging, install_signal_handlers, request_all
@@ -156,14 +163,18 @@ def _parse_services(text: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="flo", description="Few-shot learned objectives for robots, on a Zenoh bus.")
+    parser = argparse.ArgumentParser(
+        prog="flo", description="Few-shot learned objectives for robots, on a Zenoh bus."
+    )
     parser.add_argument("--version", action="version", version=f"flo {__version__}")
     parser.add_argument("--log-level", default=os.environ.get("FLO_LOG_LEVEL", "WARNING"))
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     up = sub.add_parser("up", help="start the embedded router and services; run until SIGINT/SIGTERM")
     up.add_argument("--services", default=",".join(SERVICES), help="comma-separated services to start")
-    up.add_argument("--procs", action="store_true", help="one process per service (default: threads of one process)")
+    up.add_argument(
+        "--procs", action="store_true", help="one process per service (default: threads of one process)"
+    )
     up.add_argument("--actors", type=int, default=1, help="number of actor instances")
     add_bus_args(up)
     up.set_defaults(func=cmd_up)

@@ -68,7 +68,11 @@ def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_MESSAGE
 def array_to_wire(array: np.ndarray) -> dict[str, Any]:
     if array.dtype.kind not in ALLOWED_KINDS:
         raise CodecError(f"arrays of dtype {array.dtype} cannot be sent; use a numeric dtype")
-    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": np.ascontiguousarray(array).tobytes()}
+    return {
+        "dtype": array.dtype.str,
+        "shape": list(array.shape),
+        "data": np.ascontiguousarray(array).tobytes(),
+    }
 
 
 def array_from_wire(value: dict[str, Any]) -> np.ndarray:

@@ -61,7 +61,9 @@ class Dataset:
         self._tasks = {
             split: [_task_from_json(t) for t in manifest["tasks"] if t["split"] == split] for split in SPLITS
         }
-        self._pools = {split: np.asarray(manifest["pools"].get(split, []), dtype=np.int64) for split in SPLITS}
+        self._pools = {
+            split: np.asarray(manifest["pools"].get(split, []), dtype=np.int64) for split in SPLITS
+        }
 
     @classmethod
     def open(cls, path: str | Path) -> Dataset:

@@ -76,7 +76,13 @@ class Mesh:
                 proc = ctx.Process(
                     target=_process_main,
                     # plain dicts cross the process boundary, so children rebuild typed configs themselves
-                    args=(spec.name, bus.to_dict(), _as_dict(config), spec.instance, logging.getLogger().level),
+                    args=(
+                        spec.name,
+                        bus.to_dict(),
+                        _as_dict(config),
+                        spec.instance,
+                        logging.getLogger().level,
+                    ),
                     name=f"flo-{spec.name}",
                 )
                 proc.start()
@@ -123,7 +129,9 @@ class Mesh:
         self.close()
 
 
-def _thread_main(cls: type[Service], bus: BusConfig, config: Any, stop: threading.Event, instance: str | None) -> None:
+def _thread_main(
+    cls: type[Service], bus: BusConfig, config: Any, stop: threading.Event, instance: str | None
+) -> None:
     try:
         run_service(cls, bus, config, stop, instance)
     except Exception:
@@ -144,7 +152,11 @@ def _process_main(
 
 
 def _as_dict(config: Any) -> dict[str, Any] | None:
-    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) and not isinstance(config, type) else None
+    return (
+        dataclasses.asdict(config)
+        if dataclasses.is_dataclass(config) and not isinstance(config, type)
+        else None
+    )
 
 
 def _die_with_parent() -> None:
@@ -158,7 +170,9 @@ def _die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-def specs_for(services: list[str], actors: int = 1, configs: dict[str, Any] | None = None) -> list[ServiceSpec]:
+def specs_for(
+    services: list[str], actors: int = 1, configs: dict[str, Any] | None = None
+) -> list[ServiceSpec]:
     configs = configs or {}
     specs: list[ServiceSpec] = []
     for name in services:

@@ -140,7 +140,9 @@ class Service:
         self._declared.append(self.session.declare_subscriber(key, self._enqueuer(tag)))
 
     def publisher(self, key: str, delivery: Delivery) -> zenoh.Publisher:
-        pub = self.session.declare_publisher(key, congestion_control=delivery.congestion, priority=delivery.priority)
+        pub = self.session.declare_publisher(
+            key, congestion_control=delivery.congestion, priority=delivery.priority
+        )
         self._declared.append(pub)
         return pub
 
@@ -338,7 +340,9 @@ def request(session: zenoh.Session, key: str, message: Request | None = None, ti
     raise ServiceError(UNAVAILABLE, f"no service answered {key}")
 
 
-def request_all(session: zenoh.Session, key: str, message: Request | None = None, timeout: float = 5.0) -> list[Reply]:
+def request_all(
+    session: zenoh.Session, key: str, message: Request | None = None, timeout: float = 5.0
+) -> list[Reply]:
     """Send one query and return every reply decoded (error replies included, as they came)."""
     payload = codec.encode(message or {})
     return [
@@ -367,7 +371,11 @@ def add_config_args(parser: argparse.ArgumentParser, config_cls: type) -> None:
         help_text = f.metadata.get("help", "")
         if isinstance(default, bool):
             group.add_argument(
-                flag, dest=f"cfg_{f.name}", action=argparse.BooleanOptionalAction, default=None, help=help_text
+                flag,
+                dest=f"cfg_{f.name}",
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=help_text,
             )
         else:
             kind = type(default) if default is not None else str
@@ -395,7 +403,11 @@ def install_signal_handlers(stop: threading.Event) -> None:
 
 
 def run_service(
-    service_cls: type[Service], bus: BusConfig, config: Any, stop: threading.Event, instance: str | None = None
+    service_cls: type[Service],
+    bus: BusConfig,
+    config: Any,
+    stop: threading.Event,
+    instance: str | None = None,
 ) -> None:
     """Open a session, run one service in it until ``stop``, close the session."""
     with open_session(bus) as session:
@@ -405,7 +417,8 @@ def run_service(
 def service_main(service_cls: type[Service], argv: list[str] | None = None) -> int:
     """``python -m services.<name>``: parse the shared bus flags and the service's config, serve until signalled."""
     parser = argparse.ArgumentParser(
-        prog=f"python -m services.{service_cls.name}", description=(service_cls.__doc__ or "").strip().split("\n")[0]
+        prog=f"python -m services.{service_cls.name}",
+        description=(service_cls.__doc__ or "").strip().split("\n")[0],
     )
     add_bus_args(parser)
     parser.add_argument("--instance", help="instance id (default: random; env FLO_INSTANCE)")

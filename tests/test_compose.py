@@ -35,7 +35,9 @@ def test_compose_has_router_and_every_service() -> None:
         assert spec["environment"]["FLO_ZENOH_CONNECT"] == "tcp/zenoh:7447"
         assert spec["environment"]["MUJOCO_GL"] == "egl"
         assert "zenoh" in spec["depends_on"]
-        assert any(v.endswith(":/data") for v in spec["volumes"]) and any(v.endswith(":/runs") for v in spec["volumes"])
+        assert any(v.endswith(":/data") for v in spec["volumes"]) and any(
+            v.endswith(":/runs") for v in spec["volumes"]
+        )
 
 
 @pytest.mark.parametrize("name", SERVICES)
@@ -57,7 +59,9 @@ def test_compose_command_runs_and_stops_on_sigterm(
     proc = subprocess.Popen(command, env=env, cwd=COMPOSE.parent, stderr=subprocess.PIPE)
     try:
         alive = watcher.wait_for([name], timeout=60)
-        assert alive, f"{name} did not come alive: {proc.stderr.read().decode() if proc.poll() is not None else ''}"
+        assert alive, (
+            f"{name} did not come alive: {proc.stderr.read().decode() if proc.poll() is not None else ''}"
+        )
         proc.send_signal(signal.SIGTERM)
         started = time.monotonic()
         assert proc.wait(timeout=10) == 0

@@ -22,7 +22,10 @@ def test_protocol_snippet_runs_against_a_mesh() -> None:
     assert snippet
     endpoint = free_tcp_endpoint()
     code = snippet.group(1).replace("tcp/127.0.0.1:7447", endpoint)
-    with Mesh(specs_for(list(SERVICES)), listen=(endpoint,)) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+    with (
+        Mesh(specs_for(list(SERVICES)), listen=(endpoint,)) as mesh,
+        zenoh.open(mesh.client_bus.to_zenoh()) as s,
+    ):
         watcher = AliveWatcher(s, mesh.client_bus.keys)
         assert watcher.wait_for(list(SERVICES), timeout=30)
         watcher.close()

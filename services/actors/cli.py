@@ -7,7 +7,13 @@ import logging
 import os
 import sys
 
-from services.actors.datagen.runner import GENERATOR_MODULES, DatagenError, contact_sheet, generate, load_generator
+from services.actors.datagen.runner import (
+    GENERATOR_MODULES,
+    DatagenError,
+    contact_sheet,
+    generate,
+    load_generator,
+)
 
 
 def _counts(pairs: list[str]) -> dict[str, int]:
@@ -26,7 +32,12 @@ def cmd_datagen(args: argparse.Namespace) -> int:
         return 0
     try:
         out = generate(
-            args.domain, args.out, counts=_counts(args.count), seed=args.seed, workers=args.workers, progress=True
+            args.domain,
+            args.out,
+            counts=_counts(args.count),
+            seed=args.seed,
+            workers=args.workers,
+            progress=True,
         )
     except DatagenError as exc:
         print(f"flo datagen: {exc}", file=sys.stderr)
@@ -57,11 +68,17 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     gen.add_argument("--out", required=False, default=None, help="output directory (default data/<domain>)")
     gen.add_argument("--seed", type=int, default=0, help="run seed; test tasks use their own seed stream")
     gen.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="worker processes")
-    gen.add_argument("--count", action="append", default=[], metavar="KEY=N", help="override a count (small sets)")
-    gen.add_argument("--list-counts", action="store_true", help="print the domain's counts and their defaults")
+    gen.add_argument(
+        "--count", action="append", default=[], metavar="KEY=N", help="override a count (small sets)"
+    )
+    gen.add_argument(
+        "--list-counts", action="store_true", help="print the domain's counts and their defaults"
+    )
     gen.set_defaults(func=lambda a: cmd_datagen(_default_out(a)))
 
-    sheet = sub.add_parser("contact-sheet", help="PNG grid of a task's positives (top) and negatives (bottom)")
+    sheet = sub.add_parser(
+        "contact-sheet", help="PNG grid of a task's positives (top) and negatives (bottom)"
+    )
     sheet.add_argument("dataset", help="dataset directory")
     sheet.add_argument("task", help="task id (see manifest.json)")
     sheet.add_argument("--out", default="contact-sheet.png")

@@ -38,7 +38,9 @@ class ActorConfig:
     domain: str = field(default="rope", metadata={"help": "environment domain: rope, arrange or nav"})
     num_envs: int = field(default=1, metadata={"help": "environments this actor steps in turn"})
     seed: int = field(default=0, metadata={"help": "base seed of this actor's episodes"})
-    stream: bool = field(default=True, metadata={"help": "run episodes and stream them while someone subscribes"})
+    stream: bool = field(
+        default=True, metadata={"help": "run episodes and stream them while someone subscribes"}
+    )
 
 
 @dataclass
@@ -100,7 +102,9 @@ class ActorService(Service):
         if cfg.domain not in DOMAINS:
             raise ValueError(f"unknown domain {cfg.domain!r}; expected one of {sorted(DOMAINS)}")
         # Environments are built here, in the thread that runs them: a GL context is current on one thread.
-        self.slots = [_Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))]
+        self.slots = [
+            _Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))
+        ]
         self.eval_env = gymnasium.make(DOMAINS[cfg.domain]).unwrapped
         self.rng = np.random.default_rng([cfg.seed, hash(self.instance) % (1 << 31)])
         self.policy = Policy(self.slots[0].env.action_space, self.rng)
@@ -192,13 +196,17 @@ class ActorService(Service):
             raise RequestError(BAD_REQUEST, f"this actor runs {self.config.domain!r}, not {domain!r}")
         actions = request.get("actions")
         if not isinstance(actions, np.ndarray):
-            raise RequestError(BAD_REQUEST, "actions must be an array [B, T, action dims] or [T, action dims]")
+            raise RequestError(
+                BAD_REQUEST, "actions must be an array [B, T, action dims] or [T, action dims]"
+            )
         space = self.eval_env.action_space
         action_shape = tuple(space.shape or ())
         if actions.ndim == len(action_shape) + 1:
             actions = actions[None]
         if actions.ndim != len(action_shape) + 2 or tuple(actions.shape[2:]) != action_shape:
-            raise RequestError(BAD_REQUEST, f"actions shape {list(actions.shape)} does not fit action space {space}")
+            raise RequestError(
+                BAD_REQUEST, f"actions shape {list(actions.shape)} does not fit action space {space}"
+            )
         batch, steps = actions.shape[:2]
         if not (0 < batch <= MAX_EVAL_ROLLOUTS and 0 < steps <= MAX_EVAL_STEPS):
             raise RequestError(BAD_REQUEST, f"at most {MAX_EVAL_ROLLOUTS} rollouts of {MAX_EVAL_STEPS} steps")
@@ -235,7 +243,9 @@ class ActorService(Service):
         names = sorted({k for per_rollout in metrics for m in per_rollout for k in m})
         reply: dict[str, Any] = {
             "states": np.stack(states),
-            "metrics": {k: np.array([[m.get(k, math.nan) for m in r] for r in metrics], np.float32) for k in names},
+            "metrics": {
+                k: np.array([[m.get(k, math.nan) for m in r] for r in metrics], np.float32) for k in names
+            },
             "policy_version": self.policy.version,
         }
         if want_images:

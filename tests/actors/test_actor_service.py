@@ -66,7 +66,9 @@ def test_actor_acts_with_the_published_policy_version(nav_actor) -> None:
     sub = s.declare_subscriber(bus.keys.rollouts("a1"), zenoh.handlers.FifoChannel(8))
     # An MLP whose output always prefers "turn left" (action 1): the policy is observable in the actions.
     weights = [np.zeros((4, 4), np.float32), np.array([0, 5, 0, 0], np.float32)]
-    pub = s.declare_publisher(bus.keys.policy(), congestion_control=RELIABLE.congestion, priority=RELIABLE.priority)
+    pub = s.declare_publisher(
+        bus.keys.policy(), congestion_control=RELIABLE.congestion, priority=RELIABLE.priority
+    )
     pub.put(PolicyUpdate(version=3, domain="nav", kind="mlp", weights=weights).encode())
     deadline = time.monotonic() + 20
     acted: list[RolloutStep] = []

@@ -14,7 +14,14 @@ import pytest
 from common.dataset import Dataset, DatasetError
 from services.actors.datagen.runner import CHUNKS, DatagenError, contact_sheet, generate
 
-TINY = {"train_tasks": 3, "val_tasks": 1, "test_tasks": 2, "pool_negatives": 6, "positives": 4, "negatives": 4}
+TINY = {
+    "train_tasks": 3,
+    "val_tasks": 1,
+    "test_tasks": 2,
+    "pool_negatives": 6,
+    "positives": 4,
+    "negatives": 4,
+}
 
 
 def test_tiny_generation_then_interrupted_run_resumed(tmp_path: Path) -> None:
@@ -29,7 +36,9 @@ def test_tiny_generation_then_interrupted_run_resumed(tmp_path: Path) -> None:
     assert not (part / CHUNKS).exists()
     np.testing.assert_array_equal(np.asarray(resumed.images), np.asarray(whole.images))
     assert resumed.manifest["tasks"] == whole.manifest["tasks"]
-    assert len(resumed.images) == len(np.unique(np.asarray(resumed.images).reshape(len(resumed.images), -1), axis=0))
+    assert len(resumed.images) == len(
+        np.unique(np.asarray(resumed.images).reshape(len(resumed.images), -1), axis=0)
+    )
 
 
 def test_dataset_contents(tmp_path: Path) -> None:
@@ -40,7 +49,8 @@ def test_dataset_contents(tmp_path: Path) -> None:
     task = ds.tasks("train")[0]
     negatives = ds.negatives(task)
     others = np.concatenate(
-        [t.positives for t in ds.tasks("train")[1:] if t.meta["concept"] != task.meta["concept"]] + [np.zeros(0, int)]
+        [t.positives for t in ds.tasks("train")[1:] if t.meta["concept"] != task.meta["concept"]]
+        + [np.zeros(0, int)]
     )
     same = [t.positives for t in ds.tasks("train")[1:] if t.meta["concept"] == task.meta["concept"]]
     assert not any(set(p) & set(negatives) for p in same)
@@ -71,7 +81,17 @@ def test_refusals(tmp_path: Path) -> None:
 
 def test_cli_datagen_and_bad_count(tmp_path: Path) -> None:
     counts = [f"--count={k}={v}" for k, v in TINY.items()]
-    cmd = [sys.executable, "-m", "common.cli", "datagen", "nav", "--out", str(tmp_path / "c"), "--workers", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "common.cli",
+        "datagen",
+        "nav",
+        "--out",
+        str(tmp_path / "c"),
+        "--workers",
+        "1",
+    ]
     done = subprocess.run([*cmd, *counts], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "Dataset(nav" in done.stdout

@@ -95,7 +95,10 @@ def test_up_procs_children_die_when_launcher_is_sigkilled() -> None:
 
 def test_in_process_mesh_serves_every_service() -> None:
     endpoint = free_tcp_endpoint()
-    with Mesh(specs_for(list(SERVICES)), listen=(endpoint,)) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+    with (
+        Mesh(specs_for(list(SERVICES)), listen=(endpoint,)) as mesh,
+        zenoh.open(mesh.client_bus.to_zenoh()) as s,
+    ):
         watcher = AliveWatcher(s, mesh.client_bus.keys)
         assert watcher.wait_for(list(SERVICES), timeout=30)
         for service, instance in watcher.alive:
@@ -106,7 +109,11 @@ def test_in_process_mesh_serves_every_service() -> None:
 
 def test_demo_exits_zero() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "common.cli", "demo"], capture_output=True, text=True, timeout=120, env={**os.environ}
+        [sys.executable, "-m", "common.cli", "demo"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ},
     )
     assert result.returncode == 0, result.stderr
     for name in SERVICES:

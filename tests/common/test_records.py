@@ -22,7 +22,9 @@ EXAMPLES: list[Record] = [
         policy_version=4,
         info={"success": 1.0},
     ),
-    PolicyUpdate(version=2, domain="nav", kind="mlp", weights=[np.eye(4, dtype=np.float32), np.zeros(4, np.float32)]),
+    PolicyUpdate(
+        version=2, domain="nav", kind="mlp", weights=[np.eye(4, dtype=np.float32), np.zeros(4, np.float32)]
+    ),
     PolicyUpdate(version=0, domain="rope", kind="random"),
 ]
 

@@ -150,11 +150,15 @@ def _start_entry_point(name: str, bus: BusConfig) -> subprocess.Popen[bytes]:
 
 
 @pytest.mark.parametrize("name", ["classifier", "actors", "learner", "planner"])
-def test_entry_point_comes_alive_and_exits_on_sigterm(name: str, bus: BusConfig, session: zenoh.Session) -> None:
+def test_entry_point_comes_alive_and_exits_on_sigterm(
+    name: str, bus: BusConfig, session: zenoh.Session
+) -> None:
     watcher = AliveWatcher(session, bus.keys)
     proc = _start_entry_point(name, bus)
     try:
-        assert watcher.wait_for([name], timeout=60), proc.stderr.read().decode() if proc.poll() is not None else ""
+        assert watcher.wait_for([name], timeout=60), (
+            proc.stderr.read().decode() if proc.poll() is not None else ""
+        )
         assert request(session, bus.keys.info(name, f"{name}-sub"))["name"] == name
         started = time.monotonic()
         proc.send_signal(signal.SIGTERM)

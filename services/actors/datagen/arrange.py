@@ -99,7 +99,9 @@ class ArrangeGenerator(DomainGenerator):
             pairs = _sample_pairs(rng, objects, len(tasks_per_unit), used)
             used |= {frozenset(p) for p in pairs}
             for i, (n_tasks, (a, b)) in enumerate(zip(tasks_per_unit, pairs, strict=True)):
-                relations = [RELATIONS[int(k)] for k in rng.choice(len(RELATIONS), size=n_tasks, replace=False)]
+                relations = [
+                    RELATIONS[int(k)] for k in rng.choice(len(RELATIONS), size=n_tasks, replace=False)
+                ]
                 params = {
                     "a": a,
                     "b": b,
@@ -169,7 +171,9 @@ def negative_only_images(n_relations: int, positives: int, negatives: int) -> in
 def unit_images(params: dict[str, Any]) -> int:
     """Number of images a unit renders (positives of each relation plus negative-only images)."""
     k = len(params["relations"])
-    return k * int(params["positives"]) + negative_only_images(k, int(params["positives"]), int(params["negatives"]))
+    return k * int(params["positives"]) + negative_only_images(
+        k, int(params["positives"]), int(params["negatives"])
+    )
 
 
 def _chunk(n: int, size: int) -> list[int]:
@@ -209,7 +213,8 @@ def _scene(
     pa = pb + offset
     placed = [(pa, ra), (pb, rb)]
     objects = [
-        {"id": o, "pos": [float(x), float(y)], "yaw": float(rng.uniform(0, np.pi))} for o, (x, y) in ((a, pa), (b, pb))
+        {"id": o, "pos": [float(x), float(y)], "yaw": float(rng.uniform(0, np.pi))}
+        for o, (x, y) in ((a, pa), (b, pb))
     ]
     if distractor_pool and rng.random() < distractor_prob:
         n = min(int(rng.integers(1, MAX_DISTRACTORS + 1)), len(distractor_pool))
@@ -218,7 +223,9 @@ def _scene(
             xy = sample_free_xy(rng, object_shape(o).radius, placed)
             if xy is not None:
                 placed.append((xy, object_shape(o).radius))
-                objects.append({"id": o, "pos": [float(xy[0]), float(xy[1])], "yaw": float(rng.uniform(0, np.pi))})
+                objects.append(
+                    {"id": o, "pos": [float(xy[0]), float(xy[1])], "yaw": float(rng.uniform(0, np.pi))}
+                )
     return {"objects": objects, "pusher": sample_pusher(rng, placed)}
 
 

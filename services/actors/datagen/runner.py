@@ -198,7 +198,9 @@ def _run_unit(job: tuple[str, dict[str, Any], str]) -> str:
 def _validate(unit: Unit, result: UnitResult) -> None:
     images, states = result.images, result.states
     if images.dtype != np.uint8 or images.ndim != 4 or images.shape[3] != 3:
-        raise DatagenError(f"{unit.unit_id}: images must be uint8 [n,H,W,3], got {images.dtype} {images.shape}")
+        raise DatagenError(
+            f"{unit.unit_id}: images must be uint8 [n,H,W,3], got {images.dtype} {images.shape}"
+        )
     if states.ndim != 2 or len(states) != len(images):
         raise DatagenError(f"{unit.unit_id}: states must be [n, D] with n = {len(images)}")
     for task in result.tasks:

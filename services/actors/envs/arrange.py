@@ -289,7 +289,9 @@ def random_scene(
         if xy is None:
             continue  # a crowded table: fewer distractors (task objects come first and always fit)
         placed.append((xy, radius))
-        objects.append({"id": object_id, "pos": [float(xy[0]), float(xy[1])], "yaw": float(rng.uniform(0, np.pi))})
+        objects.append(
+            {"id": object_id, "pos": [float(xy[0]), float(xy[1])], "yaw": float(rng.uniform(0, np.pi))}
+        )
     return {"objects": objects, "pusher": sample_pusher(rng, placed)}
 
 
@@ -476,7 +478,9 @@ class ArrangeEnv(gymnasium.Env):
             # Until the finger nears an object, it only tracks its path: start the simulation there, with the
             # path's velocity (about 40% of a push aimed at an object from 6 cm is skipped this way).
             d.qpos[self._pusher_qpos[:2]] = path[first - 1]
-            d.qvel[self._pusher_dof[:2]] = (path[first - 1] - (path[first - 2] if first > 1 else start)) / TIMESTEP
+            d.qvel[self._pusher_dof[:2]] = (
+                path[first - 1] - (path[first - 2] if first > 1 else start)
+            ) / TIMESTEP
         for k in range(first, PUSH_STEPS):  # first is 0 when the finger starts on an object
             d.ctrl[:2] = path[k]
             mujoco.mj_step(m, d)

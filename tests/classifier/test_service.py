@@ -1,0 +1,186 @@
+"""The classifier service on a real bus: the bad-request matrix, batching, compound goals, restarts."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from common.bus import BusConfig
+from common.cli import AliveWatcher
+from common.launcher import Mesh, ServiceSpec
+from common.service import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, ServiceError, request
+from services.classifier.service import ClassifierConfig
+
+RNG = np.random.default_rng(0)
+
+
+def images(n: int, value: int | None = None) -> np.ndarray:
+    if value is not None:
+        return np.full((n, 64, 64, 3), value, np.uint8)
+    return RNG.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
+
+
+class Classifier:
+    def __init__(self, router, tmp_path: Path) -> None:
+        self.router = router
+        self.config = ClassifierConfig(
+            checkpoint_dir=str(tmp_path / "ckpt"), goals_dir=str(tmp_path / "goals")
+        )
+
+    def start(self) -> Mesh:
+        mesh = Mesh([ServiceSpec("classifier", self.config)], connect=self.router.listen).start()
+        with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+            watcher = AliveWatcher(s, mesh.client_bus.keys)
+            assert watcher.wait_for(["classifier"], timeout=30)
+            watcher.close()
+        return mesh
+
+
+@pytest.fixture
+def classifier(router, tmp_path: Path) -> Iterator[tuple[Classifier, BusConfig, zenoh.Session]]:
+    c = Classifier(router, tmp_path)
+    mesh = c.start()
+    with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        yield c, mesh.client_bus, s
+    mesh.close()
+
+
+def key(bus: BusConfig, name: str) -> str:
+    return bus.keys.endpoint("classifier", name)
+
+
+def test_bad_request_matrix_each_followed_by_a_good_request(classifier) -> None:
+    _c, bus, s = classifier
+    goal = request(s, key(bus, "adapt"), {"domain": "rope", "method": "pixel", "images": images(5, 10)})
+    assert goal["k"] == 5 and goal["method"] == "pixel"
+    good_score = {"goal_id": goal["goal_id"], "images": images(3)}
+    bad_adapts = [
+        {"domain": "rope", "method": "pixel", "images": images(5).astype(np.float32)},  # wrong dtype
+        {"domain": "rope", "method": "pixel", "images": np.zeros((5, 32, 32, 3), np.uint8)},  # wrong shape
+        {"domain": "rope", "method": "pixel", "images": np.zeros((0, 64, 64, 3), np.uint8)},  # K = 0
+        {"domain": "chess", "method": "pixel", "images": images(5)},  # unknown domain
+        {"domain": "rope", "method": "magic", "images": images(5)},  # unknown method
+        {"domain": "rope", "method": "pixel", "images": images(5), "steps": float("nan")},  # NaN
+        {"domain": "rope", "method": "pixel", "images": images(5), "threshold": float("nan")},  # NaN
+        {"domain": "rope", "method": "pixel", "images": images(65)},  # too many
+        {"domain": "rope", "method": "pixel", "images": "five pictures"},
+        {"domain": "rope", "method": "pixel", "images": [images(5), images(5)]},  # compound needs a threshold
+    ]
+    for bad in bad_adapts:
+        with pytest.raises(ServiceError) as err:
+            request(s, key(bus, "adapt"), bad)
+        assert err.value.code == BAD_REQUEST, bad
+        assert request(s, key(bus, "score"), good_score)["rewards"].shape == (3,)
+    bad_scores = [
+        ({"goal_id": "nope", "images": images(2)}, NOT_FOUND),
+        ({"images": images(2)}, NOT_FOUND),
+        ({"goal_id": goal["goal_id"], "images": images(2)[..., :2]}, BAD_REQUEST),
+        ({"goal_id": goal["goal_id"], "images": images(1025, 0)}, BAD_REQUEST),  # oversized
+        ({"goal_id": goal["goal_id"], "images": images(2).astype(np.int16)}, BAD_REQUEST),
+    ]
+    for bad, code in bad_scores:
+        with pytest.raises(ServiceError) as err:
+            request(s, key(bus, "score"), bad)
+        assert err.value.code == code, bad
+        assert request(s, key(bus, "score"), good_score)["rewards"].shape == (3,)
+    for garbage in (
+        b"\xc1\xc1",
+        msgpack.packb({"v": 1, "goal_id": {"dtype": "|O", "shape": [1], "data": b"x"}}),
+    ):
+        first = next(iter(s.get(key(bus, "score"), payload=garbage, timeout=5)))
+        reply = msgpack.unpackb(first.ok.payload.to_bytes())
+        assert reply["ok"] is False and reply["error"]["code"] == BAD_REQUEST
+        assert request(s, key(bus, "score"), good_score)["rewards"].shape == (3,)
+    with pytest.raises(ServiceError) as err:  # no checkpoint in this test's checkpoint dir
+        request(s, key(bus, "adapt"), {"domain": "rope", "method": "flo", "images": images(5)})
+    assert err.value.code == UNAVAILABLE and "flo meta-train rope" in err.value.message
+    with pytest.raises(ServiceError) as err:
+        request(s, key(bus, "forget"), {"goal_id": "nope"})
+    assert err.value.code == NOT_FOUND
+
+
+def test_pixel_scores_prefer_the_goal_images(classifier) -> None:
+    _c, bus, s = classifier
+    goal = request(s, key(bus, "adapt"), {"domain": "nav", "method": "pixel", "images": images(5, 200)})
+    reply = request(
+        s,
+        key(bus, "score"),
+        {"goal_id": goal["goal_id"], "images": np.stack([images(1, 200)[0], images(1, 0)[0]])},
+    )
+    assert reply["distances"][0] == pytest.approx(0.0, abs=1e-4) and reply["distances"][1] > 10
+    assert reply["rewards"][0] > reply["rewards"][1]
+
+
+def test_concurrent_scores_and_goal_listing(classifier) -> None:
+    _c, bus, s = classifier
+    goals = [
+        request(
+            s,
+            key(bus, "adapt"),
+            {"domain": "rope", "method": "pixel", "images": images(5, v), "name": f"g{v}"},
+        )["goal_id"]
+        for v in (0, 255)
+    ]
+    results: list[np.ndarray] = []
+
+    def client(i: int) -> None:
+        with zenoh.open(bus.to_zenoh()) as cs:
+            results.append(
+                request(cs, key(bus, "score"), {"goal_id": goals[i % 2], "images": images(4)})["rewards"]
+            )
+
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(12)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 12 and all(r.shape == (4,) for r in results)
+    listed = request(s, key(bus, "goals"))["goals"]
+    assert [g["name"] for g in listed] == ["g0", "g255"]
+    request(s, key(bus, "forget"), {"goal_id": goals[0]})
+    assert [g["goal_id"] for g in request(s, key(bus, "goals"))["goals"]] == [goals[1]]
+
+
+def test_compound_goal_advances_through_subgoals(classifier) -> None:
+    _c, bus, s = classifier
+    first, second = images(5, 50), images(5, 150)
+    goal = request(
+        s,
+        key(bus, "adapt"),
+        {"domain": "arrange", "method": "pixel", "images": [first, second], "threshold": 1.0},
+    )
+    assert goal["subgoals"] == 2
+    score = lambda imgs: request(s, key(bus, "score"), {"goal_id": goal["goal_id"], "images": imgs})  # noqa: E731
+    r = score(images(1, 150))
+    assert r["active"] == 0 and not r["advanced"]
+    r = score(images(1, 50))
+    assert r["active"] == 0 and r["advanced"]
+    r = score(images(1, 150))
+    assert r["active"] == 1 and r["advanced"] and r["done"]
+
+
+def test_goals_survive_a_restart(router, tmp_path: Path) -> None:
+    c = Classifier(router, tmp_path)
+    mesh = c.start()
+    with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        goal = request(
+            s, key(mesh.client_bus, "adapt"), {"domain": "rope", "method": "pixel", "images": images(5, 80)}
+        )
+        before = request(
+            s, key(mesh.client_bus, "score"), {"goal_id": goal["goal_id"], "images": images(2, 90)}
+        )
+    mesh.close()
+    mesh = c.start()
+    with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        after = request(
+            s, key(mesh.client_bus, "score"), {"goal_id": goal["goal_id"], "images": images(2, 90)}
+        )
+        assert [g["goal_id"] for g in request(s, key(mesh.client_bus, "goals"))["goals"]] == [goal["goal_id"]]
+    mesh.close()
+    np.testing.assert_allclose(after["distances"], before["distances"])
