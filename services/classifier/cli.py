@@ -1,0 +1,94 @@
+"""``flo meta-train``, ``flo train-ae`` and ``flo eval-classifier``.
+
+Files go where the classifier service looks for them: ``<runs>/<domain>/flo.safetensors`` and
+``<runs>/<domain>/ae.safetensors`` (``--runs`` defaults to ``runs/classifier``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from pathlib import Path
+
+from common.service import install_signal_handlers
+
+DOMAINS = ("rope", "arrange", "nav")
+
+
+def _dirs(args: argparse.Namespace) -> tuple[Path, Path]:
+    data = Path(args.data or f"data/{args.domain}")
+    return data, Path(args.runs) / args.domain
+
+
+def cmd_meta_train(args: argparse.Namespace) -> int:
+    from services.classifier.train import MetaTrainConfig, meta_train
+
+    data, out = _dirs(args)
+    config = MetaTrainConfig(
+        iterations=args.iterations,
+        first_order=args.first_order,
+        val_every=args.val_every,
+        checkpoint_every=args.checkpoint_every,
+        num_threads=args.threads,
+        seed=args.seed,
+        vgg_path=args.vgg,
+    )
+    stop = threading.Event()
+    install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
+    result = meta_train(data, out, config, stop_event=stop, progress=True)
+    if not result.completed:
+        print(f"stopped at iteration {result.iteration}; rerun the same command to resume", file=sys.stderr)
+        return 1
+    print(f"wrote {result.checkpoint}: val AUC {result.val_auc}, reward threshold {result.threshold}")
+    return 0
+
+
+def cmd_train_ae(args: argparse.Namespace) -> int:
+    from services.classifier.autoencoder import AEConfig, train_autoencoder
+
+    data, out = _dirs(args)
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    path = train_autoencoder(
+        data, out / "ae.safetensors", AEConfig(iterations=args.iterations), stop_event=stop
+    )
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from services.classifier.evaluate import eval_classifier, format_table
+
+    data, out = _dirs(args)
+    png = out / f"roc-seed{args.seed}.png"
+    rows = eval_classifier(args.domain, out / "flo.safetensors", data, seed=args.seed, out_png=png)
+    print(format_table(rows))
+    print(f"ROC curves: {png}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("domain", choices=DOMAINS)
+        p.add_argument("--data", help="dataset directory (default data/<domain>)")
+        p.add_argument("--runs", default="runs/classifier", help="checkpoint root (default runs/classifier)")
+        p.add_argument("--seed", type=int, default=0)
+
+    mt = sub.add_parser("meta-train", help="meta-train the FLO goal classifier (resumable)")
+    common(mt)
+    mt.add_argument("--iterations", type=int, default=50_000, help="meta-iterations (authors: 50,000)")
+    mt.add_argument("--first-order", action="store_true", help="first-order MAML (default: second order)")
+    mt.add_argument("--val-every", type=int, default=500)
+    mt.add_argument("--checkpoint-every", type=int, default=500)
+    mt.add_argument("--threads", type=int, default=1, help="torch threads")
+    mt.add_argument("--vgg", help="local VGG-16 weights to initialise the first conv layer from")
+    mt.set_defaults(func=cmd_meta_train)
+
+    ae = sub.add_parser("train-ae", help="train the autoencoder baseline on the meta-training images")
+    common(ae)
+    ae.add_argument("--iterations", type=int, default=5_000)
+    ae.set_defaults(func=cmd_train_ae)
+
+    ev = sub.add_parser("eval-classifier", help="few-shot ROC AUC / accuracy / FPR on held-out test tasks")
+    common(ev)
+    ev.set_defaults(func=cmd_eval)

@@ -1,0 +1,68 @@
+"""End to end on real data: a tiny navigation dataset, `flo meta-train` for a few iterations, then the classifier
+service adapting a FLO goal from that checkpoint and scoring images with it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from common.cli import AliveWatcher, main
+from common.dataset import Dataset
+from common.launcher import Mesh, ServiceSpec
+from common.service import request
+from services.actors.datagen.runner import generate
+from services.classifier.service import ClassifierConfig
+
+TINY = {
+    "train_tasks": 4,
+    "val_tasks": 2,
+    "test_tasks": 1,
+    "pool_negatives": 6,
+    "positives": 8,
+    "negatives": 8,
+}
+
+
+def test_meta_train_cli_then_flo_goal_over_the_bus(router, tmp_path: Path) -> None:
+    data = generate("nav", tmp_path / "nav", TINY, seed=2, workers=1, progress=False)
+    runs = tmp_path / "runs"
+    argv = [
+        "meta-train",
+        "nav",
+        "--data",
+        str(data),
+        "--runs",
+        str(runs),
+        "--iterations",
+        "3",
+        "--val-every",
+        "0",
+    ]
+    assert main(argv) == 0
+    assert (runs / "nav" / "flo.safetensors").is_file()
+    ds = Dataset.open(data)
+    task = ds.tasks("test")[0]
+    config = ClassifierConfig(checkpoint_dir=str(runs), goals_dir=str(tmp_path / "goals"))
+    with (
+        Mesh([ServiceSpec("classifier", config)], connect=router.listen) as mesh,
+        zenoh.open(mesh.client_bus.to_zenoh()) as s,
+    ):
+        watcher = AliveWatcher(s, mesh.client_bus.keys)
+        assert watcher.wait_for(["classifier"], timeout=30)
+        watcher.close()
+        keys = mesh.client_bus.keys
+        positives = np.ascontiguousarray(ds.images[task.positives[:5]])
+        goal = request(
+            s, keys.endpoint("classifier", "adapt"), {"domain": "nav", "images": positives, "name": task.name}
+        )
+        assert goal["method"] == "flo" and goal["k"] == 5 and 0.0 <= goal["threshold"] <= 1.0
+        scored = request(
+            s, keys.endpoint("classifier", "score"), {"goal_id": goal["goal_id"], "images": positives}
+        )
+        probs, rewards = scored["probs"], scored["rewards"]
+        assert probs.shape == (5,) and np.all((probs >= 0) & (probs <= 1))
+        assert np.all(
+            (rewards == 0) | (rewards == probs)
+        )  # Sec. 4.2: 0 below the threshold, else the probability
