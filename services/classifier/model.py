@@ -4,14 +4,15 @@ Both nets map uint8 RGB images to two logits (not-goal, goal). They are ordinary
 treats their parameters as a plain ``dict[str, Tensor]`` and runs them with
 ``torch.func.functional_call``, so nothing here knows about adaptation.
 
-- ``SimNet`` (rope, nav): 3 conv layers of 16 3x3 filters, stride 2, each followed by layer norm and ReLU,
+- ``arch="sim"`` (rope, nav): 3 conv layers of 16 3x3 filters, stride 2, each followed by layer norm and ReLU,
   flattened, then three fully connected layers of 50 units with ReLU and a linear 2-way output.
-- ``ArrangeNet`` (arrange): 3 conv layers of 32 filters with layer norm and ReLU, a spatial soft-argmax
+- ``arch="arrange"``: 3 conv layers of 32 filters with layer norm and ReLU, a spatial soft-argmax
   (expected x, y per channel, no temperature), one fully connected layer of 50 units with ReLU and a
   linear 2-way output.
 
 "Layer norm" after a conv is TF's ``layer_norm`` over (C, H, W) with per-channel scale and shift, which is
-``F.group_norm`` with one group.
+``F.group_norm`` with one group. Inputs are standardised per image and channel first (not in the paper;
+``standardize_images`` says why).
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ class NetConfig:
     """Hidden fully connected widths before the linear 2-way output."""
     image_size: int = IMAGE_SIZE
     """Square input size in pixels."""
+    standardize: str = "channel"
+    """'channel': each image's channels are shifted to zero mean and scaled to unit std before the first conv;
+    'none': raw [0, 1] inputs. See ``standardize_images``."""
 
     @staticmethod
     def for_domain(domain: str) -> NetConfig:
@@ -52,6 +56,26 @@ class NetConfig:
         if arch == "arrange":
             return NetConfig(arch="arrange", filters=32, fc=(50,))
         return NetConfig(arch="sim", filters=16, fc=(50, 50, 50))
+
+
+STANDARDIZE = ("channel", "none")
+STD_EPS = 0.05  # in [0, 1] pixel units: a flat image maps to zeros instead of amplified noise
+
+
+def standardize_images(x: Tensor) -> Tensor:
+    """Per image and channel: subtract the mean, divide by the std (+ STD_EPS).
+
+    Why: in these scenes the object of interest covers a few percent of the pixels, so raw inputs of
+    different images differ by ~0.05 on average and a fresh net's outputs barely vary between images.
+    Meta-training then settles at predicting 0.5 for every query (loss ln 2) and stays there: on the rope
+    data it did not leave that plateau in 1,000 iterations, nor with the authors' inner step size, Xavier
+    initialisation, or the soft-argmax net. With per-channel standardisation it left it within ~150
+    iterations (rope and nav). Standardising over all channels at once did not help. It also makes the
+    classifier invariant to the brightness changes the augmentation simulates.
+    """
+    mean = x.mean(dim=(-2, -1), keepdim=True)
+    std = x.std(dim=(-2, -1), keepdim=True)
+    return (x - mean) / (std + STD_EPS)
 
 
 def to_input(images: np.ndarray | Tensor) -> Tensor:
@@ -96,6 +120,8 @@ class GoalNet(nn.Module):
         super().__init__()
         if config.arch not in ARCHS:
             raise ValueError(f"unknown arch {config.arch!r}; expected one of {ARCHS}")
+        if config.standardize not in STANDARDIZE:
+            raise ValueError(f"unknown standardize {config.standardize!r}; expected one of {STANDARDIZE}")
         self.config = config
         f = config.filters
         self.convs = nn.Sequential(ConvLN(3, f), ConvLN(f, f), ConvLN(f, f))
@@ -117,6 +143,8 @@ class GoalNet(nn.Module):
         return block.conv
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.config.standardize == "channel":
+            x = standardize_images(x)
         h = self.convs(x)
         h = h.flatten(1) if self.config.arch == "sim" else spatial_soft_argmax(h)
         return self.head(h)
@@ -146,8 +174,9 @@ def load_vgg_conv1(path: str | Path, filters: int, key: str | None = None) -> tu
     Nothing is downloaded: point this at a file you have. The weight is the one tensor of shape
     [64,3,3,3] (PyTorch layout, e.g. torchvision's ``features.0.weight``) or [3,3,3,64] (TF/Keras layout,
     transposed here), or the one named ``key``. A bias of shape [64] is taken from ``<key minus
-    'weight'>bias`` when present. VGG expects mean-subtracted inputs while ours are in [0, 1]; the layer
-    norm right after conv1 removes the scale, so the filters are used as they are.
+    'weight'>bias`` when present. VGG expects mean-subtracted inputs; ours are standardised per image (or
+    in [0, 1] with ``standardize="none"``), and the layer norm right after conv1 removes the scale, so the
+    filters are used as they are.
     """
     path = Path(path)
     if path.suffix == ".safetensors":

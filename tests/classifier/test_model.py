@@ -16,6 +16,7 @@ from services.classifier.model import (
     load_vgg_conv1,
     params_of,
     spatial_soft_argmax,
+    standardize_images,
     to_input,
 )
 
@@ -77,3 +78,21 @@ def test_vgg_file_without_a_conv1_tensor_is_refused(tmp_path: Path) -> None:
     np.savez(path, x=np.zeros((3, 3)))
     with pytest.raises(ValueError, match="conv1"):
         load_vgg_conv1(path, 16)
+
+
+def test_standardisation_removes_per_channel_brightness_and_keeps_flat_images_finite() -> None:
+    rng = np.random.default_rng(0)
+    x = to_input(rng.integers(40, 200, (2, 16, 16, 3), dtype=np.uint8))
+    scaled = x * torch.tensor([0.6, 1.0, 1.3]).reshape(1, 3, 1, 1)
+    a, b = standardize_images(x), standardize_images(scaled)
+    torch.testing.assert_close(a.mean(dim=(2, 3)), torch.zeros(2, 3), atol=1e-5, rtol=0)
+    # Scaling a channel changes the result only through the fixed epsilon.
+    assert float((a - b).abs().max()) < 0.2 * float(a.abs().max())
+    flat = standardize_images(torch.full((1, 3, 8, 8), 0.7))
+    assert torch.equal(flat, torch.zeros_like(flat))
+    raw = build(NetConfig("sim", 4, (8,), 16, standardize="none"), seed=0)
+    std = build(NetConfig("sim", 4, (8,), 16), seed=0)
+    x16 = to_input(rng.integers(0, 256, (2, 16, 16, 3), dtype=np.uint8))
+    assert not torch.allclose(raw(x16), std(x16))
+    with pytest.raises(ValueError, match="standardize"):
+        build(NetConfig("sim", 4, (8,), 16, standardize="global"))
