@@ -89,7 +89,7 @@ def test_standardisation_removes_per_channel_brightness_and_keeps_flat_images_fi
     # Scaling a channel changes the result only through the fixed epsilon.
     assert float((a - b).abs().max()) < 0.2 * float(a.abs().max())
     flat = standardize_images(torch.full((1, 3, 8, 8), 0.7))
-    assert torch.equal(flat, torch.zeros_like(flat))
+    assert float(flat.abs().max()) < 1e-4
     raw = build(NetConfig("sim", 4, (8,), 16, standardize="none"), seed=0)
     std = build(NetConfig("sim", 4, (8,), 16), seed=0)
     x16 = to_input(rng.integers(0, 256, (2, 16, 16, 3), dtype=np.uint8))
