@@ -77,7 +77,10 @@ class PixelMetric:
 
     @staticmethod
     def _flat(images: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(images)).reshape(len(images), -1).float().div_(255.0)
+        flat = (
+            np.asarray(images).reshape(len(images), -1).astype(np.float32)
+        )  # a copy: inputs may be read-only
+        return torch.from_numpy(flat).div_(255.0)
 
     def adapt(self, examples: np.ndarray) -> torch.Tensor:
         return self._flat(examples)
