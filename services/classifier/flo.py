@@ -1,10 +1,11 @@
 """The test-time FLO classifier: adapt meta-learned parameters to K goal images, then score images.
 
 This is what the classifier service calls. ``adapt`` runs the inner loop without building a
-meta-gradient graph (plain ``torch.autograd.grad`` on ``functional_call``, channels-last tensors: about
-twice as fast on CPU as the differentiable ``torch.func`` version used for meta-training, same
-arithmetic). Adapted parameters are a fresh dict; the meta parameters are never modified, so one
-``FloClassifier`` can serve many goals and threads.
+meta-gradient graph: plain ``torch.autograd.grad`` on ``functional_call``, the input standardised once up
+front and channels-last tensors. Same arithmetic as the differentiable ``torch.func`` loop of
+meta-training, about 2-3x faster on CPU (10 steps on 5 images, sim net, one thread: ~25 ms vs ~65 ms).
+Adapted parameters are a fresh dict; the meta parameters are never modified, so one ``FloClassifier`` can
+serve many goals and threads.
 """
 
 from __future__ import annotations
@@ -33,14 +34,14 @@ def fast_adapt(
     net: GoalNet, params: Params, images: np.ndarray | Tensor, steps: int, inner: InnerConfig
 ) -> Params:
     """``steps`` clipped gradient steps on the positives ``images`` (uint8 [K,H,W,3]); no meta-graph."""
-    x = _fast(to_input(images))
+    x = _fast(net.prepare(to_input(images)))  # standardised once, in NCHW where its reductions are fast
     target = torch.ones(x.shape[0], dtype=torch.long)
     names = list(params)
     cur = [_fast(params[k].detach()) for k in names]
     for _ in range(steps):
         leaves = [p.requires_grad_(True) for p in cur]
         with torch.enable_grad():
-            logits = functional_call(net, dict(zip(names, leaves, strict=True)), (x,))
+            logits = functional_call(net, dict(zip(names, leaves, strict=True)), (x,), {"prepared": True})
             loss = F.cross_entropy(logits, target, reduction=inner.reduction)
             grads = torch.autograd.grad(loss, leaves)
         with torch.no_grad():
@@ -56,8 +57,8 @@ def goal_probs(net: GoalNet, params: Params, images: np.ndarray | Tensor, batch:
     out = np.empty(n, dtype=np.float32)
     with torch.inference_mode():
         for i in range(0, n, batch):
-            x = _fast(to_input(images[i : i + batch]))
-            logits = functional_call(net, params, (x,))
+            x = _fast(net.prepare(to_input(images[i : i + batch])))
+            logits = functional_call(net, params, (x,), {"prepared": True})
             out[i : i + batch] = torch.softmax(logits, dim=1)[:, 1].numpy()
     return out
 

@@ -73,9 +73,8 @@ def standardize_images(x: Tensor) -> Tensor:
     iterations (rope and nav). Standardising over all channels at once did not help. It also makes the
     classifier invariant to the brightness changes the augmentation simulates.
     """
-    mean = x.mean(dim=(-2, -1), keepdim=True)
-    std = x.std(dim=(-2, -1), keepdim=True)
-    return (x - mean) / (std + STD_EPS)
+    var, mean = torch.var_mean(x, dim=(-2, -1), keepdim=True)
+    return (x - mean) / (var.sqrt() + STD_EPS)
 
 
 def to_input(images: np.ndarray | Tensor) -> Tensor:
@@ -142,9 +141,13 @@ class GoalNet(nn.Module):
         assert isinstance(block, ConvLN)
         return block.conv
 
-    def forward(self, x: Tensor) -> Tensor:
-        if self.config.standardize == "channel":
-            x = standardize_images(x)
+    def prepare(self, x: Tensor) -> Tensor:
+        """The input transform ``forward`` applies; done once up front by callers that reuse an input."""
+        return standardize_images(x) if self.config.standardize == "channel" else x
+
+    def forward(self, x: Tensor, prepared: bool = False) -> Tensor:
+        if not prepared:
+            x = self.prepare(x)
         h = self.convs(x)
         h = h.flatten(1) if self.config.arch == "sim" else spatial_soft_argmax(h)
         return self.head(h)
