@@ -80,7 +80,8 @@ class FloClassifier:
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> FloClassifier:
         tensors, meta = load_tensors(path)
-        net_cfg = NetConfig(**{**meta["net"], "fc": tuple(meta["net"]["fc"])})
+        # Checkpoints written before input standardisation existed have no such field: they were raw-input nets.
+        net_cfg = NetConfig(**{"standardize": "none", **meta["net"], "fc": tuple(meta["net"]["fc"])})
         net = GoalNet(net_cfg)
         expected = set(dict(net.named_parameters()))
         if set(tensors) != expected:

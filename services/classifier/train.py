@@ -113,7 +113,7 @@ class MetaTrainConfig:
             raise ValueError(f"unknown meta-train config fields {sorted(unknown)}")
         doc = dict(doc)
         if doc.get("net") is not None:
-            doc["net"] = NetConfig(**{**doc["net"], "fc": tuple(doc["net"]["fc"])})
+            doc["net"] = NetConfig(**{"standardize": "none", **doc["net"], "fc": tuple(doc["net"]["fc"])})
         if "brightness" in doc:
             doc["brightness"] = tuple(doc["brightness"])
         return cls(**doc)
@@ -150,7 +150,12 @@ def validate(
     return score_episodes(lambda _t: metric, ds.images, eps, {})
 
 
-def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset) -> None:
+def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, net_cfg: NetConfig) -> None:
+    if saved.get("net") != json.dumps(asdict(net_cfg)):
+        raise CheckpointError(
+            f"state was trained with network {saved.get('net', '(unrecorded)')}, this code builds "
+            f"{json.dumps(asdict(net_cfg))}; use another out_dir"
+        )
     if saved["dataset_version"] != ds.version:
         raise CheckpointError(
             f"state was trained on dataset {saved['dataset_version']}, this is {ds.version}"
@@ -188,7 +193,7 @@ def meta_train(
     state_path = out / STATE_FILE
     if state_path.exists():
         saved = load_state(state_path)
-        _check_resume(saved, config, ds)
+        _check_resume(saved, config, ds, net_cfg)
         net.load_state_dict(saved["params"])
         opt.load_state_dict(saved["optimizer"])
         rng.bit_generator.state = json.loads(saved["numpy_rng"])
@@ -207,6 +212,7 @@ def meta_train(
                 "torch_rng": gen.get_state(),
                 "config": json.dumps(config.to_json()),
                 "dataset_version": ds.version,
+                "net": json.dumps(asdict(net_cfg)),
             },
         )
 

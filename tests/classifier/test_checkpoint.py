@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +28,7 @@ def _meta(net_cfg: NetConfig) -> dict[str, object]:
     return {
         "domain": "rope",
         "dataset_version": "rope-g1-s0-abcdef12",
-        "net": {
-            "arch": net_cfg.arch,
-            "filters": net_cfg.filters,
-            "fc": list(net_cfg.fc),
-            "image_size": net_cfg.image_size,
-        },
+        "net": asdict(net_cfg),
         "inner": {"lr": 0.3, "reduction": "mean", "clip": 80.0},
         "test_steps": 4,
         "threshold": 0.8,
@@ -52,6 +48,14 @@ def test_classifier_checkpoint_round_trip_gives_identical_predictions(tmp_path: 
     a, b = clf.adapt(images[:5]), reference.adapt(images[:5])
     np.testing.assert_allclose(clf.score(a, images), reference.score(b, images), rtol=1e-6)
     assert [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+
+
+def test_checkpoint_without_standardize_field_loads_as_a_raw_input_net(tmp_path: Path) -> None:
+    cfg = NetConfig("sim", 8, (16,), 32, standardize="none")
+    meta = _meta(cfg)
+    del meta["net"]["standardize"]  # type: ignore[attr-defined]
+    path = save_tensors(tmp_path / "old.safetensors", params_of(build(cfg)), meta)
+    assert FloClassifier.from_checkpoint(path).net.config.standardize == "none"
 
 
 def test_foreign_and_damaged_files_are_refused(tmp_path: Path) -> None:

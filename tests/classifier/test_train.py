@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.classifier.checkpoint import CheckpointError, load_state
+from services.classifier.checkpoint import CheckpointError, load_state, save_state
 from services.classifier.evaluate import eval_classifier, format_table
 from services.classifier.flo import FloClassifier
 from services.classifier.model import NetConfig
@@ -99,3 +99,8 @@ def test_stop_event_saves_state_and_changed_settings_are_refused(squares: Path, 
     assert (tmp_path / STATE_FILE).exists() and not (tmp_path / CHECKPOINT_FILE).exists()
     with pytest.raises(CheckpointError, match="meta_lr"):
         meta_train(squares, tmp_path, replace(TINY, iterations=5, meta_lr=3e-4), progress=False)
+    # A state from code that built another network (e.g. before input standardisation) is not resumed.
+    state = load_state(tmp_path / STATE_FILE)
+    save_state(tmp_path / STATE_FILE, {**state, "net": "{}"})
+    with pytest.raises(CheckpointError, match="network"):
+        meta_train(squares, tmp_path, replace(TINY, iterations=5), progress=False)
