@@ -1,4 +1,4 @@
-"""The snippet in docs/protocol.md runs against a live mesh, using nothing but zenoh and msgpack."""
+"""The snippets in docs/protocol.md run against a live mesh, using nothing but zenoh and msgpack."""
 
 from __future__ import annotations
 
@@ -13,27 +13,51 @@ from common.bus import free_tcp_endpoint
 from common.cli import AliveWatcher
 from common.keys import SERVICES
 from common.launcher import Mesh, specs_for
+from common.service import request
+from services.classifier.service import ClassifierConfig
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
 
 
-def test_protocol_snippet_runs_against_a_mesh() -> None:
-    snippet = re.search(r"```python\n(.*?)```", DOC.read_text(), re.S)
-    assert snippet
+def _run(code: str, endpoint: str) -> str:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        exec(compile(code.replace("tcp/127.0.0.1:7447", endpoint), str(DOC), "exec"), {})
+    return out.getvalue()
+
+
+def test_protocol_snippets_run_against_a_mesh(tmp_path: Path) -> None:
+    snippets = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
+    assert len(snippets) == 2
+    mesh_snippet, classifier_snippet = snippets
     endpoint = free_tcp_endpoint()
-    code = snippet.group(1).replace("tcp/127.0.0.1:7447", endpoint)
+    goals_dir = tmp_path / "goals"
+    config = ClassifierConfig(checkpoint_dir=str(tmp_path / "ckpt"), goals_dir=str(goals_dir))
     with (
-        Mesh(specs_for(list(SERVICES)), listen=(endpoint,)) as mesh,
+        Mesh(specs_for(list(SERVICES), configs={"classifier": config}), listen=(endpoint,)) as mesh,
         zenoh.open(mesh.client_bus.to_zenoh()) as s,
     ):
         watcher = AliveWatcher(s, mesh.client_bus.keys)
         assert watcher.wait_for(list(SERVICES), timeout=30)
         watcher.close()
-        out = io.StringIO()
-        with contextlib.redirect_stdout(out):
-            exec(compile(code, str(DOC), "exec"), {})
-    text = out.getvalue()
-    for name in SERVICES:
-        assert f"flo/alive/{name}/" in text
-        assert re.search(rf"^{name} \w+ \S+ up", text, re.M)
-    assert text.count("bad_request") == len(SERVICES)
+        text = _run(mesh_snippet, endpoint)
+        for name in SERVICES:
+            assert f"flo/alive/{name}/" in text
+            assert re.search(rf"^{name} \w+ \S+ up", text, re.M)
+        assert text.count("bad_request") == len(SERVICES)
+
+        text = _run(classifier_snippet, endpoint)
+        goal = re.search(r"^goal: ([0-9a-f]{12}) k 5 method pixel$", text, re.M)
+        assert goal, text
+        goal_id = goal.group(1)
+        distances = re.search(r"^distances: \[(.*)\]$", text, re.M)
+        rewards = re.search(r"^rewards: \[(.*)\]$", text, re.M)
+        assert distances and rewards, text
+        d = [float(x) for x in distances.group(1).split(",")]
+        r = [float(x) for x in rewards.group(1).split(",")]
+        assert len(d) == 3 and all(x > 0 for x in d)  # random images are far from random goal images
+        assert r == [-x for x in d]  # a learner maximises -distance
+        assert re.search(rf"^goals: \['{goal_id}'\]$", text, re.M)
+        assert re.search(rf"^forgot: {goal_id}$", text, re.M)
+        assert request(s, mesh.client_bus.keys.endpoint("classifier", "goals"))["goals"] == []
+    assert not list(goals_dir.glob("*.npz"))
