@@ -32,6 +32,7 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
         num_threads=args.threads,
         seed=args.seed,
         vgg_path=args.vgg,
+        until_auc=args.until_auc,
     )
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -82,6 +83,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     mt.add_argument("--checkpoint-every", type=int, default=500)
     mt.add_argument("--threads", type=int, default=1, help="torch threads")
     mt.add_argument("--vgg", help="local VGG-16 weights to initialise the first conv layer from")
+    mt.add_argument(
+        "--until-auc",
+        type=float,
+        metavar="AUC",
+        help="finish early at the first validation whose mean few-shot AUC reaches AUC",
+    )
     mt.set_defaults(func=cmd_meta_train)
 
     ae = sub.add_parser("train-ae", help="train the autoencoder baseline on the meta-training images")

@@ -5,7 +5,8 @@
   subgoals are scored in order (a cascade, Sec. 4.3).
 - ``flo/classifier/score``: ``{goal_id, images [N,64,64,3] uint8, reset?}`` -> ``{probs | distances, rewards,
   active, subgoals, advanced, done}``. Requests waiting together are batched, one forward pass per goal.
-- ``flo/classifier/goals``: ``{}`` -> ``{goals: [{goal_id, name, domain, method, k, created, subgoals}]}``;
+- ``flo/classifier/goals``: ``{}`` -> ``{goals: [{goal_id, name, domain, method, k, created, subgoals,
+  threshold}]}``;
   ``flo/classifier/forget``: ``{goal_id}`` -> ``{}``.
 
 Adaptation runs on a worker thread, so scoring other goals goes on meanwhile. Goals (their example images and
@@ -31,6 +32,7 @@ import numpy as np
 from common.service import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Service
 from services.actors.envs import DOMAINS
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, PixelMetric
+from services.classifier.reward import thresholded_reward
 
 METHODS = ("flo", "pixel", "ae")
 MAX_K = 64
@@ -232,7 +234,12 @@ class ClassifierService(Service):
         for i in members:
             n = len(parsed[i][1])
             conf = scores.confidence[offset : offset + n]
-            reward = np.asarray(scores.reward[offset : offset + n], np.float32)
+            if scores.distance is None and goal.threshold is not None:
+                reward = thresholded_reward(
+                    conf, goal.threshold
+                )  # the goal's own cut-off, if one was asked for
+            else:
+                reward = np.asarray(scores.reward[offset : offset + n], np.float32)
             values: dict[str, Any] = {"rewards": reward if active < n_sub else np.zeros(n, np.float32)}
             if scores.distance is not None:
                 values["distances"] = np.asarray(scores.distance[offset : offset + n], np.float32)

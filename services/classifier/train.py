@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 STATE_FILE = "state.pt"
 CHECKPOINT_FILE = "flo.safetensors"
 # Fields that may change between a run and its resumption (they do not change what is being learned).
-RESUMABLE_CHANGES = {"iterations", "val_every", "checkpoint_every", "log_every", "num_threads"}
+RESUMABLE_CHANGES = {"iterations", "val_every", "checkpoint_every", "log_every", "num_threads", "until_auc"}
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,8 @@ class MetaTrainConfig:
     """Episodes per validation task used to choose the threshold."""
     num_threads: int = 1
     """torch intra-op threads (the machines are shared)."""
+    until_auc: float | None = None
+    """Finish early (threshold, checkpoint) at the first validation whose mean task AUC reaches this."""
 
     @property
     def inner(self) -> InnerConfig:
@@ -131,7 +133,8 @@ class MetaTrainResult:
     """Last validation mean per-task AUC."""
     threshold: float | None = None
     history: list[dict[str, float]] = field(default_factory=list)
-    """Validation records of this call: iteration, val_auc, val_pooled_auc."""
+    """Validation records of this call: iteration, val_auc, val_pooled_auc, elapsed_s (since this call
+    started, validation time included)."""
 
 
 def validate(
@@ -222,8 +225,10 @@ def meta_train(
     result = MetaTrainResult(iteration=start, completed=False, checkpoint=None)
     bar = tqdm(total=config.iterations, initial=start, desc=f"meta-train {ds.domain}", disable=not progress)
     it = start
+    started = time.perf_counter()
+    reached = False
     try:
-        while it < config.iterations:
+        while it < config.iterations and not reached:
             if stop_event is not None and stop_event.is_set():
                 break
             t0 = time.perf_counter()
@@ -250,15 +255,16 @@ def meta_train(
                 writer.add_scalar("train/seconds_per_iteration", time.perf_counter() - t0, it)
                 bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc.item():.2f}")
             if config.val_every and it % config.val_every == 0:
-                _record_val(net, ds, val, config, it, writer, result, bar)
+                _record_val(net, ds, val, config, it, writer, result, bar, started)
+                reached = config.until_auc is not None and (result.val_auc or 0.0) >= config.until_auc
             if config.checkpoint_every and it % config.checkpoint_every == 0:
                 save(it)
         result.iteration = it
         save(it)
-        if it < config.iterations:
+        if it < config.iterations and not reached:
             return result
         if not result.history or result.history[-1]["iteration"] != it:
-            _record_val(net, ds, val, config, it, writer, result, bar)
+            _record_val(net, ds, val, config, it, writer, result, bar, started)
         v = validate(net, params_of(net), ds, val, config, config.threshold_episodes, seed=2)
         choice = choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed)
         writer.add_scalar("val/threshold", choice.threshold, it)
@@ -294,6 +300,7 @@ def _record_val(
     writer: SummaryWriter,
     result: MetaTrainResult,
     bar: tqdm,
+    started: float,
 ) -> None:
     v = validate(net, params_of(net), ds, val, config, config.val_episodes, seed=1)
     auc = float(np.mean(task_aucs(v)))
@@ -301,8 +308,9 @@ def _record_val(
     writer.add_scalar("val/mean_task_auc", auc, it)
     writer.add_scalar("val/pooled_auc", pooled, it)
     result.val_auc = auc
-    result.history.append({"iteration": it, "val_auc": auc, "val_pooled_auc": pooled})
-    message = f"iteration {it}: val few-shot AUC {auc:.3f} (pooled {pooled:.3f})"
+    elapsed = time.perf_counter() - started
+    result.history.append({"iteration": it, "val_auc": auc, "val_pooled_auc": pooled, "elapsed_s": elapsed})
+    message = f"iteration {it}: val few-shot AUC {auc:.3f} (pooled {pooled:.3f}) after {elapsed / 60:.1f} min"
     if bar.disable:
         log.info(message)
     else:

@@ -66,3 +66,14 @@ def test_meta_train_cli_then_flo_goal_over_the_bus(router, tmp_path: Path) -> No
         assert np.all(
             (rewards == 0) | (rewards == probs)
         )  # Sec. 4.2: 0 below the threshold, else the probability
+        # A threshold given at adaptation is the goal's reward cut-off: above every probability, all rewards are 0.
+        strict = request(
+            s,
+            keys.endpoint("classifier", "adapt"),
+            {"domain": "nav", "images": positives, "threshold": float(probs.max()) + 1e-3},
+        )
+        cut = request(
+            s, keys.endpoint("classifier", "score"), {"goal_id": strict["goal_id"], "images": positives}
+        )
+        np.testing.assert_allclose(cut["probs"], probs, atol=1e-5)
+        assert np.all(cut["rewards"] == 0)

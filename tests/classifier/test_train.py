@@ -104,3 +104,11 @@ def test_stop_event_saves_state_and_changed_settings_are_refused(squares: Path, 
     save_state(tmp_path / STATE_FILE, {**state, "net": "{}"})
     with pytest.raises(CheckpointError, match="network"):
         meta_train(squares, tmp_path, replace(TINY, iterations=5), progress=False)
+
+
+def test_until_auc_finishes_at_the_first_validation_that_reaches_it(squares: Path, tmp_path: Path) -> None:
+    cfg = replace(TINY, iterations=1000, val_every=10, until_auc=0.0)
+    result = meta_train(squares, tmp_path, cfg, progress=False)
+    assert result.completed and result.iteration == 10
+    assert (tmp_path / CHECKPOINT_FILE).exists()
+    assert [h["iteration"] for h in result.history] == [10] and result.history[0]["elapsed_s"] > 0
