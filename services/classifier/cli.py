@@ -33,6 +33,7 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         vgg_path=args.vgg,
         until_auc=args.until_auc,
+        test_steps=args.test_steps,
     )
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -82,6 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     mt.add_argument("--val-every", type=int, default=500)
     mt.add_argument("--checkpoint-every", type=int, default=500)
     mt.add_argument("--threads", type=int, default=1, help="torch threads")
+    mt.add_argument(
+        "--test-steps", type=int, default=1, help="inner steps when adapting at validation and test time"
+    )
     mt.add_argument("--vgg", help="local VGG-16 weights to initialise the first conv layer from")
     mt.add_argument(
         "--until-auc",

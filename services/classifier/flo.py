@@ -70,8 +70,8 @@ class FloClassifier:
     net: GoalNet
     params: Params
     inner: InnerConfig = field(default_factory=InnerConfig)
-    test_steps: int = 10
-    """Inner steps at test time (authors: 10)."""
+    test_steps: int = 1
+    """Inner steps at test time (the checkpoint's; see ``MetaTrainConfig.test_steps``)."""
     threshold: float = 0.5
     """Reward threshold chosen on validation tasks."""
     meta: dict[str, Any] = field(default_factory=dict)

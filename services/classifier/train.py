@@ -40,7 +40,15 @@ log = logging.getLogger(__name__)
 STATE_FILE = "state.pt"
 CHECKPOINT_FILE = "flo.safetensors"
 # Fields that may change between a run and its resumption (they do not change what is being learned).
-RESUMABLE_CHANGES = {"iterations", "val_every", "checkpoint_every", "log_every", "num_threads", "until_auc"}
+RESUMABLE_CHANGES = {
+    "iterations",
+    "val_every",
+    "checkpoint_every",
+    "log_every",
+    "num_threads",
+    "until_auc",
+    "test_steps",
+}
 
 
 @dataclass(frozen=True)
@@ -65,8 +73,11 @@ class MetaTrainConfig:
     """Element-wise clamp of inner gradients; 0 = none."""
     train_steps: int = 1
     """Inner gradient steps during meta-training."""
-    test_steps: int = 10
-    """Inner gradient steps at validation and test time (stored in the checkpoint)."""
+    test_steps: int = 1
+    """Inner gradient steps at validation and test time (stored in the checkpoint). The authors take more at
+    test than in training (10 vs 1); here that lost AUC: a rope net meta-trained with 1 step scored val AUC
+    0.93 adapted with 1 step, 0.67 with 2 and 0.78 with 10 (navigation test tasks: 0.97 vs 0.93-0.96), and
+    half or twice the step size lost too, so the default adapts exactly as meta-training did."""
     first_order: bool = False
     """Drop second-order terms (treat inner gradients as constants)."""
     meta_lr: float = 1e-3
