@@ -49,12 +49,12 @@ def checkpoint_dir(scratch: Path) -> Path:
     return scratch / "ckpt"
 
 
-def adapt_latency_ms(clf: FloClassifier, images: np.ndarray) -> np.ndarray:
-    clf.adapt(images[:5])  # warm-up
+def adapt_latency_ms(clf: FloClassifier, images: np.ndarray, steps: int) -> np.ndarray:
+    clf.adapt(images[:5], steps)  # warm-up
     out = np.empty(ADAPT_TRIALS)
     for i in range(ADAPT_TRIALS):
         start = time.perf_counter()
-        clf.adapt(images[i % 8 : i % 8 + 5])
+        clf.adapt(images[i % 8 : i % 8 + 5], steps)
         out[i] = (time.perf_counter() - start) * 1e3
     return out
 
@@ -106,11 +106,12 @@ def run() -> None:
         scratch = Path(tmp)
         ckpt = checkpoint_dir(scratch)
         clf = FloClassifier.from_checkpoint(ckpt / "nav" / FLO_FILE)
-        lat = adapt_latency_ms(clf, images)
-        p50, p99 = np.percentile(lat, [50, 99])
-        print(
-            f"adapt K=5, {clf.test_steps} steps, 1 thread: p50 {p50:.1f} ms p99 {p99:.1f} ms   goal p50 <= 50 ms"
-        )
+        # The checkpoint's steps are what the service does; 10 (the authors' test-time count) for reference.
+        for steps in sorted({clf.test_steps, 10}):
+            p50, p99 = np.percentile(adapt_latency_ms(clf, images, steps), [50, 99])
+            print(
+                f"adapt K=5, {steps} steps, 1 thread: p50 {p50:.1f} ms p99 {p99:.1f} ms   goal p50 <= 50 ms"
+            )
         local = in_process_images_per_s(clf, images)
         remote = bus_images_per_s(ckpt, scratch, images)
         print(
