@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from common import dataset as fmt
-from services.actors.datagen.arrange import GENERATOR, unit_images
+from services.actors.datagen.arrange import FAR_DIST, GENERATOR, SAMPLE_DIST, SAMPLE_HALF_ANGLE, unit_images
 from services.actors.datagen.runner import UnitResult, generate
 from services.actors.envs.arrange import (
+    RELATION_ANGLE,
     STATE_DIM,
     TEST_OBJECTS,
     TRAIN_OBJECTS,
@@ -84,6 +85,23 @@ def test_labels_agree_with_the_predicate(results) -> None:
         assert used == set(range(len(res.images)))  # every rendered image serves some task
         if len(res.tasks) > 1:
             assert set(res.tasks[0]["negatives"]) & set(res.tasks[1]["positives"])
+
+
+def test_every_sampled_pair_keeps_clear_of_label_boundaries(results) -> None:
+    for _, res in results:
+        d = res.states[:, 0:2].astype(np.float64) - res.states[:, 2:4]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        angle = np.arctan2(d[:, 1], d[:, 0])
+        centres = np.array(list(RELATION_ANGLE.values()))
+        off = np.abs((angle[:, None] - centres[None, :] + np.pi) % (2 * np.pi) - np.pi).min(axis=1)
+        far = dist >= FAR_DIST[0] - 1e-6
+        near = (
+            (dist >= SAMPLE_DIST[0] - 1e-6)
+            & (dist <= SAMPLE_DIST[1] + 1e-6)
+            & (off <= SAMPLE_HALF_ANGLE + 1e-6)
+        )
+        assert np.all(far | near)
+        assert far.any() and near.any()
 
 
 def test_images_show_the_recorded_scene_and_arm_pose_varies(results) -> None:

@@ -22,7 +22,6 @@ import numpy as np
 
 from services.actors.datagen.runner import DomainGenerator, Unit, UnitResult
 from services.actors.envs.arrange import (
-    HALF_SECTOR,
     MAX_DIST,
     MAX_DISTRACTORS,
     MIN_DIST,
@@ -41,8 +40,14 @@ from services.actors.envs.arrange import (
 
 SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}  # each split draws seeds from its own stream
 DISTRACTOR_PROB = 1 / 3
-FAR_DIST = (MAX_DIST + 0.01, 0.34)  # "too far apart" negatives
-SECTOR_MARGIN = math.radians(1.0)  # sample strictly inside a sector so float rounding never flips a label
+# Sampled pairs keep clear of every label boundary, as navigation's positives (70-90 units) keep clear of its
+# negatives (100-200): a direction within +-15 deg of a relation's (its sector is +-22.5 deg), a distance
+# inside the band by a margin, "too far apart" well beyond it. Near a boundary an image of 64 px (about 1 cm
+# per px here) has no visible right label: with sectors tiling the circle and no margin, FLO stalled near
+# 0.8 val AUC (generator version 1).
+SAMPLE_HALF_ANGLE = math.radians(15.0)
+SAMPLE_DIST = (MIN_DIST + 0.01, MAX_DIST - 0.03)
+FAR_DIST = (MAX_DIST + 0.05, 0.34)  # "too far apart" negatives
 
 _ENV: ArrangeEnv | None = None  # one per worker process, built on first use
 
@@ -71,7 +76,7 @@ def _sample_pairs(rng: np.random.Generator, objects: tuple[str, ...], n: int, ex
 
 class ArrangeGenerator(DomainGenerator):
     domain = "arrange"
-    version = "1"
+    version = "2"  # 2: sampled pairs keep clear of label boundaries
     defaults = {
         "train_tasks": 122,
         "val_tasks": 16,
@@ -187,10 +192,9 @@ def _spread(n: int, parts: int) -> list[int]:
 
 
 def _offset_in(rng: np.random.Generator, relation: str) -> np.ndarray:
-    """A relative position a - b strictly inside ``relation``'s sector and distance band."""
-    w = HALF_SECTOR - SECTOR_MARGIN
-    t = RELATION_ANGLE[relation] + rng.uniform(-w, w)
-    d = rng.uniform(MIN_DIST + 0.002, MAX_DIST - 0.002)
+    """A relative position a - b well inside ``relation``'s sector and distance band (see SAMPLE_*)."""
+    t = RELATION_ANGLE[relation] + rng.uniform(-SAMPLE_HALF_ANGLE, SAMPLE_HALF_ANGLE)
+    d = rng.uniform(*SAMPLE_DIST)
     return np.array([d * math.cos(t), d * math.sin(t)])
 
 
