@@ -1,7 +1,8 @@
 """Time to meta-train the rope classifier to its AUC goal on held-out test tasks (goal: <= 20 minutes).
 
 Meta-trains from scratch on ``data/rope`` (generated first when missing, not timed) with the default settings
-and torch on every core, in chunks of ``CHUNK`` iterations (a resumed run continues exactly). After each
+and torch on every core, in chunks of ``CHUNK`` iterations (a resumed run continues exactly; the timed part
+of a chunk includes its resume, final validation and threshold choice, so the figure errs high). After each
 chunk, untimed, the checkpoint's few-shot ROC AUC on the test tasks; it stops at the first that reaches
 ``GOAL_AUC`` or when ``BUDGET_MIN`` of training time is spent. The test tasks only measure here, nothing is
 chosen on them. Printed as a ratio to the budget.
@@ -15,7 +16,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from common.dataset import Dataset
+from common.dataset import Dataset, DatasetError
 from services.classifier.evaluate import eval_classifier
 from services.classifier.train import CHECKPOINT_FILE, MetaTrainConfig, meta_train
 
@@ -29,7 +30,7 @@ def rope_dataset() -> Path:
     try:
         Dataset.open(DATA)
         return DATA
-    except (FileNotFoundError, ValueError):
+    except DatasetError:
         from services.actors.datagen.runner import generate
 
         print(f"generating the rope dataset into {DATA} (not timed)", flush=True)

@@ -235,9 +235,8 @@ class ClassifierService(Service):
             n = len(parsed[i][1])
             conf = scores.confidence[offset : offset + n]
             if scores.distance is None and goal.threshold is not None:
-                reward = thresholded_reward(
-                    conf, goal.threshold
-                )  # the goal's own cut-off, if one was asked for
+                # Probabilities are cut at the goal's threshold: the checkpoint's unless adapt was given one.
+                reward = thresholded_reward(conf, goal.threshold)
             else:
                 reward = np.asarray(scores.reward[offset : offset + n], np.float32)
             values: dict[str, Any] = {"rewards": reward if active < n_sub else np.zeros(n, np.float32)}

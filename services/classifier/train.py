@@ -76,7 +76,7 @@ class MetaTrainConfig:
     test_steps: int = 1
     """Inner gradient steps at validation and test time (stored in the checkpoint). The authors take more at
     test than in training (10 vs 1); here that lost AUC: a rope net meta-trained with 1 step scored val AUC
-    0.93 adapted with 1 step, 0.67 with 2 and 0.78 with 10 (navigation test tasks: 0.97 vs 0.93-0.96), and
+    0.93 adapted with 1 step, 0.67 with 2 and 0.78 with 10 (navigation test tasks: 0.97 vs 0.95-0.96), and
     half or twice the step size lost too, so the default adapts exactly as meta-training did."""
     first_order: bool = False
     """Drop second-order terms (treat inner gradients as constants)."""
