@@ -82,6 +82,7 @@ class Mesh:
                         _as_dict(config),
                         spec.instance,
                         logging.getLogger().level,
+                        os.getpid(),
                     ),
                     name=f"flo-{spec.name}",
                 )
@@ -140,12 +141,20 @@ def _thread_main(
 
 
 def _process_main(
-    name: str, bus: dict[str, Any], config: dict[str, Any] | None, instance: str | None, log_level: int
+    name: str,
+    bus: dict[str, Any],
+    config: dict[str, Any] | None,
+    instance: str | None,
+    log_level: int,
+    parent_pid: int,
 ) -> None:
-    _die_with_parent()
+    _die_with_parent(parent_pid)
     configure_logging(logging.getLevelName(log_level or logging.INFO))
     stop = threading.Event()
     install_signal_handlers(stop)
+    threading.Thread(
+        target=_exit_when_orphaned, args=(parent_pid, stop), name="flo-orphan-watch", daemon=True
+    ).start()
     cls = service_class(name)
     typed = cls.Config(**config) if config is not None else cls.Config()
     run_service(cls, BusConfig.from_dict(bus), typed, stop, instance)
@@ -159,15 +168,31 @@ def _as_dict(config: Any) -> dict[str, Any] | None:
     )
 
 
-def _die_with_parent() -> None:
+def _die_with_parent(parent_pid: int) -> None:
     """Linux: SIGTERM this process when its parent exits (PR_SET_PDEATHSIG), so no orphan outlives a kill -9."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
     except OSError:
         return
-    if os.getppid() == 1:  # the parent died before prctl took effect
+    # The parent may have died while this process was still booting, before prctl took effect. An orphan
+    # is re-parented to init or to a subreaper (CI harnesses, tini), so compare with the launcher's pid.
+    if os.getppid() != parent_pid:
         os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _exit_when_orphaned(parent_pid: int, stop: threading.Event) -> None:
+    """Stop when the launcher is gone; if the graceful stop hangs, exit anyway: nobody is left to kill us."""
+    while os.getppid() == parent_pid and not stop.is_set():
+        time.sleep(0.5)
+    if os.getppid() == parent_pid:
+        return  # a normal stop: the launcher joins (and if need be kills) this process
+    stop.set()
+    time.sleep(STOP_TIMEOUT_S)
+    log.error(
+        "launcher %d is gone and the service did not stop within %.0f s; exiting", parent_pid, STOP_TIMEOUT_S
+    )
+    os._exit(1)
 
 
 def specs_for(

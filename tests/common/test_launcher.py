@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
 import signal
 import subprocess
@@ -16,6 +18,8 @@ from common.cli import AliveWatcher
 from common.keys import SERVICES
 from common.launcher import Mesh, specs_for
 from common.service import request
+
+PR_SET_CHILD_SUBREAPER = 36
 
 
 def children_of(pid: int) -> set[int]:
@@ -93,6 +97,32 @@ def test_up_procs_children_die_when_launcher_is_sigkilled() -> None:
         proc.kill()
 
 
+def test_up_procs_children_die_when_launcher_is_killed_while_they_boot() -> None:
+    # Orphans go to the nearest subreaper, not always pid 1 (CI harnesses are subreapers): make this test
+    # process one, so a child that only checks for init as its new parent would survive here.
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    assert libc.prctl(PR_SET_CHILD_SUBREAPER, 1) == 0
+    proc = start_up(free_tcp_endpoint())
+    kids: set[int] = set()
+    try:
+        deadline = time.monotonic() + 30
+        while len(kids) < 5 and time.monotonic() < deadline:  # spawned, still importing
+            kids = children_of(proc.pid)
+            time.sleep(0.01)
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 20
+        while [k for k in kids if running(k)] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [k for k in kids if running(k)]
+    finally:
+        proc.kill()
+        libc.prctl(PR_SET_CHILD_SUBREAPER, 0)
+        for kid in kids:  # they were re-parented to us: reap them
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(kid, os.WNOHANG)
+
+
 def test_in_process_mesh_serves_every_service() -> None:
     endpoint = free_tcp_endpoint()
     with (
@@ -118,3 +148,27 @@ def test_demo_exits_zero() -> None:
     assert result.returncode == 0, result.stderr
     for name in SERVICES:
         assert f"alive  {name}/" in result.stdout and f"info   {name}/" in result.stdout
+
+
+def test_orphaned_child_exits_even_if_its_service_never_stops() -> None:
+    # The grandchild's "service" ignores the stop event; its parent exits at once, orphaning it.
+    grandchild = (
+        "import os, threading, time\n"
+        "from common.launcher import _exit_when_orphaned\n"
+        "threading.Thread(target=_exit_when_orphaned, args=(os.getppid(), threading.Event()), daemon=True).start()\n"
+        "print('ready', flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    parent = (
+        "import subprocess, sys\n"
+        f"p = subprocess.Popen([sys.executable, '-c', {grandchild!r}], stdout=subprocess.PIPE, text=True)\n"
+        "assert p.stdout.readline() == 'ready\\n'\n"
+        "print(p.pid)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    orphan = int(out.stdout)
+    deadline = time.monotonic() + 20
+    while running(orphan) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not running(orphan)

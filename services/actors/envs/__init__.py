@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
+# MuJoCo picks its GL backend when it is first imported, and any module of this package may be the first
+# to import it: set the default here, before every submodule. Mesa's software EGL works headless.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import gymnasium
 
 DOMAINS = {

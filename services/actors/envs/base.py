@@ -7,10 +7,6 @@ MuJoCo's defaults a 64x64 frame costs 30-50 ms in software, with these about 1 m
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import mujoco
 import numpy as np
 

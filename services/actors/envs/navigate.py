@@ -16,11 +16,8 @@ within +-30 deg) satisfy it and its negatives (100-200 units) almost never do.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import Any
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported (see base.py)
 
 import gymnasium
 import mujoco
