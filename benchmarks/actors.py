@@ -1,8 +1,16 @@
 """Actor throughput over the bus: what reaches a subscriber, against the raw in-process loop in the same run,
-and two actor processes against one."""
+and two actor processes against one.
+
+One mesh of two actor processes serves every window. Actors step only while someone subscribes to their
+stream, so subscribing to one actor's key runs one, subscribing to all runs both, and subscribing to none
+leaves the cores to the raw loop. This machine's speed drifts by tens of percent within a minute, so short
+windows alternate over several rounds and each ratio is the median of the per-round ratios of neighbouring
+windows."""
 
 from __future__ import annotations
 
+import statistics
+import threading
 import time
 
 import zenoh
@@ -10,49 +18,74 @@ import zenoh
 from benchmarks.envs import raw_steps_per_second
 from common.bus import free_tcp_endpoint
 from common.launcher import Mesh, ServiceSpec
+from common.records import RolloutChunk
 from services.actors.service import ActorConfig
 
-WARMUP_S = 3.0
-SECONDS = 5.0
+ROUNDS = 7
+WARMUP_S = 0.5
+WINDOW_S = 1.5
+RAW_S = 1.5
 
 
-def bus_steps_per_second(domain: str, actors: int, procs: bool) -> float:
-    """Steps/s summed over ``actors`` actor instances, counted at one subscriber of every rollout stream."""
+class StepCounter:
+    """A subscriber that decodes every chunk, as a consumer must, and counts its steps."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.steps = 0
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        rows = len(RolloutChunk.decode(sample.payload.to_bytes()))
+        with self.lock:
+            self.steps += rows
+
+    def rate(self) -> float:
+        time.sleep(WARMUP_S)  # the actors see the subscriber and start streaming
+        with self.lock:
+            start_steps, start = self.steps, time.perf_counter()
+        time.sleep(WINDOW_S)
+        with self.lock:
+            steps, end = self.steps, time.perf_counter()
+        self.sub.undeclare()
+        if steps == start_steps:
+            raise RuntimeError("no rollouts arrived")
+        return (steps - start_steps) / (end - start)
+
+
+def measure(domain: str) -> tuple[list[float], list[float], list[float]]:
+    """Steps/s per round of the raw loop, one actor over the bus, and two actors over the bus."""
     specs = [
-        ServiceSpec("actors", ActorConfig(domain=domain, seed=i), instance=f"bench{i}") for i in range(actors)
+        ServiceSpec("actors", ActorConfig(domain=domain, seed=i), instance=f"bench{i}") for i in range(2)
     ]
+    raw, one, two = [], [], []
     with (
-        Mesh(specs, listen=(free_tcp_endpoint(),), procs=procs) as mesh,
+        Mesh(specs, listen=(free_tcp_endpoint(),), procs=True) as mesh,
         zenoh.open(mesh.client_bus.to_zenoh()) as s,
     ):
-        sub = s.declare_subscriber(mesh.client_bus.keys.rollouts(), zenoh.handlers.FifoChannel(256))
-        count, start = 0, None
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            sample = sub.try_recv()
-            if sample is None:
-                time.sleep(0.0005)
-                continue
-            now = time.perf_counter()
-            if start is None:
-                start = now + WARMUP_S  # every actor is up and streaming by then
-            elif now >= start:
-                count += 1
-                if now - start >= SECONDS:
-                    break
-        sub.undeclare()
-        assert start is not None, "no rollouts arrived"
-        return count / (time.perf_counter() - start)
+        keys = mesh.client_bus.keys
+        StepCounter(s, keys.rollouts()).rate()  # both up and streaming once before timing anything
+        for _ in range(ROUNDS):
+            time.sleep(0.5)  # the actors notice nobody listens and go idle
+            raw.append(raw_steps_per_second(domain, RAW_S))
+            one.append(StepCounter(s, keys.rollouts("bench0")).rate())
+            two.append(StepCounter(s, keys.rollouts()).rate())
+    return raw, one, two
+
+
+def _ratios(num: list[float], den: list[float]) -> str:
+    ratios = sorted(n / d for n, d in zip(num, den, strict=True))
+    return f"{statistics.median(ratios):.2f} [{ratios[0]:.2f}-{ratios[-1]:.2f}]"
 
 
 def run() -> None:
     for domain in ("nav", "rope"):
-        raw = raw_steps_per_second(domain)
-        one = bus_steps_per_second(domain, actors=1, procs=True)
-        two = bus_steps_per_second(domain, actors=2, procs=True)
+        raw, one, two = measure(domain)
         print(
-            f"{domain:5s} raw in-process {raw:7.1f} steps/s | over the bus, 1 actor process {one:7.1f} "
-            f"(ratio {one / raw:.2f}, goal >= 0.90) | 2 actor processes {two:7.1f} (ratio {two / one:.2f}, goal >= 1.8)"
+            f"{domain:5s} raw in-process {statistics.median(raw):7.1f} steps/s | over the bus, 1 actor process "
+            f"{statistics.median(one):7.1f} (ratio {_ratios(one, raw)}, goal >= 0.90) | 2 actor processes "
+            f"{statistics.median(two):7.1f} (ratio {_ratios(two, one)}, goal >= 1.8)   "
+            f"[medians of {ROUNDS} interleaved rounds, range in brackets]"
         )
 
 

@@ -20,8 +20,8 @@ def raw_steps_per_second(domain: str, seconds: float = SECONDS) -> float:
     steps = 0
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
-        _obs, _r, term, trunc, info = env.step(env.action_space.sample())
-        image = info.get("image") if "image" in info else env.render()
+        obs, _r, term, trunc, info = env.step(env.action_space.sample())
+        image = info["image"] if "image" in info else obs  # rope and arrangement observe the frame
         assert np.asarray(image).shape == (64, 64, 3)
         steps += 1
         if term or trunc:

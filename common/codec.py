@@ -71,7 +71,8 @@ def array_to_wire(array: np.ndarray) -> dict[str, Any]:
     return {
         "dtype": array.dtype.str,
         "shape": list(array.shape),
-        "data": np.ascontiguousarray(array).tobytes(),
+        # a byte view, not tobytes(): msgpack copies it once into the message
+        "data": np.ascontiguousarray(array).reshape(-1).view(np.uint8).data,
     }
 
 

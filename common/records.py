@@ -4,6 +4,7 @@ codec's ``{dtype, shape, data}`` maps) plus ``type``, the record's name, so a st
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 import typing
 from dataclasses import dataclass, field
@@ -33,7 +34,7 @@ class Record:
         """Build the record from a decoded message, checking every field's presence and type."""
         if message.get("type") != cls.type_name:
             raise codec.CodecError(f"expected a {cls.type_name} record, got {message.get('type')!r}")
-        hints = typing.get_type_hints(cls)
+        hints = _type_hints(cls)  # type: ignore[arg-type]  # classes are hashable
         values: dict[str, Any] = {}
         for f in dataclasses.fields(cls):  # type: ignore[arg-type]
             if f.name not in message:
@@ -46,6 +47,11 @@ class Record:
     @classmethod
     def decode(cls: type[R], payload: bytes) -> R:
         return cls.from_wire(codec.decode(payload))
+
+
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)  # resolving annotations costs ~0.1 ms: once per class
 
 
 def _check(record: str, name: str, value: Any, hint: Any) -> Any:
@@ -67,26 +73,157 @@ def _check(record: str, name: str, value: Any, hint: Any) -> Any:
 
 
 @dataclass(frozen=True)
-class RolloutStep(Record):
-    """One environment step from an actor, on ``flo/rollouts/<actor>``.
+class RolloutStep:
+    """One environment step from an actor: a row of a :class:`RolloutChunk`.
 
-    ``seq`` increases by one per message of an actor instance, so a consumer detects gaps; ``step`` 0 is the
-    observation after reset (``action`` is then empty)."""
+    ``step`` 0 is the observation after reset (its ``action`` row is zeros and means nothing)."""
 
-    type_name: ClassVar[str] = "rollout_step"
     actor: str
     domain: str
-    seq: int
     episode: int
     step: int
     image: np.ndarray  # uint8 [64, 64, 3]
-    obs: np.ndarray  # the policy's observation
+    obs: np.ndarray  # the policy's observation (empty where the image is the observation)
     action: np.ndarray  # the action that led here
     state: np.ndarray  # ground truth (oracles and evaluation only)
     terminated: bool
     truncated: bool
     policy_version: int
+    info: dict[str, float] = field(default_factory=dict)
+
+
+# Per-step columns of a chunk: every one has the chunk's length as its first dimension.
+CHUNK_COLUMNS = (
+    "episode",
+    "step",
+    "image",
+    "obs",
+    "action",
+    "state",
+    "terminated",
+    "truncated",
+    "policy_version",
+)
+# The actor's action dtype is its action space's; every other column has one dtype.
+COLUMN_DTYPES: dict[str, np.dtype[Any]] = {
+    "episode": np.dtype(np.int64),
+    "step": np.dtype(np.int64),
+    "image": np.dtype(np.uint8),
+    "obs": np.dtype(np.float32),
+    "state": np.dtype(np.float32),
+    "terminated": np.dtype(bool),
+    "truncated": np.dtype(bool),
+    "policy_version": np.dtype(np.int64),
+}
+
+
+@dataclass(frozen=True)
+class RolloutChunk(Record):
+    """Consecutive environment steps of one actor, on ``flo/rollouts/<actor>``, one array per field.
+
+    One message per step would spend more on the bus than on a 0.2 ms navigation step; a chunk pays the per-
+    message cost once for up to ``chunk_steps`` steps. ``seq`` increases by one per chunk of an actor
+    instance, so a consumer detects a gap. Row ``i`` of every column is step ``i`` of the chunk; ``info``
+    maps a metric name to float32 ``[N]`` (NaN where a step did not report it)."""
+
+    type_name: ClassVar[str] = "rollout_chunk"
+    actor: str
+    domain: str
+    seq: int
+    episode: np.ndarray  # int64 [N]
+    step: np.ndarray  # int64 [N]
+    image: np.ndarray  # uint8 [N, 64, 64, 3]
+    obs: np.ndarray  # float32 [N, ...]
+    action: np.ndarray  # [N, ...]
+    state: np.ndarray  # float32 [N, D]
+    terminated: np.ndarray  # bool [N]
+    truncated: np.ndarray  # bool [N]
+    policy_version: np.ndarray  # int64 [N]
     info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        n = len(self.episode) if self.episode.ndim == 1 else -1
+        if n < 1:
+            raise codec.CodecError(f"{self.type_name}: episode must be a non-empty 1-d array")
+        for name in CHUNK_COLUMNS:
+            column = getattr(self, name)
+            if column.ndim < 1 or column.shape[0] != n:
+                raise codec.CodecError(
+                    f"{self.type_name}.{name}: shape {list(column.shape)} does not start with the chunk length {n}"
+                )
+        if self.image.dtype != np.uint8 or self.image.ndim != 4:
+            raise codec.CodecError(f"{self.type_name}.image: expected uint8 [N, H, W, 3]")
+        for name, column in self.info.items():
+            if not (isinstance(column, np.ndarray) and column.shape == (n,)):
+                raise codec.CodecError(f"{self.type_name}.info[{name!r}]: expected an array of shape [{n}]")
+
+    def __len__(self) -> int:
+        return len(self.episode)
+
+    def steps(self) -> list[RolloutStep]:
+        """The chunk's rows as steps (views into the chunk's arrays, no copies of images)."""
+        return [
+            RolloutStep(
+                actor=self.actor,
+                domain=self.domain,
+                episode=int(self.episode[i]),
+                step=int(self.step[i]),
+                image=self.image[i],
+                obs=self.obs[i],
+                action=self.action[i],
+                state=self.state[i],
+                terminated=bool(self.terminated[i]),
+                truncated=bool(self.truncated[i]),
+                policy_version=int(self.policy_version[i]),
+                info={k: float(v[i]) for k, v in self.info.items() if not np.isnan(v[i])},
+            )
+            for i in range(len(self))
+        ]
+
+
+class ChunkBuilder:
+    """Collects one actor's steps into preallocated chunk columns: one copy per row and no per-step objects,
+    which matters at 0.2 ms a step."""
+
+    def __init__(self, actor: str, domain: str, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError("a chunk holds at least one step")
+        self.actor, self.domain, self.capacity = actor, domain, capacity
+        self.columns: dict[str, np.ndarray] = {}
+        self.infos: list[dict[str, float]] = []
+
+    def __len__(self) -> int:
+        return len(self.infos)
+
+    def add(self, info: dict[str, float], **row: Any) -> None:
+        """One step: every name of ``CHUNK_COLUMNS`` as a keyword, with the same shapes and dtypes each time."""
+        i = len(self.infos)
+        if i >= self.capacity:
+            raise ValueError(f"chunk is full ({self.capacity} steps); encode it first")
+        if not self.columns:
+            for name in CHUNK_COLUMNS:
+                value = np.asarray(row[name])
+                dtype: np.dtype[Any] = COLUMN_DTYPES.get(name, value.dtype)
+                self.columns[name] = np.empty((self.capacity, *value.shape), dtype)
+        for name in CHUNK_COLUMNS:
+            self.columns[name][i] = row[name]
+        self.infos.append(info)
+
+    def encode(self, seq: int) -> bytes:
+        """The steps so far as one :class:`RolloutChunk` message; the builder is empty afterwards."""
+        n = len(self.infos)
+        if n == 0:
+            raise ValueError("no steps to encode")
+        names = sorted({k for info in self.infos for k in info})
+        chunk = RolloutChunk(
+            actor=self.actor,
+            domain=self.domain,
+            seq=seq,
+            **{name: column[:n] for name, column in self.columns.items()},
+            info={k: np.array([info.get(k, np.nan) for info in self.infos], np.float32) for k in names},
+        )
+        self.infos = []
+        return chunk.encode()  # before any later add overwrites the rows
 
 
 @dataclass(frozen=True)

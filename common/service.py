@@ -115,6 +115,9 @@ class Service:
         """Periodic work between messages; return True when there is more to do right away."""
         return False
 
+    def finish(self) -> None:
+        """Publish what is still buffered: runs on stop, while publishers are still declared."""
+
     def teardown(self) -> None:
         """Release what ``setup`` acquired beyond Zenoh entities (those are undeclared for you)."""
 
@@ -139,11 +142,18 @@ class Service:
         self._endpoints[tag] = _Endpoint(key, handler, batch=False)
         self._declared.append(self.session.declare_subscriber(key, self._enqueuer(tag)))
 
-    def publisher(self, key: str, delivery: Delivery) -> zenoh.Publisher:
+    def publisher(
+        self, key: str, delivery: Delivery, on_matching: Callable[[bool], None] | None = None
+    ) -> zenoh.Publisher:
+        """Declare a publisher. ``on_matching(bool)`` is told whether anyone subscribes, now and on every change
+        (from a Zenoh thread: keep it to setting a flag); cheaper than asking ``matching_status`` each time."""
         pub = self.session.declare_publisher(
             key, congestion_control=delivery.congestion, priority=delivery.priority
         )
         self._declared.append(pub)
+        if on_matching is not None:
+            self._declared.append(pub.declare_matching_listener(lambda status: on_matching(status.matching)))
+            on_matching(bool(pub.matching_status.matching))  # type: ignore[attr-defined]
         return pub
 
     def _declare_queryable(self, key: str, endpoint: _Endpoint) -> None:
@@ -177,6 +187,11 @@ class Service:
                 busy = self.poll()
                 self._drain(wait=0.0 if busy else IDLE_WAIT_S)
         finally:
+            if token is not None:  # setup completed
+                try:
+                    self.finish()
+                except Exception:
+                    self.log.exception("could not publish what was buffered at stop")
             for entity in reversed(self._declared):
                 _quietly(entity.undeclare)
             self._declared.clear()

@@ -2,9 +2,11 @@
 
 Per instance:
 
-- ``flo/rollouts/<instance>``: one :class:`~common.records.RolloutStep` per environment step, BLOCK, with a
-  per-instance ``seq`` that increases by one, so a consumer can tell a gap. Episodes run only while someone
-  subscribes (Zenoh's matching status), so an idle mesh costs nothing.
+- ``flo/rollouts/<instance>``: :class:`~common.records.RolloutChunk` s of consecutive steps, BLOCK, with a
+  per-instance ``seq`` that increases by one per chunk, so a consumer can tell a gap. A chunk goes out when
+  it holds ``chunk_steps`` steps, when an episode ends, or ``chunk_ms`` after its first step, whichever
+  comes first. Episodes run only while someone subscribes (Zenoh's matching status), so an idle mesh costs
+  nothing.
 - ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy;
   every step reports the version it was acted with (version 0 is uniform random actions).
 - ``flo/actors/evaluate`` (any instance) and ``flo/actors/<instance>/evaluate``: roll out given action sequences
@@ -14,6 +16,8 @@ Per instance:
 from __future__ import annotations
 
 import math
+import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,7 +25,7 @@ import gymnasium
 import numpy as np
 
 from common.keys import RELIABLE_BULK
-from common.records import PolicyUpdate, RolloutStep
+from common.records import ChunkBuilder, PolicyUpdate
 from common.service import BAD_REQUEST, RequestError, Service
 from services.actors.envs import DOMAINS
 
@@ -40,6 +44,10 @@ class ActorConfig:
     seed: int = field(default=0, metadata={"help": "base seed of this actor's episodes"})
     stream: bool = field(
         default=True, metadata={"help": "run episodes and stream them while someone subscribes"}
+    )
+    chunk_steps: int = field(default=16, metadata={"help": "most steps in one rollout message"})
+    chunk_ms: float = field(
+        default=50.0, metadata={"help": "longest a step waits in the actor before its chunk is sent"}
     )
 
 
@@ -101,6 +109,8 @@ class ActorService(Service):
         cfg: ActorConfig = self.config
         if cfg.domain not in DOMAINS:
             raise ValueError(f"unknown domain {cfg.domain!r}; expected one of {sorted(DOMAINS)}")
+        if cfg.chunk_steps < 1 or cfg.chunk_ms < 0:
+            raise ValueError("chunk_steps must be >= 1 and chunk_ms >= 0")
         # Environments are built here, in the thread that runs them: a GL context is current on one thread.
         self.slots = [
             _Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))
@@ -111,15 +121,28 @@ class ActorService(Service):
         for slot in self.slots:
             slot.env.action_space.seed(int(self.rng.integers(1 << 31)))
         self.seq = 0
+        self.pending = ChunkBuilder(self.instance, cfg.domain, cfg.chunk_steps)
+        self.pending_since = 0.0
         self.episodes = 0
         self.next_slot = 0
+        space = self.slots[0].env.action_space
+        self.no_action = np.zeros(space.shape or (), space.dtype)  # the action row of a reset step
+        self.no_obs = np.zeros(0, np.float32)  # the obs column where the image is the observation
         self.obs_is_image = isinstance(self.slots[0].env.observation_space, gymnasium.spaces.Box) and (
             self.slots[0].env.observation_space.dtype == np.uint8
         )
-        self.rollouts = self.publisher(self.keys.rollouts(self.instance), RELIABLE_BULK)
+        self.listened = threading.Event()  # someone subscribes to this actor's rollouts
+        self.rollouts = self.publisher(
+            self.keys.rollouts(self.instance),
+            RELIABLE_BULK,
+            on_matching=lambda matching: self.listened.set() if matching else self.listened.clear(),
+        )
         self.subscribe(self.keys.policy(), self.on_policy)
         self.queryable(self.keys.endpoint("actors", "evaluate"), self.evaluate)
         self.queryable(f"{self.keys.prefix}/actors/{self.instance}/evaluate", self.evaluate)
+
+    def finish(self) -> None:
+        self._flush()
 
     def teardown(self) -> None:
         for slot in getattr(self, "slots", []):
@@ -132,8 +155,8 @@ class ActorService(Service):
 
     # ---- streaming ----------------------------------------------------------------------------------
     def poll(self) -> bool:
-        # (zenoh-python's stub says bool; at run time it is a MatchingStatus)
-        if not self.config.stream or not self.rollouts.matching_status.matching:  # type: ignore[attr-defined]
+        if not self.config.stream or not self.listened.is_set():
+            self._flush()
             return False
         slot = self.slots[self.next_slot]
         self.next_slot = (self.next_slot + 1) % len(self.slots)
@@ -144,36 +167,47 @@ class ActorService(Service):
             obs, info = slot.env.reset(seed=int(self.rng.integers(1 << 31)))
             slot.obs = obs
             slot.needs_reset = False
-            self._publish(slot, obs, info, np.zeros(0, np.float32), False, False)
+            self._publish(slot, obs, info, self.no_action, False, False)
             return True
         action = self.policy.act(slot.obs)
         obs, _reward, terminated, truncated, info = slot.env.step(action)
         slot.step += 1
         slot.obs = obs
         slot.needs_reset = bool(terminated or truncated)
-        self._publish(slot, obs, info, np.asarray(action), bool(terminated), bool(truncated))
+        action = np.asarray(action, dtype=self.no_action.dtype)
+        self._publish(slot, obs, info, action, bool(terminated), bool(truncated))
         return True
 
     def _publish(
         self, slot: _Slot, obs: Any, info: dict[str, Any], action: np.ndarray, term: bool, trunc: bool
     ) -> None:
         image = obs if self.obs_is_image else info["image"]
-        record = RolloutStep(
-            actor=self.instance,
-            domain=self.config.domain,
-            seq=self.seq,
+        if not len(self.pending):
+            self.pending_since = time.monotonic()
+        self.pending.add(
             episode=slot.episode,
             step=slot.step,
-            image=np.asarray(image, dtype=np.uint8),
-            obs=np.zeros(0, np.float32) if self.obs_is_image else np.asarray(obs, dtype=np.float32),
+            image=image,
+            obs=self.no_obs if self.obs_is_image else obs,
             action=action,
-            state=np.asarray(info["state"], dtype=np.float32),
+            state=info["state"],
             terminated=term,
             truncated=trunc,
             policy_version=self.policy.version,
             info=_metrics(info),
         )
-        self.rollouts.put(record.encode())
+        if (
+            len(self.pending) >= self.config.chunk_steps
+            or term
+            or trunc
+            or (time.monotonic() - self.pending_since) * 1000 >= self.config.chunk_ms
+        ):
+            self._flush()
+
+    def _flush(self) -> None:
+        if not len(self.pending):
+            return
+        self.rollouts.put(self.pending.encode(self.seq))
         self.seq += 1
 
     def on_policy(self, message: dict[str, Any], _key: str) -> None:

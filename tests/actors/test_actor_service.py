@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -16,7 +17,7 @@ from common.bus import BusConfig
 from common.cli import AliveWatcher
 from common.keys import RELIABLE
 from common.launcher import Mesh, ServiceSpec
-from common.records import PolicyUpdate, RolloutStep
+from common.records import PolicyUpdate, RolloutChunk, RolloutStep
 from common.service import BAD_REQUEST, ServiceError, request
 from services.actors.service import ActorConfig
 
@@ -31,26 +32,38 @@ def nav_actor(router) -> Iterator[tuple[BusConfig, zenoh.Session]]:
         yield mesh.client_bus, s
 
 
-def receive(sub: zenoh.Subscriber, count: int, timeout: float = 30) -> list[RolloutStep]:
-    steps: list[RolloutStep] = []
+def receive_chunks(sub: zenoh.Subscriber, steps: int, timeout: float = 30) -> list[RolloutChunk]:
+    chunks: list[RolloutChunk] = []
     deadline = time.monotonic() + timeout
-    while len(steps) < count and time.monotonic() < deadline:
+    while sum(map(len, chunks)) < steps and time.monotonic() < deadline:
         sample = sub.try_recv()
         if sample is None:
             time.sleep(0.001)
             continue
-        steps.append(RolloutStep.decode(sample.payload.to_bytes()))
-    return steps
+        chunks.append(RolloutChunk.decode(sample.payload.to_bytes()))
+    return chunks
+
+
+def receive(sub: zenoh.Subscriber, steps: int, timeout: float = 30) -> list[RolloutStep]:
+    return [st for chunk in receive_chunks(sub, steps, timeout) for st in chunk.steps()]
 
 
 def test_rollouts_arrive_whole_with_no_gap(nav_actor) -> None:
     bus, s = nav_actor
     sub = s.declare_subscriber(bus.keys.rollouts("a1"), zenoh.handlers.FifoChannel(8))
-    steps = receive(sub, 100)
+    chunks = receive_chunks(sub, 100)
     sub.undeclare()
-    assert len(steps) == 100
-    seqs = [st.seq for st in steps]
-    assert seqs == list(range(seqs[0], seqs[0] + 100)), "gap in the rollout stream"
+    seqs = [c.seq for c in chunks]
+    assert seqs == list(range(seqs[0], seqs[0] + len(chunks))), "gap in the rollout stream"
+    assert all(1 <= len(c) <= ActorConfig.chunk_steps for c in chunks)
+    steps = [st for c in chunks for st in c.steps()]
+    assert len(steps) >= 100
+    # consecutive chunks continue one another: steps count up within an episode, episodes follow on
+    for prev, cur in itertools.pairwise(steps):
+        if cur.step == 0:
+            assert cur.episode == prev.episode + 1 and (prev.terminated or prev.truncated)
+        else:
+            assert (cur.episode, cur.step) == (prev.episode, prev.step + 1)
     first_reset = next(i for i, st in enumerate(steps) if st.step == 0)
     episode = steps[first_reset : first_reset + 31]
     assert [st.step for st in episode] == list(range(31))
@@ -121,7 +134,7 @@ def test_killed_actor_is_noticed_and_a_replacement_joins(router, session: zenoh.
         replacement = subprocess.Popen(cmd, env={**env, "FLO_INSTANCE": "fresh"})
         assert watcher.wait_for(["actors"], timeout=60)
         sub = session.declare_subscriber(bus.keys.rollouts("fresh"), zenoh.handlers.FifoChannel(8))
-        assert len(receive(sub, 5)) == 5
+        assert len(receive(sub, 5)) >= 5
         sub.undeclare()
     finally:
         proc.kill()

@@ -4,24 +4,36 @@ import numpy as np
 import pytest
 
 from common import codec
-from common.records import PolicyUpdate, Record, RolloutStep
+from common.records import ChunkBuilder, PolicyUpdate, Record, RolloutChunk, RolloutStep
 
-EXAMPLES: list[Record] = [
+STEPS = [
     RolloutStep(
         actor="a1",
         domain="nav",
-        seq=7,
         episode=2,
-        step=3,
-        image=np.zeros((64, 64, 3), np.uint8),
-        obs=np.arange(4, dtype=np.float32),
-        action=np.array(1),
+        step=step,
+        image=np.full((64, 64, 3), step, np.uint8),
+        obs=np.arange(4, dtype=np.float32) + step,
+        action=np.array(step % 4),
         state=np.ones(9, np.float32),
         terminated=False,
-        truncated=True,
+        truncated=step == 4,
         policy_version=4,
-        info={"success": 1.0},
-    ),
+        info={"success": 1.0} if step % 2 else {},
+    )
+    for step in range(3, 5)
+]
+
+
+def chunk_of(steps: list[RolloutStep], seq: int = 7) -> RolloutChunk:
+    builder = ChunkBuilder(steps[0].actor, steps[0].domain, capacity=len(steps))
+    for st in steps:
+        builder.add(**{k: v for k, v in vars(st).items() if k not in ("actor", "domain")})
+    return RolloutChunk.decode(builder.encode(seq))
+
+
+EXAMPLES: list[Record] = [
+    chunk_of(STEPS),
     PolicyUpdate(
         version=2, domain="nav", kind="mlp", weights=[np.eye(4, dtype=np.float32), np.zeros(4, np.float32)]
     ),
@@ -36,6 +48,10 @@ def test_round_trip(record: Record) -> None:
         got = getattr(back, name)
         if isinstance(value, np.ndarray):
             np.testing.assert_array_equal(got, value)
+        elif name == "info":
+            assert got.keys() == value.keys()
+            for k in value:
+                np.testing.assert_array_equal(got[k], value[k])
         elif name == "weights":
             for a, b in zip(got, value, strict=True):
                 np.testing.assert_array_equal(a, b)
@@ -49,10 +65,52 @@ def test_wrong_type_and_missing_fields_are_codec_errors() -> None:
         PolicyUpdate.from_wire(wire)
     del wire["seq"]
     with pytest.raises(codec.CodecError, match="missing field 'seq'"):
-        RolloutStep.from_wire(wire)
+        RolloutChunk.from_wire(wire)
     wire = EXAMPLES[0].to_wire() | {"seq": "seven"}
     with pytest.raises(codec.CodecError, match="seq"):
-        RolloutStep.from_wire(wire)
+        RolloutChunk.from_wire(wire)
     wire = EXAMPLES[0].to_wire() | {"image": [1, 2]}
     with pytest.raises(codec.CodecError, match="image"):
-        RolloutStep.from_wire(wire)
+        RolloutChunk.from_wire(wire)
+
+
+def test_chunk_columns_must_agree_in_length() -> None:
+    wire = EXAMPLES[0].to_wire()
+    with pytest.raises(codec.CodecError, match=r"state.*chunk length 2"):
+        RolloutChunk.from_wire(wire | {"state": np.ones((3, 9), np.float32)})
+    with pytest.raises(codec.CodecError, match="image"):
+        RolloutChunk.from_wire(wire | {"image": np.zeros((2, 64, 64, 3), np.float32)})
+    with pytest.raises(codec.CodecError, match="info"):
+        RolloutChunk.from_wire(wire | {"info": {"success": np.ones(5, np.float32)}})
+    with pytest.raises(codec.CodecError, match="non-empty"):
+        RolloutChunk.from_wire(wire | {"episode": np.zeros(0, np.int64)})
+
+
+def test_chunk_rows_are_the_steps_it_was_built_from() -> None:
+    back = chunk_of(STEPS).steps()
+    assert len(back) == len(STEPS)
+    for got, want in zip(back, STEPS, strict=True):
+        assert (got.episode, got.step, got.truncated, got.info) == (
+            want.episode,
+            want.step,
+            want.truncated,
+            want.info,
+        )
+        np.testing.assert_array_equal(got.image, want.image)
+        np.testing.assert_array_equal(got.obs, want.obs)
+        assert int(got.action) == int(want.action)
+
+
+def test_builder_refuses_a_row_past_capacity_and_empties_on_encode() -> None:
+    builder = ChunkBuilder("a1", "nav", capacity=1)
+    row = {k: v for k, v in vars(STEPS[0]).items() if k not in ("actor", "domain")}
+    builder.add(**row)
+    with pytest.raises(ValueError, match="full"):
+        builder.add(**row)
+    first = RolloutChunk.decode(builder.encode(0))
+    assert len(builder) == 0 and len(first) == 1
+    builder.add(**{**row, "step": 9})
+    assert RolloutChunk.decode(builder.encode(1)).step.tolist() == [9]
+    assert first.step.tolist() == [STEPS[0].step]  # the earlier message kept its rows
+    with pytest.raises(ValueError, match="no steps"):
+        builder.encode(2)

@@ -7,6 +7,10 @@ import os
 # MuJoCo picks its GL backend when it is first imported, and any module of this package may be the first
 # to import it: set the default here, before every submodule. Mesa's software EGL works headless.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's llvmpipe splits each frame over worker threads; for a 64x64 frame the hand-offs cost more than
+# they save, and the workers compete with the bus for the other core. 0 = rasterise on the calling thread
+# (nav 4,300 vs 1,800 steps/s measured; see shared/FACTS.md-style notes in docs/performance.md).
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import gymnasium
 
