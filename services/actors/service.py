@@ -45,7 +45,7 @@ class ActorConfig:
     stream: bool = field(
         default=True, metadata={"help": "run episodes and stream them while someone subscribes"}
     )
-    chunk_steps: int = field(default=16, metadata={"help": "most steps in one rollout message"})
+    chunk_steps: int = field(default=32, metadata={"help": "most steps in one rollout message"})
     chunk_ms: float = field(
         default=50.0, metadata={"help": "longest a step waits in the actor before its chunk is sent"}
     )

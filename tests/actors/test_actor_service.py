@@ -24,7 +24,8 @@ from services.actors.service import ActorConfig
 
 @pytest.fixture
 def nav_actor(router) -> Iterator[tuple[BusConfig, zenoh.Session]]:
-    spec = ServiceSpec("actors", ActorConfig(domain="nav", seed=1), instance="a1")
+    # chunks of 8 split every 31-step episode, so the stream shows chunking within and across episodes
+    spec = ServiceSpec("actors", ActorConfig(domain="nav", seed=1, chunk_steps=8), instance="a1")
     with Mesh([spec], connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
         watcher = AliveWatcher(s, mesh.client_bus.keys)
         assert watcher.wait_for(["actors"], timeout=30)
@@ -55,7 +56,7 @@ def test_rollouts_arrive_whole_with_no_gap(nav_actor) -> None:
     sub.undeclare()
     seqs = [c.seq for c in chunks]
     assert seqs == list(range(seqs[0], seqs[0] + len(chunks))), "gap in the rollout stream"
-    assert all(1 <= len(c) <= ActorConfig.chunk_steps for c in chunks)
+    assert all(1 <= len(c) <= 8 for c in chunks) and any(len(c) == 8 for c in chunks)
     steps = [st for c in chunks for st in c.steps()]
     assert len(steps) >= 100
     # consecutive chunks continue one another: steps count up within an episode, episodes follow on
@@ -72,6 +73,15 @@ def test_rollouts_arrive_whole_with_no_gap(nav_actor) -> None:
     for st in steps:
         assert st.image.shape == (64, 64, 3) and st.image.dtype == np.uint8
         assert st.obs.shape == (4,) and st.state.ndim == 1 and st.policy_version == 0
+
+
+def test_a_chunk_waits_at_most_chunk_ms(router) -> None:
+    spec = ServiceSpec("actors", ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=0), instance="eager")
+    with Mesh([spec], connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        sub = s.declare_subscriber(mesh.client_bus.keys.rollouts("eager"), zenoh.handlers.FifoChannel(8))
+        chunks = receive_chunks(sub, 10, timeout=60)
+        sub.undeclare()
+    assert len(chunks) >= 10 and all(len(c) == 1 for c in chunks)
 
 
 def test_actor_acts_with_the_published_policy_version(nav_actor) -> None:

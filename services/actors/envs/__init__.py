@@ -9,7 +9,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Mesa's llvmpipe splits each frame over worker threads; for a 64x64 frame the hand-offs cost more than
 # they save, and the workers compete with the bus for the other core. 0 = rasterise on the calling thread
-# (nav 4,300 vs 1,800 steps/s measured; see shared/FACTS.md-style notes in docs/performance.md).
+# (navigation measured 4,300 against 1,800 steps/s with a frame each).
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import gymnasium
