@@ -81,7 +81,7 @@ class FloClassifier:
     def from_checkpoint(cls, path: str | Path) -> FloClassifier:
         tensors, meta = load_tensors(path)
         # Checkpoints written before input standardisation existed have no such field: they were raw-input nets.
-        net_cfg = NetConfig(**{"standardize": "none", **meta["net"], "fc": tuple(meta["net"]["fc"])})
+        net_cfg = NetConfig.from_json(meta["net"])
         net = GoalNet(net_cfg)
         expected = set(dict(net.named_parameters()))
         if set(tensors) != expected:

@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -48,6 +49,22 @@ class NetConfig:
     standardize: str = "channel"
     """'channel': each image's channels are shifted to zero mean and scaled to unit std before the first conv;
     'none': raw [0, 1] inputs. See ``standardize_images``."""
+    strides: tuple[int, ...] = (2, 2, 2)
+    """Stride of each of the three conv layers (paper: 2, 2, 2; a final 1 doubles the soft-argmax grid)."""
+    fc_norm: bool = False
+    """Layer norm before each hidden FC layer's ReLU (the authors' real-robot code; not in the paper's text)."""
+    presence: bool = False
+    """'arrange' only: next to each channel's soft-argmax point, its peak activation, so the head can tell
+    which detectors saw something (a point alone is the same whether or not its object is in view)."""
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> NetConfig:
+        """From a checkpoint's JSON. Fields missing there take the value older checkpoints were trained with."""
+        doc = {"standardize": "none", **doc}
+        for name in ("fc", "strides"):
+            if name in doc:
+                doc[name] = tuple(doc[name])
+        return cls(**doc)
 
     @staticmethod
     def for_domain(domain: str) -> NetConfig:
@@ -90,11 +107,11 @@ def to_input(images: np.ndarray | Tensor) -> Tensor:
 
 
 class ConvLN(nn.Module):
-    """3x3 stride-2 conv, layer norm over (C,H,W) with per-channel affine, ReLU."""
+    """3x3 conv, layer norm over (C,H,W) with per-channel affine, ReLU."""
 
-    def __init__(self, c_in: int, c_out: int) -> None:
+    def __init__(self, c_in: int, c_out: int, stride: int = 2) -> None:
         super().__init__()
-        self.conv = nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
+        self.conv = nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1)
         self.norm = nn.GroupNorm(1, c_out)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -122,15 +139,26 @@ class GoalNet(nn.Module):
         if config.standardize not in STANDARDIZE:
             raise ValueError(f"unknown standardize {config.standardize!r}; expected one of {STANDARDIZE}")
         self.config = config
+        if len(config.strides) != 3 or not all(st in (1, 2) for st in config.strides):
+            raise ValueError(f"strides must be three of 1 or 2, got {config.strides}")
+        if config.presence and config.arch != "arrange":
+            raise ValueError("presence features need the soft-argmax ('arrange') arch")
         f = config.filters
-        self.convs = nn.Sequential(ConvLN(3, f), ConvLN(f, f), ConvLN(f, f))
+        a, b, c = config.strides
+        self.convs = nn.Sequential(ConvLN(3, f, a), ConvLN(f, f, b), ConvLN(f, f, c))
         side = config.image_size
-        for _ in range(3):
-            side = (side + 1) // 2
-        width = f * side * side if config.arch == "sim" else 2 * f
+        for stride in config.strides:
+            side = (side + stride - 1) // stride
+        if config.arch == "sim":
+            width = f * side * side
+        else:
+            width = (3 if config.presence else 2) * f
         layers: list[nn.Module] = []
         for hidden in config.fc:
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            layers.append(nn.Linear(width, hidden))
+            if config.fc_norm:
+                layers.append(nn.LayerNorm(hidden))
+            layers.append(nn.ReLU())
             width = hidden
         layers.append(nn.Linear(width, 2))
         self.head = nn.Sequential(*layers)
@@ -149,8 +177,13 @@ class GoalNet(nn.Module):
         if not prepared:
             x = self.prepare(x)
         h = self.convs(x)
-        h = h.flatten(1) if self.config.arch == "sim" else spatial_soft_argmax(h)
-        return self.head(h)
+        if self.config.arch == "sim":
+            features = h.flatten(1)
+        else:
+            features = spatial_soft_argmax(h)
+            if self.config.presence:
+                features = torch.cat([features, h.amax(dim=(-2, -1))], dim=1)
+        return self.head(features)
 
 
 def build(config: NetConfig, seed: int = 0, vgg_path: str | Path | None = None) -> GoalNet:

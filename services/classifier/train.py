@@ -16,7 +16,7 @@ import json
 import logging
 import threading
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -126,7 +126,7 @@ class MetaTrainConfig:
             raise ValueError(f"unknown meta-train config fields {sorted(unknown)}")
         doc = dict(doc)
         if doc.get("net") is not None:
-            doc["net"] = NetConfig(**{"standardize": "none", **doc["net"], "fc": tuple(doc["net"]["fc"])})
+            doc["net"] = NetConfig.from_json(doc["net"])
         if "brightness" in doc:
             doc["brightness"] = tuple(doc["brightness"])
         return cls(**doc)
@@ -165,7 +165,7 @@ def validate(
 
 
 def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, net_cfg: NetConfig) -> None:
-    if saved.get("net") != json.dumps(asdict(net_cfg)):
+    if "net" not in saved or NetConfig.from_json(json.loads(saved["net"])) != net_cfg:
         raise CheckpointError(
             f"state was trained with network {saved.get('net', '(unrecorded)')}, this code builds "
             f"{json.dumps(asdict(net_cfg))}; use another out_dir"
@@ -198,7 +198,7 @@ def meta_train(
     if train.skipped or val.skipped:
         log.warning("skipping %d train / %d val tasks with <= K positives", train.skipped, val.skipped)
     net_cfg = config.net or NetConfig.for_domain(ds.domain)
-    net_cfg = NetConfig(net_cfg.arch, net_cfg.filters, net_cfg.fc, int(ds.images.shape[1]))
+    net_cfg = replace(net_cfg, image_size=int(ds.images.shape[1]))
     net = build(net_cfg, seed=config.seed, vgg_path=config.vgg_path)
     opt = torch.optim.Adam(net.parameters(), lr=config.meta_lr)
     rng = np.random.default_rng(config.seed)

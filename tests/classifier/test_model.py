@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -96,3 +98,28 @@ def test_standardisation_removes_per_channel_brightness_and_keeps_flat_images_fi
     assert not torch.allclose(raw(x16), std(x16))
     with pytest.raises(ValueError, match="standardize"):
         build(NetConfig("sim", 4, (8,), 16, standardize="global"))
+
+
+def test_arrangement_net_options_change_the_features_the_head_sees() -> None:
+    images = to_input(np.random.default_rng(1).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8))
+    plain = build(NetConfig("arrange", 4, (8,), 32), seed=0)
+    assert plain.convs(images).shape[-2:] == (4, 4)
+    fine = build(NetConfig("arrange", 4, (8,), 32, strides=(2, 2, 1)), seed=0)
+    assert fine.convs(images).shape[-2:] == (8, 8)
+    present = build(NetConfig("arrange", 4, (8,), 32, presence=True, fc_norm=True), seed=0)
+    first_fc = present.head[0]
+    assert isinstance(first_fc, torch.nn.Linear) and first_fc.in_features == 3 * 4  # x, y, peak per channel
+    assert isinstance(present.head[1], torch.nn.LayerNorm)
+    assert present(images).shape == (2, 2)
+    with pytest.raises(ValueError, match="strides"):
+        build(NetConfig("arrange", 4, (8,), 32, strides=(2, 3, 1)))
+    with pytest.raises(ValueError, match="presence"):
+        build(NetConfig("sim", 4, (8,), 32, presence=True))
+
+
+def test_net_config_from_an_older_checkpoint_keeps_what_it_was_trained_with() -> None:
+    old = {"arch": "arrange", "filters": 32, "fc": [50], "image_size": 64}  # before standardize, strides, ...
+    cfg = NetConfig.from_json(old)
+    assert cfg == NetConfig("arrange", 32, (50,), 64, standardize="none")
+    new = NetConfig("arrange", 8, (16,), 32, strides=(2, 2, 1), presence=True)
+    assert NetConfig.from_json(json.loads(json.dumps(dataclasses.asdict(new)))) == new
