@@ -6,6 +6,7 @@ import itertools
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 
@@ -19,7 +20,7 @@ from common.keys import RELIABLE
 from common.launcher import Mesh, ServiceSpec
 from common.records import PolicyUpdate, RolloutChunk, RolloutStep
 from common.service import BAD_REQUEST, ServiceError, request
-from services.actors.service import ActorConfig
+from services.actors.service import ActorConfig, ActorService
 
 
 @pytest.fixture
@@ -82,6 +83,30 @@ def test_a_chunk_waits_at_most_chunk_ms(router) -> None:
         chunks = receive_chunks(sub, 10, timeout=60)
         sub.undeclare()
     assert len(chunks) >= 10 and all(len(c) == 1 for c in chunks)
+
+
+def test_steps_buffered_at_stop_are_published(router, session: zenoh.Session) -> None:
+    bus = router.client_config()
+    sub = session.declare_subscriber(bus.keys.rollouts("last"), zenoh.handlers.FifoChannel(8))
+    config = ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=1e9)  # only an episode end or stop sends
+    with zenoh.open(bus.to_zenoh()) as actor_session:
+        actor = ActorService(actor_session, config, threading.Event(), bus=bus, instance="last")
+        actor.setup()
+        try:
+            deadline = time.monotonic() + 10
+            while not actor.poll():  # streams once it sees the subscriber
+                assert time.monotonic() < deadline, "the actor never saw the subscriber"
+                time.sleep(0.01)
+            for _ in range(4):
+                assert actor.poll()
+            time.sleep(0.3)
+            assert sub.try_recv() is None  # 5 of 31 steps: nothing sent yet
+            actor.finish()
+        finally:
+            actor.teardown()
+    chunks = receive_chunks(sub, 5, timeout=10)
+    sub.undeclare()
+    assert [len(c) for c in chunks] == [5] and chunks[0].step.tolist() == [0, 1, 2, 3, 4]
 
 
 def test_actor_acts_with_the_published_policy_version(nav_actor) -> None:
