@@ -34,6 +34,9 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
         vgg_path=args.vgg,
         until_auc=args.until_auc,
         test_steps=args.test_steps,
+        meta_lr=args.meta_lr,
+        lr_drops=tuple(args.lr_drop_at),
+        lr_drop_factor=args.lr_drop_factor,
     )
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -86,6 +89,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     mt.add_argument(
         "--test-steps", type=int, default=1, help="inner steps when adapting at validation and test time"
     )
+    mt.add_argument("--meta-lr", type=float, default=1e-3, help="Adam learning rate (authors: 1e-3)")
+    mt.add_argument(
+        "--lr-drop-at",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="IT",
+        help="iterations at which the Adam rate is multiplied by --lr-drop-factor (may change on resume)",
+    )
+    mt.add_argument("--lr-drop-factor", type=float, default=0.3)
     mt.add_argument("--vgg", help="local VGG-16 weights to initialise the first conv layer from")
     mt.add_argument(
         "--until-auc",

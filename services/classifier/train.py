@@ -42,6 +42,9 @@ CHECKPOINT_FILE = "flo.safetensors"
 # Fields that may change between a run and its resumption (they do not change what is being learned).
 RESUMABLE_CHANGES = {
     "iterations",
+    "meta_lr",
+    "lr_drops",
+    "lr_drop_factor",
     "val_every",
     "checkpoint_every",
     "log_every",
@@ -81,7 +84,13 @@ class MetaTrainConfig:
     first_order: bool = False
     """Drop second-order terms (treat inner gradients as constants)."""
     meta_lr: float = 1e-3
-    """Adam learning rate on the initial parameters."""
+    """Adam learning rate on the initial parameters (before any ``lr_drops``)."""
+    lr_drops: tuple[int, ...] = ()
+    """Iterations at which the Adam rate is multiplied by ``lr_drop_factor``. The arrangement net sat at val
+    AUC 0.84 from 4,500 to 7,225 iterations at 1e-3; resumed there at 3e-4 it reached 0.86 by 8,000. The rate
+    is set from this schedule every iteration, so the schedule may change on resume."""
+    lr_drop_factor: float = 0.3
+    """Factor applied at each of ``lr_drops``."""
     brightness: tuple[float, float] = (0.5, 1.5)
     """Range of the per-image brightness factor (augmentation); equal ends disable it."""
     translate: int = 8
@@ -111,6 +120,10 @@ class MetaTrainConfig:
     until_auc: float | None = None
     """Finish early (threshold, checkpoint) at the first validation whose mean task AUC reaches this."""
 
+    def lr_at(self, iteration: int) -> float:
+        """The Adam rate for the step that follows ``iteration`` completed steps."""
+        return self.meta_lr * self.lr_drop_factor ** sum(iteration >= d for d in self.lr_drops)
+
     @property
     def inner(self) -> InnerConfig:
         return InnerConfig(lr=self.inner_lr, reduction=self.inner_reduction, clip=self.inner_clip)
@@ -127,8 +140,9 @@ class MetaTrainConfig:
         doc = dict(doc)
         if doc.get("net") is not None:
             doc["net"] = NetConfig.from_json(doc["net"])
-        if "brightness" in doc:
-            doc["brightness"] = tuple(doc["brightness"])
+        for name in ("brightness", "lr_drops"):
+            if name in doc:
+                doc[name] = tuple(doc[name])
         return cls(**doc)
 
 
@@ -257,6 +271,8 @@ def meta_train(
             )
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            for group in opt.param_groups:
+                group["lr"] = config.lr_at(it)
             opt.step()
             it += 1
             bar.update(1)

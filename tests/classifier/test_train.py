@@ -97,8 +97,8 @@ def test_stop_event_saves_state_and_changed_settings_are_refused(squares: Path, 
     result = meta_train(squares, tmp_path, replace(TINY, iterations=5), stop_event=stop, progress=False)
     assert not result.completed and result.checkpoint is None and result.iteration == 0
     assert (tmp_path / STATE_FILE).exists() and not (tmp_path / CHECKPOINT_FILE).exists()
-    with pytest.raises(CheckpointError, match="meta_lr"):
-        meta_train(squares, tmp_path, replace(TINY, iterations=5, meta_lr=3e-4), progress=False)
+    with pytest.raises(CheckpointError, match="inner_lr"):
+        meta_train(squares, tmp_path, replace(TINY, iterations=5, inner_lr=0.3), progress=False)
     # A state from code that built another network (e.g. before input standardisation) is not resumed.
     state = load_state(tmp_path / STATE_FILE)
     save_state(tmp_path / STATE_FILE, {**state, "net": "{}"})
@@ -112,3 +112,20 @@ def test_until_auc_finishes_at_the_first_validation_that_reaches_it(squares: Pat
     assert result.completed and result.iteration == 10
     assert (tmp_path / CHECKPOINT_FILE).exists()
     assert [h["iteration"] for h in result.history] == [10] and result.history[0]["elapsed_s"] > 0
+
+
+def test_rate_schedule_applies_from_its_drop_and_may_change_on_resume(squares: Path, tmp_path: Path) -> None:
+    cfg = replace(TINY, iterations=6, val_every=0, checkpoint_every=0, lr_drops=(6,), lr_drop_factor=0.0)
+    assert [cfg.lr_at(i) for i in (0, 5, 6, 9)] == [cfg.meta_lr] * 2 + [0.0] * 2
+    meta_train(squares, tmp_path, cfg, progress=False)
+    at_drop = load_state(tmp_path / STATE_FILE)["params"]
+    # resumed with a longer run and the same drop: a zero rate from iteration 6 on leaves the weights alone
+    meta_train(squares, tmp_path, replace(cfg, iterations=10), progress=False)
+    after = load_state(tmp_path / STATE_FILE)
+    assert after["iteration"] == 10
+    for k, v in at_drop.items():
+        torch.testing.assert_close(after["params"][k], v, rtol=0, atol=0)
+    # and a changed schedule is taken up on resume: the weights move again
+    meta_train(squares, tmp_path, replace(cfg, iterations=12, lr_drops=()), progress=False)
+    moved = load_state(tmp_path / STATE_FILE)["params"]
+    assert any(not torch.equal(moved[k], v) for k, v in at_drop.items())
