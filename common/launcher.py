@@ -182,11 +182,11 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _exit_when_orphaned(parent_pid: int, stop: threading.Event) -> None:
-    """Stop when the launcher is gone; if the graceful stop hangs, exit anyway: nobody is left to kill us."""
-    while os.getppid() == parent_pid and not stop.is_set():
+    """Stop when the launcher is gone; if the graceful stop hangs, exit anyway: nobody is left to kill us.
+
+    Keeps watching during a normal stop too: a stop that hangs while the launcher is killed must still end."""
+    while os.getppid() == parent_pid:
         time.sleep(0.5)
-    if os.getppid() == parent_pid:
-        return  # a normal stop: the launcher joins (and if need be kills) this process
     stop.set()
     time.sleep(STOP_TIMEOUT_S)
     log.error(

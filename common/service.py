@@ -152,8 +152,15 @@ class Service:
         )
         self._declared.append(pub)
         if on_matching is not None:
-            self._declared.append(pub.declare_matching_listener(lambda status: on_matching(status.matching)))
-            on_matching(bool(pub.matching_status.matching))  # type: ignore[attr-defined]
+            lock = threading.Lock()
+
+            def report(_status: object = None) -> None:
+                # Read the current status under the lock, so a stale read can never land after a newer one.
+                with lock:
+                    on_matching(bool(pub.matching_status.matching))  # type: ignore[attr-defined]
+
+            self._declared.append(pub.declare_matching_listener(report))
+            report()
         return pub
 
     def _declare_queryable(self, key: str, endpoint: _Endpoint) -> None:

@@ -4,8 +4,8 @@ Per instance:
 
 - ``flo/rollouts/<instance>``: :class:`~common.records.RolloutChunk` s of consecutive steps, BLOCK, with a
   per-instance ``seq`` that increases by one per chunk, so a consumer can tell a gap. A chunk goes out when
-  it holds ``chunk_steps`` steps, when an episode ends, or ``chunk_ms`` after its first step, whichever
-  comes first. Episodes run only while someone subscribes (Zenoh's matching status), so an idle mesh costs
+  it holds ``chunk_steps`` steps, when an episode ends, or once its first step is ``chunk_ms`` old (checked
+  between steps and before an evaluation), whichever comes first. Episodes run only while someone subscribes (Zenoh's matching status), so an idle mesh costs
   nothing.
 - ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy;
   every step reports the version it was acted with (version 0 is uniform random actions).
@@ -30,6 +30,7 @@ from common.service import BAD_REQUEST, RequestError, Service
 from services.actors.envs import DOMAINS
 
 MAX_EVAL_ROLLOUTS = 256
+MAX_CHUNK_STEPS = 1024  # 12.6 MB of 64x64 images, well inside the codec's limits
 MAX_EVAL_STEPS = 64
 # Per-step info entries worth streaming and returning (scalars only; images and states travel separately).
 METRIC_KEYS = ("success", "rope_distance", "relation_distance", "target_distance")
@@ -47,7 +48,8 @@ class ActorConfig:
     )
     chunk_steps: int = field(default=32, metadata={"help": "most steps in one rollout message"})
     chunk_ms: float = field(
-        default=50.0, metadata={"help": "longest a step waits in the actor before its chunk is sent"}
+        default=50.0,
+        metadata={"help": "a chunk goes out once its first step is this old (checked between steps)"},
     )
 
 
@@ -109,8 +111,9 @@ class ActorService(Service):
         cfg: ActorConfig = self.config
         if cfg.domain not in DOMAINS:
             raise ValueError(f"unknown domain {cfg.domain!r}; expected one of {sorted(DOMAINS)}")
-        if cfg.chunk_steps < 1 or cfg.chunk_ms < 0:
-            raise ValueError("chunk_steps must be >= 1 and chunk_ms >= 0")
+        if not (1 <= cfg.chunk_steps <= MAX_CHUNK_STEPS) or cfg.chunk_ms < 0:
+            # a larger chunk's image column would pass the codec's size limits: every consumer would refuse it
+            raise ValueError(f"chunk_steps must be in [1, {MAX_CHUNK_STEPS}] and chunk_ms >= 0")
         # Environments are built here, in the thread that runs them: a GL context is current on one thread.
         self.slots = [
             _Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))
@@ -155,6 +158,8 @@ class ActorService(Service):
 
     # ---- streaming ----------------------------------------------------------------------------------
     def poll(self) -> bool:
+        if len(self.pending) and self._chunk_due():
+            self._flush()  # also when the last step was long ago (an evaluation ran in between)
         if not self.config.stream or not self.listened.is_set():
             self._flush()
             return False
@@ -196,19 +201,18 @@ class ActorService(Service):
             policy_version=self.policy.version,
             info=_metrics(info),
         )
-        if (
-            len(self.pending) >= self.config.chunk_steps
-            or term
-            or trunc
-            or (time.monotonic() - self.pending_since) * 1000 >= self.config.chunk_ms
-        ):
+        if len(self.pending) >= self.config.chunk_steps or term or trunc or self._chunk_due():
             self._flush()
+
+    def _chunk_due(self) -> bool:
+        return (time.monotonic() - self.pending_since) * 1000 >= self.config.chunk_ms
 
     def _flush(self) -> None:
         if not len(self.pending):
             return
-        self.rollouts.put(self.pending.encode(self.seq))
-        self.seq += 1
+        payload = self.pending.encode(self.seq)
+        self.seq += 1  # before the put: a chunk that fails to go out shows as a gap, not as nothing
+        self.rollouts.put(payload)
 
     def on_policy(self, message: dict[str, Any], _key: str) -> None:
         try:
@@ -225,6 +229,7 @@ class ActorService(Service):
     def evaluate(self, request: dict[str, Any]) -> dict[str, Any]:
         """``{domain, actions [B,T,...] or [T,...], init?, goal?, seed?, images?: bool}`` ->
         ``{images uint8 [B,T+1,64,64,3], states float32 [B,T+1,D], metrics {name: [B,T+1]}}``."""
+        self._flush()  # an evaluation may take seconds: do not hold streamed steps back meanwhile
         domain = request.get("domain", self.config.domain)
         if domain != self.config.domain:
             raise RequestError(BAD_REQUEST, f"this actor runs {self.config.domain!r}, not {domain!r}")

@@ -179,7 +179,11 @@ def validate(
 
 
 def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, net_cfg: NetConfig) -> None:
-    if "net" not in saved or NetConfig.from_json(json.loads(saved["net"])) != net_cfg:
+    try:
+        saved_net = NetConfig.from_json(json.loads(saved["net"])) if "net" in saved else None
+    except (TypeError, ValueError):  # fields this code does not know
+        saved_net = None
+    if saved_net != net_cfg:
         raise CheckpointError(
             f"state was trained with network {saved.get('net', '(unrecorded)')}, this code builds "
             f"{json.dumps(asdict(net_cfg))}; use another out_dir"

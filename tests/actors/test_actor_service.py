@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import subprocess
@@ -26,7 +27,8 @@ from services.actors.service import ActorConfig, ActorService
 @pytest.fixture
 def nav_actor(router) -> Iterator[tuple[BusConfig, zenoh.Session]]:
     # chunks of 8 split every 31-step episode, so the stream shows chunking within and across episodes
-    spec = ServiceSpec("actors", ActorConfig(domain="nav", seed=1, chunk_steps=8), instance="a1")
+    config = ActorConfig(domain="nav", seed=1, chunk_steps=8, chunk_ms=1e9)  # sizes, not timing, split chunks
+    spec = ServiceSpec("actors", config, instance="a1")
     with Mesh([spec], connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
         watcher = AliveWatcher(s, mesh.client_bus.keys)
         assert watcher.wait_for(["actors"], timeout=30)
@@ -76,37 +78,53 @@ def test_rollouts_arrive_whole_with_no_gap(nav_actor) -> None:
         assert st.obs.shape == (4,) and st.state.ndim == 1 and st.policy_version == 0
 
 
-def test_a_chunk_waits_at_most_chunk_ms(router) -> None:
-    spec = ServiceSpec("actors", ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=0), instance="eager")
-    with Mesh([spec], connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
-        sub = s.declare_subscriber(mesh.client_bus.keys.rollouts("eager"), zenoh.handlers.FifoChannel(8))
-        chunks = receive_chunks(sub, 10, timeout=60)
-        sub.undeclare()
-    assert len(chunks) >= 10 and all(len(c) == 1 for c in chunks)
-
-
-def test_steps_buffered_at_stop_are_published(router, session: zenoh.Session) -> None:
+@contextlib.contextmanager
+def actor_in_hand(router, instance: str, config: ActorConfig) -> Iterator[ActorService]:
+    """An actor service driven step by step by the test (setup, poll, finish), on a real session."""
     bus = router.client_config()
-    sub = session.declare_subscriber(bus.keys.rollouts("last"), zenoh.handlers.FifoChannel(8))
-    config = ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=1e9)  # only an episode end or stop sends
     with zenoh.open(bus.to_zenoh()) as actor_session:
-        actor = ActorService(actor_session, config, threading.Event(), bus=bus, instance="last")
+        actor = ActorService(actor_session, config, threading.Event(), bus=bus, instance=instance)
         actor.setup()
         try:
             deadline = time.monotonic() + 10
-            while not actor.poll():  # streams once it sees the subscriber
+            while not actor.poll():  # streams once it sees the test's subscriber
                 assert time.monotonic() < deadline, "the actor never saw the subscriber"
                 time.sleep(0.01)
-            for _ in range(4):
-                assert actor.poll()
-            time.sleep(0.3)
-            assert sub.try_recv() is None  # 5 of 31 steps: nothing sent yet
-            actor.finish()
+            yield actor
         finally:
             actor.teardown()
+
+
+def test_steps_buffered_at_stop_are_published(router, session: zenoh.Session) -> None:
+    sub = session.declare_subscriber(
+        router.client_config().keys.rollouts("last"), zenoh.handlers.FifoChannel(8)
+    )
+    config = ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=1e9)  # only an episode end or stop sends
+    with actor_in_hand(router, "last", config) as actor:
+        for _ in range(4):
+            assert actor.poll()
+        time.sleep(0.3)
+        assert sub.try_recv() is None  # 5 of 31 steps: nothing sent yet
+        actor.finish()
     chunks = receive_chunks(sub, 5, timeout=10)
     sub.undeclare()
     assert [len(c) for c in chunks] == [5] and chunks[0].step.tolist() == [0, 1, 2, 3, 4]
+
+
+def test_a_chunk_goes_out_once_its_first_step_is_chunk_ms_old(router, session: zenoh.Session) -> None:
+    sub = session.declare_subscriber(
+        router.client_config().keys.rollouts("timed"), zenoh.handlers.FifoChannel(8)
+    )
+    config = ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=200)
+    with actor_in_hand(router, "timed", config) as actor:
+        assert actor.poll()  # reset + one step, well within 200 ms
+        time.sleep(0.1)
+        assert sub.try_recv() is None
+        time.sleep(0.2)  # now the first step is over 200 ms old: the next poll sends before it steps
+        assert actor.poll()
+        chunks = receive_chunks(sub, 2, timeout=10)
+    sub.undeclare()
+    assert [len(c) for c in chunks] == [2] and chunks[0].step.tolist() == [0, 1]
 
 
 def test_actor_acts_with_the_published_policy_version(nav_actor) -> None:
