@@ -87,7 +87,7 @@ class MetaTrainConfig:
     """Adam learning rate on the initial parameters (before any ``lr_drops``)."""
     lr_drops: tuple[int, ...] = ()
     """Iterations at which the Adam rate is multiplied by ``lr_drop_factor``. The arrangement net sat at val
-    AUC 0.84 from 4,500 to 7,225 iterations at 1e-3; resumed there at 3e-4 it reached 0.86 by 8,000. The rate
+    AUC 0.84 from 4,500 to 7,225 iterations at 1e-3; resumed there at 3e-4 it reached 0.866 by 12,000. The rate
     is set from this schedule every iteration, so the schedule may change on resume."""
     lr_drop_factor: float = 0.3
     """Factor applied at each of ``lr_drops``."""
