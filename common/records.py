@@ -92,29 +92,20 @@ class RolloutStep:
     info: dict[str, float] = field(default_factory=dict)
 
 
-# Per-step columns of a chunk: every one has the chunk's length as its first dimension.
-CHUNK_COLUMNS = (
-    "episode",
-    "step",
-    "image",
-    "obs",
-    "action",
-    "state",
-    "terminated",
-    "truncated",
-    "policy_version",
-)
-# The actor's action dtype is its action space's; every other column has one dtype.
-COLUMN_DTYPES: dict[str, np.dtype[Any]] = {
+# Per-step columns of a chunk, each with the chunk's length as its first dimension, and their dtypes
+# (None: the action column takes the actor's action-space dtype).
+COLUMN_DTYPES: dict[str, np.dtype[Any] | None] = {
     "episode": np.dtype(np.int64),
     "step": np.dtype(np.int64),
     "image": np.dtype(np.uint8),
     "obs": np.dtype(np.float32),
+    "action": None,
     "state": np.dtype(np.float32),
     "terminated": np.dtype(bool),
     "truncated": np.dtype(bool),
     "policy_version": np.dtype(np.int64),
 }
+CHUNK_COLUMNS = tuple(COLUMN_DTYPES)
 
 
 @dataclass(frozen=True)
@@ -203,7 +194,7 @@ class ChunkBuilder:
         if not self.columns:
             for name in CHUNK_COLUMNS:
                 value = np.asarray(row[name])
-                dtype: np.dtype[Any] = COLUMN_DTYPES.get(name, value.dtype)
+                dtype = COLUMN_DTYPES[name] or value.dtype
                 self.columns[name] = np.empty((self.capacity, *value.shape), dtype)
         for name in CHUNK_COLUMNS:
             self.columns[name][i] = row[name]

@@ -158,7 +158,7 @@ class ActorService(Service):
 
     # ---- streaming ----------------------------------------------------------------------------------
     def poll(self) -> bool:
-        if len(self.pending) and self._chunk_due():
+        if self._chunk_due():
             self._flush()  # also when the last step was long ago (an evaluation ran in between)
         if not self.config.stream or not self.listened.is_set():
             self._flush()
@@ -205,7 +205,10 @@ class ActorService(Service):
             self._flush()
 
     def _chunk_due(self) -> bool:
-        return (time.monotonic() - self.pending_since) * 1000 >= self.config.chunk_ms
+        """Steps are waiting and the first of them is ``chunk_ms`` old."""
+        return (
+            bool(len(self.pending)) and (time.monotonic() - self.pending_since) * 1000 >= self.config.chunk_ms
+        )
 
     def _flush(self) -> None:
         if not len(self.pending):

@@ -79,51 +79,48 @@ def test_rollouts_arrive_whole_with_no_gap(nav_actor) -> None:
 
 
 @contextlib.contextmanager
-def actor_in_hand(router, instance: str, config: ActorConfig) -> Iterator[ActorService]:
-    """An actor service driven step by step by the test (setup, poll, finish), on a real session."""
+def actor_in_hand(
+    router, session: zenoh.Session, instance: str, config: ActorConfig
+) -> Iterator[tuple[ActorService, zenoh.Subscriber]]:
+    """An actor service driven step by step by the test (setup, poll, finish) on a real session, and a
+    subscriber of its rollouts."""
     bus = router.client_config()
+    sub = session.declare_subscriber(bus.keys.rollouts(instance), zenoh.handlers.FifoChannel(8))
     with zenoh.open(bus.to_zenoh()) as actor_session:
         actor = ActorService(actor_session, config, threading.Event(), bus=bus, instance=instance)
         actor.setup()
         try:
             deadline = time.monotonic() + 10
-            while not actor.poll():  # streams once it sees the test's subscriber
+            while not actor.poll():  # streams once it sees the subscriber
                 assert time.monotonic() < deadline, "the actor never saw the subscriber"
                 time.sleep(0.01)
-            yield actor
+            yield actor, sub
         finally:
             actor.teardown()
+            sub.undeclare()
 
 
 def test_steps_buffered_at_stop_are_published(router, session: zenoh.Session) -> None:
-    sub = session.declare_subscriber(
-        router.client_config().keys.rollouts("last"), zenoh.handlers.FifoChannel(8)
-    )
     config = ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=1e9)  # only an episode end or stop sends
-    with actor_in_hand(router, "last", config) as actor:
+    with actor_in_hand(router, session, "last", config) as (actor, sub):
         for _ in range(4):
             assert actor.poll()
         time.sleep(0.3)
         assert sub.try_recv() is None  # 5 of 31 steps: nothing sent yet
         actor.finish()
-    chunks = receive_chunks(sub, 5, timeout=10)
-    sub.undeclare()
+        chunks = receive_chunks(sub, 5, timeout=10)
     assert [len(c) for c in chunks] == [5] and chunks[0].step.tolist() == [0, 1, 2, 3, 4]
 
 
 def test_a_chunk_goes_out_once_its_first_step_is_chunk_ms_old(router, session: zenoh.Session) -> None:
-    sub = session.declare_subscriber(
-        router.client_config().keys.rollouts("timed"), zenoh.handlers.FifoChannel(8)
-    )
     config = ActorConfig(domain="nav", chunk_steps=1000, chunk_ms=200)
-    with actor_in_hand(router, "timed", config) as actor:
+    with actor_in_hand(router, session, "timed", config) as (actor, sub):
         assert actor.poll()  # reset + one step, well within 200 ms
         time.sleep(0.1)
         assert sub.try_recv() is None
         time.sleep(0.2)  # now the first step is over 200 ms old: the next poll sends before it steps
         assert actor.poll()
         chunks = receive_chunks(sub, 2, timeout=10)
-    sub.undeclare()
     assert [len(c) for c in chunks] == [2] and chunks[0].step.tolist() == [0, 1]
 
 

@@ -42,6 +42,14 @@ def running(pid: int) -> bool:
     return state != "Z"
 
 
+def survivors(pids: set[int] | list[int], timeout: float) -> list[int]:
+    """The pids still running once all have exited or ``timeout`` seconds have passed."""
+    deadline = time.monotonic() + timeout
+    while (alive := [p for p in pids if running(p)]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return alive
+
+
 def start_up(endpoint: str) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "common.cli", "up", "--procs", "--actors", "2", "--listen", endpoint],
@@ -89,17 +97,15 @@ def test_up_procs_children_die_when_launcher_is_sigkilled() -> None:
         kids = children_of(proc.pid)
         proc.kill()
         proc.wait()
-        deadline = time.monotonic() + 10
-        while [k for k in kids if running(k)] and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not [k for k in kids if running(k)]
+        assert not survivors(kids, timeout=10)
     finally:
         proc.kill()
 
 
 def test_up_procs_children_die_when_launcher_is_killed_while_they_boot() -> None:
-    # Orphans go to the nearest subreaper, not always pid 1 (CI harnesses are subreapers): make this test
-    # process one, so a child that only checks for init as its new parent would survive here.
+    # Whatever a child is doing when the launcher dies (importing, connecting, serving), it must not outlive
+    # it. Orphans go to the nearest subreaper, as under CI, so make this test process one. (Children killed
+    # this early also die of the dead router; the watchdog itself is checked by the test at the end.)
     libc = ctypes.CDLL("libc.so.6", use_errno=True)
     assert libc.prctl(PR_SET_CHILD_SUBREAPER, 1) == 0
     proc = start_up(free_tcp_endpoint())
@@ -111,10 +117,7 @@ def test_up_procs_children_die_when_launcher_is_killed_while_they_boot() -> None
             time.sleep(0.01)
         proc.kill()
         proc.wait()
-        deadline = time.monotonic() + 20
-        while [k for k in kids if running(k)] and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not [k for k in kids if running(k)]
+        assert not survivors(kids, timeout=20)
     finally:
         proc.kill()
         libc.prctl(PR_SET_CHILD_SUBREAPER, 0)
@@ -167,8 +170,4 @@ def test_orphaned_child_exits_even_if_its_service_never_stops() -> None:
     )
     out = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    orphan = int(out.stdout)
-    deadline = time.monotonic() + 20
-    while running(orphan) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not running(orphan)
+    assert not survivors([int(out.stdout)], timeout=20)

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -25,10 +27,15 @@ STEPS = [
 ]
 
 
+def row_of(step: RolloutStep) -> dict[str, Any]:
+    """A step as ``ChunkBuilder.add`` keywords (the builder knows its actor and domain)."""
+    return {k: v for k, v in vars(step).items() if k not in ("actor", "domain")}
+
+
 def chunk_of(steps: list[RolloutStep], seq: int = 7) -> RolloutChunk:
     builder = ChunkBuilder(steps[0].actor, steps[0].domain, capacity=len(steps))
     for st in steps:
-        builder.add(**{k: v for k, v in vars(st).items() if k not in ("actor", "domain")})
+        builder.add(**row_of(st))
     return RolloutChunk.decode(builder.encode(seq))
 
 
@@ -103,7 +110,7 @@ def test_chunk_rows_are_the_steps_it_was_built_from() -> None:
 
 def test_builder_refuses_a_row_past_capacity_and_empties_on_encode() -> None:
     builder = ChunkBuilder("a1", "nav", capacity=1)
-    row = {k: v for k, v in vars(STEPS[0]).items() if k not in ("actor", "domain")}
+    row = row_of(STEPS[0])
     builder.add(**row)
     with pytest.raises(ValueError, match="full"):
         builder.add(**row)
