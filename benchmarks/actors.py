@@ -15,16 +15,16 @@ import time
 
 import zenoh
 
-from benchmarks.envs import raw_steps_per_second
+from benchmarks.envs import RawLoop
 from common.bus import free_tcp_endpoint
 from common.launcher import Mesh, ServiceSpec
 from common.records import RolloutChunk
 from services.actors.service import ActorConfig
 
-ROUNDS = 7
-WARMUP_S = 0.5
-WINDOW_S = 1.5
-RAW_S = 1.5
+ROUNDS = 30
+WARMUP_S = 0.15  # an idle actor looks for subscribers every 50 ms
+WINDOW_S = 0.4
+IDLE_S = 0.15  # for the actors to notice nobody listens before the raw loop runs
 
 
 class StepCounter:
@@ -53,23 +53,37 @@ class StepCounter:
         return (steps - start_steps) / (end - start)
 
 
+def _wait_streaming(session: zenoh.Session, keys: list[str], timeout_s: float = 120.0) -> None:
+    """Until every actor has streamed (processes take seconds to import and build their environments)."""
+    counters = [StepCounter(session, key) for key in keys]
+    deadline = time.monotonic() + timeout_s
+    while not all(c.steps for c in counters):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"not every actor streamed within {timeout_s:.0f} s")
+        time.sleep(0.1)
+    for c in counters:
+        c.sub.undeclare()
+
+
 def measure(domain: str) -> tuple[list[float], list[float], list[float]]:
     """Steps/s per round of the raw loop, one actor over the bus, and two actors over the bus."""
     specs = [
         ServiceSpec("actors", ActorConfig(domain=domain, seed=i), instance=f"bench{i}") for i in range(2)
     ]
     raw, one, two = [], [], []
+    loop = RawLoop(domain)
     with (
         Mesh(specs, listen=(free_tcp_endpoint(),), procs=True) as mesh,
         zenoh.open(mesh.client_bus.to_zenoh()) as s,
     ):
         keys = mesh.client_bus.keys
-        StepCounter(s, keys.rollouts()).rate()  # both up and streaming once before timing anything
+        _wait_streaming(s, [keys.rollouts(spec.instance) for spec in specs])
         for _ in range(ROUNDS):
-            time.sleep(0.5)  # the actors notice nobody listens and go idle
-            raw.append(raw_steps_per_second(domain, RAW_S))
+            time.sleep(IDLE_S)
+            raw.append(loop.rate(WINDOW_S))
             one.append(StepCounter(s, keys.rollouts("bench0")).rate())
             two.append(StepCounter(s, keys.rollouts()).rate())
+    loop.close()
     return raw, one, two
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 import gymnasium
-import numpy as np
 
 from services.actors.envs import DOMAINS
 
@@ -13,22 +12,35 @@ GOALS = {"nav": 800.0, "arrange": 300.0, "rope": 50.0}
 SECONDS = 3.0
 
 
+class RawLoop:
+    """One environment stepped with random actions, a frame each step; kept open across timing windows."""
+
+    def __init__(self, domain: str) -> None:
+        self.env = gymnasium.make(DOMAINS[domain]).unwrapped
+        self.env.reset(seed=0)
+        self.env.action_space.seed(0)
+
+    def rate(self, seconds: float) -> float:
+        env, steps, start = self.env, 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            obs, _r, term, trunc, info = env.step(env.action_space.sample())
+            image = info["image"] if "image" in info else obs  # rope and arrangement observe the frame
+            assert image.shape == (64, 64, 3)
+            steps += 1
+            if term or trunc:
+                env.reset()
+        return steps / (time.perf_counter() - start)
+
+    def close(self) -> None:
+        self.env.close()
+
+
 def raw_steps_per_second(domain: str, seconds: float = SECONDS) -> float:
-    env = gymnasium.make(DOMAINS[domain]).unwrapped
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    steps = 0
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        obs, _r, term, trunc, info = env.step(env.action_space.sample())
-        image = info["image"] if "image" in info else obs  # rope and arrangement observe the frame
-        assert np.asarray(image).shape == (64, 64, 3)
-        steps += 1
-        if term or trunc:
-            env.reset()
-    rate = steps / (time.perf_counter() - start)
-    env.close()
-    return rate
+    loop = RawLoop(domain)
+    try:
+        return loop.rate(seconds)
+    finally:
+        loop.close()
 
 
 def run() -> None:

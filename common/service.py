@@ -157,7 +157,11 @@ class Service:
             def report(_status: object = None) -> None:
                 # Read the current status under the lock, so a stale read can never land after a newer one.
                 with lock:
-                    on_matching(bool(pub.matching_status.matching))  # type: ignore[attr-defined]
+                    try:
+                        matching = bool(pub.matching_status.matching)  # type: ignore[attr-defined]
+                    except zenoh.ZError:  # undeclared at stop while this callback was on its way
+                        matching = False
+                    on_matching(matching)
 
             self._declared.append(pub.declare_matching_listener(report))
             report()
@@ -210,6 +214,8 @@ class Service:
                 self.log.info("stopped")
 
     def _drain(self, wait: float) -> None:
+        if wait <= 0 and self._inbox.empty():
+            return  # a busy loop's usual case, without raising queue.Empty every step
         try:
             first = self._inbox.get(timeout=wait) if wait > 0 else self._inbox.get_nowait()
         except queue.Empty:

@@ -61,6 +61,7 @@ class _Slot:
     episode: int = -1
     step: int = 0
     needs_reset: bool = True
+    seeded: bool = False
     obs: Any = None
 
 
@@ -169,7 +170,10 @@ class ActorService(Service):
             slot.episode = self.episodes
             self.episodes += 1
             slot.step = 0
-            obs, info = slot.env.reset(seed=int(self.rng.integers(1 << 31)))
+            # Seeded once per slot: the env's own generator then carries on from episode to episode, still
+            # reproducible, without re-seeding a generator (~70 us, 1% of a navigation step) every episode.
+            obs, info = slot.env.reset(seed=None if slot.seeded else int(self.rng.integers(1 << 31)))
+            slot.seeded = True
             slot.obs = obs
             slot.needs_reset = False
             self._publish(slot, obs, info, self.no_action, False, False)
@@ -298,8 +302,12 @@ class ActorService(Service):
         return np.asarray(obs if self.obs_is_image else info["image"], dtype=np.uint8)
 
 
+_SCALARS = (float, int, bool, np.floating, np.integer, np.bool_)
+
+
 def _metrics(info: dict[str, Any]) -> dict[str, float]:
-    return {k: float(info[k]) for k in METRIC_KEYS if k in info and np.ndim(info[k]) == 0}
+    # isinstance, not np.ndim: this runs every step, and np.ndim costs ~1% of a navigation step
+    return {k: float(v) for k in METRIC_KEYS if isinstance(v := info.get(k), _SCALARS)}
 
 
 SERVICE = ActorService

@@ -124,6 +124,24 @@ def test_a_chunk_goes_out_once_its_first_step_is_chunk_ms_old(router, session: z
     assert [len(c) for c in chunks] == [2] and chunks[0].step.tolist() == [0, 1]
 
 
+def test_rollouts_are_reproducible_across_episodes_under_a_seed(router, session: zenoh.Session) -> None:
+    def states(seed: int) -> tuple[np.ndarray, np.ndarray]:
+        config = ActorConfig(domain="nav", seed=seed, chunk_steps=1000, chunk_ms=1e9)
+        with actor_in_hand(router, session, "repro", config) as (actor, sub):
+            for _ in range(70):  # the first poll stepped already; 71 steps span three episodes
+                assert actor.poll()
+            actor.finish()
+            chunks = receive_chunks(sub, 71, timeout=10)
+        steps = [st for c in chunks for st in c.steps()]
+        assert len(steps) == 71 and sum(st.step == 0 for st in steps) == 3
+        return np.stack([st.state for st in steps]), np.stack([st.image for st in steps])
+
+    (s1, i1), (s2, i2), (s3, _) = states(4), states(4), states(5)
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(i1, i2)
+    assert s1.shape == s3.shape and not np.array_equal(s1, s3)
+
+
 def test_actor_acts_with_the_published_policy_version(nav_actor) -> None:
     bus, s = nav_actor
     sub = s.declare_subscriber(bus.keys.rollouts("a1"), zenoh.handlers.FifoChannel(8))
