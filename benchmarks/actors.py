@@ -77,7 +77,7 @@ def measure(domain: str) -> tuple[list[float], list[float], list[float]]:
         zenoh.open(mesh.client_bus.to_zenoh()) as s,
     ):
         keys = mesh.client_bus.keys
-        _wait_streaming(s, [keys.rollouts(spec.instance) for spec in specs])
+        _wait_streaming(s, [keys.rollouts(f"bench{i}") for i in range(len(specs))])
         for _ in range(ROUNDS):
             time.sleep(IDLE_S)
             raw.append(loop.rate(WINDOW_S))
