@@ -37,6 +37,8 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
         meta_lr=args.meta_lr,
         lr_drops=tuple(args.lr_drop_at),
         lr_drop_factor=args.lr_drop_factor,
+        learn_inner_lr=args.learn_inner_lr,
+        init_from=args.init_from,
     )
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -100,6 +102,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     mt.add_argument("--lr-drop-factor", type=float, default=0.3)
     mt.add_argument("--vgg", help="local VGG-16 weights to initialise the first conv layer from")
+    mt.add_argument(
+        "--learn-inner-lr",
+        action="store_true",
+        help="Meta-SGD: meta-learn a step size per parameter (starting at the inner rate)",
+    )
+    mt.add_argument(
+        "--init-from",
+        metavar="CHECKPOINT",
+        help="start from this FLO checkpoint's parameters (same network) instead of a random init",
+    )
     mt.add_argument(
         "--until-auc",
         type=float,

@@ -25,19 +25,29 @@ from services.classifier.maml import InnerConfig
 from services.classifier.model import GoalNet, NetConfig, Params, to_input
 from services.classifier.reward import thresholded_reward
 
+INNER_LR_PREFIX = "inner_lr/"
+"""Checkpoint tensors named ``inner_lr/<parameter>`` are that parameter's meta-learned inner step sizes."""
+
 
 def _fast(t: Tensor) -> Tensor:
     return t.contiguous(memory_format=torch.channels_last) if t.ndim == 4 else t
 
 
 def fast_adapt(
-    net: GoalNet, params: Params, images: np.ndarray | Tensor, steps: int, inner: InnerConfig
+    net: GoalNet,
+    params: Params,
+    images: np.ndarray | Tensor,
+    steps: int,
+    inner: InnerConfig,
+    lrs: Params | None = None,
 ) -> Params:
-    """``steps`` clipped gradient steps on the positives ``images`` (uint8 [K,H,W,3]); no meta-graph."""
+    """``steps`` clipped gradient steps on the positives ``images`` (uint8 [K,H,W,3]); no meta-graph.
+    ``lrs``: meta-learned per-element step sizes in place of ``inner.lr`` (see ``maml.inner_adapt``)."""
     x = _fast(net.prepare(to_input(images)))  # standardised once, in NCHW where its reductions are fast
     target = torch.ones(x.shape[0], dtype=torch.long)
     names = list(params)
     cur = [_fast(params[k].detach()) for k in names]
+    step_sizes = [inner.lr if lrs is None else _fast(lrs[k].detach()) for k in names]
     for _ in range(steps):
         leaves = [p.requires_grad_(True) for p in cur]
         with torch.enable_grad():
@@ -47,7 +57,7 @@ def fast_adapt(
         with torch.no_grad():
             if inner.clip > 0:
                 grads = tuple(g.clamp_(-inner.clip, inner.clip) for g in grads)
-            cur = [p.detach() - inner.lr * g for p, g in zip(leaves, grads, strict=True)]
+            cur = [p.detach() - lr * g for p, g, lr in zip(leaves, grads, step_sizes, strict=True)]
     return {k: p.detach() for k, p in zip(names, cur, strict=True)}
 
 
@@ -76,6 +86,8 @@ class FloClassifier:
     """Reward threshold chosen on validation tasks."""
     meta: dict[str, Any] = field(default_factory=dict)
     """The checkpoint's metadata (dataset version, training config, ...)."""
+    lrs: Params | None = None
+    """Meta-learned per-element inner step sizes (``MetaTrainConfig.learn_inner_lr``); None: ``inner.lr``."""
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> FloClassifier:
@@ -83,8 +95,10 @@ class FloClassifier:
         # Checkpoints written before input standardisation existed have no such field: they were raw-input nets.
         net_cfg = NetConfig.from_json(meta["net"])
         net = GoalNet(net_cfg)
+        lrs = {k[len(INNER_LR_PREFIX) :]: v for k, v in tensors.items() if k.startswith(INNER_LR_PREFIX)}
+        tensors = {k: v for k, v in tensors.items() if not k.startswith(INNER_LR_PREFIX)}
         expected = set(dict(net.named_parameters()))
-        if set(tensors) != expected:
+        if set(tensors) != expected or (lrs and set(lrs) != expected):
             raise ValueError(
                 f"{path}: parameter names {sorted(tensors)} do not match the net {sorted(expected)}"
             )
@@ -95,6 +109,7 @@ class FloClassifier:
             params={k: v for k, v in tensors.items()},
             inner=InnerConfig(**meta["inner"]),
             test_steps=int(meta["test_steps"]),
+            lrs=lrs or None,
             threshold=float(meta["threshold"]),
             meta=meta,
         )
@@ -104,7 +119,7 @@ class FloClassifier:
         if len(images) == 0:
             raise ValueError("adapt needs at least one goal image")
         return fast_adapt(
-            self.net, self.params, images, self.test_steps if steps is None else steps, self.inner
+            self.net, self.params, images, self.test_steps if steps is None else steps, self.inner, self.lrs
         )
 
     def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:

@@ -48,12 +48,14 @@ def inner_adapt(
     steps: int,
     inner: InnerConfig,
     first_order: bool = False,
+    lrs: Params | None = None,
 ) -> Params:
     """``steps`` clipped gradient steps on the support positives.
 
     Second order (default): the returned params stay a differentiable function of ``params`` through
     the inner gradients. First order: the inner gradients are treated as constants, so the meta-gradient
-    is the query-loss gradient at the adapted params.
+    is the query-loss gradient at the adapted params. ``lrs``, when given, holds a step size per parameter
+    element (Meta-SGD; meta-learned like the parameters) in place of ``inner.lr``.
     """
     grad_fn = grad(partial(support_loss, net), argnums=0)
     for _ in range(steps):
@@ -63,7 +65,7 @@ def inner_adapt(
             gk = g[k].detach() if first_order else g[k]
             if inner.clip > 0:
                 gk = gk.clamp(-inner.clip, inner.clip)
-            new[k] = p - inner.lr * gk
+            new[k] = p - (inner.lr if lrs is None else lrs[k]) * gk
         params = new
     return params
 
@@ -82,12 +84,13 @@ def task_loss(
     inner: InnerConfig,
     first_order: bool,
     params: Params,
+    lrs: Params | None,
     x_support: Tensor,
     x_query: Tensor,
     y_query: Tensor,
 ) -> tuple[Tensor, Tensor]:
     """Query loss and accuracy of one task after adapting on its support positives."""
-    adapted = inner_adapt(net, params, x_support, steps, inner, first_order)
+    adapted = inner_adapt(net, params, x_support, steps, inner, first_order, lrs)
     return query_loss(net, adapted, x_query, y_query)
 
 
@@ -111,16 +114,17 @@ def meta_loss(
     inner: InnerConfig,
     first_order: bool = False,
     use_vmap: bool = True,
+    lrs: Params | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Mean over tasks of the post-adaptation query loss, and the mean query accuracy."""
     fn = partial(task_loss, net, steps, inner, first_order)
     if use_vmap:
-        losses, accs = vmap(fn, in_dims=(None, 0, 0, 0))(
-            params, batch.support, batch.query, batch.query_labels
+        losses, accs = vmap(fn, in_dims=(None, None, 0, 0, 0))(
+            params, lrs, batch.support, batch.query, batch.query_labels
         )
     else:
         pairs = [
-            fn(params, s, q, y)
+            fn(params, lrs, s, q, y)
             for s, q, y in zip(batch.support, batch.query, batch.query_labels, strict=True)
         ]
         losses = torch.stack([p[0] for p in pairs])

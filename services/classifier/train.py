@@ -30,7 +30,7 @@ from services.classifier.baselines import FloMetric
 from services.classifier.checkpoint import CheckpointError, load_state, save_state, save_tensors
 from services.classifier.episodes import EpisodeSampler, gather
 from services.classifier.evaluate import EpisodeScores, pooled_auc, score_episodes, task_aucs
-from services.classifier.flo import FloClassifier
+from services.classifier.flo import INNER_LR_PREFIX, FloClassifier
 from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss
 from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
 from services.classifier.reward import choose_threshold
@@ -83,6 +83,12 @@ class MetaTrainConfig:
     half or twice the step size lost too, so the default adapts exactly as meta-training did."""
     first_order: bool = False
     """Drop second-order terms (treat inner gradients as constants)."""
+    learn_inner_lr: bool = False
+    """Meta-SGD: a step size per parameter element, starting at ``inner_lr`` and meta-learned with the
+    parameters by the same Adam; stored in the checkpoint beside them."""
+    init_from: str | None = None
+    """A FLO checkpoint (same network) whose parameters, and learned step sizes if it has them, start this run
+    instead of a random initialisation; read once, when the run starts."""
     meta_lr: float = 1e-3
     """Adam learning rate on the initial parameters (before any ``lr_drops``)."""
     lr_drops: tuple[int, ...] = ()
@@ -170,9 +176,16 @@ def validate(
     config: MetaTrainConfig,
     episodes: int,
     seed: int,
+    lrs: dict[str, torch.Tensor] | None = None,
 ) -> EpisodeScores:
     """Few-shot scores on ``sampler``'s tasks with fixed episodes (same ``seed`` = same episodes)."""
-    clf = FloClassifier(net, {k: v.detach() for k, v in params.items()}, config.inner, config.test_steps)
+    clf = FloClassifier(
+        net,
+        {k: v.detach() for k, v in params.items()},
+        config.inner,
+        config.test_steps,
+        lrs={k: v.detach() for k, v in lrs.items()} if lrs is not None else None,
+    )
     metric = FloMetric(clf)
     eps = sampler.eval_episodes(np.random.default_rng([config.seed, seed]), episodes)
     return score_episodes(lambda _t: metric, ds.images, eps, {})
@@ -199,6 +212,25 @@ def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, n
         raise CheckpointError(f"cannot resume with changed settings {bad}; use another out_dir")
 
 
+def _init_from(
+    path: str | Path, net: GoalNet, net_cfg: NetConfig, lrs: dict[str, torch.Tensor] | None
+) -> None:
+    """Start from a checkpoint's parameters (and step sizes, when both it and this run have them)."""
+    clf = FloClassifier.from_checkpoint(path)
+    if clf.net.config != net_cfg:
+        raise CheckpointError(
+            f"{path} holds network {json.dumps(asdict(clf.net.config))}, this run builds "
+            f"{json.dumps(asdict(net_cfg))}"
+        )
+    with torch.no_grad():
+        for k, p in net.named_parameters():
+            p.copy_(clf.params[k])
+        if lrs is not None and clf.lrs is not None:
+            for k, step_size in lrs.items():
+                step_size.copy_(clf.lrs[k])
+    log.info("initialised from %s (iteration %s)", path, clf.meta.get("iteration"))
+
+
 def meta_train(
     dataset_dir: str | Path,
     out_dir: str | Path,
@@ -218,7 +250,12 @@ def meta_train(
     net_cfg = config.net or NetConfig.for_domain(ds.domain)
     net_cfg = replace(net_cfg, image_size=int(ds.images.shape[1]))
     net = build(net_cfg, seed=config.seed, vgg_path=config.vgg_path)
-    opt = torch.optim.Adam(net.parameters(), lr=config.meta_lr)
+    lrs: dict[str, torch.Tensor] | None = None
+    if config.learn_inner_lr:
+        lrs = {k: torch.full_like(p, config.inner_lr, requires_grad=True) for k, p in net.named_parameters()}
+    if config.init_from is not None:
+        _init_from(config.init_from, net, net_cfg, lrs)
+    opt = torch.optim.Adam([*net.parameters(), *(lrs or {}).values()], lr=config.meta_lr)
     rng = np.random.default_rng(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     start = 0
@@ -227,6 +264,10 @@ def meta_train(
         saved = load_state(state_path)
         _check_resume(saved, config, ds, net_cfg)
         net.load_state_dict(saved["params"])
+        if lrs is not None:
+            with torch.no_grad():
+                for k, step_size in lrs.items():
+                    step_size.copy_(saved["inner_lrs"][k])
         opt.load_state_dict(saved["optimizer"])
         rng.bit_generator.state = json.loads(saved["numpy_rng"])
         gen.set_state(saved["torch_rng"])
@@ -245,6 +286,7 @@ def meta_train(
                 "config": json.dumps(config.to_json()),
                 "dataset_version": ds.version,
                 "net": json.dumps(asdict(net_cfg)),
+                **({"inner_lrs": {k: v.detach() for k, v in lrs.items()}} if lrs is not None else {}),
             },
         )
 
@@ -271,7 +313,14 @@ def meta_train(
             x = augment(x, gen, config.brightness, config.translate).reshape(t, k + q, *x.shape[1:])
             batch = MetaBatch(x[:, :k], x[:, k:], torch.from_numpy(np.stack([e.labels for e in eps])))
             loss, acc = meta_loss(
-                net, params_of(net), batch, config.train_steps, inner, config.first_order, config.use_vmap
+                net,
+                params_of(net),
+                batch,
+                config.train_steps,
+                inner,
+                config.first_order,
+                config.use_vmap,
+                lrs,
             )
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -286,7 +335,7 @@ def meta_train(
                 writer.add_scalar("train/seconds_per_iteration", time.perf_counter() - t0, it)
                 bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc.item():.2f}")
             if config.val_every and it % config.val_every == 0:
-                _record_val(net, ds, val, config, it, writer, result, bar, started)
+                _record_val(net, ds, val, config, it, writer, result, bar, started, lrs)
                 reached = config.until_auc is not None and (result.val_auc or 0.0) >= config.until_auc
             if config.checkpoint_every and it % config.checkpoint_every == 0:
                 save(it)
@@ -295,8 +344,8 @@ def meta_train(
         if it < config.iterations and not reached:
             return result
         if not result.history or result.history[-1]["iteration"] != it:
-            _record_val(net, ds, val, config, it, writer, result, bar, started)
-        v = validate(net, params_of(net), ds, val, config, config.threshold_episodes, seed=2)
+            _record_val(net, ds, val, config, it, writer, result, bar, started, lrs)
+        v = validate(net, params_of(net), ds, val, config, config.threshold_episodes, seed=2, lrs=lrs)
         choice = choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed)
         writer.add_scalar("val/threshold", choice.threshold, it)
         writer.add_scalar(f"val/{choice.criterion}_cv", choice.cv_score, it)
@@ -313,7 +362,8 @@ def meta_train(
             "val_auc": result.val_auc,
             "train": config.to_json(),
         }
-        result.checkpoint = save_tensors(out / CHECKPOINT_FILE, params_of(net), meta)
+        tensors = {**params_of(net), **{INNER_LR_PREFIX + k: v for k, v in (lrs or {}).items()}}
+        result.checkpoint = save_tensors(out / CHECKPOINT_FILE, tensors, meta)
         result.threshold = choice.threshold
         result.completed = True
         return result
@@ -332,8 +382,14 @@ def _record_val(
     result: MetaTrainResult,
     bar: tqdm,
     started: float,
+    lrs: dict[str, torch.Tensor] | None,
 ) -> None:
-    v = validate(net, params_of(net), ds, val, config, config.val_episodes, seed=1)
+    v = validate(net, params_of(net), ds, val, config, config.val_episodes, seed=1, lrs=lrs)
+    if lrs is not None:
+        flat = torch.cat([t.detach().reshape(-1) for t in lrs.values()])
+        writer.add_scalar("inner_lr/mean", float(flat.mean()), it)
+        writer.add_scalar("inner_lr/min", float(flat.min()), it)
+        writer.add_scalar("inner_lr/max", float(flat.max()), it)
     auc = float(np.mean(task_aucs(v)))
     pooled = pooled_auc(v)
     writer.add_scalar("val/mean_task_auc", auc, it)

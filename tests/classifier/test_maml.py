@@ -145,6 +145,40 @@ def test_fast_test_time_adaptation_equals_the_differentiable_inner_loop(arch: st
     assert after > before
 
 
+def test_per_parameter_step_sizes_scale_each_entry_and_are_meta_learned() -> None:
+    net, params = _tiny()
+    batch = _batch()
+    inner = InnerConfig(lr=0.3, reduction="mean", clip=0)
+    x = batch.support[0]
+    plain = inner_adapt(net, params, x, 1, inner)
+    same = {k: torch.full_like(v, 0.3) for k, v in params.items()}
+    for k in params:  # step sizes equal to the scalar rate change nothing
+        torch.testing.assert_close(inner_adapt(net, params, x, 1, inner, lrs=same)[k], plain[k])
+    # a step size of 0 freezes its entry; doubling one doubles that entry's step
+    lrs = {k: torch.full_like(v, 0.3) for k, v in params.items()}
+    lrs["a.weight"] = lrs["a.weight"].clone()
+    lrs["a.weight"][0, 0], lrs["a.weight"][1, 2] = 0.0, 0.6
+    out = inner_adapt(net, params, x, 1, inner, lrs=lrs)
+    step = plain["a.weight"] - params["a.weight"]
+    assert out["a.weight"][0, 0] == params["a.weight"][0, 0]
+    torch.testing.assert_close(out["a.weight"][1, 2] - params["a.weight"][1, 2], 2 * step[1, 2])
+    # the query loss after adaptation is differentiable w.r.t. the step sizes (what Meta-SGD learns)
+    leaves = {k: v.detach().clone().requires_grad_(True) for k, v in same.items()}
+    loss, _ = meta_loss(net, params, batch, 1, inner, lrs=leaves)
+    grads = torch.autograd.grad(loss, list(leaves.values()))
+    assert all(torch.isfinite(g).all() for g in grads) and any(g.abs().sum() > 0 for g in grads)
+    # and the test-time loop uses them the same way
+    images = np.random.default_rng(0).integers(0, 256, (5, 32, 32, 3), dtype=np.uint8)
+    gnet: GoalNet = build(NetConfig("sim", 8, (16,), 32), seed=3)
+    gparams = {k: v.detach() for k, v in params_of(gnet).items()}
+    glrs = {k: torch.rand_like(v) for k, v in gparams.items()}
+    cfg = InnerConfig(lr=0.2, reduction="mean", clip=80)
+    slow = inner_adapt(gnet, gparams, to_input(images), 2, cfg, lrs=glrs)
+    fast = fast_adapt(gnet, gparams, images, 2, cfg, glrs)
+    for k in gparams:
+        torch.testing.assert_close(fast[k], slow[k].detach(), rtol=1e-4, atol=1e-5)
+
+
 def test_augment_scales_brightness_and_shifts_content_within_range() -> None:
     x = torch.zeros(64, 3, 32, 32)
     x[:, :, 16, 16] = 0.5

@@ -129,3 +129,34 @@ def test_rate_schedule_applies_from_its_drop_and_may_change_on_resume(squares: P
     meta_train(squares, tmp_path, replace(cfg, iterations=12, lr_drops=()), progress=False)
     moved = load_state(tmp_path / STATE_FILE)["params"]
     assert any(not torch.equal(moved[k], v) for k, v in at_drop.items())
+
+
+def test_learned_step_sizes_train_resume_and_round_trip(squares: Path, tmp_path: Path) -> None:
+    cfg = replace(TINY, iterations=8, val_every=4, checkpoint_every=4, learn_inner_lr=True)
+    straight = meta_train(squares, tmp_path / "a", cfg, progress=False)
+    meta_train(squares, tmp_path / "b", replace(cfg, iterations=4), progress=False)
+    meta_train(squares, tmp_path / "b", cfg, progress=False)
+    a, b = load_state(tmp_path / "a" / STATE_FILE), load_state(tmp_path / "b" / STATE_FILE)
+    for k, v in a["inner_lrs"].items():
+        torch.testing.assert_close(b["inner_lrs"][k], v, rtol=0, atol=1e-6)
+        assert not torch.allclose(v, torch.full_like(v, cfg.inner_lr))  # they were learned
+    clf = FloClassifier.from_checkpoint(straight.checkpoint)
+    assert clf.lrs is not None and set(clf.lrs) == set(clf.params)
+    for k, v in a["inner_lrs"].items():
+        torch.testing.assert_close(clf.lrs[k], v)
+    # a run without learned step sizes cannot resume this state
+    with pytest.raises(CheckpointError, match="learn_inner_lr"):
+        meta_train(squares, tmp_path / "a", replace(cfg, iterations=10, learn_inner_lr=False), progress=False)
+
+
+def test_init_from_starts_at_a_checkpoints_parameters(squares: Path, tmp_path: Path) -> None:
+    first = meta_train(squares, tmp_path / "a", replace(TINY, iterations=6, val_every=0), progress=False)
+    assert first.checkpoint is not None
+    source = FloClassifier.from_checkpoint(first.checkpoint)
+    cfg = replace(TINY, iterations=6, val_every=0, meta_lr=0.0, init_from=str(first.checkpoint))
+    meta_train(squares, tmp_path / "b", cfg, progress=False)  # a zero rate keeps the initialisation
+    for k, v in load_state(tmp_path / "b" / STATE_FILE)["params"].items():
+        torch.testing.assert_close(v, source.params[k], rtol=0, atol=0)
+    other = replace(cfg, net=NetConfig("sim", 4, (32, 32), 32))
+    with pytest.raises(CheckpointError, match="network"):
+        meta_train(squares, tmp_path / "c", other, progress=False)
