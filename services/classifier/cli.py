@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
 
 from common.service import install_signal_handlers
@@ -21,10 +22,18 @@ def _dirs(args: argparse.Namespace) -> tuple[Path, Path]:
 
 
 def cmd_meta_train(args: argparse.Namespace) -> int:
+    from services.classifier.model import NetConfig
     from services.classifier.train import MetaTrainConfig, meta_train
 
     data, out = _dirs(args)
+    net = None
+    if args.filters is not None:
+        if args.filters < 1:
+            print("flo meta-train: --filters must be at least 1", file=sys.stderr)
+            return 2
+        net = replace(NetConfig.for_domain(args.domain), filters=args.filters)
     config = MetaTrainConfig(
+        net=net,
         iterations=args.iterations,
         first_order=args.first_order,
         val_every=args.val_every,
@@ -101,6 +110,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="iterations at which the Adam rate is multiplied by --lr-drop-factor (may change on resume)",
     )
     mt.add_argument("--lr-drop-factor", type=float, default=0.3)
+    mt.add_argument(
+        "--filters",
+        type=int,
+        help="filters per conv layer instead of the paper's (16 rope and navigation, 32 arrangement)",
+    )
     mt.add_argument("--vgg", help="local VGG-16 weights to initialise the first conv layer from")
     mt.add_argument(
         "--learn-inner-lr",

@@ -1,5 +1,6 @@
-"""End to end on real data: a tiny navigation dataset, `flo meta-train` for a few iterations, then the classifier
-service adapting a FLO goal from that checkpoint and scoring images with it."""
+"""End to end on real data: a tiny navigation dataset, `flo meta-train` for a few iterations (a narrow net with
+learned step sizes), then the classifier service adapting a FLO goal from that checkpoint and scoring images
+with it."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from common.dataset import Dataset
 from common.launcher import Mesh, ServiceSpec
 from common.service import request
 from services.actors.datagen.runner import generate
+from services.classifier.flo import FloClassifier
 from services.classifier.service import ClassifierConfig
 
 TINY = {
@@ -39,9 +41,14 @@ def test_meta_train_cli_then_flo_goal_over_the_bus(router, tmp_path: Path) -> No
         "3",
         "--val-every",
         "0",
+        "--filters",
+        "4",
+        "--learn-inner-lr",
     ]
     assert main(argv) == 0
-    assert (runs / "nav" / "flo.safetensors").is_file()
+    trained = FloClassifier.from_checkpoint(runs / "nav" / "flo.safetensors")
+    assert trained.net.config.filters == 4 and trained.lrs is not None  # the service adapts with these
+    assert main([*argv[:2], "--data", str(data), "--runs", str(tmp_path / "r2"), "--filters", "0"]) == 2
     ds = Dataset.open(data)
     task = ds.tasks("test")[0]
     config = ClassifierConfig(checkpoint_dir=str(runs), goals_dir=str(tmp_path / "goals"))
