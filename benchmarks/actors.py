@@ -57,12 +57,14 @@ def _wait_streaming(session: zenoh.Session, keys: list[str], timeout_s: float = 
     """Until every actor has streamed (processes take seconds to import and build their environments)."""
     counters = [StepCounter(session, key) for key in keys]
     deadline = time.monotonic() + timeout_s
-    while not all(c.steps for c in counters):
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"not every actor streamed within {timeout_s:.0f} s")
-        time.sleep(0.1)
-    for c in counters:
-        c.sub.undeclare()
+    try:
+        while not all(c.steps for c in counters):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"not every actor streamed within {timeout_s:.0f} s")
+            time.sleep(0.1)
+    finally:
+        for c in counters:
+            c.sub.undeclare()
 
 
 def measure(domain: str) -> tuple[list[float], list[float], list[float]]:
@@ -72,18 +74,20 @@ def measure(domain: str) -> tuple[list[float], list[float], list[float]]:
     ]
     raw, one, two = [], [], []
     loop = RawLoop(domain)
-    with (
-        Mesh(specs, listen=(free_tcp_endpoint(),), procs=True) as mesh,
-        zenoh.open(mesh.client_bus.to_zenoh()) as s,
-    ):
-        keys = mesh.client_bus.keys
-        _wait_streaming(s, [keys.rollouts(f"bench{i}") for i in range(len(specs))])
-        for _ in range(ROUNDS):
-            time.sleep(IDLE_S)
-            raw.append(loop.rate(WINDOW_S))
-            one.append(StepCounter(s, keys.rollouts("bench0")).rate())
-            two.append(StepCounter(s, keys.rollouts()).rate())
-    loop.close()
+    try:
+        with (
+            Mesh(specs, listen=(free_tcp_endpoint(),), procs=True) as mesh,
+            zenoh.open(mesh.client_bus.to_zenoh()) as s,
+        ):
+            keys = mesh.client_bus.keys
+            _wait_streaming(s, [keys.rollouts(f"bench{i}") for i in range(len(specs))])
+            for _ in range(ROUNDS):
+                time.sleep(IDLE_S)
+                raw.append(loop.rate(WINDOW_S))
+                one.append(StepCounter(s, keys.rollouts("bench0")).rate())
+                two.append(StepCounter(s, keys.rollouts()).rate())
+    finally:
+        loop.close()
     return raw, one, two
 
 

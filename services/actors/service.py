@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,7 +34,7 @@ MAX_EVAL_ROLLOUTS = 256
 MAX_CHUNK_STEPS = 1024  # 12.6 MB of 64x64 images, well inside the codec's limits
 MAX_EVAL_STEPS = 64
 # Per-step info entries worth streaming and returning (scalars only; images and states travel separately).
-METRIC_KEYS = ("success", "rope_distance", "relation_distance", "target_distance")
+METRIC_KEYS = ("success", "rope_distance", "goal_distance", "target_distance")
 
 
 @dataclass
@@ -120,7 +121,8 @@ class ActorService(Service):
             _Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))
         ]
         self.eval_env = gymnasium.make(DOMAINS[cfg.domain]).unwrapped
-        self.rng = np.random.default_rng([cfg.seed, hash(self.instance) % (1 << 31)])
+        # crc32, not hash(): str hashes differ between processes, and actors run as processes
+        self.rng = np.random.default_rng([cfg.seed, zlib.crc32(self.instance.encode())])
         self.policy = Policy(self.slots[0].env.action_space, self.rng)
         for slot in self.slots:
             slot.env.action_space.seed(int(self.rng.integers(1 << 31)))
@@ -307,7 +309,11 @@ _SCALARS = (float, int, bool, np.floating, np.integer, np.bool_)
 
 def _metrics(info: dict[str, Any]) -> dict[str, float]:
     # isinstance, not np.ndim: this runs every step, and np.ndim costs ~1% of a navigation step
-    return {k: float(v) for k in METRIC_KEYS if isinstance(v := info.get(k), _SCALARS)}
+    return {
+        k: float(v)
+        for k in METRIC_KEYS
+        if isinstance(v := info.get(k), _SCALARS) or (isinstance(v, np.ndarray) and v.ndim == 0)
+    }
 
 
 SERVICE = ActorService

@@ -22,16 +22,27 @@ def _dirs(args: argparse.Namespace) -> tuple[Path, Path]:
 
 
 def cmd_meta_train(args: argparse.Namespace) -> int:
+    from common.dataset import Dataset
+    from services.classifier.checkpoint import CheckpointError
     from services.classifier.model import NetConfig
     from services.classifier.train import MetaTrainConfig, meta_train
 
     data, out = _dirs(args)
-    net = None
+    try:
+        domain = Dataset.open(data).domain
+    except ValueError as exc:  # DatasetError
+        print(f"flo meta-train: {exc}", file=sys.stderr)
+        return 2
+    if domain != args.domain:
+        print(f"flo meta-train: {data} is a {domain} dataset, not {args.domain}", file=sys.stderr)
+        return 2
+    net = None  # the paper's net for the domain, as meta_train builds it
     if args.filters is not None:
         if args.filters < 1:
             print("flo meta-train: --filters must be at least 1", file=sys.stderr)
             return 2
-        net = replace(NetConfig.for_domain(args.domain), filters=args.filters)
+        paper = NetConfig.for_domain(domain)
+        net = None if args.filters == paper.filters else replace(paper, filters=args.filters)
     config = MetaTrainConfig(
         net=net,
         iterations=args.iterations,
@@ -51,7 +62,11 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
     )
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
-    result = meta_train(data, out, config, stop_event=stop, progress=True)
+    try:
+        result = meta_train(data, out, config, stop_event=stop, progress=True)
+    except CheckpointError as exc:  # a state or --init-from checkpoint this run cannot use
+        print(f"flo meta-train: {exc}", file=sys.stderr)
+        return 2
     if not result.completed:
         print(f"stopped at iteration {result.iteration}; rerun the same command to resume", file=sys.stderr)
         return 1

@@ -98,10 +98,15 @@ class FloClassifier:
         lrs = {k[len(INNER_LR_PREFIX) :]: v for k, v in tensors.items() if k.startswith(INNER_LR_PREFIX)}
         tensors = {k: v for k, v in tensors.items() if not k.startswith(INNER_LR_PREFIX)}
         expected = set(dict(net.named_parameters()))
-        if set(tensors) != expected or (lrs and set(lrs) != expected):
+        if set(tensors) != expected:
             raise ValueError(
                 f"{path}: parameter names {sorted(tensors)} do not match the net {sorted(expected)}"
             )
+        if lrs and set(lrs) != expected:
+            raise ValueError(f"{path}: step sizes for {sorted(lrs)}, but the net has {sorted(expected)}")
+        bad = [k for k, v in lrs.items() if v.shape != tensors[k].shape]
+        if bad:
+            raise ValueError(f"{path}: step sizes of {bad} are not shaped like their parameters")
         net.load_state_dict(tensors, strict=False)
         net.eval().requires_grad_(False)
         return cls(

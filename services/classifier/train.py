@@ -51,6 +51,7 @@ RESUMABLE_CHANGES = {
     "num_threads",
     "until_auc",
     "test_steps",
+    "init_from",  # read only when a run starts, never on resume
 }
 
 
@@ -213,7 +214,11 @@ def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, n
 
 
 def _init_from(
-    path: str | Path, net: GoalNet, net_cfg: NetConfig, lrs: dict[str, torch.Tensor] | None
+    path: str | Path,
+    net: GoalNet,
+    net_cfg: NetConfig,
+    inner: InnerConfig,
+    lrs: dict[str, torch.Tensor] | None,
 ) -> None:
     """Start from a checkpoint's parameters (and step sizes, when both it and this run have them)."""
     clf = FloClassifier.from_checkpoint(path)
@@ -222,6 +227,10 @@ def _init_from(
             f"{path} holds network {json.dumps(asdict(clf.net.config))}, this run builds "
             f"{json.dumps(asdict(net_cfg))}"
         )
+    if clf.lrs is not None and lrs is None:
+        log.warning("%s has learned step sizes; this run adapts with the scalar inner rate instead", path)
+    if clf.inner != inner:
+        log.warning("%s was meta-trained with inner loop %s, this run uses %s", path, clf.inner, inner)
     with torch.no_grad():
         for k, p in net.named_parameters():
             p.copy_(clf.params[k])
@@ -253,8 +262,6 @@ def meta_train(
     lrs: dict[str, torch.Tensor] | None = None
     if config.learn_inner_lr:
         lrs = {k: torch.full_like(p, config.inner_lr, requires_grad=True) for k, p in net.named_parameters()}
-    if config.init_from is not None:
-        _init_from(config.init_from, net, net_cfg, lrs)
     opt = torch.optim.Adam([*net.parameters(), *(lrs or {}).values()], lr=config.meta_lr)
     rng = np.random.default_rng(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
@@ -273,6 +280,8 @@ def meta_train(
         gen.set_state(saved["torch_rng"])
         start = int(saved["iteration"])
         log.info("resuming %s at iteration %d", out, start)
+    elif config.init_from is not None:
+        _init_from(config.init_from, net, net_cfg, config.inner, lrs)
 
     def save(iteration: int) -> None:
         save_state(

@@ -134,6 +134,9 @@ def test_rollouts_are_reproducible_across_episodes_under_a_seed(router, session:
             chunks = receive_chunks(sub, 71, timeout=10)
         steps = [st for c in chunks for st in c.steps()]
         assert len(steps) == 71 and sum(st.step == 0 for st in steps) == 3
+        episodes = np.array([st.episode for st in steps])
+        first, second = (np.stack([st.state for st in steps if st.episode == e]) for e in episodes[[0, 31]])
+        assert not np.array_equal(first, second)  # the generator carried on: a new layout, not a replay
         return np.stack([st.state for st in steps]), np.stack([st.image for st in steps])
 
     (s1, i1), (s2, i2), (s3, _) = states(4), states(4), states(5)

@@ -49,6 +49,7 @@ def test_meta_train_cli_then_flo_goal_over_the_bus(router, tmp_path: Path) -> No
     trained = FloClassifier.from_checkpoint(runs / "nav" / "flo.safetensors")
     assert trained.net.config.filters == 4 and trained.lrs is not None  # the service adapts with these
     assert main([*argv[:2], "--data", str(data), "--runs", str(tmp_path / "r2"), "--filters", "0"]) == 2
+    assert main(["meta-train", "rope", "--data", str(data), "--runs", str(tmp_path / "r2")]) == 2  # a nav set
     ds = Dataset.open(data)
     task = ds.tasks("test")[0]
     config = ClassifierConfig(checkpoint_dir=str(runs), goals_dir=str(tmp_path / "goals"))

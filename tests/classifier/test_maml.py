@@ -160,6 +160,7 @@ def test_per_parameter_step_sizes_scale_each_entry_and_are_meta_learned() -> Non
     lrs["a.weight"][0, 0], lrs["a.weight"][1, 2] = 0.0, 0.6
     out = inner_adapt(net, params, x, 1, inner, lrs=lrs)
     step = plain["a.weight"] - params["a.weight"]
+    assert step[1, 2] != 0
     assert out["a.weight"][0, 0] == params["a.weight"][0, 0]
     torch.testing.assert_close(out["a.weight"][1, 2] - params["a.weight"][1, 2], 2 * step[1, 2])
     # the query loss after adaptation is differentiable w.r.t. the step sizes (what Meta-SGD learns)

@@ -150,13 +150,20 @@ def test_learned_step_sizes_train_resume_and_round_trip(squares: Path, tmp_path:
 
 
 def test_init_from_starts_at_a_checkpoints_parameters(squares: Path, tmp_path: Path) -> None:
-    first = meta_train(squares, tmp_path / "a", replace(TINY, iterations=6, val_every=0), progress=False)
+    cfg = replace(TINY, iterations=6, val_every=0, learn_inner_lr=True)
+    first = meta_train(squares, tmp_path / "a", cfg, progress=False)
     assert first.checkpoint is not None
     source = FloClassifier.from_checkpoint(first.checkpoint)
-    cfg = replace(TINY, iterations=6, val_every=0, meta_lr=0.0, init_from=str(first.checkpoint))
+    assert source.lrs is not None
+    cfg = replace(cfg, meta_lr=0.0, init_from=str(first.checkpoint))
     meta_train(squares, tmp_path / "b", cfg, progress=False)  # a zero rate keeps the initialisation
-    for k, v in load_state(tmp_path / "b" / STATE_FILE)["params"].items():
+    state = load_state(tmp_path / "b" / STATE_FILE)
+    for k, v in state["params"].items():
         torch.testing.assert_close(v, source.params[k], rtol=0, atol=0)
+        torch.testing.assert_close(state["inner_lrs"][k], source.lrs[k], rtol=0, atol=0)
     other = replace(cfg, net=NetConfig("sim", 4, (32, 32), 32))
     with pytest.raises(CheckpointError, match="network"):
         meta_train(squares, tmp_path / "c", other, progress=False)
+    # a resumed run does not read its init checkpoint again, so it may be gone
+    first.checkpoint.unlink()
+    assert meta_train(squares, tmp_path / "b", replace(cfg, iterations=8), progress=False).iteration == 8
