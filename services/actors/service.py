@@ -66,6 +66,12 @@ class _Slot:
     obs: Any = None
 
 
+def instance_rng(seed: int, instance: str) -> np.random.Generator:
+    """An actor instance's generator: the same in every process for the same seed and instance name."""
+    # crc32, not hash(): str hashes are salted per process, and actors run as processes
+    return np.random.default_rng([seed, zlib.crc32(instance.encode())])
+
+
 class Policy:
     """What the actor acts with: random until the learner publishes weights."""
 
@@ -121,8 +127,7 @@ class ActorService(Service):
             _Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))
         ]
         self.eval_env = gymnasium.make(DOMAINS[cfg.domain]).unwrapped
-        # crc32, not hash(): str hashes differ between processes, and actors run as processes
-        self.rng = np.random.default_rng([cfg.seed, zlib.crc32(self.instance.encode())])
+        self.rng = instance_rng(cfg.seed, self.instance)
         self.policy = Policy(self.slots[0].env.action_space, self.rng)
         for slot in self.slots:
             slot.env.action_space.seed(int(self.rng.integers(1 << 31)))

@@ -145,6 +145,22 @@ def test_rollouts_are_reproducible_across_episodes_under_a_seed(router, session:
     assert s1.shape == s3.shape and not np.array_equal(s1, s3)
 
 
+def test_an_instance_draws_the_same_numbers_in_every_process() -> None:
+    # str hashes are salted per process (PYTHONHASHSEED): seeding from hash() would differ between runs
+    code = "from services.actors.service import instance_rng; print(instance_rng(3, 'a1').integers(1 << 31))"
+    draws = {
+        subprocess.run(
+            [sys.executable, "-c", code],
+            env={**os.environ, "PYTHONHASHSEED": str(salt)},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        for salt in (1, 2)
+    }
+    assert len(draws) == 1
+
+
 def test_actor_acts_with_the_published_policy_version(nav_actor) -> None:
     bus, s = nav_actor
     sub = s.declare_subscriber(bus.keys.rollouts("a1"), zenoh.handlers.FifoChannel(8))
