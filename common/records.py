@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 import types
 import typing
 from dataclasses import dataclass, field
@@ -182,9 +183,14 @@ class ChunkBuilder:
         self.actor, self.domain, self.capacity = actor, domain, capacity
         self.columns: dict[str, np.ndarray] = {}
         self.infos: list[dict[str, float]] = []
+        self.first_added = 0.0  # time.monotonic() of the oldest row
 
     def __len__(self) -> int:
         return len(self.infos)
+
+    def age_s(self) -> float:
+        """Seconds since the oldest row was added (meaningless while empty)."""
+        return time.monotonic() - self.first_added
 
     def add(self, info: dict[str, float], **row: Any) -> None:
         """One step: every name of ``CHUNK_COLUMNS`` as a keyword, with the same shapes and dtypes each time."""
@@ -198,6 +204,8 @@ class ChunkBuilder:
                 self.columns[name] = np.empty((self.capacity, *value.shape), dtype)
         for name in CHUNK_COLUMNS:
             self.columns[name][i] = row[name]
+        if i == 0:
+            self.first_added = time.monotonic()
         self.infos.append(info)
 
     def encode(self, seq: int) -> bytes:

@@ -5,8 +5,8 @@ Per instance:
 - ``flo/rollouts/<instance>``: :class:`~common.records.RolloutChunk` s of consecutive steps, BLOCK, with a
   per-instance ``seq`` that increases by one per chunk, so a consumer can tell a gap. A chunk goes out when
   it holds ``chunk_steps`` steps, when an episode ends, or once its first step is ``chunk_ms`` old (checked
-  between steps and before an evaluation), whichever comes first. Episodes run only while someone subscribes (Zenoh's matching status), so an idle mesh costs
-  nothing.
+  between steps and before an evaluation), whichever comes first. Episodes run only while someone
+  subscribes (Zenoh's matching status), so an idle mesh costs nothing.
 - ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy;
   every step reports the version it was acted with (version 0 is uniform random actions).
 - ``flo/actors/evaluate`` (any instance) and ``flo/actors/<instance>/evaluate``: roll out given action sequences
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 import zlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -120,7 +119,7 @@ class ActorService(Service):
         if cfg.domain not in DOMAINS:
             raise ValueError(f"unknown domain {cfg.domain!r}; expected one of {sorted(DOMAINS)}")
         if not (1 <= cfg.chunk_steps <= MAX_CHUNK_STEPS) or cfg.chunk_ms < 0:
-            # a larger chunk's image column would pass the codec's size limits: every consumer would refuse it
+            # a larger chunk's image column would exceed the codec's size limits: every consumer would refuse it
             raise ValueError(f"chunk_steps must be in [1, {MAX_CHUNK_STEPS}] and chunk_ms >= 0")
         # Environments are built here, in the thread that runs them: a GL context is current on one thread.
         self.slots = [
@@ -133,7 +132,6 @@ class ActorService(Service):
             slot.env.action_space.seed(int(self.rng.integers(1 << 31)))
         self.seq = 0
         self.pending = ChunkBuilder(self.instance, cfg.domain, cfg.chunk_steps)
-        self.pending_since = 0.0
         self.episodes = 0
         self.next_slot = 0
         space = self.slots[0].env.action_space
@@ -197,13 +195,10 @@ class ActorService(Service):
     def _publish(
         self, slot: _Slot, obs: Any, info: dict[str, Any], action: np.ndarray, term: bool, trunc: bool
     ) -> None:
-        image = obs if self.obs_is_image else info["image"]
-        if not len(self.pending):
-            self.pending_since = time.monotonic()
         self.pending.add(
             episode=slot.episode,
             step=slot.step,
-            image=image,
+            image=self._image(obs, info),
             obs=self.no_obs if self.obs_is_image else obs,
             action=action,
             state=info["state"],
@@ -217,9 +212,7 @@ class ActorService(Service):
 
     def _chunk_due(self) -> bool:
         """Steps are waiting and the first of them is ``chunk_ms`` old."""
-        return (
-            bool(len(self.pending)) and (time.monotonic() - self.pending_since) * 1000 >= self.config.chunk_ms
-        )
+        return bool(len(self.pending)) and self.pending.age_s() * 1000 >= self.config.chunk_ms
 
     def _flush(self) -> None:
         if not len(self.pending):

@@ -213,6 +213,13 @@ def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, n
         raise CheckpointError(f"cannot resume with changed settings {bad}; use another out_dir")
 
 
+def _copy_into(targets: dict[str, torch.Tensor], values: dict[str, torch.Tensor]) -> None:
+    """Overwrite each of ``targets`` (trainable leaves) in place with the same-named tensor of ``values``."""
+    with torch.no_grad():
+        for k, t in targets.items():
+            t.copy_(values[k])
+
+
 def _init_from(
     path: str | Path,
     net: GoalNet,
@@ -231,12 +238,9 @@ def _init_from(
         log.warning("%s has learned step sizes; this run adapts with the scalar inner rate instead", path)
     if clf.inner != inner:
         log.warning("%s was meta-trained with inner loop %s, this run uses %s", path, clf.inner, inner)
-    with torch.no_grad():
-        for k, p in net.named_parameters():
-            p.copy_(clf.params[k])
-        if lrs is not None and clf.lrs is not None:
-            for k, step_size in lrs.items():
-                step_size.copy_(clf.lrs[k])
+    _copy_into(dict(net.named_parameters()), clf.params)
+    if lrs is not None and clf.lrs is not None:
+        _copy_into(lrs, clf.lrs)
     log.info("initialised from %s (iteration %s)", path, clf.meta.get("iteration"))
 
 
@@ -272,9 +276,7 @@ def meta_train(
         _check_resume(saved, config, ds, net_cfg)
         net.load_state_dict(saved["params"])
         if lrs is not None:
-            with torch.no_grad():
-                for k, step_size in lrs.items():
-                    step_size.copy_(saved["inner_lrs"][k])
+            _copy_into(lrs, saved["inner_lrs"])
         opt.load_state_dict(saved["optimizer"])
         rng.bit_generator.state = json.loads(saved["numpy_rng"])
         gen.set_state(saved["torch_rng"])
