@@ -1,0 +1,45 @@
+"""What each domain is, in one MuJoCo-free place: names, env ids, image shape, streamed metrics, the
+negatives rule of its tasks, and (in the submodules) its goal predicates and distances, in pure numpy.
+
+Envs, datagen, the classifier's oracles and the planner's cost all read these; nothing here imports
+``mujoco``, ``gymnasium`` or ``torch``, so a service that only checks a domain name stays light.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+IMAGE_SIZE = 64
+IMAGE_SHAPE = (IMAGE_SIZE, IMAGE_SIZE, 3)
+"""Every image on the bus and in a dataset: uint8 RGB [64, 64, 3]."""
+
+
+@dataclass(frozen=True)
+class Domain:
+    name: str
+    env_id: str
+    """The gymnasium id the actors register (``flo/<Name>-v0``)."""
+    metrics: tuple[str, ...]
+    """Per-step scalar ``info`` entries worth streaming and returning."""
+    other_positives_are_negatives: bool
+    """Whether a task's failures include the positives of the other tasks of its split (exclusive concepts)."""
+
+
+DOMAINS: dict[str, Domain] = {
+    d.name: d
+    for d in (
+        Domain("rope", "flo/Rope-v0", ("success", "rope_distance"), True),
+        Domain("arrange", "flo/Arrange-v0", ("success", "goal_distance"), False),
+        Domain("nav", "flo/Navigate-v0", ("success", "target_distance"), True),
+    )
+}
+NAMES = tuple(DOMAINS)
+METRIC_KEYS = tuple(dict.fromkeys(k for d in DOMAINS.values() for k in d.metrics))
+"""Every domain's streamed metric names, once each."""
+
+
+def domain(name: object) -> Domain:
+    """The domain called ``name``; a ValueError naming the known ones otherwise."""
+    if not isinstance(name, str) or name not in DOMAINS:
+        raise ValueError(f"unknown domain {name!r}; expected one of {list(NAMES)}")
+    return DOMAINS[name]
