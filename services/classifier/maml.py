@@ -25,9 +25,9 @@ class InnerConfig:
     """How a classifier is adapted to K positives."""
 
     lr: float = 0.2
-    """Inner step size. FACTS.md gives the authors' 1.0 on a summed loss, "about 0.2 on a mean loss"; with
-    our nets 1.0 on the sum diverged on a toy dataset (query loss 13 at the first step, then chance) while
-    0.2 on the mean learned, so the mean form is the default."""
+    """Inner step size. The authors use 1.0 on a summed loss, about 0.2 on a mean loss; with our nets 1.0 on
+    the sum diverged on a toy dataset (query loss 13 at the first step, then chance) while 0.2 on the mean
+    learned, so the mean form is the default (docs/design-notes.md, "Goal classifier")."""
     reduction: str = "mean"
     """'sum' or 'mean' over the support images of the inner cross-entropy."""
     clip: float = 80.0

@@ -57,7 +57,8 @@ RESUMABLE_CHANGES = {
 
 @dataclass(frozen=True)
 class MetaTrainConfig:
-    """Meta-training settings; defaults follow the authors' code (shared/FACTS.md)."""
+    """Meta-training settings; defaults follow the authors' code, departures are measured (both in
+    docs/design-notes.md, "Goal classifier")."""
 
     iterations: int = 50_000
     """Meta-iterations (Adam steps on the initial parameters)."""
