@@ -7,16 +7,13 @@
 - Training state (resume after an interrupt): ``torch.save`` of a dict of tensors and plain values, read
   back with ``torch.load(weights_only=True)``; RNG states that are not tensors are stored as JSON strings.
 
-Every write goes to a temporary file in the destination's directory and is moved into place with
-``os.replace``, so a crash mid-write leaves the previous file intact.
+Every write goes through ``common.files.atomic_path``: a temporary file in the destination's directory,
+moved into place with ``os.replace``, so a crash mid-write leaves the previous file intact.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +21,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from torch import Tensor
+
+from common.files import atomic_path
 
 FORMAT = "flo-classifier"
 FORMAT_VERSION = 1
@@ -34,29 +33,15 @@ class CheckpointError(ValueError):
     """A file is not a checkpoint this code can read."""
 
 
-def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
-    """Call ``write(tmp_path)`` then move the result onto ``path`` in one step."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
 def save_tensors(
     path: str | Path, tensors: dict[str, Tensor], meta: dict[str, Any], kind: str = FORMAT
 ) -> Path:
     """Tensors plus a JSON metadata document in one safetensors file."""
     doc = {"format": kind, "format_version": FORMAT_VERSION, **meta}
     flat = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in tensors.items()}
-    return atomic_write(path, lambda tmp: save_file(flat, tmp, metadata={META_KEY: json.dumps(doc)}))
+    with atomic_path(path) as tmp:
+        save_file(flat, tmp, metadata={META_KEY: json.dumps(doc)})
+    return Path(path)
 
 
 def load_tensors(path: str | Path, kind: str = FORMAT) -> tuple[dict[str, Tensor], dict[str, Any]]:
@@ -82,7 +67,9 @@ def load_tensors(path: str | Path, kind: str = FORMAT) -> tuple[dict[str, Tensor
 
 def save_state(path: str | Path, state: dict[str, Any]) -> Path:
     """Training state for resuming (tensors, numbers, strings, nested dicts/lists of those)."""
-    return atomic_write(path, lambda tmp: torch.save(state, tmp))
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    return Path(path)
 
 
 def load_state(path: str | Path) -> dict[str, Any]:

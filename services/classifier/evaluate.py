@@ -18,6 +18,7 @@ import numpy as np
 from sklearn.metrics import roc_auc_score, roc_curve
 
 from common.dataset import Dataset, Task
+from common.files import atomic_path
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, PixelMetric, oracle_for
 from services.classifier.episodes import Episode, EpisodeSampler, gather
 from services.classifier.flo import FloClassifier
@@ -115,11 +116,10 @@ def plot_roc(results: dict[str, EpisodeScores], out_png: str | Path, title: str)
     ax.set(xlabel="false-positive rate", ylabel="true-positive rate", title=title, xlim=(0, 1), ylim=(0, 1))
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png)
+    with atomic_path(out_png, suffix=".png") as tmp:  # savefig takes the format from the name
+        fig.savefig(tmp)
     plt.close(fig)
-    return out_png
+    return Path(out_png)
 
 
 def eval_classifier(

@@ -11,9 +11,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
+from services.classifier import checkpoint
 from services.classifier.checkpoint import (
     CheckpointError,
-    atomic_write,
     load_state,
     load_tensors,
     save_state,
@@ -97,15 +97,16 @@ def test_training_state_round_trips_through_weights_only_load(tmp_path: Path) ->
     assert rng2.integers(1 << 30) == rng.integers(1 << 30)
 
 
-def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path: Path) -> None:
-    target = tmp_path / "x.bin"
-    target.write_bytes(b"old")
+def test_a_failed_save_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    target = tmp_path / "x.safetensors"
+    save_tensors(target, {"w": torch.ones(2)}, {})
 
-    def fail(tmp: str) -> None:
-        Path(tmp).write_bytes(b"half")
+    def fail(tensors: object, filename: str | Path, metadata: object = None) -> None:
+        Path(filename).write_bytes(b"half")
         raise RuntimeError("disk full")
 
+    monkeypatch.setattr(checkpoint, "save_file", fail)
     with pytest.raises(RuntimeError):
-        atomic_write(target, fail)
-    assert target.read_bytes() == b"old"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.bin"]
+        save_tensors(target, {"w": torch.zeros(2)}, {})
+    assert load_tensors(target)[0]["w"].tolist() == [1.0, 1.0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.safetensors"]
