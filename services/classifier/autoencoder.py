@@ -24,10 +24,12 @@ from services.classifier.checkpoint import load_tensors, save_tensors
 from services.classifier.model import to_input
 
 AE_FORMAT = "flo-autoencoder"
+CODE = 50
+"""Size of the latent code."""
 
 
 class Autoencoder(nn.Module):
-    def __init__(self, image_size: int = 64, code: int = 50) -> None:
+    def __init__(self, image_size: int = 64) -> None:
         super().__init__()
         self.image_size = image_size
         self.target_size = image_size // 2
@@ -44,10 +46,10 @@ class Autoencoder(nn.Module):
             nn.ReLU(),
             nn.Linear(200, 100),
             nn.ReLU(),
-            nn.Linear(100, code),
+            nn.Linear(100, CODE),
         )
         self.decoder = nn.Sequential(
-            nn.Linear(code, 100),
+            nn.Linear(CODE, 100),
             nn.ReLU(),
             nn.Linear(100, 200),
             nn.ReLU(),
@@ -64,13 +66,13 @@ class Autoencoder(nn.Module):
         return F.avg_pool2d(x, 2)
 
 
-def encode(ae: Autoencoder, images: np.ndarray, batch: int = 256) -> np.ndarray:
-    """50-d codes (float32 [N,50]) of uint8 images [N,H,W,3]."""
+def encode(ae: Autoencoder, images: np.ndarray) -> np.ndarray:
+    """Codes (float32 [N,CODE]) of uint8 images [N,H,W,3], 256 at a time."""
     out = []
     with torch.inference_mode():
-        for i in range(0, len(images), batch):
-            out.append(ae.encoder(to_input(images[i : i + batch])).numpy())
-    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 50), np.float32)
+        for i in range(0, len(images), 256):
+            out.append(ae.encoder(to_input(images[i : i + 256])).numpy())
+    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, CODE), np.float32)
 
 
 def reconstruction_mse(ae: Autoencoder, images: np.ndarray) -> float:
@@ -98,9 +100,9 @@ class AEConfig:
     """torch intra-op threads (the machines are shared)."""
 
 
-def training_images(ds: Dataset, split: str = "train") -> np.ndarray:
-    """Indices of every image of a split: its tasks' positives and negatives and its pool."""
-    parts = [ds.pool(split)] + [np.concatenate([t.positives, t.negatives]) for t in ds.tasks(split)]
+def training_images(ds: Dataset) -> np.ndarray:
+    """Indices of every image of the train split: its tasks' positives and negatives and its pool."""
+    parts = [ds.pool("train")] + [np.concatenate([t.positives, t.negatives]) for t in ds.tasks("train")]
     return np.unique(np.concatenate(parts).astype(np.int64))
 
 

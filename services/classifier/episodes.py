@@ -67,24 +67,20 @@ class EpisodeSampler:
         picks = rng.choice(len(self.tasks), size, replace=len(self.tasks) < size)
         return [self.train_episode(self.tasks[int(i)], query_positives, query_negatives, rng) for i in picks]
 
-    def eval_episode(
-        self, task: Task, rng: np.random.Generator, negatives_per_positive: float = 1.0
-    ) -> Episode:
-        """K random support positives; query: all other positives and a balanced sample of negatives."""
+    def eval_episode(self, task: Task, rng: np.random.Generator) -> Episode:
+        """K random support positives; query: all other positives and as many negatives (fewer when the task
+        has fewer)."""
         pos = rng.permutation(task.positives)
         support, qpos = pos[: self.k_shot], pos[self.k_shot :]
         neg = self.negatives(task)
-        n_neg = min(len(neg), max(1, round(len(qpos) * negatives_per_positive)))
+        n_neg = min(len(neg), max(1, len(qpos)))
         qneg = rng.choice(neg, n_neg, replace=False)
         query = np.concatenate([qpos, qneg])
         labels = np.concatenate([np.ones(len(qpos), np.int64), np.zeros(n_neg, np.int64)])
         return Episode(task.task_id, support, query, labels)
 
-    def eval_episodes(
-        self, rng: np.random.Generator, per_task: int = 1, max_tasks: int | None = None
-    ) -> list[Episode]:
-        tasks = self.tasks if max_tasks is None else self.tasks[:max_tasks]
-        return [self.eval_episode(t, rng) for t in tasks for _ in range(per_task)]
+    def eval_episodes(self, rng: np.random.Generator, per_task: int = 1) -> list[Episode]:
+        return [self.eval_episode(t, rng) for t in self.tasks for _ in range(per_task)]
 
 
 def gather(images: np.ndarray, indices: np.ndarray) -> np.ndarray:

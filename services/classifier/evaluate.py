@@ -122,19 +122,21 @@ def plot_roc(results: dict[str, EpisodeScores], out_png: str | Path, title: str)
     return Path(out_png)
 
 
+EPISODES_PER_TASK = 3
+"""Episodes drawn from each test (and validation) task."""
+
+
 def eval_classifier(
     domain: str,
     checkpoint: str | Path,
     dataset_dir: str | Path,
     seed: int = 0,
     out_png: str | Path | None = None,
-    ae_checkpoint: str | Path | None = None,
-    episodes_per_task: int = 3,
     include_oracle: bool = True,
 ) -> list[EvalRow]:
-    """Rows for FLO, pixel distance, the autoencoder (when ``ae_checkpoint`` is given, or ``ae.safetensors``
-    sits beside ``checkpoint``) and, for rope and arrangement, the state oracle; writes ROC curves to
-    ``out_png`` (default ``<checkpoint>-roc.png``)."""
+    """Rows for FLO, pixel distance, the autoencoder (when ``ae.safetensors`` sits beside ``checkpoint``)
+    and, for rope and arrangement, the state oracle; writes ROC curves to ``out_png`` (default
+    ``<checkpoint>-roc.png``)."""
     ds = Dataset.open(dataset_dir)
     if ds.domain != domain:
         raise ValueError(f"{dataset_dir} is a {ds.domain} dataset, not {domain}")
@@ -147,21 +149,17 @@ def eval_classifier(
         )
     k = int(clf.meta["train"]["k_shot"])
     metrics: dict[str, GoalMetric] = {"flo": FloMetric(clf), "pixel": PixelMetric()}
-    ae_path = (
-        Path(ae_checkpoint) if ae_checkpoint is not None else Path(checkpoint).with_name("ae.safetensors")
-    )
+    ae_path = Path(checkpoint).with_name("ae.safetensors")
     if ae_path.exists():
         from services.classifier.autoencoder import load_autoencoder
 
         metrics["ae"] = AEMetric(load_autoencoder(ae_path)[0])
-    elif ae_checkpoint is not None:
-        raise FileNotFoundError(ae_path)
 
     test = EpisodeSampler(ds, ds.tasks("test"), k)
     val = EpisodeSampler(ds, ds.tasks("val"), k)
     all_tasks = {t.task_id: t for t in test.tasks + val.tasks}
-    test_eps = test.eval_episodes(np.random.default_rng([seed, 1]), episodes_per_task)
-    val_eps = val.eval_episodes(np.random.default_rng([seed, 2]), episodes_per_task)
+    test_eps = test.eval_episodes(np.random.default_rng([seed, 1]), EPISODES_PER_TASK)
+    val_eps = val.eval_episodes(np.random.default_rng([seed, 2]), EPISODES_PER_TASK)
 
     rows, results = [], {}
     for name, metric in metrics.items():

@@ -61,15 +61,19 @@ def fast_adapt(
     return {k: p.detach() for k, p in zip(names, cur, strict=True)}
 
 
-def goal_probs(net: GoalNet, params: Params, images: np.ndarray | Tensor, batch: int = 256) -> np.ndarray:
+SCORE_BATCH = 256
+"""Images per forward pass when scoring."""
+
+
+def goal_probs(net: GoalNet, params: Params, images: np.ndarray | Tensor) -> np.ndarray:
     """P(goal) for uint8 images [N,H,W,3] as float32 [N]."""
     n = len(images)
     out = np.empty(n, dtype=np.float32)
     with torch.inference_mode():
-        for i in range(0, n, batch):
-            x = _fast(net.prepare(to_input(images[i : i + batch])))
+        for i in range(0, n, SCORE_BATCH):
+            x = _fast(net.prepare(to_input(images[i : i + SCORE_BATCH])))
             logits = functional_call(net, params, (x,), {"prepared": True})
-            out[i : i + batch] = torch.softmax(logits, dim=1)[:, 1].numpy()
+            out[i : i + SCORE_BATCH] = torch.softmax(logits, dim=1)[:, 1].numpy()
     return out
 
 
@@ -134,7 +138,3 @@ class FloClassifier:
     def reward(self, probs: np.ndarray) -> np.ndarray:
         """Sec. 4.2: 0 below the threshold, the probability above it."""
         return thresholded_reward(probs, self.threshold)
-
-    def fires(self, probs: np.ndarray) -> np.ndarray:
-        """Whether each image is classified as the goal (probability at or above the threshold)."""
-        return np.asarray(probs) >= self.threshold

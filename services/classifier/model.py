@@ -17,7 +17,6 @@ treats their parameters as a plain ``dict[str, Tensor]`` and runs them with
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -204,13 +203,13 @@ def build(config: NetConfig, seed: int = 0, vgg_path: str | Path | None = None) 
     return net
 
 
-def load_vgg_conv1(path: str | Path, filters: int, key: str | None = None) -> tuple[Tensor, Tensor | None]:
+def load_vgg_conv1(path: str | Path, filters: int) -> tuple[Tensor, Tensor | None]:
     """First ``filters`` filters of VGG-16's conv1 from a local ``.safetensors`` or ``.npz`` file.
 
     Nothing is downloaded: point this at a file you have. The weight is the one tensor of shape
     [64,3,3,3] (PyTorch layout, e.g. torchvision's ``features.0.weight``) or [3,3,3,64] (TF/Keras layout,
-    transposed here), or the one named ``key``. A bias of shape [64] is taken from ``<key minus
-    'weight'>bias`` when present. VGG expects mean-subtracted inputs; ours are standardised per image (or
+    transposed here). A bias of shape [64] is taken from the weight's name with ``weight`` replaced by
+    ``bias``, when present. VGG expects mean-subtracted inputs; ours are standardised per image (or
     in [0, 1] with ``standardize="none"``), and the layer norm right after conv1 removes the scale, so the
     filters are used as they are.
     """
@@ -224,11 +223,10 @@ def load_vgg_conv1(path: str | Path, filters: int, key: str | None = None) -> tu
             arrays = {k: z[k] for k in z.files}
     else:
         raise ValueError(f"VGG weights must be .safetensors or .npz, got {path}")
-    if key is None:
-        candidates = [k for k, a in arrays.items() if a.shape in ((64, 3, 3, 3), (3, 3, 3, 64))]
-        if len(candidates) != 1:
-            raise ValueError(f"{path}: expected one [64,3,3,3] conv1 tensor, found {candidates}; pass key=")
-        key = candidates[0]
+    candidates = [k for k, a in arrays.items() if a.shape in ((64, 3, 3, 3), (3, 3, 3, 64))]
+    if len(candidates) != 1:
+        raise ValueError(f"{path}: expected one [64,3,3,3] conv1 tensor, found {candidates}")
+    key = candidates[0]
     w = np.asarray(arrays[key], dtype=np.float32)
     if w.shape == (3, 3, 3, 64):
         w = w.transpose(3, 2, 0, 1)
@@ -245,8 +243,3 @@ def load_vgg_conv1(path: str | Path, filters: int, key: str | None = None) -> tu
 def params_of(net: nn.Module) -> Params:
     """The net's parameters as a name -> tensor dict (the form MAML works on)."""
     return {k: v for k, v in net.named_parameters()}
-
-
-def count_params(params: Params | Sequence[Tensor]) -> int:
-    values = params.values() if isinstance(params, dict) else params
-    return sum(int(v.numel()) for v in values)

@@ -14,7 +14,6 @@ from safetensors.numpy import save_file
 from services.classifier.model import (
     NetConfig,
     build,
-    count_params,
     load_vgg_conv1,
     params_of,
     spatial_soft_argmax,
@@ -38,7 +37,6 @@ def test_domain_nets_map_uint8_images_to_two_logits(domain: str) -> None:
     again = build(cfg, seed=0)
     assert torch.equal(torch.random.get_rng_state(), state)
     assert all(torch.equal(a, b) for a, b in zip(params_of(net).values(), params_of(again).values()))
-    assert count_params(params_of(net)) > 1000
 
 
 def test_spatial_soft_argmax_finds_a_peak() -> None:
