@@ -86,8 +86,8 @@ def reconstruction_mse(ae: Autoencoder, images: np.ndarray) -> float:
 class AEConfig:
     """Autoencoder training settings."""
 
-    iterations: int = 20000
-    """Adam steps."""
+    iterations: int = 5_000
+    """Adam steps (``flo train-ae rope``: about 19 min on 2 threads)."""
     batch_size: int = 64
     """Images per step."""
     lr: float = 1e-3

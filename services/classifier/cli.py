@@ -1,24 +1,67 @@
 """``flo meta-train``, ``flo train-ae`` and ``flo eval-classifier``.
 
 Files go where the classifier service looks for them: ``<runs>/<domain>/flo.safetensors`` and
-``<runs>/<domain>/ae.safetensors`` (``--runs`` defaults to ``runs/classifier``)."""
+``<runs>/<domain>/ae.safetensors`` (``--runs`` defaults to ``runs/classifier``).
+
+The training flags are named (``dest``) after fields of ``MetaTrainConfig`` and ``AEConfig`` and default to
+nothing: a flag left out keeps the field's default, so each default is written once, in the dataclass.
+Those modules import torch, so they are imported only when a command runs or its ``--help`` is shown."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 import threading
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import MISSING, fields, replace
 from pathlib import Path
+from typing import Any, TypeVar
 
-from common.service import install_signal_handlers
+from common.domains import NAMES
+from common.entry import install_signal_handlers
 
-DOMAINS = ("rope", "arrange", "nav")
+T = TypeVar("T")
 
 
 def _dirs(args: argparse.Namespace) -> tuple[Path, Path]:
     data = Path(args.data or f"data/{args.domain}")
     return data, Path(args.runs) / args.domain
+
+
+def config_from_args(cls: Callable[..., T], args: argparse.Namespace, **extra: Any) -> T:
+    """``cls`` (a dataclass) from the flags given whose ``dest`` is one of its fields, plus ``extra``; every
+    other field keeps its default. Lists (``nargs``) become tuples, as the frozen configs hold them."""
+    names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in names}
+    return cls(**given, **extra)
+
+
+def _meta_train_config_cls() -> type:
+    from services.classifier.train import MetaTrainConfig
+
+    return MetaTrainConfig
+
+
+def _ae_config_cls() -> type:
+    from services.classifier.autoencoder import AEConfig
+
+    return AEConfig
+
+
+def _defaults_from(load: Callable[[], type]) -> type[argparse.HelpFormatter]:
+    """A help formatter that appends to each flag named after a field of the dataclass ``load()`` returns
+    that field's default (when it is a value worth showing: not a flag's False, None or empty)."""
+
+    class Formatter(argparse.HelpFormatter):
+        def _get_help_string(self, action: argparse.Action) -> str | None:
+            text = action.help or ""
+            defaults = {f.name: f.default for f in fields(load()) if f.default is not MISSING}
+            value = defaults.get(action.dest)
+            if action.option_strings and value is not None and value is not False and value != ():
+                text += f" (default: {value})".replace("%", "%%")
+            return text
+
+    return Formatter
 
 
 def cmd_meta_train(args: argparse.Namespace) -> int:
@@ -43,23 +86,7 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
             return 2
         paper = NetConfig.for_domain(domain)
         net = None if args.filters == paper.filters else replace(paper, filters=args.filters)
-    config = MetaTrainConfig(
-        net=net,
-        iterations=args.iterations,
-        first_order=args.first_order,
-        val_every=args.val_every,
-        checkpoint_every=args.checkpoint_every,
-        num_threads=args.threads,
-        seed=args.seed,
-        vgg_path=args.vgg,
-        until_auc=args.until_auc,
-        test_steps=args.test_steps,
-        meta_lr=args.meta_lr,
-        lr_drops=tuple(args.lr_drop_at),
-        lr_drop_factor=args.lr_drop_factor,
-        learn_inner_lr=args.learn_inner_lr,
-        init_from=args.init_from,
-    )
+    config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
     try:
@@ -80,9 +107,7 @@ def cmd_train_ae(args: argparse.Namespace) -> int:
     data, out = _dirs(args)
     stop = threading.Event()
     install_signal_handlers(stop)
-    path = train_autoencoder(
-        data, out / "ae.safetensors", AEConfig(iterations=args.iterations), stop_event=stop
-    )
+    path = train_autoencoder(data, out / "ae.safetensors", config_from_args(AEConfig, args), stop_event=stop)
     print(f"wrote {path}")
     return 0
 
@@ -100,37 +125,48 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("domain", choices=DOMAINS)
-        p.add_argument("--data", help="dataset directory (default data/<domain>)")
+        p.add_argument("domain", choices=NAMES)
+        p.add_argument("--data", default=None, help="dataset directory (default data/<domain>)")
         p.add_argument("--runs", default="runs/classifier", help="checkpoint root (default runs/classifier)")
-        p.add_argument("--seed", type=int, default=0)
 
-    mt = sub.add_parser("meta-train", help="meta-train the FLO goal classifier (resumable)")
-    common(mt)
-    mt.add_argument("--iterations", type=int, default=50_000, help="meta-iterations (authors: 50,000)")
+    def config_parser(name: str, help: str, load: Callable[[], type]) -> argparse.ArgumentParser:
+        """A subcommand whose flags default to nothing (the config's defaults apply; ``--help`` shows them)."""
+        p = sub.add_parser(
+            name, help=help, formatter_class=_defaults_from(load), argument_default=argparse.SUPPRESS
+        )
+        common(p)
+        return p
+
+    mt = config_parser("meta-train", "meta-train the FLO goal classifier (resumable)", _meta_train_config_cls)
+    mt.add_argument("--seed", type=int, help="initialisation, task sampling and augmentation")
+    mt.add_argument("--iterations", type=int, help="meta-iterations")
     mt.add_argument("--first-order", action="store_true", help="first-order MAML (default: second order)")
-    mt.add_argument("--val-every", type=int, default=500)
-    mt.add_argument("--checkpoint-every", type=int, default=500)
-    mt.add_argument("--threads", type=int, default=1, help="torch threads")
-    mt.add_argument(
-        "--test-steps", type=int, default=1, help="inner steps when adapting at validation and test time"
-    )
-    mt.add_argument("--meta-lr", type=float, default=1e-3, help="Adam learning rate (authors: 1e-3)")
+    mt.add_argument("--val-every", type=int, help="iterations between validations; 0: only at the end")
+    mt.add_argument("--checkpoint-every", type=int, help="iterations between saves of the resumable state")
+    mt.add_argument("--threads", dest="num_threads", type=int, metavar="N", help="torch threads")
+    mt.add_argument("--test-steps", type=int, help="inner steps when adapting at validation and test time")
+    mt.add_argument("--meta-lr", type=float, help="Adam learning rate")
     mt.add_argument(
         "--lr-drop-at",
+        dest="lr_drops",
         type=int,
         nargs="*",
-        default=[],
         metavar="IT",
         help="iterations at which the Adam rate is multiplied by --lr-drop-factor (may change on resume)",
     )
-    mt.add_argument("--lr-drop-factor", type=float, default=0.3)
+    mt.add_argument("--lr-drop-factor", type=float, help="factor applied at each --lr-drop-at")
     mt.add_argument(
         "--filters",
         type=int,
+        default=None,
         help="filters per conv layer instead of the paper's (16 rope and navigation, 32 arrangement)",
     )
-    mt.add_argument("--vgg", help="local VGG-16 weights to initialise the first conv layer from")
+    mt.add_argument(
+        "--vgg",
+        dest="vgg_path",
+        metavar="PATH",
+        help="local VGG-16 weights to initialise the first conv layer from",
+    )
     mt.add_argument(
         "--learn-inner-lr",
         action="store_true",
@@ -149,11 +185,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     mt.set_defaults(func=cmd_meta_train)
 
-    ae = sub.add_parser("train-ae", help="train the autoencoder baseline on the meta-training images")
-    common(ae)
-    ae.add_argument("--iterations", type=int, default=5_000)
+    ae = config_parser(
+        "train-ae", "train the autoencoder baseline on the meta-training images", _ae_config_cls
+    )
+    ae.add_argument("--seed", type=int, help="initialisation and sampling")
+    ae.add_argument("--iterations", type=int, help="Adam steps")
     ae.set_defaults(func=cmd_train_ae)
 
     ev = sub.add_parser("eval-classifier", help="few-shot ROC AUC / accuracy / FPR on held-out test tasks")
     common(ev)
+    ev.add_argument("--seed", type=int, default=0, help="which test episodes are drawn (default 0)")
     ev.set_defaults(func=cmd_eval)

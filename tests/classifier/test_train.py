@@ -1,17 +1,23 @@
 """Meta-training on a tiny real dataset: it learns (held-out tasks beat chance), resumes exactly, stops on
-request, and its checkpoint feeds the evaluation table."""
+request, and its checkpoint feeds the evaluation table. The training commands' flags default to their
+configs' defaults and the seed they accept is used."""
 
 from __future__ import annotations
 
+import argparse
+import signal
 import threading
-from dataclasses import replace
+from collections.abc import Iterator
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from services.classifier.autoencoder import AEConfig, load_autoencoder
 from services.classifier.checkpoint import CheckpointError, load_state, save_state
+from services.classifier.cli import config_from_args, register
 from services.classifier.evaluate import eval_classifier, format_table
 from services.classifier.flo import FloClassifier
 from services.classifier.model import NetConfig
@@ -140,6 +146,7 @@ def test_learned_step_sizes_train_resume_and_round_trip(squares: Path, tmp_path:
     for k, v in a["inner_lrs"].items():
         torch.testing.assert_close(b["inner_lrs"][k], v, rtol=0, atol=1e-6)
         assert not torch.allclose(v, torch.full_like(v, cfg.inner_lr))  # they were learned
+    assert straight.checkpoint is not None
     clf = FloClassifier.from_checkpoint(straight.checkpoint)
     assert clf.lrs is not None and set(clf.lrs) == set(clf.params)
     for k, v in a["inner_lrs"].items():
@@ -167,3 +174,67 @@ def test_init_from_starts_at_a_checkpoints_parameters(squares: Path, tmp_path: P
     # a resumed run does not read its init checkpoint again, so it may be gone
     first.checkpoint.unlink()
     assert meta_train(squares, tmp_path / "b", replace(cfg, iterations=8), progress=False).iteration == 8
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    return parser
+
+
+def test_meta_train_flags_default_to_the_config_and_each_sets_its_field() -> None:
+    parser = _parser()
+    assert config_from_args(MetaTrainConfig, parser.parse_args(["meta-train", "rope"])) == MetaTrainConfig()
+    assert config_from_args(AEConfig, parser.parse_args(["train-ae", "rope"])) == AEConfig()
+    argv = (
+        "--seed 3 --iterations 7 --first-order --val-every 2 --checkpoint-every 3 --threads 2 --test-steps 4"
+    )
+    argv += " --meta-lr 0.01 --lr-drop-at 5 6 --lr-drop-factor 0.5 --vgg v.npz --learn-inner-lr"
+    argv += " --init-from c.safetensors --until-auc 0.9"
+    args = parser.parse_args(["meta-train", "rope", *argv.split()])
+    assert config_from_args(MetaTrainConfig, args) == MetaTrainConfig(
+        seed=3,
+        iterations=7,
+        first_order=True,
+        val_every=2,
+        checkpoint_every=3,
+        num_threads=2,
+        test_steps=4,
+        meta_lr=0.01,
+        lr_drops=(5, 6),
+        lr_drop_factor=0.5,
+        vgg_path="v.npz",
+        learn_inner_lr=True,
+        init_from="c.safetensors",
+        until_auc=0.9,
+    )
+    # Every other meta-train flag is named after a field, so none is silently left out of the config.
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    flags = {a.dest for a in sub.choices["meta-train"]._actions if a.option_strings}
+    assert flags - {f.name for f in fields(MetaTrainConfig)} == {"help", "data", "runs", "filters"}
+    assert "(default: 50000)" in sub.choices["meta-train"].format_help()
+
+
+@pytest.fixture
+def keep_signal_handlers() -> Iterator[None]:
+    """The training commands install SIGINT/SIGTERM handlers; put pytest's back afterwards."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+@pytest.mark.usefixtures("keep_signal_handlers")
+def test_train_ae_uses_its_seed(squares: Path, tmp_path: Path) -> None:
+    weights = []
+    for seed in ("1", "2", "1"):
+        runs = tmp_path / f"seed{seed}"
+        argv = ["train-ae", "arrange", "--data", str(squares), "--runs", str(runs), "--iterations", "2"]
+        args = _parser().parse_args([*argv, "--seed", seed])
+        assert args.func(args) == 0
+        ae, meta = load_autoencoder(runs / "arrange" / "ae.safetensors")
+        assert meta["config"]["seed"] == int(seed)  # type: ignore[index]
+        weights.append(ae.state_dict())
+    one, two, again = weights
+    assert any(not torch.equal(one[k], two[k]) for k in one)
+    assert all(torch.equal(one[k], again[k]) for k in one)
