@@ -6,7 +6,8 @@ import time
 
 import gymnasium
 
-from services.actors.envs import DOMAINS
+import services.actors.envs  # noqa: F401  (registers flo/*)
+from common.domains import DOMAINS, IMAGE_SHAPE
 
 GOALS = {"nav": 800.0, "arrange": 300.0, "rope": 50.0}
 SECONDS = 3.0
@@ -16,7 +17,7 @@ class RawLoop:
     """One environment stepped with random actions, a frame each step; kept open across timing windows."""
 
     def __init__(self, domain: str) -> None:
-        self.env = gymnasium.make(DOMAINS[domain]).unwrapped
+        self.env = gymnasium.make(DOMAINS[domain].env_id).unwrapped
         self.env.reset(seed=0)
         self.env.action_space.seed(0)
 
@@ -25,7 +26,7 @@ class RawLoop:
         while time.perf_counter() - start < seconds:
             obs, _r, term, trunc, info = env.step(env.action_space.sample())
             image = info["image"] if "image" in info else obs  # rope and arrangement observe the frame
-            assert image.shape == (64, 64, 3)
+            assert image.shape == IMAGE_SHAPE
             steps += 1
             if term or trunc:
                 env.reset()

@@ -1,6 +1,12 @@
 """What each domain is, in one MuJoCo-free place: names, env ids, image shape, streamed metrics, the
 negatives rule of its tasks, and (in the submodules) its goal predicates and distances, in pure numpy.
 
+- :mod:`common.domains.rope`: pearls, table, :func:`~common.domains.rope.rope_distance` and rope shapes.
+- :mod:`common.domains.arrange`: the eight relations, :func:`~common.domains.arrange.relation_holds` and
+  :func:`~common.domains.arrange.relation_distance`, the state layout.
+- :mod:`common.domains.nav`: the agent's camera, :func:`~common.domains.nav.target_view_uv` and
+  :func:`~common.domains.nav.in_lower_third` (the paper's success), the state layout.
+
 Envs, datagen, the classifier's oracles and the planner's cost all read these; nothing here imports
 ``mujoco``, ``gymnasium`` or ``torch``, so a service that only checks a domain name stays light.
 """
@@ -20,15 +26,18 @@ class Domain:
     env_id: str
     """The gymnasium id the actors register (``flo/<Name>-v0``)."""
     metrics: tuple[str, ...]
-    """Per-step scalar ``info`` entries worth streaming and returning."""
+    """Per-step scalar ``info`` entries worth streaming and returning (rope and arrangement report them only
+    while a goal is set)."""
     other_positives_are_negatives: bool
-    """Whether a task's failures include the positives of the other tasks of its split (exclusive concepts)."""
+    """Whether a task's failures include the positives of the other tasks of its split (exclusive concepts).
+    The default for datasets whose manifest records no ``negatives_rule`` (see :mod:`common.dataset`)."""
 
 
 DOMAINS: dict[str, Domain] = {
     d.name: d
     for d in (
-        Domain("rope", "flo/Rope-v0", ("success", "rope_distance"), True),
+        # Rope reports no success: a shape is reached by degrees (the paper's distance is the measure).
+        Domain("rope", "flo/Rope-v0", ("rope_distance",), True),
         Domain("arrange", "flo/Arrange-v0", ("success", "goal_distance"), False),
         Domain("nav", "flo/Navigate-v0", ("success", "target_distance"), True),
     )

@@ -23,6 +23,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from common.domains.arrange import RELATIONS, relation_distance, relation_holds, state_pair
+from common.domains.rope import rope_distance, state_pearls
 from services.classifier.autoencoder import Autoencoder, encode
 from services.classifier.flo import FloClassifier
 
@@ -114,12 +116,10 @@ class RopeOracle:
     name = "oracle"
 
     def adapt(self, examples: np.ndarray) -> np.ndarray:
-        return np.asarray(examples, dtype=np.float64).reshape(len(examples), -1, 2)
+        return state_pearls(examples)
 
     def score(self, goal: np.ndarray, observations: np.ndarray) -> GoalScores:
-        from services.actors.envs.rope import rope_distance
-
-        pearls = np.asarray(observations, dtype=np.float64).reshape(len(observations), -1, 2)
+        pearls = state_pearls(observations)
         d = np.array([min(rope_distance(p, g) for g in goal) for p in pearls])
         return _distance_scores(d)
 
@@ -136,19 +136,16 @@ class ArrangeOracle:
         self.relation = relation
 
     def adapt(self, examples: np.ndarray) -> str:
-        from services.actors.envs.arrange import RELATIONS, relation_holds
-
         if self.relation is not None:
             return self.relation
-        s = np.asarray(examples, dtype=np.float64)
-        votes = [sum(relation_holds(r, row[0:2], row[2:4]) for row in s) for r in RELATIONS]
+        a, b = state_pair(examples)
+        votes = [sum(relation_holds(r, pa, pb) for pa, pb in zip(a, b, strict=True)) for r in RELATIONS]
         return RELATIONS[int(np.argmax(votes))]
 
     def score(self, goal: str, observations: np.ndarray) -> GoalScores:
-        from services.actors.envs.arrange import relation_distance
-
-        s = np.asarray(observations, dtype=np.float64)
-        return _distance_scores(np.array([relation_distance(goal, row[0:2], row[2:4]) for row in s]))
+        a, b = state_pair(observations)
+        d = [relation_distance(goal, pa, pb) for pa, pb in zip(a, b, strict=True)]
+        return _distance_scores(np.array(d))
 
 
 def oracle_for(domain: str, task_goal: Any = None) -> GoalMetric:

@@ -26,9 +26,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from common.domains import IMAGE_SIZE
+
 Params = dict[str, Tensor]
 
-IMAGE_SIZE = 64
 ARCHS = ("sim", "arrange")
 DOMAIN_ARCH = {"rope": "sim", "nav": "sim", "arrange": "arrange"}
 

@@ -10,16 +10,10 @@ import numpy as np
 import pytest
 
 from common import dataset as fmt
+from common.domains.arrange import RELATION_ANGLE, STATE_DIM, relation_holds
 from services.actors.datagen.arrange import FAR_DIST, GENERATOR, SAMPLE_DIST, SAMPLE_HALF_ANGLE, unit_images
 from services.actors.datagen.runner import UnitResult, generate
-from services.actors.envs.arrange import (
-    RELATION_ANGLE,
-    STATE_DIM,
-    TEST_OBJECTS,
-    TRAIN_OBJECTS,
-    ArrangeEnv,
-    relation_holds,
-)
+from services.actors.envs.arrange import TEST_OBJECTS, TRAIN_OBJECTS, ArrangeEnv
 
 TINY = {
     "train_tasks": 3,

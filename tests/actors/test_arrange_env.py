@@ -1,8 +1,7 @@
-"""The object-arrangement env: checkers, determinism, the relation predicate, pushing, scene restore."""
+"""The object-arrangement env: checkers, determinism, labels, pushing, scene restore."""
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterator
 
@@ -15,21 +14,8 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import services.actors.envs  # noqa: F401  (registers flo/*)
-from services.actors.envs.arrange import (
-    CATALOGUE,
-    COLOURS,
-    MAX_DIST,
-    MIN_DIST,
-    RELATION_ANGLE,
-    RELATIONS,
-    SHAPES,
-    STATE_DIM,
-    TEST_OBJECTS,
-    TRAIN_OBJECTS,
-    ArrangeEnv,
-    relation_distance,
-    relation_holds,
-)
+from common.domains.arrange import STATE_DIM, relation_holds
+from services.actors.envs.arrange import CATALOGUE, COLOURS, SHAPES, TEST_OBJECTS, TRAIN_OBJECTS, ArrangeEnv
 
 
 @pytest.fixture(scope="module")
@@ -37,11 +23,6 @@ def env() -> Iterator[ArrangeEnv]:
     e = ArrangeEnv()
     yield e
     e.close()
-
-
-def _at(relation: str, dist: float, off_deg: float = 0.0) -> np.ndarray:
-    t = RELATION_ANGLE[relation] + math.radians(off_deg)
-    return np.array([dist * math.cos(t), dist * math.sin(t)])
 
 
 def _scene(a: tuple[str, float, float], b: tuple[str, float, float], pusher=(0.2, 0.2, 0.09)) -> dict:
@@ -63,34 +44,6 @@ def test_catalogue_split_holds_out_new_combinations_of_seen_attributes() -> None
     assert not set(TRAIN_OBJECTS) & set(TEST_OBJECTS)
     for attr in (*SHAPES, *COLOURS):
         assert any(attr in o.split("_") for o in TRAIN_OBJECTS), attr
-
-
-def test_relation_sectors_and_distance_band() -> None:
-    b = np.array([0.03, -0.05])
-    for rel in RELATIONS:
-        a = b + _at(rel, 0.15)
-        assert [r for r in RELATIONS if relation_holds(r, a, b)] == [rel]
-        assert relation_holds(rel, b + _at(rel, 0.15, 22.0), b)
-        assert relation_holds(rel, b + _at(rel, 0.15, -22.0), b)
-        assert not relation_holds(rel, b + _at(rel, 0.15, 23.0), b)
-        assert not relation_holds(rel, b + _at(rel, MIN_DIST - 0.005), b)
-        assert not relation_holds(rel, b + _at(rel, MAX_DIST + 0.005), b)
-        assert not relation_holds(rel, b, b + _at(rel, 0.15))  # swapping the objects flips the relation
-    # Seen from the camera: +x is right, +y is behind.
-    assert relation_holds("left", [-0.1, 0.0], [0.05, 0.0])
-    assert relation_holds("front_right", [0.1, -0.1], [0.0, 0.0])
-
-
-def test_relation_distance_matches_brute_force() -> None:
-    rng = np.random.default_rng(0)
-    for rel in ("right", "behind_left"):
-        # Dense samples of the region where the relation holds.
-        r = rng.uniform(MIN_DIST, MAX_DIST, 40000)
-        t = RELATION_ANGLE[rel] + rng.uniform(-math.pi / 8, math.pi / 8, 40000)
-        region = np.stack([r * np.cos(t), r * np.sin(t)], 1)
-        for a in rng.uniform(-0.35, 0.35, (30, 2)):
-            expected = 0.0 if relation_holds(rel, a, [0, 0]) else np.linalg.norm(region - a, axis=1).min()
-            assert relation_distance(rel, a, [0.0, 0.0]) == pytest.approx(expected, abs=4e-3)
 
 
 def test_seeded_determinism() -> None:

@@ -8,10 +8,10 @@ import sys
 
 import pytest
 
-from services.actors.envs import DOMAINS
+from common.domains import DOMAINS
 
 
-@pytest.mark.parametrize("env_id", sorted(DOMAINS.values()))
+@pytest.mark.parametrize("env_id", sorted(d.env_id for d in DOMAINS.values()))
 def test_env_renders_without_mujoco_gl_set(env_id: str) -> None:
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     code = (

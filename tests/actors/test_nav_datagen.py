@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from common.dataset import Dataset
+from common.domains.nav import in_lower_third
 from services.actors.datagen import runner
 from services.actors.datagen.nav import (
     GENERATOR,
@@ -19,14 +20,7 @@ from services.actors.datagen.nav import (
     held_out,
     occluded,
 )
-from services.actors.envs.navigate import (
-    KINDS,
-    NUM_KINDS,
-    Layout,
-    NavigateEnv,
-    in_lower_third,
-    pose_free,
-)
+from services.actors.envs.navigate import KINDS, NUM_KINDS, Layout, NavigateEnv, pose_free
 
 COUNTS = {
     "train_tasks": 2,

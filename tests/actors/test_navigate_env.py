@@ -1,4 +1,4 @@
-"""The navigation env on real MuJoCo rendering: API checks, determinism, the success geometry, kinematics."""
+"""The navigation env on real MuJoCo rendering: API checks, determinism, projection vs render, kinematics."""
 
 from __future__ import annotations
 
@@ -12,7 +12,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from services.actors.envs import DOMAINS
+import services.actors.envs  # noqa: F401  (registers flo/*)
+from common.domains import DOMAINS
+from common.domains.nav import OBJECT_CENTRE, target_view_uv
 from services.actors.envs.navigate import (
     COLOURS,
     FORWARD,
@@ -20,15 +22,12 @@ from services.actors.envs.navigate import (
     HALF_ROOM,
     KINDS,
     NOOP,
-    OBJECT_CENTRE,
     SHAPES,
     TURN_LEFT,
     TURN_RIGHT,
     TURN_STEP_DEG,
     Layout,
     NavigateEnv,
-    in_lower_third,
-    target_view_uv,
 )
 
 # The target at the origin; distractors (no red among them) in the corners.
@@ -64,7 +63,7 @@ def red_mask(image: np.ndarray) -> np.ndarray:
 
 
 def test_check_env_gymnasium_and_sb3() -> None:
-    env = gymnasium.make(DOMAINS["nav"])
+    env = gymnasium.make(DOMAINS["nav"].env_id)
     gym_check_env(env.unwrapped, skip_render_check=False)
     sb3_check_env(env)
     env.close()
@@ -125,26 +124,6 @@ def test_projection_matches_render(env: NavigateEnv, distance: float, bearing: f
     assert len(rows) > 10
     assert abs((cols.mean() + 0.5) / 64 - uv[0]) < 0.03
     assert abs((rows.mean() + 0.5) / 64 - uv[1]) < 0.03
-
-
-@pytest.mark.parametrize(
-    ("distance", "offset", "expected"),
-    [
-        (80, 0, True),  # the positives' range, straight ahead
-        (70, 30, True),
-        (90, -30, True),
-        (40, 0, True),  # close, still above the bottom edge
-        (20, 0, False),  # too close: below the view
-        (150, 0, False),  # far: in the middle third
-        (200, 10, False),
-        (80, 60, False),  # out of view to the side
-        (80, 180, False),  # behind
-    ],
-)
-def test_success_is_target_in_lower_third(distance: float, offset: float, expected: bool) -> None:
-    pose = facing(distance, 37.0, offset)
-    (x, y), yaw = pose["pos"], pose["yaw"]
-    assert in_lower_third(x, y, yaw, 0.0, 0.0) is expected
 
 
 def test_success_in_info_and_reward(env: NavigateEnv) -> None:

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from common.dataset import Dataset
+from common.domains.rope import NUM_PEARLS, PEARL_SPACING, PLACE_HALF, bend, rope_distance
 from services.actors.datagen import runner
-from services.actors.datagen.rope import FREEZE_DISPLACEMENT, GENERATOR, MIN_BEND, bend
+from services.actors.datagen.rope import FREEZE_DISPLACEMENT, GENERATOR, MIN_BEND
 from services.actors.datagen.runner import Unit, UnitResult
-from services.actors.envs.rope import NUM_PEARLS, PEARL_SPACING, PLACE_HALF, RopeEnv, rope_distance
+from services.actors.envs.rope import RopeEnv
 
 TINY = {
     "train_tasks": 3,

@@ -1,4 +1,4 @@
-"""The rope env on real MuJoCo physics and rendering: API checks, determinism, the metric, primitives."""
+"""The rope env on real MuJoCo physics and rendering: API checks, determinism, the metric in info, moves."""
 
 from __future__ import annotations
 
@@ -10,22 +10,19 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from services.actors.envs import DOMAINS
-from services.actors.envs.rope import (
-    COLOURS,
+import services.actors.envs  # noqa: F401  (registers flo/*)
+from common.domains import DOMAINS
+from common.domains.rope import (
     NUM_PEARLS,
     PEARL_SPACING,
     PLACE_HALF,
     TABLE_HALF,
-    RopeEnv,
     perturb_shape,
-    random_straight_rope,
     rope_distance,
     straight_rope,
     world_to_pixel,
 )
-
-OFFSETS = (np.arange(NUM_PEARLS) - (NUM_PEARLS - 1) / 2) * PEARL_SPACING
+from services.actors.envs.rope import COLOURS, RopeEnv
 
 
 @pytest.fixture(scope="module")
@@ -43,51 +40,11 @@ def segment_lengths(pearls: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.diff(np.asarray(pearls)[:, :2], axis=0), axis=1)
 
 
-# ----- the metric -----
-
-
-def test_rope_distance_ignores_translation_and_end_order() -> None:
-    a = straight_rope(np.array([0.1, -0.2]), 0.4)
-    bent = perturb_shape(a, np.random.default_rng(0), 0.3)
-    assert rope_distance(a, a + np.array([0.3, 0.1])) == pytest.approx(0.0, abs=1e-12)
-    assert rope_distance(bent, bent[::-1] - np.array([0.2, 0.2])) == pytest.approx(0.0, abs=1e-12)
-    assert rope_distance(bent, a) > 0.01
-
-
-def test_rope_distance_known_values() -> None:
-    along_x = straight_rope(np.zeros(2), 0.0)
-    along_y = straight_rope(np.array([0.3, 0.0]), np.pi / 2)
-    # Corresponding pearls sit at |offset| on perpendicular axes: sqrt(2) * mean |offset| apart.
-    assert rope_distance(along_x, along_y) == pytest.approx(np.sqrt(2) * np.abs(OFFSETS).mean())
-    # One pearl moved by d: after re-centring it is off by 11d/12 and the other 11 by d/12.
-    d = 0.12
-    moved = along_x.copy()
-    moved[3, 1] += d
-    assert rope_distance(along_x, moved) == pytest.approx(22 * d / 144)
-
-
-def test_rope_distance_accepts_3d_and_checks_shapes() -> None:
-    a = straight_rope(np.zeros(2), 1.0)
-    a3 = np.concatenate([a, np.full((NUM_PEARLS, 1), 0.7)], axis=1)
-    assert rope_distance(a3, a) == pytest.approx(0.0, abs=1e-12)
-    with pytest.raises(ValueError):
-        rope_distance(a, a[:-1])
-
-
-def test_perturb_shape_keeps_lengths_and_centre_and_is_small() -> None:
-    rng = np.random.default_rng(1)
-    a = random_straight_rope(rng)
-    b = perturb_shape(a, rng, 0.07)
-    np.testing.assert_allclose(segment_lengths(b), PEARL_SPACING, atol=1e-9)
-    np.testing.assert_allclose(b.mean(axis=0), a.mean(axis=0), atol=1e-12)
-    assert 0.0 < rope_distance(a, b) < 0.03
-
-
 # ----- gymnasium API -----
 
 
 def test_check_env_gymnasium_and_sb3() -> None:
-    made = gymnasium.make(DOMAINS["rope"])
+    made = gymnasium.make(DOMAINS["rope"].env_id)
     try:
         gym_check_env(made.unwrapped)
         sb3_check_env(made)
@@ -96,7 +53,7 @@ def test_check_env_gymnasium_and_sb3() -> None:
 
 
 def test_registered_id_makes_the_env() -> None:
-    made = gymnasium.make(DOMAINS["rope"], max_steps=2)
+    made = gymnasium.make(DOMAINS["rope"].env_id, max_steps=2)
     try:
         obs, _ = made.reset(seed=0)
         assert obs.shape == (64, 64, 3)

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from services.classifier.autoencoder import AEConfig, load_autoencoder, reconstruction_mse, train_autoencoder
 from services.classifier.baselines import AEMetric, ArrangeOracle, PixelMetric, RopeOracle
@@ -33,7 +32,6 @@ def test_pixel_distance_is_the_min_l2_over_the_goal_images() -> None:
 
 
 def test_rope_oracle_ignores_translation_and_rope_direction() -> None:
-    pytest.importorskip("services.actors.envs.rope")
     t = np.linspace(0, 0.55, 12)
     straight = np.stack([t, np.zeros(12)], 1)
     bent = np.stack([t, 0.2 * np.sin(4 * t)], 1)
@@ -49,7 +47,6 @@ def test_rope_oracle_ignores_translation_and_rope_direction() -> None:
 
 
 def test_arrange_oracle_infers_the_relation_and_is_zero_inside_it() -> None:
-    pytest.importorskip("services.actors.envs.arrange")
     # a to the right of b by 0.15 m, at different places on the table.
     goals = np.array([[0.15, 0.0, 0.0, 0.0], [0.05, 0.1, -0.1, 0.1], [0.1, -0.1, -0.05, -0.1]])
     oracle = ArrangeOracle()

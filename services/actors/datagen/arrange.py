@@ -20,20 +20,23 @@ from typing import Any
 
 import numpy as np
 
-from services.actors.datagen.runner import DomainGenerator, Unit, UnitResult
-from services.actors.envs.arrange import (
+from common.domains.arrange import (
     MAX_DIST,
     MAX_DISTRACTORS,
     MIN_DIST,
-    OBJECT_REACH,
     RELATION_ANGLE,
     RELATIONS,
     STATE_DIM,
+    relation_holds,
+    state_pair,
+)
+from services.actors.datagen.runner import DomainGenerator, Unit, UnitResult
+from services.actors.envs.arrange import (
+    OBJECT_REACH,
     TEST_OBJECTS,
     TRAIN_OBJECTS,
     ArrangeEnv,
     object_shape,
-    relation_holds,
     sample_free_xy,
     sample_pusher,
 )
@@ -144,7 +147,7 @@ class ArrangeGenerator(DomainGenerator):
         shares = np.array_split(len(relations) * n_pos + rng.permutation(n_extra), len(relations))
         tasks: list[dict[str, Any]] = []
         for r in relations:
-            holds = np.array([relation_holds(r, s[0:2], s[2:4]) for s in state_arr])
+            holds = np.array([relation_holds(r, *state_pair(s)) for s in state_arr])
             positives = np.flatnonzero(holds)
             # This task's share of the negative-only images (so that every image serves some task), then
             # random others from the unit: the same pair in the other relations, other tasks' shares.

@@ -22,19 +22,18 @@ from typing import Any
 
 import numpy as np
 
+from common.domains.nav import NUM_DISTRACTORS, STATE_DIM, in_lower_third
 from services.actors.datagen.runner import DomainGenerator, Unit, UnitResult
 from services.actors.envs.navigate import (
     AGENT_RADIUS,
     COLOURS,
     HALF_ROOM,
     KINDS,
-    NUM_DISTRACTORS,
     NUM_KINDS,
     OBJECT_RADIUS,
     SHAPES,
     Layout,
     NavigateEnv,
-    in_lower_third,
     pose_free,
     random_layout,
 )
@@ -154,7 +153,7 @@ class NavGenerator(DomainGenerator):
         "pool_negatives": 200,  # train pool
         "eval_pool_negatives": 20,  # val and test pools, each
     }
-    state_dim = 18
+    state_dim = STATE_DIM
 
     def plan(self, counts: dict[str, int], seed: int) -> list[Unit]:
         units = []

@@ -17,17 +17,17 @@ from typing import Any
 
 import numpy as np
 
-from services.actors.datagen.runner import DomainGenerator, Unit, UnitResult
-from services.actors.envs.rope import (
-    COLOURS,
+from common.domains.rope import (
     NUM_PEARLS,
+    STATE_DIM,
     TABLE_HALF,
-    RopeEnv,
+    bend,
     perturb_shape,
     random_translation,
     rope_distance,
-    straight_rope,
 )
+from services.actors.datagen.runner import DomainGenerator, Unit, UnitResult
+from services.actors.envs.rope import COLOURS, RopeEnv
 
 FREEZE_DISPLACEMENT = 0.10  # metres: the paper's "any single pearl displaced by more than 10 cm"
 TASK_MOVE = 0.4  # task drags move at most 0.4 * max_move = 10 cm per axis, so shapes build up over a few
@@ -64,14 +64,6 @@ def random_primitive(env: RopeEnv, rng: np.random.Generator, move_scale: float =
     grasp = (pearl + rng.normal(0.0, 0.2 * env.grasp_radius, size=2)) / TABLE_HALF
     move = rng.uniform(-move_scale, move_scale, size=2)
     return np.clip(np.concatenate([grasp, move]), -1.0, 1.0).astype(np.float32)
-
-
-def bend(pearls: np.ndarray) -> float:
-    """How far a shape is from straight: rope distance to the straight rope along its principal axis."""
-    xy = np.asarray(pearls, dtype=np.float64)[:, :2]
-    centred = xy - xy.mean(axis=0)
-    axis = np.linalg.svd(centred, full_matrices=False)[2][0]
-    return rope_distance(xy, straight_rope(np.zeros(2), float(np.arctan2(axis[1], axis[0]))))
 
 
 def find_task_shape(env: RopeEnv, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, int]:
@@ -111,7 +103,7 @@ class RopeGenerator(DomainGenerator):
         "test_tasks": 30,
         "test_pool_negatives": 100,
     }
-    state_dim = 2 * NUM_PEARLS  # pearl (x, y), pearl 0 first, metres
+    state_dim = STATE_DIM  # pearl (x, y), pearl 0 first, metres
 
     def plan(self, counts: dict[str, int], seed: int) -> list[Unit]:
         units: list[Unit] = []

@@ -1,4 +1,5 @@
-"""The paper's three domains as gymnasium environments, registered as ``flo/<Name>-v0``."""
+"""The paper's three domains as gymnasium environments, registered under ``common.domains``' env ids
+(``flo/<Name>-v0``)."""
 
 from __future__ import annotations
 
@@ -14,22 +15,22 @@ os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import gymnasium
 
-DOMAINS = {
-    "rope": "flo/Rope-v0",
-    "arrange": "flo/Arrange-v0",
-    "nav": "flo/Navigate-v0",
-}
+from common import domains
+
+# Transitional, until the services read env ids from common.domains: domain name -> env id.
+DOMAINS = {name: d.env_id for name, d in domains.DOMAINS.items()}
 
 _ENTRY_POINTS = {
-    "flo/Rope-v0": "services.actors.envs.rope:RopeEnv",
-    "flo/Arrange-v0": "services.actors.envs.arrange:ArrangeEnv",
-    "flo/Navigate-v0": "services.actors.envs.navigate:NavigateEnv",
+    "rope": "services.actors.envs.rope:RopeEnv",
+    "arrange": "services.actors.envs.arrange:ArrangeEnv",
+    "nav": "services.actors.envs.navigate:NavigateEnv",
 }
 
 
 def register_all() -> None:
     """Register every domain with gymnasium (idempotent)."""
-    for env_id, entry_point in _ENTRY_POINTS.items():
+    for name, entry_point in _ENTRY_POINTS.items():
+        env_id = domains.domain(name).env_id
         if env_id not in gymnasium.registry:
             gymnasium.register(id=env_id, entry_point=entry_point)
 

@@ -4,7 +4,8 @@ The scene is a table with a low rim, a pusher finger at the end of a two-link ar
 to three distractors, seen by a fixed camera in front of the table looking down at 45 degrees.
 
 Table frame, as the camera sees it: +x is to the right, +y is away from the camera ("behind"). A relation
-says where object ``a`` is relative to object ``b``; see :func:`relation_holds` for the geometry.
+says where object ``a`` is relative to object ``b``; the relations, their geometry and the state layout are
+:mod:`common.domains.arrange`'s.
 
 Objects come from a catalogue of 5 shapes x 6 colours. ``TEST_OBJECTS`` (8 of the 30) are held out for test
 tasks only; every shape and every colour still occurs among ``TRAIN_OBJECTS``, so a test object is a new
@@ -26,6 +27,15 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from common.domains import IMAGE_SIZE
+from common.domains.arrange import (
+    MAX_DISTRACTORS,
+    N_SLOTS,
+    RELATION_ANGLE,
+    STATE_DIM,
+    relation_distance,
+    relation_holds,
+)
 from services.actors.envs.base import ImageRenderer, fast_visual_xml
 
 
@@ -73,26 +83,6 @@ TEST_OBJECTS: tuple[str, ...] = (
 TRAIN_OBJECTS: tuple[str, ...] = tuple(o for o in CATALOGUE if o not in TEST_OBJECTS)
 OBJECT_SETS = {"train": TRAIN_OBJECTS, "test": TEST_OBJECTS, "all": CATALOGUE}
 
-# Where a lies relative to b, counter-clockwise from +x (right) seen from above.
-RELATIONS: tuple[str, ...] = (
-    "right",
-    "behind_right",
-    "behind",
-    "behind_left",
-    "left",
-    "front_left",
-    "front",
-    "front_right",
-)
-RELATION_ANGLE = {r: i * math.pi / 4 for i, r in enumerate(RELATIONS)}
-HALF_SECTOR = math.pi / 8  # +-22.5 degrees: the 8 sectors tile the circle
-MIN_DIST = 0.09  # objects nearly touching are not "left of" each other in any useful sense
-MAX_DIST = 0.22  # further apart than this the pair is not arranged at all
-
-MAX_DISTRACTORS = 3
-N_SLOTS = 2 + MAX_DISTRACTORS
-STATE_DIM = 2 * N_SLOTS + 4
-
 TABLE = 0.28  # half-size of the table top
 RIM = 0.26  # inner face of the rim
 OBJECT_REACH = 0.2  # object centres are placed within +-OBJECT_REACH
@@ -104,6 +94,7 @@ Z_HIGH = 0.09  # finger tip above the tallest object (0.064): travels without to
 SHOULDER = np.array([0.32, 0.44, 0.2])
 UPPER_ARM, FOREARM = 0.5, 0.42
 PARKED_Z = -0.5  # unused slots wait under the table, invisible and without collisions
+OBJECT_MASS = 0.1
 
 # Measured over 200 pushes aimed at objects: with 0.2 s pushes objects are flung and still slide ~7 mm on
 # average after the step; with 0.4 s pushes and friction 0.8, ~1 mm, so a step's image shows where things
@@ -113,39 +104,6 @@ PUSH_STEPS = 40  # 0.4 s for a push of up to ~0.14 m
 DESCEND_STEPS = 8  # only when the push starts above an object
 SETTLE_STEPS = 5
 AT_REST = 1e-3  # m/s, rad/s: slower objects count as still
-
-
-def relation_holds(relation: str, pos_a: Any, pos_b: Any) -> bool:
-    """Whether object a stands in ``relation`` to object b, from their table-plane positions.
-
-    With d = a - b (x right, y behind): it holds iff MIN_DIST <= |d| <= MAX_DIST and the direction of d is
-    within +-22.5 degrees (HALF_SECTOR) of the relation's direction (right = 0 deg, behind_right = 45 deg,
-    ... counter-clockwise). The 8 sectors tile the plane, so at most one relation holds for a pair.
-    """
-    d = np.asarray(pos_a, dtype=np.float64)[:2] - np.asarray(pos_b, dtype=np.float64)[:2]
-    dist = float(np.hypot(d[0], d[1]))
-    if not MIN_DIST <= dist <= MAX_DIST:
-        return False
-    off = (math.atan2(d[1], d[0]) - RELATION_ANGLE[relation] + math.pi) % (2 * math.pi) - math.pi
-    return abs(off) <= HALF_SECTOR
-
-
-def relation_distance(relation: str, pos_a: Any, pos_b: Any) -> float:
-    """Euclidean distance (m) from a to the region where the relation holds (0 inside); for oracles."""
-    if relation_holds(relation, pos_a, pos_b):
-        return 0.0
-    d = np.asarray(pos_a, dtype=np.float64)[:2] - np.asarray(pos_b, dtype=np.float64)[:2]
-    centre = RELATION_ANGLE[relation]
-    best = math.inf
-    for edge in (centre - HALF_SECTOR, centre + HALF_SECTOR):  # the two straight sides of the sector
-        u = np.array([math.cos(edge), math.sin(edge)])
-        t = float(np.clip(d @ u, MIN_DIST, MAX_DIST))
-        best = min(best, float(np.linalg.norm(d - t * u)))
-    off = (math.atan2(d[1], d[0]) - centre + math.pi) % (2 * math.pi) - math.pi
-    if abs(off) <= HALF_SECTOR:  # the arcs are nearest only when d points into the sector
-        dist = float(np.hypot(d[0], d[1]))
-        best = min(best, abs(dist - MIN_DIST), abs(dist - MAX_DIST))
-    return best
 
 
 def object_shape(object_id: str) -> Shape:
@@ -163,7 +121,7 @@ def _model_xml(size: int) -> str:
         )
         slots.append(
             f'    <body name="slot{i}" pos="{0.1 * i} 0 {PARKED_Z}">\n      <freejoint name="slot{i}"/>\n'
-            '      <inertial pos="0 0 0" mass="0.1" diaginertia="2e-5 2e-5 2e-5"/>\n'
+            f'      <inertial pos="0 0 0" mass="{OBJECT_MASS}" diaginertia="2e-5 2e-5 2e-5"/>\n'
             f"{geoms}\n    </body>"
         )
     arm = "\n".join(
@@ -225,15 +183,15 @@ def _box_inertia(mass: float, hx: float, hy: float, hz: float) -> np.ndarray:
     return mass / 3 * np.array([hy**2 + hz**2, hx**2 + hz**2, hx**2 + hy**2])
 
 
-def _shape_inertia(shape: Shape, mass: float = 0.1) -> np.ndarray:
-    a, b, c = shape.size
+def _shape_inertia(shape: Shape) -> np.ndarray:
+    m, (a, b, c) = OBJECT_MASS, shape.size
     if shape.geom == "box":
-        return _box_inertia(mass, a, b, c)
+        return _box_inertia(m, a, b, c)
     if shape.geom == "cylinder":
-        return mass * np.array([(3 * a**2 + 4 * b**2) / 12, (3 * a**2 + 4 * b**2) / 12, a**2 / 2])
+        return m * np.array([(3 * a**2 + 4 * b**2) / 12, (3 * a**2 + 4 * b**2) / 12, a**2 / 2])
     # The prism, approximated by the cylinder of equal area (the body's inertia barely matters here).
     r = a * 0.64
-    return mass * np.array([(3 * r**2 + 4 * c**2) / 12, (3 * r**2 + 4 * c**2) / 12, r**2 / 2])
+    return m * np.array([(3 * r**2 + 4 * c**2) / 12, (3 * r**2 + 4 * c**2) / 12, r**2 / 2])
 
 
 def _prism_vertices(shape: Shape) -> str:
@@ -247,12 +205,12 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 
 
 def sample_free_xy(
-    rng: np.random.Generator, radius: float, placed: list[tuple[np.ndarray, float]], tries: int = 200
+    rng: np.random.Generator, radius: float, placed: list[tuple[np.ndarray, float]]
 ) -> np.ndarray | None:
-    """A uniform object position on the table that keeps 5 mm clear of everything in ``placed``."""
-    reach = OBJECT_REACH
-    for _ in range(tries):
-        xy = rng.uniform(-reach, reach, size=2)
+    """A uniform object position on the table that keeps 5 mm clear of everything in ``placed`` (None after
+    200 tries)."""
+    for _ in range(200):
+        xy = rng.uniform(-OBJECT_REACH, OBJECT_REACH, size=2)
         if all(np.linalg.norm(xy - p) >= radius + r + 0.005 for p, r in placed):
             return xy
     return None
@@ -266,16 +224,10 @@ def sample_pusher(rng: np.random.Generator, placed: list[tuple[np.ndarray, float
     return [float(xy[0]), float(xy[1]), z]
 
 
-def random_scene(
-    rng: np.random.Generator,
-    pool: tuple[str, ...] = TRAIN_OBJECTS,
-    pair: tuple[str, str] | None = None,
-    distractor_prob: float = 1 / 3,
-) -> dict[str, Any]:
-    """A json-able scene: the task objects (``pair``, or two from ``pool``), maybe distractors, arm pose."""
-    if pair is None:
-        i, j = rng.choice(len(pool), size=2, replace=False)
-        pair = (pool[int(i)], pool[int(j)])
+def random_scene(rng: np.random.Generator, pool: tuple[str, ...], distractor_prob: float) -> dict[str, Any]:
+    """A json-able scene: two task objects from ``pool``, maybe distractors, an arm pose."""
+    i, j = rng.choice(len(pool), size=2, replace=False)
+    pair = (pool[int(i)], pool[int(j)])
     ids = list(pair)
     if rng.random() < distractor_prob:
         others = [o for o in pool if o not in pair]
@@ -319,7 +271,7 @@ class ArrangeEnv(gymnasium.Env):
 
     def __init__(
         self,
-        image_size: int = 64,
+        image_size: int = IMAGE_SIZE,
         render_mode: str | None = "rgb_array",
         objects: str = "train",
         distractor_prob: float = 1 / 3,
@@ -431,7 +383,7 @@ class ArrangeEnv(gymnasium.Env):
         options = options or {}
         init = options.get("init")
         if init is None:
-            init = random_scene(self.np_random, self.pool, None, self.distractor_prob)
+            init = random_scene(self.np_random, self.pool, self.distractor_prob)
         self.set_scene(init)
         goal = options.get("goal")
         if goal is not None:
@@ -516,18 +468,6 @@ class ArrangeEnv(gymnasium.Env):
             info["success"] = relation_holds(self.goal["relation"], pa, pb)
             info["goal_distance"] = relation_distance(self.goal["relation"], pa, pb)
         return info
-
-    def get_sim_state(self) -> np.ndarray:
-        """Physics state for save/restore (a planner rolling out candidate pushes); same objects only."""
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        out = np.empty(mujoco.mj_stateSize(self.model, spec))
-        mujoco.mj_getState(self.model, self.data, out, spec)
-        return out
-
-    def set_sim_state(self, sim_state: np.ndarray) -> None:
-        mujoco.mj_setState(self.model, self.data, sim_state, mujoco.mjtState.mjSTATE_INTEGRATION)
-        mujoco.mj_forward(self.model, self.data)
-        self._pose_arm()
 
     def render(self) -> np.ndarray:
         if self._renderer is None:

@@ -1,8 +1,9 @@
 """Shared MuJoCo plumbing for the image-rendering environments.
 
-Every domain is a plain ``gymnasium.Env`` that owns one ``mujoco.Renderer``. Rendering settings follow
-``shared/FACTS.md``: the offscreen buffer sized to the image, no shadows, no MSAA, no tendons drawn; with
-MuJoCo's defaults a 64x64 frame costs 30-50 ms in software, with these about 1 ms.
+Every domain is a plain ``gymnasium.Env`` that owns one ``mujoco.Renderer``. The rendering settings are
+those of ``docs/design-notes.md`` ("Rendering"): the offscreen buffer sized to the image, no shadows, no MSAA,
+coarse spheres, no tendons drawn; with MuJoCo's defaults a 64x64 frame costs 30-50 ms in software, with these
+about 1 ms.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-IMAGE_SIZE = 64
+from common.domains import IMAGE_SIZE
 
 # Put inside every domain's <mujoco> element; format with the image size.
 FAST_VISUAL_XML = """

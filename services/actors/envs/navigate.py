@@ -7,10 +7,10 @@ texture and colour so the view shows which way the agent faces.
 
 Motion is kinematic: the agent is a mocap body moved by setting its pose, clamped to the room and blocked by
 objects; ``mj_forward`` + one render per step, no contact physics. Evaluation's success is the paper's
-"the target is in the lower third of the agent's view", computed from geometry by :func:`target_view_uv`
-(a pure function); the camera height (50 units) and downward tilt (7.5 deg, vertical fov 75 deg) put a
-target 38-94 units straight ahead in the lower third, so the dataset's positives (70-90 units, facing it
-within +-30 deg) satisfy it and its negatives (100-200 units) almost never do.
+"the target is in the lower third of the agent's view", computed from geometry by
+:func:`common.domains.nav.in_lower_third`, which also owns the camera's height and tilt: it puts a target
+38-94 units straight ahead in the lower third, so the dataset's positives (70-90 units, facing it within
++-30 deg) satisfy it and its negatives (100-200 units) almost never do.
 """
 
 from __future__ import annotations
@@ -24,18 +24,24 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from services.actors.envs.base import IMAGE_SIZE, ImageRenderer, fast_visual_xml
+from common.domains import IMAGE_SIZE
+from common.domains.nav import (
+    EYE_HEIGHT,
+    FOVY_DEG,
+    NUM_DISTRACTORS,
+    OBJECT_CENTRE,
+    PITCH_DEG,
+    in_lower_third,
+    target_distance,
+)
+from services.actors.envs.base import ImageRenderer, fast_visual_xml
 
 HALF_ROOM = 300.0  # units; walls at +-HALF_ROOM
 WALL_HEIGHT = 200.0
-EYE_HEIGHT = 50.0
-PITCH_DEG = 7.5  # camera tilted down
-FOVY_DEG = 75.0  # square images: horizontal fov is the same
 AGENT_RADIUS = 15.0  # collision radius: the agent stays this far inside the walls
 OBJECT_RADIUS = 15.0  # collision footprint of every object kind
 FORWARD_STEP = 25.0  # units per "forward" action
 TURN_STEP_DEG = 15.0  # degrees per turn action
-NUM_DISTRACTORS = 4
 OBJECT_MARGIN = 60.0  # objects stay this far from the walls
 OBJECT_SEPARATION = 60.0  # min distance between object centres
 START_DISTANCE = (150.0, 300.0)  # a random start pose's distance to the target
@@ -43,7 +49,6 @@ FORWARD, TURN_LEFT, TURN_RIGHT, NOOP = range(4)
 
 # Object catalogue: kind = shape index * len(COLOURS) + colour index. Every shape is 24 units tall, so every
 # object's centre (the point success projects) is OBJECT_CENTRE above the floor. Shape: (geom type, size).
-OBJECT_CENTRE = 12.0
 SHAPES: dict[str, tuple[int, tuple[float, float, float]]] = {
     "ball": (mujoco.mjtGeom.mjGEOM_SPHERE, (12.0, 0.0, 0.0)),
     "cube": (mujoco.mjtGeom.mjGEOM_BOX, (11.0, 11.0, 12.0)),
@@ -118,30 +123,6 @@ def _room_xml(size: int) -> str:
     {slots}
   </worldbody>
 </mujoco>"""
-
-
-def target_view_uv(
-    agent_x: float, agent_y: float, agent_yaw: float, x: float, y: float, z: float
-) -> tuple[float, float] | None:
-    """Where the point (x, y, z) (units) projects in the agent's image, as (u, v) in [0, 1] from the left and
-    from the top; None if it is behind the camera. Pure pinhole geometry of the ``eye`` camera."""
-    dx, dy, dz = x - agent_x, y - agent_y, z - EYE_HEIGHT
-    c, s = math.cos(agent_yaw), math.sin(agent_yaw)
-    ahead, left = c * dx + s * dy, -s * dx + c * dy
-    tilt = math.radians(PITCH_DEG)
-    depth = ahead * math.cos(tilt) - dz * math.sin(tilt)
-    if depth <= 1e-6:
-        return None
-    up = ahead * math.sin(tilt) + dz * math.cos(tilt)
-    scale = depth * math.tan(math.radians(FOVY_DEG) / 2)
-    return 0.5 - 0.5 * left / scale, 0.5 - 0.5 * up / scale
-
-
-def in_lower_third(agent_x: float, agent_y: float, agent_yaw: float, x: float, y: float) -> bool:
-    """The paper's success: the centre of the object at (x, y) is in view and in the lower third of the image
-    (geometry only: an object in between does not hide it)."""
-    uv = target_view_uv(agent_x, agent_y, agent_yaw, x, y, OBJECT_CENTRE)
-    return uv is not None and 0.0 <= uv[0] <= 1.0 and 2.0 / 3.0 <= uv[1] <= 1.0
 
 
 @dataclass
@@ -324,5 +305,5 @@ class NavigateEnv(gymnasium.Env[np.ndarray, np.int64]):
             "image": self._image,
             "state": self.state(),
             "success": self.success(),
-            "target_distance": float(math.hypot(tx - x, ty - y)),
+            "target_distance": target_distance(x, y, float(tx), float(ty)),
         }

@@ -1,15 +1,13 @@
 """Rope manipulation (paper Sec. 5.2): a rope of 12 pearls on a table, moved by grasp-drag-release primitives.
 
 The rope is a 1-D MuJoCo flex whose edges are equality constraints (inextensible, no elasticity), so its
-vertices slide on the table with friction and the rope bends when dragged (``shared/FACTS.md``). Spring
-tendons from pearl i to pearl i+2 give it a little bending stiffness, which keeps dragged shapes smooth
-instead of kinked. The pearls are visual-only spheres on the flex's vertex bodies.
+vertices slide on the table with friction and the rope bends when dragged (``docs/design-notes.md``, "The
+rope"). Spring tendons from pearl i to pearl i+2 give it a little bending stiffness, which keeps dragged
+shapes smooth instead of kinked. The pearls are visual-only spheres on the flex's vertex bodies; a grasp
+is a weld switched on at run time.
 
-Units are metres. The table, which is also exactly the top-down camera's view, is 1 m x 1 m centred on the
-origin (x, y in [-0.5, 0.5]); pearls are 5 cm apart, so the rope is 0.55 m long. :func:`rope_distance` is in
-metres too: in the default dataset two tasks' goals are a median 0.11 m apart and a test task starts a median
-0.04 m from its goal. The paper gives neither its units nor its table size, so its 0.16-0.59 figures compare
-with ours only in ratio (e.g. to the distance at the start).
+Geometry, units and the goal distance are :mod:`common.domains.rope`'s (metres; the 1 m table is exactly
+the top-down camera's view).
 
 A primitive is 160 physics steps at dt=0.005 plus a frame: ~100-110 primitives per CPU-second.
 """
@@ -23,14 +21,20 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from services.actors.envs.base import IMAGE_SIZE, ImageRenderer, fast_visual_xml
+from common.domains import IMAGE_SIZE
+from common.domains.rope import (
+    NUM_PEARLS,
+    PEARL_SPACING,
+    PLACE_HALF,
+    TABLE_HALF,
+    perturb_shape,
+    random_straight_rope,
+    rope_distance,
+)
+from services.actors.envs.base import ImageRenderer, fast_visual_xml
 
-NUM_PEARLS = 12
-PEARL_SPACING = 0.05  # rest distance between neighbouring pearls
 PEARL_RADIUS = 0.025  # drawn size: neighbours touch, ~3 px wide at 64 px
 ROPE_RADIUS = 0.02  # collision radius of the flex, hence the height of the vertices above the table
-TABLE_HALF = 0.5  # the table and the camera's view span [-TABLE_HALF, TABLE_HALF]^2
-PLACE_HALF = 0.45  # pearls are placed, and the gripper drags, within this square (stays in view)
 ROPE_MASS = 0.12
 BENDING_STIFFNESS = 100.0  # stable at dt=0.005 (1000 is not)
 TIMESTEP = 0.005
@@ -45,72 +49,6 @@ COLOURS = (
     (0.95, 0.80, 0.10),  # yellow
     (0.70, 0.20, 0.80),  # purple
 )
-
-
-def rope_distance(pearls_a: np.ndarray, pearls_b: np.ndarray) -> float:
-    """The paper's rope metric, in metres: translate both ropes to a common centre of mass, then the mean
-    distance between corresponding pearls, taking the better of the two end orderings (a rope has no head).
-
-    Accepts [n, 2] or [n, 3] arrays (or mixed); only x and y count, since every pearl lies on the table."""
-    a = np.asarray(pearls_a, dtype=np.float64)[:, :2]
-    b = np.asarray(pearls_b, dtype=np.float64)[:, :2]
-    if a.shape != b.shape:
-        raise ValueError(f"ropes must have the same number of pearls, got {a.shape} and {b.shape}")
-    a = a - a.mean(axis=0)
-    b = b - b.mean(axis=0)
-    forward = np.linalg.norm(a - b, axis=1).mean()
-    backward = np.linalg.norm(a - b[::-1], axis=1).mean()
-    return float(min(forward, backward))
-
-
-def world_to_pixel(xy: np.ndarray, image_size: int = IMAGE_SIZE) -> np.ndarray:
-    """(row, col) pixel of table points ``xy`` [..., 2] in the top-down image (+y is up, +x is right)."""
-    xy = np.asarray(xy, dtype=np.float64)
-    row = (TABLE_HALF - xy[..., 1]) / (2 * TABLE_HALF) * image_size
-    col = (xy[..., 0] + TABLE_HALF) / (2 * TABLE_HALF) * image_size
-    return np.stack([row, col], axis=-1).astype(np.int64)
-
-
-def straight_rope(centre: np.ndarray, angle: float) -> np.ndarray:
-    """Pearl xy [NUM_PEARLS, 2] of a straight rope at rest length, centred on ``centre``."""
-    offsets = (np.arange(NUM_PEARLS) - (NUM_PEARLS - 1) / 2) * PEARL_SPACING
-    direction = np.array([np.cos(angle), np.sin(angle)])
-    return np.asarray(centre, dtype=np.float64)[None, :] + offsets[:, None] * direction[None, :]
-
-
-def perturb_shape(pearls: np.ndarray, rng: np.random.Generator, bend_sigma: float = 0.04) -> np.ndarray:
-    """A slightly different shape: Gaussian noise (radians) on each bend angle, segment lengths kept, so
-    the result is a rope the physics accepts as is. The result is rotated back onto the input (least
-    squares), so the change is in shape only; the centre of mass is kept."""
-    xy = np.asarray(pearls, dtype=np.float64)[:, :2]
-    segments = np.diff(xy, axis=0)
-    lengths = np.linalg.norm(segments, axis=1)
-    angles = np.arctan2(segments[:, 1], segments[:, 0])
-    angles = angles + np.cumsum(rng.normal(0.0, bend_sigma, size=len(angles)))
-    steps = lengths[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    bent = np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
-    bent -= bent.mean(axis=0)
-    centre = xy.mean(axis=0)
-    target = xy - centre
-    # 2-D Procrustes: the rotation that best maps the bent shape onto the original.
-    cross = bent[:, 0] * target[:, 1] - bent[:, 1] * target[:, 0]
-    angle = np.arctan2(np.sum(cross), np.sum(bent * target))
-    c, s = np.cos(angle), np.sin(angle)
-    return bent @ np.array([[c, s], [-s, c]]) + centre
-
-
-def random_translation(pearls: np.ndarray, rng: np.random.Generator, half: float = PLACE_HALF) -> np.ndarray:
-    """``pearls`` moved to a uniformly random place where every pearl lies within ``[-half, half]^2``."""
-    xy = np.asarray(pearls, dtype=np.float64)[:, :2]
-    low = -half - xy.min(axis=0)
-    high = half - xy.max(axis=0)
-    shift = rng.uniform(np.minimum(low, high), np.maximum(low, high))
-    return xy + shift
-
-
-def random_straight_rope(rng: np.random.Generator) -> np.ndarray:
-    """A straight rope at a random orientation and place on the table (the start of every episode)."""
-    return random_translation(straight_rope(np.zeros(2), float(rng.uniform(0.0, np.pi))), rng)
 
 
 def build_model(image_size: int = IMAGE_SIZE, bending_stiffness: float = BENDING_STIFFNESS) -> mujoco.MjModel:
