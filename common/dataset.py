@@ -2,11 +2,27 @@
 
 Layout of a dataset directory::
 
-    manifest.json      format name + version, domain, generator version, seed, counts, tasks, pools
+    manifest.json      format name + version, domain, generator version, seed, counts, negatives rule,
+                       tasks, pools
     images.npy         uint8 [N, 64, 64, 3], RGB, memory-mapped on read
     states.npy         float32 [N, D] ground-truth state per image (oracles and evaluation only)
 
 Tasks hold global image indices. Every file is plain numpy or JSON: nothing is unpickled.
+
+A task's failures (:meth:`Dataset.negatives`) are its own ``negatives`` plus what the manifest's
+``negatives_rule`` adds (:class:`NegativesRule`), for example::
+
+    "negatives_rule": {"pool": true, "other_positives": true}
+
+- ``pool``: the images of its split's pool (shared negatives);
+- ``other_positives``: the positives of the other tasks of its split, except tasks with the same
+  ``meta["concept"]`` (navigation: the same target object in another room is the same goal). Set where a
+  domain's tasks are exclusive concepts (rope shapes, navigation targets), not where they overlap
+  (arrangement: another pair of objects in the same relation is not this task's failure).
+
+Datagen writes the rule of the domain it generated. A manifest written before the rule was recorded is read
+with its domain's default (``common.domains``: pool, and other positives where
+``other_positives_are_negatives``), so older datasets open unchanged.
 """
 
 from __future__ import annotations
@@ -18,18 +34,46 @@ from typing import Any
 
 import numpy as np
 
+from common.domains import DOMAINS
+
 FORMAT_NAME = "flo-dataset"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 IMAGES = "images.npy"
 STATES = "states.npy"
 SPLITS = ("train", "val", "test")
-# Domains whose tasks are exclusive concepts: another task's positive is a failure for this one.
-OTHER_POSITIVES_ARE_NEGATIVES = {"rope": True, "nav": True, "arrange": False}
 
 
 class DatasetError(ValueError):
     """A dataset directory is missing, damaged, or of a format this reader does not understand."""
+
+
+@dataclass(frozen=True)
+class NegativesRule:
+    """Which images beside a task's own negatives are its failures (the manifest's ``negatives_rule``)."""
+
+    pool: bool = True
+    """Its split's pool."""
+    other_positives: bool = False
+    """The positives of the other tasks of its split, except those of the same ``meta["concept"]``."""
+
+    @classmethod
+    def default(cls, domain: str) -> NegativesRule:
+        """The rule of ``domain``'s datasets (other positives off for a domain ``common.domains`` lacks)."""
+        known = DOMAINS.get(domain)
+        return cls(other_positives=known is not None and known.other_positives_are_negatives)
+
+    @classmethod
+    def from_json(cls, record: Any) -> NegativesRule:
+        names = {"pool", "other_positives"}
+        if not isinstance(record, dict) or set(record) - names:
+            raise DatasetError(f"negatives_rule must be an object with keys {sorted(names)}, got {record!r}")
+        if not all(isinstance(v, bool) for v in record.values()):
+            raise DatasetError(f"negatives_rule values must be true or false, got {record!r}")
+        return cls(**record)
+
+    def to_json(self) -> dict[str, bool]:
+        return {"pool": self.pool, "other_positives": self.other_positives}
 
 
 @dataclass(frozen=True)
@@ -54,6 +98,10 @@ class Dataset:
         self.manifest = manifest
         self.domain: str = manifest["domain"]
         self.version: str = manifest["dataset_id"]
+        rule = manifest.get("negatives_rule")
+        self.negatives_rule = (
+            NegativesRule.default(self.domain) if rule is None else NegativesRule.from_json(rule)
+        )
         self.images: np.ndarray = np.load(path / IMAGES, mmap_mode="r", allow_pickle=False)
         self.states: np.ndarray = np.load(path / STATES, mmap_mode="r", allow_pickle=False)
         if len(self.images) != manifest["num_images"] or len(self.states) != manifest["num_images"]:
@@ -94,11 +142,14 @@ class Dataset:
         return self._pools[split]
 
     def negatives(self, task: Task) -> np.ndarray:
-        """All failures for ``task``: its own negatives, its split's pool and, where the domain's tasks are
-        exclusive, the positives of the other tasks of its split, except tasks of the same ``meta["concept"]``
-        (navigation: the same target object in another room is the same goal)."""
-        parts = [task.negatives, self._pools[task.split]]
-        if OTHER_POSITIVES_ARE_NEGATIVES.get(self.domain, False):
+        """All failures for ``task``: its own negatives and what the dataset's :class:`NegativesRule` adds
+        (its split's pool; the positives of the other tasks of its split, except tasks of the same
+        ``meta["concept"]``). Never one of its positives."""
+        rule = self.negatives_rule
+        parts = [task.negatives]
+        if rule.pool:
+            parts.append(self._pools[task.split])
+        if rule.other_positives:
             concept = task.meta.get("concept")
             parts += [
                 other.positives

@@ -141,6 +141,9 @@ def test_runner_assembles_a_dataset(tmp_path) -> None:
     ds = fmt.Dataset.open(out)
     train, test = ds.tasks("train"), ds.tasks("test")
     assert len(train) == 3 and len(test) == 2
+    # Another pair in the same relation is not a failure: a task's negatives are its own list only.
+    assert ds.manifest["negatives_rule"] == {"pool": True, "other_positives": False}
+    assert all(set(ds.negatives(t)) == set(t.negatives) for t in train)
     for task in train + test:
         states = ds.states[task.positives]
         assert all(relation_holds(task.goal["relation"], s[0:2], s[2:4]) for s in states)

@@ -127,5 +127,6 @@ def test_runner_writes_a_readable_dataset(tmp_path: Path) -> None:
     assert len(ds.images) == 2 * 3 + 4 + 3
     (first, second) = ds.tasks("train")
     # Rope tasks are exclusive: the other task's positives and the pool are this task's negatives.
+    assert ds.manifest["negatives_rule"] == {"pool": True, "other_positives": True}
     assert set(ds.negatives(first)) == set(second.positives) | set(ds.pool("train"))
     assert ds.tasks("test")[0].init is not None

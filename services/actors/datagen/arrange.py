@@ -6,7 +6,8 @@ relations, plus configurations in none of them (the pair in another relation, or
 has a random arm pose and, with probability 1/3, 1-3 distractors. Each relation is one task, labelled by
 :func:`relation_holds` on the placed poses; its negatives are drawn from the unit's other images, so they
 include the same pair in the unit's other relations. Other tasks' positives are not negatives in general
-(a different pair is a different concept), so every task lists its own negatives.
+(a different pair is a different concept; the manifest's negatives rule leaves them out), so every task lists
+its own negatives.
 
 With the defaults, 122 train tasks (4 relations per pair, 31 pairs) of 25 positives and 45 negatives, and
 45 images per task: 5,490 train images, as in the paper. Val: 16 tasks over new train-object pairs. Test: 20

@@ -7,7 +7,7 @@ lower third are skipped, so no negative passes the evaluation's success test). E
 ``init`` (its layout + an agent start 150-300 units from the target) and a ``goal`` (the target), so learners
 and planners can start from it. Pool units hold shared negatives: random actions from random poses, facing a
 wall and facing a corner, each in a fresh random room with no object in the lower third of the view. The
-reader adds other tasks' positives as negatives (``common.dataset``).
+manifest's negatives rule adds the other targets' positives (``common.dataset``).
 
 Splits: train and val tasks never pair a target with its two *held-out* distractor kinds (same shape in the
 next colour, next shape in the same colour: :func:`held_out`); every test task has at least one, so test

@@ -7,8 +7,9 @@ the shape matters. They are placed kinematically and rendered, with no physics, 
 frame (~1 ms). Frozen shapes within ``MIN_BEND`` of a straight rope are discarded (a straight rope is
 reachable from every start, so such a task would be every task's negative and none's goal).
 
-A task's negatives are the positives of the other tasks of its split (added by the dataset reader) and its
-split's pool: images after random primitives from random straight ropes.
+A task's negatives are the positives of the other tasks of its split and its split's pool (images after
+random primitives from random straight ropes), both added by the manifest's negatives rule
+(``common.dataset``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ A domain module (``rope``, ``arrange``, ``nav``) supplies a :class:`DomainGenera
 small :class:`Unit` s. Each unit runs in a worker process and is written as one chunk file, atomically
 (temporary name, then ``os.replace``), so an interrupted run resumes by skipping the chunks already there and
 never sees half a chunk. When every chunk exists, they are assembled into the format of
-:mod:`common.dataset`; its manifest is written last, so a dataset with a manifest is complete.
+:mod:`common.dataset`; its manifest, which records the domain's negatives rule, is written last, so a
+dataset with a manifest is complete.
 """
 
 from __future__ import annotations
@@ -25,14 +26,11 @@ import numpy as np
 from tqdm import tqdm
 
 from common import dataset as fmt
+from common.domains import NAMES
 
 log = logging.getLogger(__name__)
 
-GENERATOR_MODULES = {
-    "rope": "services.actors.datagen.rope",
-    "arrange": "services.actors.datagen.arrange",
-    "nav": "services.actors.datagen.nav",
-}
+GENERATOR_MODULES = {name: f"services.actors.datagen.{name}" for name in NAMES}
 CHUNKS = ".chunks"
 PLAN = "plan.json"
 
@@ -260,6 +258,7 @@ def _assemble(out: Path, units: list[Unit], plan_record: dict[str, Any], state_d
         "image_shape": list(first_shape),
         "state_dim": state_dim,
         "split_sizes": {s: sum(1 for t in tasks if t["split"] == s) for s in fmt.SPLITS},
+        "negatives_rule": fmt.NegativesRule.default(plan_record["domain"]).to_json(),
         "pools": pools,
         "tasks": tasks,
     }
