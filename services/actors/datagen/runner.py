@@ -2,10 +2,9 @@
 
 A domain module (``rope``, ``arrange``, ``nav``) supplies a :class:`DomainGenerator` that splits the work into
 small :class:`Unit` s. Each unit runs in a worker process and is written as one chunk file, atomically
-(temporary name, then ``os.replace``), so an interrupted run resumes by skipping the chunks already there and
-never sees half a chunk. When every chunk exists, they are assembled into the format of
-:mod:`common.dataset`; its manifest, which records the domain's negatives rule, is written last, so a
-dataset with a manifest is complete.
+(:mod:`common.files`), so an interrupted run resumes by skipping the chunks already there and never sees half
+a chunk. When every chunk exists, they are assembled into the format of :mod:`common.dataset`; its manifest,
+which records the domain's negatives rule, is written last, so a dataset with a manifest is complete.
 """
 
 from __future__ import annotations
@@ -27,6 +26,7 @@ from tqdm import tqdm
 
 from common import dataset as fmt
 from common.domains import NAMES
+from common.files import atomic_path, atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +162,7 @@ def _check_plan(path: Path, plan_record: dict[str, Any]) -> None:
                 "or choose another --out"
             )
     else:
-        _atomic_write_text(path, json.dumps(plan_record, indent=1))
+        atomic_write_bytes(path, json.dumps(plan_record, indent=1).encode())
 
 
 def _run_units(domain: str, units: list[Unit], chunks: Path, workers: int) -> Iterator[str]:
@@ -185,11 +185,9 @@ def _run_unit(job: tuple[str, dict[str, Any], str]) -> str:
     unit = Unit(**unit_fields)
     result = load_generator(domain).run(unit)
     _validate(unit, result)
-    target = Path(chunks) / f"{unit.unit_id}.npz"
-    tmp = target.with_suffix(".tmp.npz")
     tasks_json = np.frombuffer(json.dumps(result.tasks).encode(), dtype=np.uint8)
-    np.savez(tmp, images=result.images, states=result.states, tasks=tasks_json)
-    os.replace(tmp, target)
+    with atomic_path(Path(chunks) / f"{unit.unit_id}.npz", suffix=".npz") as tmp:
+        np.savez(tmp, images=result.images, states=result.states, tasks=tasks_json)
     return unit.unit_id
 
 
@@ -218,38 +216,39 @@ def _assemble(out: Path, units: list[Unit], plan_record: dict[str, Any], state_d
     first_shape = None
     with np.load(chunks / f"{units[0].unit_id}.npz", allow_pickle=False) as z:
         first_shape = z["images"].shape[1:]
-    images_tmp, states_tmp = out / "images.tmp.npy", out / "states.tmp.npy"
-    images = np.lib.format.open_memmap(images_tmp, mode="w+", dtype=np.uint8, shape=(total, *first_shape))
-    states = np.lib.format.open_memmap(states_tmp, mode="w+", dtype=np.float32, shape=(total, state_dim))
     tasks: list[dict[str, Any]] = []
     pools: dict[str, list[int]] = {s: [] for s in fmt.SPLITS}
-    offset = 0
-    for unit, size in zip(units, sizes, strict=True):
-        with np.load(chunks / f"{unit.unit_id}.npz", allow_pickle=False) as z:
-            images[offset : offset + size] = z["images"]
-            states[offset : offset + size] = z["states"]
-            unit_tasks = json.loads(z["tasks"].tobytes().decode())
-        if unit.kind == "pool":
-            pools[unit.split].extend(range(offset, offset + size))
-        for i, task in enumerate(unit_tasks):
-            tasks.append(
-                {
-                    "task_id": f"{unit.unit_id}-{i}" if len(unit_tasks) > 1 else unit.unit_id,
-                    "split": unit.split,
-                    "name": task["name"],
-                    "positives": [offset + int(j) for j in task["positives"]],
-                    "negatives": [offset + int(j) for j in task["negatives"]],
-                    "goal": task.get("goal"),
-                    "init": task.get("init"),
-                    "meta": {**task.get("meta", {}), "unit": unit.unit_id, "seed": unit.seed},
-                }
-            )
-        offset += size
-    images.flush()
-    states.flush()
-    del images, states
-    os.replace(images_tmp, out / fmt.IMAGES)
-    os.replace(states_tmp, out / fmt.STATES)
+    with (
+        atomic_path(out / fmt.IMAGES, suffix=".npy") as images_tmp,
+        atomic_path(out / fmt.STATES, suffix=".npy") as states_tmp,
+    ):
+        images = np.lib.format.open_memmap(images_tmp, mode="w+", dtype=np.uint8, shape=(total, *first_shape))
+        states = np.lib.format.open_memmap(states_tmp, mode="w+", dtype=np.float32, shape=(total, state_dim))
+        offset = 0
+        for unit, size in zip(units, sizes, strict=True):
+            with np.load(chunks / f"{unit.unit_id}.npz", allow_pickle=False) as z:
+                images[offset : offset + size] = z["images"]
+                states[offset : offset + size] = z["states"]
+                unit_tasks = json.loads(z["tasks"].tobytes().decode())
+            if unit.kind == "pool":
+                pools[unit.split].extend(range(offset, offset + size))
+            for i, task in enumerate(unit_tasks):
+                tasks.append(
+                    {
+                        "task_id": f"{unit.unit_id}-{i}" if len(unit_tasks) > 1 else unit.unit_id,
+                        "split": unit.split,
+                        "name": task["name"],
+                        "positives": [offset + int(j) for j in task["positives"]],
+                        "negatives": [offset + int(j) for j in task["negatives"]],
+                        "goal": task.get("goal"),
+                        "init": task.get("init"),
+                        "meta": {**task.get("meta", {}), "unit": unit.unit_id, "seed": unit.seed},
+                    }
+                )
+            offset += size
+        images.flush()
+        states.flush()
+        del images, states
     manifest = {
         "format": fmt.FORMAT_NAME,
         "format_version": fmt.FORMAT_VERSION,
@@ -262,13 +261,7 @@ def _assemble(out: Path, units: list[Unit], plan_record: dict[str, Any], state_d
         "pools": pools,
         "tasks": tasks,
     }
-    _atomic_write_text(out / fmt.MANIFEST, json.dumps(manifest))
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_bytes(out / fmt.MANIFEST, json.dumps(manifest).encode())
 
 
 def contact_sheet(dataset_dir: str | Path, task_id: str, out_png: str | Path, per_row: int = 10) -> Path:
