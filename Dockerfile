@@ -13,6 +13,7 @@ RUN pip install --no-cache-dir --index-url ${TORCH_INDEX} torch==2.13.0
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY services ./services
+COPY flo ./flo
 RUN pip install --no-cache-dir .
 
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1

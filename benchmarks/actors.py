@@ -17,8 +17,8 @@ import zenoh
 
 from benchmarks.envs import RawLoop
 from common.bus import free_tcp_endpoint
-from common.launcher import Mesh, ServiceSpec
 from common.records import RolloutChunk
+from flo.launcher import Mesh, ServiceSpec
 from services.actors.service import ActorConfig
 
 ROUNDS = 30

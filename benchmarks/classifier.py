@@ -17,9 +17,8 @@ import torch
 import zenoh
 
 from common.bus import free_tcp_endpoint
-from common.cli import AliveWatcher
-from common.launcher import Mesh, ServiceSpec
-from common.service import request
+from common.client import AliveWatcher, request
+from flo.launcher import Mesh, ServiceSpec
 from services.classifier.flo import FloClassifier
 from services.classifier.service import FLO_FILE, ClassifierConfig
 

@@ -13,7 +13,7 @@ import argparse
 import json
 import os
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import zenoh
@@ -40,8 +40,6 @@ class BusConfig:
     """Multicast scouting; off so that only explicit endpoints are used."""
     prefix: str = DEFAULT_PREFIX
     """Key prefix shared by every service of one deployment."""
-    shared_memory: bool = False
-    """Zenoh's shared-memory transport between processes of one machine."""
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -63,8 +61,6 @@ class BusConfig:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
-        if self.shared_memory:
-            conf.insert_json5("transport/shared_memory/enabled", "true")
         return conf
 
     def to_dict(self) -> dict[str, Any]:
@@ -73,9 +69,6 @@ class BusConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> BusConfig:
         return cls(**{**values, "connect": tuple(values["connect"]), "listen": tuple(values["listen"])})
-
-    def as_client_of(self, endpoints: tuple[str, ...]) -> BusConfig:
-        return replace(self, mode="client", connect=endpoints, listen=())
 
 
 def _split(value: str | None) -> tuple[str, ...]:

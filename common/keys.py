@@ -1,6 +1,6 @@
 """Every key expression of the system, under one configurable prefix (default ``flo``).
 
-Delivery per published key (see ``shared/FACTS.md``: DROP loses messages silently under load):
+Delivery per published key (``docs/design-notes.md``, "Bus": DROP loses messages silently under load):
 
 =========================  ===========  =====================  ==============================================
 key                        congestion   priority               why
@@ -73,6 +73,10 @@ class Keys:
     # Service-wide request/reply endpoints (any instance of the service may answer).
     def endpoint(self, service: str, name: str) -> str:
         return f"{self.prefix}/{service}/{name}"
+
+    # Per-instance request/reply endpoints (exactly that instance answers).
+    def instance_endpoint(self, service: str, instance: str, name: str) -> str:
+        return f"{self.prefix}/{service}/{instance}/{name}"
 
     # Streams.
     def rollouts(self, actor: str = "*") -> str:

@@ -1,5 +1,12 @@
 """Typed, frozen message records with one encoding: a record is a msgpack map of its fields (arrays as the
-codec's ``{dtype, shape, data}`` maps) plus ``type``, the record's name, so a stream consumer can check it."""
+codec's ``{dtype, shape, data}`` maps). Stream records also carry ``type``, the record's name, so a stream
+consumer can check it; request and reply records (:mod:`common.messages`) are plain maps, as clients in
+any language write them.
+
+``from_wire`` checks every field's presence and type, and a record's ``__post_init__`` its values, so a
+record that exists is valid; both raise :class:`~common.codec.CodecError` (a service answers ``bad_request``).
+A field's ``metadata["expect"]`` words its type error (``"images must be <expect>, got str"``); a field
+with ``metadata["omit_none"]`` is left out of the map while it is None."""
 
 from __future__ import annotations
 
@@ -22,10 +29,17 @@ class Record:
     """Base of every wire record; subclasses are frozen dataclasses."""
 
     type_name: ClassVar[str] = ""
+    tagged: ClassVar[bool] = True
+    """Whether the map carries ``type`` (stream records do; requests and replies do not)."""
 
     def to_wire(self) -> dict[str, Any]:
         assert dataclasses.is_dataclass(self)
-        return {"type": self.type_name, **{f.name: getattr(self, f.name) for f in dataclasses.fields(self)}}
+        fields = {
+            f.name: value
+            for f in dataclasses.fields(self)
+            if (value := getattr(self, f.name)) is not None or not f.metadata.get("omit_none")
+        }
+        return {"type": self.type_name, **fields} if self.tagged else fields
 
     def encode(self) -> bytes:
         return codec.encode(self.to_wire())
@@ -33,7 +47,7 @@ class Record:
     @classmethod
     def from_wire(cls: type[R], message: dict[str, Any]) -> R:
         """Build the record from a decoded message, checking every field's presence and type."""
-        if message.get("type") != cls.type_name:
+        if cls.tagged and message.get("type") != cls.type_name:
             raise codec.CodecError(f"expected a {cls.type_name} record, got {message.get('type')!r}")
         hints = _type_hints(cls)  # type: ignore[arg-type]  # classes are hashable
         values: dict[str, Any] = {}
@@ -42,7 +56,7 @@ class Record:
                 if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
                     continue
                 raise codec.CodecError(f"{cls.type_name}: missing field {f.name!r}")
-            values[f.name] = _check(cls.type_name, f.name, message[f.name], hints[f.name])
+            values[f.name] = _check(cls.type_name, f, message[f.name], hints[f.name])
         return cls(**values)
 
     @classmethod
@@ -55,7 +69,7 @@ def _type_hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)  # resolving annotations costs ~0.1 ms: once per class
 
 
-def _check(record: str, name: str, value: Any, hint: Any) -> Any:
+def _check(record: str, f: dataclasses.Field[Any], value: Any, hint: Any) -> Any:
     origin = typing.get_origin(hint)
     options = typing.get_args(hint) if origin in (typing.Union, types.UnionType) else (hint,)
     for option in options:
@@ -68,9 +82,13 @@ def _check(record: str, name: str, value: Any, hint: Any) -> Any:
             return float(value)
         if base is int and isinstance(value, int) and not isinstance(value, bool):
             return value
+        if base is int and isinstance(value, float) and value.is_integer():  # 3.0 from a JSON-minded client
+            return int(value)
         if base in (str, bool, dict, list) and isinstance(value, base):
             return value
-    raise codec.CodecError(f"{record}.{name}: expected {hint}, got {type(value).__name__}")
+    if "expect" in f.metadata:
+        raise codec.CodecError(f"{f.name} must be {f.metadata['expect']}, got {type(value).__name__}")
+    raise codec.CodecError(f"{record}.{f.name}: expected {hint}, got {type(value).__name__}")
 
 
 @dataclass(frozen=True)

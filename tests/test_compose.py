@@ -15,7 +15,7 @@ import yaml
 import zenoh
 
 from common.bus import BusConfig
-from common.cli import AliveWatcher
+from common.client import AliveWatcher
 from common.keys import SERVICES
 
 COMPOSE = Path(__file__).resolve().parent.parent / "docker-compose.yml"

@@ -10,10 +10,9 @@ from pathlib import Path
 import zenoh
 
 from common.bus import free_tcp_endpoint
-from common.cli import AliveWatcher
+from common.client import AliveWatcher, request
 from common.keys import SERVICES
-from common.launcher import Mesh, specs_for
-from common.service import request
+from flo.launcher import Mesh, specs_for
 from services.classifier.service import ClassifierConfig
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"

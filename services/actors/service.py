@@ -7,10 +7,14 @@ Per instance:
   it holds ``chunk_steps`` steps, when an episode ends, or once its first step is ``chunk_ms`` old (checked
   between steps and before an evaluation), whichever comes first. Episodes run only while someone
   subscribes (Zenoh's matching status), so an idle mesh costs nothing.
-- ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy;
-  every step reports the version it was acted with (version 0 is uniform random actions).
+- ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy
+  when newer than it; every step reports the version it was acted with (version 0 is uniform random
+  actions). At start the actor asks the learner for its current policy, so one that joins late does not act
+  randomly by mistake.
 - ``flo/actors/evaluate`` (any instance) and ``flo/actors/<instance>/evaluate``: roll out given action sequences
-  from a given initial scene and return frames, states and the domain's metrics (for CEM and for planning).
+  from a given initial scene and return frames, states and the domain's metrics (for CEM and for planning);
+  :class:`~common.messages.EvaluateRequest` -> :class:`~common.messages.EvaluateReply`. A stop ends a long
+  evaluation between steps with ``unavailable``.
 """
 
 from __future__ import annotations
@@ -24,16 +28,14 @@ from typing import Any
 import gymnasium
 import numpy as np
 
+import services.actors.envs  # noqa: F401  (registers the domains with gymnasium)
+from common.domains import METRIC_KEYS, domain
 from common.keys import RELIABLE_BULK
+from common.messages import MAX_EVAL_ROLLOUTS, MAX_EVAL_STEPS, EvaluateReply, EvaluateRequest
 from common.records import ChunkBuilder, PolicyUpdate
-from common.service import BAD_REQUEST, RequestError, Service
-from services.actors.envs import DOMAINS
+from common.runtime import BAD_REQUEST, RequestError, Service
 
-MAX_EVAL_ROLLOUTS = 256
 MAX_CHUNK_STEPS = 1024  # 12.6 MB of 64x64 images, well inside the codec's limits
-MAX_EVAL_STEPS = 64
-# Per-step info entries worth streaming and returning (scalars only; images and states travel separately).
-METRIC_KEYS = ("success", "rope_distance", "goal_distance", "target_distance")
 
 
 @dataclass
@@ -108,24 +110,25 @@ class Policy:
         return np.tanh(x).astype(np.float32).reshape(self.space.shape)
 
 
-class ActorService(Service):
+class ActorService(Service[ActorConfig]):
     """Runs episodes in MuJoCo environments, streams rollouts, evaluates action sequences on request."""
 
     name = "actors"
     Config = ActorConfig
 
     def setup(self) -> None:
-        cfg: ActorConfig = self.config
-        if cfg.domain not in DOMAINS:
-            raise ValueError(f"unknown domain {cfg.domain!r}; expected one of {sorted(DOMAINS)}")
+        cfg = self.config
+        env_id = domain(cfg.domain).env_id  # a clear ValueError for an unknown domain
         if not (1 <= cfg.chunk_steps <= MAX_CHUNK_STEPS) or cfg.chunk_ms < 0:
             # a larger chunk's image column would exceed the codec's size limits: every consumer would refuse it
             raise ValueError(f"chunk_steps must be in [1, {MAX_CHUNK_STEPS}] and chunk_ms >= 0")
         # Environments are built here, in the thread that runs them: a GL context is current on one thread.
-        self.slots = [
-            _Slot(gymnasium.make(DOMAINS[cfg.domain]).unwrapped) for _ in range(max(1, cfg.num_envs))
-        ]
-        self.eval_env = gymnasium.make(DOMAINS[cfg.domain]).unwrapped
+        self.slots = []
+        for _ in range(max(1, cfg.num_envs)):
+            self.slots.append(_Slot(gymnasium.make(env_id).unwrapped))
+            self.resources.callback(self.slots[-1].env.close)
+        self.eval_env = gymnasium.make(env_id).unwrapped
+        self.resources.callback(self.eval_env.close)
         self.rng = instance_rng(cfg.seed, self.instance)
         self.policy = Policy(self.slots[0].env.action_space, self.rng)
         for slot in self.slots:
@@ -146,21 +149,19 @@ class ActorService(Service):
             RELIABLE_BULK,
             on_matching=lambda matching: self.listened.set() if matching else self.listened.clear(),
         )
-        self.subscribe(self.keys.policy(), self.on_policy)
-        self.queryable(self.keys.endpoint("actors", "evaluate"), self.evaluate)
-        self.queryable(f"{self.keys.prefix}/actors/{self.instance}/evaluate", self.evaluate)
+        self.subscribe(self.keys.policy(), self.on_policy, latest=True)
+        self.queryable(self.keys.endpoint("actors", "evaluate"), self.evaluate, request=EvaluateRequest)
+        self.queryable(
+            self.keys.instance_endpoint("actors", self.instance, "evaluate"),
+            self.evaluate,
+            request=EvaluateRequest,
+        )
 
     def finish(self) -> None:
         self._flush()
 
-    def teardown(self) -> None:
-        for slot in getattr(self, "slots", []):
-            slot.env.close()
-        if hasattr(self, "eval_env"):
-            self.eval_env.close()
-
     def summary(self) -> dict[str, Any]:
-        return {**super().summary(), "policy_version": getattr(self, "policy", None) and self.policy.version}
+        return {**super().summary(), "policy_version": self.policy.version}
 
     # ---- streaming ----------------------------------------------------------------------------------
     def poll(self) -> bool:
@@ -224,8 +225,8 @@ class ActorService(Service):
     def on_policy(self, message: dict[str, Any], _key: str) -> None:
         try:
             update = PolicyUpdate.from_wire(message)
-            if update.domain != self.config.domain:
-                return
+            if update.domain != self.config.domain or update.version <= self.policy.version:
+                return  # another domain's, or older than ours (a late reply to the start-up request)
             self.policy.update(update)
         except ValueError as exc:  # CodecError is a ValueError
             self.log.warning("ignoring malformed policy update: %s", exc)
@@ -233,18 +234,12 @@ class ActorService(Service):
         self.log.info("acting with policy version %d", update.version)
 
     # ---- evaluation ---------------------------------------------------------------------------------
-    def evaluate(self, request: dict[str, Any]) -> dict[str, Any]:
-        """``{domain, actions [B,T,...] or [T,...], init?, goal?, seed?, images?: bool}`` ->
-        ``{images uint8 [B,T+1,64,64,3], states float32 [B,T+1,D], metrics {name: [B,T+1]}}``."""
+    def evaluate(self, request: EvaluateRequest) -> EvaluateReply:
+        """Roll out each of ``actions`` [B,T,...] (or one [T,...]) from the request's scene."""
         self._flush()  # an evaluation may take seconds: do not hold streamed steps back meanwhile
-        domain = request.get("domain", self.config.domain)
-        if domain != self.config.domain:
-            raise RequestError(BAD_REQUEST, f"this actor runs {self.config.domain!r}, not {domain!r}")
-        actions = request.get("actions")
-        if not isinstance(actions, np.ndarray):
-            raise RequestError(
-                BAD_REQUEST, "actions must be an array [B, T, action dims] or [T, action dims]"
-            )
+        if request.domain is not None and request.domain != self.config.domain:
+            raise RequestError(BAD_REQUEST, f"this actor runs {self.config.domain!r}, not {request.domain!r}")
+        actions = request.actions
         space = self.eval_env.action_space
         action_shape = tuple(space.shape or ())
         if actions.ndim == len(action_shape) + 1:
@@ -256,17 +251,11 @@ class ActorService(Service):
         batch, steps = actions.shape[:2]
         if not (0 < batch <= MAX_EVAL_ROLLOUTS and 0 < steps <= MAX_EVAL_STEPS):
             raise RequestError(BAD_REQUEST, f"at most {MAX_EVAL_ROLLOUTS} rollouts of {MAX_EVAL_STEPS} steps")
-        if actions.dtype.kind == "f" and not np.all(np.isfinite(actions)):
-            raise RequestError(BAD_REQUEST, "actions contain NaN or infinity")
-        options = {k: request[k] for k in ("init", "goal") if request.get(k) is not None}
-        seed = request.get("seed", 0)
-        if not isinstance(seed, int):
-            raise RequestError(BAD_REQUEST, "seed must be an int")
-        want_images = bool(request.get("images", True))
         images, states, metrics = [], [], []
         for b in range(batch):
+            self.check_stop()  # a maximal request is ~16k steps: a stop must not wait for all of them
             try:
-                obs, info = self.eval_env.reset(seed=seed, options=options or None)
+                obs, info = self.eval_env.reset(seed=request.seed, options=request.options)
             except (KeyError, TypeError, ValueError) as exc:
                 raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
             frames, st, mt = [self._image(obs, info)], [info["state"]], [_metrics(info)]
@@ -282,21 +271,19 @@ class ActorService(Service):
                 frames.append(self._image(obs, info))
                 st.append(info["state"])
                 mt.append(_metrics(info))
-            if want_images:
+            if request.images:
                 images.append(np.stack(frames))
             states.append(np.stack(st).astype(np.float32))
             metrics.append(mt)
         names = sorted({k for per_rollout in metrics for m in per_rollout for k in m})
-        reply: dict[str, Any] = {
-            "states": np.stack(states),
-            "metrics": {
+        return EvaluateReply(
+            states=np.stack(states),
+            metrics={
                 k: np.array([[m.get(k, math.nan) for m in r] for r in metrics], np.float32) for k in names
             },
-            "policy_version": self.policy.version,
-        }
-        if want_images:
-            reply["images"] = np.stack(images)
-        return reply
+            policy_version=self.policy.version,
+            images=np.stack(images) if request.images else None,
+        )
 
     def _image(self, obs: Any, info: dict[str, Any]) -> np.ndarray:
         return np.asarray(obs if self.obs_is_image else info["image"], dtype=np.uint8)

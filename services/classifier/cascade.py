@@ -1,10 +1,13 @@
-"""Cascaded goal classifiers for compound tasks (paper Sec. 4.3).
+"""Cascaded goal classifiers for compound tasks (paper Sec. 4.3), the one implementation.
 
-A compound goal is an ordered list of goals, each inferred from its own K examples of success. Only the
-active one gives reward; when it fires on an observation, the next becomes active, until all have fired.
-"Fires" means ``confidence >= threshold``: for FLO that is the probability at or above the reward
-threshold (so exactly when the thresholded reward is positive); for a distance metric pass
-``threshold = -max_distance``.
+A compound goal is an ordered list of subgoals, each inferred from its own K examples of success. Only the
+active one gives reward; when it fires on the current observation, the next becomes active, until all have
+fired. The position belongs to the episode, never to the goal: :func:`advance` is a pure function of it,
+which the classifier service applies to the position each score request carries, and :class:`Cascade`
+holds one episode's position for in-process callers.
+
+One threshold convention everywhere: a probability fires at or above the threshold (for FLO exactly when the
+thresholded reward is positive), a distance at or below it (the threshold is a distance bound).
 """
 
 from __future__ import annotations
@@ -15,30 +18,64 @@ from typing import Any
 
 import numpy as np
 
-from services.classifier.baselines import GoalMetric
+from services.classifier.baselines import GoalMetric, GoalScores
+
+
+def fires(scores: GoalScores, threshold: float, index: int = -1) -> bool:
+    """Whether observation ``index`` of ``scores`` counts as reaching the goal."""
+    if scores.distance is not None:
+        return bool(scores.distance[index] <= threshold)
+    return bool(scores.confidence[index] >= threshold)
 
 
 @dataclass(frozen=True)
 class CascadeStep:
     active: int
-    """Index of the subgoal that scored this observation."""
-    reward: float
-    """That subgoal's reward for the observation (0 once every subgoal is done)."""
-    confidence: float
-    fired: bool
-    """Whether the active subgoal fired, so the cascade advanced."""
+    """The subgoal that scored the observation (the last one once every subgoal is done)."""
+    next_active: int
+    """The episode's position after this observation."""
+    subgoals: int
+    advanced: bool
+    """The active subgoal fired, so the position moved on."""
     done: bool
-    """Whether every subgoal has now fired."""
+    """Every subgoal of a compound goal has fired."""
+
+
+def scoring_subgoal(position: int, subgoals: int) -> int:
+    """The subgoal that scores observations at ``position`` (the last one once all have fired)."""
+    return min(position, subgoals - 1)
+
+
+def advance(position: int, subgoals: int, fired: bool) -> CascadeStep:
+    """The cascade after an observation at ``position`` that ``fired`` (or not) on its scoring subgoal.
+
+    A single goal never advances and is never done; a compound one moves on by one per firing."""
+    moves = subgoals > 1 and position < subgoals and fired
+    nxt = position + 1 if moves else position
+    return CascadeStep(
+        active=scoring_subgoal(position, subgoals),
+        next_active=nxt,
+        subgoals=subgoals,
+        advanced=moves,
+        done=subgoals > 1 and nxt >= subgoals,
+    )
+
+
+def cascade_rewards(position: int, subgoals: int, rewards: np.ndarray) -> np.ndarray:
+    """Rewards at ``position``: the scoring subgoal's, or zeros once every subgoal has fired."""
+    return rewards if position < subgoals else np.zeros_like(rewards)
 
 
 class Cascade:
+    """One episode's position in a compound goal, scored in-process with a :class:`GoalMetric`."""
+
     def __init__(self, metric: GoalMetric, goals: Sequence[Any], threshold: float) -> None:
         if not goals:
             raise ValueError("a cascade needs at least one goal")
         self.metric = metric
         self.goals = list(goals)
         self.threshold = float(threshold)
-        self.active = 0
+        self.position = 0
 
     @classmethod
     def from_examples(cls, metric: GoalMetric, examples: Sequence[np.ndarray], threshold: float) -> Cascade:
@@ -47,19 +84,19 @@ class Cascade:
 
     @property
     def done(self) -> bool:
-        return self.active >= len(self.goals)
+        return len(self.goals) > 1 and self.position >= len(self.goals)
 
     def reset(self) -> None:
-        self.active = 0
+        self.position = 0
 
-    def observe(self, observation: np.ndarray) -> CascadeStep:
-        """Score one observation (e.g. uint8 [64,64,3]) with the active subgoal; advance if it fires."""
-        if self.done:
-            return CascadeStep(self.active, 0.0, 0.0, False, True)
-        index = self.active
-        scores = self.metric.score(self.goals[index], np.asarray(observation)[None])
-        confidence = float(scores.confidence[0])
-        fired = confidence >= self.threshold
-        if fired:
-            self.active += 1
-        return CascadeStep(index, float(scores.reward[0]), confidence, fired, self.done)
+    def observe(self, observation: np.ndarray) -> tuple[CascadeStep, float]:
+        """Score one observation (e.g. uint8 [64,64,3]) at the current position and move on if it fires;
+        returns the step and the observation's reward."""
+        n = len(self.goals)
+        scores = self.metric.score(
+            self.goals[scoring_subgoal(self.position, n)], np.asarray(observation)[None]
+        )
+        reward = float(cascade_rewards(self.position, n, scores.reward)[0])
+        step = advance(self.position, n, fires(scores, self.threshold))
+        self.position = step.next_active
+        return step, reward

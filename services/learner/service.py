@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from common.service import Service
+from common.runtime import Service
 
 
 @dataclass
@@ -14,7 +14,7 @@ class LearnerConfig:
     algorithm: str = field(default="dqn", metadata={"help": "learning algorithm: cem or dqn"})
 
 
-class LearnerService(Service):
+class LearnerService(Service[LearnerConfig]):
     """Learns policies from transitions rewarded by the goal classifier."""
 
     name = "learner"

@@ -2,7 +2,7 @@
 
 import sys
 
-from common.service import service_main
+from common.entry import service_main
 from services.planner.service import SERVICE
 
 if __name__ == "__main__":

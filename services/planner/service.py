@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from common.service import Service
+from common.runtime import Service
 
 
 @dataclass
@@ -14,7 +14,7 @@ class PlannerConfig:
     horizon: int = field(default=10, metadata={"help": "planning horizon in actions"})
 
 
-class PlannerService(Service):
+class PlannerService(Service[PlannerConfig]):
     """Plans action sequences against classifier rewards on predicted frames."""
 
     name = "planner"

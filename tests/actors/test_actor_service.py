@@ -16,11 +16,11 @@ import pytest
 import zenoh
 
 from common.bus import BusConfig
-from common.cli import AliveWatcher
+from common.client import AliveWatcher, ServiceError, request
 from common.keys import RELIABLE
-from common.launcher import Mesh, ServiceSpec
 from common.records import PolicyUpdate, RolloutChunk, RolloutStep
-from common.service import BAD_REQUEST, ServiceError, request
+from common.runtime import BAD_REQUEST
+from flo.launcher import Mesh, ServiceSpec
 from services.actors.service import ActorConfig, ActorService
 
 

@@ -84,7 +84,7 @@ def test_cli_datagen_and_bad_count(tmp_path: Path) -> None:
     cmd = [
         sys.executable,
         "-m",
-        "common.cli",
+        "flo.cli",
         "datagen",
         "nav",
         "--out",

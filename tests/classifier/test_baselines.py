@@ -8,7 +8,6 @@ import numpy as np
 
 from services.classifier.autoencoder import AEConfig, load_autoencoder, reconstruction_mse, train_autoencoder
 from services.classifier.baselines import AEMetric, ArrangeOracle, PixelMetric, RopeOracle
-from services.classifier.cascade import Cascade
 
 
 def _square(x: int, y: int, value: int = 255, size: int = 32) -> np.ndarray:
@@ -80,21 +79,3 @@ def test_autoencoder_trains_on_the_meta_training_split_and_gives_latent_distance
     assert d is not None and d.shape == (6,)
     np.testing.assert_allclose(d[:2], 0.0, atol=1e-4)
     assert (d[2:] > 0).all()
-
-
-def test_cascade_advances_through_subgoals_in_order() -> None:
-    metric = PixelMetric()
-    first, second = _square(2, 2), _square(20, 20)
-    cascade = Cascade.from_examples(metric, [np.stack([first]), np.stack([second])], threshold=-1.0)
-    assert cascade.active == 0 and not cascade.done
-    step = cascade.observe(second)  # the second goal is not active yet
-    assert step.active == 0 and not step.fired and cascade.active == 0
-    step = cascade.observe(first)
-    assert step.fired and step.active == 0 and cascade.active == 1 and not step.done
-    step = cascade.observe(first)  # the first no longer counts
-    assert not step.fired and step.active == 1
-    step = cascade.observe(second)
-    assert step.fired and step.done and cascade.done
-    assert cascade.observe(second).reward == 0.0
-    cascade.reset()
-    assert cascade.active == 0

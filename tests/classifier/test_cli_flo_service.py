@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common.cli import AliveWatcher, main
+from common.client import AliveWatcher, request
 from common.dataset import Dataset
-from common.launcher import Mesh, ServiceSpec
-from common.service import request
+from flo.cli import main
+from flo.launcher import Mesh, ServiceSpec
 from services.actors.datagen.runner import generate
 from services.classifier.flo import FloClassifier
 from services.classifier.service import ClassifierConfig

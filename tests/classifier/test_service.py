@@ -12,9 +12,9 @@ import pytest
 import zenoh
 
 from common.bus import BusConfig
-from common.cli import AliveWatcher
-from common.launcher import Mesh, ServiceSpec
-from common.service import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, ServiceError, request
+from common.client import AliveWatcher, ServiceError, request
+from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE
+from flo.launcher import Mesh, ServiceSpec
 from services.classifier.service import ClassifierConfig
 
 RNG = np.random.default_rng(0)
@@ -147,8 +147,7 @@ def test_concurrent_scores_and_goal_listing(classifier) -> None:
     assert [g["goal_id"] for g in request(s, key(bus, "goals"))["goals"]] == [goals[1]]
 
 
-def test_compound_goal_advances_through_subgoals(classifier) -> None:
-    _c, bus, s = classifier
+def _compound_pixel_goal(bus: BusConfig, s: zenoh.Session) -> str:
     first, second = images(5, 50), images(5, 150)
     goal = request(
         s,
@@ -156,13 +155,58 @@ def test_compound_goal_advances_through_subgoals(classifier) -> None:
         {"domain": "arrange", "method": "pixel", "images": [first, second], "threshold": 1.0},
     )
     assert goal["subgoals"] == 2
-    score = lambda imgs: request(s, key(bus, "score"), {"goal_id": goal["goal_id"], "images": imgs})  # noqa: E731
-    r = score(images(1, 150))
-    assert r["active"] == 0 and not r["advanced"]
-    r = score(images(1, 50))
-    assert r["active"] == 0 and r["advanced"]
-    r = score(images(1, 150))
-    assert r["active"] == 1 and r["advanced"] and r["done"]
+    return str(goal["goal_id"])
+
+
+def test_compound_goal_advances_through_subgoals(classifier) -> None:
+    _c, bus, s = classifier
+    goal_id = _compound_pixel_goal(bus, s)
+
+    def score(value: int, active: int) -> dict:
+        return request(
+            s, key(bus, "score"), {"goal_id": goal_id, "images": images(1, value), "active": active}
+        )
+
+    r = score(150, 0)  # the second subgoal is not active yet
+    assert r["active"] == 0 and not r["advanced"] and r["next_active"] == 0
+    r = score(50, r["next_active"])
+    assert r["active"] == 0 and r["advanced"] and r["next_active"] == 1 and not r["done"]
+    r = score(50, r["next_active"])  # the first no longer counts
+    assert r["active"] == 1 and not r["advanced"]
+    r = score(150, r["next_active"])
+    assert r["active"] == 1 and r["advanced"] and r["done"] and r["next_active"] == 2
+    r = score(150, r["next_active"])  # done: no more reward
+    assert r["done"] and not r["advanced"] and float(r["rewards"][0]) == 0.0
+    with pytest.raises(ServiceError) as err:
+        score(150, 3)
+    assert err.value.code == BAD_REQUEST
+
+
+def test_two_episodes_scoring_one_compound_goal_advance_independently(classifier) -> None:
+    _c, bus, s = classifier
+    goal_id = _compound_pixel_goal(bus, s)
+    position = {"a": 0, "b": 0}
+
+    def score(episode: str, value: int) -> dict:
+        r = request(
+            s,
+            key(bus, "score"),
+            {"goal_id": goal_id, "images": images(1, value), "active": position[episode]},
+        )
+        position[episode] = r["next_active"]
+        return r
+
+    # Interleaved: a reaches the first subgoal while b does not; b's position stays where b left it.
+    assert score("a", 50)["advanced"] and position == {"a": 1, "b": 0}
+    assert not score("b", 150)["advanced"] and position == {"a": 1, "b": 0}
+    r = score("b", 50)
+    assert r["advanced"] and r["active"] == 0 and position == {"a": 1, "b": 1}
+    assert score("a", 150)["done"] and position == {"a": 2, "b": 1}
+    r = score("b", 50)  # b is on the second subgoal now; a being done does not make b done
+    assert r["active"] == 1 and not r["done"] and position["b"] == 1
+    # A new episode starts at 0 whatever the others did: no shared reset.
+    fresh = request(s, key(bus, "score"), {"goal_id": goal_id, "images": images(1, 150)})
+    assert fresh["active"] == 0 and not fresh["advanced"]
 
 
 def test_goals_survive_a_restart(router, tmp_path: Path) -> None:

@@ -14,10 +14,9 @@ from pathlib import Path
 import zenoh
 
 from common.bus import BusConfig, free_tcp_endpoint
-from common.cli import AliveWatcher
+from common.client import AliveWatcher, request
 from common.keys import SERVICES
-from common.launcher import Mesh, specs_for
-from common.service import request
+from flo.launcher import Mesh, specs_for
 
 PR_SET_CHILD_SUBREAPER = 36
 
@@ -52,7 +51,7 @@ def survivors(pids: set[int] | list[int], timeout: float) -> list[int]:
 
 def start_up(endpoint: str) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
-        [sys.executable, "-m", "common.cli", "up", "--procs", "--actors", "2", "--listen", endpoint],
+        [sys.executable, "-m", "flo.cli", "up", "--procs", "--actors", "2", "--listen", endpoint],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
@@ -142,7 +141,7 @@ def test_in_process_mesh_serves_every_service() -> None:
 
 def test_demo_exits_zero() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "common.cli", "demo"],
+        [sys.executable, "-m", "flo.cli", "demo"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -157,7 +156,7 @@ def test_orphaned_child_exits_even_if_its_service_never_stops() -> None:
     # The grandchild's "service" ignores the stop event; its parent exits at once, orphaning it.
     grandchild = (
         "import os, threading, time\n"
-        "from common.launcher import _exit_when_orphaned\n"
+        "from flo.launcher import _exit_when_orphaned\n"
         "threading.Thread(target=_exit_when_orphaned, args=(os.getppid(), threading.Event()), daemon=True).start()\n"
         "print('ready', flush=True)\n"
         "time.sleep(120)\n"

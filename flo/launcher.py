@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from common.bus import BusConfig, EmbeddedRouter
+from common.entry import configure_logging, install_signal_handlers, run_service
 from common.keys import SERVICES
-from common.service import Service, configure_logging, install_signal_handlers, run_service
+from common.runtime import Service
 
 log = logging.getLogger(__name__)
 

@@ -1,5 +1,7 @@
-"""The ``flo`` command. Generic subcommands live here; each service package may add its own in
-``services/<name>/cli.py`` with ``register(subparsers)``."""
+"""The ``flo`` command: ``up``, ``demo`` and ``status`` live here; each service package may add its own
+subcommands in ``services/<name>/cli.py`` with ``register(subparsers)``.
+
+This package is the composition layer: it knows every service, ``common/`` knows none."""
 
 from __future__ import annotations
 
@@ -7,69 +9,25 @@ import argparse
 import importlib
 import logging
 import os
-import queue
 import sys
 import threading
-import time
-from collections.abc import Callable
 
 import zenoh
 
 from common import __version__
 from common.bus import (
     DEFAULT_ROUTER,
-    BusConfig,
     add_bus_args,
     bus_config_from,
     free_tcp_endpoint,
     open_session,
 )
+from common.client import AliveWatcher, request_all
+from common.entry import configure_logging, install_signal_handlers
 from common.keys import SERVICES, Keys
-from common.launcher import Mesh, specs_for
-from common.service import configure_logging, install_signal_handlers, request_all
+from flo.launcher import Mesh, specs_for
 
 log = logging.getLogger("flo")
-
-
-class AliveWatcher:
-    """Tracks ``flo/alive/**`` tokens; events arrive through a queue (the Zenoh callback only enqueues)."""
-
-    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
-        self.keys = keys
-        self.events: queue.Queue[tuple[str, str, bool]] = queue.Queue()
-        self.alive: set[tuple[str, str]] = set()
-        self._sub = session.liveliness().declare_subscriber(keys.alive_all(), self._on_sample, history=True)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        service, instance = self.keys.parse_alive(str(sample.key_expr))
-        self.events.put((service, instance, sample.kind == zenoh.SampleKind.PUT))
-
-    def next_event(self, timeout: float) -> tuple[str, str, bool] | None:
-        try:
-            service, instance, up = self.events.get(timeout=timeout)
-        except queue.Empty:
-            return None
-        (self.alive.add if up else self.alive.discard)((service, instance))
-        return service, instance, up
-
-    def wait_for(
-        self, services: list[str], timeout: float, on_event: Callable[[str, str, bool], None] | None = None
-    ) -> bool:
-        """Wait until every named service (with multiplicity) has an instance alive."""
-        deadline = time.monotonic() + timeout
-        while True:
-            names = [s for s, _ in self.alive]
-            if all(names.count(n) >= services.count(n) for n in set(services)):
-                return True
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return False
-            event = self.next_event(min(remaining, 0.2))
-            if event and on_event:
-                on_event(*event)
-
-    def close(self) -> None:
-        self._sub.undeclare()
 
 
 def _print_event(service: str, instance: str, up: bool) -> None:
@@ -210,4 +168,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["AliveWatcher", "BusConfig", "main"]
+__all__ = ["main"]

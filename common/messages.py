@@ -1,0 +1,224 @@
+"""Requests and replies of the service endpoints, as typed records (``docs/protocol.md`` is the contract).
+
+Each record validates its own values, so a service handler receives a request that is already known to be
+well-formed, and a client that builds one learns of a mistake before sending it. Error messages are the
+documented ones. Requests and replies are plain maps on the wire (no ``type`` field).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from common.codec import CodecError
+from common.domains import IMAGE_SHAPE, domain
+from common.records import Record
+
+METHODS = ("flo", "pixel", "ae")
+MAX_K = 64
+MAX_SUBGOALS = 16
+MAX_SCORE_IMAGES = 1024
+MAX_STEPS = 100
+MAX_NAME = 200
+MAX_EVAL_ROLLOUTS = 256
+MAX_EVAL_STEPS = 64
+
+IMAGES = "a uint8 array [N,64,64,3]"
+
+
+def check_images(name: str, value: Any, low: int, high: int) -> np.ndarray:
+    """``value`` as uint8 RGB images [N, 64, 64, 3] with ``low <= N <= high``; CodecError otherwise."""
+    if not isinstance(value, np.ndarray):
+        raise CodecError(f"{name} must be {IMAGES}, got {type(value).__name__}")
+    if value.dtype != np.uint8:
+        raise CodecError(f"{name} must be uint8 RGB, got dtype {value.dtype}")
+    if value.ndim != 4 or tuple(value.shape[1:]) != IMAGE_SHAPE:
+        raise CodecError(f"{name} must have shape [N,64,64,3], got {list(value.shape)}")
+    if not low <= len(value) <= high:
+        raise CodecError(f"{name} must hold {low} to {high} images, got {len(value)}")
+    return value
+
+
+def _check_int(name: str, value: int | None, low: int, high: int) -> None:
+    if value is not None and not low <= value <= high:
+        raise CodecError(f"{name} must be an int in [{low}, {high}], got {value!r}")
+
+
+def _check_finite(name: str, value: float | None) -> None:
+    if value is not None and not math.isfinite(value):
+        raise CodecError(f"{name} must be a finite number, got {value!r}")
+
+
+class Message(Record):
+    """A request or reply record: a plain map of its fields."""
+
+    tagged: ClassVar[bool] = False
+
+
+# ---- classifier ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AdaptRequest(Message):
+    """``flo/classifier/adapt``: a goal from K examples of success (a list of such arrays: a compound goal)."""
+
+    type_name: ClassVar[str] = "adapt_request"
+    domain: str = field(metadata={"expect": "a domain name"})
+    images: np.ndarray | list[Any] = field(metadata={"expect": IMAGES})
+    method: str = field(default="flo", metadata={"expect": f"one of {METHODS}"})
+    name: str = field(default="", metadata={"expect": f"a string of at most {MAX_NAME} characters"})
+    steps: int | None = field(default=None, metadata={"expect": f"an int in [0, {MAX_STEPS}]"})
+    threshold: float | None = field(default=None, metadata={"expect": "a finite number"})
+
+    def __post_init__(self) -> None:
+        try:
+            domain(self.domain)
+        except ValueError as exc:
+            raise CodecError(str(exc)) from exc
+        if self.method not in METHODS:
+            raise CodecError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        if len(self.name) > MAX_NAME:
+            raise CodecError(f"name must be a string of at most {MAX_NAME} characters")
+        subgoals = self.images if isinstance(self.images, list) else [self.images]
+        if not 1 <= len(subgoals) <= MAX_SUBGOALS:
+            raise CodecError(f"a compound goal has 1 to {MAX_SUBGOALS} subgoals")
+        for images in subgoals:
+            check_images("images", images, 1, MAX_K)
+        _check_int("steps", self.steps, 0, MAX_STEPS)
+        _check_finite("threshold", self.threshold)
+
+    @property
+    def subgoals(self) -> list[np.ndarray]:
+        """The examples of each subgoal, in cascade order (one entry for a single goal)."""
+        return list(self.images) if isinstance(self.images, list) else [self.images]
+
+
+@dataclass(frozen=True)
+class AdaptReply(Message):
+    type_name: ClassVar[str] = "adapt_reply"
+    goal_id: str
+    threshold: float | None
+    """The threshold in force: a probability (flo, fires at >=) or a distance (pixel, ae, fires at <=)."""
+    k: int
+    """The first subgoal's K."""
+    method: str
+    subgoals: int
+
+
+@dataclass(frozen=True)
+class ScoreRequest(Message):
+    """``flo/classifier/score``: images against a goal, at the caller's position in the goal's cascade."""
+
+    type_name: ClassVar[str] = "score_request"
+    images: np.ndarray = field(metadata={"expect": IMAGES})
+    goal_id: str | None = field(default=None, metadata={"expect": "a goal id (a string)"})
+    """Missing, or of a goal this instance does not hold: ``not_found``."""
+    active: int = field(default=0, metadata={"expect": "an int (the episode's cascade position)"})
+    """The episode's cascade position: the subgoal to score against (0 at the start of an episode)."""
+
+    def __post_init__(self) -> None:
+        check_images("images", self.images, 1, MAX_SCORE_IMAGES)
+        _check_int("active", self.active, 0, MAX_SUBGOALS)
+
+
+@dataclass(frozen=True)
+class ScoreReply(Message):
+    type_name: ClassVar[str] = "score_reply"
+    rewards: np.ndarray
+    """float32 [N]: what a learner maximises (0 once the cascade is done)."""
+    active: int
+    """The subgoal these images were scored against."""
+    next_active: int
+    """The episode's position for its next request: ``active + 1`` when the last image fired it."""
+    subgoals: int
+    advanced: bool
+    """The last image (the current observation) fired the active subgoal."""
+    done: bool
+    """Every subgoal of a compound goal has fired (``next_active == subgoals``)."""
+    probs: np.ndarray | None = field(default=None, metadata={"omit_none": True})
+    """float32 [N], flo goals: P(goal)."""
+    distances: np.ndarray | None = field(default=None, metadata={"omit_none": True})
+    """float32 [N], pixel and ae goals: the distance to the nearest example."""
+
+
+@dataclass(frozen=True)
+class GoalInfo(Message):
+    type_name: ClassVar[str] = "goal_info"
+    goal_id: str
+    name: str
+    domain: str
+    method: str
+    k: int
+    subgoals: int
+    created: float
+    threshold: float | None
+
+
+@dataclass(frozen=True)
+class GoalsReply(Message):
+    """``flo/classifier/goals``: the instance's goals, oldest first."""
+
+    type_name: ClassVar[str] = "goals_reply"
+    goals: list[Any]
+    """:class:`GoalInfo` maps."""
+
+
+@dataclass(frozen=True)
+class ForgetRequest(Message):
+    """``flo/classifier/forget``: drop a goal and its file."""
+
+    type_name: ClassVar[str] = "forget_request"
+    goal_id: str | None = field(default=None, metadata={"expect": "a goal id (a string)"})
+
+
+# ---- actors --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EvaluateRequest(Message):
+    """``flo/actors/evaluate``: roll out action sequences from a scene (the actor checks their shape against
+    its action space)."""
+
+    type_name: ClassVar[str] = "evaluate_request"
+    actions: np.ndarray = field(metadata={"expect": "an array [B, T, action dims] or [T, action dims]"})
+    domain: str | None = field(default=None, metadata={"expect": "a domain name"})
+    init: dict[str, Any] | None = field(default=None, metadata={"expect": "a scene map"})
+    goal: dict[str, Any] | None = field(default=None, metadata={"expect": "a goal map"})
+    seed: int = field(default=0, metadata={"expect": "an int"})
+    images: bool = field(default=True, metadata={"expect": "a bool"})
+
+    def __post_init__(self) -> None:
+        if self.actions.dtype.kind == "f" and not np.all(np.isfinite(self.actions)):
+            raise CodecError("actions contain NaN or infinity")
+
+    @property
+    def options(self) -> dict[str, Any] | None:
+        """The env's ``reset`` options for this request's scene and goal."""
+        options = {k: v for k, v in (("init", self.init), ("goal", self.goal)) if v is not None}
+        return options or None
+
+
+@dataclass(frozen=True)
+class EvaluateReply(Message):
+    type_name: ClassVar[str] = "evaluate_reply"
+    states: np.ndarray
+    """float32 [B, T+1, D]."""
+    metrics: dict[str, Any]
+    """Metric name -> float32 [B, T+1] (NaN where a step did not report it)."""
+    policy_version: int
+    images: np.ndarray | None = field(default=None, metadata={"omit_none": True})
+    """uint8 [B, T+1, 64, 64, 3], unless the request asked for none."""
+
+
+REQUESTS: dict[str, type[Message]] = {
+    "flo/classifier/adapt": AdaptRequest,
+    "flo/classifier/score": ScoreRequest,
+    "flo/classifier/forget": ForgetRequest,
+    "flo/actors/evaluate": EvaluateRequest,
+}
+REPLIES: dict[str, type[Message]] = {
+    "flo/classifier/adapt": AdaptReply,
+    "flo/classifier/score": ScoreReply,
+    "flo/classifier/goals": GoalsReply,
+    "flo/actors/evaluate": EvaluateReply,
+}
+"""Each documented endpoint's records, by its key under the default prefix (for the protocol doc's test)."""
