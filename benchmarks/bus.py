@@ -2,23 +2,38 @@
 
 Images: 64x64x3 uint8, msgpack-encoded, publisher -> embedded router -> subscriber, BLOCK congestion control.
 Queries: a small request and reply through the router, p50/p99 round trip.
+Queries under load: a service's ``info`` round trip while a rollout stream saturates that service (its
+sample handler is slower than the stream, so the sample inbox stays full and back-pressure holds the
+publisher), against the same service idle. Service, publisher and client are separate processes.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import queue
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import zenoh
 
 from common import codec
-from common.bus import EmbeddedRouter, free_tcp_endpoint
+from common.bus import BusConfig, EmbeddedRouter, free_tcp_endpoint, open_session
+from common.client import AliveWatcher, request
+from common.entry import install_signal_handlers, run_service
 from common.keys import QUERY_PRIORITY, RELIABLE_BULK
+from common.records import ChunkBuilder, RolloutChunk
+from common.runtime import SAMPLE_INBOX, Service
 
 IMAGES = 20_000
 QUERIES = 2_000
+LOAD_ROUNDS = 8  # idle and loaded windows alternate, so the VM's drift from second to second hits both alike
+LOAD_QUERIES = 60  # per window
+CHUNK_STEPS = 32  # the actors' default: one navigation episode, ~400 KB
+SAMPLE_WORK_S = (
+    0.001  # a consumer's work per chunk beside decoding it: slower than the stream, so it saturates
+)
 
 
 def _image_message(seq: int, image: np.ndarray) -> bytes:
@@ -127,9 +142,110 @@ def bus_queries(endpoint: str) -> np.ndarray:
 
 
 def _client(endpoint: str) -> zenoh.Config:
-    from common.bus import BusConfig
-
     return BusConfig(mode="client", connect=(endpoint,)).to_zenoh()
+
+
+class SaturatedSink(Service[None]):
+    """Consumes every actor's rollouts, more slowly than they come, as a busy learner would."""
+
+    name = "sink"
+
+    def setup(self) -> None:
+        self.subscribe(self.keys.rollouts(), self.on_chunk)
+        self.chunks = 0
+
+    def on_chunk(self, message: dict[str, Any], _key: str) -> None:
+        RolloutChunk.from_wire(message)
+        self.chunks += 1
+        time.sleep(SAMPLE_WORK_S)
+
+    def summary(self) -> dict[str, Any]:
+        return {"chunks": self.chunks, "waiting": self._samples.qsize()}
+
+
+def _sink_main(endpoint: str) -> None:
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    run_service(SaturatedSink, BusConfig(mode="client", connect=(endpoint,)), None, stop, "bench")
+
+
+def _stream_main(endpoint: str, go: Any) -> None:
+    """Publish rollout chunks (random 64x64 images) as fast as back-pressure lets it while ``go`` is set, until
+    terminated. One chunk is encoded once and sent again and again, so the publisher's own CPU stays off the
+    two cores."""
+    rng = np.random.default_rng(1)
+    builder = ChunkBuilder("bench-actor", "nav", CHUNK_STEPS)
+    row = {
+        "episode": 0,
+        "image": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        "obs": np.zeros(0, np.float32),
+        "action": np.int64(0),
+        "state": np.zeros(9, np.float32),
+        "terminated": False,
+        "truncated": False,
+        "policy_version": 0,
+    }
+    with open_session(BusConfig(mode="client", connect=(endpoint,))) as session:
+        pub = session.declare_publisher(
+            BusConfig().keys.rollouts("bench-actor"),
+            congestion_control=RELIABLE_BULK.congestion,
+            priority=RELIABLE_BULK.priority,
+        )
+        for step in range(CHUNK_STEPS):
+            builder.add({}, step=step, **row)
+        payload = builder.encode(0)
+        while True:
+            go.wait()
+            pub.put(payload)
+
+
+def _info_latencies(session: zenoh.Session, key: str, count: int) -> np.ndarray:
+    lat = np.empty(count)
+    for i in range(count):
+        start = time.perf_counter()
+        request(session, key)
+        lat[i] = time.perf_counter() - start
+        time.sleep(0.005)  # spread the queries over the stream instead of a burst
+    return lat
+
+
+def queries_under_load(endpoint: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """(idle latencies, loaded latencies, chunks/s the sink consumed while loaded)."""
+    ctx = multiprocessing.get_context("spawn")
+    go = ctx.Event()
+    sink = ctx.Process(target=_sink_main, args=(endpoint,), daemon=True)
+    stream = ctx.Process(target=_stream_main, args=(endpoint, go), daemon=True)
+    sink.start()
+    stream.start()
+    idle, loaded, rates = [], [], []
+    try:
+        with zenoh.open(_client(endpoint)) as session:
+            watcher = AliveWatcher(session, BusConfig().keys)
+            assert watcher.wait_for(["sink"], timeout=60), "the sink service did not come alive"
+            watcher.close()
+            key = BusConfig().keys.info("sink", "bench")
+            _info_latencies(session, key, 50)  # warm-up
+            for _ in range(LOAD_ROUNDS):
+                while request(session, key)["config"]["waiting"]:  # idle: the stream paused and drained
+                    time.sleep(0.05)
+                idle.append(_info_latencies(session, key, LOAD_QUERIES))
+                go.set()
+                deadline = time.monotonic() + 10
+                while request(session, key)["config"]["waiting"] < SAMPLE_INBOX - 8:  # saturated
+                    assert time.monotonic() < deadline, "the stream did not saturate the sink"
+                    time.sleep(0.05)
+                before = request(session, key)["config"]["chunks"]
+                started = time.perf_counter()
+                loaded.append(_info_latencies(session, key, LOAD_QUERIES))
+                after = request(session, key)["config"]
+                go.clear()
+                assert after["waiting"] > SAMPLE_INBOX // 2, f"the sink was not saturated throughout: {after}"
+                rates.append((after["chunks"] - before) / (time.perf_counter() - started))
+    finally:
+        for proc in (stream, sink):
+            proc.terminate()
+            proc.join(10)
+    return np.concatenate(idle), np.concatenate(loaded), float(np.median(rates))
 
 
 def run() -> None:
@@ -141,6 +257,7 @@ def run() -> None:
         b_rate = bus_images(endpoint, image)
         q_lat = queue_queries() * 1e3
         b_lat = bus_queries(endpoint) * 1e3
+        idle, loaded, rate = queries_under_load(endpoint)
     print(f"images 64x64x3 in-process queue: {q_rate:9.0f} msg/s {q_rate * mb:7.1f} MB/s")
     print(
         f"images 64x64x3 pub->router->sub: {b_rate:9.0f} msg/s {b_rate * mb:7.1f} MB/s  ratio {b_rate / q_rate:.2f}"
@@ -151,6 +268,13 @@ def run() -> None:
     print(
         f"query round trip via router:       p50 {b50:.3f} ms p99 {b99:.3f} ms  "
         f"ratio p50 {b50 / q50:.1f}x p99 {b99 / q99:.1f}x"
+    )
+    i50, i99 = np.percentile(idle * 1e3, [50, 99])
+    l50, l99 = np.percentile(loaded * 1e3, [50, 99])
+    print(f"service info query, service idle:           p50 {i50:.3f} ms p99 {i99:.3f} ms")
+    print(
+        f"service info query, rollouts saturating it: p50 {l50:.3f} ms p99 {l99:.3f} ms  "
+        f"ratio p99 {l99 / i99:.2f}x   goal <= 3x  ({rate:.0f} chunks/s of {CHUNK_STEPS} steps consumed)"
     )
 
 

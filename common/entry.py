@@ -64,9 +64,9 @@ def run_service(
     stop: threading.Event,
     instance: str | None = None,
 ) -> None:
-    """Open a session, run one service in it until ``stop``, close the session."""
-    with open_session(bus) as session:
-        service_cls(session, config, stop, bus=bus, instance=instance).run()
+    """Open the service's sessions (one for requests, one for streams), run it until ``stop``, close them."""
+    with open_session(bus) as session, open_session(bus) as streams:
+        service_cls(session, config, stop, bus=bus, instance=instance, stream_session=streams).run()
 
 
 def service_main(service_cls: type[Service[Any]], argv: list[str] | None = None) -> int:

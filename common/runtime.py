@@ -2,7 +2,9 @@
 
 A :class:`Service` declares queryables and subscribers whose Zenoh callbacks only enqueue; the service's own
 loop does the work, so no Zenoh thread ever runs service code. Requests and streamed samples wait in
-separate inboxes, and requests go first: a query never waits behind bulk data. The loop::
+separate inboxes, and requests go first; samples also arrive on a session of their own, so back-pressure
+on a stream (which stalls the link it arrives on) never holds a request up: a query never waits behind
+bulk data. The loop::
 
     declare queryable flo/<service>/<instance>/info
     setup()                              # the subclass declares its endpoints and streams
@@ -146,8 +148,13 @@ class Service(Generic[ConfigT]):
         stop: threading.Event,
         bus: BusConfig | None = None,
         instance: str | None = None,
+        stream_session: zenoh.Session | None = None,
     ) -> None:
         self.session = session
+        """Queryables, queries, publishers and liveliness."""
+        self.stream_session = stream_session or session
+        """Subscriptions. A session of their own (``run_service`` opens one) keeps a full sample inbox, which
+        stalls the link its samples arrive on, from stalling the link requests arrive on."""
         self.config = config
         self.stop = stop
         self.bus = bus or BusConfig()
@@ -208,14 +215,14 @@ class Service(Generic[ConfigT]):
         the key's :class:`LatestPublisher` s for their current value now; it arrives like a sample, possibly
         after newer ones, so the handler keeps the newest by its version."""
         endpoint = _Endpoint(key, handler)
-        self._inputs.append(self.session.declare_subscriber(key, self._sample_enqueuer(endpoint)))
+        self._inputs.append(self.stream_session.declare_subscriber(key, self._sample_enqueuer(endpoint)))
         if latest:
 
             def on_reply(reply: zenoh.Reply) -> None:
                 if reply.ok is not None:
                     self._put_sample(endpoint, reply.ok)
 
-            self.session.get(key, zenoh.handlers.Callback(on_reply), priority=QUERY_PRIORITY)
+            self.stream_session.get(key, zenoh.handlers.Callback(on_reply), priority=QUERY_PRIORITY)
 
     def publisher(
         self, key: str, delivery: Delivery, on_matching: Callable[[bool], None] | None = None
