@@ -1,5 +1,6 @@
 """docker-compose.yml, exercised without a Docker engine: each service's command runs locally as a subprocess
-with the compose file's environment (the router endpoint pointed at a local router)."""
+with the compose file's environment (the router endpoint pointed at a local router). This is also the one
+test per entry point that ``python -m services.<name>`` comes alive, answers and exits cleanly on SIGTERM."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import yaml
 import zenoh
 
 from common.bus import BusConfig
-from common.client import AliveWatcher
+from common.client import AliveWatcher, request
 from common.keys import SERVICES
 
 COMPOSE = Path(__file__).resolve().parent.parent / "docker-compose.yml"
@@ -62,6 +63,7 @@ def test_compose_command_runs_and_stops_on_sigterm(
         assert alive, (
             f"{name} did not come alive: {proc.stderr.read().decode() if proc.poll() is not None else ''}"
         )
+        assert request(session, bus.keys.info(name, f"compose-{name}"))["name"] == name
         proc.send_signal(signal.SIGTERM)
         started = time.monotonic()
         assert proc.wait(timeout=10) == 0

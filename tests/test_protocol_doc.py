@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import re
 from pathlib import Path
@@ -60,3 +61,31 @@ def test_protocol_snippets_run_against_a_mesh(tmp_path: Path) -> None:
         assert re.search(rf"^forgot: {goal_id}$", text, re.M)
         assert request(s, mesh.client_bus.keys.endpoint("classifier", "goals"))["goals"] == []
     assert not list(goals_dir.glob("*.npz"))
+
+
+def _fields(signature: str) -> set[str]:
+    """Field names of a ``{a, b?: int, c | d, e [N, 64]}`` map in the doc."""
+    inner = signature.strip()[1:-1]
+    names: set[str] = set()
+    for part in re.split(r",(?![^\[]*\])", inner):
+        for alternative in part.split(" | ") if ":" not in part else [part]:
+            name = alternative.strip().split(":")[0].split(" ")[0].rstrip("?")
+            if name and name != "ok":
+                names.add(name)
+    return names
+
+
+def test_every_documented_field_is_a_record_field_and_back() -> None:
+    from common.messages import REPLIES, REQUESTS
+
+    text = DOC.read_text()
+    sections = dict(re.findall(r"^### `(flo/[a-z]+/[a-z]+)`\n\n```\n(.*?)```", text, re.M | re.S))
+    assert set(sections) == set(REQUESTS) | set(REPLIES), sorted(sections)
+    for key, block in sections.items():
+        request_sig, reply_sig = (s.strip() for s in " ".join(block.split()).split("→"))
+        if key in REQUESTS:
+            assert _fields(request_sig) == {f.name for f in dataclasses.fields(REQUESTS[key])}, key
+        else:
+            assert _fields(request_sig) == set(), key
+        expected = {f.name for f in dataclasses.fields(REPLIES[key])} if key in REPLIES else set()
+        assert _fields(reply_sig) == expected, key
