@@ -17,9 +17,6 @@ import gymnasium
 
 from common import domains
 
-# Transitional, until the services read env ids from common.domains: domain name -> env id.
-DOMAINS = {name: d.env_id for name, d in domains.DOMAINS.items()}
-
 _ENTRY_POINTS = {
     "rope": "services.actors.envs.rope:RopeEnv",
     "arrange": "services.actors.envs.arrange:ArrangeEnv",
