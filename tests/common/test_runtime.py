@@ -298,21 +298,25 @@ def test_replies_pending_at_shutdown_are_answered_unavailable(bus: BusConfig, se
             self.block_until_waiting = 1 << 30  # block() holds the loop until the stop
             holder["svc"] = self
 
-    thread = threading.Thread(target=run_service, args=(Recording, bus, EchoConfig(), stop, "t2"))
+    thread = threading.Thread(
+        target=run_service, args=(Recording, bus, EchoConfig(), stop, "t2"), daemon=True
+    )
     thread.start()
-    watcher = AliveWatcher(session, bus.keys)
-    assert watcher.wait_for(["echo"], timeout=10)
-    watcher.close()
-    echo = holder["svc"]
-    held = _in_background(session, echo.keys.endpoint("echo", "hold"))  # owed by a Future forever
-    _wait(lambda: request(session, echo.keys.info("echo", "t2")) is not None and len(echo._in_flight) == 1)
-    busy = _in_background(session, echo.keys.endpoint("echo", "block"))
-    assert echo.blocked.wait(10)
-    queued = [_in_background(session, echo.keys.endpoint("echo", "double"), {"x": i}) for i in range(2)]
-    _wait(lambda: echo._requests.qsize() == 2)
-    started = time.monotonic()
-    stop.set()
-    thread.join(6)
+    try:
+        watcher = AliveWatcher(session, bus.keys)
+        assert watcher.wait_for(["echo"], timeout=10)
+        watcher.close()
+        echo = holder["svc"]
+        held = _in_background(session, echo.keys.endpoint("echo", "hold"))  # owed by a Future forever
+        _wait(lambda: len(echo._in_flight) == 1)
+        busy = _in_background(session, echo.keys.endpoint("echo", "block"))
+        assert echo.blocked.wait(10)
+        queued = [_in_background(session, echo.keys.endpoint("echo", "double"), {"x": i}) for i in range(2)]
+        _wait(lambda: echo._requests.qsize() == 2)
+        started = time.monotonic()
+    finally:
+        stop.set()
+        thread.join(6)
     assert not thread.is_alive()
     _wait(lambda: held and busy and all(queued), timeout=5)
     assert time.monotonic() - started < 5  # answered at the stop, not at the 15 s client timeout
