@@ -215,7 +215,15 @@ class Service(Generic[ConfigT]):
         the key's :class:`LatestPublisher` s for their current value now; it arrives like a sample, possibly
         after newer ones, so the handler keeps the newest by its version."""
         endpoint = _Endpoint(key, handler)
-        self._inputs.append(self.stream_session.declare_subscriber(key, self._sample_enqueuer(endpoint)))
+        # indirect=False: the enqueue runs on the network thread of the stream session's link, so a full inbox
+        # holds up that link only. zenoh-python's default hands callbacks to a dispatching Python thread, where
+        # a blocked sample delays the queries' callbacks queued behind it (query p99 under a saturating stream
+        # 10.9 ms against 6.5 ms this way, idle 2-3 ms; `make bench BENCH=bus`).
+        self._inputs.append(
+            self.stream_session.declare_subscriber(
+                key, zenoh.handlers.Callback(self._sample_enqueuer(endpoint), indirect=False)
+            )
+        )
         if latest:
 
             def on_reply(reply: zenoh.Reply) -> None:
@@ -296,11 +304,13 @@ class Service(Generic[ConfigT]):
             raise RequestError(UNAVAILABLE, f"{self.name}/{self.instance} is stopping")
 
     def _declare_queryable(self, endpoint: _Endpoint) -> None:
-        def enqueue(query: zenoh.Query) -> None:  # a Zenoh thread: enqueue only
+        def enqueue(query: zenoh.Query) -> None:  # the network thread (indirect=False): enqueue only
             self._requests.put(_Pending(endpoint, query))
             self._wake.set()
 
-        self._inputs.append(self.session.declare_queryable(endpoint.key, enqueue))
+        self._inputs.append(
+            self.session.declare_queryable(endpoint.key, zenoh.handlers.Callback(enqueue, indirect=False))
+        )
 
     def _sample_enqueuer(self, endpoint: _Endpoint) -> Callable[[zenoh.Sample], None]:
         return lambda sample: self._put_sample(endpoint, sample)
