@@ -209,16 +209,119 @@ class EvaluateReply(Message):
     """uint8 [B, T+1, 64, 64, 3], unless the request asked for none."""
 
 
+# ---- learner -------------------------------------------------------------------------------------------
+ALGORITHMS = ("cem", "dqn")
+REWARD_METHODS = (*METHODS, "oracle")
+JOB_STATES = ("running", "done", "failed", "cancelled")
+
+
+@dataclass(frozen=True)
+class JobRequest(Message):
+    """``flo/learner/jobs``: start a job; the reply (a :class:`JobStarted`) comes at once."""
+
+    type_name: ClassVar[str] = "job_request"
+    domain: str = field(metadata={"expect": "a domain name"})
+    reward: dict[str, Any] = field(metadata={"expect": "a map {method, goal_id? | images?}"})
+    """``{method: flo | pixel | ae | oracle, goal_id?, images?}``: a goal the classifier holds, or K images
+    of success the learner adapts a goal from (``oracle`` needs neither: the task's true distance)."""
+    task: dict[str, Any] = field(metadata={"expect": "a map {init, goal} or {data, task_id}"})
+    """The start scene and the goal state, inline (``{init, goal}``) or a dataset task (``{data, task_id}``)."""
+    algorithm: str = field(default="cem", metadata={"expect": f"one of {ALGORITHMS}"})
+    budget: dict[str, Any] = field(default_factory=dict, metadata={"expect": "a map of budget settings"})
+    """CEM: ``{iterations, population, elites, horizon}`` (defaults 5, 128, 10, 3)."""
+    seed: int = field(default=0, metadata={"expect": "an int"})
+    name: str = field(default="", metadata={"expect": f"a string of at most {MAX_NAME} characters"})
+
+    def __post_init__(self) -> None:
+        try:
+            domain(self.domain)
+        except ValueError as exc:
+            raise CodecError(str(exc)) from exc
+        if self.algorithm not in ALGORITHMS:
+            raise CodecError(f"unknown algorithm {self.algorithm!r}; expected one of {ALGORITHMS}")
+        method = self.reward.get("method")
+        if method not in REWARD_METHODS:
+            raise CodecError(f"unknown reward method {method!r}; expected one of {REWARD_METHODS}")
+        goal_id, images = self.reward.get("goal_id"), self.reward.get("images")
+        if method != "oracle" and (goal_id is None) == (images is None):
+            raise CodecError(f"a {method} reward needs exactly one of goal_id and images")
+        if goal_id is not None and not isinstance(goal_id, str):
+            raise CodecError("reward.goal_id must be a string")
+        if images is not None:
+            check_images("reward.images", images, 1, MAX_K)
+        inline = "init" in self.task and "goal" in self.task
+        stored = isinstance(self.task.get("data"), str) and isinstance(self.task.get("task_id"), str)
+        if inline == stored:
+            raise CodecError("task must be either {init, goal} or {data, task_id}")
+        unknown = set(self.budget) - {"iterations", "population", "elites", "horizon"}
+        if unknown or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.budget.values()):
+            raise CodecError(f"budget takes int iterations, population, elites, horizon; got {self.budget}")
+        if len(self.name) > MAX_NAME:
+            raise CodecError(f"name must be a string of at most {MAX_NAME} characters")
+
+
+@dataclass(frozen=True)
+class JobStarted(Message):
+    type_name: ClassVar[str] = "job_started"
+    job_id: str
+
+
+@dataclass(frozen=True)
+class JobQuery(Message):
+    """``flo/learner/status`` and ``flo/learner/cancel``: one job by id."""
+
+    type_name: ClassVar[str] = "job_query"
+    job_id: str = field(metadata={"expect": "a job id (a string)"})
+
+
+@dataclass(frozen=True)
+class JobStatus(Message):
+    """A job as the learner holds it; ``result`` once it is done."""
+
+    type_name: ClassVar[str] = "job_status"
+    job_id: str
+    name: str
+    domain: str
+    algorithm: str
+    method: str
+    state: str
+    """``running``, ``done``, ``failed`` or ``cancelled``."""
+    progress: dict[str, Any]
+    """The latest progress (as published on ``flo/events/learner``)."""
+    created: float
+    elapsed_s: float
+    result: dict[str, Any] | None = field(default=None, metadata={"omit_none": True})
+    """``{start_distance, final_distance, final_over_start, best_score, actions, final_image, evaluations,
+    seconds}`` (rope CEM)."""
+    error: str | None = field(default=None, metadata={"omit_none": True})
+
+
+@dataclass(frozen=True)
+class JobsReply(Message):
+    """``flo/learner/list``: every job the learner holds, oldest first."""
+
+    type_name: ClassVar[str] = "jobs_reply"
+    jobs: list[Any]
+    """:class:`JobStatus` maps without ``result``."""
+
+
 REQUESTS: dict[str, type[Message]] = {
     "flo/classifier/adapt": AdaptRequest,
     "flo/classifier/score": ScoreRequest,
     "flo/classifier/forget": ForgetRequest,
     "flo/actors/evaluate": EvaluateRequest,
+    "flo/learner/jobs": JobRequest,
+    "flo/learner/status": JobQuery,
+    "flo/learner/cancel": JobQuery,
 }
 REPLIES: dict[str, type[Message]] = {
     "flo/classifier/adapt": AdaptReply,
     "flo/classifier/score": ScoreReply,
     "flo/classifier/goals": GoalsReply,
     "flo/actors/evaluate": EvaluateReply,
+    "flo/learner/jobs": JobStarted,
+    "flo/learner/status": JobStatus,
+    "flo/learner/cancel": JobStatus,
+    "flo/learner/list": JobsReply,
 }
 """Each documented endpoint's records, by its key under the default prefix (for the protocol doc's test)."""

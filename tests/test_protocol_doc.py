@@ -15,6 +15,7 @@ from common.client import AliveWatcher, request
 from common.keys import SERVICES
 from flo.launcher import Mesh, specs_for
 from services.classifier.service import ClassifierConfig
+from services.learner.service import LearnerConfig
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "protocol.md"
 
@@ -28,13 +29,14 @@ def _run(code: str, endpoint: str) -> str:
 
 def test_protocol_snippets_run_against_a_mesh(tmp_path: Path) -> None:
     snippets = re.findall(r"```python\n(.*?)```", DOC.read_text(), re.S)
-    assert len(snippets) == 2
-    mesh_snippet, classifier_snippet = snippets
+    assert len(snippets) == 3
+    mesh_snippet, classifier_snippet, learner_snippet = snippets
     endpoint = free_tcp_endpoint()
     goals_dir = tmp_path / "goals"
     config = ClassifierConfig(checkpoint_dir=str(tmp_path / "ckpt"), goals_dir=str(goals_dir))
+    configs = {"classifier": config, "learner": LearnerConfig(runs_dir=str(tmp_path / "jobs"))}
     with (
-        Mesh(specs_for(list(SERVICES), configs={"classifier": config}), listen=(endpoint,)) as mesh,
+        Mesh(specs_for(list(SERVICES), configs=configs), listen=(endpoint,)) as mesh,
         zenoh.open(mesh.client_bus.to_zenoh()) as s,
     ):
         watcher = AliveWatcher(s, mesh.client_bus.keys)
@@ -60,6 +62,11 @@ def test_protocol_snippets_run_against_a_mesh(tmp_path: Path) -> None:
         assert re.search(rf"^goals: \['{goal_id}'\]$", text, re.M)
         assert re.search(rf"^forgot: {goal_id}$", text, re.M)
         assert request(s, mesh.client_bus.keys.endpoint("classifier", "goals"))["goals"] == []
+
+        text = _run(learner_snippet, endpoint)
+        assert re.search(r"^job: done iterations 2$", text, re.M), text
+        distance = re.search(r"^distance: start ([0-9.]+) m, final ([0-9.]+) m$", text, re.M)
+        assert distance and float(distance.group(2)) <= float(distance.group(1)), text
     assert not list(goals_dir.glob("*.npz"))
 
 

@@ -1,24 +1,433 @@
-"""The learner service: CEM (rope) and DQN (navigation) on rewarded transitions."""
+"""The learner service: runs learning jobs against rewards from the goal classifier (docs/protocol.md).
+
+- ``flo/learner/jobs``: :class:`~common.messages.JobRequest` -> ``{job_id}`` at once; the job runs in the
+  background, beside any others.
+- ``flo/learner/status`` / ``flo/learner/cancel``: ``{job_id}``; ``flo/learner/list``: ``{}``.
+- ``flo/events/learner``: :class:`~common.messages.JobStatus` maps (without ``result``) as jobs progress.
+
+A job never blocks the service loop: every request it makes to actors and to the classifier is
+``Service.query``, and it moves on in the callbacks, which run in the loop. So jobs run concurrently and
+the learner answers status requests while they run.
+
+Rope CEM (:mod:`services.learner.cem`): each iteration splits its population over the rope actors that are
+alive, sends each its share through ``evaluate`` (from the task's start scene), scores the final frames of
+each reply with the classifier in one batch (or, for the ``oracle`` reward, takes the true distance to the
+goal), and refits. CEM ranks candidates by the classifier's confidence (P(goal) for FLO, minus the distance
+for pixel and AE): the thresholded reward would tie every candidate below the threshold at 0. A share whose
+actor fails or vanishes is sent to another. At the end the best candidate seen is the job's answer; its
+final state's distance to the goal is the job's result. Finished jobs are written to
+``<runs_dir>/<job_id>.json``.
+"""
 
 from __future__ import annotations
 
+import functools
+import itertools
+import json
+import math
+import queue
+import time
+import uuid
+from concurrent.futures import Future
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-from common.runtime import Service
+import numpy as np
+import zenoh
+
+from common.client import ServiceError
+from common.dataset import Dataset, DatasetError
+from common.domains.rope import rope_distance, state_pearls
+from common.files import atomic_write_bytes
+from common.keys import TELEMETRY
+from common.messages import (
+    MAX_EVAL_ROLLOUTS,
+    AdaptRequest,
+    EvaluateReply,
+    EvaluateRequest,
+    JobQuery,
+    JobRequest,
+    JobsReply,
+    JobStarted,
+    JobStatus,
+    ScoreRequest,
+)
+from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Service
+from services.learner.cem import CemSettings, RopeCem
+
+EVALUATE_TIMEOUT_S = 120.0
+RETRY_S = 1.0  # how soon a share with no actor to run it is tried again
 
 
 @dataclass
 class LearnerConfig:
     """Learner service settings."""
 
-    algorithm: str = field(default="dqn", metadata={"help": "learning algorithm: cem or dqn"})
+    runs_dir: str = field(default="runs/learner", metadata={"help": "where finished jobs are written"})
+
+
+@dataclass
+class _Share:
+    """Part of a CEM iteration's population, out on one actor."""
+
+    index: int
+    actions: np.ndarray
+    tried: set[str] = field(default_factory=set)
+    actor: str | None = None
+    """The actor it is out on now; a reply from any other (one given up on) is ignored."""
+
+
+class CemJob:
+    """A rope CEM job as a state machine driven by query callbacks in the service loop."""
+
+    def __init__(
+        self, service: LearnerService, job_id: str, request: JobRequest, task: dict[str, Any]
+    ) -> None:
+        self.service = service
+        self.job_id = job_id
+        self.request = request
+        self.method = str(request.reward["method"])
+        self.goal_id: str | None = request.reward.get("goal_id")
+        self.init, self.goal = task["init"], task["goal"]
+        self.settings = CemSettings(**request.budget)
+        self.cem = RopeCem(
+            self.settings, np.asarray(self.init["pearls"]), np.random.default_rng(request.seed)
+        )
+        self.state = "running"
+        self.error: str | None = None
+        self.created = time.time()
+        self.started = time.monotonic()
+        self.iteration = 0
+        self.evaluations = 0
+        self.result: dict[str, Any] | None = None
+        self.mean_score: float | None = None  # of the last finished iteration
+        self.best_final: tuple[np.ndarray, float] | None = None  # (final image, its distance)
+        self._actions: np.ndarray = np.zeros(0)
+        self._scores: np.ndarray = np.zeros(0)
+        self._distances: np.ndarray = np.zeros(0)
+        self._finals: np.ndarray = np.zeros(0)
+        self._pending: dict[int, _Share] = {}
+        self._retry: list[tuple[float, _Share]] = []
+
+    # ---- life -------------------------------------------------------------------------------------
+    def start(self) -> None:
+        images = self.request.reward.get("images")
+        if self.method != "oracle" and images is not None:
+            adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
+            self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
+                self._adapted
+            )
+            return
+        self._next_iteration()
+
+    def cancel(self) -> None:
+        if self.state == "running":
+            self.state = "cancelled"
+            self._pending.clear()
+            self._retry.clear()
+            self.service.job_ended(self)
+
+    def _fail(self, message: str) -> None:
+        if self.state == "running":
+            self.state, self.error = "failed", message
+            self._pending.clear()
+            self._retry.clear()
+            self.service.job_ended(self)
+
+    def _adapted(self, reply: Future[dict[str, Any]]) -> None:
+        try:
+            self.goal_id = str(reply.result()["goal_id"])
+        except ServiceError as exc:
+            self._fail(f"could not adapt the goal: {exc}")
+            return
+        self._next_iteration()
+
+    # ---- iterations -------------------------------------------------------------------------------
+    def _next_iteration(self) -> None:
+        if self.state != "running":
+            return
+        self._actions = self.cem.sample()
+        n = len(self._actions)
+        self._scores = np.full(n, np.nan)
+        self._distances = np.full(n, np.nan)
+        self._finals = np.zeros((n, 64, 64, 3), np.uint8)
+        # One share per alive actor (one for none: it waits for an actor), of at most MAX_EVAL_ROLLOUTS rollouts.
+        shares = max(1, len(self.service.actors_for(self.request.domain)), math.ceil(n / MAX_EVAL_ROLLOUTS))
+        bounds = np.linspace(0, n, min(shares, n) + 1).astype(int)
+        for start, end in itertools.pairwise(bounds.tolist()):
+            share = _Share(start, self._actions[start:end])
+            self._pending[start] = share
+            self._dispatch(share)
+
+    def _dispatch(self, share: _Share) -> None:
+        if self.state != "running":
+            return
+        actors = [a for a in self.service.actors_for(self.request.domain) if a not in share.tried]
+        if not actors:
+            share.tried.clear()  # every actor failed it once: any that is alive may try again
+            share.actor = None
+            self._retry.append((time.monotonic() + RETRY_S, share))
+            return
+        # The least loaded actor of this job takes the share.
+        load = {a: sum(other.actor == a for other in self._pending.values()) for a in actors}
+        actor = min(actors, key=lambda a: (load[a], a))
+        share.tried.add(actor)
+        share.actor = actor
+        request = EvaluateRequest(
+            actions=share.actions, init=self.init, goal=self.goal, seed=self.request.seed
+        )
+        key = self.service.keys.instance_endpoint("actors", actor, "evaluate")
+        future = self.service.query(key, request, timeout=EVALUATE_TIMEOUT_S)
+        future.add_done_callback(lambda done: self._evaluated(share, actor, done))
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        due = [s for t, s in self._retry if t <= now]
+        self._retry = [(t, s) for t, s in self._retry if t > now]
+        for share in due:
+            self._dispatch(share)
+
+    def actor_gone(self, instance: str) -> None:
+        """Send the shares out on a vanished actor elsewhere now, not when their requests time out."""
+        for share in list(self._pending.values()):
+            if share.actor == instance and self.state == "running":
+                self.service.log.warning(
+                    "job %s: actor %s is gone; sending its share elsewhere", self.job_id, instance
+                )
+                share.actor = None
+                self._dispatch(share)
+
+    def _evaluated(self, share: _Share, actor: str, done: Future[dict[str, Any]]) -> None:
+        if self.state != "running" or share.index not in self._pending or share.actor != actor:
+            return
+        try:
+            reply = EvaluateReply.from_wire(done.result())
+        except (ServiceError, ValueError) as exc:
+            self.service.log.warning(
+                "job %s: actor %s failed a share (%s); sending it elsewhere", self.job_id, actor, exc
+            )
+            self._dispatch(share)
+            return
+        if reply.images is None:
+            self._fail("an actor replied without images")
+            return
+        self.evaluations += len(share.actions)
+        end = share.index + len(share.actions)
+        finals = reply.images[:, -1]
+        self._finals[share.index : end] = finals
+        final_states = reply.states[:, -1]
+        goal = np.asarray(self.goal["pearls"])
+        self._distances[share.index : end] = [rope_distance(p, goal) for p in state_pearls(final_states)]
+        if self.method == "oracle":
+            self._scored(share, -self._distances[share.index : end])
+            return
+        score = ScoreRequest(goal_id=self.goal_id, images=np.ascontiguousarray(finals))
+        self.service.query(self.service.keys.endpoint("classifier", "score"), score).add_done_callback(
+            lambda s: self._classifier_scored(share, s)
+        )
+
+    def _classifier_scored(self, share: _Share, done: Future[dict[str, Any]]) -> None:
+        if self.state != "running":
+            return
+        try:
+            reply = done.result()
+        except ServiceError as exc:
+            self._fail(f"the classifier could not score: {exc}")
+            return
+        confidence = reply["probs"] if "probs" in reply else -np.asarray(reply["distances"])
+        self._scored(share, np.asarray(confidence, np.float64))
+
+    def _scored(self, share: _Share, scores: np.ndarray) -> None:
+        self._scores[share.index : share.index + len(share.actions)] = scores
+        del self._pending[share.index]
+        if self._pending:
+            return
+        best = int(np.argmax(self._scores))
+        if self._scores[best] > self.cem.best_score:
+            self.best_final = (self._finals[best].copy(), float(self._distances[best]))
+        self.cem.refit(self._actions, self._scores)
+        self.iteration += 1
+        self.mean_score = float(np.mean(self._scores))
+        self.service.publish_progress(self)
+        if self.iteration < self.settings.iterations:
+            self._next_iteration()
+        else:
+            self._finish()
+
+    def _finish(self) -> None:
+        assert self.best_final is not None and self.cem.best_actions is not None
+        start = rope_distance(np.asarray(self.init["pearls"]), np.asarray(self.goal["pearls"]))
+        image, final = self.best_final
+        self.result = {
+            "start_distance": start,
+            "final_distance": final,
+            "final_over_start": final / start if start > 0 else math.nan,
+            "best_score": self.cem.best_score,
+            "actions": self.cem.best_actions,
+            "final_image": image,
+            "evaluations": self.evaluations,
+            "seconds": time.monotonic() - self.started,
+        }
+        self.state = "done"
+        self.service.job_ended(self)
+
+    # ---- reports ----------------------------------------------------------------------------------
+    def progress(self) -> dict[str, Any]:
+        elapsed = time.monotonic() - self.started
+        return {
+            "iteration": self.iteration,
+            "iterations": self.settings.iterations,
+            "evaluations": self.evaluations,
+            "best_score": self.cem.best_score if self.iteration else None,
+            "mean_score": self.mean_score,
+            "oracle_distance": None if self.best_final is None else self.best_final[1],
+            "rollouts_per_s": self.evaluations / elapsed if elapsed > 0 else 0.0,
+        }
+
+    def status(self, with_result: bool = True) -> JobStatus:
+        return JobStatus(
+            job_id=self.job_id,
+            name=self.request.name,
+            domain=self.request.domain,
+            algorithm=self.request.algorithm,
+            method=self.method,
+            state=self.state,
+            progress=self.progress(),
+            created=self.created,
+            elapsed_s=time.monotonic() - self.started,
+            result=self.result if with_result else None,
+            error=self.error,
+        )
 
 
 class LearnerService(Service[LearnerConfig]):
-    """Learns policies from transitions rewarded by the goal classifier."""
+    """Runs learning jobs (rope CEM) against rewards from the goal classifier."""
 
     name = "learner"
     Config = LearnerConfig
+
+    def setup(self) -> None:
+        self.jobs: dict[str, CemJob] = {}
+        self.actors: dict[
+            str, str | None
+        ] = {}  # alive actor instance -> its domain (None until its info came)
+        self._alive: queue.Queue[tuple[str, bool]] = queue.Queue()
+        self.runs_dir = Path(self.config.runs_dir)
+        self.events = self.publisher(self.keys.events("learner"), TELEMETRY)
+        token_sub = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all("actors"), self._on_token, history=True
+        )
+        self.resources.callback(token_sub.undeclare)
+        self.queryable(self.keys.endpoint("learner", "jobs"), self.start_job, request=JobRequest)
+        self.queryable(self.keys.endpoint("learner", "status"), self.job_status, request=JobQuery)
+        self.queryable(self.keys.endpoint("learner", "cancel"), self.cancel_job, request=JobQuery)
+        self.queryable(self.keys.endpoint("learner", "list"), self.list_jobs)
+
+    def summary(self) -> dict[str, Any]:
+        running = sum(job.state == "running" for job in self.jobs.values())
+        return {**super().summary(), "jobs": len(self.jobs), "running": running, "actors": len(self.actors)}
+
+    # ---- actors -----------------------------------------------------------------------------------
+    def _on_token(self, sample: zenoh.Sample) -> None:  # a Zenoh thread: enqueue only
+        _service, instance = self.keys.parse_alive(str(sample.key_expr))
+        self._alive.put((instance, sample.kind == zenoh.SampleKind.PUT))
+
+    def _track_actors(self) -> None:
+        while not self._alive.empty():
+            instance, up = self._alive.get_nowait()
+            if not up:
+                self.actors.pop(instance, None)
+                for job in self.jobs.values():
+                    job.actor_gone(instance)
+                continue
+            self.actors[instance] = None
+            info = self.query(self.keys.info("actors", instance))
+            info.add_done_callback(functools.partial(self._actor_info, instance))
+
+    def _actor_info(self, instance: str, done: Future[dict[str, Any]]) -> None:
+        try:
+            domain = str(done.result()["config"]["domain"])
+        except (ServiceError, KeyError, TypeError):
+            self.log.warning("actor %s did not say its domain; not using it", instance)
+            return
+        if instance in self.actors:
+            self.actors[instance] = domain
+
+    def actors_for(self, domain: str) -> list[str]:
+        """The alive actors of ``domain``, in a stable order."""
+        return sorted(a for a, d in self.actors.items() if d == domain)
+
+    # ---- loop -------------------------------------------------------------------------------------
+    def poll(self) -> bool:
+        self._track_actors()
+        for job in self.jobs.values():
+            if job.state == "running":
+                job.poll()
+        return False
+
+    # ---- endpoints --------------------------------------------------------------------------------
+    def start_job(self, request: JobRequest) -> JobStarted:
+        if request.algorithm != "cem" or request.domain != "rope":
+            raise RequestError(
+                UNAVAILABLE,
+                f"{request.algorithm} on {request.domain} is not available yet; this learner runs rope CEM",
+            )
+        try:
+            CemSettings(**request.budget)
+        except (TypeError, ValueError) as exc:
+            raise RequestError(BAD_REQUEST, f"budget: {exc}") from exc
+        job = CemJob(self, uuid.uuid4().hex[:12], request, self._task(request))
+        self.jobs[job.job_id] = job
+        self.log.info("job %s: rope CEM, %s reward, %s", job.job_id, job.method, job.settings)
+        job.start()
+        return JobStarted(job_id=job.job_id)
+
+    def _task(self, request: JobRequest) -> dict[str, Any]:
+        task = request.task
+        if "init" in task:
+            return {"init": task["init"], "goal": task["goal"]}
+        try:
+            ds = Dataset.open(task["data"])
+        except DatasetError as exc:
+            raise RequestError(BAD_REQUEST, str(exc)) from exc
+        for split in ("test", "val", "train"):
+            for t in ds.tasks(split):
+                if t.task_id == task["task_id"]:
+                    return {"init": t.init, "goal": t.goal}
+        raise RequestError(NOT_FOUND, f"no task {task['task_id']!r} in {task['data']}")
+
+    def _job(self, request: JobQuery) -> CemJob:
+        job = self.jobs.get(request.job_id)
+        if job is None:
+            raise RequestError(NOT_FOUND, f"unknown job {request.job_id!r}")
+        return job
+
+    def job_status(self, request: JobQuery) -> JobStatus:
+        return self._job(request).status()
+
+    def cancel_job(self, request: JobQuery) -> JobStatus:
+        job = self._job(request)
+        job.cancel()
+        return job.status(with_result=False)
+
+    def list_jobs(self, _request: dict[str, Any]) -> JobsReply:
+        ordered = sorted(self.jobs.values(), key=lambda j: j.created)
+        return JobsReply(jobs=[j.status(with_result=False).to_wire() for j in ordered])
+
+    # ---- reports ----------------------------------------------------------------------------------
+    def publish_progress(self, job: CemJob) -> None:
+        self.events.put(job.status(with_result=False).encode())
+
+    def job_ended(self, job: CemJob) -> None:
+        self.publish_progress(job)
+        self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
+        status = job.status().to_wire()
+        if status.get("result"):
+            status["result"] = {
+                k: v for k, v in status["result"].items() if not isinstance(v, np.ndarray)
+            } | {"actions": np.asarray(status["result"]["actions"]).tolist()}
+        atomic_write_bytes(self.runs_dir / f"{job.job_id}.json", json.dumps(status, indent=1).encode())
 
 
 SERVICE = LearnerService
