@@ -153,6 +153,9 @@ class GoalInfo(Message):
     subgoals: int
     created: float
     threshold: float | None
+    checkpoint: str | None = None
+    """The checkpoint file the goal was adapted with (None for pixel goals, and until a restored goal is
+    first scored)."""
 
 
 @dataclass(frozen=True)

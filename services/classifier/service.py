@@ -44,6 +44,21 @@ from services.classifier.reward import thresholded_reward
 
 FLO_FILE = "flo.safetensors"
 AE_FILE = "ae.safetensors"
+PRETRAINED = Path(__file__).resolve().parent / "pretrained"
+"""The shipped checkpoints: ``<domain>/flo.safetensors``, ``ae.safetensors`` and ``card.json`` (how each was
+made and what it scored)."""
+
+
+def checkpoint_path(
+    checkpoint_dir: str | Path, domain: str, method: str, pretrained: bool = True
+) -> Path | None:
+    """Where the ``method`` checkpoint of ``domain`` is: a trained one under ``checkpoint_dir`` first, else the
+    shipped one (when ``pretrained``); None when there is neither."""
+    name = FLO_FILE if method == "flo" else AE_FILE
+    for base in (Path(checkpoint_dir), *((PRETRAINED,) if pretrained else ())):
+        if (base / domain / name).is_file():
+            return base / domain / name
+    return None
 
 
 @dataclass
@@ -53,6 +68,10 @@ class ClassifierConfig:
     checkpoint_dir: str = field(
         default="runs/classifier",
         metadata={"help": "holds <domain>/flo.safetensors and <domain>/ae.safetensors"},
+    )
+    pretrained: bool = field(
+        default=True,
+        metadata={"help": "use the shipped checkpoint of a domain that checkpoint_dir has none for"},
     )
     goals_dir: str = field(default="runs/goals", metadata={"help": "where adapted goals are persisted"})
     num_threads: int = field(default=1, metadata={"help": "torch threads for scoring and for adaptation"})
@@ -70,6 +89,8 @@ class Goal:
     steps: int | None
     threshold: float | None
     created: float
+    checkpoint: str | None = None
+    """The checkpoint file it was adapted with (None for pixel goals)."""
     adapted: list[Any] | None = None
 
     def describe(self) -> GoalInfo:
@@ -82,6 +103,7 @@ class Goal:
             subgoals=len(self.examples),
             created=self.created,
             threshold=self.threshold,
+            checkpoint=self.checkpoint,
         )
 
 
@@ -97,6 +119,7 @@ class ClassifierService(Service[ClassifierConfig]):
         torch.set_num_threads(max(1, self.config.num_threads))
         self.metrics: dict[tuple[str, str], GoalMetric] = {}
         self.metrics_lock = threading.Lock()
+        self.checkpoints: dict[tuple[str, str], str] = {}  # (domain, method) -> the file its metric came from
         self.goals: dict[str, Goal] = {}
         self.goals_dir = Path(self.config.goals_dir)
         self.goals_dir.mkdir(parents=True, exist_ok=True)
@@ -111,7 +134,8 @@ class ClassifierService(Service[ClassifierConfig]):
         self.queryable(self.keys.endpoint("classifier", "forget"), self.forget, request=ForgetRequest)
 
     def summary(self) -> dict[str, Any]:
-        return {**super().summary(), "goals": len(self.goals)}
+        loaded = {f"{d}/{m}": path for (d, m), path in self.checkpoints.items()}
+        return {**super().summary(), "goals": len(self.goals), "checkpoints": loaded}
 
     # ---- metrics ------------------------------------------------------------------------------------
     def metric(self, domain: str, method: str) -> GoalMetric:
@@ -123,12 +147,15 @@ class ClassifierService(Service[ClassifierConfig]):
     def _load_metric(self, domain: str, method: str) -> GoalMetric:
         if method == "pixel":
             return PixelMetric()
-        path = Path(self.config.checkpoint_dir) / domain / (FLO_FILE if method == "flo" else AE_FILE)
-        if not path.is_file():
+        path = checkpoint_path(self.config.checkpoint_dir, domain, method, self.config.pretrained)
+        if path is None:
             hint = f"flo meta-train {domain}" if method == "flo" else f"flo train-ae {domain}"
+            missing = Path(self.config.checkpoint_dir) / domain / (FLO_FILE if method == "flo" else AE_FILE)
             raise RequestError(
-                UNAVAILABLE, f"no {method} checkpoint for {domain!r} at {path}; create it with `{hint}`"
+                UNAVAILABLE, f"no {method} checkpoint for {domain!r} at {missing}; create it with `{hint}`"
             )
+        self.log.info("%s %s: %s", domain, method, path)
+        self.checkpoints[(domain, method)] = str(path)
         if method == "flo":
             from services.classifier.flo import FloClassifier
 
@@ -162,6 +189,7 @@ class ClassifierService(Service[ClassifierConfig]):
 
     def _adapt_and_keep(self, goal: Goal, metric: GoalMetric) -> AdaptReply:
         goal.adapted = [self._adapt_one(metric, goal, ex) for ex in goal.examples]
+        goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
         self._save_goal(goal)
         self.goals[goal.goal_id] = goal
         self.log.info(
@@ -221,6 +249,7 @@ class ClassifierService(Service[ClassifierConfig]):
         metric = self.metric(goal.domain, goal.method)
         if goal.adapted is None:  # a goal loaded from disk: adapt on first use
             goal.adapted = [self._adapt_one(metric, goal, ex) for ex in goal.examples]
+            goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
         n_sub = len(goal.examples)
         scores = metric.score(goal.adapted[index], np.concatenate([r.images for r in requests]))
         replies = []

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from common.client import AliveWatcher, request
+from common.client import AliveWatcher, request, request_all
 from common.dataset import Dataset
 from flo.cli import main
 from flo.launcher import Mesh, ServiceSpec
@@ -85,3 +85,9 @@ def test_meta_train_cli_then_flo_goal_over_the_bus(router, tmp_path: Path) -> No
         )
         np.testing.assert_allclose(cut["probs"], probs, atol=1e-5)
         assert np.all(cut["rewards"] == 0)
+        # Which checkpoint served: the trained one under checkpoint_dir, named by goals and info.
+        served = str(runs / "nav" / "flo.safetensors")
+        listed = request(s, keys.endpoint("classifier", "goals"))["goals"]
+        assert {g["checkpoint"] for g in listed} == {served}
+        infos = [r for r in request_all(s, keys.info_all("classifier")) if r.get("ok")]
+        assert infos[0]["config"]["checkpoints"] == {"nav/flo": served}

@@ -29,8 +29,9 @@ def images(n: int, value: int | None = None) -> np.ndarray:
 class Classifier:
     def __init__(self, router, tmp_path: Path) -> None:
         self.router = router
+        # no shipped checkpoints either: the matrix checks the reply for a missing one
         self.config = ClassifierConfig(
-            checkpoint_dir=str(tmp_path / "ckpt"), goals_dir=str(tmp_path / "goals")
+            checkpoint_dir=str(tmp_path / "ckpt"), goals_dir=str(tmp_path / "goals"), pretrained=False
         )
 
     def start(self) -> Mesh:
@@ -228,3 +229,19 @@ def test_goals_survive_a_restart(router, tmp_path: Path) -> None:
         assert [g["goal_id"] for g in request(s, key(mesh.client_bus, "goals"))["goals"]] == [goal["goal_id"]]
     mesh.close()
     np.testing.assert_allclose(after["distances"], before["distances"])
+
+
+def test_a_trained_checkpoint_comes_before_the_shipped_one(tmp_path: Path, monkeypatch) -> None:
+    from services.classifier import service
+
+    shipped, trained = tmp_path / "shipped", tmp_path / "runs"
+    for base, domains in ((shipped, ("rope", "nav")), (trained, ("nav",))):
+        for d in domains:
+            (base / d).mkdir(parents=True)
+            (base / d / "flo.safetensors").write_bytes(b"")
+    monkeypatch.setattr(service, "PRETRAINED", shipped)
+    assert service.checkpoint_path(trained, "nav", "flo") == trained / "nav" / "flo.safetensors"
+    assert service.checkpoint_path(trained, "rope", "flo") == shipped / "rope" / "flo.safetensors"
+    assert service.checkpoint_path(trained, "rope", "flo", pretrained=False) is None
+    assert service.checkpoint_path(trained, "arrange", "flo") is None
+    assert service.checkpoint_path(trained, "rope", "ae") is None
