@@ -76,14 +76,17 @@ def test_labels_agree_with_the_predicate(results) -> None:
         # Each task's negatives come from the same unit's images: the pair in its other relations included
         # (with these counts 7 negatives from 6 negative-only images and 4 of the other relation's positives).
         used = set().union(*(set(t["positives"]) | set(t["negatives"]) for t in res.tasks))
-        assert used == set(range(len(res.images)))  # every rendered image serves some task
+        starts = {t["meta"]["start_image"] for t in res.tasks if t["init"] is not None}
+        assert not used & starts and len(starts) == (len(res.tasks) if unit.params["init"] else 0)
+        assert used | starts == set(range(len(res.images)))  # every rendered image serves some task
         if len(res.tasks) > 1:
             assert set(res.tasks[0]["negatives"]) & set(res.tasks[1]["positives"])
 
 
 def test_every_sampled_pair_keeps_clear_of_label_boundaries(results) -> None:
     for _, res in results:
-        d = res.states[:, 0:2].astype(np.float64) - res.states[:, 2:4]
+        labelled = res.states[sorted(set().union(*(t["positives"] + t["negatives"] for t in res.tasks)))]
+        d = labelled[:, 0:2].astype(np.float64) - labelled[:, 2:4]
         dist = np.hypot(d[:, 0], d[:, 1])
         angle = np.arctan2(d[:, 1], d[:, 0])
         centres = np.array(list(RELATION_ANGLE.values()))
@@ -115,8 +118,9 @@ def test_test_tasks_start_where_the_relation_does_not_hold(results) -> None:
         if unit.split == "train":
             continue
         for task in res.tasks:
-            _, info = env.reset(options={"init": task["init"], "goal": task["goal"]})
+            image, info = env.reset(options={"init": task["init"], "goal": task["goal"]})
             assert not info["success"] and info["goal_distance"] > 0
+            assert np.array_equal(image, res.images[task["meta"]["start_image"]])  # the start image
             ids = [o["id"] for o in task["init"]["objects"]]
             assert ids[:2] == [unit.params["a"], unit.params["b"]]
             if unit.split == "test":
@@ -148,3 +152,7 @@ def test_runner_assembles_a_dataset(tmp_path) -> None:
         states = ds.states[task.positives]
         assert all(relation_holds(task.goal["relation"], s[0:2], s[2:4]) for s in states)
     assert all(t.init is not None for t in test)
+    for task in test:  # a global index, the init's scene
+        start = task.meta["start_image"]
+        assert start not in set(task.positives) | set(task.negatives)
+        np.testing.assert_allclose(ds.states[start][:2], task.init["objects"][0]["pos"], atol=1e-3)

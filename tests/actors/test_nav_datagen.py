@@ -73,13 +73,14 @@ def test_plan_units_splits_and_seeds(units: list[runner.Unit]) -> None:
 def test_task_labels_match_geometry(units: list[runner.Unit], env: NavigateEnv) -> None:
     unit = units[0]
     result = GENERATOR.run(unit)
-    assert result.images.shape == (12, 64, 64, 3) and result.images.dtype == np.uint8
-    assert result.states.shape == (12, GENERATOR.state_dim) and result.states.dtype == np.float32
+    assert result.images.shape == (13, 64, 64, 3) and result.images.dtype == np.uint8
+    assert result.states.shape == (13, GENERATOR.state_dim) and result.states.dtype == np.float32
     (task,) = result.tasks
     assert task["positives"] == list(range(6)) and task["negatives"] == list(range(6, 12))
+    assert task["meta"]["start_image"] == 12  # the view from init, after the labelled frames
     layout = layout_of(result.states[0])
     assert all(np.array_equal(s[3:], result.states[0][3:]) for s in result.states)  # one room per task
-    for i, s in enumerate(result.states):
+    for i, s in enumerate(result.states[:12]):
         x, y = float(s[0]), float(s[1])
         dist = math.hypot(float(s[3]) - x, float(s[4]) - y)
         success = in_lower_third(x, y, float(s[2]), float(s[3]), float(s[4]))
@@ -88,13 +89,14 @@ def test_task_labels_match_geometry(units: list[runner.Unit], env: NavigateEnv) 
             assert POSITIVE_RANGE[0] <= dist <= POSITIVE_RANGE[1] and success and not occluded(layout, x, y)
         else:
             assert NEGATIVE_RANGE[0] <= dist <= NEGATIVE_RANGE[1] and not success
-    assert len({im.tobytes() for im in result.images}) == 12
+    assert len({im.tobytes() for im in result.images}) == 13
     # goal and init describe the same room; init's agent starts away from success
     assert task["goal"] == task["init"]["target"] and task["goal"]["kind"] == KINDS[layout.kinds[0]]
     assert np.allclose(task["goal"]["pos"], layout.xy[0], atol=1e-3)
     _, info = env.reset(options={"init": task["init"], "goal": task["goal"]})
     assert np.allclose(info["state"][3:], result.states[0][3:]) and not info["success"]
     assert 150 <= info["target_distance"] <= 300
+    assert np.array_equal(info["image"], result.images[12]) and np.allclose(info["state"], result.states[12])
     # the env restored from init renders the dataset's frames exactly
     x, y, yaw = (float(v) for v in result.states[7][:3])
     _, info = env.reset(options={"init": {**task["init"], "agent": {"pos": [x, y], "yaw": yaw}}})
@@ -128,10 +130,15 @@ def test_test_split_holds_out_target_distractor_pairs(units: list[runner.Unit]) 
 def test_runner_assembles_a_readable_dataset(tmp_path: Path) -> None:
     out = runner.generate("nav", tmp_path / "nav", counts=COUNTS, seed=1, workers=1, progress=False)
     ds = Dataset.open(out)
-    assert len(ds.images) == (2 + 1 + 2) * 12 + 6 + 3 + 3
+    assert len(ds.images) == (2 + 1 + 2) * 13 + 6 + 3 + 3
     train = ds.tasks("train")
     assert len(train) == 2 and len(ds.pool("train")) == 6
     # the reader adds the other train task's positives and the pool to a task's own negatives
     negatives = ds.negatives(train[0])
     assert set(train[1].positives) <= set(negatives) and set(ds.pool("train")) <= set(negatives)
     assert not set(train[0].positives) & set(negatives)
+    # meta["start_image"] is a global index, in neither the task's positives nor its negatives
+    for task in ds.tasks("test"):
+        start = task.meta["start_image"]
+        assert start not in set(task.positives) | set(ds.negatives(task))
+        np.testing.assert_allclose(ds.states[start][:2], task.init["agent"]["pos"], atol=1e-3)

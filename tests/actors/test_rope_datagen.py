@@ -1,4 +1,5 @@
-"""Rope datagen on real MuJoCo: the plan, and labels checked against the ground-truth pearl positions."""
+"""Rope datagen on real MuJoCo: the plan, and labels checked against the ground-truth pearl positions (a
+task's own negatives: its start image and the shapes on its way to the goal)."""
 
 from __future__ import annotations
 
@@ -11,13 +12,20 @@ import pytest
 from common.dataset import Dataset
 from common.domains.rope import NUM_PEARLS, PEARL_SPACING, PLACE_HALF, bend, rope_distance
 from services.actors.datagen import runner
-from services.actors.datagen.rope import FREEZE_DISPLACEMENT, GENERATOR, MIN_BEND
+from services.actors.datagen.rope import (
+    FREEZE_DISPLACEMENT,
+    GENERATOR,
+    MIN_BEND,
+    NEGATIVE_MARGIN,
+    find_task_shape,
+)
 from services.actors.datagen.runner import Unit, UnitResult
 from services.actors.envs.rope import RopeEnv
 
 TINY = {
     "train_tasks": 3,
     "positives": 6,
+    "path_negatives": 4,
     "pool_negatives": 12,
     "val_tasks": 1,
     "val_pool_negatives": 0,
@@ -75,10 +83,10 @@ def test_default_plan_has_the_papers_training_set() -> None:
 
 def test_task_positives_are_the_goal_shape_anywhere(task_result: UnitResult) -> None:
     (task,) = task_result.tasks
-    images, states = task_result.images, task_result.states
-    assert images.dtype == np.uint8 and images.shape == (6, 64, 64, 3)
-    assert states.dtype == np.float32 and states.shape == (6, GENERATOR.state_dim)
-    assert task["positives"] == list(range(6)) and task["negatives"] == []
+    assert task_result.images.dtype == np.uint8 and task_result.images.shape == (10, 64, 64, 3)
+    assert task_result.states.dtype == np.float32 and task_result.states.shape == (10, GENERATOR.state_dim)
+    assert task["positives"] == list(range(6)) and task["negatives"] == list(range(6, 10))
+    images, states = task_result.images[:6], task_result.states[:6]
     goal = np.asarray(task["goal"]["pearls"])
     np.testing.assert_allclose(goal.mean(axis=0), 0.0, atol=1e-5)  # the goal is a centred shape
     assert bend(goal) >= MIN_BEND
@@ -94,11 +102,36 @@ def test_task_positives_are_the_goal_shape_anywhere(task_result: UnitResult) -> 
     assert len({im.tobytes() for im in images}) == len(images)
 
 
+def test_own_negatives_are_the_start_and_the_shapes_on_the_way(
+    units: list[Unit], task_result: UnitResult, env: RopeEnv
+) -> None:
+    unit = next(u for u in units if u.split == "train" and u.kind == "task")
+    (task,) = task_result.tasks
+    goal = np.asarray(task["goal"]["pearls"])
+    path, _ = find_task_shape(env, np.random.default_rng(unit.seed))  # the drags the unit took
+    assert len(path) == task["meta"]["primitives"]
+    negatives = pearls_of(task_result.states[task["negatives"]])
+    # The first is the start image: the task's init exactly as the env shows it.
+    start = task["meta"]["start_image"]
+    assert start == task["negatives"][0]
+    np.testing.assert_allclose(negatives[0], task["init"]["pearls"], atol=1e-6)
+    image, _ = env.reset(options={"init": task["init"]})
+    np.testing.assert_array_equal(image, task_result.images[start])
+    assert rope_distance(negatives[0], path[0]) < 1e-5
+    # The others: path shapes (a positive's small bend), anywhere, none within the margin of the goal.
+    for pearls in negatives[1:]:
+        assert min(rope_distance(pearls, shape) for shape in path) < 0.025
+    assert min(rope_distance(p, goal) for p in negatives) >= NEGATIVE_MARGIN
+    assert np.ptp(negatives.mean(axis=1), axis=0).max() > 0.05
+    positives = [rope_distance(p, goal) for p in pearls_of(task_result.states[task["positives"]])]
+    assert np.median([rope_distance(p, goal) for p in negatives]) > 2 * np.median(positives)
+
+
 def test_pool_negatives_are_not_the_task_shape(task_result: UnitResult, pool_result: UnitResult) -> None:
     assert pool_result.tasks == []
     assert pool_result.images.shape == (12, 64, 64, 3)
     goal = np.asarray(task_result.tasks[0]["goal"]["pearls"])
-    positive = max(rope_distance(p, goal) for p in pearls_of(task_result.states))
+    positive = max(rope_distance(p, goal) for p in pearls_of(task_result.states[:6]))
     negatives = np.array([rope_distance(p, goal) for p in pearls_of(pool_result.states)])
     assert np.median(negatives) > 2 * positive
 
@@ -121,12 +154,20 @@ def test_run_is_deterministic(units: list[Unit], task_result: UnitResult) -> Non
 
 
 def test_runner_writes_a_readable_dataset(tmp_path: Path) -> None:
-    counts = {**TINY, "train_tasks": 2, "positives": 3, "pool_negatives": 4, "val_tasks": 0, "test_tasks": 1}
+    counts = {**TINY, "train_tasks": 2, "positives": 3, "path_negatives": 2, "pool_negatives": 4}
+    counts |= {"val_tasks": 0, "test_tasks": 1}
     out = runner.generate("rope", tmp_path / "rope", counts=counts, seed=0, workers=1, progress=False)
     ds = Dataset.open(out)
-    assert len(ds.images) == 2 * 3 + 4 + 3
+    assert len(ds.images) == 2 * (3 + 2) + 4 + (3 + 2)
     (first, second) = ds.tasks("train")
-    # Rope tasks are exclusive: the other task's positives and the pool are this task's negatives.
+    # Rope tasks are exclusive: the other task's positives and the pool are this task's negatives, beside its
+    # own (start and path shapes).
     assert ds.manifest["negatives_rule"] == {"pool": True, "other_positives": True}
-    assert set(ds.negatives(first)) == set(second.positives) | set(ds.pool("train"))
-    assert ds.tasks("test")[0].init is not None
+    assert len(first.negatives) == 2
+    assert set(ds.negatives(first)) == set(second.positives) | set(ds.pool("train")) | set(first.negatives)
+    (test,) = ds.tasks("test")
+    # meta["start_image"] is a global index: the image of the task's init.
+    assert test.meta["start_image"] == test.negatives[0]
+    np.testing.assert_allclose(
+        pearls_of(ds.states[[test.meta["start_image"]]])[0], test.init["pearls"], atol=1e-6
+    )

@@ -11,7 +11,9 @@ its own negatives.
 
 With the defaults, 122 train tasks (4 relations per pair, 31 pairs) of 25 positives and 45 negatives, and
 45 images per task: 5,490 train images, as in the paper. Val: 16 tasks over new train-object pairs. Test: 20
-tasks over 10 pairs of held-out objects, each with an ``init`` scene in which its relation does not hold.
+tasks over 10 pairs of held-out objects, each with an ``init`` scene in which its relation does not hold; that
+scene's image follows the unit's other images (``meta["start_image"]``, in neither positives nor negatives),
+for checking that a classifier does not fire at the start.
 """
 
 from __future__ import annotations
@@ -80,7 +82,7 @@ def _sample_pairs(rng: np.random.Generator, objects: tuple[str, ...], n: int, ex
 
 class ArrangeGenerator(DomainGenerator):
     domain = "arrange"
-    version = "2"  # 2: sampled pairs keep clear of label boundaries
+    version = "3"  # 2: sampled pairs keep clear of label boundaries; 3: start images (meta["start_image"])
     defaults = {
         "train_tasks": 122,
         "val_tasks": 16,
@@ -157,17 +159,24 @@ class ArrangeGenerator(DomainGenerator):
             fill = rng.choice(rest, size=min(n_neg - len(own), len(rest)), replace=False)
             negatives = np.sort(np.concatenate([own, fill]).astype(np.int64))
             goal = {"relation": r, "a": p["a"], "b": p["b"]}
+            meta: dict[str, Any] = {"relation": r, "a": p["a"], "b": p["b"]}
+            init = _init_scene(rng, goal, p["distractors"]) if p["init"] else None
+            if init is not None:  # its image goes after the labelled ones
+                env.set_scene(init)
+                meta["start_image"] = len(images)
+                images.append(env.render())
+                states.append(env.state())
             tasks.append(
                 {
                     "name": f"{p['a']}-{r}-{p['b']}",
                     "positives": positives.tolist(),
                     "negatives": negatives.tolist(),
                     "goal": goal,
-                    "init": _init_scene(rng, goal, p["distractors"]) if p["init"] else None,
-                    "meta": {"relation": r, "a": p["a"], "b": p["b"]},
+                    "init": init,
+                    "meta": meta,
                 }
             )
-        return UnitResult(images=np.stack(images), states=state_arr, tasks=tasks)
+        return UnitResult(images=np.stack(images), states=np.stack(states), tasks=tasks)
 
 
 def negative_only_images(n_relations: int, positives: int, negatives: int) -> int:
@@ -178,10 +187,14 @@ def negative_only_images(n_relations: int, positives: int, negatives: int) -> in
 
 
 def unit_images(params: dict[str, Any]) -> int:
-    """Number of images a unit renders (positives of each relation plus negative-only images)."""
+    """Number of images a unit renders (positives of each relation plus negative-only images, then one start
+    image per task when its tasks have an ``init``)."""
     k = len(params["relations"])
-    return k * int(params["positives"]) + negative_only_images(
-        k, int(params["positives"]), int(params["negatives"])
+    starts = k if params.get("init") else 0
+    return (
+        k * int(params["positives"])
+        + negative_only_images(k, int(params["positives"]), int(params["negatives"]))
+        + starts
     )
 
 

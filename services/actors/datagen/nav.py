@@ -5,14 +5,17 @@ A task: a random target kind at a random position and 4 random distractors elsew
 the line of sight), ``negatives`` frames 100-200 units away within +-30 deg (poses whose target falls in the
 lower third are skipped, so no negative passes the evaluation's success test). Every task also carries an
 ``init`` (its layout + an agent start 150-300 units from the target) and a ``goal`` (the target), so learners
-and planners can start from it. Pool units hold shared negatives: random actions from random poses, facing a
-wall and facing a corner, each in a fresh random room with no object in the lower third of the view. The
-manifest's negatives rule adds the other targets' positives (``common.dataset``).
+and planners can start from it; the agent's view there is the task's last image (``meta["start_image"]``,
+in neither its positives nor its negatives), for checking that a classifier does not fire at the start. Pool
+units hold shared negatives: random actions from random poses, facing a wall and facing a corner, each in a
+fresh random room with no object in the lower third of the view. The manifest's negatives rule adds the
+other targets' positives (``common.dataset``).
 
 Splits: train and val tasks never pair a target with its two *held-out* distractor kinds (same shape in the
 next colour, next shape in the same colour: :func:`held_out`); every test task has at least one, so test
 tasks are new combinations of target and distractors, as in the paper. Seeds come from per-split streams.
-Defaults: 100 train tasks x (50 + 50) + 200 pool = 10,200 train images; val and test 9 tasks + 20 pool each.
+Defaults: 100 train tasks x (50 + 50 + 1 start) + 200 pool = 10,300 train images; val and test 9 tasks + 20
+pool each.
 """
 
 from __future__ import annotations
@@ -143,7 +146,7 @@ def pool_pose(rng: np.random.Generator, env: NavigateEnv, mode: str) -> Pose:
 
 class NavGenerator(DomainGenerator):
     domain = "nav"
-    version = "1"
+    version = "2"  # 2: the start view is stored (meta["start_image"])
     defaults = {
         "train_tasks": 100,
         "val_tasks": 9,
@@ -187,6 +190,7 @@ class NavGenerator(DomainGenerator):
         for i in range(n_pos + n_neg):
             shoot(facing_pose(rng, layout, POSITIVE_RANGE if i < n_pos else NEGATIVE_RANGE, i < n_pos))
         x, y, yaw = env.random_start(rng)
+        shoot((x, y, yaw))  # the start view, images[n_pos + n_neg]
         scene = layout.to_json()
         colour, shape = KINDS[kinds[0]].split("-")
         task: dict[str, Any] = {
@@ -201,6 +205,7 @@ class NavGenerator(DomainGenerator):
                 "target_kind": KINDS[kinds[0]],
                 "distractor_kinds": [KINDS[k] for k in kinds[1:]],
                 "held_out_pair": bool(held_out(kinds[0]) & set(kinds[1:])),
+                "start_image": n_pos + n_neg,
             },
         }
         return UnitResult(np.stack(images), np.stack(states), [task])

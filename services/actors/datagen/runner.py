@@ -31,6 +31,9 @@ from common.files import atomic_path, atomic_write_bytes
 log = logging.getLogger(__name__)
 
 GENERATOR_MODULES = {name: f"services.actors.datagen.{name}" for name in NAMES}
+IMAGE_META = ("start_image",)
+"""Keys of a task's ``meta`` that hold an image index (local in a unit's result, global in the manifest):
+``start_image`` is the image of the task's ``init`` as its env renders it."""
 CHUNKS = ".chunks"
 PLAN = "plan.json"
 
@@ -204,6 +207,10 @@ def _validate(unit: Unit, result: UnitResult) -> None:
             idx = np.asarray(task[key], dtype=np.int64)
             if idx.size and (idx.min() < 0 or idx.max() >= len(images)):
                 raise DatagenError(f"{unit.unit_id}: task {task.get('name')} has {key} out of range")
+        for key in IMAGE_META:
+            index = task.get("meta", {}).get(key)
+            if index is not None and not 0 <= int(index) < len(images):
+                raise DatagenError(f"{unit.unit_id}: task {task.get('name')} has meta {key} out of range")
 
 
 def _assemble(out: Path, units: list[Unit], plan_record: dict[str, Any], state_dim: int) -> None:
@@ -233,6 +240,10 @@ def _assemble(out: Path, units: list[Unit], plan_record: dict[str, Any], state_d
             if unit.kind == "pool":
                 pools[unit.split].extend(range(offset, offset + size))
             for i, task in enumerate(unit_tasks):
+                meta = dict(task.get("meta", {}))
+                for key in IMAGE_META:
+                    if meta.get(key) is not None:
+                        meta[key] = offset + int(meta[key])
                 tasks.append(
                     {
                         "task_id": f"{unit.unit_id}-{i}" if len(unit_tasks) > 1 else unit.unit_id,
@@ -242,7 +253,7 @@ def _assemble(out: Path, units: list[Unit], plan_record: dict[str, Any], state_d
                         "negatives": [offset + int(j) for j in task["negatives"]],
                         "goal": task.get("goal"),
                         "init": task.get("init"),
-                        "meta": {**task.get("meta", {}), "unit": unit.unit_id, "seed": unit.seed},
+                        "meta": {**meta, "unit": unit.unit_id, "seed": unit.seed},
                     }
                 )
             offset += size
