@@ -40,7 +40,9 @@ def reply_fields(key: str, reply: zenoh.Reply) -> Reply:
     except codec.CodecError as exc:
         raise ServiceError(INTERNAL, f"{key}: unreadable reply: {exc}") from exc
     if not answer.get("ok"):
-        err = answer.get("error") or {}
+        err = answer.get("error")
+        if not isinstance(err, dict):
+            raise ServiceError(INTERNAL, f"{key}: error reply without an error map: {err!r}")
         raise ServiceError(str(err.get("code", INTERNAL)), str(err.get("message", "")))
     return answer
 

@@ -64,10 +64,10 @@ class AdaptRequest(Message):
     """``flo/classifier/adapt``: a goal from K examples of success (a list of such arrays: a compound goal)."""
 
     type_name: ClassVar[str] = "adapt_request"
-    domain: str = field(metadata={"expect": "a domain name"})
     images: np.ndarray | list[Any] = field(metadata={"expect": IMAGES})
+    domain: str | None = field(default=None, metadata={"expect": "a domain name"})
     method: str = field(default="flo", metadata={"expect": f"one of {METHODS}"})
-    name: str = field(default="", metadata={"expect": f"a string of at most {MAX_NAME} characters"})
+    name: str | None = field(default=None, metadata={"expect": f"a string of at most {MAX_NAME} characters"})
     steps: int | None = field(default=None, metadata={"expect": f"an int in [0, {MAX_STEPS}]"})
     threshold: float | None = field(default=None, metadata={"expect": "a finite number"})
 
@@ -78,7 +78,7 @@ class AdaptRequest(Message):
             raise CodecError(str(exc)) from exc
         if self.method not in METHODS:
             raise CodecError(f"unknown method {self.method!r}; expected one of {METHODS}")
-        if len(self.name) > MAX_NAME:
+        if self.name is not None and len(self.name) > MAX_NAME:
             raise CodecError(f"name must be a string of at most {MAX_NAME} characters")
         subgoals = self.images if isinstance(self.images, list) else [self.images]
         if not 1 <= len(subgoals) <= MAX_SUBGOALS:
@@ -112,8 +112,8 @@ class ScoreRequest(Message):
 
     type_name: ClassVar[str] = "score_request"
     images: np.ndarray = field(metadata={"expect": IMAGES})
-    goal_id: str | None = field(default=None, metadata={"expect": "a goal id (a string)"})
-    """Missing, or of a goal this instance does not hold: ``not_found``."""
+    goal_id: Any = None
+    """A goal id; anything that is not one of this instance's goals (missing, not a string) is ``not_found``."""
     active: int = field(default=0, metadata={"expect": "an int (the episode's cascade position)"})
     """The episode's cascade position: the subgoal to score against (0 at the start of an episode)."""
 
@@ -172,7 +172,8 @@ class ForgetRequest(Message):
     """``flo/classifier/forget``: drop a goal and its file."""
 
     type_name: ClassVar[str] = "forget_request"
-    goal_id: str | None = field(default=None, metadata={"expect": "a goal id (a string)"})
+    goal_id: Any = None
+    """As in :class:`ScoreRequest`: anything that is not one of this instance's goals is ``not_found``."""
 
 
 # ---- actors --------------------------------------------------------------------------------------------
@@ -182,7 +183,9 @@ class EvaluateRequest(Message):
     its action space)."""
 
     type_name: ClassVar[str] = "evaluate_request"
-    actions: np.ndarray = field(metadata={"expect": "an array [B, T, action dims] or [T, action dims]"})
+    actions: np.ndarray | None = field(
+        default=None, metadata={"expect": "an array [B, T, action dims] or [T, action dims]"}
+    )
     domain: str | None = field(default=None, metadata={"expect": "a domain name"})
     init: dict[str, Any] | None = field(default=None, metadata={"expect": "a scene map"})
     goal: dict[str, Any] | None = field(default=None, metadata={"expect": "a goal map"})
@@ -190,6 +193,8 @@ class EvaluateRequest(Message):
     images: bool = field(default=True, metadata={"expect": "a bool"})
 
     def __post_init__(self) -> None:
+        if self.actions is None:
+            raise CodecError("actions must be an array [B, T, action dims] or [T, action dims]")
         if self.actions.dtype.kind == "f" and not np.all(np.isfinite(self.actions)):
             raise CodecError("actions contain NaN or infinity")
 

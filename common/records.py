@@ -86,6 +86,10 @@ def _check(record: str, f: dataclasses.Field[Any], value: Any, hint: Any) -> Any
             return int(value)
         if base in (str, bool, dict, list) and isinstance(value, base):
             return value
+        if base is bool and isinstance(value, int) and value in (0, 1):  # 0/1 from a client without bools
+            return bool(value)
+        if base is Any:
+            return value
     if "expect" in f.metadata:
         raise codec.CodecError(f"{f.name} must be {f.metadata['expect']}, got {type(value).__name__}")
     raise codec.CodecError(f"{record}.{f.name}: expected {hint}, got {type(value).__name__}")
@@ -255,3 +259,6 @@ class PolicyUpdate(Record):
     domain: str
     kind: str
     weights: list[Any] = field(default_factory=list)
+    source: str = ""
+    """The publishing learner's run (unique per start): versions count up within one source, so an actor
+    takes a newer version of its source, or any version of a new source (a learner restarted at 1)."""

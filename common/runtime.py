@@ -17,7 +17,8 @@ bulk data. The loop::
     undeclare token and inputs; answer what is still waiting with `unavailable`
     finish(); undeclare publishers; teardown (self.resources, closed in reverse)
 
-Every reply is ``{ok: true, ...}`` or ``{ok: false, error: {code, message}}``. A malformed request gets the
+Every reply is ``{ok: true, ...}`` or ``{ok: false, error: {code, message}}`` (except a
+:class:`LatestPublisher`'s, which is the published payload itself). A malformed request gets the
 error reply and the service keeps serving. One failure policy for every handler: an unexpected exception is
 logged with its traceback and counted (``errors`` in ``info``); a query handler's also becomes an
 ``internal`` reply. The sample inbox is bounded: a full one blocks the Zenoh callback, which is back-pressure
@@ -55,7 +56,7 @@ ConfigT = TypeVar("ConfigT")
 Request = dict[str, Any]
 Reply = dict[str, Any]
 # A handler takes the decoded map (or its request record) and returns reply fields, a reply record, or a
-# Future of either; a batch handler returns one of those (or an exception) per request.
+# Future of either; a batch handler returns reply fields or a record (or an exception) per request.
 QueryHandler = Callable[[Any], Any]
 BatchQueryHandler = Callable[[list[Any]], list[Any]]
 SampleHandler = Callable[[dict[str, Any], str], None]
@@ -121,6 +122,24 @@ class _Pending:
         _send(self.query, self.endpoint.key, reply)
 
 
+class _LoopFuture(Future[Any]):
+    """A Future from ``Service.query``: resolved in the service loop, so its done callbacks run there, under the
+    service's failure policy (an exception in one is logged and counted, not only logged by ``concurrent``)."""
+
+    def __init__(self, service: Service[Any], key: str) -> None:
+        super().__init__()
+        self._service, self._key = service, key
+
+    def add_done_callback(self, fn: Callable[[Future[Any]], object]) -> None:
+        def guarded(done: Future[Any]) -> None:
+            try:
+                fn(done)
+            except Exception as exc:  # noqa: BLE001 - the failure policy: counted, logged, go on
+                self._service._count_error(self._key, "a callback on the reply failed", exc)
+
+        super().add_done_callback(guarded)
+
+
 class LatestPublisher:
     """A publisher that also answers queries on its key with the last payload it put, so a subscriber that
     joins late asks for the current value (``Service.subscribe(..., latest=True)``) instead of waiting for
@@ -165,7 +184,8 @@ class Service(Generic[ConfigT]):
         """What ``setup`` acquires beyond Zenoh entities (``self.resources.callback(env.close)``): released in
         reverse after the loop, also when ``setup`` failed halfway."""
         self.errors: collections.Counter[str] = collections.Counter()
-        """Unexpected handler exceptions per key, reported in ``info``."""
+        """Unexpected handler exceptions per key, reported in ``info`` (count with ``_count_error``)."""
+        self._errors_lock = threading.Lock()
         self._requests: queue.Queue[_Pending] = queue.Queue(REQUEST_INBOX)
         self._samples: queue.Queue[tuple[_Endpoint, zenoh.Sample]] = queue.Queue(SAMPLE_INBOX)
         self._completions: queue.Queue[Callable[[], None]] = queue.Queue()
@@ -269,7 +289,7 @@ class Service(Generic[ConfigT]):
     ) -> Future[Reply]:
         """Ask another service without waiting: the Future is resolved in this service's loop (so its done
         callbacks run there too) with the first reply's fields, or fails with :class:`ServiceError`."""
-        future: Future[Reply] = Future()
+        future: Future[Reply] = _LoopFuture(self, key)
         future.set_running_or_notify_cancel()
         replies: list[zenoh.Reply] = []
 
@@ -280,9 +300,13 @@ class Service(Generic[ConfigT]):
             try:
                 if not replies:
                     raise ServiceError(UNAVAILABLE, f"no service answered {key}")
-                future.set_result(reply_fields(key, replies[0]))
+                fields = reply_fields(key, replies[0])
             except ServiceError as exc:
                 future.set_exception(exc)
+            except Exception as exc:  # noqa: BLE001 - a reply this side cannot read
+                future.set_exception(ServiceError(INTERNAL, f"{key}: unreadable reply: {exc}"))
+            else:
+                future.set_result(fields)
 
         def on_done() -> None:  # a Zenoh thread, once every reply has come (or the timeout)
             self._completions.put(resolve)
@@ -299,13 +323,24 @@ class Service(Generic[ConfigT]):
         return future
 
     def check_stop(self) -> None:
-        """Call between the steps of a long handler: ends the request with ``unavailable`` once stopping."""
+        """Call between the parts of a long handler (an evaluation's rollouts): ends the request with
+        ``unavailable`` once stopping."""
         if self.stop.is_set():
             raise RequestError(UNAVAILABLE, f"{self.name}/{self.instance} is stopping")
 
     def _declare_queryable(self, endpoint: _Endpoint) -> None:
         def enqueue(query: zenoh.Query) -> None:  # the network thread (indirect=False): enqueue only
-            self._requests.put(_Pending(endpoint, query))
+            pending = _Pending(endpoint, query)
+            while (
+                True
+            ):  # blocks only with REQUEST_INBOX requests waiting; after a stop the shutdown drains them
+                try:
+                    self._requests.put(pending, timeout=0.1)
+                    break
+                except queue.Full:
+                    if self.stop.is_set():
+                        pending.send(error(UNAVAILABLE, f"{self.name}/{self.instance} is stopping"))
+                        return
             self._wake.set()
 
         self._inputs.append(
@@ -399,7 +434,11 @@ class Service(Generic[ConfigT]):
 
     def _run_completions(self) -> None:
         while not self._completions.empty():
-            self._completions.get_nowait()()
+            completion = self._completions.get_nowait()
+            try:
+                completion()
+            except Exception as exc:  # noqa: BLE001 - the failure policy: counted, logged, go on
+                self._count_error("query", "resolving a query's reply failed", exc)
 
     def _answer_requests(self) -> None:
         if self._requests.empty():
@@ -458,8 +497,8 @@ class Service(Generic[ConfigT]):
         for pending in group:
             try:
                 parsed.append((pending, self._parse(pending)))
-            except RequestError as exc:
-                pending.send(error(exc.code, exc.message))
+            except Exception as exc:  # noqa: BLE001 - RequestError, or a bug in a record's checks
+                pending.send(self._error_reply(endpoint.key, exc))
         if not parsed:
             return
         try:
@@ -484,9 +523,14 @@ class Service(Generic[ConfigT]):
     def _error_reply(self, key: str, exc: BaseException) -> Reply:
         if isinstance(exc, RequestError):
             return error(exc.code, exc.message)
-        self.errors[key] += 1
-        self.log.error("request on %s failed", key, exc_info=exc)
+        self._count_error(key, "request failed", exc)
         return error(INTERNAL, f"{type(exc).__name__}: {exc}")
+
+    def _count_error(self, key: str, what: str, exc: BaseException) -> None:
+        """The one failure policy: log with the traceback, count per key (``info``), go on."""
+        with self._errors_lock:
+            self.errors[key] += 1
+        self.log.error("%s on %s", what, key, exc_info=exc)
 
     def _handle_sample(self, endpoint: _Endpoint, sample: zenoh.Sample) -> None:
         try:
@@ -496,9 +540,12 @@ class Service(Generic[ConfigT]):
             return
         try:
             endpoint.handler(message, str(sample.key_expr))
-        except Exception:
-            self.errors[endpoint.key] += 1
-            self.log.exception("handler for %s failed on a sample from %s", endpoint.key, sample.key_expr)
+        except Exception as exc:  # noqa: BLE001 - the failure policy: counted, logged, go on
+            self._count_error(endpoint.key, f"handler failed on a sample from {sample.key_expr}", exc)
+
+    def _errors_now(self) -> dict[str, int]:
+        with self._errors_lock:
+            return dict(self.errors)
 
     def _info(self, _request: Request) -> Reply:
         return {
@@ -509,7 +556,7 @@ class Service(Generic[ConfigT]):
             "pid": os.getpid(),
             "host": socket.gethostname(),
             "config": self.summary(),
-            "errors": dict(self.errors),
+            "errors": self._errors_now(),
         }
 
 

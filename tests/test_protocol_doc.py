@@ -96,3 +96,12 @@ def test_every_documented_field_is_a_record_field_and_back() -> None:
             assert _fields(request_sig) == set(), key
         expected = {f.name for f in dataclasses.fields(REPLIES[key])} if key in REPLIES else set()
         assert _fields(reply_sig) == expected, key
+
+
+def test_the_documented_goal_fields_are_the_goal_record_fields() -> None:
+    from common.messages import GoalInfo
+
+    section = DOC.read_text().split("### `flo/classifier/goals`")[1].split("###")[0]
+    listed = re.search(r"each `(\{.*?\})`", " ".join(section.split()))
+    assert listed, section
+    assert _fields(listed.group(1)) == {f.name for f in dataclasses.fields(GoalInfo)}

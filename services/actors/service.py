@@ -8,13 +8,13 @@ Per instance:
   between steps and before an evaluation), whichever comes first. Episodes run only while someone
   subscribes (Zenoh's matching status), so an idle mesh costs nothing.
 - ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy
-  when newer than it; every step reports the version it was acted with (version 0 is uniform random
+  when newer than it (or from a new learner run); every step reports the version it was acted with (version 0 is uniform random
   actions). At start the actor asks the learner for its current policy, so one that joins late does not act
   randomly by mistake.
 - ``flo/actors/evaluate`` (any instance) and ``flo/actors/<instance>/evaluate``: roll out given action sequences
   from a given initial scene and return frames, states and the domain's metrics (for CEM and for planning);
   :class:`~common.messages.EvaluateRequest` -> :class:`~common.messages.EvaluateReply`. A stop ends a long
-  evaluation between steps with ``unavailable``.
+  evaluation between rollouts with ``unavailable``.
 """
 
 from __future__ import annotations
@@ -80,6 +80,7 @@ class Policy:
         self.space = space
         self.rng = rng
         self.version = 0
+        self.source = ""
         self.layers: list[tuple[np.ndarray, np.ndarray]] = []
 
     def update(self, update: PolicyUpdate) -> None:
@@ -94,6 +95,7 @@ class Policy:
             raise ValueError(f"unknown policy kind {update.kind!r}")
         self.layers = layers
         self.version = update.version
+        self.source = update.source
 
     def act(self, obs: np.ndarray) -> Any:
         if not self.layers:
@@ -225,8 +227,10 @@ class ActorService(Service[ActorConfig]):
     def on_policy(self, message: dict[str, Any], _key: str) -> None:
         try:
             update = PolicyUpdate.from_wire(message)
-            if update.domain != self.config.domain or update.version <= self.policy.version:
-                return  # another domain's, or older than ours (a late reply to the start-up request)
+            if update.domain != self.config.domain:
+                return
+            if update.source == self.policy.source and update.version <= self.policy.version:
+                return  # older than ours: a late reply to the start-up request
             self.policy.update(update)
         except ValueError as exc:  # CodecError is a ValueError
             self.log.warning("ignoring malformed policy update: %s", exc)
@@ -240,6 +244,7 @@ class ActorService(Service[ActorConfig]):
         if request.domain is not None and request.domain != self.config.domain:
             raise RequestError(BAD_REQUEST, f"this actor runs {self.config.domain!r}, not {request.domain!r}")
         actions = request.actions
+        assert actions is not None  # the record refuses a request without
         space = self.eval_env.action_space
         action_shape = tuple(space.shape or ())
         if actions.ndim == len(action_shape) + 1:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from services.classifier.baselines import GoalMetric, GoalScores
+from services.classifier.reward import thresholded_reward
 
 
 def fires(scores: GoalScores, threshold: float, index: int = -1) -> bool:
@@ -61,6 +62,13 @@ def advance(position: int, subgoals: int, fired: bool) -> CascadeStep:
     )
 
 
+def goal_rewards(scores: GoalScores, threshold: float | None) -> np.ndarray:
+    """What a learner maximises: a probability cut at the goal's threshold (Sec. 4.2), or minus a distance."""
+    if scores.distance is None and threshold is not None:
+        return thresholded_reward(scores.confidence, threshold)
+    return np.asarray(scores.reward, np.float32)
+
+
 def cascade_rewards(position: int, subgoals: int, rewards: np.ndarray) -> np.ndarray:
     """Rewards at ``position``: the scoring subgoal's, or zeros once every subgoal has fired."""
     return rewards if position < subgoals else np.zeros_like(rewards)
@@ -96,7 +104,7 @@ class Cascade:
         scores = self.metric.score(
             self.goals[scoring_subgoal(self.position, n)], np.asarray(observation)[None]
         )
-        reward = float(cascade_rewards(self.position, n, scores.reward)[0])
+        reward = float(cascade_rewards(self.position, n, goal_rewards(scores, self.threshold))[0])
         step = advance(self.position, n, fires(scores, self.threshold))
         self.position = step.next_active
         return step, reward

@@ -39,8 +39,7 @@ from common.messages import (
 )
 from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Service
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
-from services.classifier.cascade import advance, cascade_rewards, fires, scoring_subgoal
-from services.classifier.reward import thresholded_reward
+from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, scoring_subgoal
 
 FLO_FILE = "flo.safetensors"
 AE_FILE = "ae.safetensors"
@@ -166,7 +165,8 @@ class ClassifierService(Service[ClassifierConfig]):
 
     # ---- adapt --------------------------------------------------------------------------------------
     def adapt(self, request: AdaptRequest) -> Future[AdaptReply]:
-        metric = self.metric(request.domain, request.method)  # fails fast (checkpoint missing) before queuing
+        domain = str(request.domain)  # checked by the record
+        metric = self.metric(domain, request.method)  # fails fast (checkpoint missing) before queuing
         threshold = request.threshold
         if threshold is None and isinstance(metric, FloMetric):
             threshold = float(metric.classifier.threshold)
@@ -177,8 +177,8 @@ class ClassifierService(Service[ClassifierConfig]):
             )
         goal = Goal(
             uuid.uuid4().hex[:12],
-            request.name,
-            request.domain,
+            request.name or "",
+            domain,
             request.method,
             examples,
             request.steps,
@@ -188,7 +188,12 @@ class ClassifierService(Service[ClassifierConfig]):
         return self.adapter.submit(self._adapt_and_keep, goal, metric)
 
     def _adapt_and_keep(self, goal: Goal, metric: GoalMetric) -> AdaptReply:
-        goal.adapted = [self._adapt_one(metric, goal, ex) for ex in goal.examples]
+        adapted = []
+        for examples in goal.examples:
+            self.check_stop()  # a goal whose adapt reply said `unavailable` must not be saved and restored
+            adapted.append(self._adapt_one(metric, goal, examples))
+        self.check_stop()
+        goal.adapted = adapted
         goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
         self._save_goal(goal)
         self.goals[goal.goal_id] = goal
@@ -257,11 +262,8 @@ class ClassifierService(Service[ClassifierConfig]):
         for request in requests:
             part = _rows(scores, offset, offset + len(request.images))
             offset += len(request.images)
-            if part.distance is None and goal.threshold is not None:
-                # Probabilities are cut at the goal's threshold: the checkpoint's unless adapt was given one.
-                reward = thresholded_reward(part.confidence, goal.threshold)
-            else:
-                reward = np.asarray(part.reward, np.float32)
+            # Probabilities are cut at the goal's threshold: the checkpoint's unless adapt was given one.
+            reward = goal_rewards(part, goal.threshold)
             # The last image is the current observation: the episode's cascade advances when it fires.
             fired = goal.threshold is not None and fires(part, goal.threshold)
             step = advance(request.active, n_sub, fired)
@@ -281,7 +283,9 @@ class ClassifierService(Service[ClassifierConfig]):
 
     # ---- goals --------------------------------------------------------------------------------------
     def list_goals(self, _request: dict[str, Any]) -> GoalsReply:
-        ordered = sorted(self.goals.values(), key=lambda g: g.created)
+        ordered = sorted(
+            list(self.goals.values()), key=lambda g: g.created
+        )  # a copy: adapt adds from its thread
         return GoalsReply(goals=[g.describe().to_wire() for g in ordered])
 
     def forget(self, request: ForgetRequest) -> dict[str, Any]:

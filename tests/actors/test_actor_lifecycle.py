@@ -35,9 +35,14 @@ class PolicySource(Service[None]):
 
     def publish(self, request: dict[str, Any]) -> dict[str, Any]:
         weights = [np.zeros((4, 4), np.float32), np.array([0, 5, 0, 0], np.float32)]
-        self.policy.put(
-            PolicyUpdate(version=request["version"], domain="nav", kind="mlp", weights=weights).encode()
+        update = PolicyUpdate(
+            version=request["version"],
+            domain="nav",
+            kind="mlp",
+            weights=weights,
+            source=request.get("source", "a"),
         )
+        self.policy.put(update.encode())
         return {}
 
 
@@ -67,6 +72,12 @@ def test_an_actor_that_starts_after_the_policy_was_published_acts_with_it(
         request(session, bus.keys.endpoint("learner", "publish"), {"version": 8})
         deadline = time.monotonic() + 10
         while _policy_version(session, bus) != 8:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        # A restarted learner (a new source) counts from 1 again: the actor follows it, not the old maximum.
+        request(session, bus.keys.endpoint("learner", "publish"), {"version": 1, "source": "b"})
+        deadline = time.monotonic() + 10
+        while _policy_version(session, bus) != 1:
             assert time.monotonic() < deadline
             time.sleep(0.05)
     finally:

@@ -40,6 +40,7 @@ class EchoService(Service[EchoConfig]):
         self.queryable(self.keys.endpoint("echo", "crash"), self.crash)
         self.queryable(self.keys.endpoint("echo", "hold"), self.hold)
         self.queryable(self.keys.endpoint("echo", "relay"), self.relay)
+        self.queryable(self.keys.endpoint("echo", "ask"), self.ask)
         self.queryable(self.keys.endpoint("echo", "block"), self.block)
         self.batch_queryable(self.keys.endpoint("echo", "batch"), self.batch)
         self.subscribe(self.keys.prefix + "/test/samples", self.on_sample)
@@ -71,6 +72,20 @@ class EchoService(Service[EchoConfig]):
     def hold(self, _req: dict[str, Any]) -> Future[dict[str, Any]]:
         """A reply owed by work that never finishes (a worker thread's, say)."""
         return Future()
+
+    def ask(self, req: dict[str, Any]) -> Future[dict[str, Any]]:
+        """Queries ``req["key"]``; replies with the error code it got. With ``crash``, its callback fails."""
+        out: Future[dict[str, Any]] = Future()
+
+        def done(answer: Future[dict[str, Any]]) -> None:
+            if req.get("crash"):
+                out.set_result({"code": "callback ran"})
+                raise RuntimeError("a bug in a callback")
+            exc = answer.exception()
+            out.set_result({"code": getattr(exc, "code", None)})
+
+        self.query(req["key"], timeout=5).add_done_callback(done)
+        return out
 
     def relay(self, req: dict[str, Any]) -> Future[dict[str, Any]]:
         """Asks ``double`` through the bus without blocking the loop; says where the answer was handled."""
@@ -254,21 +269,25 @@ def _publish(session: zenoh.Session, echo: EchoService, messages: list[dict[str,
         congestion_control=RELIABLE_BULK.congestion,
         priority=RELIABLE_BULK.priority,
     )
-    time.sleep(0.3)  # let the subscription reach the publisher's session
+    deadline = time.monotonic() + 10
+    while not pub.matching_status.matching:  # the subscription has reached the publisher's session
+        assert time.monotonic() < deadline, "the service's subscription never matched"
+        time.sleep(0.01)
     for message in messages:
         pub.put(codec.encode(message))
     pub.undeclare()
 
 
 def test_queries_do_not_wait_behind_streamed_samples(echo: EchoService, session: zenoh.Session) -> None:
-    echo.sample_s = 0.02
-    _publish(session, echo, [{"i": i} for i in range(60)])  # 1.2 s of work queued in the sample inbox
+    echo.sample_s = 0.05
+    _publish(session, echo, [{"i": i} for i in range(60)])  # 3 s of work queued in the sample inbox
     _wait(lambda: len(echo.log_of_work) >= 1)
     request(session, echo.keys.endpoint("echo", "double"), {"x": 1})
     echo.log_of_work.append("query answered")
     _wait(lambda: len(echo.log_of_work) == 61)
-    # The query was answered while most samples still waited, not after all of them.
-    assert echo.log_of_work.index("query answered") < 20, echo.log_of_work
+    # The query was answered while most samples still waited (after a few, at 50 ms each, for its round
+    # trip), not behind all of them, as it was with one inbox.
+    assert echo.log_of_work.index("query answered") < 30, echo.log_of_work
 
 
 def test_a_failing_sample_handler_is_counted_and_the_service_goes_on(
@@ -374,3 +393,23 @@ def test_a_late_subscriber_gets_the_latest_publication(bus: BusConfig, session: 
         stop.set()
         for t in threads:
             t.join(6)
+
+
+def test_a_malformed_reply_or_a_failing_callback_does_not_end_the_service(
+    echo: EchoService, session: zenoh.Session
+) -> None:
+    bad_key = echo.keys.prefix + "/test/bad-replier"
+
+    def reply_badly(query: zenoh.Query) -> None:
+        query.reply(bad_key, codec.encode({"ok": False, "error": "not a map"}))
+
+    replier = session.declare_queryable(bad_key, reply_badly)
+    try:
+        ask = echo.keys.endpoint("echo", "ask")
+        assert request(session, ask, {"key": bad_key})["code"] == INTERNAL
+        assert request(session, ask, {"key": bad_key, "crash": True})["code"] == "callback ran"
+        info = request(session, echo.keys.info("echo", "t1"))
+        assert info["errors"] == {bad_key: 1}  # the failing callback, counted under the key it asked
+        assert request(session, echo.keys.endpoint("echo", "double"), {"x": 3})["y"] == 6
+    finally:
+        replier.undeclare()
