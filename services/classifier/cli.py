@@ -147,6 +147,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     mt.add_argument("--test-steps", type=int, help="inner steps when adapting at validation and test time")
     mt.add_argument("--meta-lr", type=float, help="Adam learning rate")
     mt.add_argument(
+        "--own-negatives-fraction",
+        type=float,
+        metavar="F",
+        help="share of each query's negatives drawn from the task's own (rope: its start and path shapes)",
+    )
+    mt.add_argument(
         "--lr-drop-at",
         dest="lr_drops",
         type=int,

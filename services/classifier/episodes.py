@@ -1,8 +1,10 @@
 """Few-shot episodes drawn from a dataset: K support positives and a labelled query of the same task.
 
 Meta-training queries hold ``query_positives`` held-out positives and as many negatives (balanced, as the
-authors subsample a task's failures), drawn from ``Dataset.negatives(task)``. Evaluation queries hold
-every remaining positive and an equal number of negatives.
+authors subsample a task's failures), drawn from ``Dataset.negatives(task)``; with an
+``own_negatives_fraction``, that share of them comes from the task's own ``negatives`` (rope: its start and
+the shapes on the way to its goal), which are otherwise a few among its thousands of failures. Evaluation
+queries hold every remaining positive and an equal number of negatives, drawn from all its failures.
 """
 
 from __future__ import annotations
@@ -27,17 +29,28 @@ class Episode:
 
 
 class EpisodeSampler:
-    """Draws episodes for a fixed list of tasks; caches each task's negatives (they are unions)."""
+    """Draws episodes for a fixed list of tasks; caches each task's negatives (they are unions).
 
-    def __init__(self, ds: Dataset, tasks: Sequence[Task], k_shot: int) -> None:
+    ``own_negatives_fraction`` of each training query's negatives are drawn from the task's own negatives
+    (where it has some): a fraction f of n negatives is floor(f n) of them, plus one with probability
+    f n - floor(f n), so that on average exactly f of them are; the rest come from all its failures (own
+    ones included), as without it. Evaluation episodes ignore it."""
+
+    def __init__(
+        self, ds: Dataset, tasks: Sequence[Task], k_shot: int, own_negatives_fraction: float = 0.0
+    ) -> None:
         usable = [t for t in tasks if len(t.positives) > k_shot]
         if not usable:
             raise ValueError(f"no task has more than K={k_shot} positives")
+        if not 0.0 <= own_negatives_fraction <= 1.0:
+            raise ValueError(f"own_negatives_fraction must be in [0, 1], got {own_negatives_fraction}")
         self.ds = ds
         self.tasks = usable
         self.skipped = len(tasks) - len(usable)
         self.k_shot = k_shot
+        self.own_negatives_fraction = own_negatives_fraction
         self._negatives: dict[str, np.ndarray] = {}
+        self._own: dict[str, np.ndarray] = {}
 
     def negatives(self, task: Task) -> np.ndarray:
         if task.task_id not in self._negatives:
@@ -47,15 +60,38 @@ class EpisodeSampler:
             self._negatives[task.task_id] = neg
         return self._negatives[task.task_id]
 
+    def own_negatives(self, task: Task) -> np.ndarray:
+        """The task's own ``negatives`` (never one of its positives); may be empty."""
+        if task.task_id not in self._own:
+            own = np.unique(task.negatives)
+            self._own[task.task_id] = own[~np.isin(own, task.positives)]
+        return self._own[task.task_id]
+
+    def _own_count(self, task: Task, query_negatives: int, rng: np.random.Generator) -> int:
+        """How many of ``query_negatives`` to draw from the task's own negatives (no draw at fraction 0, so
+        the random stream is the one sampling had before the fraction existed)."""
+        if self.own_negatives_fraction == 0.0 or len(self.own_negatives(task)) == 0:
+            return 0
+        share = self.own_negatives_fraction * query_negatives
+        count = int(np.floor(share))
+        if share > count and rng.random() < share - count:
+            count += 1
+        return count
+
     def train_episode(
         self, task: Task, query_positives: int, query_negatives: int, rng: np.random.Generator
     ) -> Episode:
-        """Fixed-size episode; query images are drawn with replacement only when a task has too few."""
+        """Fixed-size episode; query images are drawn with replacement only when a task has too few. Its
+        own negatives come first among the query's negatives."""
         pos = rng.permutation(task.positives)
         support, rest = pos[: self.k_shot], pos[self.k_shot :]
         qpos = rng.choice(rest, query_positives, replace=len(rest) < query_positives)
+        n_own = self._own_count(task, query_negatives, rng)
         neg = self.negatives(task)
-        qneg = rng.choice(neg, query_negatives, replace=len(neg) < query_negatives)
+        qneg = rng.choice(neg, query_negatives - n_own, replace=len(neg) < query_negatives - n_own)
+        if n_own:
+            own = self.own_negatives(task)
+            qneg = np.concatenate([rng.choice(own, n_own, replace=len(own) < n_own), qneg])
         query = np.concatenate([qpos, qneg])
         labels = np.concatenate([np.ones(len(qpos), np.int64), np.zeros(len(qneg), np.int64)])
         return Episode(task.task_id, support, query, labels)

@@ -5,13 +5,17 @@ as many of its negatives, and compare. Reported per method: ROC AUC over all poo
 of per-task AUCs, and accuracy, false- and true-positive rate at a threshold. FLO's threshold is the one
 stored in its checkpoint; the distance baselines' are chosen the same way (``choose_threshold`` on
 validation tasks), so every method is judged as a classifier with a threshold fitted off the test tasks.
+
+Where test tasks record the image of their start scene (``meta["start_image"]``, written by datagen), each
+episode's adapted classifier also scores it: ``start_fires`` is the share of episodes in which it fires
+there (confidence at or above the threshold), a goal "reached" before anything was done.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +37,8 @@ class EpisodeScores:
     """Per episode: confidence of each query image."""
     labels: list[np.ndarray]
     """Per episode: 1 = goal."""
+    start_scores: list[float] = field(default_factory=list)
+    """Per episode whose task records a ``meta["start_image"]``: confidence on that image."""
 
     def pooled(self) -> tuple[np.ndarray, np.ndarray]:
         return np.concatenate(self.scores), np.concatenate(self.labels)
@@ -44,14 +50,19 @@ def score_episodes(
     episodes: Sequence[Episode],
     tasks: dict[str, Task],
 ) -> EpisodeScores:
-    """Adapt on each episode's support and score its query; ``data`` is images (or states for the oracle)."""
-    scores, labels = [], []
+    """Adapt on each episode's support and score its query, and the start image of its task where ``tasks``
+    holds the task and it records one; ``data`` is images (or states for the oracle)."""
+    scores, labels, starts = [], [], []
     for ep in episodes:
-        metric = metric_for(tasks.get(ep.task_id))
+        task = tasks.get(ep.task_id)
+        metric = metric_for(task)
         goal = metric.adapt(gather(data, ep.support))
         scores.append(np.asarray(metric.score(goal, gather(data, ep.query)).confidence, dtype=np.float64))
         labels.append(ep.labels)
-    return EpisodeScores(scores, labels)
+        start = task.meta.get("start_image") if task is not None else None
+        if start is not None:
+            starts.append(float(metric.score(goal, gather(data, np.array([int(start)]))).confidence[0]))
+    return EpisodeScores(scores, labels, starts)
 
 
 def task_aucs(result: EpisodeScores) -> list[float]:
@@ -82,12 +93,18 @@ class EvalRow:
     tpr: float
     episodes: int
     tasks: int
+    start_fires: float | None = None
+    """Share of the episodes of tasks with a start image in which the adapted classifier fires (confidence >=
+    threshold) on that image; None when no test task records one."""
+    start_episodes: int = 0
+    """Episodes behind ``start_fires``."""
 
 
 def _row(method: str, result: EpisodeScores, threshold: float, n_tasks: int) -> EvalRow:
     s, y = result.pooled()
     pred = s >= threshold
     pos = y == 1
+    starts = np.asarray(result.start_scores, dtype=np.float64)
     return EvalRow(
         method=method,
         auc=pooled_auc(result),
@@ -98,6 +115,8 @@ def _row(method: str, result: EpisodeScores, threshold: float, n_tasks: int) -> 
         tpr=float(np.sum(pred & pos) / max(1, np.sum(pos))),
         episodes=len(result.scores),
         tasks=n_tasks,
+        start_fires=float(np.mean(starts >= threshold)) if len(starts) else None,
+        start_episodes=len(starts),
     )
 
 
@@ -197,11 +216,15 @@ def format_table(rows: Sequence[EvalRow]) -> str:
     """A fixed-width text table of ``rows`` (for the CLI and reports)."""
     head = (
         f"{'method':<8} {'AUC':>6} {'taskAUC':>7} {'acc':>6} {'FPR':>6} {'TPR':>6} {'thresh':>8} {'eps':>5}"
+        f" {'start':>6}"
     )
     lines = [head]
     for r in rows:
+        start = f"{r.start_fires:6.3f}" if r.start_fires is not None else f"{'-':>6}"
         lines.append(
             f"{r.method:<8} {r.auc:6.3f} {r.mean_task_auc:7.3f} {r.accuracy:6.3f} {r.fpr:6.3f} "
-            f"{r.tpr:6.3f} {r.threshold:8.3f} {r.episodes:5d}"
+            f"{r.tpr:6.3f} {r.threshold:8.3f} {r.episodes:5d} {start}"
         )
+    if any(r.start_fires is not None for r in rows):
+        lines.append("start: share of episodes whose adapted classifier fires on the task's start image")
     return "\n".join(lines)

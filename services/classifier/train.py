@@ -70,6 +70,13 @@ class MetaTrainConfig:
     """Held-out positives in each task's query set."""
     query_negatives: int | None = None
     """Negatives in each query set, drawn from the task's failures; None = as many as query positives."""
+    own_negatives_fraction: float = 0.5
+    """Share of each query's negatives drawn from the task's own ``negatives`` (rope: its start and the shapes
+    on its way to the goal; navigation: far views of its room; arrangement: all its failures already), the
+    rest from all its failures (``EpisodeSampler``). Among a rope task's thousands of failures its start,
+    the same rope before the drags, was almost never drawn: with 0 a classifier at test AUC 0.95 fired on
+    the start of 77 % of the test tasks; with 0.5 (10 own negatives a task), 7 % at test AUC 0.925. A state
+    or checkpoint saved before this field existed reads as 0.0, what that code did."""
     inner_lr: float = 0.2
     """Inner step size on the loss reduced by ``inner_reduction`` (see ``InnerConfig.lr``)."""
     inner_reduction: str = "mean"
@@ -146,6 +153,7 @@ class MetaTrainConfig:
         if unknown:
             raise ValueError(f"unknown meta-train config fields {sorted(unknown)}")
         doc = dict(doc)
+        doc.setdefault("own_negatives_fraction", 0.0)  # saved before the field existed: none were drawn
         if doc.get("net") is not None:
             doc["net"] = NetConfig.from_json(doc["net"])
         for name in ("brightness", "lr_drops"):
@@ -211,7 +219,10 @@ def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, n
     diff = [f.name for f in fields(config) if getattr(old, f.name) != getattr(config, f.name)]
     bad = [d for d in diff if d not in RESUMABLE_CHANGES]
     if bad:
-        raise CheckpointError(f"cannot resume with changed settings {bad}; use another out_dir")
+        changes = ", ".join(f"{d} (state {getattr(old, d)!r}, now {getattr(config, d)!r})" for d in bad)
+        raise CheckpointError(
+            f"cannot resume with changed settings: {changes}; give the state's values or use another out_dir"
+        )
 
 
 def _copy_into(targets: dict[str, torch.Tensor], values: dict[str, torch.Tensor]) -> None:
@@ -257,7 +268,7 @@ def meta_train(
     ds = Dataset.open(dataset_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    train = EpisodeSampler(ds, ds.tasks("train"), config.k_shot)
+    train = EpisodeSampler(ds, ds.tasks("train"), config.k_shot, config.own_negatives_fraction)
     val = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
     if train.skipped or val.skipped:
         log.warning("skipping %d train / %d val tasks with <= K positives", train.skipped, val.skipped)

@@ -5,6 +5,8 @@ configs' defaults and the seed they accept is used."""
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import signal
 import threading
 from collections.abc import Iterator
@@ -23,6 +25,7 @@ from services.classifier.flo import FloClassifier
 from services.classifier.model import NetConfig
 from services.classifier.train import (
     CHECKPOINT_FILE,
+    RESUMABLE_CHANGES,
     STATE_FILE,
     MetaTrainConfig,
     MetaTrainResult,
@@ -63,8 +66,41 @@ def test_short_meta_training_beats_chance_on_held_out_test_tasks(
     assert flo.auc > 0.75 and flo.mean_task_auc > 0.75
     assert flo.accuracy > 0.65
     assert "pixel" in rows and 0.0 <= rows["pixel"].fpr <= 1.0
+    assert flo.start_fires is None and flo.start_episodes == 0  # the squares record no start images
     assert (out / "flo-roc.png").stat().st_size > 1000
     assert any((out / "tb").iterdir())
+
+
+def _with_starts(squares: Path, out: Path, pick: str) -> Path:
+    """A copy of ``squares`` whose test tasks record a start image: one of their positives or negatives."""
+    shutil.copytree(squares, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    for task in manifest["tasks"]:
+        if task["split"] == "test":
+            task["meta"]["start_image"] = task[pick][-1]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    return out
+
+
+def test_evaluation_reports_how_often_the_start_image_fires(
+    trained: tuple[Path, MetaTrainResult], squares: Path, tmp_path: Path
+) -> None:
+    out, _ = trained
+    fires = {}
+    for pick in ("positives", "negatives"):
+        data = _with_starts(squares, tmp_path / pick, pick)
+        png = tmp_path / "roc.png"
+        rows = eval_classifier("arrange", out / CHECKPOINT_FILE, data, out_png=png, include_oracle=False)
+        flo = next(r for r in rows if r.method == "flo")
+        assert flo.start_episodes == flo.episodes == 18 and flo.start_fires is not None
+        assert all(r.start_fires is not None and 0.0 <= r.start_fires <= 1.0 for r in rows)
+        fires[pick] = flo.start_fires
+        table = format_table(rows)
+        assert table.splitlines()[0].split()[-1] == "start"
+        assert f"{flo.start_fires:.3f}" in table.splitlines()[1]
+    print(fires)
+    # a start that is a goal image fires; one far from the goal seldom does
+    assert fires["positives"] > 0.6 and fires["negatives"] < 0.4
 
 
 def test_checkpoint_holds_weights_config_threshold_and_dataset_version(
@@ -110,6 +146,25 @@ def test_stop_event_saves_state_and_changed_settings_are_refused(squares: Path, 
     save_state(tmp_path / STATE_FILE, {**state, "net": "{}"})
     with pytest.raises(CheckpointError, match="network"):
         meta_train(squares, tmp_path, replace(TINY, iterations=5), progress=False)
+
+
+def test_old_states_resume_only_without_own_negatives(squares: Path, tmp_path: Path) -> None:
+    """A state saved before ``own_negatives_fraction`` existed drew none: it reads as 0.0, so it resumes
+    with that and is refused with the new default, which changes what is learned."""
+    assert MetaTrainConfig().own_negatives_fraction == 0.5
+    assert "own_negatives_fraction" not in RESUMABLE_CHANGES
+    stop = threading.Event()
+    stop.set()
+    meta_train(squares, tmp_path, replace(TINY, iterations=5), stop_event=stop, progress=False)
+    state = load_state(tmp_path / STATE_FILE)
+    old = json.loads(state["config"])
+    del old["own_negatives_fraction"]
+    assert MetaTrainConfig.from_json(old).own_negatives_fraction == 0.0
+    save_state(tmp_path / STATE_FILE, {**state, "config": json.dumps(old)})
+    with pytest.raises(CheckpointError, match="own_negatives_fraction"):
+        meta_train(squares, tmp_path, replace(TINY, iterations=5), progress=False)
+    cfg = replace(TINY, iterations=5, val_every=0, own_negatives_fraction=0.0)
+    assert meta_train(squares, tmp_path, cfg, progress=False).iteration == 5
 
 
 def test_until_auc_finishes_at_the_first_validation_that_reaches_it(squares: Path, tmp_path: Path) -> None:
@@ -190,7 +245,7 @@ def test_meta_train_flags_default_to_the_config_and_each_sets_its_field() -> Non
         "--seed 3 --iterations 7 --first-order --val-every 2 --checkpoint-every 3 --threads 2 --test-steps 4"
     )
     argv += " --meta-lr 0.01 --lr-drop-at 5 6 --lr-drop-factor 0.5 --vgg v.npz --learn-inner-lr"
-    argv += " --init-from c.safetensors --until-auc 0.9"
+    argv += " --init-from c.safetensors --until-auc 0.9 --own-negatives-fraction 0.25"
     args = parser.parse_args(["meta-train", "rope", *argv.split()])
     assert config_from_args(MetaTrainConfig, args) == MetaTrainConfig(
         seed=3,
@@ -207,6 +262,7 @@ def test_meta_train_flags_default_to_the_config_and_each_sets_its_field() -> Non
         learn_inner_lr=True,
         init_from="c.safetensors",
         until_auc=0.9,
+        own_negatives_fraction=0.25,
     )
     # Every other meta-train flag is named after a field, so none is silently left out of the config.
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
