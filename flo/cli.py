@@ -25,6 +25,7 @@ from common.bus import (
 from common.client import AliveWatcher, request_all
 from common.entry import configure_logging, install_signal_handlers
 from common.keys import SERVICES, Keys
+from flo import jobs
 from flo.launcher import Mesh, specs_for
 
 log = logging.getLogger("flo")
@@ -77,24 +78,24 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
+def cmd_check(args: argparse.Namespace) -> int:
     """Start the embedded router and all four services in one process, show them alive, query each."""
     services = list(SERVICES)
     endpoint = args.listen or free_tcp_endpoint()
     mesh = Mesh(specs_for(services), listen=(endpoint,))
-    print(f"demo: embedded router on {endpoint}; starting {', '.join(services)}", flush=True)
+    print(f"check: embedded router on {endpoint}; starting {', '.join(services)}", flush=True)
     with mesh, open_session(mesh.client_bus) as session:
         watcher = AliveWatcher(session, mesh.client_bus.keys)
         if not watcher.wait_for(services, timeout=30.0, on_event=_print_event):
             missing = set(services) - {s for s, _ in watcher.alive}
-            print(f"demo: services did not come alive: {sorted(missing)}", file=sys.stderr)
+            print(f"check: services did not come alive: {sorted(missing)}", file=sys.stderr)
             return 1
         count = _print_infos(session, mesh.client_bus.keys)
         watcher.close()
         if count < len(services):
-            print(f"demo: only {count} of {len(services)} services answered info", file=sys.stderr)
+            print(f"check: only {count} of {len(services)} services answered info", file=sys.stderr)
             return 1
-    print("demo: all services alive and answering; stopped cleanly", flush=True)
+    print("check: all services alive and answering; stopped cleanly", flush=True)
     return 0
 
 
@@ -137,9 +138,31 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_args(up)
     up.set_defaults(func=cmd_up)
 
-    demo = sub.add_parser("demo", help="start everything in-process, show it alive, query it, exit")
-    demo.add_argument("--listen", help="embedded router endpoint (default: a free loopback port)")
-    demo.set_defaults(func=cmd_demo)
+    check = sub.add_parser("check", help="start every service in-process, show it alive, query it, exit")
+    check.add_argument("--listen", help="embedded router endpoint (default: a free loopback port)")
+    check.set_defaults(func=cmd_check)
+
+    demo = sub.add_parser(
+        "demo", help="the main job: few-shot rope goals in, CEM behaviour out, FLO against pixel and oracle"
+    )
+    demo.add_argument(
+        "--methods", default="flo,pixel,oracle", help="rewards to compare (flo, pixel, ae, oracle)"
+    )
+    demo.add_argument("--tasks", type=int, help="only the first N of the demo's 3 test tasks")
+    demo.add_argument("--out", default="runs/demo", help="where the table and figure go")
+    add_bus_args(demo)
+    demo.set_defaults(func=jobs.cmd_demo)
+
+    ev = sub.add_parser("eval", help="the paper's rope table: CEM with every reward on the test tasks")
+    ev.add_argument("domain", choices=["rope", "nav"])
+    ev.add_argument("--data", help="dataset (default data/<domain>); its test split is used")
+    ev.add_argument("--methods", default="flo,pixel,ae,oracle", help="rewards to compare")
+    ev.add_argument("--tasks", type=int, help="only the first N test tasks")
+    ev.add_argument("--quick", action="store_true", help="5 tasks and a small CEM budget")
+    ev.add_argument("--seed", type=int, default=0, help="goal-image choice and CEM seed")
+    ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
+    add_bus_args(ev)
+    ev.set_defaults(func=jobs.cmd_eval)
 
     status = sub.add_parser("status", help="show the services alive on a running mesh")
     add_bus_args(status)

@@ -139,9 +139,9 @@ def test_in_process_mesh_serves_every_service() -> None:
     assert not mesh.alive()
 
 
-def test_demo_exits_zero() -> None:
+def test_check_exits_zero() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "flo.cli", "demo"],
+        [sys.executable, "-m", "flo.cli", "check"],
         capture_output=True,
         text=True,
         timeout=120,

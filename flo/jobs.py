@@ -1,0 +1,126 @@
+"""``flo eval rope`` and ``flo demo``: the rope experiment on a mesh of service processes.
+
+Both start (unless ``--connect`` names a running router) an embedded router, the classifier, two rope actors
+and the learner, each its own process, then drive them over the bus like any client.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import zenoh
+
+from common.bus import bus_config_from, free_tcp_endpoint, open_session
+from common.client import AliveWatcher
+from common.keys import Keys
+from flo.launcher import Mesh, ServiceSpec
+
+ROPE_SERVICES = ["classifier", "actors", "actors", "learner"]
+DEMO_COUNTS = {
+    "train_tasks": 1,
+    "val_tasks": 1,
+    "test_tasks": 3,
+    "positives": 10,
+    "path_negatives": 2,
+    "pool_negatives": 5,
+    "val_pool_negatives": 5,
+    "test_pool_negatives": 5,
+}
+DEMO_SEED = 2026  # test tasks made with a seed that no shipped classifier was trained or validated on
+DEMO_BUDGET = {"iterations": 4, "population": 64, "elites": 8, "horizon": 3}
+
+
+@contextlib.contextmanager
+def rope_mesh(args: argparse.Namespace, say: object = print) -> Iterator[tuple[zenoh.Session, Keys]]:
+    """A session on a mesh with a classifier, rope actors and a learner: the one at ``--connect``, or one
+    started here as processes."""
+    from services.actors.service import ActorConfig
+
+    bus = bus_config_from(args)
+    if bus.connect:
+        with open_session(bus) as session:
+            yield session, bus.keys
+        return
+    endpoint = free_tcp_endpoint()
+    specs = [
+        ServiceSpec("classifier"),
+        ServiceSpec("actors", ActorConfig(domain="rope", stream=False)),
+        ServiceSpec("actors", ActorConfig(domain="rope", stream=False)),
+        ServiceSpec("learner"),
+    ]
+    print(f"starting a mesh on {endpoint}: classifier, 2 rope actors, learner (one process each)", flush=True)
+    with Mesh(specs, listen=(endpoint,), procs=True) as mesh, open_session(mesh.client_bus) as session:
+        watcher = AliveWatcher(session, mesh.client_bus.keys)
+        started = time.monotonic()
+        if not watcher.wait_for(ROPE_SERVICES, timeout=120):
+            raise RuntimeError(f"services did not come alive: alive {sorted(watcher.alive)}")
+        watcher.close()
+        print(f"all alive in {time.monotonic() - started:.1f} s", flush=True)
+        yield session, mesh.client_bus.keys
+
+
+def _methods(text: str) -> tuple[str, ...]:
+    from services.learner.evaluate import METHODS
+
+    names = tuple(m.strip() for m in text.split(",") if m.strip())
+    unknown = [m for m in names if m not in METHODS]
+    if unknown or not names:
+        raise SystemExit(f"flo: unknown methods {unknown}; choose from {', '.join(METHODS)}")
+    return names
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from services.learner.evaluate import RopeEval, format_table, run_rope_eval
+
+    if args.domain != "rope":
+        print(f"flo eval: {args.domain} is not available yet; rope is", file=sys.stderr)
+        return 2
+    spec = RopeEval(
+        data=Path(args.data or "data/rope"),
+        out=Path(args.out),
+        methods=_methods(args.methods),
+        tasks=5 if args.quick and args.tasks is None else args.tasks,
+        budget=DEMO_BUDGET if args.quick else None,
+        seed=args.seed,
+    )
+    with rope_mesh(args) as (session, keys):
+        table = run_rope_eval(session, keys, spec)
+    print(format_table(table))
+    print(f"results: {spec.results_path} (and .md, .png beside it)")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Five images of success in, behaviour out: rope CEM with FLO, pixel and oracle rewards."""
+    from services.actors.datagen.runner import generate
+    from services.learner.evaluate import RopeEval, format_table, run_rope_eval
+
+    started = time.monotonic()
+    methods = _methods(args.methods)
+    with tempfile.TemporaryDirectory(prefix="flo-demo-") as scratch:
+        print(f"demo: generating {DEMO_COUNTS['test_tasks']} rope test tasks (seed {DEMO_SEED})", flush=True)
+        data = generate("rope", Path(scratch) / "rope", counts=DEMO_COUNTS, seed=DEMO_SEED, progress=False)
+        out = Path(args.out)
+        spec = RopeEval(
+            data=data, out=out, methods=methods, tasks=args.tasks, budget=DEMO_BUDGET, seed=DEMO_SEED
+        )
+        if spec.results_path.exists():
+            spec.results_path.unlink()  # the demo's tasks are new every time: nothing to resume
+        with rope_mesh(args) as (session, keys):
+            table = run_rope_eval(session, keys, spec)
+    print(format_table(table))
+    print(
+        f"demo: figure {out / f'rope-seed{DEMO_SEED}.png'}; {time.monotonic() - started:.0f} s in all",
+        flush=True,
+    )
+    failed = [m for m, r in table["methods"].items() if r["done"] < r["tasks"]]
+    if failed:
+        print(f"demo: jobs failed for {failed}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,256 @@
+"""``flo eval rope``: the paper's rope table (Sec. 5.2), every reward on the same test tasks, over the bus.
+
+For each test task and method, the goal is adapted from 5 of the task's positives (``flo``, ``pixel``,
+``ae``; the ``oracle`` needs none), a CEM job runs with that reward from the task's start scene, and its
+result is the true final distance to the goal shape. The table gives the median (25th, 75th percentile)
+final distance per method, the start distance, the ratios the paper's figures can be compared by (our units
+differ), and the share of tasks whose start image already fires the method's goal (a goal that is met
+before any move cannot be a useful reward). Results are kept in ``<out>/rope-seed<S>.json`` as they come, so a
+rerun skips what is done; the Markdown table and a PNG of goal, start and final frames go beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.client import ServiceError, request
+from common.dataset import Dataset, Task
+from common.domains.rope import rope_distance
+from common.files import atomic_path, atomic_write_bytes
+from common.keys import Keys
+
+METHODS = ("flo", "pixel", "ae", "oracle")
+K_SHOT = 5
+PAPER = {
+    "pixel": (0.54, 0.34, 0.70),
+    "ae": (0.59, 0.50, 0.69),
+    "flo": (0.27, 0.18, 0.34),
+    "oracle": (0.16, 0.13, 0.23),
+}
+"""The paper's Table 1: median (25th, 75th percentile) final rope distance, in its own units."""
+
+
+@dataclass(frozen=True)
+class RopeEval:
+    data: Path
+    out: Path
+    methods: tuple[str, ...] = METHODS
+    tasks: int | None = None
+    """The first N test tasks (None: all)."""
+    budget: dict[str, int] | None = None
+    """CEM budget for every job (None: the learner's defaults)."""
+    seed: int = 0
+    concurrent: int = 4
+    """Jobs in flight at once."""
+    timeout_s: float = 1800.0
+
+    @property
+    def results_path(self) -> Path:
+        return self.out / f"rope-seed{self.seed}.json"
+
+
+def _goal_images(ds: Dataset, task: Task, seed: int) -> np.ndarray:
+    rng = np.random.default_rng([seed, zlib.crc32(task.task_id.encode())])
+    picks = rng.choice(task.positives, K_SHOT, replace=False)
+    return np.ascontiguousarray(ds.images[np.sort(picks)])
+
+
+def _start_image(session: zenoh.Session, keys: Keys, task: Task) -> np.ndarray:
+    """The start scene's frame: row 0 of any evaluation from it."""
+    reply = request(
+        session,
+        keys.endpoint("actors", "evaluate"),
+        {"domain": "rope", "actions": np.zeros((1, 1, 4), np.float32), "init": task.init},
+        timeout=60,
+    )
+    return np.asarray(reply["images"][0, 0])
+
+
+def run_rope_eval(
+    session: zenoh.Session, keys: Keys, spec: RopeEval, say: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Run (or finish) the evaluation on a mesh that has a classifier, rope actors and a learner."""
+    ds = Dataset.open(spec.data)
+    if ds.domain != "rope":
+        raise ValueError(f"{spec.data} is a {ds.domain} dataset, not rope")
+    tasks = ds.tasks("test")[: spec.tasks]
+    state: dict[str, Any] = {"dataset": ds.version, "seed": spec.seed, "budget": spec.budget, "runs": {}}
+    if spec.results_path.is_file():
+        state = json.loads(spec.results_path.read_text())
+        say(f"resuming: {len(state['runs'])} runs already in {spec.results_path}")
+    runs: dict[str, Any] = state["runs"]
+    todo: list[tuple[Task, str]] = [
+        (t, m) for t in tasks for m in spec.methods if f"{t.task_id}/{m}" not in runs
+    ]
+    images: dict[str, dict[str, np.ndarray]] = {}  # task -> "start" and each method's final frame
+    running: dict[str, tuple[Task, str, float]] = {}
+    started = time.monotonic()
+    while todo or running:
+        while todo and len(running) < spec.concurrent:
+            task, method = todo.pop(0)
+            frames = images.setdefault(task.task_id, {})
+            if "start" not in frames:
+                frames["start"] = _start_image(session, keys, task)
+            job_id, fires = _submit(session, keys, ds, task, method, spec, frames["start"])
+            running[job_id] = (task, method, fires)
+        time.sleep(0.5)
+        for job_id, (task, method, fires) in list(running.items()):
+            status = request(session, keys.endpoint("learner", "status"), {"job_id": job_id})
+            if status["state"] == "running":
+                continue
+            del running[job_id]
+            record: dict[str, Any] = {"state": status["state"], "start_fires": fires}
+            if status["state"] == "done":
+                result = status["result"]
+                record |= {
+                    k: result[k] for k in ("start_distance", "final_distance", "final_over_start", "seconds")
+                }
+                images[task.task_id][method] = np.asarray(result["final_image"])
+            else:
+                record["error"] = status.get("error")
+            runs[f"{task.task_id}/{method}"] = record
+            with atomic_path(spec.results_path) as tmp:
+                tmp.write_text(json.dumps(state, indent=1))
+            done = sum(1 for t in tasks for m in spec.methods if f"{t.task_id}/{m}" in runs)
+            say(
+                f"[{done}/{len(tasks) * len(spec.methods)}] {task.task_id} {method}: {record['state']}"
+                + (f", final/start {record['final_over_start']:.2f}" if "final_over_start" in record else "")
+                + f"  ({time.monotonic() - started:.0f} s)"
+            )
+        if time.monotonic() - started > spec.timeout_s:
+            raise TimeoutError(f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}")
+    table = summarise(runs, tasks, spec.methods)
+    atomic_write_bytes(spec.out / f"rope-seed{spec.seed}.md", format_table(table).encode())
+    if images:
+        _figure(ds, tasks, spec, images, spec.out / f"rope-seed{spec.seed}.png")
+    return table
+
+
+def _submit(
+    session: zenoh.Session,
+    keys: Keys,
+    ds: Dataset,
+    task: Task,
+    method: str,
+    spec: RopeEval,
+    start: np.ndarray,
+) -> tuple[str, float]:
+    """Start one job; returns its id and whether the task's start already fires the goal (NaN: no goal)."""
+    job: dict[str, Any] = {
+        "domain": "rope",
+        "task": {"init": task.init, "goal": task.goal},
+        "seed": spec.seed,
+        "name": f"{task.task_id}/{method}",
+    }
+    if spec.budget:
+        job["budget"] = spec.budget
+    fires = float("nan")
+    if method == "oracle":
+        job["reward"] = {"method": "oracle"}
+    else:
+        goal = request(
+            session,
+            keys.endpoint("classifier", "adapt"),
+            {
+                "domain": "rope",
+                "method": method,
+                "images": _goal_images(ds, task, spec.seed),
+                "name": job["name"],
+            },
+            timeout=60,
+        )
+        job["reward"] = {"method": method, "goal_id": goal["goal_id"]}
+        if goal.get("threshold") is not None:
+            score = request(
+                session,
+                keys.endpoint("classifier", "score"),
+                {"goal_id": goal["goal_id"], "images": start[None]},
+            )
+            value = score["probs"][0] if "probs" in score else score["distances"][0]
+            fires = float(value >= goal["threshold"] if "probs" in score else value <= goal["threshold"])
+    try:
+        return request(session, keys.endpoint("learner", "jobs"), job)["job_id"], fires
+    except ServiceError as exc:
+        raise RuntimeError(f"the learner refused the job for {job['name']}: {exc}") from exc
+
+
+def summarise(runs: dict[str, Any], tasks: Sequence[Task], methods: Sequence[str]) -> dict[str, Any]:
+    """Per method: median and quartiles of the final distance, the start's, ratios, start-fires share."""
+    rows: dict[str, Any] = {}
+    starts = [rope_distance(np.asarray(t.init["pearls"]), np.asarray(t.goal["pearls"])) for t in tasks]
+    for method in methods:
+        recs = [runs.get(f"{t.task_id}/{method}") for t in tasks]
+        done = [r for r in recs if r and r["state"] == "done"]
+        finals = np.array([r["final_distance"] for r in done])
+        ratios = np.array([r["final_over_start"] for r in done])
+        fires = [r["start_fires"] for r in done if not np.isnan(r["start_fires"])]
+        rows[method] = {
+            "tasks": len(tasks),
+            "done": len(done),
+            "failed": sum(1 for r in recs if r and r["state"] != "done"),
+            "final_median": float(np.median(finals)) if len(finals) else None,
+            "final_q25": float(np.percentile(finals, 25)) if len(finals) else None,
+            "final_q75": float(np.percentile(finals, 75)) if len(finals) else None,
+            "final_over_start_median": float(np.median(ratios)) if len(ratios) else None,
+            "start_fires": float(np.mean(fires)) if fires else None,
+            "paper": PAPER.get(method),
+        }
+    return {"start_median": float(np.median(starts)), "methods": rows}
+
+
+def format_table(table: dict[str, Any]) -> str:
+    def cell(value: float | None, fmt: str = "{:.3f}") -> str:
+        return "—" if value is None else fmt.format(value)
+
+    lines = [
+        f"Start distance, median over tasks: {table['start_median']:.3f} m",
+        "",
+        "| method | final distance, median (25th, 75th) [m] | final / start, median | start fires | runs done | paper (its units) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for method, r in table["methods"].items():
+        paper = r["paper"]
+        lines.append(
+            f"| {method} | {cell(r['final_median'])} ({cell(r['final_q25'])}, {cell(r['final_q75'])}) | "
+            f"{cell(r['final_over_start_median'], '{:.2f}')} | {cell(r['start_fires'], '{:.0%}')} | "
+            f"{r['done']}/{r['tasks']} | {'' if paper is None else f'{paper[0]} ({paper[1]}, {paper[2]})'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _figure(
+    ds: Dataset, tasks: Sequence[Task], spec: RopeEval, finals: dict[str, dict[str, np.ndarray]], path: Path
+) -> None:
+    """Rows: tasks; columns: the 5 goal images, the start, then each method's final frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [t for t in tasks if len(finals.get(t.task_id, {})) > 1]
+    columns = ["start", *spec.methods]
+    cols = K_SHOT + len(columns)
+    fig, axes = plt.subplots(len(shown), cols, figsize=(1.2 * cols, 1.3 * len(shown)), squeeze=False)
+    for row, task in zip(axes, shown, strict=True):
+        for i, image in enumerate(_goal_images(ds, task, spec.seed)):
+            row[i].imshow(image)
+            row[i].set_title("goal" if i == 0 else "", fontsize=7)
+        for j, name in enumerate(columns):
+            if name in finals[task.task_id]:
+                row[K_SHOT + j].imshow(finals[task.task_id][name])
+            row[K_SHOT + j].set_title(name, fontsize=7)
+        for ax in row:
+            ax.axis("off")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=80)
+    plt.close(fig)
