@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test test-slow lint bench venv clean
+.PHONY: demo test test-slow lint bench models venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -33,6 +33,20 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks $(BENCH)
+
+# The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
+ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 2
+NAV_FLO := flo meta-train nav --until-auc 0.97 --threads 2 --iterations 20000
+ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --iterations 11000 --lr-drop-at 4500 8000 --threads 2
+models: $(STAMP)
+	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope
+	$(BIN)/python scripts/ship_classifier.py rope --command "$(ROPE_FLO)" --ae-command "flo train-ae rope"
+	$(BIN)/flo datagen nav && $(BIN)/$(NAV_FLO) && $(BIN)/flo train-ae nav
+	$(BIN)/python scripts/ship_classifier.py nav --command "$(NAV_FLO)" --ae-command "flo train-ae nav"
+	$(BIN)/flo datagen arrange --out data/arrange-big --count train_tasks=880 && $(BIN)/$(ARRANGE_FLO)
+	$(BIN)/flo train-ae arrange --data data/arrange-big --runs runs/big64
+	$(BIN)/python scripts/ship_classifier.py arrange --runs runs/big64 --data data/arrange-big \
+		--command "$(ARRANGE_FLO)" --ae-command "flo train-ae arrange --data data/arrange-big --runs runs/big64"
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

@@ -1,0 +1,74 @@
+"""Ship a trained goal classifier: copy ``<runs>/<domain>/{flo,ae}.safetensors`` into
+``services/classifier/pretrained/<domain>/`` with a card that says how it was made and what it scored.
+
+    python scripts/ship_classifier.py rope --command "flo meta-train rope --until-auc 0.95" \\
+        --ae-command "flo train-ae rope"
+
+The card records the commands, the dataset id, the commit, the date, each file's size and sha256, and the
+few-shot test AUC (K = 5, held-out test tasks of ``--data``) at evaluation seeds 0 and 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from common.dataset import Dataset
+from common.files import atomic_write_bytes
+from services.classifier.evaluate import eval_classifier
+from services.classifier.service import AE_FILE, FLO_FILE, PRETRAINED
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("domain", choices=["rope", "nav", "arrange"])
+    parser.add_argument("--runs", default="runs/classifier", help="checkpoint root (default runs/classifier)")
+    parser.add_argument("--data", help="dataset the checkpoint was trained on (default data/<domain>)")
+    parser.add_argument("--command", required=True, help="the exact command that made the FLO checkpoint")
+    parser.add_argument("--ae-command", help="the exact command that made the autoencoder, if shipped")
+    args = parser.parse_args(argv)
+    source = Path(args.runs) / args.domain
+    data = Path(args.data or f"data/{args.domain}")
+    if not (source / FLO_FILE).is_file():
+        print(f"no {FLO_FILE} in {source}", file=sys.stderr)
+        return 2
+    aucs, starts = {}, {}
+    for seed in (0, 1):
+        png = source / f"ship-roc-seed{seed}.png"
+        rows = eval_classifier(args.domain, source / FLO_FILE, data, seed=seed, out_png=png)
+        flo = next(r for r in rows if r.method == "flo")
+        aucs[f"seed{seed}"] = round(flo.auc, 4)
+        starts[f"seed{seed}"] = None if flo.start_fires is None else round(flo.start_fires, 4)
+    target = PRETRAINED / args.domain
+    target.mkdir(parents=True, exist_ok=True)
+    files = {}
+    for name, command in ((FLO_FILE, args.command), (AE_FILE, args.ae_command)):
+        if command is None or not (source / name).is_file():
+            continue
+        shutil.copyfile(source / name, target / name)
+        blob = (target / name).read_bytes()
+        files[name] = {"command": command, "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    card = {
+        "domain": args.domain,
+        "files": files,
+        "dataset": Dataset.open(data).version,
+        "datagen": f"flo datagen {args.domain}" + ("" if args.data is None else f" --out {args.data}"),
+        "commit": commit,
+        "date": datetime.date.today().isoformat(),
+        "test_auc": aucs,
+        "test_start_fires": starts,
+    }
+    atomic_write_bytes(target / "card.json", (json.dumps(card, indent=1) + "\n").encode())
+    print(json.dumps(card, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
