@@ -47,6 +47,18 @@ def _check_int(name: str, value: int | None, low: int, high: int) -> None:
         raise CodecError(f"{name} must be an int in [{low}, {high}], got {value!r}")
 
 
+def _check_domain(name: str | None) -> None:
+    try:
+        domain(name)
+    except ValueError as exc:
+        raise CodecError(str(exc)) from exc
+
+
+def _check_name(name: str | None) -> None:
+    if name is not None and len(name) > MAX_NAME:
+        raise CodecError(f"name must be a string of at most {MAX_NAME} characters")
+
+
 def _check_finite(name: str, value: float | None) -> None:
     if value is not None and not math.isfinite(value):
         raise CodecError(f"{name} must be a finite number, got {value!r}")
@@ -72,14 +84,10 @@ class AdaptRequest(Message):
     threshold: float | None = field(default=None, metadata={"expect": "a finite number"})
 
     def __post_init__(self) -> None:
-        try:
-            domain(self.domain)
-        except ValueError as exc:
-            raise CodecError(str(exc)) from exc
+        _check_domain(self.domain)
         if self.method not in METHODS:
             raise CodecError(f"unknown method {self.method!r}; expected one of {METHODS}")
-        if self.name is not None and len(self.name) > MAX_NAME:
-            raise CodecError(f"name must be a string of at most {MAX_NAME} characters")
+        _check_name(self.name)
         subgoals = self.images if isinstance(self.images, list) else [self.images]
         if not 1 <= len(subgoals) <= MAX_SUBGOALS:
             raise CodecError(f"a compound goal has 1 to {MAX_SUBGOALS} subgoals")
@@ -241,10 +249,7 @@ class JobRequest(Message):
     name: str = field(default="", metadata={"expect": f"a string of at most {MAX_NAME} characters"})
 
     def __post_init__(self) -> None:
-        try:
-            domain(self.domain)
-        except ValueError as exc:
-            raise CodecError(str(exc)) from exc
+        _check_domain(self.domain)
         if self.algorithm not in ALGORITHMS:
             raise CodecError(f"unknown algorithm {self.algorithm!r}; expected one of {ALGORITHMS}")
         method = self.reward.get("method")
@@ -264,8 +269,7 @@ class JobRequest(Message):
         unknown = set(self.budget) - {"iterations", "population", "elites", "horizon"}
         if unknown or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.budget.values()):
             raise CodecError(f"budget takes int iterations, population, elites, horizon; got {self.budget}")
-        if len(self.name) > MAX_NAME:
-            raise CodecError(f"name must be a string of at most {MAX_NAME} characters")
+        _check_name(self.name)
 
 
 @dataclass(frozen=True)
