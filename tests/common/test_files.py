@@ -24,7 +24,12 @@ def test_the_file_gets_the_umask_permissions(tmp_path: Path) -> None:
     old = os.umask(0o022)
     try:
         atomic_write_bytes(tmp_path / "f.bin", b"x")
+        with atomic_path(tmp_path / "g.bin") as tmp:  # a writer that makes a file of its own at the path
+            tmp.unlink()
+            fd = os.open(tmp, os.O_CREAT | os.O_WRONLY, 0o600)
+            os.close(fd)
         (tmp_path / "plain").write_bytes(b"x")
     finally:
         os.umask(old)
-    assert (tmp_path / "f.bin").stat().st_mode & 0o777 == (tmp_path / "plain").stat().st_mode & 0o777 == 0o644
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    assert modes == {"f.bin": 0o644, "g.bin": 0o644, "plain": 0o644}
