@@ -36,7 +36,7 @@ bench: $(STAMP)
 
 # The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
 ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 2
-NAV_FLO := flo meta-train nav --until-auc 0.97 --threads 2 --iterations 20000
+NAV_FLO := flo meta-train nav --iterations 3759 --threads 1
 ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --iterations 11000 --lr-drop-at 4500 8000 --threads 2
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope

@@ -1,0 +1,51 @@
+"""The shipped goal classifiers load, carry their card, and still classify: few-shot AUC on test tasks made
+with a seed that no recipe uses (so neither training nor validation saw them)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from services.actors.datagen.runner import generate
+from services.classifier.evaluate import eval_classifier
+from services.classifier.service import FLO_FILE, PRETRAINED
+
+UNUSED_SEED = 4242
+SHIPPED = {"nav": 0.90}
+"""Domain -> the few-shot AUC its shipped FLO checkpoint must reach on fresh test tasks."""
+FRESH_TEST_TASKS = {
+    "rope": {
+        "train_tasks": 1,
+        "val_tasks": 3,
+        "test_tasks": 8,
+        "pool_negatives": 5,
+        "val_pool_negatives": 20,
+        "test_pool_negatives": 40,
+    },
+    "nav": {
+        "train_tasks": 1,
+        "val_tasks": 3,
+        "test_tasks": 9,
+        "positives": 25,
+        "negatives": 25,
+        "pool_negatives": 5,
+    },
+}
+
+
+@pytest.mark.parametrize("domain", sorted(SHIPPED))
+def test_shipped_classifier_classifies_fresh_test_tasks(domain: str, tmp_path: Path) -> None:
+    checkpoint = PRETRAINED / domain / FLO_FILE
+    assert checkpoint.is_file(), f"no shipped {domain} classifier at {checkpoint}"
+    card = json.loads((PRETRAINED / domain / "card.json").read_text())
+    assert card["domain"] == domain and FLO_FILE in card["files"] and card["test_auc"]
+    data = generate(
+        domain, tmp_path / domain, counts=FRESH_TEST_TASKS[domain], seed=UNUSED_SEED, progress=False
+    )
+    rows = eval_classifier(
+        domain, checkpoint, data, seed=0, out_png=tmp_path / "roc.png", include_oracle=False
+    )
+    flo = next(r for r in rows if r.method == "flo")
+    assert flo.auc >= SHIPPED[domain], f"{domain}: shipped FLO AUC {flo.auc:.3f} on fresh test tasks"
