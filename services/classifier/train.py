@@ -75,8 +75,10 @@ class MetaTrainConfig:
     on its way to the goal; navigation: far views of its room; arrangement: all its failures already), the
     rest from all its failures (``EpisodeSampler``). Among a rope task's thousands of failures its start,
     the same rope before the drags, was almost never drawn: with 0 a classifier at test AUC 0.95 fired on
-    the start of 77 % of the test tasks; with 0.5 (10 own negatives a task), 7 % at test AUC 0.925. A state
-    or checkpoint saved before this field existed reads as 0.0, what that code did."""
+    the start of 77 % of the test tasks. With 0.5 and 10 own negatives a task (rope generator 2), ``flo
+    meta-train rope --until-auc 0.95`` stopped at 8,000 iterations (val AUC 0.953) at test AUC 0.930 with
+    no test start firing (another seed's dataset: AUC 0.938, none). A state or checkpoint saved before this
+    field existed reads as 0.0, what that code did."""
     inner_lr: float = 0.2
     """Inner step size on the loss reduced by ``inner_reduction`` (see ``InnerConfig.lr``)."""
     inner_reduction: str = "mean"
