@@ -35,7 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks $(BENCH)
 
 # The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
-ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 2
+ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 1 --iterations 10000
 NAV_FLO := flo meta-train nav --iterations 3759 --threads 1
 ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --iterations 11000 --lr-drop-at 4500 8000 --threads 2
 models: $(STAMP)

@@ -13,7 +13,7 @@ from services.classifier.evaluate import eval_classifier
 from services.classifier.service import FLO_FILE, PRETRAINED
 
 UNUSED_SEED = 4242
-SHIPPED = {"nav": 0.90}
+SHIPPED = {"rope": 0.90, "nav": 0.90}
 """Domain -> the few-shot AUC its shipped FLO checkpoint must reach on fresh test tasks."""
 FRESH_TEST_TASKS = {
     "rope": {
