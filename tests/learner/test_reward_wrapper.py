@@ -7,8 +7,10 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+import zenoh
 
 import services.actors.envs  # noqa: F401  (registers the domains)
+from common.client import AliveWatcher
 from flo.launcher import Mesh, ServiceSpec
 from services.classifier.baselines import PixelMetric
 from services.classifier.service import ClassifierConfig
@@ -41,6 +43,10 @@ def test_in_process_and_bus_rewards_agree_and_follow_the_goal(router, tmp_path: 
         checkpoint_dir=str(tmp_path / "c"), goals_dir=str(tmp_path / "g"), pretrained=False
     )
     with Mesh([ServiceSpec("classifier", config)], connect=router.listen) as mesh:
+        with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+            watcher = AliveWatcher(s, mesh.client_bus.keys)
+            assert watcher.wait_for(["classifier"], timeout=30)
+            watcher.close()
         env = FloReward(
             gymnasium.make("flo/Navigate-v0"), frames, method="pixel", endpoint=mesh.client_bus.connect[0]
         )
