@@ -5,6 +5,7 @@ primitives, oracle reward) with 1 rope actor, then with 2, on one mesh of proces
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -12,6 +13,7 @@ import zenoh
 from common.bus import free_tcp_endpoint
 from common.client import AliveWatcher, request
 from common.domains.rope import straight_rope
+from common.keys import Keys
 from flo.launcher import Mesh, ServiceSpec
 from services.actors.service import ActorConfig
 from services.learner.service import LearnerConfig
@@ -19,13 +21,13 @@ from services.learner.service import LearnerConfig
 ROUNDS = 2  # per actor count, alternating
 
 
-def _task() -> dict:
+def _task() -> dict[str, Any]:
     init = {"pearls": straight_rope(np.array([0.0, 0.05]), 0.3).tolist(), "colour": 1}
     goal = {"pearls": straight_rope(np.zeros(2), 1.2).tolist()}
     return {"init": init, "goal": goal}
 
 
-def _job_seconds(session: zenoh.Session, keys, seed: int) -> float:  # type: ignore[no-untyped-def]
+def _job_seconds(session: zenoh.Session, keys: Keys, seed: int) -> float:
     job = {"domain": "rope", "reward": {"method": "oracle"}, "task": _task(), "seed": seed}
     started = time.perf_counter()
     job_id = request(session, keys.endpoint("learner", "jobs"), job)["job_id"]

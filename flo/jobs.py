@@ -37,7 +37,7 @@ DEMO_BUDGET = {"iterations": 4, "population": 64, "elites": 8, "horizon": 3}
 
 
 @contextlib.contextmanager
-def rope_mesh(args: argparse.Namespace, say: object = print) -> Iterator[tuple[zenoh.Session, Keys]]:
+def rope_mesh(args: argparse.Namespace) -> Iterator[tuple[zenoh.Session, Keys]]:
     """A session on a mesh with a classifier, rope actors and a learner: the one at ``--connect``, or one
     started here as processes."""
     from services.actors.service import ActorConfig

@@ -38,6 +38,7 @@ import zenoh
 
 from common.client import ServiceError
 from common.dataset import Dataset, DatasetError
+from common.domains import IMAGE_SHAPE
 from common.domains.rope import rope_distance, state_pearls
 from common.files import atomic_write_bytes
 from common.keys import TELEMETRY
@@ -82,7 +83,12 @@ class CemJob:
     """A rope CEM job as a state machine driven by query callbacks in the service loop."""
 
     def __init__(
-        self, service: LearnerService, job_id: str, request: JobRequest, task: dict[str, Any]
+        self,
+        service: LearnerService,
+        job_id: str,
+        request: JobRequest,
+        task: dict[str, Any],
+        settings: CemSettings,
     ) -> None:
         self.service = service
         self.job_id = job_id
@@ -90,7 +96,7 @@ class CemJob:
         self.method = str(request.reward["method"])
         self.goal_id: str | None = request.reward.get("goal_id")
         self.init, self.goal = task["init"], task["goal"]
-        self.settings = CemSettings(**request.budget)
+        self.settings = settings
         self.cem = RopeCem(
             self.settings, np.asarray(self.init["pearls"]), np.random.default_rng(request.seed)
         )
@@ -151,7 +157,7 @@ class CemJob:
         n = len(self._actions)
         self._scores = np.full(n, np.nan)
         self._distances = np.full(n, np.nan)
-        self._finals = np.zeros((n, 64, 64, 3), np.uint8)
+        self._finals = np.zeros((n, *IMAGE_SHAPE), np.uint8)
         # One share per alive actor (one for none: it waits for an actor), of at most MAX_EVAL_ROLLOUTS rollouts.
         shares = max(1, len(self.service.actors_for(self.request.domain)), math.ceil(n / MAX_EVAL_ROLLOUTS))
         bounds = np.linspace(0, n, min(shares, n) + 1).astype(int)
@@ -374,10 +380,10 @@ class LearnerService(Service[LearnerConfig]):
                 f"{request.algorithm} on {request.domain} is not available yet; this learner runs rope CEM",
             )
         try:
-            CemSettings(**request.budget)
+            settings = CemSettings(**request.budget)
         except (TypeError, ValueError) as exc:
             raise RequestError(BAD_REQUEST, f"budget: {exc}") from exc
-        job = CemJob(self, uuid.uuid4().hex[:12], request, self._task(request))
+        job = CemJob(self, uuid.uuid4().hex[:12], request, self._task(request), settings)
         self.jobs[job.job_id] = job
         self.log.info("job %s: rope CEM, %s reward, %s", job.job_id, job.method, job.settings)
         job.start()
@@ -423,10 +429,9 @@ class LearnerService(Service[LearnerConfig]):
         self.publish_progress(job)
         self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
         status = job.status().to_wire()
-        if status.get("result"):
-            status["result"] = {
-                k: v for k, v in status["result"].items() if not isinstance(v, np.ndarray)
-            } | {"actions": np.asarray(status["result"]["actions"]).tolist()}
+        if status.get("result"):  # JSON: the best actions as lists, the final image left to the status reply
+            result = {k: v for k, v in status["result"].items() if k != "final_image"}
+            status["result"] = result | {"actions": np.asarray(result["actions"]).tolist()}
         atomic_write_bytes(self.runs_dir / f"{job.job_id}.json", json.dumps(status, indent=1).encode())
 
 
