@@ -188,7 +188,8 @@ class ForgetRequest(Message):
 @dataclass(frozen=True)
 class EvaluateRequest(Message):
     """``flo/actors/evaluate``: roll out action sequences from a scene (the actor checks their shape against
-    its action space)."""
+    its action space), or, with ``policy`` instead of ``actions``, one episode of ``steps`` steps acting
+    greedily with that policy (a :class:`~common.records.PolicyUpdate` map; its epsilon is ignored)."""
 
     type_name: ClassVar[str] = "evaluate_request"
     actions: np.ndarray | None = field(
@@ -199,12 +200,24 @@ class EvaluateRequest(Message):
     goal: dict[str, Any] | None = field(default=None, metadata={"expect": "a goal map"})
     seed: int = field(default=0, metadata={"expect": "an int"})
     images: bool = field(default=True, metadata={"expect": "a bool"})
+    policy: dict[str, Any] | None = field(
+        default=None, metadata={"expect": "a policy_update map", "omit_none": True}
+    )
+    steps: int = field(default=0, metadata={"expect": "an int"})
 
     def __post_init__(self) -> None:
-        if self.actions is None:
-            raise CodecError("actions must be an array [B, T, action dims] or [T, action dims]")
-        if self.actions.dtype.kind == "f" and not np.all(np.isfinite(self.actions)):
+        if (self.actions is None) == (self.policy is None):
+            raise CodecError(
+                "give either actions (an array [B, T, action dims] or [T, action dims]) or a policy"
+            )
+        if (
+            self.actions is not None
+            and self.actions.dtype.kind == "f"
+            and not np.all(np.isfinite(self.actions))
+        ):
             raise CodecError("actions contain NaN or infinity")
+        if self.policy is not None and not 0 < self.steps <= MAX_EVAL_STEPS:
+            raise CodecError(f"a policy rollout needs steps in [1, {MAX_EVAL_STEPS}]")
 
     @property
     def options(self) -> dict[str, Any] | None:
@@ -223,10 +236,28 @@ class EvaluateReply(Message):
     policy_version: int
     images: np.ndarray | None = field(default=None, metadata={"omit_none": True})
     """uint8 [B, T+1, 64, 64, 3], unless the request asked for none."""
+    actions: np.ndarray | None = field(default=None, metadata={"omit_none": True})
+    """[1, T, action dims]: the actions a policy rollout took."""
 
 
 # ---- learner -------------------------------------------------------------------------------------------
 ALGORITHMS = ("cem", "dqn")
+BUDGET_KEYS = {
+    "cem": ("iterations", "population", "elites", "horizon"),
+    "dqn": (
+        "steps",
+        "learning_starts",
+        "train_freq",
+        "target_update_interval",
+        "exploration_fraction",
+        "final_epsilon",
+        "learning_rate",
+        "publish_every",
+        "max_policy_lag",
+        "checkpoint_every",
+    ),
+}
+"""What a job's ``budget`` may set, per algorithm (the learner's ``CemSettings`` and ``DqnSettings``)."""
 REWARD_METHODS = (*METHODS, "oracle")
 JOB_STATES = ("running", "done", "failed", "cancelled")
 
@@ -244,7 +275,8 @@ class JobRequest(Message):
     """The start scene and the goal state, inline (``{init, goal}``) or a dataset task (``{data, task_id}``)."""
     algorithm: str = field(default="cem", metadata={"expect": f"one of {ALGORITHMS}"})
     budget: dict[str, Any] = field(default_factory=dict, metadata={"expect": "a map of budget settings"})
-    """CEM: ``{iterations, population, elites, horizon}`` (defaults 5, 128, 10, 3)."""
+    """CEM: ``{iterations, population, elites, horizon}`` (defaults 5, 128, 10, 3). DQN: ``{steps, ...}``
+    (:data:`BUDGET_KEYS`; default 50,000 env steps)."""
     seed: int = field(default=0, metadata={"expect": "an int"})
     name: str = field(default="", metadata={"expect": f"a string of at most {MAX_NAME} characters"})
 
@@ -266,9 +298,11 @@ class JobRequest(Message):
         stored = isinstance(self.task.get("data"), str) and isinstance(self.task.get("task_id"), str)
         if inline == stored:
             raise CodecError("task must be either {init, goal} or {data, task_id}")
-        unknown = set(self.budget) - {"iterations", "population", "elites", "horizon"}
-        if unknown or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.budget.values()):
-            raise CodecError(f"budget takes int iterations, population, elites, horizon; got {self.budget}")
+        keys = BUDGET_KEYS[self.algorithm]
+        unknown = set(self.budget) - set(keys)
+        numbers = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.budget.values())
+        if unknown or not numbers:
+            raise CodecError(f"a {self.algorithm} budget takes numbers {', '.join(keys)}; got {self.budget}")
         _check_name(self.name)
 
 

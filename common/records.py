@@ -154,6 +154,9 @@ class RolloutChunk(Record):
     truncated: np.ndarray  # bool [N]
     policy_version: np.ndarray  # int64 [N]
     info: dict[str, Any] = field(default_factory=dict)
+    source: str = ""
+    """The :attr:`PolicyUpdate.source` every row was acted under ("" before any update): a learner keeps only
+    the chunks of its own job's policy."""
 
     def __post_init__(self) -> None:
         n = len(self.episode) if self.episode.ndim == 1 else -1
@@ -230,7 +233,7 @@ class ChunkBuilder:
             self.first_added = time.monotonic()
         self.infos.append(info)
 
-    def encode(self, seq: int) -> bytes:
+    def encode(self, seq: int, source: str = "") -> bytes:
         """The steps so far as one :class:`RolloutChunk` message; the builder is empty afterwards."""
         n = len(self.infos)
         if n == 0:
@@ -242,6 +245,7 @@ class ChunkBuilder:
             seq=seq,
             **{name: column[:n] for name, column in self.columns.items()},
             info={k: np.array([info.get(k, np.nan) for info in self.infos], np.float32) for k in names},
+            source=source,
         )
         self.infos = []
         return chunk.encode()  # before any later add overwrites the rows
@@ -252,7 +256,12 @@ class PolicyUpdate(Record):
     """Versioned policy weights from the learner, on ``flo/policy``.
 
     ``kind`` is ``random`` (no weights) or ``mlp``: ``weights`` lists ``[W0, b0, W1, b1, ...]`` of an MLP with
-    ReLU between layers, applied to the observation; discrete domains act by argmax, continuous by tanh."""
+    ReLU between layers, applied to the observation; discrete domains act by argmax, continuous by tanh.
+
+    A learner job's update also carries how to act with it: ``epsilon`` (the exploration schedule's value
+    at this version: a random action with that probability), ``options`` (the env's ``reset`` options: the
+    job's scene, where every episode starts) and ``actors`` (the instances it is meant for; empty: every
+    actor of the domain)."""
 
     type_name: ClassVar[str] = "policy_update"
     version: int
@@ -262,3 +271,14 @@ class PolicyUpdate(Record):
     source: str = ""
     """The publishing learner's run (unique per start): versions count up within one source, so an actor
     takes a newer version of its source, or any version of a new source (a learner restarted at 1)."""
+    epsilon: float = 0.0
+    options: dict[str, Any] = field(default_factory=dict)
+    actors: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise codec.CodecError(f"{self.type_name}.epsilon must be in [0, 1], got {self.epsilon}")
+
+    def for_actor(self, instance: str, domain: str) -> bool:
+        """Whether the actor ``instance`` of ``domain`` should act with this update."""
+        return self.domain == domain and (not self.actors or instance in self.actors)

@@ -230,20 +230,20 @@ class Service(Generic[ConfigT]):
         reply (or exception) per request, in order."""
         self._declare_queryable(_Endpoint(key, handler, batch=True, parse=request))
 
-    def subscribe(self, key: str, handler: SampleHandler, latest: bool = False) -> None:
+    def subscribe(self, key: str, handler: SampleHandler, latest: bool = False) -> Callable[[], None]:
         """Call ``handler(message, key)`` in the service loop for each sample on ``key``. ``latest``: also ask
         the key's :class:`LatestPublisher` s for their current value now; it arrives like a sample, possibly
-        after newer ones, so the handler keeps the newest by its version."""
+        after newer ones, so the handler keeps the newest by its version. Returns a function that ends the
+        subscription (samples already in the inbox are still handled)."""
         endpoint = _Endpoint(key, handler)
         # indirect=False: the enqueue runs on the network thread of the stream session's link, so a full inbox
         # holds up that link only. zenoh-python's default hands callbacks to a dispatching Python thread, where
         # a blocked sample delays the queries' callbacks queued behind it (query p99 under a saturating stream
         # 10.9 ms against 6.5 ms this way, idle 2-3 ms; `make bench BENCH=bus`).
-        self._inputs.append(
-            self.stream_session.declare_subscriber(
-                key, zenoh.handlers.Callback(self._sample_enqueuer(endpoint), indirect=False)
-            )
+        subscriber = self.stream_session.declare_subscriber(
+            key, zenoh.handlers.Callback(self._sample_enqueuer(endpoint), indirect=False)
         )
+        self._inputs.append(subscriber)
         if latest:
 
             def on_reply(reply: zenoh.Reply) -> None:
@@ -251,6 +251,13 @@ class Service(Generic[ConfigT]):
                     self._put_sample(endpoint, reply.ok)
 
             self.stream_session.get(key, zenoh.handlers.Callback(on_reply), priority=QUERY_PRIORITY)
+
+        def unsubscribe() -> None:
+            if subscriber in self._inputs:
+                self._inputs.remove(subscriber)
+                subscriber.undeclare()
+
+        return unsubscribe
 
     def publisher(
         self, key: str, delivery: Delivery, on_matching: Callable[[bool], None] | None = None

@@ -50,3 +50,9 @@ def in_lower_third(agent_x: float, agent_y: float, agent_yaw: float, x: float, y
 def target_distance(agent_x: float, agent_y: float, x: float, y: float) -> float:
     """Straight-line distance (units) from the agent to the target on the floor."""
     return float(math.hypot(x - agent_x, y - agent_y))
+
+
+OBS_DIM = 4
+"""The policy's observation, as in the paper the agent's pose: ``[x / 300, y / 300, cos yaw, sin yaw]``."""
+NUM_ACTIONS = 4
+"""Forward, turn left, turn right, no-op."""

@@ -7,14 +7,18 @@ Per instance:
   it holds ``chunk_steps`` steps, when an episode ends, or once its first step is ``chunk_ms`` old (checked
   between steps and before an evaluation), whichever comes first. Episodes run only while someone
   subscribes (Zenoh's matching status), so an idle mesh costs nothing.
-- ``flo/policy``: :class:`~common.records.PolicyUpdate` s for this actor's domain replace the acting policy
-  when newer than it (or from a new learner run); every step reports the version it was acted with (version 0 is uniform random
-  actions). At start the actor asks the learner for its current policy, so one that joins late does not act
-  randomly by mistake.
+- ``flo/policy``: :class:`~common.records.PolicyUpdate` s meant for this actor (its domain, and its instance
+  when the update names actors) replace the acting policy when newer than it (or from a new source: another
+  learner job or run); every step reports the version it was acted with (version 0 is uniform random
+  actions) and every chunk the update's source. An update's ``epsilon`` makes acting epsilon-greedy; a new
+  source's ``options`` become the scene every episode starts from (a learner job's task), and the episodes
+  under way end there, so no chunk mixes two sources. At start the actor asks the learner for its current
+  policy, so one that joins late does not act randomly by mistake.
 - ``flo/actors/evaluate`` (any instance) and ``flo/actors/<instance>/evaluate``: roll out given action sequences
   from a given initial scene and return frames, states and the domain's metrics (for CEM and for planning);
-  :class:`~common.messages.EvaluateRequest` -> :class:`~common.messages.EvaluateReply`. A stop ends a long
-  evaluation between rollouts with ``unavailable``.
+  :class:`~common.messages.EvaluateRequest` -> :class:`~common.messages.EvaluateReply`; or one greedy
+  episode of a given policy (a learner's final evaluation). A stop ends a long evaluation between rollouts
+  with ``unavailable``.
 """
 
 from __future__ import annotations
@@ -81,6 +85,7 @@ class Policy:
         self.rng = rng
         self.version = 0
         self.source = ""
+        self.epsilon = 0.0
         self.layers: list[tuple[np.ndarray, np.ndarray]] = []
 
     def update(self, update: PolicyUpdate) -> None:
@@ -96,9 +101,10 @@ class Policy:
         self.layers = layers
         self.version = update.version
         self.source = update.source
+        self.epsilon = update.epsilon
 
     def act(self, obs: np.ndarray) -> Any:
-        if not self.layers:
+        if not self.layers or (self.epsilon > 0 and self.rng.random() < self.epsilon):
             return self.space.sample()
         x = np.asarray(obs, dtype=np.float32).reshape(-1)
         if np.asarray(obs).dtype == np.uint8:
@@ -136,6 +142,7 @@ class ActorService(Service[ActorConfig]):
         for slot in self.slots:
             slot.env.action_space.seed(int(self.rng.integers(1 << 31)))
         self.seq = 0
+        self.scene: dict[str, Any] | None = None  # reset options of every episode (a learner job's task)
         self.pending = ChunkBuilder(self.instance, cfg.domain, cfg.chunk_steps)
         self.episodes = 0
         self.next_slot = 0
@@ -180,7 +187,8 @@ class ActorService(Service[ActorConfig]):
             slot.step = 0
             # Seeded once per slot: the env's own generator then carries on from episode to episode, still
             # reproducible, without re-seeding a generator (~70 us, 1% of a navigation step) every episode.
-            obs, info = slot.env.reset(seed=None if slot.seeded else int(self.rng.integers(1 << 31)))
+            seed = None if slot.seeded else int(self.rng.integers(1 << 31))
+            obs, info = slot.env.reset(seed=seed, options=self.scene)
             slot.seeded = True
             slot.obs = obs
             slot.needs_reset = False
@@ -220,22 +228,29 @@ class ActorService(Service[ActorConfig]):
     def _flush(self) -> None:
         if not len(self.pending):
             return
-        payload = self.pending.encode(self.seq)
+        payload = self.pending.encode(self.seq, self.policy.source)
         self.seq += 1  # before the put: a chunk that fails to go out shows as a gap, not as nothing
         self.rollouts.put(payload)
 
     def on_policy(self, message: dict[str, Any], _key: str) -> None:
         try:
             update = PolicyUpdate.from_wire(message)
-            if update.domain != self.config.domain:
+            if not update.for_actor(self.instance, self.config.domain):
                 return
             if update.source == self.policy.source and update.version <= self.policy.version:
                 return  # older than ours: a late reply to the start-up request
+            new_source = update.source != self.policy.source
+            if new_source:
+                self._flush()  # the steps so far belong to the old source
             self.policy.update(update)
+            if new_source:
+                self.scene = update.options or None
+                for slot in self.slots:
+                    slot.needs_reset = True
         except ValueError as exc:  # CodecError is a ValueError
             self.log.warning("ignoring malformed policy update: %s", exc)
             return
-        self.log.info("acting with policy version %d", update.version)
+        self.log.debug("acting with policy version %d", update.version)
 
     # ---- evaluation ---------------------------------------------------------------------------------
     def evaluate(self, request: EvaluateRequest) -> EvaluateReply:
@@ -243,8 +258,10 @@ class ActorService(Service[ActorConfig]):
         self._flush()  # an evaluation may take seconds: do not hold streamed steps back meanwhile
         if request.domain is not None and request.domain != self.config.domain:
             raise RequestError(BAD_REQUEST, f"this actor runs {self.config.domain!r}, not {request.domain!r}")
+        if request.policy is not None:
+            return self._evaluate_policy(request)
         actions = request.actions
-        assert actions is not None  # the record refuses a request without
+        assert actions is not None  # the record refuses a request with neither
         space = self.eval_env.action_space
         action_shape = tuple(space.shape or ())
         if actions.ndim == len(action_shape) + 1:
@@ -288,6 +305,39 @@ class ActorService(Service[ActorConfig]):
             },
             policy_version=self.policy.version,
             images=np.stack(images) if request.images else None,
+        )
+
+    def _evaluate_policy(self, request: EvaluateRequest) -> EvaluateReply:
+        """One episode of ``request.steps`` steps from the request's scene, acting greedily with its policy."""
+        try:
+            update = PolicyUpdate.from_wire(request.policy or {})
+            policy = Policy(self.eval_env.action_space, self.rng)
+            policy.update(update)
+        except ValueError as exc:
+            raise RequestError(BAD_REQUEST, f"policy: {exc}") from exc
+        policy.epsilon = 0.0
+        try:
+            obs, info = self.eval_env.reset(seed=request.seed, options=request.options)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
+        frames, states, metrics, actions = [self._image(obs, info)], [info["state"]], [_metrics(info)], []
+        for _ in range(request.steps):
+            try:
+                action = policy.act(obs)
+                obs, _r, _term, _trunc, info = self.eval_env.step(action)
+            except ValueError as exc:  # weights that do not fit the observation or the action space
+                raise RequestError(BAD_REQUEST, f"policy: {exc}") from exc
+            actions.append(action)
+            frames.append(self._image(obs, info))
+            states.append(info["state"])
+            metrics.append(_metrics(info))
+        names = sorted({k for m in metrics for k in m})
+        return EvaluateReply(
+            states=np.stack(states).astype(np.float32)[None],
+            metrics={k: np.array([[m.get(k, math.nan) for m in metrics]], np.float32) for k in names},
+            policy_version=update.version,
+            images=np.stack(frames)[None] if request.images else None,
+            actions=np.asarray(actions)[None],
         )
 
     def _image(self, obs: Any, info: dict[str, Any]) -> np.ndarray:

@@ -36,6 +36,8 @@ class CemSettings:
     """Primitives per candidate sequence."""
 
     def __post_init__(self) -> None:
+        if not all(isinstance(v, int) for v in (self.iterations, self.population, self.elites, self.horizon)):
+            raise ValueError("CEM's iterations, population, elites and horizon are whole numbers")
         if not (1 <= self.iterations <= 50 and 2 <= self.population <= 1024 and 1 <= self.horizon <= 64):
             raise ValueError("CEM needs 1-50 iterations, a population of 2-1024 and a horizon of 1-64")
         if not 1 <= self.elites < self.population:

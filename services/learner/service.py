@@ -9,6 +9,15 @@ A job never blocks the service loop: every request it makes to actors and to the
 ``Service.query``, and it moves on in the callbacks, which run in the loop. So jobs run concurrently and
 the learner answers status requests while they run.
 
+Navigation DQN (:mod:`services.learner.dqn_job`): Ape-X style; the alive navigation actors are shared
+among the running DQN jobs (round robin in the order the jobs started; a job beyond the number of actors
+waits for one), and each job publishes its weights on ``flo/policy`` naming its actors.
+
+Recovery: a job's request is kept under ``<runs_dir>/active/`` until it ends, and a learner that starts
+resumes every job found there under its old id. A DQN job resumes from its last checkpoint (weights,
+optimiser, replay buffer, counters; every ``checkpoint_every`` env steps); a CEM job, which takes seconds,
+starts again from its first iteration.
+
 Rope CEM (:mod:`services.learner.cem`): each iteration splits its population over the rope actors that are
 alive, sends each its share through ``evaluate`` (from the task's start scene), scores the final frames of
 each reply with the classifier in one batch (or, for the ``oracle`` reward, takes the true distance to the
@@ -26,6 +35,7 @@ import itertools
 import json
 import math
 import queue
+import shutil
 import time
 import uuid
 from concurrent.futures import Future
@@ -41,7 +51,7 @@ from common.dataset import Dataset, DatasetError
 from common.domains import IMAGE_SHAPE
 from common.domains.rope import rope_distance, state_pearls
 from common.files import atomic_write_bytes
-from common.keys import TELEMETRY
+from common.keys import RELIABLE, TELEMETRY
 from common.messages import (
     MAX_EVAL_ROLLOUTS,
     AdaptRequest,
@@ -56,6 +66,8 @@ from common.messages import (
 )
 from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Service
 from services.learner.cem import CemSettings, RopeCem
+from services.learner.dqn import DqnSettings
+from services.learner.dqn_job import DqnJob
 
 EVALUATE_TIMEOUT_S = 120.0
 RETRY_S = 1.0  # how soon a share with no actor to run it is tried again
@@ -81,6 +93,8 @@ class _Share:
 
 class CemJob:
     """A rope CEM job as a state machine driven by query callbacks in the service loop."""
+
+    algorithm = "cem"
 
     def __init__(
         self,
@@ -314,13 +328,16 @@ class LearnerService(Service[LearnerConfig]):
     Config = LearnerConfig
 
     def setup(self) -> None:
-        self.jobs: dict[str, CemJob] = {}
+        self.run_id = uuid.uuid4().hex[:8]  # this start of the learner: the policy source of its jobs
+        self.jobs: dict[str, CemJob | DqnJob] = {}
+        self._later: list[tuple[float, Any]] = []
         self.actors: dict[
             str, str | None
         ] = {}  # alive actor instance -> its domain (None until its info came)
         self._alive: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.runs_dir = Path(self.config.runs_dir)
         self.events = self.publisher(self.keys.events("learner"), TELEMETRY)
+        self.policies = self.latest_publisher(self.keys.policy(), RELIABLE)
         token_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive_all("actors"), self._on_token, history=True
         )
@@ -329,6 +346,7 @@ class LearnerService(Service[LearnerConfig]):
         self.queryable(self.keys.endpoint("learner", "status"), self.job_status, request=JobQuery)
         self.queryable(self.keys.endpoint("learner", "cancel"), self.cancel_job, request=JobQuery)
         self.queryable(self.keys.endpoint("learner", "list"), self.list_jobs)
+        self._resume_jobs()
 
     def summary(self) -> dict[str, Any]:
         running = sum(job.state == "running" for job in self.jobs.values())
@@ -346,6 +364,7 @@ class LearnerService(Service[LearnerConfig]):
                 self.actors.pop(instance, None)
                 for job in self.jobs.values():
                     job.actor_gone(instance)
+                self.assign_actors()
                 continue
             self.actors[instance] = None
             info = self.query(self.keys.info("actors", instance))
@@ -359,35 +378,90 @@ class LearnerService(Service[LearnerConfig]):
             return
         if instance in self.actors:
             self.actors[instance] = domain
+            self.assign_actors()
 
     def actors_for(self, domain: str) -> list[str]:
         """The alive actors of ``domain``, in a stable order."""
         return sorted(a for a, d in self.actors.items() if d == domain)
 
+    def assign_actors(self) -> None:
+        """Share each domain's alive actors among its DQN jobs that want them, round robin by start."""
+        jobs = sorted((j for j in self.jobs.values() if isinstance(j, DqnJob)), key=lambda j: j.created)
+        wanting = [j for j in jobs if j.wants_actors()]
+        shares: dict[str, list[str]] = {j.job_id: [] for j in wanting}
+        for domain in {j.request.domain for j in wanting}:
+            mine = [j for j in wanting if j.request.domain == domain]
+            for i, actor in enumerate(self.actors_for(domain)):
+                shares[mine[i % len(mine)].job_id].append(actor)
+        for job in wanting:  # the jobs that lose actors first, so no actor is named by two jobs at once
+            if set(shares[job.job_id]) < set(job.actors):
+                job.set_actors(shares[job.job_id])
+        for job in wanting:
+            if shares[job.job_id] != job.actors:
+                job.set_actors(shares[job.job_id])
+
+    def retry_later(self, action: Any, delay_s: float = RETRY_S) -> None:
+        """Call ``action()`` in the loop after ``delay_s``."""
+        self._later.append((time.monotonic() + delay_s, action))
+
     # ---- loop -------------------------------------------------------------------------------------
     def poll(self) -> bool:
         self._track_actors()
-        for job in self.jobs.values():
+        now = time.monotonic()
+        due, self._later = (
+            [a for t, a in self._later if t <= now],
+            [(t, a) for t, a in self._later if t > now],
+        )
+        for action in due:
+            action()
+        for job in list(self.jobs.values()):
             if job.state == "running":
                 job.poll()
         return False
 
     # ---- endpoints --------------------------------------------------------------------------------
     def start_job(self, request: JobRequest) -> JobStarted:
-        if request.algorithm != "cem" or request.domain != "rope":
-            raise RequestError(
-                UNAVAILABLE,
-                f"{request.algorithm} on {request.domain} is not available yet; this learner runs rope CEM",
-            )
-        try:
-            settings = CemSettings(**request.budget)
-        except (TypeError, ValueError) as exc:
-            raise RequestError(BAD_REQUEST, f"budget: {exc}") from exc
-        job = CemJob(self, uuid.uuid4().hex[:12], request, self._task(request), settings)
-        self.jobs[job.job_id] = job
-        self.log.info("job %s: rope CEM, %s reward, %s", job.job_id, job.method, job.settings)
+        job = self._new_job(uuid.uuid4().hex[:12], request)
+        atomic_write_bytes(self.runs_dir / "active" / f"{job.job_id}.job", request.encode())
         job.start()
         return JobStarted(job_id=job.job_id)
+
+    def _new_job(self, job_id: str, request: JobRequest) -> CemJob | DqnJob:
+        supported = {("cem", "rope"), ("dqn", "nav")}
+        if (request.algorithm, request.domain) not in supported:
+            raise RequestError(
+                UNAVAILABLE,
+                f"{request.algorithm} on {request.domain} is not available: this learner runs "
+                "cem on rope and dqn on nav",
+            )
+        try:
+            budget = {k: int(v) if float(v).is_integer() else v for k, v in request.budget.items()}
+            settings = CemSettings(**budget) if request.algorithm == "cem" else DqnSettings(**budget)
+        except (TypeError, ValueError) as exc:
+            raise RequestError(BAD_REQUEST, f"budget: {exc}") from exc
+        task = self._task(request)
+        job: CemJob | DqnJob
+        if isinstance(settings, CemSettings):
+            job = CemJob(self, job_id, request, task, settings)
+        else:
+            job = DqnJob(self, job_id, request, task, settings)
+        self.jobs[job_id] = job
+        self.log.info(
+            "job %s: %s %s, %s reward, %s", job_id, request.domain, request.algorithm, job.method, settings
+        )
+        return job
+
+    def _resume_jobs(self) -> None:
+        """Start again the jobs a previous learner left unfinished (their requests under ``active/``)."""
+        for path in sorted((self.runs_dir / "active").glob("*.job")):
+            try:
+                job = self._new_job(path.stem, JobRequest.decode(path.read_bytes()))
+            except (ValueError, RequestError) as exc:  # CodecError is a ValueError
+                self.log.error("cannot resume job %s (%s); leaving it", path.stem, exc)
+                path.rename(path.with_suffix(".unresumable"))
+                continue
+            self.log.info("resuming job %s", path.stem)
+            job.start()
 
     def _task(self, request: JobRequest) -> dict[str, Any]:
         task = request.task
@@ -403,7 +477,7 @@ class LearnerService(Service[LearnerConfig]):
                     return {"init": t.init, "goal": t.goal}
         raise RequestError(NOT_FOUND, f"no task {task['task_id']!r} in {task['data']}")
 
-    def _job(self, request: JobQuery) -> CemJob:
+    def _job(self, request: JobQuery) -> CemJob | DqnJob:
         job = self.jobs.get(request.job_id)
         if job is None:
             raise RequestError(NOT_FOUND, f"unknown job {request.job_id!r}")
@@ -422,17 +496,22 @@ class LearnerService(Service[LearnerConfig]):
         return JobsReply(jobs=[j.status(with_result=False).to_wire() for j in ordered])
 
     # ---- reports ----------------------------------------------------------------------------------
-    def publish_progress(self, job: CemJob) -> None:
+    def publish_progress(self, job: CemJob | DqnJob) -> None:
         self.events.put(job.status(with_result=False).encode())
 
-    def job_ended(self, job: CemJob) -> None:
+    def job_ended(self, job: CemJob | DqnJob) -> None:
         self.publish_progress(job)
         self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
         status = job.status().to_wire()
-        if status.get("result"):  # JSON: the best actions as lists, the final image left to the status reply
-            result = {k: v for k, v in status["result"].items() if k != "final_image"}
-            status["result"] = result | {"actions": np.asarray(result["actions"]).tolist()}
+        if status.get("result"):  # JSON: the actions as lists, the images left to the status reply
+            result = {k: v for k, v in status["result"].items() if k not in ("final_image", "frames")}
+            if result.get("actions") is not None:
+                result["actions"] = np.asarray(result["actions"]).tolist()
+            status["result"] = result
         atomic_write_bytes(self.runs_dir / f"{job.job_id}.json", json.dumps(status, indent=1).encode())
+        (self.runs_dir / "active" / f"{job.job_id}.job").unlink(missing_ok=True)
+        if isinstance(job, DqnJob):
+            shutil.rmtree(job.checkpoints, ignore_errors=True)
 
 
 SERVICE = LearnerService

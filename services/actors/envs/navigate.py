@@ -28,8 +28,10 @@ from common.domains import IMAGE_SIZE
 from common.domains.nav import (
     EYE_HEIGHT,
     FOVY_DEG,
+    NUM_ACTIONS,
     NUM_DISTRACTORS,
     OBJECT_CENTRE,
+    OBS_DIM,
     PITCH_DEG,
     in_lower_third,
     target_distance,
@@ -201,8 +203,8 @@ class NavigateEnv(gymnasium.Env[np.ndarray, np.int64]):
         self.data = mujoco.MjData(self.model)
         self._renderer = ImageRenderer(self.model, "eye", image_size)
         self._slot_geoms = [self.model.geom(f"obj{i}").id for i in range(1 + NUM_DISTRACTORS)]
-        self.action_space = spaces.Discrete(4)
-        self.observation_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+        self.observation_space = spaces.Box(-1.0, 1.0, shape=(OBS_DIM,), dtype=np.float32)
         self.layout = Layout(list(range(1 + NUM_DISTRACTORS)), np.zeros((1 + NUM_DISTRACTORS, 2)))
         self.pose = (0.0, 0.0, 0.0)
         self._steps = 0

@@ -1,0 +1,261 @@
+"""DQN fed from outside its env (Ape-X style): stable-baselines3's ``DQN``, trained on transitions that arrive
+from actors over the bus, with its weights handed out as an MLP the actors evaluate in numpy.
+
+``learn()`` insists on driving an env itself, so :class:`QLearner` does what ``learn()`` does around each
+env step: ``replay_buffer.add``, ``_on_step`` (the target network's update every ``target_update_interval``
+steps and the exploration schedule), and one gradient step per ``train_freq`` steps once
+``learning_starts`` steps are in. The same class runs in one process for the in-process baseline
+(``benchmarks/learner.py``), so the two differ only in where the transitions come from.
+
+Checkpoints are no-pickle: tensors through ``torch.save`` (read back with ``weights_only=True``), the replay
+buffer as ``.npz`` (read back with ``allow_pickle=False``), counters as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from stable_baselines3 import DQN
+from stable_baselines3.common.logger import Logger, configure
+
+from common.files import atomic_write_bytes
+
+BATCH_SIZE = 32
+GAMMA = 0.99
+
+
+@dataclass(frozen=True)
+class DqnSettings:
+    """One DQN run. Defaults: the paper's 50K env steps of 30-step episodes; SB3's DQN with the schedule that
+    reached a fixed-start navigation target 10/10 with the true reward (exploration over the first 30 %)."""
+
+    steps: int = 50_000
+    """Env steps (transitions into the replay buffer) the run trains on."""
+    learning_starts: int = 1_000
+    train_freq: int = 4
+    """Env steps per gradient step (batch 32)."""
+    target_update_interval: int = 500
+    exploration_fraction: float = 0.3
+    final_epsilon: float = 0.05
+    learning_rate: float = 1e-4
+    publish_every: int = 250
+    """Env steps between two published weight versions (SB3's own actor would use new weights every step)."""
+    max_policy_lag: int = 8
+    """Versions: a step acted with a policy more than this many versions older than the current one is
+    dropped (and counted), so the replay buffer holds no experience from a policy ~2,000 steps stale."""
+    checkpoint_every: int = 10_000
+    """Env steps between checkpoints (weights, optimiser, replay buffer, counters)."""
+
+    def __post_init__(self) -> None:
+        ints = (
+            self.steps,
+            self.learning_starts,
+            self.train_freq,
+            self.target_update_interval,
+            self.publish_every,
+            self.max_policy_lag,
+            self.checkpoint_every,
+        )
+        if not all(isinstance(v, int) for v in ints):
+            raise ValueError(
+                "steps, learning_starts, train_freq, target_update_interval, publish_every, "
+                "max_policy_lag and checkpoint_every are whole numbers"
+            )
+        if not (1 <= self.steps <= 1_000_000 and 0 <= self.learning_starts and self.train_freq >= 1):
+            raise ValueError("DQN needs 1 to 1,000,000 steps, learning_starts >= 0 and train_freq >= 1")
+        if min(self.target_update_interval, self.publish_every, self.checkpoint_every) < 1:
+            raise ValueError("target_update_interval, publish_every and checkpoint_every must be >= 1")
+        if self.max_policy_lag < 0:
+            raise ValueError("max_policy_lag must be >= 0")
+        if not (0 < self.exploration_fraction <= 1 and 0 <= self.final_epsilon <= 1):
+            raise ValueError("exploration_fraction must be in (0, 1] and final_epsilon in [0, 1]")
+        if not 0 < self.learning_rate < 1:
+            raise ValueError("learning_rate must be in (0, 1)")
+
+
+class _SpacesOnly(gymnasium.Env[np.ndarray, np.int64]):
+    """What SB3 needs of an env to build a DQN: its spaces. The transitions come from elsewhere."""
+
+    def __init__(self, observation_space: gymnasium.Space[Any], action_space: gymnasium.Space[Any]) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        raise RuntimeError("this DQN is fed transitions from actors; it has no env to reset")
+
+    def step(self, action: Any) -> Any:
+        raise RuntimeError("this DQN is fed transitions from actors; it has no env to step")
+
+
+class QLearner:
+    """SB3 DQN trained on transitions handed to :meth:`add`."""
+
+    def __init__(
+        self,
+        settings: DqnSettings,
+        observation_space: gymnasium.Space[Any],
+        action_space: gymnasium.Space[Any],
+        seed: int = 0,
+        log_dir: Path | None = None,
+    ) -> None:
+        self.settings = settings
+        self.model = DQN(
+            "MlpPolicy",
+            _SpacesOnly(observation_space, action_space),
+            learning_rate=settings.learning_rate,
+            buffer_size=settings.steps,
+            learning_starts=settings.learning_starts,
+            batch_size=BATCH_SIZE,
+            gamma=GAMMA,
+            train_freq=settings.train_freq,
+            target_update_interval=settings.target_update_interval,
+            exploration_fraction=settings.exploration_fraction,
+            exploration_final_eps=settings.final_epsilon,
+            seed=seed,
+            device="cpu",
+        )
+        # TensorBoard as SB3 writes it (plus a CSV), or nothing.
+        formats = ["tensorboard", "csv"] if log_dir is not None else []
+        self.logger: Logger = configure(str(log_dir) if log_dir is not None else None, formats)
+        self.model.set_logger(self.logger)
+        self.model.exploration_rate = 1.0
+        self.steps = 0
+        """Transitions added."""
+
+    @property
+    def epsilon(self) -> float:
+        return float(self.model.exploration_rate)
+
+    @property
+    def updates(self) -> int:
+        return int(self.model._n_updates)
+
+    def add(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+    ) -> None:
+        """Transitions ``obs[i] --actions[i]--> next_obs[i]`` with ``rewards[i]``, in the order they were acted."""
+        model, buffer = self.model, self.model.replay_buffer
+        assert buffer is not None
+        for i in range(len(actions)):
+            buffer.add(
+                obs[i : i + 1],
+                next_obs[i : i + 1],
+                np.asarray(actions[i : i + 1]).reshape(1, -1),
+                np.asarray(rewards[i : i + 1], np.float32),
+                np.asarray(terminated[i : i + 1], np.float32),
+                [{}],
+            )
+            self.steps += 1
+            model.num_timesteps = self.steps
+            model._current_progress_remaining = 1.0 - min(self.steps / self.settings.steps, 1.0)
+            model._on_step()
+
+    def gradient_steps_due(self) -> int:
+        """Gradient steps SB3's ``learn()`` would have run by now and this learner has not."""
+        if self.steps < self.settings.learning_starts:
+            return 0
+        return max(0, (self.steps - self.settings.learning_starts) // self.settings.train_freq - self.updates)
+
+    def train(self, most: int | None = None) -> int:
+        """Run the gradient steps due (at most ``most``); returns how many ran."""
+        n = self.gradient_steps_due()
+        if most is not None:
+            n = min(n, most)
+        if n > 0:
+            self.model.train(gradient_steps=n, batch_size=BATCH_SIZE)
+        return n
+
+    def weights(self) -> list[np.ndarray]:
+        """The online Q-network as ``[W0, b0, W1, b1, ...]`` with ``x @ W + b`` (what actors evaluate)."""
+        layers = [m for m in self.model.q_net.q_net if isinstance(m, torch.nn.Linear)]
+        out: list[np.ndarray] = []
+        for layer in layers:
+            out += [layer.weight.detach().numpy().T.copy(), layer.bias.detach().numpy().copy()]
+        return out
+
+    def greedy(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            q = self.model.q_net(torch.as_tensor(np.asarray(obs, np.float32)))
+        return q.argmax(dim=-1).numpy()
+
+    def log(self, values: dict[str, float]) -> None:
+        """Record ``values`` (TensorBoard tags) with SB3's own (loss, exploration rate) and write them out."""
+        for key, value in values.items():
+            self.logger.record(key, value)
+        self.logger.record("train/n_updates", self.updates)
+        self.logger.dump(step=self.steps)
+
+    # ---- checkpoints --------------------------------------------------------------------------------
+    def save(self, folder: Path, counters: dict[str, Any]) -> None:
+        """Write a checkpoint under ``folder`` (``latest.json`` names the complete one; older ones go)."""
+        folder.mkdir(parents=True, exist_ok=True)
+        name = f"ckpt-{self.steps:07d}"
+        target = folder / name
+        shutil.rmtree(target, ignore_errors=True)
+        target.mkdir()
+        policy = self.model.policy
+        torch.save(
+            {"policy": policy.state_dict(), "optimizer": policy.optimizer.state_dict()}, target / "weights.pt"
+        )
+        buffer = self.model.replay_buffer
+        assert buffer is not None
+        size = buffer.size()
+        np.savez(
+            target / "replay.npz",
+            observations=buffer.observations[:size],
+            next_observations=buffer.next_observations[:size],
+            actions=buffer.actions[:size],
+            rewards=buffer.rewards[:size],
+            dones=buffer.dones[:size],
+            timeouts=buffer.timeouts[:size],
+        )
+        state = {
+            "steps": self.steps,
+            "updates": self.updates,
+            "n_calls": self.model._n_calls,
+            "buffer_pos": buffer.pos,
+            "buffer_full": buffer.full,
+            "settings": asdict(self.settings),
+            "counters": counters,
+        }
+        (target / "state.json").write_text(json.dumps(state))
+        atomic_write_bytes(folder / "latest.json", json.dumps({"checkpoint": name}).encode())
+        for old in folder.glob("ckpt-*"):
+            if old.name != name:
+                shutil.rmtree(old, ignore_errors=True)
+
+    def load(self, folder: Path) -> dict[str, Any]:
+        """Restore the checkpoint ``latest.json`` names; returns the counters saved with it."""
+        name = json.loads((folder / "latest.json").read_text())["checkpoint"]
+        source = folder / name
+        state = json.loads((source / "state.json").read_text())
+        tensors = torch.load(source / "weights.pt", weights_only=True)
+        policy = self.model.policy
+        policy.load_state_dict(tensors["policy"])
+        policy.optimizer.load_state_dict(tensors["optimizer"])
+        buffer = self.model.replay_buffer
+        assert buffer is not None
+        with np.load(source / "replay.npz", allow_pickle=False) as replay:
+            size = len(replay["actions"])
+            for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+                getattr(buffer, key)[:size] = replay[key]
+        buffer.pos, buffer.full = int(state["buffer_pos"]), bool(state["buffer_full"])
+        self.steps = int(state["steps"])
+        self.model.num_timesteps = self.steps
+        self.model._n_updates = int(state["updates"])
+        self.model._n_calls = int(state["n_calls"])
+        self.model._current_progress_remaining = 1.0 - min(self.steps / self.settings.steps, 1.0)
+        self.model.exploration_rate = self.model.exploration_schedule(self.model._current_progress_remaining)
+        return dict(state["counters"])

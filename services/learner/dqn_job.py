@@ -1,0 +1,463 @@
+"""A navigation DQN job over the bus, Ape-X style (docs/protocol.md, "Learner").
+
+The job's actors (the learner shares the alive navigation actors among its running DQN jobs) act epsilon-
+greedy with the job's latest weights, every episode from the job's task scene, and stream rollout chunks.
+For each chunk the job:
+
+1. checks ``seq`` against the actor's last chunk: a gap is counted and logged, and the step before it is
+   not joined to the step after it;
+2. pairs consecutive steps of an episode into transitions (the step before a chunk's first step is kept
+   from the actor's previous chunk); a step acted with a policy more than ``max_policy_lag`` versions old
+   is dropped and counted;
+3. asks the classifier to reward the transitions' next frames in one batch (``oracle``: the true success);
+4. adds them to SB3's replay buffer and runs the gradient steps SB3's own loop would have by now.
+
+Every ``publish_every`` env steps it publishes a new weight version (with the exploration rate), every
+``checkpoint_every`` steps it checkpoints; at the budget it stops listening, and an actor plays the greedy
+policy once from the task's start: the job succeeds when that episode visits a state with the target in
+the lower third of the view (the paper's criterion).
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import gymnasium
+import numpy as np
+
+from common.client import ServiceError
+from common.codec import CodecError
+from common.domains.nav import NUM_ACTIONS, OBS_DIM
+from common.messages import (
+    AdaptRequest,
+    EvaluateReply,
+    EvaluateRequest,
+    JobRequest,
+    JobStatus,
+    ScoreRequest,
+)
+from common.records import PolicyUpdate, RolloutChunk
+from services.learner.dqn import DqnSettings, QLearner
+
+if TYPE_CHECKING:
+    from services.learner.service import LearnerService
+
+EPISODE_STEPS = 30
+EVALUATE_TIMEOUT_S = 60.0
+EVALUATE_TRIES = 3
+RECENT_EPISODES = 100  # the progress' mean reward and success rate are over this many episodes
+
+
+@dataclass
+class _Batch:
+    """Transitions of one chunk, waiting for their rewards."""
+
+    actor: str
+    obs: np.ndarray
+    actions: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    ends: np.ndarray  # the episode ended at this step (terminated or truncated)
+    episodes: np.ndarray
+    success: np.ndarray  # the true success of the next state (the oracle reward, and the progress' metric)
+    images: np.ndarray  # the next states' frames, which the classifier rewards
+
+
+class DqnJob:
+    """A navigation DQN job, driven by rollout samples and query callbacks in the service loop."""
+
+    algorithm = "dqn"
+
+    def __init__(
+        self,
+        service: LearnerService,
+        job_id: str,
+        request: JobRequest,
+        task: dict[str, Any],
+        settings: DqnSettings,
+    ) -> None:
+        self.service = service
+        self.job_id = job_id
+        self.request = request
+        self.method = str(request.reward["method"])
+        self.goal_id: str | None = request.reward.get("goal_id")
+        self.init, self.goal = task["init"], task["goal"]
+        self.settings = settings
+        self.source = f"{service.run_id}/{job_id}"
+        self.learner = QLearner(
+            settings,
+            gymnasium.spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32),
+            gymnasium.spaces.Discrete(NUM_ACTIONS),
+            seed=request.seed,
+            log_dir=service.runs_dir / "tensorboard" / job_id,
+        )
+        self.checkpoints = service.runs_dir / "checkpoints" / job_id
+        self.state = "running"
+        self.phase = "starting"  # starting -> waiting (for an actor) <-> training -> evaluating -> done
+        self.error: str | None = None
+        self.created = time.time()
+        self.started = time.monotonic()
+        self.result: dict[str, Any] | None = None
+        self.actors: list[str] = []
+        self._unsubscribe: dict[str, Callable[[], None]] = {}
+        self._last_seq: dict[str, int] = {}
+        self._carry: dict[
+            str, tuple[int, int, np.ndarray]
+        ] = {}  # actor -> (episode, step, obs) of its last step
+        self._returns: dict[
+            tuple[str, int], list[float]
+        ] = {}  # (actor, episode) -> [return, visited success]
+        self.recent: collections.deque[tuple[float, float]] = collections.deque(maxlen=RECENT_EPISODES)
+        self.counters: dict[str, int] = {
+            "version": 1,
+            "episodes": 0,
+            "chunks": 0,
+            "dropped_stale": 0,
+            "gaps": 0,
+            "foreign": 0,
+            "malformed": 0,
+            "resumed": 0,
+        }
+        self._published_at = 0
+        self._checkpointed_at = 0
+        self._train_clock: tuple[float, int] | None = None  # (monotonic, steps) when training (re)started
+        self._eval_tries = 0
+        self._scoring_steps = 0  # transitions out for their rewards (so the budget is not overshot)
+
+    # ---- life -------------------------------------------------------------------------------------
+    def start(self) -> None:
+        if (self.checkpoints / "latest.json").exists():
+            self.counters |= self.learner.load(self.checkpoints)
+            self.counters["resumed"] += 1
+            self._published_at = self._checkpointed_at = self.learner.steps
+            self.service.log.info("job %s: resumed at %d env steps", self.job_id, self.learner.steps)
+        images = self.request.reward.get("images")
+        if self.method != "oracle" and images is not None:
+            adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
+            self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
+                self._adapted
+            )
+            return
+        self._begin()
+
+    def _adapted(self, reply: Future[dict[str, Any]]) -> None:
+        try:
+            self.goal_id = str(reply.result()["goal_id"])
+        except ServiceError as exc:
+            self._fail(f"could not adapt the goal: {exc}")
+            return
+        self._begin()
+
+    def _begin(self) -> None:
+        if self.state != "running":
+            return
+        self.phase = "waiting"
+        if self.learner.steps >= self.settings.steps:
+            self._end_training()  # killed after its last checkpoint but before it ended
+            return
+        self.service.assign_actors()
+
+    def wants_actors(self) -> bool:
+        return self.state == "running" and self.phase in ("waiting", "training")
+
+    def cancel(self) -> None:
+        if self.state == "running":
+            self.state = "cancelled"
+            self._stop_listening()
+            self.service.job_ended(self)
+
+    def _fail(self, message: str) -> None:
+        if self.state == "running":
+            self.state, self.error = "failed", message
+            self._stop_listening()
+            self.service.job_ended(self)
+
+    def poll(self) -> None:
+        """Nothing on a clock: the job moves on chunks and replies."""
+
+    def actor_gone(self, instance: str) -> None:
+        """The learner reassigns actors itself (``assign_actors``); a gone actor's episode carry is dropped."""
+        self._carry.pop(instance, None)
+
+    # ---- actors -----------------------------------------------------------------------------------
+    def set_actors(self, actors: list[str]) -> None:
+        """Act and stream on exactly ``actors`` (the learner's share of the alive navigation actors)."""
+        for actor in set(self.actors) - set(actors):
+            self._unsubscribe.pop(actor)()
+            self._carry.pop(actor, None)
+            self._last_seq.pop(actor, None)
+        for actor in set(actors) - set(self.actors):
+            self._unsubscribe[actor] = self.service.subscribe(
+                self.service.keys.rollouts(actor), self._on_chunk
+            )
+        self.actors = list(actors)
+        if self.wants_actors():
+            self.phase = "training" if actors else "waiting"
+        if actors:
+            if self._train_clock is None:
+                self._train_clock = (time.monotonic(), self.learner.steps)
+            self._publish()
+
+    def _stop_listening(self) -> None:
+        for unsubscribe in self._unsubscribe.values():
+            unsubscribe()
+        self._unsubscribe.clear()
+        self.actors = []
+        self.service.assign_actors()
+
+    def _publish(self) -> None:
+        update = PolicyUpdate(
+            version=self.counters["version"],
+            domain=self.request.domain,
+            kind="mlp",
+            weights=self.learner.weights(),
+            source=self.source,
+            epsilon=self.learner.epsilon,
+            options={"init": self.init, "goal": self.goal},
+            actors=self.actors,
+        )
+        self.service.policies.put(update.encode())
+
+    # ---- experience -------------------------------------------------------------------------------
+    def _on_chunk(self, message: dict[str, Any], _key: str) -> None:
+        if self.state != "running" or self.phase != "training":
+            return
+        try:
+            chunk = RolloutChunk.from_wire(message)
+        except (CodecError, ValueError) as exc:
+            self.counters["malformed"] += 1
+            self.service.log.warning("job %s: malformed rollout chunk: %s", self.job_id, exc)
+            return
+        actor = chunk.actor
+        if actor not in self.actors:
+            return
+        last = self._last_seq.get(actor)
+        if last is not None and chunk.seq > last + 1:
+            missed = chunk.seq - last - 1
+            self.counters["gaps"] += missed
+            self._carry.pop(actor, None)
+            self.service.log.warning("job %s: %d chunk(s) from %s missing", self.job_id, missed, actor)
+        self._last_seq[actor] = chunk.seq
+        if chunk.source != self.source:  # acted before the actor took this job's policy
+            self.counters["foreign"] += len(chunk)
+            return
+        self.counters["chunks"] += 1
+        batch = self._transitions(chunk)
+        if batch is None:
+            return
+        if self.method == "oracle":
+            self._add(batch, batch.success.astype(np.float32))
+            return
+        request = ScoreRequest(goal_id=self.goal_id, images=batch.images)
+        self.service.query(self.service.keys.endpoint("classifier", "score"), request).add_done_callback(
+            lambda done: self._scored(batch, done)
+        )
+
+    def _transitions(self, chunk: RolloutChunk) -> _Batch | None:
+        """Pair the chunk's consecutive steps of one episode (and its first step with the previous chunk's
+        last); drop the pairs acted with a policy too old."""
+        oldest = self.counters["version"] - self.settings.max_policy_lag
+        prev = self._carry.get(chunk.actor)
+        before, after = [], []
+        for i in range(len(chunk)):
+            episode, step = int(chunk.episode[i]), int(chunk.step[i])
+            if prev is not None and prev[0] == episode and prev[1] + 1 == step:
+                if int(chunk.policy_version[i]) < oldest:
+                    self.counters["dropped_stale"] += 1
+                else:
+                    before.append(prev[2])
+                    after.append(i)
+            prev = (episode, step, chunk.obs[i])
+        if prev is not None:
+            self._carry[chunk.actor] = prev
+        if not after:
+            return None
+        rows = np.asarray(after)
+        room = self.settings.steps - self.learner.steps - self._scoring_steps
+        rows = rows[: max(room, 0)]
+        if len(rows) == 0:
+            return None
+        info = chunk.info.get("success")
+        success = np.zeros(len(rows), bool) if info is None else np.nan_to_num(info[rows]) > 0.5
+        self._scoring_steps += len(rows)
+        return _Batch(
+            actor=chunk.actor,
+            obs=np.stack(before[: len(rows)]).astype(np.float32),
+            actions=chunk.action[rows].astype(np.int64),
+            next_obs=chunk.obs[rows].astype(np.float32),
+            terminated=chunk.terminated[rows],
+            ends=chunk.terminated[rows] | chunk.truncated[rows],
+            episodes=chunk.episode[rows],
+            success=success,
+            images=np.ascontiguousarray(chunk.image[rows]),
+        )
+
+    def _scored(self, batch: _Batch, done: Future[dict[str, Any]]) -> None:
+        if self.state != "running":
+            return
+        try:
+            rewards = np.asarray(done.result()["rewards"], np.float32)
+        except (ServiceError, KeyError) as exc:
+            self._fail(f"the classifier could not score: {exc}")
+            return
+        self._add(batch, rewards)
+
+    def _add(self, batch: _Batch, rewards: np.ndarray) -> None:
+        self._scoring_steps -= len(batch.actions)
+        if self.state != "running" or self.phase != "training":
+            return
+        self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated)
+        for episode, reward, success, end in zip(
+            batch.episodes.tolist(),
+            rewards.tolist(),
+            batch.success.tolist(),
+            batch.ends.tolist(),
+            strict=True,
+        ):
+            totals = self._returns.setdefault((batch.actor, episode), [0.0, 0.0])
+            totals[0] += reward
+            totals[1] = max(totals[1], float(success))
+            if end:
+                self.recent.append((totals[0], totals[1]))
+                del self._returns[(batch.actor, episode)]
+                self.counters["episodes"] += 1
+        self.learner.train()
+        steps = self.learner.steps
+        if steps - self._published_at >= self.settings.publish_every:
+            self._published_at = steps
+            self.counters["version"] += 1
+            self._publish()
+            self._log()
+            self.service.publish_progress(self)
+        if steps - self._checkpointed_at >= self.settings.checkpoint_every and steps < self.settings.steps:
+            self._checkpointed_at = steps
+            self.learner.save(self.checkpoints, self.counters)
+        if steps >= self.settings.steps:
+            self.learner.save(self.checkpoints, self.counters)
+            self._end_training()
+
+    def _log(self) -> None:
+        progress = self.progress()
+        values = {
+            "time/steps_per_s": progress["steps_per_s"],
+            "bus/dropped_stale": self.counters["dropped_stale"],
+            "bus/gaps": self.counters["gaps"],
+        }
+        if self.recent:
+            values["rollout/ep_rew_mean"] = progress["mean_reward"]
+            values["rollout/success_rate"] = progress["success_rate"]
+        self.learner.log(values)
+
+    # ---- the end ----------------------------------------------------------------------------------
+    def _end_training(self) -> None:
+        self.phase = "evaluating"
+        self._stop_listening()
+        self.service.publish_progress(self)
+        self._evaluate()
+
+    def _evaluate(self) -> None:
+        """One greedy episode from the task's start on an alive navigation actor."""
+        if self.state != "running":
+            return
+        actors = self.service.actors_for(self.request.domain)
+        if not actors:
+            self.service.retry_later(self._evaluate)
+            return
+        self._eval_tries += 1
+        policy = PolicyUpdate(
+            version=self.counters["version"],
+            domain=self.request.domain,
+            kind="mlp",
+            weights=self.learner.weights(),
+            source=self.source,
+        )
+        request = EvaluateRequest(
+            policy=policy.to_wire(),
+            steps=EPISODE_STEPS,
+            init=self.init,
+            goal=self.goal,
+            seed=self.request.seed,
+        )
+        actor = actors[self._eval_tries % len(actors)]
+        key = self.service.keys.instance_endpoint("actors", actor, "evaluate")
+        self.service.query(key, request, timeout=EVALUATE_TIMEOUT_S).add_done_callback(self._evaluated)
+
+    def _evaluated(self, done: Future[dict[str, Any]]) -> None:
+        if self.state != "running":
+            return
+        try:
+            reply = EvaluateReply.from_wire(done.result())
+        except (ServiceError, ValueError) as exc:
+            if self._eval_tries < EVALUATE_TRIES:
+                self.service.log.warning(
+                    "job %s: greedy evaluation failed (%s); trying again", self.job_id, exc
+                )
+                self._evaluate()
+            else:
+                self._fail(f"the greedy evaluation failed {EVALUATE_TRIES} times: {exc}")
+            return
+        success = np.nan_to_num(reply.metrics.get("success", np.zeros((1, 1)))[0]) > 0.5
+        distance = reply.metrics.get("target_distance")
+        hit = int(np.argmax(success)) if success.any() else None
+        assert reply.images is not None
+        frames = reply.images[0]
+        elapsed = time.monotonic() - self.started
+        self.result = {
+            "success": bool(success.any()),
+            "first_success_step": hit,
+            "final_target_distance": None if distance is None else float(distance[0, -1]),
+            "min_target_distance": None if distance is None else float(np.nanmin(distance[0])),
+            "actions": np.asarray(reply.actions)[0] if reply.actions is not None else None,
+            "final_image": frames[hit if hit is not None else -1],
+            "frames": frames,
+            "env_steps": self.learner.steps,
+            "updates": self.learner.updates,
+            "training_success_rate": self.progress()["success_rate"],
+            "seconds": elapsed,
+            **{k: v for k, v in self.counters.items() if k != "version"},
+        }
+        self.state = self.phase = "done"
+        self.service.job_ended(self)
+
+    # ---- reports ----------------------------------------------------------------------------------
+    def progress(self) -> dict[str, Any]:
+        rate = 0.0
+        if self._train_clock is not None:
+            since, at = self._train_clock
+            elapsed = time.monotonic() - since
+            rate = (self.learner.steps - at) / elapsed if elapsed > 0 else 0.0
+        recent = np.asarray(self.recent) if self.recent else None
+        return {
+            "phase": self.phase,
+            "env_steps": self.learner.steps,
+            "steps": self.settings.steps,
+            "updates": self.learner.updates,
+            "version": self.counters["version"],
+            "epsilon": self.learner.epsilon,
+            "episodes": self.counters["episodes"],
+            "mean_reward": None if recent is None else float(recent[:, 0].mean()),
+            "success_rate": None if recent is None else float(recent[:, 1].mean()),
+            "steps_per_s": rate,
+            "actors": list(self.actors),
+            **{k: self.counters[k] for k in ("dropped_stale", "gaps", "foreign", "malformed", "resumed")},
+        }
+
+    def status(self, with_result: bool = True) -> JobStatus:
+        return JobStatus(
+            job_id=self.job_id,
+            name=self.request.name,
+            domain=self.request.domain,
+            algorithm=self.request.algorithm,
+            method=self.method,
+            state=self.state,
+            progress=self.progress(),
+            created=self.created,
+            elapsed_s=time.monotonic() - self.started,
+            result=self.result if with_result else None,
+            error=self.error,
+        )

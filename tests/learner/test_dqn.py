@@ -1,0 +1,146 @@
+"""Navigation DQN jobs over a real bus: actors in MuJoCo streaming to SB3's DQN in the learner service."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from common.bus import BusConfig
+from common.client import AliveWatcher, ServiceError, request
+from common.runtime import BAD_REQUEST, UNAVAILABLE
+from flo.launcher import Mesh, ServiceSpec
+from services.actors.service import ActorConfig
+from services.learner.service import LearnerConfig
+
+# The target 140 units straight ahead of the start: two steps forward put it in the lower third of the view.
+TASK: dict[str, Any] = {
+    "init": {
+        "target": {"kind": "red-ball", "pos": [0.0, 0.0]},
+        "distractors": [
+            {"kind": k, "pos": p}
+            for k, p in (
+                ("blue-cube", [200.0, 200.0]),
+                ("green-drum", [-200.0, 200.0]),
+                ("yellow-pill", [200.0, -200.0]),
+                ("blue-pillar", [-200.0, -220.0]),
+            )
+        ],
+        "agent": {"pos": [-140.0, 0.0], "yaw": 0.0},
+    },
+    "goal": {"kind": "red-ball", "pos": [0.0, 0.0]},
+}
+TINY = {"steps": 1500, "learning_starts": 200, "exploration_fraction": 0.3, "publish_every": 100}
+
+
+def _job(budget: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    return {
+        "domain": "nav",
+        "algorithm": "dqn",
+        "reward": {"method": "oracle"},
+        "task": TASK,
+        "budget": budget,
+    }
+
+
+def _status(s: zenoh.Session, bus: BusConfig, job_id: str) -> dict[str, Any]:
+    return request(s, bus.keys.endpoint("learner", "status"), {"job_id": job_id})
+
+
+def _wait(s: zenoh.Session, bus: BusConfig, job_id: str, timeout: float = 120) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while (status := _status(s, bus, job_id))["state"] == "running":
+        assert time.monotonic() < deadline, f"job still running: {status['progress']}"
+        time.sleep(0.2)
+    return status
+
+
+@pytest.fixture
+def mesh(router, tmp_path: Path) -> Iterator[tuple[BusConfig, zenoh.Session]]:
+    specs = [
+        ServiceSpec("actors", ActorConfig(domain="nav"), instance="n1"),
+        ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp_path / "jobs"))),
+    ]
+    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
+        watcher = AliveWatcher(s, m.client_bus.keys)
+        assert watcher.wait_for(["actors", "learner"], timeout=60)
+        watcher.close()
+        yield m.client_bus, s
+
+
+def test_dqn_learns_a_trivially_rewarded_goal_from_the_bus(mesh, tmp_path: Path) -> None:
+    bus, s = mesh
+    job_id = request(s, bus.keys.endpoint("learner", "jobs"), _job(TINY))["job_id"]
+    status = _wait(s, bus, job_id)
+    assert status["state"] == "done", status.get("error")
+    result, progress = status["result"], status["progress"]
+    assert result["success"], result  # the greedy policy reaches the target from the start
+    assert result["env_steps"] == TINY["steps"] and result["updates"] == (1500 - 200) // 4
+    assert progress["gaps"] == 0 and progress["malformed"] == 0
+    assert progress["version"] > 10  # weights went out while it learned
+    assert (tmp_path / "jobs" / f"{job_id}.json").exists()
+    assert list((tmp_path / "jobs" / "tensorboard" / job_id).glob("events.out.tfevents.*"))
+    assert not (tmp_path / "jobs" / "active" / f"{job_id}.job").exists()
+
+
+def test_bad_dqn_requests_are_refused_and_the_learner_keeps_serving(mesh) -> None:
+    bus, s = mesh
+    key = bus.keys.endpoint("learner", "jobs")
+    for budget in ({"steps": 0}, {"steps": 2.5}, {"epochs": 3}, {"final_epsilon": 3.0}):
+        with pytest.raises(ServiceError) as err:
+            request(s, key, _job(budget))
+        assert err.value.code == BAD_REQUEST, budget
+    with pytest.raises(ServiceError) as err:
+        request(s, key, _job(TINY) | {"domain": "rope"})
+    assert err.value.code == UNAVAILABLE
+    assert request(s, bus.keys.endpoint("learner", "list"), {})["jobs"] == []
+
+
+def test_a_sigkilled_learner_resumes_its_dqn_job_with_counters_intact(router, tmp_path: Path) -> None:
+    runs = tmp_path / "jobs"
+    env = {**os.environ, "FLO_ZENOH_CONNECT": router.listen[0]}
+    cmd = [sys.executable, "-m", "services.learner", "--runs-dir", str(runs)]
+    specs = [ServiceSpec("actors", ActorConfig(domain="nav"), instance="n1")]
+    budget = TINY | {"steps": 2000, "checkpoint_every": 400}
+    learner = subprocess.Popen(cmd, env=env)
+    try:
+        with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
+            bus = m.client_bus
+            watcher = AliveWatcher(s, bus.keys)
+            assert watcher.wait_for(["actors", "learner"], timeout=60)
+            job_id = request(s, bus.keys.endpoint("learner", "jobs"), _job(budget))["job_id"]
+            deadline = time.monotonic() + 60
+            while (before := _status(s, bus, job_id)["progress"])["env_steps"] < 900:
+                assert time.monotonic() < deadline, before
+                time.sleep(0.1)
+            learner.kill()
+            learner.wait()
+            assert (runs / "checkpoints" / job_id / "latest.json").exists()
+            learner = subprocess.Popen(cmd, env=env)
+            deadline = time.monotonic() + 60
+            while True:  # until the new learner answers
+                try:
+                    after = _status(s, bus, job_id)["progress"]
+                    break
+                except ServiceError:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.2)
+            assert after["resumed"] == 1 and after["env_steps"] >= 800, after
+            status = _wait(s, bus, job_id)
+            watcher.close()
+        assert status["state"] == "done", status.get("error")
+        result = status["result"]
+        assert result["resumed"] == 1
+        assert result["env_steps"] == 2000 and result["updates"] == (2000 - 200) // 4
+        # Episodes counted before the kill are still counted: at least those of the 800 checkpointed steps.
+        assert result["episodes"] >= 800 // 31
+    finally:
+        learner.kill()
+        learner.wait()
