@@ -153,13 +153,22 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_args(demo)
     demo.set_defaults(func=jobs.cmd_demo)
 
-    ev = sub.add_parser("eval", help="the paper's rope table: CEM with every reward on the test tasks")
+    ev = sub.add_parser(
+        "eval",
+        help="the paper's tables: rope CEM or navigation DQN with every reward on the test tasks",
+    )
     ev.add_argument("domain", choices=["rope", "nav"])
     ev.add_argument("--data", help="dataset (default data/<domain>); its test split is used")
     ev.add_argument("--methods", default="flo,pixel,ae,oracle", help="rewards to compare")
     ev.add_argument("--tasks", type=int, help="only the first N test tasks")
-    ev.add_argument("--quick", action="store_true", help="5 tasks and a small CEM budget")
-    ev.add_argument("--seed", type=int, default=0, help="goal-image choice and CEM seed")
+    ev.add_argument(
+        "--quick",
+        action="store_true",
+        help="rope: 5 tasks and a small CEM budget; nav: 1 trial of 20K env steps per task and method",
+    )
+    ev.add_argument("--trials", type=int, help="nav: DQN runs per task and method (default 5)")
+    ev.add_argument("--steps", type=int, help="nav: env steps per DQN run (default 50,000)")
+    ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
     add_bus_args(ev)
     ev.set_defaults(func=jobs.cmd_eval)

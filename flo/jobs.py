@@ -1,7 +1,7 @@
-"""``flo eval rope`` and ``flo demo``: the rope experiment on a mesh of service processes.
+"""``flo eval rope``, ``flo eval nav`` and ``flo demo``: the experiments on a mesh of service processes.
 
-Both start (unless ``--connect`` names a running router) an embedded router, the classifier, two rope actors
-and the learner, each its own process, then drive them over the bus like any client.
+Each starts (unless ``--connect`` names a running router) an embedded router, the classifier, two actors of
+the domain and the learner, each its own process, then drives them over the bus like any client.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from common.client import AliveWatcher
 from common.keys import Keys
 from flo.launcher import Mesh, ServiceSpec
 
-ROPE_SERVICES = ["classifier", "actors", "actors", "learner"]
+MESH_SERVICES = ["classifier", "actors", "actors", "learner"]
 DEMO_COUNTS = {
     "train_tasks": 1,
     "val_tasks": 1,
@@ -34,12 +34,13 @@ DEMO_COUNTS = {
 }
 DEMO_SEED = 2026  # test tasks made with a seed that no shipped classifier was trained or validated on
 DEMO_BUDGET = {"iterations": 4, "population": 64, "elites": 8, "horizon": 3}
+NAV_QUICK_STEPS = 20_000  # env steps per DQN trial in `flo eval nav --quick` (the paper's: 50K)
 
 
 @contextlib.contextmanager
-def rope_mesh(args: argparse.Namespace) -> Iterator[tuple[zenoh.Session, Keys]]:
-    """A session on a mesh with a classifier, rope actors and a learner: the one at ``--connect``, or one
-    started here as processes."""
+def domain_mesh(args: argparse.Namespace, domain: str = "rope") -> Iterator[tuple[zenoh.Session, Keys]]:
+    """A session on a mesh with a classifier, two actors of ``domain`` and a learner: the one at
+    ``--connect``, or one started here as processes."""
     from services.actors.service import ActorConfig
 
     bus = bus_config_from(args)
@@ -48,17 +49,21 @@ def rope_mesh(args: argparse.Namespace) -> Iterator[tuple[zenoh.Session, Keys]]:
             yield session, bus.keys
         return
     endpoint = free_tcp_endpoint()
+    stream = domain == "nav"  # DQN learns from streamed episodes; CEM only asks for evaluations
     specs = [
         ServiceSpec("classifier"),
-        ServiceSpec("actors", ActorConfig(domain="rope", stream=False)),
-        ServiceSpec("actors", ActorConfig(domain="rope", stream=False)),
+        ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
+        ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
         ServiceSpec("learner"),
     ]
-    print(f"starting a mesh on {endpoint}: classifier, 2 rope actors, learner (one process each)", flush=True)
+    print(
+        f"starting a mesh on {endpoint}: classifier, 2 {domain} actors, learner (one process each)",
+        flush=True,
+    )
     with Mesh(specs, listen=(endpoint,), procs=True) as mesh, open_session(mesh.client_bus) as session:
         watcher = AliveWatcher(session, mesh.client_bus.keys)
         started = time.monotonic()
-        if not watcher.wait_for(ROPE_SERVICES, timeout=120):
+        if not watcher.wait_for(MESH_SERVICES, timeout=120):
             raise RuntimeError(f"services did not come alive: alive {sorted(watcher.alive)}")
         watcher.close()
         print(f"all alive in {time.monotonic() - started:.1f} s", flush=True)
@@ -78,9 +83,8 @@ def _methods(text: str) -> tuple[str, ...]:
 def cmd_eval(args: argparse.Namespace) -> int:
     from services.learner.evaluate import RopeEval, format_table, run_rope_eval
 
-    if args.domain != "rope":
-        print(f"flo eval: {args.domain} is not available yet; rope is", file=sys.stderr)
-        return 2
+    if args.domain == "nav":
+        return _eval_nav(args)
     spec = RopeEval(
         data=Path(args.data or "data/rope"),
         out=Path(args.out),
@@ -89,10 +93,30 @@ def cmd_eval(args: argparse.Namespace) -> int:
         budget=DEMO_BUDGET if args.quick else None,
         seed=args.seed,
     )
-    with rope_mesh(args) as (session, keys):
+    with domain_mesh(args, "rope") as (session, keys):
         table = run_rope_eval(session, keys, spec)
     print(format_table(table))
     print(f"results: {spec.results_path} (and .md, .png beside it)")
+    return 0
+
+
+def _eval_nav(args: argparse.Namespace) -> int:
+    from services.learner.evaluate_nav import NavEval, format_table, run_nav_eval
+
+    steps = args.steps or (NAV_QUICK_STEPS if args.quick else None)
+    spec = NavEval(
+        data=Path(args.data or "data/nav"),
+        out=Path(args.out),
+        methods=_methods(args.methods),
+        tasks=args.tasks,
+        trials=args.trials or (1 if args.quick else 5),
+        budget={"steps": steps} if steps else None,
+        seed=args.seed,
+    )
+    with domain_mesh(args, "nav") as (session, keys):
+        table = run_nav_eval(session, keys, spec)
+    print(format_table(table))
+    print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")
     return 0
 
 
@@ -112,7 +136,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         )
         if spec.results_path.exists():
             spec.results_path.unlink()  # the demo's tasks are new every time: nothing to resume
-        with rope_mesh(args) as (session, keys):
+        with domain_mesh(args, "rope") as (session, keys):
             table = run_rope_eval(session, keys, spec)
     print(format_table(table))
     print(

@@ -50,7 +50,11 @@ if TYPE_CHECKING:
 EPISODE_STEPS = 30
 EVALUATE_TIMEOUT_S = 60.0
 EVALUATE_TRIES = 3
+SCORE_TRIES = 3
 RECENT_EPISODES = 100  # the progress' mean reward and success rate are over this many episodes
+MAX_SCORING = 2
+"""Chunks out for their rewards at once; beyond that the learner takes no more chunks, so the actors wait
+(BLOCK back-pressure) instead of the job falling behind on SGD with experience piling up."""
 
 
 @dataclass
@@ -66,6 +70,7 @@ class _Batch:
     episodes: np.ndarray
     success: np.ndarray  # the true success of the next state (the oracle reward, and the progress' metric)
     images: np.ndarray  # the next states' frames, which the classifier rewards
+    tries: int = 0
 
 
 class DqnJob:
@@ -128,6 +133,7 @@ class DqnJob:
         self._train_clock: tuple[float, int] | None = None  # (monotonic, steps) when training (re)started
         self._eval_tries = 0
         self._scoring_steps = 0  # transitions out for their rewards (so the budget is not overshot)
+        self._scoring_batches = 0
 
     # ---- life -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -161,6 +167,9 @@ class DqnJob:
             self._end_training()  # killed after its last checkpoint but before it ended
             return
         self.service.assign_actors()
+
+    def accepts_chunks(self) -> bool:
+        return self.state != "running" or self._scoring_batches < MAX_SCORING
 
     def wants_actors(self) -> bool:
         return self.state == "running" and self.phase in ("waiting", "training")
@@ -253,6 +262,10 @@ class DqnJob:
         if self.method == "oracle":
             self._add(batch, batch.success.astype(np.float32))
             return
+        self._score(batch)
+
+    def _score(self, batch: _Batch) -> None:
+        batch.tries += 1
         request = ScoreRequest(goal_id=self.goal_id, images=batch.images)
         self.service.query(self.service.keys.endpoint("classifier", "score"), request).add_done_callback(
             lambda done: self._scored(batch, done)
@@ -285,6 +298,7 @@ class DqnJob:
         info = chunk.info.get("success")
         success = np.zeros(len(rows), bool) if info is None else np.nan_to_num(info[rows]) > 0.5
         self._scoring_steps += len(rows)
+        self._scoring_batches += 1
         return _Batch(
             actor=chunk.actor,
             obs=np.stack(before[: len(rows)]).astype(np.float32),
@@ -303,12 +317,17 @@ class DqnJob:
         try:
             rewards = np.asarray(done.result()["rewards"], np.float32)
         except (ServiceError, KeyError) as exc:
-            self._fail(f"the classifier could not score: {exc}")
+            if batch.tries < SCORE_TRIES:
+                self.service.log.warning("job %s: scoring failed (%s); asking again", self.job_id, exc)
+                self._score(batch)
+            else:
+                self._fail(f"the classifier could not score, {SCORE_TRIES} times: {exc}")
             return
         self._add(batch, rewards)
 
     def _add(self, batch: _Batch, rewards: np.ndarray) -> None:
         self._scoring_steps -= len(batch.actions)
+        self._scoring_batches -= 1
         if self.state != "running" or self.phase != "training":
             return
         self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated)

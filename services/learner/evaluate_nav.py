@@ -1,0 +1,285 @@
+"""``flo eval nav``: the paper's navigation success rates (Sec. 5.3), every reward on the same test tasks.
+
+For each test task, method and trial, the goal is adapted from 5 of the task's positives (``flo``, ``pixel``,
+``ae``; the ``oracle`` takes the true success as a sparse reward, a row the paper did not have), and a DQN job
+learns from scratch with its own seed (the trial's), every episode starting from the task's stored start
+pose. A trial succeeds when the learned greedy policy, played once from that start, visits a state with the
+target in the lower third of the view. Trials are kept in ``<out>/nav-seed<S>.json`` as they finish, so a
+rerun skips what is done; the Markdown table, a PNG (goal images, start, each method's first successful or
+last greedy frame) and an MP4 per method (the greedy episodes of trial 0) go beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.client import ServiceError, request
+from common.dataset import Dataset, Task
+from common.files import atomic_path, atomic_write_bytes
+from common.keys import Keys
+from common.runtime import UNAVAILABLE
+from services.learner.evaluate import K_SHOT, _goal_images
+from services.learner.video import write_mp4
+
+METHODS = ("flo", "pixel", "ae", "oracle")
+PAPER = {"pixel": 0.330, "ae": 0.440, "flo": 0.778}
+"""The paper's Fig. 5: success rate over its 9 test tasks x 5 trials (judged by a person)."""
+NOOP = 3
+
+
+@dataclass(frozen=True)
+class NavEval:
+    data: Path
+    out: Path
+    methods: tuple[str, ...] = METHODS
+    tasks: int | None = None
+    """The first N test tasks (None: all)."""
+    trials: int = 5
+    budget: dict[str, Any] | None = None
+    """DQN budget for every job (None: the learner's defaults, 50K env steps)."""
+    seed: int = 0
+    """Goal-image choice; trial t runs with seed ``seed + t``."""
+    concurrent: int = 2
+    """Jobs in flight at once (the learner shares the navigation actors among them)."""
+    timeout_s: float = 6 * 3600.0
+
+    @property
+    def results_path(self) -> Path:
+        return self.out / f"nav-seed{self.seed}.json"
+
+
+def _start_image(session: zenoh.Session, keys: Keys, task: Task) -> np.ndarray:
+    reply = request(
+        session,
+        keys.endpoint("actors", "evaluate"),
+        {"domain": "nav", "actions": np.full((1, 1), NOOP, np.int64), "init": task.init, "goal": task.goal},
+        timeout=60,
+    )
+    return np.asarray(reply["images"][0, 0])
+
+
+def _status(session: zenoh.Session, keys: Keys, job_id: str, tries: int = 5) -> dict[str, Any]:
+    """A job's status; a busy learner that misses one status timeout does not end hours of evaluation."""
+    for attempt in range(tries):
+        try:
+            return request(session, keys.endpoint("learner", "status"), {"job_id": job_id}, timeout=30)
+        except ServiceError as exc:
+            if exc.code != UNAVAILABLE or attempt == tries - 1:
+                raise
+            time.sleep(2.0)
+    raise AssertionError("unreachable")
+
+
+def _adapt(
+    session: zenoh.Session, keys: Keys, ds: Dataset, task: Task, method: str, spec: NavEval, start: np.ndarray
+) -> tuple[dict[str, Any], float]:
+    """The job's reward and whether the task's start already fires the goal (NaN for the oracle)."""
+    if method == "oracle":
+        return {"method": "oracle"}, float("nan")
+    goal = request(
+        session,
+        keys.endpoint("classifier", "adapt"),
+        {
+            "domain": "nav",
+            "method": method,
+            "images": _goal_images(ds, task, spec.seed),
+            "name": task.task_id,
+        },
+        timeout=60,
+    )
+    score = request(
+        session, keys.endpoint("classifier", "score"), {"goal_id": goal["goal_id"], "images": start[None]}
+    )
+    return {"method": method, "goal_id": goal["goal_id"]}, float(score["rewards"][0] > 0)
+
+
+def run_nav_eval(
+    session: zenoh.Session, keys: Keys, spec: NavEval, say: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Run (or finish) the evaluation on a mesh with a classifier, navigation actors and a learner."""
+    ds = Dataset.open(spec.data)
+    if ds.domain != "nav":
+        raise ValueError(f"{spec.data} is a {ds.domain} dataset, not nav")
+    tasks = ds.tasks("test")[: spec.tasks]
+    state: dict[str, Any] = {"dataset": ds.version, "seed": spec.seed, "budget": spec.budget, "runs": {}}
+    if spec.results_path.is_file():
+        state = json.loads(spec.results_path.read_text())
+        say(f"resuming: {len(state['runs'])} trials already in {spec.results_path}")
+    runs: dict[str, Any] = state["runs"]
+    todo = [
+        (t, m, trial)
+        for trial in range(spec.trials)
+        for t in tasks
+        for m in spec.methods
+        if f"{t.task_id}/{m}/{trial}" not in runs
+    ]
+    total = len(tasks) * len(spec.methods) * spec.trials
+    starts: dict[str, np.ndarray] = {}
+    rewards: dict[tuple[str, str], tuple[dict[str, Any], float]] = {}  # one goal per task and method
+    finals: dict[str, dict[str, np.ndarray]] = {}
+    episodes: dict[str, list[np.ndarray]] = {}  # method -> greedy episodes of trial 0
+    running: dict[str, tuple[Task, str, int]] = {}
+    started = time.monotonic()
+    while todo or running:
+        while todo and len(running) < spec.concurrent:
+            task, method, trial = todo.pop(0)
+            if task.task_id not in starts:
+                starts[task.task_id] = _start_image(session, keys, task)
+            if (task.task_id, method) not in rewards:
+                try:
+                    rewards[task.task_id, method] = _adapt(
+                        session, keys, ds, task, method, spec, starts[task.task_id]
+                    )
+                except (
+                    ServiceError
+                ) as exc:  # e.g. no autoencoder checkpoint for this domain: reported, not fatal
+                    say(f"{task.task_id} {method}: cannot adapt the goal ({exc}); its trials fail")
+                    runs[f"{task.task_id}/{method}/{trial}"] = {"state": "failed", "error": str(exc)}
+                    continue
+            job = {
+                "domain": "nav",
+                "algorithm": "dqn",
+                "reward": rewards[task.task_id, method][0],
+                "task": {"init": task.init, "goal": task.goal},
+                "seed": spec.seed + trial,
+                "name": f"{task.task_id}/{method}/{trial}",
+            }
+            if spec.budget:
+                job["budget"] = spec.budget
+            try:
+                job_id = request(session, keys.endpoint("learner", "jobs"), job)["job_id"]
+            except ServiceError as exc:
+                raise RuntimeError(f"the learner refused the job for {job['name']}: {exc}") from exc
+            running[job_id] = (task, method, trial)
+        time.sleep(1.0)
+        for job_id, (task, method, trial) in list(running.items()):
+            status = _status(session, keys, job_id)
+            if status["state"] == "running":
+                continue
+            del running[job_id]
+            progress = status["progress"]
+            record: dict[str, Any] = {
+                "state": status["state"],
+                "start_fires": rewards[task.task_id, method][1],
+                **{k: progress[k] for k in ("dropped_stale", "gaps", "steps_per_s")},
+            }
+            if status["state"] == "done":
+                result = status["result"]
+                record |= {
+                    k: result[k]
+                    for k in ("success", "first_success_step", "min_target_distance", "training_success_rate")
+                }
+                record |= {"seconds": result["seconds"], "env_steps": result["env_steps"]}
+                if trial == 0:
+                    finals.setdefault(task.task_id, {})[method] = np.asarray(result["final_image"])
+                    episodes.setdefault(method, []).append(np.asarray(result["frames"]))
+            else:
+                record["error"] = status.get("error")
+            runs[f"{task.task_id}/{method}/{trial}"] = record
+            with atomic_path(spec.results_path) as tmp:
+                tmp.write_text(json.dumps(state, indent=1))
+            say(
+                f"[{len(runs)}/{total}] {task.task_id} {method} trial {trial}: {record['state']}"
+                + (f", success {record['success']}" if "success" in record else "")
+                + f"  ({time.monotonic() - started:.0f} s)"
+            )
+        if time.monotonic() - started > spec.timeout_s:
+            raise TimeoutError(f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}")
+    table = summarise(runs, tasks, spec.methods, spec.trials)
+    atomic_write_bytes(spec.out / f"nav-seed{spec.seed}.md", format_table(table).encode())
+    if finals:
+        _figure(ds, tasks, spec, starts, finals, spec.out / f"nav-seed{spec.seed}.png")
+    for method, frames in episodes.items():
+        write_mp4(spec.out / f"nav-seed{spec.seed}-{method}.mp4", frames)
+    return table
+
+
+def summarise(
+    runs: dict[str, Any], tasks: Sequence[Task], methods: Sequence[str], trials: int
+) -> dict[str, Any]:
+    rows: dict[str, Any] = {}
+    for method in methods:
+        recs = [runs.get(f"{t.task_id}/{method}/{k}") for t in tasks for k in range(trials)]
+        done = [r for r in recs if r and r["state"] == "done"]
+        fires = [r["start_fires"] for r in done if not np.isnan(r["start_fires"])]
+        rows[method] = {
+            "trials": len(recs),
+            "done": len(done),
+            "failed": sum(1 for r in recs if r and r["state"] != "done"),
+            "success_rate": float(np.mean([r["success"] for r in done])) if done else None,
+            "tasks_solved": sum(
+                any((r := runs.get(f"{t.task_id}/{method}/{k}")) and r.get("success") for k in range(trials))
+                for t in tasks
+            ),
+            "start_fires": float(np.mean(fires)) if fires else None,
+            "steps_per_s": float(np.median([r["steps_per_s"] for r in done])) if done else None,
+            "dropped_stale": sum(r["dropped_stale"] for r in done),
+            "gaps": sum(r["gaps"] for r in done),
+            "paper": PAPER.get(method),
+        }
+    return {"tasks": len(tasks), "methods": rows}
+
+
+def format_table(table: dict[str, Any]) -> str:
+    def pct(value: float | None) -> str:
+        return "—" if value is None else f"{value:.1%}"
+
+    lines = [
+        f"{table['tasks']} test tasks; success: the greedy policy visits the target in the lower third of the view",
+        "",
+        "| method | success rate | tasks solved (any trial) | start fires | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for method, r in table["methods"].items():
+        rate = "—" if r["steps_per_s"] is None else f"{r['steps_per_s']:.0f}"
+        lines.append(
+            f"| {method} | {pct(r['success_rate'])} | {r['tasks_solved']}/{table['tasks']} | "
+            f"{pct(r['start_fires'])} | {r['done']}/{r['trials']} | {rate} | {r['dropped_stale']} | {r['gaps']} | "
+            f"{pct(r['paper'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _figure(
+    ds: Dataset,
+    tasks: Sequence[Task],
+    spec: NavEval,
+    starts: dict[str, np.ndarray],
+    finals: dict[str, dict[str, np.ndarray]],
+    path: Path,
+) -> None:
+    """Rows: tasks; columns: the 5 goal images, the start, then each method's greedy frame (trial 0)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [t for t in tasks if t.task_id in finals and t.task_id in starts]
+    if not shown:
+        return
+    cols = K_SHOT + 1 + len(spec.methods)
+    fig, axes = plt.subplots(len(shown), cols, figsize=(1.2 * cols, 1.3 * len(shown)), squeeze=False)
+    for row, task in zip(axes, shown, strict=True):
+        for i, image in enumerate(_goal_images(ds, task, spec.seed)):
+            row[i].imshow(image)
+            row[i].set_title("goal" if i == 0 else "", fontsize=7)
+        row[K_SHOT].imshow(starts[task.task_id])
+        row[K_SHOT].set_title("start", fontsize=7)
+        for j, method in enumerate(spec.methods):
+            if method in finals[task.task_id]:
+                row[K_SHOT + 1 + j].imshow(finals[task.task_id][method])
+            row[K_SHOT + 1 + j].set_title(method, fontsize=7)
+        for ax in row:
+            ax.axis("off")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=80)
+    plt.close(fig)
