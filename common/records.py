@@ -260,8 +260,11 @@ class PolicyUpdate(Record):
 
     A learner job's update also carries how to act with it: ``epsilon`` (the exploration schedule's value
     at this version: a random action with that probability), ``options`` (the env's ``reset`` options: the
-    job's scene, where every episode starts) and ``actors`` (the instances it is meant for; empty: every
-    actor of the domain)."""
+    job's scene, where every episode starts), ``actors`` (the instances it is meant for; empty: every
+    actor of the domain) and ``step_limits`` (per instance: it acts until it has taken that many steps under
+    this ``source``, then waits for a newer update; absent: no limit). The limits are the learner's flow
+    control: it sets them a window ahead of the steps it has received from each actor, so actors never run
+    further ahead of its training than that, and nothing has to block on the bus for it."""
 
     type_name: ClassVar[str] = "policy_update"
     version: int
@@ -274,10 +277,13 @@ class PolicyUpdate(Record):
     epsilon: float = 0.0
     options: dict[str, Any] = field(default_factory=dict)
     actors: list[str] = field(default_factory=list)
+    step_limits: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.epsilon <= 1.0:
             raise codec.CodecError(f"{self.type_name}.epsilon must be in [0, 1], got {self.epsilon}")
+        if not all(isinstance(v, int) and v >= 0 for v in self.step_limits.values()):
+            raise codec.CodecError(f"{self.type_name}.step_limits must map instances to ints >= 0")
 
     def for_actor(self, instance: str, domain: str) -> bool:
         """Whether the actor ``instance`` of ``domain`` should act with this update."""

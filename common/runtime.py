@@ -204,13 +204,6 @@ class Service(Generic[ConfigT]):
         """Periodic work between messages; return True when there is more to do right away."""
         return False
 
-    def accepts_samples(self) -> bool:
-        """Whether the loop should take stream samples now. While False they wait in the inbox, and once it
-        is full the publishers' BLOCK congestion control slows them down: back-pressure for a service whose
-        samples start work that finishes later (a learner waiting for rewards), which the inbox alone would
-        not give."""
-        return True
-
     def finish(self) -> None:
         """Publish what is still buffered: runs on stop, while publishers are still declared."""
 
@@ -434,7 +427,7 @@ class Service(Generic[ConfigT]):
         self._run_completions()
         self._answer_requests()
         deadline = time.monotonic() + SAMPLE_SLICE_S
-        while not self._samples.empty() and not self.stop.is_set() and self.accepts_samples():
+        while not self._samples.empty() and not self.stop.is_set():
             endpoint, sample = self._samples.get_nowait()
             self._handle_sample(endpoint, sample)
             # Requests that came meanwhile go before the next sample.
@@ -444,8 +437,7 @@ class Service(Generic[ConfigT]):
                 break
 
     def _idle(self) -> bool:
-        samples_wait = self._samples.empty() or not self.accepts_samples()
-        return self._requests.empty() and samples_wait and self._completions.empty()
+        return self._requests.empty() and self._samples.empty() and self._completions.empty()
 
     def _run_completions(self) -> None:
         # Only those queued now, with requests answered between them: completions that start more queries

@@ -10,7 +10,9 @@ Per instance:
 - ``flo/policy``: :class:`~common.records.PolicyUpdate` s meant for this actor (its domain, and its instance
   when the update names actors) replace the acting policy when newer than it (or from a new source: another
   learner job or run); every step reports the version it was acted with (version 0 is uniform random
-  actions) and every chunk the update's source. An update's ``epsilon`` makes acting epsilon-greedy; a new
+  actions) and every chunk the update's source. An update's ``epsilon`` makes acting epsilon-greedy, its
+  ``step_limits`` cap the steps this actor takes under its source (the actor idles, its last steps sent,
+  until a newer update raises the limit); a new
   source's ``options`` become the scene every episode starts from (a learner job's task), and the episodes
   under way end there, so no chunk mixes two sources. At start the actor asks the learner for its current
   policy, so one that joins late does not act randomly by mistake.
@@ -86,6 +88,7 @@ class Policy:
         self.version = 0
         self.source = ""
         self.epsilon = 0.0
+        self.step_limit: int | None = None  # of steps under this source (None: no limit)
         self.layers: list[tuple[np.ndarray, np.ndarray]] = []
 
     def update(self, update: PolicyUpdate) -> None:
@@ -143,6 +146,7 @@ class ActorService(Service[ActorConfig]):
             slot.env.action_space.seed(int(self.rng.integers(1 << 31)))
         self.seq = 0
         self.scene: dict[str, Any] | None = None  # reset options of every episode (a learner job's task)
+        self.source_steps = 0  # steps taken under the policy's source (its update may limit them)
         self.pending = ChunkBuilder(self.instance, cfg.domain, cfg.chunk_steps)
         self.episodes = 0
         self.next_slot = 0
@@ -176,11 +180,17 @@ class ActorService(Service[ActorConfig]):
     def poll(self) -> bool:
         if self._chunk_due():
             self._flush()  # also when the last step was long ago (an evaluation ran in between)
-        if not self.config.stream or not self.listened.is_set():
+        limit = self.policy.step_limit
+        if (
+            not self.config.stream
+            or not self.listened.is_set()
+            or (limit is not None and self.source_steps >= limit)
+        ):
             self._flush()
             return False
         slot = self.slots[self.next_slot]
         self.next_slot = (self.next_slot + 1) % len(self.slots)
+        self.source_steps += 1
         if slot.needs_reset:
             slot.episode = self.episodes
             self.episodes += 1
@@ -243,7 +253,9 @@ class ActorService(Service[ActorConfig]):
             if new_source:
                 self._flush()  # the steps so far belong to the old source
             self.policy.update(update)
+            self.policy.step_limit = update.step_limits.get(self.instance)
             if new_source:
+                self.source_steps = 0
                 self.scene = update.options or None
                 for slot in self.slots:
                     slot.needs_reset = True

@@ -52,9 +52,12 @@ EVALUATE_TIMEOUT_S = 60.0
 EVALUATE_TRIES = 3
 SCORE_TRIES = 3
 RECENT_EPISODES = 100  # the progress' mean reward and success rate are over this many episodes
-MAX_SCORING = 2
-"""Chunks out for their rewards at once; beyond that the learner takes no more chunks, so the actors wait
-(BLOCK back-pressure) instead of the job falling behind on SGD with experience piling up."""
+WINDOW_VERSIONS = 2
+"""Flow control: each update lets the job's actors run, together, this many ``publish_every`` of steps
+beyond what the job has received from them, so experience is at most about two versions old when it
+arrives. (Not blocking on the bus instead: a learner that stops reading stalls the router's links, its
+reward replies included.)"""
+STALL_S = 5.0  # no experience for this long while training: publish again (a lost update, a gone actor)
 
 
 @dataclass
@@ -119,7 +122,7 @@ class DqnJob:
         ] = {}  # (actor, episode) -> [return, visited success]
         self.recent: collections.deque[tuple[float, float]] = collections.deque(maxlen=RECENT_EPISODES)
         self.counters: dict[str, int] = {
-            "version": 1,
+            "version": 0,  # the last published
             "episodes": 0,
             "chunks": 0,
             "dropped_stale": 0,
@@ -127,13 +130,15 @@ class DqnJob:
             "foreign": 0,
             "malformed": 0,
             "resumed": 0,
+            "stalls": 0,
         }
         self._published_at = 0
         self._checkpointed_at = 0
         self._train_clock: tuple[float, int] | None = None  # (monotonic, steps) when training (re)started
         self._eval_tries = 0
         self._scoring_steps = 0  # transitions out for their rewards (so the budget is not overshot)
-        self._scoring_batches = 0
+        self._last_data = time.monotonic()
+        self._received: dict[str, int] = {}  # steps received from each actor under this job's source
 
     # ---- life -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -168,9 +173,6 @@ class DqnJob:
             return
         self.service.assign_actors()
 
-    def accepts_chunks(self) -> bool:
-        return self.state != "running" or self._scoring_batches < MAX_SCORING
-
     def wants_actors(self) -> bool:
         return self.state == "running" and self.phase in ("waiting", "training")
 
@@ -187,7 +189,13 @@ class DqnJob:
             self.service.job_ended(self)
 
     def poll(self) -> None:
-        """Nothing on a clock: the job moves on chunks and replies."""
+        """The job moves on chunks and replies; on a clock only when they stop coming."""
+        if self.phase == "training" and self.actors and time.monotonic() - self._last_data > STALL_S:
+            self.service.log.warning(
+                "job %s: no experience for %.0f s; publishing again", self.job_id, STALL_S
+            )
+            self.counters["stalls"] += 1
+            self._publish()
 
     def actor_gone(self, instance: str) -> None:
         """The learner reassigns actors itself (``assign_actors``); a gone actor's episode carry is dropped."""
@@ -200,6 +208,7 @@ class DqnJob:
             self._unsubscribe.pop(actor)()
             self._carry.pop(actor, None)
             self._last_seq.pop(actor, None)
+            self._received.pop(actor, None)
         for actor in set(actors) - set(self.actors):
             self._unsubscribe[actor] = self.service.subscribe(
                 self.service.keys.rollouts(actor), self._on_chunk
@@ -220,6 +229,11 @@ class DqnJob:
         self.service.assign_actors()
 
     def _publish(self) -> None:
+        """A new version: the current weights and exploration rate, and each actor's step limit moved on."""
+        self.counters["version"] += 1
+        self._last_data = time.monotonic()
+        window = -(-WINDOW_VERSIONS * self.settings.publish_every // max(1, len(self.actors)))
+        limits = {actor: self._received.get(actor, 0) + window for actor in self.actors}
         update = PolicyUpdate(
             version=self.counters["version"],
             domain=self.request.domain,
@@ -229,6 +243,7 @@ class DqnJob:
             epsilon=self.learner.epsilon,
             options={"init": self.init, "goal": self.goal},
             actors=self.actors,
+            step_limits=limits,
         )
         self.service.policies.put(update.encode())
 
@@ -256,6 +271,8 @@ class DqnJob:
             self.counters["foreign"] += len(chunk)
             return
         self.counters["chunks"] += 1
+        self._received[actor] = self._received.get(actor, 0) + len(chunk)
+        self._last_data = time.monotonic()
         batch = self._transitions(chunk)
         if batch is None:
             return
@@ -298,7 +315,6 @@ class DqnJob:
         info = chunk.info.get("success")
         success = np.zeros(len(rows), bool) if info is None else np.nan_to_num(info[rows]) > 0.5
         self._scoring_steps += len(rows)
-        self._scoring_batches += 1
         return _Batch(
             actor=chunk.actor,
             obs=np.stack(before[: len(rows)]).astype(np.float32),
@@ -327,7 +343,6 @@ class DqnJob:
 
     def _add(self, batch: _Batch, rewards: np.ndarray) -> None:
         self._scoring_steps -= len(batch.actions)
-        self._scoring_batches -= 1
         if self.state != "running" or self.phase != "training":
             return
         self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated)
@@ -349,7 +364,6 @@ class DqnJob:
         steps = self.learner.steps
         if steps - self._published_at >= self.settings.publish_every:
             self._published_at = steps
-            self.counters["version"] += 1
             self._publish()
             self._log()
             self.service.publish_progress(self)
@@ -463,7 +477,10 @@ class DqnJob:
             "success_rate": None if recent is None else float(recent[:, 1].mean()),
             "steps_per_s": rate,
             "actors": list(self.actors),
-            **{k: self.counters[k] for k in ("dropped_stale", "gaps", "foreign", "malformed", "resumed")},
+            **{
+                k: self.counters[k]
+                for k in ("dropped_stale", "gaps", "foreign", "malformed", "resumed", "stalls")
+            },
         }
 
     def status(self, with_result: bool = True) -> JobStatus:

@@ -400,10 +400,6 @@ class LearnerService(Service[LearnerConfig]):
             if shares[job.job_id] != job.actors:
                 job.set_actors(shares[job.job_id])
 
-    def accepts_samples(self) -> bool:
-        # Rollout chunks wait (and their actors slow down) while a DQN job has its rewards still to come.
-        return all(job.accepts_chunks() for job in self.jobs.values() if isinstance(job, DqnJob))
-
     def retry_later(self, action: Any, delay_s: float = RETRY_S) -> None:
         """Call ``action()`` in the loop after ``delay_s``."""
         self._later.append((time.monotonic() + delay_s, action))
