@@ -8,7 +8,15 @@ import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-MODULES = ["bus", "envs", "actors", "classifier", "learner", "metatrain"]  # metatrain takes up to 20 min
+MODULES = [
+    "bus",
+    "envs",
+    "actors",
+    "classifier",
+    "learner",
+    "dqn",
+    "metatrain",
+]  # metatrain takes up to 20 min
 
 
 def main(argv: list[str]) -> int:

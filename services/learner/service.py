@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import zenoh
 
 from common.client import ServiceError
@@ -77,7 +78,13 @@ RETRY_S = 1.0  # how soon a share with no actor to run it is tried again
 class LearnerConfig:
     """Learner service settings."""
 
-    runs_dir: str = field(default="runs/learner", metadata={"help": "where finished jobs are written"})
+    runs_dir: str = field(
+        default="runs/learner",
+        metadata={"help": "where jobs are kept: results, active requests, DQN checkpoints, TensorBoard logs"},
+    )
+    num_threads: int = field(
+        default=1, metadata={"help": "torch threads (SGD on a small Q-network gains nothing from more)"}
+    )
 
 
 @dataclass
@@ -328,6 +335,7 @@ class LearnerService(Service[LearnerConfig]):
     Config = LearnerConfig
 
     def setup(self) -> None:
+        torch.set_num_threads(max(1, self.config.num_threads))
         self.run_id = uuid.uuid4().hex[:8]  # this start of the learner: the policy source of its jobs
         self.jobs: dict[str, CemJob | DqnJob] = {}
         self._later: list[tuple[float, Any]] = []

@@ -1,0 +1,143 @@
+"""Navigation DQN with a FLO reward: over the bus against the same DQN in one process.
+
+- In-process baseline: SB3's ``DQN.learn()`` on the navigation env wrapped in ``FloReward`` with an
+  in-process ``FloMetric`` (the shipped nav checkpoint), so every step renders, scores its frame and trains
+  in one Python process.
+- Over the bus: one DQN job on a mesh of processes (classifier, 2 nav actors, learner), the same settings.
+
+Both run ``BENCH_DQN_STEPS`` env steps (default 50,000, the paper's run) from the first nav test task of a
+small dataset made here. Printed: env steps/s of each (the job's from its training start), their ratio (goal:
+the bus >= 0.8x the baseline), and the bus run's wall time from the request to the result (goal: <= 40 s).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+import zenoh
+
+from common.bus import free_tcp_endpoint
+from common.client import AliveWatcher, request
+from common.dataset import Dataset
+from flo.launcher import Mesh, ServiceSpec
+from services.actors.datagen.runner import generate
+from services.actors.service import ActorConfig
+from services.learner.dqn import BATCH_SIZE, GAMMA, POLICY_KWARGS, DqnSettings
+from services.learner.service import LearnerConfig
+
+STEPS = int(os.environ.get("BENCH_DQN_STEPS", "50000"))
+COUNTS = {"train_tasks": 1, "val_tasks": 1, "test_tasks": 1, "positives": 10, "negatives": 5}
+COUNTS |= {"pool_negatives": 5, "eval_pool_negatives": 5}
+
+
+def _in_process(task: Any, images: np.ndarray, settings: DqnSettings) -> float:
+    """Env steps/s of SB3's own loop, reward from an in-process FLO classifier."""
+    from stable_baselines3 import DQN
+
+    import services.actors.envs  # noqa: F401  (registers the envs)
+    from services.classifier.baselines import FloMetric
+    from services.classifier.flo import FloClassifier
+    from services.classifier.service import checkpoint_path
+    from services.learner.reward import FloReward
+
+    torch.set_num_threads(1)
+    path = checkpoint_path("runs/classifier", "nav", "flo")
+    assert path is not None, "no nav FLO checkpoint"
+    metric = FloMetric(FloClassifier.from_checkpoint(path))
+    # every episode from the task's start, as the bus job's actors do
+    env = _FixedScene(
+        FloReward(gymnasium.make("flo/Navigate-v0"), images, metric=metric, domain="nav"),
+        {"init": task.init, "goal": task.goal},
+    )
+    model = DQN(
+        "MlpPolicy",
+        env,
+        learning_rate=settings.learning_rate,
+        buffer_size=settings.steps,
+        learning_starts=settings.learning_starts,
+        batch_size=BATCH_SIZE,
+        gamma=GAMMA,
+        train_freq=settings.train_freq,
+        target_update_interval=settings.target_update_interval,
+        exploration_fraction=settings.exploration_fraction,
+        exploration_final_eps=settings.final_epsilon,
+        device="cpu",
+        seed=0,
+        policy_kwargs=POLICY_KWARGS,
+    )
+    started = time.perf_counter()
+    model.learn(settings.steps)
+    return settings.steps / (time.perf_counter() - started)
+
+
+class _FixedScene(gymnasium.Wrapper[Any, Any, Any, Any]):
+    def __init__(self, env: gymnasium.Env[Any, Any], options: dict[str, Any]) -> None:
+        super().__init__(env)
+        self._options = options
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        return self.env.reset(seed=seed, options=self._options)
+
+
+def _over_bus(task: Any, images: np.ndarray, settings: DqnSettings) -> tuple[float, float, dict[str, Any]]:
+    """(env steps/s from the job's training start, wall seconds request to result, final progress)."""
+    endpoint = free_tcp_endpoint()
+    with tempfile.TemporaryDirectory(prefix="flo-bench-dqn-") as runs:
+        specs = [
+            ServiceSpec("classifier"),
+            ServiceSpec("actors", ActorConfig(domain="nav"), instance="bench-n1"),
+            ServiceSpec("actors", ActorConfig(domain="nav"), instance="bench-n2"),
+            ServiceSpec("learner", LearnerConfig(runs_dir=runs)),
+        ]
+        with Mesh(specs, listen=(endpoint,), procs=True) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+            keys = mesh.client_bus.keys
+            watcher = AliveWatcher(s, keys)
+            assert watcher.wait_for(["classifier", "actors", "actors", "learner"], timeout=120)
+            watcher.close()
+            time.sleep(1.0)  # the learner has both actors' info
+            job = {
+                "domain": "nav",
+                "algorithm": "dqn",
+                "reward": {"method": "flo", "images": images},
+                "task": {"init": task.init, "goal": task.goal},
+                "budget": {"steps": settings.steps},
+            }
+            started = time.perf_counter()
+            job_id = request(s, keys.endpoint("learner", "jobs"), job)["job_id"]
+            rate = 0.0
+            while (status := request(s, keys.endpoint("learner", "status"), {"job_id": job_id}))[
+                "state"
+            ] == "running":
+                if status["progress"]["phase"] == "training":
+                    rate = status["progress"]["steps_per_s"]
+                time.sleep(0.5)
+            wall = time.perf_counter() - started
+            assert status["state"] == "done", status
+            return rate, wall, status["progress"]
+
+
+def run() -> None:
+    settings = DqnSettings(steps=STEPS)
+    with tempfile.TemporaryDirectory(prefix="flo-bench-nav-") as scratch:
+        data = generate("nav", Path(scratch) / "nav", counts=COUNTS, seed=77, workers=1, progress=False)
+        ds = Dataset.open(data)
+        task = ds.tasks("test")[0]
+        images = np.ascontiguousarray(ds.images[task.positives[:5]])
+    bus_rate, wall, progress = _over_bus(task, images, settings)
+    print(
+        f"over the bus: {bus_rate:.0f} env steps/s while training; {STEPS} steps in {wall:.1f} s request to result "
+        f"(dropped for lag {progress['dropped_stale']}, gaps {progress['gaps']}, stalls {progress['stalls']})"
+    )
+    local_rate = _in_process(task, images, settings)
+    print(
+        f"in one process (SB3 learn(), FloReward with an in-process FloMetric): {local_rate:.0f} env steps/s"
+    )
+    print(f"bus / in-process: {bus_rate / local_rate:.2f}x   goal >= 0.8x")
+    print(f"{STEPS}-step navigation run over the bus: {wall:.1f} s   goal <= 40 s")
