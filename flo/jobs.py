@@ -96,7 +96,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     with domain_mesh(args, "rope") as (session, keys):
         table = run_rope_eval(session, keys, spec)
     print(format_table(table))
-    print(f"results: {spec.results_path} (and .md, .png beside it)")
+    print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")
     return 0
 
 

@@ -125,8 +125,8 @@ class QLearner:
             device="cpu",
             policy_kwargs=POLICY_KWARGS,
         )
-        # TensorBoard as SB3 writes it (plus a CSV), or nothing.
-        formats = ["tensorboard", "csv"] if log_dir is not None else []
+        # TensorBoard as SB3 writes it, or nothing.
+        formats = ["tensorboard"] if log_dir is not None else []
         self.logger: Logger = configure(str(log_dir) if log_dir is not None else None, formats)
         self.model.set_logger(self.logger)
         self.model.exploration_rate = 1.0

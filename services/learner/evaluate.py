@@ -6,7 +6,8 @@ result is the true final distance to the goal shape. The table gives the median 
 final distance per method, the start distance, the ratios the paper's figures can be compared by (our units
 differ), and the share of tasks whose start image already fires the method's goal (a goal that is met
 before any move cannot be a useful reward). Results are kept in ``<out>/rope-seed<S>.json`` as they come, so a
-rerun skips what is done; the Markdown table and a PNG of goal, start and final frames go beside it.
+rerun skips what is done; the Markdown table, a PNG of goal, start and final frames, and an MP4 per method
+(the best primitive sequence of the first ``VIDEO_TASKS`` tasks played again, frame by frame) go beside it.
 """
 
 from __future__ import annotations
@@ -27,9 +28,11 @@ from common.dataset import Dataset, Task
 from common.domains.rope import rope_distance
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
+from services.learner.video import write_mp4
 
 METHODS = ("flo", "pixel", "ae", "oracle")
 K_SHOT = 5
+VIDEO_TASKS = 3
 PAPER = {
     "pixel": (0.54, 0.34, 0.70),
     "ae": (0.59, 0.50, 0.69),
@@ -92,6 +95,7 @@ def run_rope_eval(
         (t, m) for t in tasks for m in spec.methods if f"{t.task_id}/{m}" not in runs
     ]
     images: dict[str, dict[str, np.ndarray]] = {}  # task -> "start" and each method's final frame
+    episodes: dict[str, list[np.ndarray]] = {}  # method -> frames of its best sequences, for the MP4
     running: dict[str, tuple[Task, str, float]] = {}
     started = time.monotonic()
     while todo or running:
@@ -115,6 +119,8 @@ def run_rope_eval(
                     k: result[k] for k in ("start_distance", "final_distance", "final_over_start", "seconds")
                 }
                 images[task.task_id][method] = np.asarray(result["final_image"])
+                if len(episodes.setdefault(method, [])) < VIDEO_TASKS:
+                    episodes[method].append(_replay(session, keys, task, result["actions"], spec.seed))
             else:
                 record["error"] = status.get("error")
             runs[f"{task.task_id}/{method}"] = record
@@ -132,7 +138,20 @@ def run_rope_eval(
     atomic_write_bytes(spec.out / f"rope-seed{spec.seed}.md", format_table(table).encode())
     if images:
         _figure(ds, tasks, spec, images, spec.out / f"rope-seed{spec.seed}.png")
+    for method, clips in episodes.items():
+        write_mp4(spec.out / f"rope-seed{spec.seed}-{method}.mp4", clips, fps=2)
     return table
+
+
+def _replay(session: zenoh.Session, keys: Keys, task: Task, actions: Any, seed: int) -> np.ndarray:
+    """The frames of one primitive sequence from the task's start: uint8 [T+1, 64, 64, 3]."""
+    reply = request(
+        session,
+        keys.endpoint("actors", "evaluate"),
+        {"domain": "rope", "actions": np.asarray(actions, np.float32)[None], "init": task.init, "seed": seed},
+        timeout=60,
+    )
+    return np.asarray(reply["images"][0])
 
 
 def _submit(
