@@ -567,6 +567,9 @@ class Service(Generic[ConfigT]):
             "host": socket.gethostname(),
             "config": self.summary(),
             "errors": self._errors_now(),
+            # set by a supervising launcher (`flo up --procs`): how often this service was started again
+            "restarts": int(os.environ.get("FLO_RESTARTS", "0")),
+            "last_exit": os.environ.get("FLO_LAST_EXIT"),
         }
 
 

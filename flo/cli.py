@@ -40,7 +40,9 @@ def _print_infos(session: zenoh.Session, keys: Keys) -> int:
     for info in sorted(infos, key=lambda r: (r["name"], r["instance"])):
         print(
             f"info   {info['name']}/{info['instance']}: version {info['version']}, up {info['uptime_s']:.1f} s, "
-            f"pid {info['pid']}, config {info['config']}",
+            f"pid {info['pid']}, restarts {info.get('restarts', 0)}"
+            + (f" (last: {info['last_exit']})" if info.get("last_exit") else "")
+            + f", config {info['config']}",
             flush=True,
         )
     return len(infos)
@@ -60,6 +62,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         procs=args.procs,
         prefix=bus.prefix,
         stop=stop,
+        restart=args.procs and args.restart,
     )
     with mesh, open_session(mesh.client_bus) as session:
         watcher = AliveWatcher(session, mesh.client_bus.keys)
@@ -71,7 +74,9 @@ def cmd_up(args: argparse.Namespace) -> int:
             event = watcher.next_event(0.2)
             if event:
                 _print_event(*event)
-            if not mesh.alive():
+            for line in mesh.supervise():
+                print(f"flo up: {line}", flush=True)
+            if not mesh.restart and not mesh.alive():
                 log.error("a service exited; stopping")
                 break
         watcher.close()
@@ -135,6 +140,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--procs", action="store_true", help="one process per service (default: threads of one process)"
     )
     up.add_argument("--actors", type=int, default=1, help="number of actor instances")
+    up.add_argument(
+        "--no-restart",
+        dest="restart",
+        action="store_false",
+        help="with --procs: stop everything when a service exits (default: start it again, with backoff)",
+    )
     add_bus_args(up)
     up.set_defaults(func=cmd_up)
 

@@ -17,6 +17,7 @@ import os
 import signal
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,6 +30,9 @@ log = logging.getLogger(__name__)
 
 SERVICE_CLASSES = {name: f"services.{name}.service" for name in SERVICES}
 STOP_TIMEOUT_S = 5.0
+BACKOFF_S = 1.0  # the first restart's delay; it doubles with each quick exit in a row
+BACKOFF_MAX_S = 30.0
+STABLE_S = 60.0  # a process that ran this long before it exited starts again after BACKOFF_S
 
 
 def service_class(name: str) -> type[Service]:
@@ -57,9 +61,12 @@ class Mesh:
     procs: bool = False
     prefix: str = "flo"
     stop: threading.Event = field(default_factory=threading.Event)
+    restart: bool = False
+    """Processes only: :meth:`supervise` starts a service that exited again, after a backoff."""
     _router: EmbeddedRouter | None = field(default=None, init=False)
     _threads: list[threading.Thread] = field(default_factory=list, init=False)
     _procs: list[multiprocessing.process.BaseProcess] = field(default_factory=list, init=False)
+    _supervised: list[_Supervised] = field(default_factory=list, init=False)
 
     @property
     def client_bus(self) -> BusConfig:
@@ -73,22 +80,10 @@ class Mesh:
             cls = service_class(spec.name)
             config = spec.config if spec.config is not None else cls.Config()
             if self.procs:
-                ctx = multiprocessing.get_context("spawn")
-                proc = ctx.Process(
-                    target=_process_main,
-                    # plain dicts cross the process boundary, so children rebuild typed configs themselves
-                    args=(
-                        spec.name,
-                        bus.to_dict(),
-                        _as_dict(config),
-                        spec.instance,
-                        logging.getLogger().level,
-                        os.getpid(),
-                    ),
-                    name=f"flo-{spec.name}",
-                )
-                proc.start()
-                self._procs.append(proc)
+                # A fixed instance name: a restarted service comes back under the name it had.
+                entry = _Supervised(spec, config, spec.instance or uuid.uuid4().hex[:8])
+                self._supervised.append(entry)
+                self._spawn(entry)
             else:
                 thread = threading.Thread(
                     target=_thread_main,
@@ -100,8 +95,71 @@ class Mesh:
                 self._threads.append(thread)
         return self
 
+    def _spawn(self, entry: _Supervised) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        proc = ctx.Process(
+            target=_process_main,
+            # plain dicts cross the process boundary, so children rebuild typed configs themselves
+            args=(
+                entry.spec.name,
+                self.client_bus.to_dict(),
+                _as_dict(entry.config),
+                entry.instance,
+                logging.getLogger().level,
+                os.getpid(),
+                {"restarts": entry.restarts, "last_exit": entry.last_exit},
+            ),
+            name=f"flo-{entry.spec.name}",
+        )
+        proc.start()
+        if entry.proc is not None:
+            self._procs.remove(entry.proc)
+        entry.proc, entry.started, entry.due = proc, time.monotonic(), None
+        self._procs.append(proc)
+
     def alive(self) -> bool:
         return all(t.is_alive() for t in self._threads) and all(p.is_alive() for p in self._procs)
+
+    def supervise(self) -> list[str]:
+        """With ``restart``: start again, after a backoff, every service process that exited; returns a line
+        per exit and per restart. Call it periodically (``flo up`` does, every 0.2 s)."""
+        events: list[str] = []
+        if not self.restart or self.stop.is_set():
+            return events
+        now = time.monotonic()
+        for entry in self._supervised:
+            proc = entry.proc
+            if proc is None or proc.is_alive():
+                continue
+            name = f"{entry.spec.name}/{entry.instance}"
+            if entry.due is None:
+                entry.last_exit = _exit_cause(proc.exitcode)
+                ran = now - entry.started
+                entry.failures = 0 if ran >= STABLE_S else entry.failures + 1
+                delay = min(BACKOFF_MAX_S, BACKOFF_S * 2 ** max(entry.failures - 1, 0))
+                entry.due = now + delay
+                events.append(
+                    f"{name} exited ({entry.last_exit}) after {ran:.0f} s; restarting in {delay:.0f} s"
+                )
+            elif now >= entry.due:
+                entry.restarts += 1
+                self._spawn(entry)
+                events.append(f"{name} restarted (restart {entry.restarts})")
+        return events
+
+    def status(self) -> list[dict[str, Any]]:
+        """Each service process: name, instance, pid, alive, restarts, last exit cause."""
+        return [
+            {
+                "name": e.spec.name,
+                "instance": e.instance,
+                "pid": e.proc.pid if e.proc else None,
+                "alive": bool(e.proc and e.proc.is_alive()),
+                "restarts": e.restarts,
+                "last_exit": e.last_exit,
+            }
+            for e in self._supervised
+        ]
 
     def close(self) -> None:
         self.stop.set()
@@ -141,6 +199,30 @@ def _thread_main(
         raise
 
 
+@dataclass
+class _Supervised:
+    """A service process of a mesh and its restart record."""
+
+    spec: ServiceSpec
+    config: Any
+    instance: str
+    proc: multiprocessing.process.BaseProcess | None = None
+    started: float = 0.0
+    due: float | None = None  # when it is to be started again
+    restarts: int = 0
+    failures: int = 0  # exits in a row, each within STABLE_S of its start: the backoff doubles with them
+    last_exit: str | None = None
+
+
+def _exit_cause(code: int | None) -> str:
+    if code is not None and code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
 def _process_main(
     name: str,
     bus: dict[str, Any],
@@ -148,8 +230,13 @@ def _process_main(
     instance: str | None,
     log_level: int,
     parent_pid: int,
+    supervisor: dict[str, Any] | None = None,
 ) -> None:
     _die_with_parent(parent_pid)
+    if supervisor:  # the service's info reports them (`flo status`)
+        os.environ["FLO_RESTARTS"] = str(supervisor["restarts"])
+        if supervisor["last_exit"]:
+            os.environ["FLO_LAST_EXIT"] = str(supervisor["last_exit"])
     configure_logging(logging.getLevelName(log_level or logging.INFO))
     stop = threading.Event()
     install_signal_handlers(stop)

@@ -5,7 +5,8 @@
         --ae-command "flo train-ae rope"
 
 The card records the commands, the dataset id, the commit, the date, each file's size and sha256, and the
-few-shot test AUC (K = 5, held-out test tasks of ``--data``) at evaluation seeds 0 and 1.
+few-shot test AUC (K = 5, held-out test tasks of ``--data``) at evaluation seeds 0 and 1, of the files as
+shipped. The autoencoder (4M parameters, 15.9 MB) is shipped in float16 to keep the package small.
 """
 
 from __future__ import annotations
@@ -19,8 +20,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
+
 from common.dataset import Dataset
 from common.files import atomic_write_bytes
+from services.classifier.autoencoder import AE_FORMAT
+from services.classifier.checkpoint import load_tensors, save_tensors
 from services.classifier.evaluate import eval_classifier
 from services.classifier.service import AE_FILE, FLO_FILE, PRETRAINED
 
@@ -38,22 +43,33 @@ def main(argv: list[str] | None = None) -> int:
     if not (source / FLO_FILE).is_file():
         print(f"no {FLO_FILE} in {source}", file=sys.stderr)
         return 2
-    aucs, starts = {}, {}
-    for seed in (0, 1):
-        png = source / f"ship-roc-seed{seed}.png"
-        rows = eval_classifier(args.domain, source / FLO_FILE, data, seed=seed, out_png=png)
-        flo = next(r for r in rows if r.method == "flo")
-        aucs[f"seed{seed}"] = round(flo.auc, 4)
-        starts[f"seed{seed}"] = None if flo.start_fires is None else round(flo.start_fires, 4)
     target = PRETRAINED / args.domain
     target.mkdir(parents=True, exist_ok=True)
     files = {}
     for name, command in ((FLO_FILE, args.command), (AE_FILE, args.ae_command)):
         if command is None or not (source / name).is_file():
             continue
-        shutil.copyfile(source / name, target / name)
+        if name == AE_FILE:  # 4M parameters: float16 keeps the package budget (its AUC is re-measured below)
+            tensors, meta = load_tensors(source / name, kind=AE_FORMAT)
+            meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
+            save_tensors(
+                target / name, tensors, meta | {"stored_as": "float16"}, kind=AE_FORMAT, dtype=torch.float16
+            )
+        else:
+            shutil.copyfile(source / name, target / name)
         blob = (target / name).read_bytes()
         files[name] = {"command": command, "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+    # Measured on the files as shipped (the autoencoder in float16).
+    aucs, ae_aucs, starts = {}, {}, {}
+    for seed in (0, 1):
+        png = source / f"ship-roc-seed{seed}.png"
+        rows = eval_classifier(args.domain, target / FLO_FILE, data, seed=seed, out_png=png)
+        flo = next(r for r in rows if r.method == "flo")
+        aucs[f"seed{seed}"] = round(flo.auc, 4)
+        starts[f"seed{seed}"] = None if flo.start_fires is None else round(flo.start_fires, 4)
+        ae = next((r for r in rows if r.method == "ae"), None)
+        if ae is not None:
+            ae_aucs[f"seed{seed}"] = round(ae.auc, 4)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     card = {
         "domain": args.domain,
@@ -63,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         "commit": commit,
         "date": datetime.date.today().isoformat(),
         "test_auc": aucs,
+        **({"ae_test_auc": ae_aucs} if ae_aucs else {}),
         "test_start_fires": starts,
     }
     atomic_write_bytes(target / "card.json", (json.dumps(card, indent=1) + "\n").encode())

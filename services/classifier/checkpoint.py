@@ -34,11 +34,16 @@ class CheckpointError(ValueError):
 
 
 def save_tensors(
-    path: str | Path, tensors: dict[str, Tensor], meta: dict[str, Any], kind: str = FORMAT
+    path: str | Path,
+    tensors: dict[str, Tensor],
+    meta: dict[str, Any],
+    kind: str = FORMAT,
+    dtype: torch.dtype = torch.float32,
 ) -> Path:
-    """Tensors plus a JSON metadata document in one safetensors file."""
+    """Tensors plus a JSON metadata document in one safetensors file. ``dtype`` float16 halves a file that is
+    shipped (the loaders' ``load_state_dict`` casts back to the modules' float32)."""
     doc = {"format": kind, "format_version": FORMAT_VERSION, **meta}
-    flat = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in tensors.items()}
+    flat = {k: v.detach().to("cpu", dtype).contiguous() for k, v in tensors.items()}
     with atomic_path(path) as tmp:
         save_file(flat, tmp, metadata={META_KEY: json.dumps(doc)})
     return Path(path)

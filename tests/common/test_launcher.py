@@ -170,3 +170,35 @@ def test_orphaned_child_exits_even_if_its_service_never_stops() -> None:
     out = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert not survivors([int(out.stdout)], timeout=20)
+
+
+def test_a_supervised_mesh_restarts_a_killed_service_under_its_name() -> None:
+    endpoint = free_tcp_endpoint()
+    with Mesh(specs_for(["planner"]), listen=(endpoint,), procs=True, restart=True) as mesh:
+        with zenoh.open(mesh.client_bus.to_zenoh()) as session:
+            keys = mesh.client_bus.keys
+            watcher = AliveWatcher(session, keys)
+            assert watcher.wait_for(["planner"], timeout=60)
+            [before] = mesh.status()
+            os.kill(before["pid"], signal.SIGKILL)
+            events: list[str] = []
+            deadline = time.monotonic() + 30
+            while not any("restarted" in e for e in events):
+                assert time.monotonic() < deadline, events
+                events += mesh.supervise()
+                time.sleep(0.1)
+            assert "killed by SIGKILL" in events[0], events
+            deadline = time.monotonic() + 60
+            while True:  # the old token may still be gone or already back: ask the new process itself
+                try:
+                    info = request(session, keys.info("planner", before["instance"]), timeout=2)
+                    if info["pid"] != before["pid"]:
+                        break
+                except Exception:  # noqa: BLE001 - not up yet
+                    pass
+                assert time.monotonic() < deadline
+                time.sleep(0.2)
+            watcher.close()
+        assert info["restarts"] == 1 and info["last_exit"] == "killed by SIGKILL", info
+        [after] = mesh.status()
+        assert after["alive"] and after["restarts"] == 1 and after["instance"] == before["instance"]
