@@ -10,7 +10,7 @@ import pytest
 
 from services.actors.datagen.runner import generate
 from services.classifier.evaluate import eval_classifier
-from services.classifier.service import FLO_FILE, PRETRAINED
+from services.classifier.service import AE_FILE, FLO_FILE, PRETRAINED
 
 UNUSED_SEED = 4242
 SHIPPED = {"rope": 0.90, "nav": 0.90}
@@ -49,3 +49,10 @@ def test_shipped_classifier_classifies_fresh_test_tasks(domain: str, tmp_path: P
     )
     flo = next(r for r in rows if r.method == "flo")
     assert flo.auc >= SHIPPED[domain], f"{domain}: shipped FLO AUC {flo.auc:.3f} on fresh test tasks"
+    if AE_FILE in card["files"]:  # a shipped autoencoder loads beside it and is evaluated too
+        assert any(r.method == "ae" for r in rows)
+
+
+def test_shipped_checkpoints_fit_the_package_budget() -> None:
+    files = [p for p in PRETRAINED.rglob("*") if p.is_file()]
+    assert sum(p.stat().st_size for p in files) <= 10 * 1024 * 1024, files
