@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test test-slow lint bench models venv clean
+.PHONY: demo test test-slow lint bench fuzz models venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,6 +30,10 @@ test: $(STAMP) lint
 
 test-slow: $(STAMP)
 	$(BIN)/pytest -m slow
+
+# 10,000 fuzzed requests against a live mesh (tests/test_fuzz.py; make test sends 300)
+fuzz: $(STAMP)
+	FLO_FUZZ_EXAMPLES=10000 $(BIN)/pytest tests/test_fuzz.py -s -p no:cacheprovider --timeout 3600
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks $(BENCH)

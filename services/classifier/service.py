@@ -225,7 +225,7 @@ class ClassifierService(Service[ClassifierConfig]):
         replies: list[ScoreReply | Exception] = [RequestError(BAD_REQUEST, "not scored")] * len(requests)
         groups: dict[tuple[str, int], list[int]] = {}
         for i, request in enumerate(requests):
-            goal = self.goals.get(request.goal_id) if request.goal_id is not None else None
+            goal = self.goals.get(request.goal_id) if isinstance(request.goal_id, str) else None
             if goal is None:
                 replies[i] = RequestError(
                     NOT_FOUND, f"unknown goal {request.goal_id!r}; adapt one first (flo/classifier/adapt)"
@@ -289,7 +289,7 @@ class ClassifierService(Service[ClassifierConfig]):
         return GoalsReply(goals=[g.describe().to_wire() for g in ordered])
 
     def forget(self, request: ForgetRequest) -> dict[str, Any]:
-        if request.goal_id not in self.goals:
+        if not isinstance(request.goal_id, str) or request.goal_id not in self.goals:
             raise RequestError(NOT_FOUND, f"unknown goal {request.goal_id!r}")
         del self.goals[request.goal_id]
         (self.goals_dir / f"{request.goal_id}.npz").unlink(missing_ok=True)
