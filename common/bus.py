@@ -5,6 +5,12 @@ Settings come, lowest precedence first, from a JSON5 Zenoh config file, then env
 command-line flags every entry point shares (``--config``, ``--mode``, ``--connect``, ``--listen``,
 ``--prefix``). Multicast scouting is off unless asked for: sessions find each other through explicit
 endpoints, so tests on one machine never see another run's services.
+
+``--secure DIR`` (``FLO_SECURE``; a directory made by ``flo certs``, :mod:`common.security`) puts every link
+on TLS with the lab's CA and logs in with a user and password: a router listening on ``tls/...`` with the
+router certificate and the users' dictionary, every other session as ``--user`` (``FLO_USER``; a service's
+default is its own name, anything else's ``operator``). Endpoints must then be ``tls/HOST:PORT`` with a
+HOST the router certificate names.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import zenoh
 from common.keys import DEFAULT_PREFIX, Keys
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+DEFAULT_SECURE_ROUTER = "tls/localhost:7447"
 MODES = ("peer", "client", "router")
 
 
@@ -40,11 +47,19 @@ class BusConfig:
     """Multicast scouting; off so that only explicit endpoints are used."""
     prefix: str = DEFAULT_PREFIX
     """Key prefix shared by every service of one deployment."""
+    secure: str | None = None
+    """A ``flo certs`` directory: TLS and user/password authentication on every link."""
+    user: str | None = None
+    """Who this session logs in as when ``secure`` (default ``operator``)."""
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"invalid bus mode {self.mode!r}; expected one of {MODES}")
         Keys(self.prefix)  # validates
+        if self.secure is not None:
+            plain = [e for e in (*self.connect, *self.listen) if not e.startswith("tls/")]
+            if plain:
+                raise ValueError(f"a secure bus takes tls/HOST:PORT endpoints only, not {plain}")
 
     @property
     def keys(self) -> Keys:
@@ -55,13 +70,31 @@ class BusConfig:
         mode = self.mode or (json.loads(conf.get_json("mode")) if self.config_file else "client")
         conf.insert_json5("mode", json.dumps(mode))
         file_connect = json.loads(conf.get_json("connect/endpoints")) if self.config_file else []
-        connect = list(self.connect) or ([] if file_connect else [DEFAULT_ROUTER] if mode == "client" else [])
+        default = DEFAULT_SECURE_ROUTER if self.secure else DEFAULT_ROUTER
+        connect = list(self.connect) or ([] if file_connect else [default] if mode == "client" else [])
         if connect:
             conf.insert_json5("connect/endpoints", json.dumps(connect))
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        if self.secure:
+            self._secure(conf, connect)
         return conf
+
+    def _secure(self, conf: zenoh.Config, connect: list[str]) -> None:
+        from common.security import password_of, require
+
+        base = require(self.secure or "", "ca.crt")
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(base / "ca.crt")))
+        if self.listen:  # accepting links: the router's certificate and the users it lets in
+            require(base, "router.key", "router.crt", "users.txt")
+            conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(base / "router.key")))
+            conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(base / "router.crt")))
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(base / "users.txt")))
+        if connect or not self.listen:
+            user = self.user or "operator"
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password_of(base, user)))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -83,6 +116,10 @@ def add_bus_args(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--config", dest="zenoh_config", help="Zenoh JSON5 config file (env FLO_ZENOH_CONFIG)")
     group.add_argument("--prefix", help=f"key prefix (env FLO_PREFIX; default {DEFAULT_PREFIX})")
     group.add_argument("--multicast", action="store_true", default=None, help="enable multicast scouting")
+    group.add_argument(
+        "--secure", metavar="DIR", help="TLS and log-in with the `flo certs` directory DIR (env FLO_SECURE)"
+    )
+    group.add_argument("--user", help="who to log in as on a secure bus (env FLO_USER; default operator)")
 
 
 def bus_config_from(
@@ -109,6 +146,10 @@ def bus_config_from(
         values["prefix"] = prefix
     if flags.get("multicast"):
         values["multicast"] = True
+    if secure := pick("secure", "FLO_SECURE"):
+        values["secure"] = secure
+    if user := pick("user", "FLO_USER"):
+        values["user"] = user
     return BusConfig(**values)
 
 
@@ -124,14 +165,17 @@ class EmbeddedRouter:
 
     listen: tuple[str, ...] = (DEFAULT_ROUTER,)
     prefix: str = DEFAULT_PREFIX
+    secure: str | None = None
     session: zenoh.Session | None = field(default=None, init=False)
 
     @property
     def config(self) -> BusConfig:
-        return BusConfig(mode="router", listen=self.listen, prefix=self.prefix)
+        return BusConfig(mode="router", listen=self.listen, prefix=self.prefix, secure=self.secure)
 
-    def client_config(self) -> BusConfig:
-        return BusConfig(mode="client", connect=self.listen, prefix=self.prefix)
+    def client_config(self, user: str | None = None) -> BusConfig:
+        return BusConfig(
+            mode="client", connect=self.listen, prefix=self.prefix, secure=self.secure, user=user
+        )
 
     def __enter__(self) -> EmbeddedRouter:
         self.session = open_session(self.config)

@@ -65,6 +65,8 @@ def run_service(
     instance: str | None = None,
 ) -> None:
     """Open the service's sessions (one for requests, one for streams), run it until ``stop``, close them."""
+    if bus.secure and bus.user is None:
+        bus = dataclasses.replace(bus, user=service_cls.name)  # a service logs in as itself
     with open_session(bus) as session, open_session(bus) as streams:
         service_cls(session, config, stop, bus=bus, instance=instance, stream_session=streams).run()
 

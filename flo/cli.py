@@ -17,6 +17,7 @@ import zenoh
 from common import __version__
 from common.bus import (
     DEFAULT_ROUTER,
+    DEFAULT_SECURE_ROUTER,
     add_bus_args,
     bus_config_from,
     free_tcp_endpoint,
@@ -54,7 +55,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     install_signal_handlers(stop)
     bus = bus_config_from(args)
     connect = tuple(bus.connect)  # an existing router (flag or FLO_ZENOH_CONNECT): no embedded one
-    listen = tuple(bus.listen) or (DEFAULT_ROUTER,)
+    listen = tuple(bus.listen) or ((DEFAULT_SECURE_ROUTER,) if bus.secure else (DEFAULT_ROUTER,))
     mesh = Mesh(
         specs_for(services, actors=args.actors),
         listen=listen,
@@ -63,6 +64,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         prefix=bus.prefix,
         stop=stop,
         restart=args.procs and args.restart,
+        secure=bus.secure,
     )
     with mesh, open_session(mesh.client_bus) as session:
         watcher = AliveWatcher(session, mesh.client_bus.keys)
@@ -115,6 +117,23 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(f"alive  {service}/{instance}")
         _print_infos(session, bus.keys)
         watcher.close()
+    return 0
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from common.security import USERS, SecurityError, make_certs
+
+    hosts = tuple(h.strip() for h in args.hosts.split(",") if h.strip())
+    try:
+        out = make_certs(args.dir, hosts)
+    except SecurityError as exc:
+        print(f"flo certs: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"flo certs: CA, router certificate for {', '.join(hosts)} and passwords for {', '.join(USERS)} in {out}"
+    )
+    print(f"  router:   flo up --secure {out} --listen tls/{hosts[0]}:7447")
+    print(f"  services: python -m services.<name> --secure {out} --connect tls/{hosts[0]}:7447")
     return 0
 
 
@@ -183,6 +202,18 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
     add_bus_args(ev)
     ev.set_defaults(func=jobs.cmd_eval)
+
+    certs = sub.add_parser(
+        "certs",
+        help="make a lab's CA, router certificate and per-service passwords for --secure (openssl)",
+    )
+    certs.add_argument("dir", help="new directory for them (keep it private; give each host what it needs)")
+    certs.add_argument(
+        "--hosts",
+        default="localhost,127.0.0.1",
+        help="comma-separated host names and addresses the router certificate is valid for",
+    )
+    certs.set_defaults(func=cmd_certs)
 
     status = sub.add_parser("status", help="show the services alive on a running mesh")
     add_bus_args(status)

@@ -63,6 +63,8 @@ class Mesh:
     stop: threading.Event = field(default_factory=threading.Event)
     restart: bool = False
     """Processes only: :meth:`supervise` starts a service that exited again, after a backoff."""
+    secure: str | None = None
+    """A ``flo certs`` directory: the router and every service on TLS with user/password log-in."""
     _router: EmbeddedRouter | None = field(default=None, init=False)
     _threads: list[threading.Thread] = field(default_factory=list, init=False)
     _procs: list[multiprocessing.process.BaseProcess] = field(default_factory=list, init=False)
@@ -70,11 +72,15 @@ class Mesh:
 
     @property
     def client_bus(self) -> BusConfig:
-        return BusConfig(mode="client", connect=self.connect or self.listen, prefix=self.prefix)
+        return BusConfig(
+            mode="client", connect=self.connect or self.listen, prefix=self.prefix, secure=self.secure
+        )
 
     def start(self) -> Mesh:
         if not self.connect:
-            self._router = EmbeddedRouter(listen=self.listen, prefix=self.prefix).__enter__()
+            self._router = EmbeddedRouter(
+                listen=self.listen, prefix=self.prefix, secure=self.secure
+            ).__enter__()
         bus = self.client_bus
         for spec in self.specs:
             cls = service_class(spec.name)
