@@ -82,7 +82,7 @@ class BusConfig:
         return conf
 
     def _secure(self, conf: zenoh.Config, connect: list[str]) -> None:
-        from common.security import password_of, require
+        from common.security import access_control, password_of, require
 
         base = require(self.secure or "", "ca.crt")
         conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(base / "ca.crt")))
@@ -91,6 +91,7 @@ class BusConfig:
             conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(base / "router.key")))
             conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(base / "router.crt")))
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(base / "users.txt")))
+            conf.insert_json5("access_control", json.dumps(access_control(self.prefix)))
         if connect or not self.listen:
             user = self.user or "operator"
             conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))

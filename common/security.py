@@ -66,6 +66,73 @@ def make_certs(directory: str | Path, hosts: tuple[str, ...] = ("localhost", "12
     return out
 
 
+SERVICE_USERS = list(SERVICES)
+PUBLIC_QUERIES = [
+    "{p}/*/*/info",
+    "{p}/classifier/adapt",
+    "{p}/classifier/score",
+    "{p}/classifier/goals",
+    "{p}/actors/evaluate",
+    "{p}/actors/*/evaluate",
+    "{p}/learner/jobs",
+    "{p}/learner/status",
+    "{p}/learner/list",
+    "{p}/planner/**",
+    "{p}/policy",
+]
+"""Endpoints anyone logged in may query (``forget`` and ``cancel`` are the operator's)."""
+OPERATOR_QUERIES = ["{p}/classifier/forget", "{p}/learner/cancel"]
+DECLARATIONS = [
+    "declare_subscriber",
+    "declare_queryable",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+]
+
+
+def access_control(prefix: str) -> dict[str, object]:
+    """The router's Zenoh ``access_control``: everything denied unless a rule allows it. Anyone logged in may
+    listen, query the public endpoints and take part in liveliness; services serve queries and publish
+    telemetry; only the learner publishes policy weights, only actors publish rollouts, only the operator
+    may forget goals and cancel jobs."""
+
+    def keys(patterns: list[str]) -> list[str]:
+        return [k.format(p=prefix) for k in patterns]
+
+    everything = [f"{prefix}/**"]
+    everyone = [*SERVICE_USERS, "operator"]
+    rules = [
+        ("declare", DECLARATIONS, ["ingress", "egress"], everything),
+        ("liveliness", ["liveliness_query"], ["ingress", "egress"], everything),
+        ("listen", ["put"], ["egress"], everything),
+        ("get-replies", ["reply"], ["egress"], everything),
+        ("public-queries", ["query"], ["ingress"], keys(PUBLIC_QUERIES)),
+        ("operator-queries", ["query"], ["ingress"], keys(OPERATOR_QUERIES)),
+        ("serve", ["query"], ["egress"], everything),
+        ("answer", ["reply"], ["ingress"], everything),
+        ("telemetry", ["put"], ["ingress"], [f"{prefix}/events/**"]),
+        ("policy", ["put"], ["ingress"], [f"{prefix}/policy"]),
+        ("rollouts", ["put"], ["ingress"], [f"{prefix}/rollouts/**"]),
+    ]
+    grants = {
+        "everyone": (everyone, ["declare", "liveliness", "listen", "get-replies", "public-queries"]),
+        "services": (SERVICE_USERS, ["serve", "answer", "telemetry"]),
+        "operator": (["operator"], ["operator-queries"]),
+        "learner": (["learner"], ["policy"]),
+        "actors": (["actors"], ["rollouts"]),
+    }
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {"id": rid, "messages": msgs, "flows": flows, "permission": "allow", "key_exprs": ks}
+            for rid, msgs, flows, ks in rules
+        ],
+        "subjects": [{"id": sid, "usernames": users} for sid, (users, _) in grants.items()],
+        "policies": [{"rules": granted, "subjects": [sid]} for sid, (_, granted) in grants.items()],
+    }
+
+
 def password_of(directory: str | Path, user: str) -> str:
     path = Path(directory) / "credentials" / user
     if not path.is_file():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,7 +15,10 @@ import zenoh
 from common.bus import BusConfig, EmbeddedRouter, open_session
 from common.client import AliveWatcher, request
 from common.security import SecurityError, make_certs
-from flo.launcher import Mesh, specs_for
+from flo.launcher import Mesh, ServiceSpec
+from services.actors.service import ActorConfig
+from services.learner.service import LearnerConfig
+from tests.learner.test_dqn import TASK as NAV_TASK
 
 
 def _tls_endpoint() -> str:
@@ -34,15 +38,74 @@ def secure_router(lab: Path) -> Iterator[EmbeddedRouter]:
         yield router
 
 
-def test_a_mesh_serves_on_a_secure_bus(lab: Path, secure_router: EmbeddedRouter) -> None:
-    with Mesh(specs_for(["planner"]), connect=secure_router.listen, secure=str(lab)) as mesh:
+def test_cem_and_dqn_jobs_run_on_a_secure_bus(lab: Path, secure_router: EmbeddedRouter) -> None:
+    """The access rules let every service do its work: actors stream, the learner publishes weights."""
+    specs = [
+        ServiceSpec("actors", ActorConfig(domain="rope", stream=False)),
+        ServiceSpec("actors", ActorConfig(domain="nav")),
+        ServiceSpec("learner", LearnerConfig(runs_dir=str(lab.parent / "jobs"))),
+    ]
+    rope = {"pearls": [[0.05 * i - 0.275, 0.0] for i in range(12)], "colour": 0}
+    jobs = [
+        {
+            "domain": "rope",
+            "reward": {"method": "oracle"},
+            "task": {"init": rope, "goal": rope},
+            "budget": {"iterations": 1, "population": 4, "elites": 2, "horizon": 1},
+        },
+        {
+            "domain": "nav",
+            "algorithm": "dqn",
+            "reward": {"method": "oracle"},
+            "task": NAV_TASK,
+            "budget": {"steps": 400, "learning_starts": 100, "publish_every": 100},
+        },
+    ]
+    with Mesh(specs, connect=secure_router.listen, secure=str(lab)) as mesh:
         with open_session(mesh.client_bus) as session:  # as the operator
-            watcher = AliveWatcher(session, mesh.client_bus.keys)
-            assert watcher.wait_for(["planner"], timeout=60)
-            [(_, instance)] = list(watcher.alive)
-            info = request(session, mesh.client_bus.keys.info("planner", instance))
+            keys = mesh.client_bus.keys
+            watcher = AliveWatcher(session, keys)
+            assert watcher.wait_for(["actors", "actors", "learner"], timeout=60)
             watcher.close()
-    assert info["name"] == "planner"
+            time.sleep(1.0)  # the learner has the actors' info
+            ids = [request(session, keys.endpoint("learner", "jobs"), job)["job_id"] for job in jobs]
+            deadline = time.monotonic() + 120
+            for job_id in ids:
+                while (status := request(session, keys.endpoint("learner", "status"), {"job_id": job_id}))[
+                    "state"
+                ] == "running":
+                    assert time.monotonic() < deadline, status["progress"]
+                    time.sleep(0.2)
+                assert status["state"] == "done", status.get("error")
+
+
+def _as(router: EmbeddedRouter, user: str) -> zenoh.Session:
+    return open_session(router.client_config(user=user))
+
+
+def test_only_the_learner_publishes_weights_and_only_the_operator_forgets(
+    lab: Path, secure_router: EmbeddedRouter
+) -> None:
+    keys = secure_router.client_config().keys
+    with _as(secure_router, "operator") as operator, _as(secure_router, "actors") as actor:
+        with _as(secure_router, "learner") as learner, _as(secure_router, "classifier") as classifier:
+            heard = operator.declare_subscriber(keys.policy(), zenoh.handlers.FifoChannel(16))
+            forget = classifier.declare_queryable(
+                keys.endpoint("classifier", "forget"), lambda query: query.reply(query.key_expr, b"forgotten")
+            )
+            time.sleep(0.5)
+            actor.put(keys.policy(), b"from an actor")
+            learner.put(keys.policy(), b"from the learner")
+            time.sleep(0.5)
+            received = []
+            while (sample := heard.try_recv()) is not None:
+                received.append(sample.payload.to_bytes())
+            assert received == [b"from the learner"]
+            key = keys.endpoint("classifier", "forget")
+            assert not [r for r in actor.get(key, timeout=2) if r.ok is not None]  # not the actors' to ask
+            assert [r.ok.payload.to_bytes() for r in operator.get(key, timeout=5) if r.ok] == [b"forgotten"]
+            forget.undeclare()
+            heard.undeclare()
 
 
 def _refused(bus: BusConfig) -> bool:
