@@ -32,7 +32,8 @@ from services.learner.service import LearnerConfig
 EXAMPLES = int(os.environ.get("FLO_FUZZ_EXAMPLES", "300"))
 CODES = {"bad_request", "not_found", "unavailable"}
 IMAGES = np.zeros((5, 64, 64, 3), np.uint8)
-TASK = {"init": {"pearls": [[0.05 * i - 0.275, 0.0] for i in range(12)], "colour": 0}, "goal": {"pearls": []}}
+ROPE = [[0.05 * i - 0.275, 0.0] for i in range(12)]
+TASK = {"init": {"pearls": ROPE, "colour": 0}, "goal": {"pearls": ROPE}}
 VALID: dict[tuple[str, str], dict[str, Any]] = {
     ("classifier", "adapt"): {"domain": "rope", "images": IMAGES, "method": "pixel"},
     ("classifier", "score"): {"goal_id": "nope", "images": IMAGES[:1]},

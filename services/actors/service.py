@@ -290,7 +290,7 @@ class ActorService(Service[ActorConfig]):
             self.check_stop()  # a maximal request is ~16k steps: a stop must not wait for all of them
             try:
                 obs, info = self.eval_env.reset(seed=request.seed, options=request.options)
-            except (KeyError, TypeError, ValueError) as exc:
+            except (KeyError, TypeError, ValueError, IndexError) as exc:
                 raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
             frames, st, mt = [self._image(obs, info)], [info["state"]], [_metrics(info)]
             for t in range(steps):
@@ -330,7 +330,7 @@ class ActorService(Service[ActorConfig]):
         policy.epsilon = 0.0
         try:
             obs, info = self.eval_env.reset(seed=request.seed, options=request.options)
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
         frames, states, metrics, actions = [self._image(obs, info)], [info["state"]], [_metrics(info)], []
         for _ in range(request.steps):

@@ -50,7 +50,7 @@ import zenoh
 from common.client import ServiceError
 from common.dataset import Dataset, DatasetError
 from common.domains import IMAGE_SHAPE
-from common.domains.rope import rope_distance, state_pearls
+from common.domains.rope import NUM_PEARLS, rope_distance, state_pearls
 from common.files import atomic_write_bytes
 from common.keys import RELIABLE, TELEMETRY
 from common.messages import (
@@ -231,6 +231,9 @@ class CemJob:
         try:
             reply = EvaluateReply.from_wire(done.result())
         except (ServiceError, ValueError) as exc:
+            if isinstance(exc, ServiceError) and exc.code == BAD_REQUEST:  # another actor would refuse it too
+                self._fail(f"an actor refused the job's evaluation: {exc}")
+                return
             self.service.log.warning(
                 "job %s: actor %s failed a share (%s); sending it elsewhere", self.job_id, actor, exc
             )
@@ -474,6 +477,8 @@ class LearnerService(Service[LearnerConfig]):
     def _task(self, request: JobRequest) -> dict[str, Any]:
         task = request.task
         if "init" in task:
+            if request.domain == "rope":
+                _check_rope_task(task)
             return {"init": task["init"], "goal": task["goal"]}
         try:
             ds = Dataset.open(task["data"])
@@ -520,6 +525,19 @@ class LearnerService(Service[LearnerConfig]):
         (self.runs_dir / "active" / f"{job.job_id}.job").unlink(missing_ok=True)
         if isinstance(job, DqnJob):
             shutil.rmtree(job.checkpoints, ignore_errors=True)
+
+
+def _check_rope_task(task: dict[str, Any]) -> None:
+    """A rope scene and goal the actors can set up: 12 pearl positions each."""
+    for part in ("init", "goal"):
+        value = task[part]
+        pearls = value.get("pearls") if isinstance(value, dict) else None
+        try:
+            shape = np.asarray(pearls, dtype=np.float64).shape
+        except (TypeError, ValueError):
+            shape = None
+        if shape is None or len(shape) != 2 or shape[0] != NUM_PEARLS or shape[1] < 2:
+            raise RequestError(BAD_REQUEST, f"task.{part}.pearls must be {NUM_PEARLS} [x, y] positions")
 
 
 SERVICE = LearnerService

@@ -134,6 +134,13 @@ def test_bad_job_requests_are_refused_and_the_learner_keeps_serving(mesh, task) 
         {"domain": "rope", "reward": {"method": "oracle"}, "task": {"init": scene["init"]}},
         {"domain": "rope", "reward": {"method": "oracle"}, "task": scene, "budget": {"elites": 500}},
         {"domain": "rope", "reward": {"method": "oracle"}, "task": scene, "budget": {"speed": 1}},
+        # a goal the actors could not set up (the fuzzer's find: it failed every evaluation, forever)
+        {"domain": "rope", "reward": {"method": "oracle"}, "task": scene | {"goal": {"pearls": []}}},
+        {
+            "domain": "rope",
+            "reward": {"method": "oracle"},
+            "task": {"init": {"pearls": "x"}, "goal": scene["goal"]},
+        },
     ):
         with pytest.raises(ServiceError) as err:
             request(s, key, bad)

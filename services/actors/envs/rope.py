@@ -294,7 +294,12 @@ class RopeEnv(gymnasium.Env):
             self.goal = None
         else:
             pearls = goal["pearls"] if isinstance(goal, dict) else goal
-            self.goal = np.asarray(pearls, dtype=np.float64)[:, :2].copy()
+            goal_pearls = np.asarray(pearls, dtype=np.float64)
+            if goal_pearls.ndim != 2 or goal_pearls.shape[1] < 2:
+                raise ValueError(
+                    f"goal must hold {NUM_PEARLS} pearl positions, got shape {goal_pearls.shape}"
+                )
+            self.goal = goal_pearls[:, :2].copy()
             if self.goal.shape != (NUM_PEARLS, 2):
                 raise ValueError(f"goal must hold {NUM_PEARLS} pearl positions, got {self.goal.shape}")
         self._steps = 0
