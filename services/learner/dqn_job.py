@@ -43,14 +43,13 @@ from common.messages import (
 )
 from common.records import PolicyUpdate, RolloutChunk
 from services.learner.dqn import DqnSettings, QLearner
+from services.learner.retry import RETRY_DELAY_S, Transient
 
 if TYPE_CHECKING:
     from services.learner.service import LearnerService
 
 EPISODE_STEPS = 30
 EVALUATE_TIMEOUT_S = 60.0
-EVALUATE_TRIES = 3
-SCORE_TRIES = 3
 RECENT_EPISODES = 100  # the progress' mean reward and success rate are over this many episodes
 WINDOW_VERSIONS = 2
 """Flow control: each update lets the job's actors run, together, this many ``publish_every`` of steps
@@ -73,7 +72,6 @@ class _Batch:
     episodes: np.ndarray
     success: np.ndarray  # the true success of the next state (the oracle reward, and the progress' metric)
     images: np.ndarray  # the next states' frames, which the classifier rewards
-    tries: int = 0
 
 
 class DqnJob:
@@ -135,7 +133,8 @@ class DqnJob:
         self._published_at = 0
         self._checkpointed_at = 0
         self._train_clock: tuple[float, int] | None = None  # (monotonic, steps) when training (re)started
-        self._eval_tries = 0
+        self._eval_tries = 0  # the greedy episode runs on another actor each try
+        self.transient = Transient()
         self._scoring_steps = 0  # transitions out for their rewards (so the budget is not overshot)
         self._last_data = time.monotonic()
         self._received: dict[str, int] = {}  # steps received from each actor under this job's source
@@ -147,21 +146,30 @@ class DqnJob:
             self.counters["resumed"] += 1
             self._published_at = self._checkpointed_at = self.learner.steps
             self.service.log.info("job %s: resumed at %d env steps", self.job_id, self.learner.steps)
-        images = self.request.reward.get("images")
-        if self.method != "oracle" and images is not None:
-            adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
-            self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
-                self._adapted
-            )
+        if self.method != "oracle" and self.request.reward.get("images") is not None:
+            self._adapt()
             return
         self._begin()
 
+    def _adapt(self) -> None:
+        images = self.request.reward["images"]
+        adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
+        self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
+            self._adapted
+        )
+
     def _adapted(self, reply: Future[dict[str, Any]]) -> None:
+        if self.state != "running":
+            return
         try:
             self.goal_id = str(reply.result()["goal_id"])
         except ServiceError as exc:
-            self._fail(f"could not adapt the goal: {exc}")
+            if self.transient.should_retry(exc):
+                self.service.retry_later(self._adapt, RETRY_DELAY_S)
+            else:
+                self._fail(f"could not adapt the goal: {exc}")
             return
+        self.transient.succeeded()
         self._begin()
 
     def _begin(self) -> None:
@@ -282,7 +290,8 @@ class DqnJob:
         self._score(batch)
 
     def _score(self, batch: _Batch) -> None:
-        batch.tries += 1
+        if self.state != "running":
+            return
         request = ScoreRequest(goal_id=self.goal_id, images=batch.images)
         self.service.query(self.service.keys.endpoint("classifier", "score"), request).add_done_callback(
             lambda done: self._scored(batch, done)
@@ -333,12 +342,13 @@ class DqnJob:
         try:
             rewards = np.asarray(done.result()["rewards"], np.float32)
         except (ServiceError, KeyError) as exc:
-            if batch.tries < SCORE_TRIES:
+            if self.transient.should_retry(exc):
                 self.service.log.warning("job %s: scoring failed (%s); asking again", self.job_id, exc)
-                self._score(batch)
+                self.service.retry_later(lambda: self._score(batch), RETRY_DELAY_S)
             else:
-                self._fail(f"the classifier could not score, {SCORE_TRIES} times: {exc}")
+                self._fail(f"the classifier could not score: {exc}")
             return
+        self.transient.succeeded()
         self._add(batch, rewards)
 
     def _add(self, batch: _Batch, rewards: np.ndarray) -> None:
@@ -401,7 +411,6 @@ class DqnJob:
         if not actors:
             self.service.retry_later(self._evaluate)
             return
-        self._eval_tries += 1
         policy = PolicyUpdate(
             version=self.counters["version"],
             domain=self.request.domain,
@@ -426,13 +435,14 @@ class DqnJob:
         try:
             reply = EvaluateReply.from_wire(done.result())
         except (ServiceError, ValueError) as exc:
-            if self._eval_tries < EVALUATE_TRIES:
+            if self.transient.should_retry(exc):
                 self.service.log.warning(
                     "job %s: greedy evaluation failed (%s); trying again", self.job_id, exc
                 )
-                self._evaluate()
+                self._eval_tries += 1
+                self.service.retry_later(self._evaluate, RETRY_DELAY_S)
             else:
-                self._fail(f"the greedy evaluation failed {EVALUATE_TRIES} times: {exc}")
+                self._fail(f"the greedy evaluation failed: {exc}")
             return
         success = np.nan_to_num(reply.metrics.get("success", np.zeros((1, 1)))[0]) > 0.5
         distance = reply.metrics.get("target_distance")
@@ -453,6 +463,7 @@ class DqnJob:
             "training_success_rate": self.progress()["success_rate"],
             "seconds": elapsed,
             **{k: v for k, v in self.counters.items() if k != "version"},
+            "retries": self.transient.retries,
         }
         self.state = self.phase = "done"
         self.service.job_ended(self)
@@ -481,6 +492,7 @@ class DqnJob:
                 k: self.counters[k]
                 for k in ("dropped_stale", "gaps", "foreign", "malformed", "resumed", "stalls")
             },
+            "retries": self.transient.retries,
         }
 
     def status(self, with_result: bool = True) -> JobStatus:

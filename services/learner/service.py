@@ -69,6 +69,7 @@ from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Se
 from services.learner.cem import CemSettings, RopeCem
 from services.learner.dqn import DqnSettings
 from services.learner.dqn_job import DqnJob
+from services.learner.retry import RETRY_DELAY_S, Transient
 
 EVALUATE_TIMEOUT_S = 120.0
 RETRY_S = 1.0  # how soon a share with no actor to run it is tried again
@@ -136,17 +137,21 @@ class CemJob:
         self._finals: np.ndarray = np.zeros(0)
         self._pending: dict[int, _Share] = {}
         self._retry: list[tuple[float, _Share]] = []
+        self.transient = Transient()  # the classifier restarting: asked again for a while
 
     # ---- life -------------------------------------------------------------------------------------
     def start(self) -> None:
-        images = self.request.reward.get("images")
-        if self.method != "oracle" and images is not None:
-            adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
-            self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
-                self._adapted
-            )
+        if self.method != "oracle" and self.request.reward.get("images") is not None:
+            self._adapt()
             return
         self._next_iteration()
+
+    def _adapt(self) -> None:
+        images = self.request.reward["images"]
+        adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
+        self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
+            self._adapted
+        )
 
     def cancel(self) -> None:
         if self.state == "running":
@@ -163,11 +168,17 @@ class CemJob:
             self.service.job_ended(self)
 
     def _adapted(self, reply: Future[dict[str, Any]]) -> None:
+        if self.state != "running":
+            return
         try:
             self.goal_id = str(reply.result()["goal_id"])
         except ServiceError as exc:
-            self._fail(f"could not adapt the goal: {exc}")
+            if self.transient.should_retry(exc):
+                self.service.retry_later(self._adapt, RETRY_DELAY_S)
+            else:
+                self._fail(f"could not adapt the goal: {exc}")
             return
+        self.transient.succeeded()
         self._next_iteration()
 
     # ---- iterations -------------------------------------------------------------------------------
@@ -252,19 +263,28 @@ class CemJob:
         if self.method == "oracle":
             self._scored(share, -self._distances[share.index : end])
             return
-        score = ScoreRequest(goal_id=self.goal_id, images=np.ascontiguousarray(finals))
+        self._score(share, np.ascontiguousarray(finals))
+
+    def _score(self, share: _Share, finals: np.ndarray) -> None:
+        if self.state != "running":
+            return
+        score = ScoreRequest(goal_id=self.goal_id, images=finals)
         self.service.query(self.service.keys.endpoint("classifier", "score"), score).add_done_callback(
-            lambda s: self._classifier_scored(share, s)
+            lambda s: self._classifier_scored(share, finals, s)
         )
 
-    def _classifier_scored(self, share: _Share, done: Future[dict[str, Any]]) -> None:
+    def _classifier_scored(self, share: _Share, finals: np.ndarray, done: Future[dict[str, Any]]) -> None:
         if self.state != "running":
             return
         try:
             reply = done.result()
         except ServiceError as exc:
-            self._fail(f"the classifier could not score: {exc}")
+            if self.transient.should_retry(exc):
+                self.service.retry_later(lambda: self._score(share, finals), RETRY_DELAY_S)
+            else:
+                self._fail(f"the classifier could not score: {exc}")
             return
+        self.transient.succeeded()
         confidence = reply["probs"] if "probs" in reply else -np.asarray(reply["distances"])
         self._scored(share, np.asarray(confidence, np.float64))
 
@@ -313,6 +333,7 @@ class CemJob:
             "mean_score": self.mean_score,
             "oracle_distance": None if self.best_final is None else self.best_final[1],
             "rollouts_per_s": self.evaluations / elapsed if elapsed > 0 else 0.0,
+            "retries": self.transient.retries,
         }
 
     def status(self, with_result: bool = True) -> JobStatus:
