@@ -518,6 +518,10 @@ class LearnerService(Service[LearnerConfig]):
         return job
 
     def job_status(self, request: JobQuery) -> JobStatus:
+        if request.job_id not in self.jobs:  # ended under an earlier run of the learner: its record
+            record = self.runs_dir / f"{request.job_id}.json"
+            if request.job_id.isalnum() and record.is_file():
+                return JobStatus.from_wire(json.loads(record.read_text()))
         return self._job(request).status()
 
     def cancel_job(self, request: JobQuery) -> JobStatus:

@@ -134,6 +134,19 @@ def test_a_sigkilled_learner_resumes_its_dqn_job_with_counters_intact(router, tm
                     time.sleep(0.2)
             assert after["resumed"] == 1 and after["env_steps"] >= 800, after
             status = _wait(s, bus, job_id)
+            # a learner started after the job ended answers for it from its record
+            learner.kill()
+            learner.wait()
+            learner = subprocess.Popen(cmd, env=env)
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    again = _status(s, bus, job_id)
+                    break
+                except ServiceError:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.2)
+            assert again["state"] == "done" and again["result"]["env_steps"] == 2000, again
             watcher.close()
         assert status["state"] == "done", status.get("error")
         result = status["result"]
