@@ -96,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
                 for line in mesh.supervise():
                     print(f"  {line}", flush=True)
                 now = time.monotonic()
-                if sum(kills.values()) < args.kills and now >= next_kill:
-                    victim = rng.choice([p for p in mesh.status() if p["alive"]])
+                alive = [p for p in mesh.status() if p["alive"]]
+                if sum(kills.values()) < args.kills and now >= next_kill and alive:
+                    victim = rng.choice(alive)
                     os.kill(victim["pid"], signal.SIGKILL)
                     kills[victim["name"]] = kills.get(victim["name"], 0) + 1
                     next_kill = now + args.every
