@@ -198,7 +198,14 @@ class ActorService(Service[ActorConfig]):
             # Seeded once per slot: the env's own generator then carries on from episode to episode, still
             # reproducible, without re-seeding a generator (~70 us, 1% of a navigation step) every episode.
             seed = None if slot.seeded else int(self.rng.integers(1 << 31))
-            obs, info = slot.env.reset(seed=seed, options=self.scene)
+            try:
+                obs, info = slot.env.reset(seed=seed, options=self.scene)
+            except (KeyError, TypeError, ValueError, IndexError) as exc:  # a scene this env cannot set up
+                self._count_error(
+                    "policy", "the policy's scene cannot be set up; acting in random scenes", exc
+                )
+                self.scene = None
+                obs, info = slot.env.reset(seed=seed)
             slot.seeded = True
             slot.obs = obs
             slot.needs_reset = False

@@ -4,8 +4,8 @@ from actors over the bus, with its weights handed out as an MLP the actors evalu
 ``learn()`` insists on driving an env itself, so :class:`QLearner` does what ``learn()`` does around each
 env step: ``replay_buffer.add``, ``_on_step`` (the target network's update every ``target_update_interval``
 steps and the exploration schedule), and one gradient step per ``train_freq`` steps once
-``learning_starts`` steps are in. The same class runs in one process for the in-process baseline
-(``benchmarks/learner.py``), so the two differ only in where the transitions come from.
+``learning_starts`` steps are in, so the bus job trains like SB3's own loop (``benchmarks/dqn.py`` compares
+it with ``learn()`` in one process, same settings).
 
 Checkpoints are no-pickle: tensors through ``torch.save`` (read back with ``weights_only=True``), the replay
 buffer as ``.npz`` (read back with ``allow_pickle=False``), counters as JSON.

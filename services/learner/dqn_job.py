@@ -132,7 +132,7 @@ class DqnJob:
         }
         self._published_at = 0
         self._checkpointed_at = 0
-        self._train_clock: tuple[float, int] | None = None  # (monotonic, steps) when training (re)started
+        self._train_clock: tuple[float, int] | None = None  # (monotonic, steps) when it first had actors
         self._eval_tries = 0  # the greedy episode runs on another actor each try
         self.transient = Transient()
         self._scoring_steps = 0  # transitions out for their rewards (so the budget is not overshot)
@@ -196,6 +196,11 @@ class DqnJob:
             self._stop_listening()
             self.service.job_ended(self)
 
+    def release(self) -> None:
+        """After the job ended: close its TensorBoard writer and let the replay buffer go."""
+        self.learner.logger.close()
+        self.learner.model.replay_buffer = None
+
     def poll(self) -> None:
         """The job moves on chunks and replies; on a clock only when they stop coming."""
         if self.phase == "training" and self.actors and time.monotonic() - self._last_data > STALL_S:
@@ -216,7 +221,7 @@ class DqnJob:
             self._unsubscribe.pop(actor)()
             self._carry.pop(actor, None)
             self._last_seq.pop(actor, None)
-            self._received.pop(actor, None)
+            # _received stays: an actor that comes back under the same source has taken those steps
         for actor in set(actors) - set(self.actors):
             self._unsubscribe[actor] = self.service.subscribe(
                 self.service.keys.rollouts(actor), self._on_chunk
@@ -269,7 +274,10 @@ class DqnJob:
         if actor not in self.actors:
             return
         last = self._last_seq.get(actor)
-        if last is not None and chunk.seq > last + 1:
+        if last is not None and chunk.seq <= last:  # the actor restarted: its count begins again
+            self._received.pop(actor, None)
+            self._carry.pop(actor, None)
+        elif last is not None and chunk.seq > last + 1:
             missed = chunk.seq - last - 1
             self.counters["gaps"] += missed
             self._carry.pop(actor, None)
@@ -353,7 +361,7 @@ class DqnJob:
 
     def _add(self, batch: _Batch, rewards: np.ndarray) -> None:
         self._scoring_steps -= len(batch.actions)
-        if self.state != "running" or self.phase != "training":
+        if self.state != "running" or self.phase == "evaluating":
             return
         self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated)
         for episode, reward, success, end in zip(

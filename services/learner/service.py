@@ -50,6 +50,7 @@ import zenoh
 from common.client import ServiceError
 from common.dataset import Dataset, DatasetError
 from common.domains import IMAGE_SHAPE
+from common.domains.nav import NUM_DISTRACTORS
 from common.domains.rope import NUM_PEARLS, rope_distance, state_pearls
 from common.files import atomic_write_bytes
 from common.keys import RELIABLE, TELEMETRY
@@ -353,7 +354,7 @@ class CemJob:
 
 
 class LearnerService(Service[LearnerConfig]):
-    """Runs learning jobs (rope CEM) against rewards from the goal classifier."""
+    """Runs learning jobs (rope CEM, navigation DQN) against rewards from the goal classifier."""
 
     name = "learner"
     Config = LearnerConfig
@@ -445,7 +446,10 @@ class LearnerService(Service[LearnerConfig]):
             [(t, a) for t, a in self._later if t > now],
         )
         for action in due:
-            action()
+            try:
+                action()
+            except Exception as exc:  # noqa: BLE001 - the failure policy: counted, logged, go on
+                self._count_error("retry", "a job's delayed retry failed", exc)
         for job in list(self.jobs.values()):
             if job.state == "running":
                 job.poll()
@@ -493,13 +497,21 @@ class LearnerService(Service[LearnerConfig]):
                 path.rename(path.with_suffix(".unresumable"))
                 continue
             self.log.info("resuming job %s", path.stem)
-            job.start()
+            try:
+                job.start()
+            except Exception as exc:
+                self.log.exception("cannot resume job %s; leaving it", path.stem)
+                self.jobs.pop(path.stem, None)
+                path.rename(path.with_suffix(".unresumable"))
+                self._count_error("resume", f"job {path.stem}", exc)
 
     def _task(self, request: JobRequest) -> dict[str, Any]:
         task = request.task
         if "init" in task:
             if request.domain == "rope":
                 _check_rope_task(task)
+            elif request.domain == "nav":
+                _check_nav_task(task)
             return {"init": task["init"], "goal": task["goal"]}
         try:
             ds = Dataset.open(task["data"])
@@ -550,6 +562,7 @@ class LearnerService(Service[LearnerConfig]):
         (self.runs_dir / "active" / f"{job.job_id}.job").unlink(missing_ok=True)
         if isinstance(job, DqnJob):
             shutil.rmtree(job.checkpoints, ignore_errors=True)
+            job.release()
 
 
 def _check_rope_task(task: dict[str, Any]) -> None:
@@ -563,6 +576,42 @@ def _check_rope_task(task: dict[str, Any]) -> None:
             shape = None
         if shape is None or len(shape) != 2 or shape[0] != NUM_PEARLS or shape[1] < 2:
             raise RequestError(BAD_REQUEST, f"task.{part}.pearls must be {NUM_PEARLS} [x, y] positions")
+
+
+def _check_nav_task(task: dict[str, Any]) -> None:
+    """A navigation scene and goal the actors can set up: a target and 4 distractors, each a kind and a
+    position, an optional agent pose; a goal kind and position."""
+
+    def place(value: Any) -> bool:
+        pos = value.get("pos") if isinstance(value, dict) else None
+        return (
+            isinstance(value.get("kind") if isinstance(value, dict) else None, str)
+            and isinstance(pos, list)
+            and len(pos) == 2
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pos)
+        )
+
+    init, goal = task["init"], task["goal"]
+    distractors = init.get("distractors") if isinstance(init, dict) else None
+    ok = (
+        isinstance(init, dict)
+        and place(init.get("target"))
+        and isinstance(distractors, list)
+        and len(distractors) == NUM_DISTRACTORS
+        and all(place(d) for d in distractors)
+        and place(goal)
+    )
+    agent = init.get("agent") if isinstance(init, dict) else None
+    if ok and agent is not None:
+        ok = place(
+            {"kind": "agent", "pos": agent.get("pos")} if isinstance(agent, dict) else None
+        ) and isinstance(agent.get("yaw"), (int, float))
+    if not ok:
+        raise RequestError(
+            BAD_REQUEST,
+            f"a nav task is {{init: {{target, distractors: [{NUM_DISTRACTORS}], agent?: {{pos, yaw}}}}, "
+            "goal: {kind, pos}}, each object {kind, pos: [x, y]}",
+        )
 
 
 SERVICE = LearnerService

@@ -97,6 +97,14 @@ def test_bad_dqn_requests_are_refused_and_the_learner_keeps_serving(mesh) -> Non
         with pytest.raises(ServiceError) as err:
             request(s, key, _job(budget))
         assert err.value.code == BAD_REQUEST, budget
+    for task in (
+        {"init": {"target": {"kind": "red-ball"}}, "goal": TASK["goal"]},  # no position, no distractors
+        {"init": TASK["init"] | {"agent": {"pos": [0.0]}}, "goal": TASK["goal"]},
+        {"init": TASK["init"], "goal": "the red ball"},
+    ):
+        with pytest.raises(ServiceError) as err:
+            request(s, key, _job(TINY) | {"task": task})
+        assert err.value.code == BAD_REQUEST, task
     with pytest.raises(ServiceError) as err:
         request(s, key, _job(TINY) | {"domain": "rope"})
     assert err.value.code == UNAVAILABLE
