@@ -29,7 +29,7 @@ from common.dataset import Dataset
 from flo.launcher import Mesh, ServiceSpec
 from services.actors.datagen.runner import generate
 from services.actors.service import ActorConfig
-from services.learner.dqn import BATCH_SIZE, GAMMA, POLICY_KWARGS, DqnSettings
+from services.learner.dqn import DqnSettings, sb3_kwargs
 from services.learner.service import LearnerConfig
 
 STEPS = int(os.environ.get("BENCH_DQN_STEPS", "50000"))
@@ -56,22 +56,7 @@ def _in_process(task: Any, images: np.ndarray, settings: DqnSettings) -> float:
         FloReward(gymnasium.make("flo/Navigate-v0"), images, metric=metric, domain="nav"),
         {"init": task.init, "goal": task.goal},
     )
-    model = DQN(
-        "MlpPolicy",
-        env,
-        learning_rate=settings.learning_rate,
-        buffer_size=settings.steps,
-        learning_starts=settings.learning_starts,
-        batch_size=BATCH_SIZE,
-        gamma=GAMMA,
-        train_freq=settings.train_freq,
-        target_update_interval=settings.target_update_interval,
-        exploration_fraction=settings.exploration_fraction,
-        exploration_final_eps=settings.final_epsilon,
-        device="cpu",
-        seed=0,
-        policy_kwargs=POLICY_KWARGS,
-    )
+    model = DQN("MlpPolicy", env, **sb3_kwargs(settings, seed=0))
     started = time.perf_counter()
     model.learn(settings.steps)
     return settings.steps / (time.perf_counter() - started)

@@ -83,6 +83,24 @@ class DqnSettings:
             raise ValueError("learning_rate must be in (0, 1)")
 
 
+def sb3_kwargs(settings: DqnSettings, seed: int) -> dict[str, Any]:
+    """SB3 ``DQN`` arguments for ``settings``: what the bus job and the in-process baseline both build."""
+    return {
+        "learning_rate": settings.learning_rate,
+        "buffer_size": settings.steps,
+        "learning_starts": settings.learning_starts,
+        "batch_size": BATCH_SIZE,
+        "gamma": GAMMA,
+        "train_freq": settings.train_freq,
+        "target_update_interval": settings.target_update_interval,
+        "exploration_fraction": settings.exploration_fraction,
+        "exploration_final_eps": settings.final_epsilon,
+        "seed": seed,
+        "device": "cpu",
+        "policy_kwargs": POLICY_KWARGS,
+    }
+
+
 class _SpacesOnly(gymnasium.Env[np.ndarray, np.int64]):
     """What SB3 needs of an env to build a DQN: its spaces. The transitions come from elsewhere."""
 
@@ -110,20 +128,7 @@ class QLearner:
     ) -> None:
         self.settings = settings
         self.model = DQN(
-            "MlpPolicy",
-            _SpacesOnly(observation_space, action_space),
-            learning_rate=settings.learning_rate,
-            buffer_size=settings.steps,
-            learning_starts=settings.learning_starts,
-            batch_size=BATCH_SIZE,
-            gamma=GAMMA,
-            train_freq=settings.train_freq,
-            target_update_interval=settings.target_update_interval,
-            exploration_fraction=settings.exploration_fraction,
-            exploration_final_eps=settings.final_epsilon,
-            seed=seed,
-            device="cpu",
-            policy_kwargs=POLICY_KWARGS,
+            "MlpPolicy", _SpacesOnly(observation_space, action_space), **sb3_kwargs(settings, seed)
         )
         # TensorBoard as SB3 writes it, or nothing.
         formats = ["tensorboard"] if log_dir is not None else []
