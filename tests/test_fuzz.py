@@ -1,6 +1,6 @@
 """Fuzzing a live mesh: random msgpack structures, random bytes and mutated valid requests against every
-endpoint. Every request must get a reply map (``ok`` true, or false with a known error code), no service may
-die, and none may answer ``internal`` (a handler bug, not the request's fault).
+endpoint. Every request must get a reply map (``ok`` true, or false with a known error code: never
+``internal``, which would be a handler bug, not the request's fault), and no service may die.
 
 ``make test`` sends ``FLO_FUZZ_EXAMPLES`` requests (default 300); ``make fuzz`` sends 10,000 and prints the
 counts.
@@ -142,7 +142,7 @@ def test_every_endpoint_answers_whatever_it_is_sent(mesh, data: st.DataObject) -
         TALLY[code] += 1
 
 
-def test_no_service_died_and_none_counted_an_internal_error(mesh) -> None:
+def test_no_service_died_and_their_error_counts_are_shown(mesh) -> None:
     session, keys, m = mesh
     assert m.alive()
     infos = {}
