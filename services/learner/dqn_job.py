@@ -34,7 +34,6 @@ from common.client import ServiceError
 from common.codec import CodecError
 from common.domains.nav import NUM_ACTIONS, OBS_DIM
 from common.messages import (
-    AdaptRequest,
     EvaluateReply,
     EvaluateRequest,
     JobRequest,
@@ -43,7 +42,7 @@ from common.messages import (
 )
 from common.records import PolicyUpdate, RolloutChunk
 from services.learner.dqn import DqnSettings, QLearner
-from services.learner.retry import RETRY_DELAY_S, Transient
+from services.learner.retry import RETRY_DELAY_S, AdaptsGoal, Transient
 
 if TYPE_CHECKING:
     from services.learner.service import LearnerService
@@ -74,7 +73,7 @@ class _Batch:
     images: np.ndarray  # the next states' frames, which the classifier rewards
 
 
-class DqnJob:
+class DqnJob(AdaptsGoal):
     """A navigation DQN job, driven by rollout samples and query callbacks in the service loop."""
 
     algorithm = "dqn"
@@ -151,25 +150,7 @@ class DqnJob:
             return
         self._begin()
 
-    def _adapt(self) -> None:
-        images = self.request.reward["images"]
-        adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
-        self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
-            self._adapted
-        )
-
-    def _adapted(self, reply: Future[dict[str, Any]]) -> None:
-        if self.state != "running":
-            return
-        try:
-            self.goal_id = str(reply.result()["goal_id"])
-        except ServiceError as exc:
-            if self.transient.should_retry(exc):
-                self.service.retry_later(self._adapt, RETRY_DELAY_S)
-            else:
-                self._fail(f"could not adapt the goal: {exc}")
-            return
-        self.transient.succeeded()
+    def _goal_ready(self) -> None:
         self._begin()
 
     def _begin(self) -> None:

@@ -56,7 +56,6 @@ from common.files import atomic_write_bytes
 from common.keys import RELIABLE, TELEMETRY
 from common.messages import (
     MAX_EVAL_ROLLOUTS,
-    AdaptRequest,
     EvaluateReply,
     EvaluateRequest,
     JobQuery,
@@ -70,7 +69,7 @@ from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Se
 from services.learner.cem import CemSettings, RopeCem
 from services.learner.dqn import DqnSettings
 from services.learner.dqn_job import DqnJob
-from services.learner.retry import RETRY_DELAY_S, Transient
+from services.learner.retry import RETRY_DELAY_S, AdaptsGoal, Transient
 
 EVALUATE_TIMEOUT_S = 120.0
 RETRY_S = 1.0  # how soon a share with no actor to run it is tried again
@@ -100,7 +99,7 @@ class _Share:
     """The actor it is out on now; a reply from any other (one given up on) is ignored."""
 
 
-class CemJob:
+class CemJob(AdaptsGoal):
     """A rope CEM job as a state machine driven by query callbacks in the service loop."""
 
     algorithm = "cem"
@@ -147,12 +146,8 @@ class CemJob:
             return
         self._next_iteration()
 
-    def _adapt(self) -> None:
-        images = self.request.reward["images"]
-        adapt = AdaptRequest(domain=self.request.domain, images=images, method=self.method)
-        self.service.query(self.service.keys.endpoint("classifier", "adapt"), adapt).add_done_callback(
-            self._adapted
-        )
+    def _goal_ready(self) -> None:
+        self._next_iteration()
 
     def cancel(self) -> None:
         if self.state == "running":
@@ -167,20 +162,6 @@ class CemJob:
             self._pending.clear()
             self._retry.clear()
             self.service.job_ended(self)
-
-    def _adapted(self, reply: Future[dict[str, Any]]) -> None:
-        if self.state != "running":
-            return
-        try:
-            self.goal_id = str(reply.result()["goal_id"])
-        except ServiceError as exc:
-            if self.transient.should_retry(exc):
-                self.service.retry_later(self._adapt, RETRY_DELAY_S)
-            else:
-                self._fail(f"could not adapt the goal: {exc}")
-            return
-        self.transient.succeeded()
-        self._next_iteration()
 
     # ---- iterations -------------------------------------------------------------------------------
     def _next_iteration(self) -> None:
