@@ -175,3 +175,69 @@ def _task_from_json(record: dict[str, Any]) -> Task:
         init=record.get("init"),
         meta=record.get("meta", {}),
     )
+
+
+def extend_negatives(
+    ds: Dataset,
+    out: str | Path,
+    added: dict[str, tuple[np.ndarray, np.ndarray]],
+    tag: str,
+    record: dict[str, Any] | None = None,
+) -> Dataset:
+    """A new version of ``ds`` at ``out`` whose *training* tasks named in ``added`` have more negatives.
+
+    ``added`` maps a train task id to ``(images uint8 [n, H, W, 3], states float32 [n, D])``, appended after
+    ``ds``'s images and listed among that task's own ``negatives``. Val and test tasks are never touched: a
+    task of another split is an error. The new ``dataset_id`` is ``ds``'s with ``-<tag>`` added; the manifest
+    keeps its ``parent`` and ``record`` (what made the additions, counts per task)."""
+    tasks = {t["task_id"]: t for t in ds.manifest["tasks"]}
+    for task_id, (images, states) in added.items():
+        if task_id not in tasks:
+            raise DatasetError(f"no task {task_id!r} in {ds.path}")
+        if tasks[task_id]["split"] != "train":
+            raise DatasetError(
+                f"{task_id} is a {tasks[task_id]['split']} task: only training tasks get negatives"
+            )
+        if images.dtype != np.uint8 or images.shape[1:] != ds.images.shape[1:] or len(states) != len(images):
+            raise DatasetError(
+                f"{task_id}: images must be uint8 {list(ds.images.shape[1:])} with one state each"
+            )
+        if states.shape[1:] != ds.states.shape[1:]:
+            raise DatasetError(f"{task_id}: states must be [n, {ds.states.shape[1]}]")
+    out = Path(out)
+    if out.resolve() == ds.path.resolve():
+        raise DatasetError("extend_negatives writes a new dataset; give it another directory")
+    out.mkdir(parents=True, exist_ok=True)
+    n_old = len(ds.images)
+    n_new = n_old + sum(len(images) for images, _ in added.values())
+    manifest = json.loads(json.dumps(ds.manifest))
+    offset = n_old
+    for task in manifest["tasks"]:
+        if task["task_id"] in added:
+            count = len(added[task["task_id"]][0])
+            task["negatives"] = task["negatives"] + list(range(offset, offset + count))
+            offset += count
+    manifest["num_images"] = n_new
+    manifest["dataset_id"] = f"{ds.version}-{tag}"
+    manifest["parent"] = ds.version
+    manifest["added_negatives"] = (record or {}) | {
+        "tasks": {task_id: len(images) for task_id, (images, _) in added.items()}
+    }
+    for name, old, parts in (
+        (IMAGES, ds.images, [images for images, _ in added.values()]),
+        (STATES, ds.states, [np.asarray(states, ds.states.dtype) for _, states in added.values()]),
+    ):
+        tmp = out / f".{name}.tmp.npy"
+        array = np.lib.format.open_memmap(tmp, mode="w+", dtype=old.dtype, shape=(n_new, *old.shape[1:]))
+        for start in range(0, n_old, 4096):  # in blocks: the old images are memory-mapped
+            stop = min(start + 4096, n_old)
+            array[start:stop] = old[start:stop]
+        if parts:
+            array[n_old:] = np.concatenate(parts)
+        array.flush()
+        del array
+        tmp.replace(out / name)
+    tmp = out / f".{MANIFEST}.tmp"
+    tmp.write_text(json.dumps(manifest))
+    tmp.replace(out / MANIFEST)  # last: a directory with a manifest is a whole dataset
+    return Dataset.open(out)

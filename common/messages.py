@@ -25,6 +25,8 @@ MAX_STEPS = 100
 MAX_NAME = 200
 MAX_EVAL_ROLLOUTS = 256
 MAX_EVAL_STEPS = 64
+MAX_KEEP = 64
+MAX_FEEDBACK = 256  # labelled images a goal keeps per subgoal (the oldest go first)
 
 IMAGES = "a uint8 array [N,64,64,3]"
 
@@ -148,6 +150,8 @@ class ScoreReply(Message):
     """float32 [N], flo goals: P(goal)."""
     distances: np.ndarray | None = field(default=None, metadata={"omit_none": True})
     """float32 [N], pixel and ae goals: the distance to the nearest example."""
+    version: int = 1
+    """The goal's version these images were scored with (each feedback request makes a new one)."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +168,48 @@ class GoalInfo(Message):
     checkpoint: str | None = None
     """The checkpoint file the goal was adapted with (None for pixel goals, and until a restored goal is
     first scored)."""
+    version: int = 1
+    """1 when adapted; one more with each feedback request."""
+    feedback: int = 0
+    """Labelled images it was re-adapted with (all subgoals)."""
+
+
+@dataclass(frozen=True)
+class FeedbackRequest(Message):
+    """``flo/classifier/feedback``: images of a learner's candidate successes, marked right (1) or wrong (0).
+    The goal is re-adapted with them and every earlier label, as a new version under the same id."""
+
+    type_name: ClassVar[str] = "feedback_request"
+    images: np.ndarray = field(metadata={"expect": IMAGES})
+    labels: np.ndarray | list[Any] = field(metadata={"expect": "0 or 1 per image"})
+    goal_id: Any = None
+    subgoal: int = field(default=0, metadata={"expect": "an int (which subgoal of a compound goal)"})
+
+    def __post_init__(self) -> None:
+        check_images("images", self.images, 1, MAX_FEEDBACK)
+        try:
+            labels = np.asarray(self.labels)
+        except (TypeError, ValueError) as exc:
+            raise CodecError("labels must be 0 or 1 per image") from exc
+        if labels.shape != (len(self.images),) or not np.isin(labels, (0, 1)).all():
+            raise CodecError(f"labels must be 0 or 1 per image: {len(self.images)} of them")
+        _check_int("subgoal", self.subgoal, 0, MAX_SUBGOALS - 1)
+
+
+@dataclass(frozen=True)
+class FeedbackReply(Message):
+    type_name: ClassVar[str] = "feedback_reply"
+    goal_id: str
+    version: int
+    """The goal's new version."""
+    steps: int
+    """Gradient steps the re-adaptation took."""
+    probs_before: np.ndarray
+    """float32 [N]: P(goal) of the labelled images before, and after, the re-adaptation."""
+    probs_after: np.ndarray
+    settled: bool
+    """Every labelled image and the goal's examples ended on their side of the threshold."""
+    seconds: float
 
 
 @dataclass(frozen=True)
@@ -279,6 +325,10 @@ class JobRequest(Message):
     (:data:`BUDGET_KEYS`; default 50,000 env steps)."""
     seed: int = field(default=0, metadata={"expect": "an int"})
     name: str = field(default="", metadata={"expect": f"a string of at most {MAX_NAME} characters"})
+    keep: int = field(default=0, metadata={"expect": f"an int from 0 to {MAX_KEEP}"})
+    """CEM: the ``keep`` best-scored candidates of every iteration come back in the result as
+    ``candidates`` (their final frames, states, scores and true distances): what the reward accepted,
+    for mining the classifier's false positives."""
 
     def __post_init__(self) -> None:
         _check_domain(self.domain)
@@ -304,6 +354,10 @@ class JobRequest(Message):
         if unknown or not numbers:
             raise CodecError(f"a {self.algorithm} budget takes numbers {', '.join(keys)}; got {self.budget}")
         _check_name(self.name)
+        if not isinstance(self.keep, int) or isinstance(self.keep, bool) or not 0 <= self.keep <= MAX_KEEP:
+            raise CodecError(f"keep must be an int from 0 to {MAX_KEEP}")
+        if self.keep and self.algorithm != "cem":
+            raise CodecError("keep is for CEM jobs: a DQN job has no candidates")
 
 
 @dataclass(frozen=True)

@@ -145,6 +145,12 @@ def _parse_services(text: str) -> list[str]:
     return names
 
 
+def _cmd_mine(args: argparse.Namespace) -> int:
+    from flo.mine import cmd_mine
+
+    return cmd_mine(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="flo", description="Few-shot learned objectives for robots, on a Zenoh bus."
@@ -202,6 +208,39 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
     add_bus_args(ev)
     ev.set_defaults(func=jobs.cmd_eval)
+
+    mine = sub.add_parser(
+        "mine",
+        help="mine the rope goal classifier's false positives from CEM jobs on training tasks, retrain, repeat",
+        description=(
+            "Rounds of: CEM jobs with FLO goals on training tasks; what the goal accepts and the true shape "
+            "rejects becomes those tasks' negatives (a new dataset version); meta-training continues from "
+            "the current checkpoint; held-out AUC, starts firing and the FLO rope table are recorded. "
+            "Resumable: rerun the same command."
+        ),
+    )
+    mine.add_argument("domain", choices=["rope"])
+    mine.add_argument("--data", default="data/rope", help="the dataset round 1 starts from")
+    mine.add_argument(
+        "--checkpoint",
+        help="the FLO checkpoint round 1 mines with (default: runs/classifier's, else shipped)",
+    )
+    mine.add_argument("--out", default="runs/mine/rope", help="rounds' datasets, checkpoints and tables")
+    mine.add_argument("--rounds", type=int, default=2)
+    mine.add_argument("--tasks", type=int, default=24, help="training tasks mined per round")
+    mine.add_argument("--keep", type=int, default=10, help="candidates kept per CEM iteration")
+    mine.add_argument("--per-task", type=int, default=8, help="false positives added per task, at most")
+    mine.add_argument("--renderings", type=int, default=2, help="extra renderings of each mined shape")
+    mine.add_argument("--iterations", type=int, default=1500, help="meta-training iterations per round")
+    mine.add_argument("--meta-lr", type=float, default=3e-4, help="Adam rate of the continued meta-training")
+    mine.add_argument(
+        "--eval-tasks", type=int, default=30, help="test tasks of each round's FLO rope table (0: none)"
+    )
+    mine.add_argument("--quick", action="store_true", help="a tiny CEM budget (for trying the pipeline)")
+    mine.add_argument("--seed", type=int, default=0)
+    mine.add_argument("--threads", type=int, default=1, help="torch threads for meta-training")
+    add_bus_args(mine)
+    mine.set_defaults(func=_cmd_mine)
 
     certs = sub.add_parser(
         "certs",

@@ -13,6 +13,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -38,12 +39,16 @@ NAV_QUICK_STEPS = 20_000  # env steps per DQN trial in `flo eval nav --quick` (t
 
 
 @contextlib.contextmanager
-def domain_mesh(args: argparse.Namespace, domain: str = "rope") -> Iterator[tuple[zenoh.Session, Keys]]:
-    """A session on a mesh with a classifier, two actors of ``domain`` and a learner: the one at
-    ``--connect``, or one started here as processes."""
+def domain_mesh(
+    args: argparse.Namespace, domain: str = "rope", classifier: Any = None
+) -> Iterator[tuple[zenoh.Session, Keys]]:
+    """A session on a mesh with a classifier (``classifier``: its config, default the service's), two
+    actors of ``domain`` and a learner: the one at ``--connect``, or one started here as processes."""
     from services.actors.service import ActorConfig
 
     bus = bus_config_from(args)
+    if bus.connect and classifier is not None:
+        raise SystemExit("flo: this command starts its own classifier; it cannot use --connect")
     if bus.connect:
         with open_session(bus) as session:
             yield session, bus.keys
@@ -51,7 +56,7 @@ def domain_mesh(args: argparse.Namespace, domain: str = "rope") -> Iterator[tupl
     endpoint = free_tcp_endpoint()
     stream = domain == "nav"  # DQN learns from streamed episodes; CEM only asks for evaluations
     specs = [
-        ServiceSpec("classifier"),
+        ServiceSpec("classifier", classifier),
         ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
         ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
         ServiceSpec("learner"),

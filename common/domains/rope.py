@@ -20,6 +20,9 @@ NUM_PEARLS = 12
 PEARL_SPACING = 0.05  # rest distance between neighbouring pearls
 TABLE_HALF = 0.5  # the table and the camera's view span [-TABLE_HALF, TABLE_HALF]^2
 PLACE_HALF = 0.45  # pearls are placed, and the gripper drags, within this square (stays in view)
+NEGATIVE_MARGIN = 0.02
+"""Metres: a shape at least this far from the goal (``rope_distance``) is a failure; a goal's positives lie
+up to about this far from it."""
 STATE_DIM = 2 * NUM_PEARLS
 
 

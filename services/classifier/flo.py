@@ -61,6 +61,9 @@ def fast_adapt(
     return {k: p.detach() for k, p in zip(names, cur, strict=True)}
 
 
+REFINE_MAX_STEPS = 25
+"""Gradient steps a feedback re-adaptation may take (each a few ms on the sim net and one thread)."""
+
 SCORE_BATCH = 256
 """Images per forward pass when scoring."""
 
@@ -130,6 +133,44 @@ class FloClassifier:
         return fast_adapt(
             self.net, self.params, images, self.test_steps if steps is None else steps, self.inner, self.lrs
         )
+
+    def refine(
+        self,
+        adapted: Params,
+        positives: np.ndarray,
+        images: np.ndarray,
+        labels: np.ndarray,
+        threshold: float,
+        max_steps: int = REFINE_MAX_STEPS,
+    ) -> tuple[Params, int]:
+        """Correct an adapted goal with labelled images (feedback): gradient steps from ``adapted`` on the
+        goal's ``positives`` and the labelled ``images`` (label 1: success, 0: not), the positive and the
+        negative cross-entropy averaged apart so a few corrections weigh as much as the examples. It stops
+        once every image is on its side of ``threshold``, or after ``max_steps``. Returns (params, steps)."""
+        labels = np.asarray(labels, dtype=np.int64)
+        x = _fast(self.net.prepare(to_input(np.concatenate([positives, images]))))
+        y = torch.from_numpy(np.concatenate([np.ones(len(positives), np.int64), labels]))
+        pos, neg = y == 1, y == 0
+        names = list(adapted)
+        cur = [_fast(adapted[k].detach()) for k in names]
+        step_sizes = [self.inner.lr if self.lrs is None else _fast(self.lrs[k].detach()) for k in names]
+        for step in range(max_steps + 1):
+            leaves = [p.requires_grad_(True) for p in cur]
+            with torch.enable_grad():
+                logits = functional_call(
+                    self.net, dict(zip(names, leaves, strict=True)), (x,), {"prepared": True}
+                )
+                p_goal = torch.softmax(logits.detach(), dim=1)[:, 1]
+                if bool(((p_goal >= threshold) == pos).all()) or step == max_steps:
+                    break
+                ce = F.cross_entropy(logits, y, reduction="none")
+                loss = ce[pos].mean() + (ce[neg].mean() if bool(neg.any()) else 0.0)
+                grads = torch.autograd.grad(loss, leaves)
+            with torch.no_grad():
+                if self.inner.clip > 0:
+                    grads = tuple(g.clamp_(-self.inner.clip, self.inner.clip) for g in grads)
+                cur = [p.detach() - lr * g for p, g, lr in zip(leaves, grads, step_sizes, strict=True)]
+        return {k: p.detach() for k, p in zip(names, cur, strict=True)}, step
 
     def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:
         """P(goal) under ``adapted`` for uint8 images [N,64,64,3] (float32 [N])."""

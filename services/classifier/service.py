@@ -6,6 +6,11 @@
   Scoring is stateless: the request carries the episode's cascade position (``active``), the reply the next
   one (``next_active``), so episodes scoring one goal never disturb each other. Requests waiting together
   are batched, one forward pass per goal and subgoal.
+- ``flo/classifier/feedback``: :class:`~common.messages.FeedbackRequest` -> :class:`~common.messages.FeedbackReply`.
+  Images a person (or the simulator's truth) marked as success or not re-adapt a FLO goal: its inner-loop
+  adaptation, then :meth:`FloClassifier.refine` on its examples and every label so far. The goal keeps its id
+  and gets a new ``version``, which score replies carry and ``flo/events/classifier`` announces (a
+  :class:`~common.messages.GoalInfo`); jobs scoring by goal id use it from their next request on.
 - ``flo/classifier/goals``: ``{}`` -> :class:`~common.messages.GoalsReply`;
   ``flo/classifier/forget``: :class:`~common.messages.ForgetRequest` -> ``{}``.
 
@@ -28,9 +33,13 @@ from typing import Any
 import numpy as np
 
 from common.files import atomic_path
+from common.keys import RELIABLE
 from common.messages import (
+    MAX_FEEDBACK,
     AdaptReply,
     AdaptRequest,
+    FeedbackReply,
+    FeedbackRequest,
     ForgetRequest,
     GoalInfo,
     GoalsReply,
@@ -91,6 +100,9 @@ class Goal:
     checkpoint: str | None = None
     """The checkpoint file it was adapted with (None for pixel goals)."""
     adapted: list[Any] | None = None
+    version: int = 1
+    feedback: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """Subgoal -> (images, labels) it was corrected with (persisted)."""
 
     def describe(self) -> GoalInfo:
         return GoalInfo(
@@ -103,6 +115,8 @@ class Goal:
             created=self.created,
             threshold=self.threshold,
             checkpoint=self.checkpoint,
+            version=self.version,
+            feedback=sum(len(labels) for _, labels in self.feedback.values()),
         )
 
 
@@ -129,6 +143,8 @@ class ClassifierService(Service[ClassifierConfig]):
         self.batch_queryable(
             self.keys.endpoint("classifier", "score"), self.score_batch, request=ScoreRequest
         )
+        self.queryable(self.keys.endpoint("classifier", "feedback"), self.feedback, request=FeedbackRequest)
+        self.events = self.publisher(self.keys.events("classifier"), RELIABLE)
         self.queryable(self.keys.endpoint("classifier", "goals"), self.list_goals)
         self.queryable(self.keys.endpoint("classifier", "forget"), self.forget, request=ForgetRequest)
 
@@ -189,9 +205,9 @@ class ClassifierService(Service[ClassifierConfig]):
 
     def _adapt_and_keep(self, goal: Goal, metric: GoalMetric) -> AdaptReply:
         adapted = []
-        for examples in goal.examples:
+        for index in range(len(goal.examples)):
             self.check_stop()  # a goal whose adapt reply said `unavailable` must not be saved and restored
-            adapted.append(self._adapt_one(metric, goal, examples))
+            adapted.append(self._adapt_one(metric, goal, index))
         self.check_stop()
         goal.adapted = adapted
         goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
@@ -214,10 +230,74 @@ class ClassifierService(Service[ClassifierConfig]):
         )
 
     @staticmethod
-    def _adapt_one(metric: GoalMetric, goal: Goal, examples: np.ndarray) -> Any:
+    def _adapt_one(metric: GoalMetric, goal: Goal, index: int) -> Any:
+        """Subgoal ``index`` adapted from its examples, then corrected with its feedback (if any)."""
+        examples = goal.examples[index]
         if isinstance(metric, FloMetric) and goal.steps is not None:
-            return metric.classifier.adapt(examples, steps=goal.steps)
-        return metric.adapt(examples)
+            adapted = metric.classifier.adapt(examples, steps=goal.steps)
+        else:
+            adapted = metric.adapt(examples)
+        if index in goal.feedback and isinstance(metric, FloMetric) and goal.threshold is not None:
+            images, labels = goal.feedback[index]
+            adapted, _steps = metric.classifier.refine(adapted, examples, images, labels, goal.threshold)
+        return adapted
+
+    # ---- feedback -----------------------------------------------------------------------------------
+    def feedback(self, request: FeedbackRequest) -> Future[FeedbackReply]:
+        goal = self.goals.get(request.goal_id) if isinstance(request.goal_id, str) else None
+        if goal is None:
+            raise RequestError(NOT_FOUND, f"unknown goal {request.goal_id!r}")
+        if goal.method != "flo" or goal.threshold is None:
+            raise RequestError(
+                BAD_REQUEST, f"feedback re-adapts flo goals; {goal.goal_id} is a {goal.method} goal"
+            )
+        if request.subgoal >= len(goal.examples):
+            raise RequestError(BAD_REQUEST, f"subgoal must be below the goal's {len(goal.examples)}")
+        metric = self.metric(goal.domain, goal.method)
+        assert isinstance(metric, FloMetric)
+        return self.adapter.submit(self._refine_and_keep, goal, metric, request)
+
+    def _refine_and_keep(self, goal: Goal, metric: FloMetric, request: FeedbackRequest) -> FeedbackReply:
+        started = time.perf_counter()
+        index, clf = request.subgoal, metric.classifier
+        if goal.adapted is None:  # restored from disk and not scored yet
+            goal.adapted = [self._adapt_one(metric, goal, i) for i in range(len(goal.examples))]
+            goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
+        before = clf.score(goal.adapted[index], request.images)
+        labels = np.asarray(request.labels, np.int64)
+        if index in goal.feedback:  # every label so far, the newest kept when there are too many
+            old_images, old_labels = goal.feedback[index]
+            images = np.concatenate([old_images, request.images])[-MAX_FEEDBACK:]
+            labels = np.concatenate([old_labels, labels])[-MAX_FEEDBACK:]
+        else:
+            images = np.ascontiguousarray(request.images)
+        examples = goal.examples[index]
+        base = clf.adapt(examples, steps=goal.steps)
+        assert goal.threshold is not None
+        params, steps = clf.refine(base, examples, images, labels, goal.threshold)
+        after = clf.score(params, request.images)
+        p_all = clf.score(params, np.concatenate([examples, images]))
+        want = np.concatenate([np.ones(len(examples), bool), labels == 1])
+        self.check_stop()
+        goal.feedback[index] = (images, labels)
+        adapted = list(goal.adapted)
+        adapted[index] = params
+        goal.adapted = adapted  # one assignment: scoring sees the old version or the new, never a mix
+        goal.version += 1
+        self._save_goal(goal)
+        self.events.put(goal.describe().encode())
+        self.log.info(
+            "goal %s: version %d after feedback on %d images", goal.goal_id, goal.version, len(labels)
+        )
+        return FeedbackReply(
+            goal_id=goal.goal_id,
+            version=goal.version,
+            steps=steps,
+            probs_before=before.astype(np.float32),
+            probs_after=after.astype(np.float32),
+            settled=bool(((p_all >= goal.threshold) == want).all()),
+            seconds=time.perf_counter() - started,
+        )
 
     # ---- score --------------------------------------------------------------------------------------
     def score_batch(self, requests: list[ScoreRequest]) -> list[ScoreReply | Exception]:
@@ -253,7 +333,7 @@ class ClassifierService(Service[ClassifierConfig]):
     def _score_group(self, goal: Goal, index: int, requests: list[ScoreRequest]) -> list[ScoreReply]:
         metric = self.metric(goal.domain, goal.method)
         if goal.adapted is None:  # a goal loaded from disk: adapt on first use
-            goal.adapted = [self._adapt_one(metric, goal, ex) for ex in goal.examples]
+            goal.adapted = [self._adapt_one(metric, goal, i) for i in range(len(goal.examples))]
             goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
         n_sub = len(goal.examples)
         scores = metric.score(goal.adapted[index], np.concatenate([r.images for r in requests]))
@@ -277,6 +357,7 @@ class ClassifierService(Service[ClassifierConfig]):
                     done=step.done,
                     probs=None if part.distance is not None else np.asarray(part.confidence, np.float32),
                     distances=None if part.distance is None else np.asarray(part.distance, np.float32),
+                    version=goal.version,
                 )
             )
         return replies
@@ -305,8 +386,11 @@ class ClassifierService(Service[ClassifierConfig]):
             "created": info.created,
             "threshold": info.threshold,
             "steps": goal.steps,
+            "version": goal.version,
         }
         arrays = {f"examples_{i}": ex for i, ex in enumerate(goal.examples)}
+        for i, (images, labels) in goal.feedback.items():
+            arrays[f"feedback_images_{i}"], arrays[f"feedback_labels_{i}"] = images, labels
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
         with atomic_path(self.goals_dir / f"{goal.goal_id}.npz", suffix=".npz") as tmp:
             np.savez(tmp, **arrays)  # type: ignore[arg-type]
@@ -320,6 +404,11 @@ class ClassifierService(Service[ClassifierConfig]):
                     meta = json.loads(z["meta"].tobytes().decode())
                     count = len([k for k in z.files if k.startswith("examples_")])
                     examples = [z[f"examples_{i}"] for i in range(count)]
+                    feedback = {
+                        i: (z[f"feedback_images_{i}"], z[f"feedback_labels_{i}"])
+                        for i in range(count)
+                        if f"feedback_images_{i}" in z.files
+                    }
             except (OSError, ValueError, KeyError) as exc:
                 self.log.warning("skipping unreadable goal file %s: %s", path, exc)
                 continue
@@ -332,6 +421,8 @@ class ClassifierService(Service[ClassifierConfig]):
                 meta["steps"],
                 meta["threshold"],
                 meta["created"],
+                version=int(meta.get("version", 1)),
+                feedback=feedback,
             )
         if self.goals:
             self.log.info("restored %d goals from %s", len(self.goals), self.goals_dir)

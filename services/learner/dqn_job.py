@@ -137,6 +137,7 @@ class DqnJob(AdaptsGoal):
         self._scoring_steps = 0  # transitions out for their rewards (so the budget is not overshot)
         self._last_data = time.monotonic()
         self._received: dict[str, int] = {}  # steps received from each actor under this job's source
+        self.goal_version = 1  # the newest goal version a score reply came with (feedback makes new ones)
 
     # ---- life -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -329,7 +330,9 @@ class DqnJob(AdaptsGoal):
         if self.state != "running":
             return
         try:
-            rewards = np.asarray(done.result()["rewards"], np.float32)
+            reply = done.result()
+            rewards = np.asarray(reply["rewards"], np.float32)
+            self.goal_version = max(self.goal_version, int(reply.get("version", 1)))
         except (ServiceError, KeyError) as exc:
             if self.transient.should_retry(exc):
                 self.service.log.warning("job %s: scoring failed (%s); asking again", self.job_id, exc)
@@ -482,6 +485,7 @@ class DqnJob(AdaptsGoal):
                 for k in ("dropped_stale", "gaps", "foreign", "malformed", "resumed", "stalls")
             },
             "retries": self.transient.retries,
+            "goal_version": self.goal_version,
         }
 
     def status(self, with_result: bool = True) -> JobStatus:

@@ -130,11 +130,14 @@ class CemJob(AdaptsGoal):
         self.evaluations = 0
         self.result: dict[str, Any] | None = None
         self.mean_score: float | None = None  # of the last finished iteration
+        self.goal_version = 1  # the newest goal version a score reply came with (feedback makes new ones)
         self.best_final: tuple[np.ndarray, float] | None = None  # (final image, its distance)
         self._actions: np.ndarray = np.zeros(0)
         self._scores: np.ndarray = np.zeros(0)
         self._distances: np.ndarray = np.zeros(0)
         self._finals: np.ndarray = np.zeros(0)
+        self._final_states: np.ndarray = np.zeros(0)
+        self._kept: list[dict[str, np.ndarray]] = []  # each iteration's best ``request.keep`` candidates
         self._pending: dict[int, _Share] = {}
         self._retry: list[tuple[float, _Share]] = []
         self.transient = Transient()  # the classifier restarting: asked again for a while
@@ -172,6 +175,7 @@ class CemJob(AdaptsGoal):
         self._scores = np.full(n, np.nan)
         self._distances = np.full(n, np.nan)
         self._finals = np.zeros((n, *IMAGE_SHAPE), np.uint8)
+        self._final_states = np.zeros((n, 0), np.float32)
         # One share per alive actor (one for none: it waits for an actor), of at most MAX_EVAL_ROLLOUTS rollouts.
         shares = max(1, len(self.service.actors_for(self.request.domain)), math.ceil(n / MAX_EVAL_ROLLOUTS))
         bounds = np.linspace(0, n, min(shares, n) + 1).astype(int)
@@ -240,6 +244,9 @@ class CemJob(AdaptsGoal):
         finals = reply.images[:, -1]
         self._finals[share.index : end] = finals
         final_states = reply.states[:, -1]
+        if self._final_states.shape[1] != final_states.shape[1]:
+            self._final_states = np.zeros((len(self._actions), final_states.shape[1]), np.float32)
+        self._final_states[share.index : end] = final_states
         goal = np.asarray(self.goal["pearls"])
         self._distances[share.index : end] = [rope_distance(p, goal) for p in state_pearls(final_states)]
         if self.method == "oracle":
@@ -267,6 +274,7 @@ class CemJob(AdaptsGoal):
                 self._fail(f"the classifier could not score: {exc}")
             return
         self.transient.succeeded()
+        self.goal_version = max(self.goal_version, int(reply.get("version", 1)))
         confidence = reply["probs"] if "probs" in reply else -np.asarray(reply["distances"])
         self._scored(share, np.asarray(confidence, np.float64))
 
@@ -278,6 +286,17 @@ class CemJob(AdaptsGoal):
         best = int(np.argmax(self._scores))
         if self._scores[best] > self.cem.best_score:
             self.best_final = (self._finals[best].copy(), float(self._distances[best]))
+        if self.request.keep:
+            top = np.argsort(-self._scores, kind="stable")[: self.request.keep]
+            self._kept.append(
+                {
+                    "images": self._finals[top].copy(),
+                    "states": self._final_states[top].copy(),
+                    "scores": self._scores[top].astype(np.float32),
+                    "distances": self._distances[top].astype(np.float32),
+                    "iteration": np.full(len(top), self.iteration, np.int32),
+                }
+            )
         self.cem.refit(self._actions, self._scores)
         self.iteration += 1
         self.mean_score = float(np.mean(self._scores))
@@ -301,6 +320,10 @@ class CemJob(AdaptsGoal):
             "evaluations": self.evaluations,
             "seconds": time.monotonic() - self.started,
         }
+        if self._kept:
+            self.result["candidates"] = {
+                k: np.concatenate([part[k] for part in self._kept]) for k in self._kept[0]
+            }
         self.state = "done"
         self.service.job_ended(self)
 
@@ -316,6 +339,7 @@ class CemJob(AdaptsGoal):
             "oracle_distance": None if self.best_final is None else self.best_final[1],
             "rollouts_per_s": self.evaluations / elapsed if elapsed > 0 else 0.0,
             "retries": self.transient.retries,
+            "goal_version": self.goal_version,
         }
 
     def status(self, with_result: bool = True) -> JobStatus:
@@ -534,8 +558,10 @@ class LearnerService(Service[LearnerConfig]):
         self.publish_progress(job)
         self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
         status = job.status().to_wire()
-        if status.get("result"):  # JSON: the actions as lists, the images left to the status reply
-            result = {k: v for k, v in status["result"].items() if k not in ("final_image", "frames")}
+        if status.get("result"):  # JSON: the actions as lists; images and candidates only in status replies
+            result = {
+                k: v for k, v in status["result"].items() if k not in ("final_image", "frames", "candidates")
+            }
             if result.get("actions") is not None:
                 result["actions"] = np.asarray(result["actions"]).tolist()
             status["result"] = result

@@ -6,7 +6,6 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +19,6 @@ from common.domains.rope import rope_distance, straight_rope
 from common.runtime import BAD_REQUEST, NOT_FOUND
 from flo.launcher import Mesh, ServiceSpec
 from services.actors.envs.rope import RopeEnv
-from services.actors.service import ActorConfig
-from services.classifier.service import ClassifierConfig
 from services.learner.cem import CemSettings, RopeCem
 from services.learner.service import LearnerConfig
 
@@ -45,23 +42,6 @@ def _task() -> tuple[dict[str, Any], np.ndarray]:
 @pytest.fixture(scope="module")
 def task() -> tuple[dict[str, Any], np.ndarray]:
     return _task()
-
-
-@pytest.fixture
-def mesh(router, tmp_path: Path) -> Iterator[tuple[Mesh, BusConfig, zenoh.Session]]:
-    specs = [
-        ServiceSpec(
-            "classifier", ClassifierConfig(checkpoint_dir=str(tmp_path / "c"), goals_dir=str(tmp_path / "g"))
-        ),
-        ServiceSpec("actors", ActorConfig(domain="rope", stream=False), instance="r1"),
-        ServiceSpec("actors", ActorConfig(domain="rope", stream=False), instance="r2"),
-        ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp_path / "jobs"))),
-    ]
-    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
-        watcher = AliveWatcher(s, m.client_bus.keys)
-        assert watcher.wait_for(["classifier", "actors", "actors", "learner"], timeout=60)
-        watcher.close()
-        yield m, m.client_bus, s
 
 
 def _run(s: zenoh.Session, bus: BusConfig, job: dict[str, Any], timeout: float = 120) -> dict[str, Any]:
@@ -134,6 +114,8 @@ def test_bad_job_requests_are_refused_and_the_learner_keeps_serving(mesh, task) 
         {"domain": "rope", "reward": {"method": "oracle"}, "task": {"init": scene["init"]}},
         {"domain": "rope", "reward": {"method": "oracle"}, "task": scene, "budget": {"elites": 500}},
         {"domain": "rope", "reward": {"method": "oracle"}, "task": scene, "budget": {"speed": 1}},
+        {"domain": "rope", "reward": {"method": "oracle"}, "task": scene, "keep": 1000},
+        {"domain": "rope", "reward": {"method": "oracle"}, "task": scene, "keep": "all"},
         # a goal the actors could not set up (the fuzzer's find: it failed every evaluation, forever)
         {"domain": "rope", "reward": {"method": "oracle"}, "task": scene | {"goal": {"pearls": []}}},
         {

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from common.domains.rope import (
+    NEGATIVE_MARGIN,
     NUM_PEARLS,
     STATE_DIM,
     TABLE_HALF,
@@ -43,7 +44,6 @@ FREEZE_DISPLACEMENT = 0.10  # metres: the paper's "any single pearl displaced by
 TASK_MOVE = 0.4  # task drags move at most 0.4 * max_move = 10 cm per axis, so shapes build up over a few
 MAX_TASK_PRIMITIVES = 30  # give up on a start rope after this many and draw another
 MIN_BEND = 0.03  # metres: rope_distance to a straight rope below which a shape is too plain to be a task
-NEGATIVE_MARGIN = 0.02  # metres: path shapes (and renderings) at least this far from the goal are negatives
 BEND_SIGMA = 0.07  # radians of noise per bend for a positive's "small perturbation"
 POOL_EPISODE = 10  # pool images per start rope (its first image is the straight rope itself)
 POOL_UNIT = 50  # pool images per unit

@@ -1,0 +1,99 @@
+"""Navigation DQN in one process (SB3's own ``learn()``), no bus: the reference the bus job is compared with.
+
+For each test task of ``--data``: a DQN run with the job's settings (``DqnSettings``), every episode from the
+task's start pose, rewarded by the true success (the oracle), then the greedy episode that ``flo eval nav``
+judges, and ``--episodes`` episodes at the final exploration rate. Prints one line per task and the totals,
+and writes them as JSON to ``--out``.
+
+    python scripts/nav_dqn_inprocess.py --data data/nav --out runs/nav-inprocess.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import services.actors.envs  # noqa: F401  (registers the envs)
+from common.dataset import Dataset
+from services.learner.dqn import DqnSettings, sb3_kwargs
+
+EPISODE_STEPS = 30
+
+
+def _episode(env: Any, model: Any, options: dict[str, Any], epsilon: float, rng: np.random.Generator) -> bool:
+    obs, info = env.reset(options=options)
+    visited = bool(info["success"])
+    for _ in range(EPISODE_STEPS):
+        if rng.random() < epsilon:
+            action = int(rng.integers(env.action_space.n))
+        else:
+            action = int(model.predict(obs, deterministic=True)[0])
+        obs, _r, _term, trunc, info = env.step(action)
+        visited |= bool(info["success"])
+        if trunc:
+            break
+    return visited
+
+
+class _FixedScene(gymnasium.Wrapper[Any, Any, Any, Any]):
+    def __init__(self, env: gymnasium.Env[Any, Any], options: dict[str, Any]) -> None:
+        super().__init__(env)
+        self.options = options
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        return self.env.reset(seed=seed, options=self.options)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="data/nav")
+    parser.add_argument("--steps", type=int, default=DqnSettings.steps)
+    parser.add_argument("--learning-rate", type=float, default=DqnSettings.learning_rate)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tasks", type=int, nargs="*", help="test task indices (default: all)")
+    parser.add_argument("--episodes", type=int, default=20, help="episodes at the final exploration rate")
+    parser.add_argument("--out", type=Path, default=Path("runs/nav-inprocess.json"))
+    args = parser.parse_args()
+    from stable_baselines3 import DQN
+
+    torch.set_num_threads(1)
+    settings = DqnSettings(steps=args.steps, learning_rate=args.learning_rate)
+    tasks = Dataset.open(args.data).tasks("test")
+    picks = args.tasks if args.tasks else range(len(tasks))
+    results: dict[str, Any] = {"settings": vars(args) | {"out": str(args.out)}, "tasks": {}}
+    for index in picks:
+        task = tasks[index]
+        options = {"init": task.init, "goal": task.goal}
+        env = _FixedScene(gymnasium.make("flo/Navigate-v0"), options)
+        model = DQN("MlpPolicy", env, **sb3_kwargs(settings, seed=args.seed))
+        started = time.perf_counter()
+        model.learn(settings.steps)
+        seconds = time.perf_counter() - started
+        rng = np.random.default_rng(args.seed)
+        greedy = _episode(env.unwrapped, model, options, 0.0, rng)
+        noisy = [
+            _episode(env.unwrapped, model, options, settings.final_epsilon, rng) for _ in range(args.episodes)
+        ]
+        row = {"greedy": greedy, "final_epsilon_success": float(np.mean(noisy)), "seconds": round(seconds, 1)}
+        results["tasks"][task.task_id] = row
+        print(task.task_id, row, flush=True)
+        env.close()
+    rows = results["tasks"].values()
+    results["greedy_success"] = float(np.mean([r["greedy"] for r in rows]))
+    print(f"greedy success {results['greedy_success']:.1%} over {len(rows)} tasks")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,141 @@
+"""Feedback on a goal (``flo/classifier/feedback``): a fooled FLO goal corrected by one labelled image."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.client import AliveWatcher, ServiceError, request
+from common.dataset import Dataset
+from common.runtime import BAD_REQUEST, NOT_FOUND
+from flo.launcher import Mesh, ServiceSpec
+from services.actors.datagen.runner import generate
+from services.classifier.service import ClassifierConfig
+
+COUNTS = {
+    "train_tasks": 1,
+    "val_tasks": 1,
+    "test_tasks": 2,
+    "positives": 12,
+    "path_negatives": 4,
+    "pool_negatives": 4,
+    "val_pool_negatives": 4,
+    "test_pool_negatives": 30,
+}
+
+
+@pytest.fixture(scope="module")
+def rope(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    out = tmp_path_factory.mktemp("feedback") / "rope"
+    return Dataset.open(generate("rope", out, counts=COUNTS, seed=505, progress=False))
+
+
+def _start(router, tmp_path: Path) -> Mesh:
+    config = ClassifierConfig(checkpoint_dir=str(tmp_path / "none"), goals_dir=str(tmp_path / "goals"))
+    mesh = Mesh([ServiceSpec("classifier", config)], connect=router.listen).start()
+    with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        watcher = AliveWatcher(s, mesh.client_bus.keys)
+        assert watcher.wait_for(["classifier"], timeout=30)
+        watcher.close()
+    return mesh
+
+
+def test_feedback_makes_a_fooled_goal_reject_its_false_positive(
+    router, rope: Dataset, tmp_path: Path
+) -> None:
+    task = rope.tasks("test")[0]
+    examples, held_out = rope.images[task.positives[:5]], rope.images[task.positives[5:]]
+    negatives = rope.images[rope.negatives(task)]
+    mesh = _start(router, tmp_path)
+    try:
+        with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+            keys = mesh.client_bus.keys
+            probe = request(s, keys.endpoint("classifier", "adapt"), {"domain": "rope", "images": examples})
+            score = request(
+                s, keys.endpoint("classifier", "score"), {"goal_id": probe["goal_id"], "images": negatives}
+            )
+            p_pos = request(
+                s, keys.endpoint("classifier", "score"), {"goal_id": probe["goal_id"], "images": examples}
+            )
+            # The false positive: the negative the goal likes best among those below its examples; a goal whose
+            # threshold sits just under it is fooled by it and still fires on every example.
+            below = np.where(score["probs"] < p_pos["probs"].min())[0]
+            fp = int(below[np.argmax(score["probs"][below])])
+            threshold = float(score["probs"][fp]) * 0.999
+            goal = request(
+                s,
+                keys.endpoint("classifier", "adapt"),
+                {"domain": "rope", "images": examples, "threshold": threshold, "name": "fooled"},
+            )["goal_id"]
+            fooled = negatives[fp : fp + 1]
+
+            def probs(images: np.ndarray) -> tuple[np.ndarray, int]:
+                reply = request(s, keys.endpoint("classifier", "score"), {"goal_id": goal, "images": images})
+                return reply["probs"], reply["version"]
+
+            assert probs(fooled)[0][0] >= threshold  # fooled
+            held_before = np.mean(probs(held_out)[0] >= threshold)
+            reply = request(
+                s,
+                keys.endpoint("classifier", "feedback"),
+                {"goal_id": goal, "images": fooled, "labels": [0]},
+            )
+            assert reply["version"] == 2 and reply["settled"], reply
+            assert reply["probs_before"][0] >= threshold > reply["probs_after"][0]
+            after, version = probs(fooled)
+            assert after[0] < threshold and version == 2
+            assert (probs(examples)[0] >= threshold).all()  # still fires on its examples ...
+            assert (
+                np.mean(probs(held_out)[0] >= threshold) >= held_before - 0.25
+            )  # ... and on most other positives
+            (info,) = [
+                g for g in request(s, keys.endpoint("classifier", "goals"))["goals"] if g["goal_id"] == goal
+            ]
+            assert info["version"] == 2 and info["feedback"] == 1
+
+            for bad in (
+                {"goal_id": goal, "images": fooled, "labels": [0, 1]},
+                {"goal_id": goal, "images": fooled, "labels": [2]},
+                {"goal_id": goal, "images": fooled, "labels": "no"},
+                {"goal_id": goal, "images": fooled[:, :32], "labels": [0]},
+                {"goal_id": goal, "images": fooled, "labels": [0], "subgoal": 3},
+                {"goal_id": goal, "labels": [0]},
+            ):
+                with pytest.raises(ServiceError) as err:
+                    request(s, keys.endpoint("classifier", "feedback"), bad)
+                assert err.value.code == BAD_REQUEST, bad
+            pixel = request(
+                s,
+                keys.endpoint("classifier", "adapt"),
+                {"domain": "rope", "method": "pixel", "images": examples},
+            )
+            with pytest.raises(ServiceError) as err:
+                request(
+                    s,
+                    keys.endpoint("classifier", "feedback"),
+                    {"goal_id": pixel["goal_id"], "images": fooled, "labels": [0]},
+                )
+            assert err.value.code == BAD_REQUEST
+            with pytest.raises(ServiceError) as err:
+                request(
+                    s,
+                    keys.endpoint("classifier", "feedback"),
+                    {"goal_id": "nope", "images": fooled, "labels": [0]},
+                )
+            assert err.value.code == NOT_FOUND
+            assert probs(fooled)[0][0] < threshold  # still serving, the correction kept
+    finally:
+        mesh.close()
+    # A restarted classifier re-adapts the goal with its feedback.
+    mesh = _start(router, tmp_path)
+    try:
+        with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+            reply = request(
+                s, mesh.client_bus.keys.endpoint("classifier", "score"), {"goal_id": goal, "images": fooled}
+            )
+            assert reply["probs"][0] < threshold and reply["version"] == 2
+    finally:
+        mesh.close()
