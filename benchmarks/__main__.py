@@ -15,6 +15,7 @@ MODULES = [
     "classifier",
     "learner",
     "dqn",
+    "feedback",
     "metatrain",
 ]  # metatrain takes up to 20 min
 

@@ -61,8 +61,8 @@ def fast_adapt(
     return {k: p.detach() for k, p in zip(names, cur, strict=True)}
 
 
-REFINE_MAX_STEPS = 25
-"""Gradient steps a feedback re-adaptation may take (each a few ms on the sim net and one thread)."""
+REFINE_MAX_STEPS = 50
+"""Corrective steps a feedback re-adaptation may take (head only: each well under the cost of an inner step)."""
 
 SCORE_BATCH = 256
 """Images per forward pass when scoring."""
@@ -142,24 +142,29 @@ class FloClassifier:
         labels: np.ndarray,
         threshold: float,
         max_steps: int = REFINE_MAX_STEPS,
-    ) -> tuple[Params, int]:
-        """Correct an adapted goal with labelled images (feedback): gradient steps from ``adapted`` on the
-        goal's ``positives`` and the labelled ``images`` (label 1: success, 0: not), the positive and the
-        negative cross-entropy averaged apart so a few corrections weigh as much as the examples. It stops
-        once every image is on its side of ``threshold``, or after ``max_steps``. Returns (params, steps)."""
+    ) -> tuple[Params, int, np.ndarray]:
+        """Correct an adapted goal with labelled images (feedback). Gradient steps on the goal's
+        ``positives`` and the labelled ``images`` (label 1: success, 0: not), the positive and the negative
+        cross-entropy averaged apart so that one correction weighs as much as the examples, until every
+        image is on its side of ``threshold`` or after ``max_steps``. Only the fully connected head moves,
+        on conv features computed once: a step is a small MLP's (well under a millisecond), where a full
+        inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
+        under the returned params)."""
         labels = np.asarray(labels, dtype=np.int64)
         x = _fast(self.net.prepare(to_input(np.concatenate([positives, images]))))
+        with torch.no_grad():
+            features = functional_call(self.net, adapted, (x,), {"prepared": True, "features_only": True})
         y = torch.from_numpy(np.concatenate([np.ones(len(positives), np.int64), labels]))
         pos, neg = y == 1, y == 0
-        names = list(adapted)
-        cur = [_fast(adapted[k].detach()) for k in names]
-        step_sizes = [self.inner.lr if self.lrs is None else _fast(self.lrs[k].detach()) for k in names]
+        names = [k for k in adapted if k.startswith("head.")]
+        cur = [adapted[k].detach() for k in names]
+        step_sizes = [self.inner.lr if self.lrs is None else self.lrs[k].detach() for k in names]
+        step = 0
         for step in range(max_steps + 1):
             leaves = [p.requires_grad_(True) for p in cur]
             with torch.enable_grad():
-                logits = functional_call(
-                    self.net, dict(zip(names, leaves, strict=True)), (x,), {"prepared": True}
-                )
+                head = {k[len("head.") :]: v for k, v in zip(names, leaves, strict=True)}
+                logits = functional_call(self.net.head, head, (features,))
                 p_goal = torch.softmax(logits.detach(), dim=1)[:, 1]
                 if bool(((p_goal >= threshold) == pos).all()) or step == max_steps:
                     break
@@ -170,7 +175,9 @@ class FloClassifier:
                 if self.inner.clip > 0:
                     grads = tuple(g.clamp_(-self.inner.clip, self.inner.clip) for g in grads)
                 cur = [p.detach() - lr * g for p, g, lr in zip(leaves, grads, step_sizes, strict=True)]
-        return {k: p.detach() for k, p in zip(names, cur, strict=True)}, step
+        refined = dict(adapted)
+        refined.update({k: p.detach() for k, p in zip(names, cur, strict=True)})
+        return refined, step, p_goal.numpy().astype(np.float32)
 
     def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:
         """P(goal) under ``adapted`` for uint8 images [N,64,64,3] (float32 [N])."""

@@ -173,7 +173,8 @@ class GoalNet(nn.Module):
         """The input transform ``forward`` applies; done once up front by callers that reuse an input."""
         return standardize_images(x) if self.config.standardize == "channel" else x
 
-    def forward(self, x: Tensor, prepared: bool = False) -> Tensor:
+    def forward(self, x: Tensor, prepared: bool = False, features_only: bool = False) -> Tensor:
+        """Logits [N, 2]; with ``features_only``, what the conv layers hand the head."""
         if not prepared:
             x = self.prepare(x)
         h = self.convs(x)
@@ -183,7 +184,7 @@ class GoalNet(nn.Module):
             features = spatial_soft_argmax(h)
             if self.config.presence:
                 features = torch.cat([features, h.amax(dim=(-2, -1))], dim=1)
-        return self.head(features)
+        return features if features_only else self.head(features)
 
 
 def build(config: NetConfig, seed: int = 0, vgg_path: str | Path | None = None) -> GoalNet:

@@ -103,6 +103,8 @@ class Goal:
     version: int = 1
     feedback: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """Subgoal -> (images, labels) it was corrected with (persisted)."""
+    uncorrected: dict[int, Any] = field(default_factory=dict)
+    """Subgoal -> its adaptation from the examples alone, kept for the next correction."""
 
     def describe(self) -> GoalInfo:
         return GoalInfo(
@@ -237,9 +239,13 @@ class ClassifierService(Service[ClassifierConfig]):
             adapted = metric.classifier.adapt(examples, steps=goal.steps)
         else:
             adapted = metric.adapt(examples)
+        if isinstance(metric, FloMetric):
+            goal.uncorrected[index] = adapted
         if index in goal.feedback and isinstance(metric, FloMetric) and goal.threshold is not None:
             images, labels = goal.feedback[index]
-            adapted, _steps = metric.classifier.refine(adapted, examples, images, labels, goal.threshold)
+            adapted, _steps, _probs = metric.classifier.refine(
+                adapted, examples, images, labels, goal.threshold
+            )
         return adapted
 
     # ---- feedback -----------------------------------------------------------------------------------
@@ -272,11 +278,9 @@ class ClassifierService(Service[ClassifierConfig]):
         else:
             images = np.ascontiguousarray(request.images)
         examples = goal.examples[index]
-        base = clf.adapt(examples, steps=goal.steps)
         assert goal.threshold is not None
-        params, steps = clf.refine(base, examples, images, labels, goal.threshold)
-        after = clf.score(params, request.images)
-        p_all = clf.score(params, np.concatenate([examples, images]))
+        params, steps, p_all = clf.refine(goal.uncorrected[index], examples, images, labels, goal.threshold)
+        after = p_all[-len(request.images) :]
         want = np.concatenate([np.ones(len(examples), bool), labels == 1])
         self.check_stop()
         goal.feedback[index] = (images, labels)
