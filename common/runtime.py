@@ -66,6 +66,8 @@ BAD_REQUEST = "bad_request"
 NOT_FOUND = "not_found"
 INTERNAL = "internal"
 UNAVAILABLE = "unavailable"
+LIMIT = "limit"
+"""A documented cap is reached (the classifier's stored goals): nothing changed; free room or raise the cap."""
 
 SAMPLE_INBOX = 256
 """Samples that may wait; beyond this the Zenoh callback blocks (back-pressure)."""

@@ -46,7 +46,7 @@ from common.messages import (
     ScoreReply,
     ScoreRequest,
 )
-from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Service
+from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE, RequestError, Service
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
 from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, scoring_subgoal
 
@@ -83,6 +83,11 @@ class ClassifierConfig:
     )
     goals_dir: str = field(default="runs/goals", metadata={"help": "where adapted goals are persisted"})
     num_threads: int = field(default=1, metadata={"help": "torch threads for scoring and for adaptation"})
+    max_goals: int = field(default=1000, metadata={"help": "goals held at once; more adapts get `limit`"})
+    max_goal_mb: float = field(
+        default=256.0,
+        metadata={"help": "MB of goal images (examples and feedback) held and stored at once; beyond: `limit`"},
+    )
 
 
 @dataclass
@@ -105,6 +110,11 @@ class Goal:
     """Subgoal -> (images, labels) it was corrected with (persisted)."""
     uncorrected: dict[int, Any] = field(default_factory=dict)
     """Subgoal -> its adaptation from the examples alone, kept for the next correction."""
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of its images (examples and feedback), in memory and in its goal file."""
+        return sum(ex.nbytes for ex in self.examples) + sum(i.nbytes for i, _ in self.feedback.values())
 
     def describe(self) -> GoalInfo:
         return GoalInfo(
@@ -140,6 +150,8 @@ class ClassifierService(Service[ClassifierConfig]):
         self.goals_dir.mkdir(parents=True, exist_ok=True)
         self._load_goals()
         self.adapter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="classifier-adapt")
+        self._pending_lock = threading.Lock()
+        self._pending = (0, 0)  # (goals, bytes) queued on the adapter: counted against the caps
         self.resources.callback(self.adapter.shutdown, wait=True, cancel_futures=True)
         self.queryable(self.keys.endpoint("classifier", "adapt"), self.adapt, request=AdaptRequest)
         self.batch_queryable(
@@ -193,6 +205,8 @@ class ClassifierService(Service[ClassifierConfig]):
             raise RequestError(
                 BAD_REQUEST, f"a compound {request.method} goal needs a threshold (a distance bound)"
             )
+        nbytes = sum(ex.nbytes for ex in examples)
+        self._check_room(nbytes)
         goal = Goal(
             uuid.uuid4().hex[:12],
             request.name or "",
@@ -203,7 +217,16 @@ class ClassifierService(Service[ClassifierConfig]):
             threshold,
             time.time(),
         )
-        return self.adapter.submit(self._adapt_and_keep, goal, metric)
+        with self._pending_lock:
+            self._pending = (self._pending[0] + 1, self._pending[1] + nbytes)
+        future = self.adapter.submit(self._adapt_and_keep, goal, metric)
+        future.add_done_callback(lambda _done: self._settle(1, nbytes))
+        return future
+
+    def _settle(self, goals: int, nbytes: int) -> None:
+        """An adapt or feedback queued on the worker has ended (its goal held now, or refused)."""
+        with self._pending_lock:
+            self._pending = (self._pending[0] - goals, self._pending[1] - nbytes)
 
     def _adapt_and_keep(self, goal: Goal, metric: GoalMetric) -> AdaptReply:
         adapted = []
@@ -248,6 +271,29 @@ class ClassifierService(Service[ClassifierConfig]):
             )
         return adapted
 
+    def _goal_bytes(self) -> int:
+        return sum(g.nbytes for g in list(self.goals.values()))
+
+    def _check_room(self, adding: int, new_goal: bool = True) -> None:
+        """Refuse (``limit``) what would take the held goals past ``max_goals`` or ``max_goal_mb``: a client
+        flooding ``adapt`` cannot fill memory or the disk, and every goal already held stays."""
+        with self._pending_lock:  # goals queued for adaptation count as held
+            queued, queued_bytes = self._pending
+        if new_goal and len(self.goals) + queued >= self.config.max_goals:
+            raise RequestError(
+                LIMIT,
+                f"{len(self.goals) + queued} goals held or being adapted, the most this classifier keeps "
+                "(max_goals); forget some",
+            )
+        cap = int(self.config.max_goal_mb * 2**20)
+        held = self._goal_bytes() + queued_bytes
+        if held + adding > cap:
+            raise RequestError(
+                LIMIT,
+                f"goal images would take {(held + adding) / 2**20:.1f} MB, over max_goal_mb "
+                f"{self.config.max_goal_mb:g}; forget some goals",
+            )
+
     # ---- feedback -----------------------------------------------------------------------------------
     def feedback(self, request: FeedbackRequest) -> Future[FeedbackReply]:
         goal = self.goals.get(request.goal_id) if isinstance(request.goal_id, str) else None
@@ -261,7 +307,13 @@ class ClassifierService(Service[ClassifierConfig]):
             raise RequestError(BAD_REQUEST, f"subgoal must be below the goal's {len(goal.examples)}")
         metric = self.metric(goal.domain, goal.method)
         assert isinstance(metric, FloMetric)
-        return self.adapter.submit(self._refine_and_keep, goal, metric, request)
+        nbytes = request.images.nbytes
+        self._check_room(nbytes, new_goal=False)
+        with self._pending_lock:
+            self._pending = (self._pending[0], self._pending[1] + nbytes)
+        future = self.adapter.submit(self._refine_and_keep, goal, metric, request)
+        future.add_done_callback(lambda _done: self._settle(0, nbytes))
+        return future
 
     def _refine_and_keep(self, goal: Goal, metric: FloMetric, request: FeedbackRequest) -> FeedbackReply:
         started = time.perf_counter()

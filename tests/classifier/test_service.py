@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +14,7 @@ import zenoh
 
 from common.bus import BusConfig
 from common.client import AliveWatcher, ServiceError, request
-from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE
+from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE
 from flo.launcher import Mesh, ServiceSpec
 from services.classifier.service import ClassifierConfig
 
@@ -229,6 +230,28 @@ def test_goals_survive_a_restart(router, tmp_path: Path) -> None:
         assert [g["goal_id"] for g in request(s, key(mesh.client_bus, "goals"))["goals"]] == [goal["goal_id"]]
     mesh.close()
     np.testing.assert_allclose(after["distances"], before["distances"])
+
+
+@pytest.mark.parametrize("cap", [{"max_goals": 2}, {"max_goal_mb": 0.15}])
+def test_a_flood_of_adapts_stops_at_the_cap_and_every_held_goal_stays(router, tmp_path: Path, cap) -> None:
+    c = Classifier(router, tmp_path)
+    c.config = dataclasses.replace(c.config, **cap)  # 0.15 MB: two 5-image goals of 60 KB
+    mesh = c.start()
+    try:
+        with zenoh.open(mesh.client_bus.to_zenoh()) as s:
+            adapt = {"domain": "rope", "method": "pixel", "images": images(5, 80)}
+            held = [request(s, key(mesh.client_bus, "adapt"), adapt)["goal_id"] for _ in range(2)]
+            for _ in range(5):
+                with pytest.raises(ServiceError) as err:
+                    request(s, key(mesh.client_bus, "adapt"), adapt)
+                assert err.value.code == LIMIT and "forget" in str(err.value)
+            assert len(list((tmp_path / "goals").glob("*.npz"))) == 2  # nothing more written
+            for goal_id in held:  # the goals held are untouched
+                request(s, key(mesh.client_bus, "score"), {"goal_id": goal_id, "images": images(1, 80)})
+            request(s, key(mesh.client_bus, "forget"), {"goal_id": held[0]})
+            request(s, key(mesh.client_bus, "adapt"), adapt)  # room again
+    finally:
+        mesh.close()
 
 
 def test_a_trained_checkpoint_comes_before_the_shipped_one(tmp_path: Path, monkeypatch) -> None:
