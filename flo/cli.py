@@ -6,6 +6,7 @@ This package is the composition layer: it knows every service, ``common/`` knows
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import logging
 import os
@@ -82,6 +83,21 @@ def cmd_up(args: argparse.Namespace) -> int:
                 log.error("a service exited; stopping")
                 break
         watcher.close()
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """A Zenoh router and nothing else, for a mesh whose services run elsewhere (other hosts, containers)."""
+    stop = threading.Event()
+    install_signal_handlers(stop)
+    bus = bus_config_from(args)
+    listen = tuple(bus.listen) or ((DEFAULT_SECURE_ROUTER,) if bus.secure else (DEFAULT_ROUTER,))
+    # --connect here links this router to other routers (one per site, say)
+    router = dataclasses.replace(bus, mode="router", listen=listen)
+    with open_session(router):
+        extra = f", linked to {', '.join(router.connect)}" if router.connect else ""
+        print(f"flo router: listening on {', '.join(listen)}{extra}", flush=True)
+        stop.wait()
     return 0
 
 
@@ -173,6 +189,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_bus_args(up)
     up.set_defaults(func=cmd_up)
+
+    router = sub.add_parser(
+        "router",
+        help="run only a Zenoh router (services elsewhere connect to it); until SIGINT/SIGTERM",
+    )
+    add_bus_args(router)
+    router.set_defaults(func=cmd_router)
 
     check = sub.add_parser("check", help="start every service in-process, show it alive, query it, exit")
     check.add_argument("--listen", help="embedded router endpoint (default: a free loopback port)")

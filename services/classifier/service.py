@@ -86,7 +86,9 @@ class ClassifierConfig:
     max_goals: int = field(default=1000, metadata={"help": "goals held at once; more adapts get `limit`"})
     max_goal_mb: float = field(
         default=256.0,
-        metadata={"help": "MB of goal images (examples and feedback) held and stored at once; beyond: `limit`"},
+        metadata={
+            "help": "MB of goal images (examples and feedback) held and stored at once; beyond: `limit`"
+        },
     )
 
 
