@@ -16,6 +16,7 @@ MODULES = [
     "learner",
     "dqn",
     "feedback",
+    "flood",
     "metatrain",
 ]  # metatrain takes up to 20 min
 

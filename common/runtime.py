@@ -30,6 +30,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
+import functools
 import logging
 import os
 import queue
@@ -56,7 +57,7 @@ ConfigT = TypeVar("ConfigT")
 Request = dict[str, Any]
 Reply = dict[str, Any]
 # A handler takes the decoded map (or its request record) and returns reply fields, a reply record, or a
-# Future of either; a batch handler returns reply fields or a record (or an exception) per request.
+# Future of either; a batch handler returns reply fields, a record, an exception or a Future per request.
 QueryHandler = Callable[[Any], Any]
 BatchQueryHandler = Callable[[list[Any]], list[Any]]
 SampleHandler = Callable[[dict[str, Any], str], None]
@@ -520,6 +521,11 @@ class Service(Generic[ConfigT]):
         except Exception as exc:  # noqa: BLE001
             results = [exc] * len(parsed)
         for (pending, _), result in zip(parsed, results, strict=True):
+            if isinstance(result, Future):  # that request's work goes on elsewhere (see _handle_query)
+                with self._in_flight_lock:
+                    self._in_flight.add(pending)
+                result.add_done_callback(functools.partial(self._finish_in_flight, pending))
+                continue
             pending.send(
                 self._error_reply(endpoint.key, result)
                 if isinstance(result, Exception)

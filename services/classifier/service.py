@@ -50,6 +50,9 @@ from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE, RequestEr
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
 from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, scoring_subgoal
 
+BULK_IMAGES = 64
+"""Score requests with more images than this are scored on a worker thread of their own (torch computes
+outside the GIL, so the service loop goes on answering the small ones meanwhile)."""
 FLO_FILE = "flo.safetensors"
 AE_FILE = "ae.safetensors"
 PRETRAINED = Path(__file__).resolve().parent / "pretrained"
@@ -152,6 +155,8 @@ class ClassifierService(Service[ClassifierConfig]):
         self.goals_dir.mkdir(parents=True, exist_ok=True)
         self._load_goals()
         self.adapter = ThreadPoolExecutor(max_workers=1, thread_name_prefix="classifier-adapt")
+        self.bulk = ThreadPoolExecutor(max_workers=1, thread_name_prefix="classifier-bulk")
+        self.resources.callback(self.bulk.shutdown, wait=True, cancel_futures=True)
         self._pending_lock = threading.Lock()
         self._pending = (0, 0)  # (goals, bytes) queued on the adapter: counted against the caps
         self.resources.callback(self.adapter.shutdown, wait=True, cancel_futures=True)
@@ -358,8 +363,28 @@ class ClassifierService(Service[ClassifierConfig]):
         )
 
     # ---- score --------------------------------------------------------------------------------------
-    def score_batch(self, requests: list[ScoreRequest]) -> list[ScoreReply | Exception]:
-        """One forward pass per (goal, scoring subgoal) over the images of every waiting request."""
+    def score_batch(self, requests: list[ScoreRequest]) -> list[ScoreReply | Exception | Future[ScoreReply]]:
+        """One forward pass per (goal, scoring subgoal) over the images of every waiting request; a bulk
+        request (more than ``BULK_IMAGES``) is scored on the bulk worker instead, so that clients sending the
+        largest requests in a loop do not hold up everyone's small ones (``make bench BENCH=flood``)."""
+        replies: list[Any] = [RequestError(BAD_REQUEST, "not scored")] * len(requests)
+        small = []
+        for i, request in enumerate(requests):
+            if len(request.images) > BULK_IMAGES:
+                replies[i] = self.bulk.submit(self._score_one, request)
+            else:
+                small.append(i)
+        for i, reply in zip(small, self._score_requests([requests[i] for i in small]), strict=True):
+            replies[i] = reply
+        return replies
+
+    def _score_one(self, request: ScoreRequest) -> ScoreReply:
+        reply = self._score_requests([request])[0]
+        if isinstance(reply, Exception):
+            raise reply
+        return reply
+
+    def _score_requests(self, requests: list[ScoreRequest]) -> list[ScoreReply | Exception]:
         replies: list[ScoreReply | Exception] = [RequestError(BAD_REQUEST, "not scored")] * len(requests)
         groups: dict[tuple[str, int], list[int]] = {}
         for i, request in enumerate(requests):

@@ -268,3 +268,27 @@ def test_a_trained_checkpoint_comes_before_the_shipped_one(tmp_path: Path, monke
     assert service.checkpoint_path(trained, "rope", "flo", pretrained=False) is None
     assert service.checkpoint_path(trained, "arrange", "flo") is None
     assert service.checkpoint_path(trained, "rope", "ae") is None
+
+
+def test_bulk_score_requests_are_scored_beside_small_ones(classifier) -> None:
+    _c, bus, s = classifier
+    goal = request(s, key(bus, "adapt"), {"domain": "rope", "method": "pixel", "images": images(5, 80)})[
+        "goal_id"
+    ]
+    bulk, small = images(200, 80), images(2, 90)
+    results: dict[str, dict] = {}
+
+    def ask(name: str, imgs: np.ndarray) -> None:
+        results[name] = request(s, key(bus, "score"), {"goal_id": goal, "images": imgs})
+
+    threads = [threading.Thread(target=ask, args=a) for a in (("bulk", bulk), ("small", small))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    near, far = results["bulk"]["distances"], results["small"]["distances"]
+    assert near.shape == (200,) and far.shape == (2,)
+    assert np.allclose(near, near[0]) and (far > near.max()).all()  # the goal's own image scores nearest
+    with pytest.raises(ServiceError) as err:  # an error on the bulk worker is still a reply
+        request(s, key(bus, "score"), {"goal_id": "nope", "images": bulk})
+    assert err.value.code == NOT_FOUND
