@@ -17,6 +17,7 @@ MODULES = [
     "dqn",
     "feedback",
     "flood",
+    "multihost",
     "metatrain",
 ]  # metatrain takes up to 20 min
 

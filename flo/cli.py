@@ -259,6 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
     mine.add_argument(
         "--eval-tasks", type=int, default=30, help="test tasks of each round's FLO rope table (0: none)"
     )
+    mine.add_argument(
+        "--cem",
+        default="",
+        help="the mining jobs' CEM budget, e.g. iterations=3,population=64 (default: the learner's, as in flo eval rope)",
+    )
     mine.add_argument("--quick", action="store_true", help="a tiny CEM budget (for trying the pipeline)")
     mine.add_argument("--seed", type=int, default=0)
     mine.add_argument("--threads", type=int, default=1, help="torch threads for meta-training")

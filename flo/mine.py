@@ -375,6 +375,14 @@ def cmd_mine(args: argparse.Namespace) -> int:
         seed=args.seed,
         threads=args.threads,
     )
+    if args.cem:
+        try:
+            budget = {k: int(v) for k, v in (part.split("=") for part in args.cem.split(","))}
+        except ValueError as exc:
+            raise SystemExit(
+                f"flo mine: --cem takes name=value pairs, e.g. iterations=3,population=64 ({exc})"
+            )
+        spec = replace(spec, budget=budget)
     if args.quick:
         spec = replace(spec, budget={"iterations": 3, "population": 32, "elites": 4, "horizon": 2})
     table = run_mining(args, spec)
