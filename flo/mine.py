@@ -381,7 +381,7 @@ def cmd_mine(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise SystemExit(
                 f"flo mine: --cem takes name=value pairs, e.g. iterations=3,population=64 ({exc})"
-            )
+            ) from exc
         spec = replace(spec, budget=budget)
     if args.quick:
         spec = replace(spec, budget={"iterations": 3, "population": 32, "elites": 4, "horizon": 2})
