@@ -90,3 +90,12 @@ class Keys:
 
     def events(self, service: str = "*") -> str:
         return f"{self.prefix}/events/{service}"
+
+    # Goals shared between classifier instances.
+    def goal(self, goal_id: str = "*") -> str:
+        """A goal, whole, from whichever classifier instance holds it (a queryable of each instance)."""
+        return f"{self.prefix}/goals/{goal_id}"
+
+    def forgotten(self) -> str:
+        """Publication: a goal forgotten, so every classifier instance drops it."""
+        return f"{self.prefix}/forgotten"

@@ -58,7 +58,7 @@ Request = dict[str, Any]
 Reply = dict[str, Any]
 # A handler takes the decoded map (or its request record) and returns reply fields, a reply record, or a
 # Future of either; a batch handler returns reply fields, a record, an exception or a Future per request.
-QueryHandler = Callable[[Any], Any]
+QueryHandler = Callable[..., Any]
 BatchQueryHandler = Callable[[list[Any]], list[Any]]
 SampleHandler = Callable[[dict[str, Any], str], None]
 
@@ -104,6 +104,8 @@ class _Endpoint:
     """The request record the handler takes; None: the decoded map."""
     raw: bool = False
     """The handler returns the reply's bytes (or None: no reply), not reply fields."""
+    with_key: bool = False
+    """The key is a wildcard: the handler also gets the query's key, and the reply goes out under it."""
 
 
 class _Pending:
@@ -122,7 +124,7 @@ class _Pending:
             if self.replied:
                 return
             self.replied = True
-        _send(self.query, self.endpoint.key, reply)
+        _send(self.query, str(self.query.key_expr) if self.endpoint.with_key else self.endpoint.key, reply)
 
 
 class _LoopFuture(Future[Any]):
@@ -220,11 +222,14 @@ class Service(Generic[ConfigT]):
         return {}
 
     # ---- declarations ------------------------------------------------------------------------------
-    def queryable(self, key: str, handler: QueryHandler, request: type[Record] | None = None) -> None:
+    def queryable(
+        self, key: str, handler: QueryHandler, request: type[Record] | None = None, with_key: bool = False
+    ) -> None:
         """Answer queries on ``key`` with ``handler(request) -> reply`` (fields, a record, or a Future of
         either). With ``request`` (a record type) the handler gets that record, parsed and validated here; a
-        request that does not parse is ``bad_request`` before the handler runs."""
-        self._declare_queryable(_Endpoint(key, handler, parse=request))
+        request that does not parse is ``bad_request`` before the handler runs. ``with_key`` (a wildcard
+        ``key``): ``handler(request, query_key)``, replying under the query's key."""
+        self._declare_queryable(_Endpoint(key, handler, parse=request, with_key=with_key))
 
     def batch_queryable(
         self, key: str, handler: BatchQueryHandler, request: type[Record] | None = None
@@ -329,6 +334,41 @@ class Service(Generic[ConfigT]):
             payload=payload,
             timeout=timeout,
             priority=QUERY_PRIORITY,
+        )
+        return future
+
+    def query_all(
+        self, key: str, message: Request | Record | None = None, timeout: float = 5.0
+    ) -> Future[list[Reply | ServiceError]]:
+        """Ask every queryable of ``key`` without waiting: the Future (resolved in this service's loop)
+        holds each reply's fields, or a :class:`ServiceError` for an error reply, once all have come or
+        ``timeout`` has passed."""
+        future: Future[list[Reply | ServiceError]] = _LoopFuture(self, key)
+        future.set_running_or_notify_cancel()
+        replies: list[zenoh.Reply] = []
+
+        def resolve() -> None:  # the service loop
+            out: list[Reply | ServiceError] = []
+            for reply in replies:
+                try:
+                    out.append(reply_fields(key, reply))
+                except ServiceError as exc:
+                    out.append(exc)
+            future.set_result(out)
+
+        def on_done() -> None:
+            self._completions.put(resolve)
+            self._wake.set()
+
+        payload = message.encode() if isinstance(message, Record) else codec.encode(message or {})
+        self.session.get(
+            key,
+            zenoh.handlers.Callback(replies.append, on_done),
+            payload=payload,
+            timeout=timeout,
+            priority=QUERY_PRIORITY,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
         )
         return future
 
@@ -484,7 +524,10 @@ class Service(Generic[ConfigT]):
             pending.send(pending.endpoint.handler(None))
             return
         try:
-            result = pending.endpoint.handler(self._parse(pending))
+            if pending.endpoint.with_key:
+                result = pending.endpoint.handler(self._parse(pending), str(pending.query.key_expr))
+            else:
+                result = pending.endpoint.handler(self._parse(pending))
         except Exception as exc:  # noqa: BLE001 - turned into an error reply, see _error_reply
             pending.send(self._error_reply(pending.endpoint.key, exc))
             return

@@ -94,7 +94,8 @@ def access_control(prefix: str) -> dict[str, object]:
     """The router's Zenoh ``access_control``: everything denied unless a rule allows it. Anyone logged in may
     listen, query the public endpoints and take part in liveliness; services serve queries and publish
     telemetry; only the learner publishes policy weights, only actors publish rollouts, only the operator
-    may forget goals and cancel jobs."""
+    may forget goals and cancel jobs; classifier instances fetch each other's goals and announce forgotten
+    ones."""
 
     def keys(patterns: list[str]) -> list[str]:
         return [k.format(p=prefix) for k in patterns]
@@ -113,6 +114,8 @@ def access_control(prefix: str) -> dict[str, object]:
         ("telemetry", ["put"], ["ingress"], [f"{prefix}/events/**"]),
         ("policy", ["put"], ["ingress"], [f"{prefix}/policy"]),
         ("rollouts", ["put"], ["ingress"], [f"{prefix}/rollouts/**"]),
+        ("goal-fetch", ["query"], ["ingress"], [f"{prefix}/goals/*"]),
+        ("goal-forgotten", ["put"], ["ingress"], [f"{prefix}/forgotten"]),
     ]
     grants = {
         "everyone": (everyone, ["declare", "liveliness", "listen", "get-replies", "public-queries"]),
@@ -120,6 +123,7 @@ def access_control(prefix: str) -> dict[str, object]:
         "operator": (["operator"], ["operator-queries"]),
         "learner": (["learner"], ["policy"]),
         "actors": (["actors"], ["rollouts"]),
+        "classifier": (["classifier"], ["goal-fetch", "goal-forgotten"]),  # goals shared between instances
     }
     return {
         "enabled": True,

@@ -49,7 +49,7 @@ def test_protocol_snippets_run_against_a_mesh(tmp_path: Path) -> None:
         assert text.count("bad_request") == len(SERVICES)
 
         text = _run(classifier_snippet, endpoint)
-        goal = re.search(r"^goal: ([0-9a-f]{12}) k 5 method pixel$", text, re.M)
+        goal = re.search(r"^goal: ([0-9a-f]{16}) k 5 method pixel$", text, re.M)
         assert goal, text
         goal_id = goal.group(1)
         distances = re.search(r"^distances: \[(.*)\]$", text, re.M)

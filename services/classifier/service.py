@@ -21,10 +21,11 @@ running learner keeps its objective.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import threading
 import time
-import uuid
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,10 +33,12 @@ from typing import Any
 
 import numpy as np
 
+from common import codec
 from common.files import atomic_path
 from common.keys import RELIABLE
 from common.messages import (
     MAX_FEEDBACK,
+    MAX_K,
     AdaptReply,
     AdaptRequest,
     FeedbackReply,
@@ -45,6 +48,7 @@ from common.messages import (
     GoalsReply,
     ScoreReply,
     ScoreRequest,
+    check_images,
 )
 from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE, RequestError, Service
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
@@ -164,6 +168,19 @@ class ClassifierService(Service[ClassifierConfig]):
         self.batch_queryable(
             self.keys.endpoint("classifier", "score"), self.score_batch, request=ScoreRequest
         )
+        # this instance's own score endpoint, so that a learner can spread its requests over the instances
+        self.batch_queryable(
+            self.keys.instance_endpoint("classifier", self.instance, "score"),
+            self.score_batch,
+            request=ScoreRequest,
+        )
+        # goals are shared: any instance hands out the goals it holds, and drops one any instance forgot
+        self.queryable(self.keys.goal(), self.hand_out, with_key=True)
+        self.forgotten = self.publisher(self.keys.forgotten(), RELIABLE)
+        self.subscribe(self.keys.forgotten(), self._on_forgotten)
+        self.subscribe(self.keys.events("classifier"), self._on_goal_event)
+        self.scored = 0  # score requests answered (the share of each instance shows in info)
+        self._fetching: dict[str, list[tuple[ScoreRequest, Future[ScoreReply]]]] = {}
         self.queryable(self.keys.endpoint("classifier", "feedback"), self.feedback, request=FeedbackRequest)
         self.events = self.publisher(self.keys.events("classifier"), RELIABLE)
         self.queryable(self.keys.endpoint("classifier", "goals"), self.list_goals)
@@ -171,7 +188,7 @@ class ClassifierService(Service[ClassifierConfig]):
 
     def summary(self) -> dict[str, Any]:
         loaded = {f"{d}/{m}": path for (d, m), path in self.checkpoints.items()}
-        return {**super().summary(), "goals": len(self.goals), "checkpoints": loaded}
+        return {**super().summary(), "goals": len(self.goals), "checkpoints": loaded, "scored": self.scored}
 
     # ---- metrics ------------------------------------------------------------------------------------
     def metric(self, domain: str, method: str) -> GoalMetric:
@@ -212,10 +229,16 @@ class ClassifierService(Service[ClassifierConfig]):
             raise RequestError(
                 BAD_REQUEST, f"a compound {request.method} goal needs a threshold (a distance bound)"
             )
+        goal_id = content_id(domain, request.method, request.steps, threshold, examples)
+        held = self.goals.get(goal_id)
+        if held is not None:  # the same goal again: nothing to adapt
+            done: Future[AdaptReply] = Future()
+            done.set_result(_adapt_reply(held))
+            return done
         nbytes = sum(ex.nbytes for ex in examples)
         self._check_room(nbytes)
         goal = Goal(
-            uuid.uuid4().hex[:12],
+            goal_id,
             request.name or "",
             domain,
             request.method,
@@ -252,14 +275,7 @@ class ClassifierService(Service[ClassifierConfig]):
             goal.method,
             len(goal.examples),
         )
-        info = goal.describe()
-        return AdaptReply(
-            goal_id=info.goal_id,
-            threshold=info.threshold,
-            k=info.k,
-            method=info.method,
-            subgoals=info.subgoals,
-        )
+        return _adapt_reply(goal)
 
     @staticmethod
     def _adapt_one(metric: GoalMetric, goal: Goal, index: int) -> Any:
@@ -369,14 +385,84 @@ class ClassifierService(Service[ClassifierConfig]):
         largest requests in a loop do not hold up everyone's small ones (``make bench BENCH=flood``)."""
         replies: list[Any] = [RequestError(BAD_REQUEST, "not scored")] * len(requests)
         small = []
+        self.scored += len(requests)
         for i, request in enumerate(requests):
-            if len(request.images) > BULK_IMAGES:
+            if isinstance(request.goal_id, str) and request.goal_id not in self.goals:
+                replies[i] = self._fetch_then_score(request)
+            elif len(request.images) > BULK_IMAGES:
                 replies[i] = self.bulk.submit(self._score_one, request)
             else:
                 small.append(i)
         for i, reply in zip(small, self._score_requests([requests[i] for i in small]), strict=True):
             replies[i] = reply
         return replies
+
+    # ---- goals shared between instances ---------------------------------------------------------------
+    def hand_out(self, _request: dict[str, Any], key: str) -> dict[str, Any]:
+        """``flo/goals/<goal_id>``: a goal this instance holds, whole (examples, settings, feedback),
+        for another instance to re-adapt; ``not_found`` when it holds none by that id."""
+        goal_id = key.rsplit("/", 1)[-1]
+        goal = self.goals.get(goal_id)
+        if goal is None:
+            raise RequestError(NOT_FOUND, f"{self.instance} holds no goal {goal_id!r}")
+        return goal_to_wire(goal)
+
+    def _fetch_then_score(self, request: ScoreRequest) -> Future[ScoreReply]:
+        """A goal another instance adapted: ask every instance for it (the newest version wins), keep it,
+        then score. Requests for the same goal wait on one fetch."""
+        goal_id = str(request.goal_id)
+        future: Future[ScoreReply] = Future()
+        waiting = self._fetching.setdefault(goal_id, [])
+        waiting.append((request, future))
+        if len(waiting) == 1:
+            asked = self.query_all(self.keys.goal(goal_id))
+            asked.add_done_callback(functools.partial(self._fetched, goal_id))
+        return future
+
+    def _fetched(self, goal_id: str, done: Future[list[Any]]) -> None:  # the service loop
+        waiting = self._fetching.pop(goal_id, [])
+        found = [r for r in done.result() if isinstance(r, dict)]
+        if found and goal_id not in self.goals:
+            newest = max(found, key=lambda r: int(r.get("version", 1)))
+            try:
+                goal = goal_from_wire(newest)
+                self._check_room(goal.nbytes)
+            except (KeyError, TypeError, ValueError, RequestError) as exc:
+                error = (
+                    exc if isinstance(exc, RequestError) else RequestError(NOT_FOUND, f"unusable goal: {exc}")
+                )
+                for _request, future in waiting:
+                    future.set_exception(error)
+                return
+            self.goals[goal_id] = goal
+            self._save_goal(goal)
+            self.log.info("goal %s (version %d) fetched from another instance", goal_id, goal.version)
+        for request, future in waiting:
+            if goal_id not in self.goals:
+                future.set_exception(
+                    RequestError(
+                        NOT_FOUND, f"unknown goal {goal_id!r}; adapt one first (flo/classifier/adapt)"
+                    )
+                )
+                continue
+            try:
+                future.set_result(self._score_one(request))
+            except Exception as exc:  # noqa: BLE001 - the request's error reply
+                future.set_exception(exc)
+
+    def _on_forgotten(self, message: dict[str, Any], _key: str) -> None:
+        goal_id = message.get("goal_id")
+        if isinstance(goal_id, str) and self.goals.pop(goal_id, None) is not None:
+            (self.goals_dir / f"{goal_id}.npz").unlink(missing_ok=True)
+            self.log.info("goal %s forgotten (by another instance)", goal_id)
+
+    def _on_goal_event(self, message: dict[str, Any], _key: str) -> None:
+        """Another instance made a new version (feedback): drop an older one, fetched again when next used."""
+        goal_id = message.get("goal_id")
+        goal = self.goals.get(goal_id) if isinstance(goal_id, str) else None
+        if goal is not None and int(message.get("version", 1)) > goal.version:
+            del self.goals[goal.goal_id]
+            (self.goals_dir / f"{goal.goal_id}.npz").unlink(missing_ok=True)
 
     def _score_one(self, request: ScoreRequest) -> ScoreReply:
         reply = self._score_requests([request])[0]
@@ -452,12 +538,27 @@ class ClassifierService(Service[ClassifierConfig]):
         )  # a copy: adapt adds from its thread
         return GoalsReply(goals=[g.describe().to_wire() for g in ordered])
 
-    def forget(self, request: ForgetRequest) -> dict[str, Any]:
-        if not isinstance(request.goal_id, str) or request.goal_id not in self.goals:
+    def forget(self, request: ForgetRequest) -> dict[str, Any] | Future[dict[str, Any]]:
+        """Drops the goal here and, through ``flo/forgotten``, in every other instance; known to
+        none of them: ``not_found``."""
+        if not isinstance(request.goal_id, str):
             raise RequestError(NOT_FOUND, f"unknown goal {request.goal_id!r}")
-        del self.goals[request.goal_id]
-        (self.goals_dir / f"{request.goal_id}.npz").unlink(missing_ok=True)
-        return {}
+        goal_id = request.goal_id
+        if self.goals.pop(goal_id, None) is not None:
+            (self.goals_dir / f"{goal_id}.npz").unlink(missing_ok=True)
+            self.forgotten.put(codec.encode({"goal_id": goal_id}))
+            return {}
+        reply: Future[dict[str, Any]] = Future()
+
+        def asked(done: Future[list[Any]]) -> None:
+            if any(isinstance(r, dict) for r in done.result()):
+                self.forgotten.put(codec.encode({"goal_id": goal_id}))
+                reply.set_result({})
+            else:
+                reply.set_exception(RequestError(NOT_FOUND, f"unknown goal {goal_id!r}"))
+
+        self.query_all(self.keys.goal(goal_id)).add_done_callback(asked)
+        return reply
 
     def _save_goal(self, goal: Goal) -> None:
         info = goal.describe()
@@ -509,6 +610,55 @@ class ClassifierService(Service[ClassifierConfig]):
             )
         if self.goals:
             self.log.info("restored %d goals from %s", len(self.goals), self.goals_dir)
+
+
+def content_id(
+    domain: str, method: str, steps: int | None, threshold: float | None, examples: list[np.ndarray]
+) -> str:
+    """A goal's id from what defines it, so every instance (and a second adapt of the same images) agrees."""
+    digest = hashlib.sha256(json.dumps([domain, method, steps, threshold]).encode())
+    for ex in examples:
+        digest.update(str(ex.shape).encode())
+        digest.update(np.ascontiguousarray(ex).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def _adapt_reply(goal: Goal) -> AdaptReply:
+    info = goal.describe()
+    return AdaptReply(
+        goal_id=info.goal_id, threshold=info.threshold, k=info.k, method=info.method, subgoals=info.subgoals
+    )
+
+
+def goal_to_wire(goal: Goal) -> dict[str, Any]:
+    return {
+        "goal_id": goal.goal_id,
+        "name": goal.name,
+        "domain": goal.domain,
+        "method": goal.method,
+        "examples": list(goal.examples),
+        "steps": goal.steps,
+        "threshold": goal.threshold,
+        "created": goal.created,
+        "version": goal.version,
+        "feedback": [[i, images, labels] for i, (images, labels) in sorted(goal.feedback.items())],
+    }
+
+
+def goal_from_wire(m: dict[str, Any]) -> Goal:
+    examples = [check_images("examples", ex, 1, MAX_K) for ex in m["examples"]]
+    return Goal(
+        str(m["goal_id"]),
+        str(m["name"]),
+        str(m["domain"]),
+        str(m["method"]),
+        examples,
+        None if m["steps"] is None else int(m["steps"]),
+        None if m["threshold"] is None else float(m["threshold"]),
+        float(m["created"]),
+        version=int(m["version"]),
+        feedback={int(i): (np.asarray(images), np.asarray(labels)) for i, images, labels in m["feedback"]},
+    )
 
 
 def _rows(scores: GoalScores, start: int, stop: int) -> GoalScores:

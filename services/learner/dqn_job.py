@@ -283,7 +283,7 @@ class DqnJob(AdaptsGoal):
         if self.state != "running":
             return
         request = ScoreRequest(goal_id=self.goal_id, images=batch.images)
-        self.service.query(self.service.keys.endpoint("classifier", "score"), request).add_done_callback(
+        self.service.query(self.service.score_key(), request).add_done_callback(
             lambda done: self._scored(batch, done)
         )
 

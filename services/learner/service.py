@@ -258,7 +258,7 @@ class CemJob(AdaptsGoal):
         if self.state != "running":
             return
         score = ScoreRequest(goal_id=self.goal_id, images=finals)
-        self.service.query(self.service.keys.endpoint("classifier", "score"), score).add_done_callback(
+        self.service.query(self.service.score_key(), score).add_done_callback(
             lambda s: self._classifier_scored(share, finals, s)
         )
 
@@ -380,6 +380,18 @@ class LearnerService(Service[LearnerConfig]):
             self.keys.alive_all("actors"), self._on_token, history=True
         )
         self.resources.callback(token_sub.undeclare)
+        # score requests go round robin to the classifier instances alive (any of them serves any goal)
+        self.classifiers: list[str] = []
+        self._classifier_turn = 0
+        self._classifier_tokens: queue.Queue[tuple[str, bool]] = queue.Queue()
+        classifier_sub = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all("classifier"),
+            lambda sample: self._classifier_tokens.put(
+                (self.keys.parse_alive(str(sample.key_expr))[1], sample.kind == zenoh.SampleKind.PUT)
+            ),
+            history=True,
+        )
+        self.resources.callback(classifier_sub.undeclare)
         self.queryable(self.keys.endpoint("learner", "jobs"), self.start_job, request=JobRequest)
         self.queryable(self.keys.endpoint("learner", "status"), self.job_status, request=JobQuery)
         self.queryable(self.keys.endpoint("learner", "cancel"), self.cancel_job, request=JobQuery)
@@ -417,6 +429,20 @@ class LearnerService(Service[LearnerConfig]):
         if instance in self.actors:
             self.actors[instance] = domain
             self.assign_actors()
+
+    def score_key(self) -> str:
+        """Where the next score request goes: the alive classifier instances in turn (the shared endpoint
+        while none is known)."""
+        while not self._classifier_tokens.empty():
+            instance, up = self._classifier_tokens.get_nowait()
+            if up and instance not in self.classifiers:
+                self.classifiers.append(instance)
+            elif not up and instance in self.classifiers:
+                self.classifiers.remove(instance)
+        if not self.classifiers:
+            return self.keys.endpoint("classifier", "score")
+        self._classifier_turn = (self._classifier_turn + 1) % len(self.classifiers)
+        return self.keys.instance_endpoint("classifier", self.classifiers[self._classifier_turn], "score")
 
     def actors_for(self, domain: str) -> list[str]:
         """The alive actors of ``domain``, in a stable order."""

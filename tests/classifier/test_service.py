@@ -239,17 +239,20 @@ def test_a_flood_of_adapts_stops_at_the_cap_and_every_held_goal_stays(router, tm
     mesh = c.start()
     try:
         with zenoh.open(mesh.client_bus.to_zenoh()) as s:
-            adapt = {"domain": "rope", "method": "pixel", "images": images(5, 80)}
-            held = [request(s, key(mesh.client_bus, "adapt"), adapt)["goal_id"] for _ in range(2)]
-            for _ in range(5):
+
+            def adapt(value: int) -> dict:  # a new goal each: ids come from the images
+                return {"domain": "rope", "method": "pixel", "images": images(5, value)}
+
+            held = [request(s, key(mesh.client_bus, "adapt"), adapt(v))["goal_id"] for v in (80, 81)]
+            for v in range(90, 95):
                 with pytest.raises(ServiceError) as err:
-                    request(s, key(mesh.client_bus, "adapt"), adapt)
+                    request(s, key(mesh.client_bus, "adapt"), adapt(v))
                 assert err.value.code == LIMIT and "forget" in str(err.value)
             assert len(list((tmp_path / "goals").glob("*.npz"))) == 2  # nothing more written
             for goal_id in held:  # the goals held are untouched
                 request(s, key(mesh.client_bus, "score"), {"goal_id": goal_id, "images": images(1, 80)})
             request(s, key(mesh.client_bus, "forget"), {"goal_id": held[0]})
-            request(s, key(mesh.client_bus, "adapt"), adapt)  # room again
+            request(s, key(mesh.client_bus, "adapt"), adapt(90))  # room again
     finally:
         mesh.close()
 
