@@ -18,9 +18,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.dataset import Dataset  # noqa: E402
-from services.classifier.flo import FloClassifier  # noqa: E402
-from services.classifier.service import checkpoint_path  # noqa: E402
+from common.dataset import Dataset
+from services.classifier.flo import FloClassifier
+from services.classifier.service import checkpoint_path
 
 
 def main() -> None:
