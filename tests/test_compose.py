@@ -28,17 +28,50 @@ def compose() -> dict:
 
 def test_compose_has_router_and_every_service() -> None:
     services = compose()["services"]
-    assert services["zenoh"]["image"].startswith("eclipse/zenoh")
-    assert "7447" in " ".join(services["zenoh"]["command"])
+    router = services["router"]
+    assert router["image"] == "flo:latest"  # the project's own image: nothing to pull
+    assert (
+        router["command"][:4] == ["python", "-m", "flo", "router"] and "tcp/0.0.0.0:7447" in router["command"]
+    )
     for name in SERVICES:
         spec = services[name]
         assert spec["command"][:3] == ["python", "-m", f"services.{name}"]
-        assert spec["environment"]["FLO_ZENOH_CONNECT"] == "tcp/zenoh:7447"
+        assert spec["environment"]["FLO_ZENOH_CONNECT"] == "tcp/router:7447"
         assert spec["environment"]["MUJOCO_GL"] == "egl"
-        assert "zenoh" in spec["depends_on"]
+        assert "router" in spec["depends_on"]
         assert any(v.endswith(":/data") for v in spec["volumes"]) and any(
             v.endswith(":/runs") for v in spec["volumes"]
         )
+
+
+def test_the_host_network_override_covers_every_container() -> None:
+    override = yaml.safe_load((COMPOSE.parent / "docker-compose.host.yml").read_text())["services"]
+    assert set(override) == set(compose()["services"])
+    for name, spec in override.items():
+        assert spec["network_mode"] == "host"
+        if name != "router":
+            assert spec["environment"]["FLO_ZENOH_CONNECT"] == "tcp/127.0.0.1:7447"
+
+
+def test_the_router_command_serves_a_mesh(tmp_path: Path) -> None:
+    from common.bus import free_tcp_endpoint
+
+    endpoint = free_tcp_endpoint()
+    command = [sys.executable if c == "python" else c for c in compose()["services"]["router"]["command"]]
+    command[command.index("tcp/0.0.0.0:7447")] = endpoint
+    proc = subprocess.Popen(command, cwd=COMPOSE.parent, stdout=subprocess.PIPE)
+    try:
+        assert proc.stdout is not None and b"listening on" in proc.stdout.readline()
+        config = BusConfig(mode="client", connect=(endpoint,)).to_zenoh
+        with zenoh.open(config()) as listener, zenoh.open(config()) as talker:  # two clients: via the router
+            got = listener.declare_subscriber("flo/test/ping", zenoh.handlers.FifoChannel(4))
+            time.sleep(0.3)
+            talker.put("flo/test/ping", b"through the router")
+            assert got.recv().payload.to_bytes() == b"through the router"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        proc.kill()
 
 
 @pytest.mark.parametrize("name", SERVICES)
