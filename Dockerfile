@@ -22,12 +22,10 @@ ARG PIP_FIND_LINKS=
 ARG PIP_NO_INDEX=
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 ENV PIP_INDEX_URL=${PIP_INDEX_URL} PIP_FIND_LINKS=${PIP_FIND_LINKS} PIP_NO_INDEX=${PIP_NO_INDEX}
-# torch first, in a layer of its own: code changes do not reinstall it
-COPY wheel[s] /src/wheels
-RUN if [ -n "$PIP_NO_INDEX" ]; then pip install --no-cache-dir torch==2.13.0; \
-    else pip install --no-cache-dir --index-url ${TORCH_INDEX} torch==2.13.0; fi
 COPY . /src
-RUN pip install --no-cache-dir /src && rm -rf /src
+RUN if [ -n "$PIP_NO_INDEX" ]; then pip install --no-cache-dir torch==2.13.0; \
+    else pip install --no-cache-dir --index-url ${TORCH_INDEX} torch==2.13.0; fi \
+    && pip install --no-cache-dir /src && rm -rf /src
 
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1
 VOLUME ["/data", "/runs"]
