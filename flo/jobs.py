@@ -76,10 +76,10 @@ def domain_mesh(
 
 
 def _methods(text: str) -> tuple[str, ...]:
-    from services.learner.evaluate import METHODS
+    from services.learner.evaluate import METHODS, QUERIED
 
     names = tuple(m.strip() for m in text.split(",") if m.strip())
-    unknown = [m for m in names if m not in METHODS]
+    unknown = [m for m in names if m not in (*METHODS, QUERIED)]
     if unknown or not names:
         raise SystemExit(f"flo: unknown methods {unknown}; choose from {', '.join(METHODS)}")
     return names

@@ -31,6 +31,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     path = args.checkpoint or checkpoint_path("runs/classifier", "rope", "flo")
+    if path is None:
+        raise SystemExit("no rope FLO checkpoint")
     clf = FloClassifier.from_checkpoint(path)
     ds = Dataset.open(args.data)
     steps, settled, change = [], 0, []

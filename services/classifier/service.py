@@ -229,7 +229,7 @@ class ClassifierService(Service[ClassifierConfig]):
             raise RequestError(
                 BAD_REQUEST, f"a compound {request.method} goal needs a threshold (a distance bound)"
             )
-        goal_id = content_id(domain, request.method, request.steps, threshold, examples)
+        goal_id = content_id(domain, request.method, request.steps, threshold, request.name or "", examples)
         held = self.goals.get(goal_id)
         if held is not None:  # the same goal again: nothing to adapt
             done: Future[AdaptReply] = Future()
@@ -613,10 +613,17 @@ class ClassifierService(Service[ClassifierConfig]):
 
 
 def content_id(
-    domain: str, method: str, steps: int | None, threshold: float | None, examples: list[np.ndarray]
+    domain: str,
+    method: str,
+    steps: int | None,
+    threshold: float | None,
+    name: str,
+    examples: list[np.ndarray],
 ) -> str:
-    """A goal's id from what defines it, so every instance (and a second adapt of the same images) agrees."""
-    digest = hashlib.sha256(json.dumps([domain, method, steps, threshold]).encode())
+    """A goal's id from what defines it, so every instance (and a second adapt of the same images under the
+    same name) agrees. The name is part of it: two users' goals from the same images stay apart, each with
+    its own feedback."""
+    digest = hashlib.sha256(json.dumps([domain, method, steps, threshold, name]).encode())
     for ex in examples:
         digest.update(str(ex.shape).encode())
         digest.update(np.ascontiguousarray(ex).tobytes())

@@ -25,12 +25,16 @@ import zenoh
 
 from common.client import ServiceError, request
 from common.dataset import Dataset, Task
-from common.domains.rope import rope_distance
+from common.domains.rope import NEGATIVE_MARGIN, rope_distance
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
 from services.learner.video import write_mp4
 
 METHODS = ("flo", "pixel", "ae", "oracle")
+QUERIED = "flo-queried"
+"""FLO with active queries: after each CEM job the goal's ``queries`` best-scored candidates are labelled by
+the true shape (standing in for a person) and sent as feedback, then CEM runs again with the corrected goal,
+``query_rounds`` times (so it spends that many more CEM budgets than the others). Not in the default set."""
 K_SHOT = 5
 VIDEO_TASKS = 3
 PAPER = {
@@ -55,6 +59,9 @@ class RopeEval:
     concurrent: int = 4
     """Jobs in flight at once."""
     timeout_s: float = 1800.0
+    queries: int = 5
+    """flo-queried: candidates labelled per round."""
+    query_rounds: int = 2
 
     @property
     def results_path(self) -> Path:
@@ -97,6 +104,7 @@ def run_rope_eval(
     images: dict[str, dict[str, np.ndarray]] = {}  # task -> "start" and each method's final frame
     episodes: dict[str, list[np.ndarray]] = {}  # method -> frames of its best sequences, for the MP4
     running: dict[str, tuple[Task, str, float]] = {}
+    queried: dict[str, tuple[str, int, int]] = {}  # job id -> (goal id, round, queries so far): flo-queried
     started = time.monotonic()
     while todo or running:
         while todo and len(running) < spec.concurrent:
@@ -104,20 +112,37 @@ def run_rope_eval(
             frames = images.setdefault(task.task_id, {})
             if "start" not in frames:
                 frames["start"] = _start_image(session, keys, task)
-            job_id, fires = _submit(session, keys, ds, task, method, spec, frames["start"])
+            job_id, fires, goal_id = _submit(session, keys, ds, task, method, spec, frames["start"])
             running[job_id] = (task, method, fires)
+            if method == QUERIED and goal_id is not None:
+                queried[job_id] = (goal_id, 0, 0)
         time.sleep(0.5)
         for job_id, (task, method, fires) in list(running.items()):
             status = request(session, keys.endpoint("learner", "status"), {"job_id": job_id})
             if status["state"] == "running":
                 continue
             del running[job_id]
+            if job_id in queried and status["state"] == "done":
+                goal_id, round_, asked = queried.pop(job_id)
+                if round_ < spec.query_rounds:  # label its best candidates, correct the goal, run again
+                    asked += _query(session, keys, goal_id, status["result"]["candidates"], spec.queries)
+                    again = _job(
+                        task, {"method": "flo", "goal_id": goal_id}, spec, f"{task.task_id}/{method}"
+                    )
+                    again["keep"] = spec.queries
+                    new_id = request(session, keys.endpoint("learner", "jobs"), again)["job_id"]
+                    running[new_id] = (task, method, fires)
+                    queried[new_id] = (goal_id, round_ + 1, asked)
+                    continue
+                status["result"]["queries"] = asked
             record: dict[str, Any] = {"state": status["state"], "start_fires": fires}
             if status["state"] == "done":
                 result = status["result"]
                 record |= {
                     k: result[k] for k in ("start_distance", "final_distance", "final_over_start", "seconds")
                 }
+                if "queries" in result:
+                    record["queries"] = result["queries"]
                 images[task.task_id][method] = np.asarray(result["final_image"])
                 if len(episodes.setdefault(method, [])) < VIDEO_TASKS:
                     episodes[method].append(_replay(session, keys, task, result["actions"], spec.seed))
@@ -154,6 +179,33 @@ def _replay(session: zenoh.Session, keys: Keys, task: Task, actions: Any, seed: 
     return np.asarray(reply["images"][0])
 
 
+def _job(task: Task, reward: dict[str, Any], spec: RopeEval, name: str) -> dict[str, Any]:
+    job: dict[str, Any] = {
+        "domain": "rope",
+        "task": {"init": task.init, "goal": task.goal},
+        "reward": reward,
+        "seed": spec.seed,
+        "name": name,
+    }
+    if spec.budget:
+        job["budget"] = spec.budget
+    return job
+
+
+def _query(session: zenoh.Session, keys: Keys, goal_id: str, candidates: dict[str, Any], n: int) -> int:
+    """Label the ``n`` best-scored candidates by their true distance and send them as feedback."""
+    best = np.argsort(-np.asarray(candidates["scores"]), kind="stable")[:n]
+    labels = (np.asarray(candidates["distances"])[best] < NEGATIVE_MARGIN).astype(np.int64)
+    images = np.ascontiguousarray(np.asarray(candidates["images"])[best])
+    request(
+        session,
+        keys.endpoint("classifier", "feedback"),
+        {"goal_id": goal_id, "images": images, "labels": labels},
+        timeout=60,
+    )
+    return len(best)
+
+
 def _submit(
     session: zenoh.Session,
     keys: Keys,
@@ -162,17 +214,12 @@ def _submit(
     method: str,
     spec: RopeEval,
     start: np.ndarray,
-) -> tuple[str, float]:
-    """Start one job; returns its id and whether the task's start already fires the goal (NaN: no goal)."""
-    job: dict[str, Any] = {
-        "domain": "rope",
-        "task": {"init": task.init, "goal": task.goal},
-        "seed": spec.seed,
-        "name": f"{task.task_id}/{method}",
-    }
-    if spec.budget:
-        job["budget"] = spec.budget
+) -> tuple[str, float, str | None]:
+    """Start one job; returns its id, whether the task's start already fires the goal (NaN: no goal) and
+    the goal's id."""
+    job = _job(task, {}, spec, f"{task.task_id}/{method}")
     fires = float("nan")
+    goal_id: str | None = None
     if method == "oracle":
         job["reward"] = {"method": "oracle"}
     else:
@@ -181,13 +228,16 @@ def _submit(
             keys.endpoint("classifier", "adapt"),
             {
                 "domain": "rope",
-                "method": method,
+                "method": "flo" if method == QUERIED else method,
                 "images": _goal_images(ds, task, spec.seed),
                 "name": job["name"],
             },
             timeout=60,
         )
-        job["reward"] = {"method": method, "goal_id": goal["goal_id"]}
+        goal_id = goal["goal_id"]
+        job["reward"] = {"method": "flo" if method == QUERIED else method, "goal_id": goal_id}
+        if method == QUERIED:
+            job["keep"] = spec.queries
         if goal.get("threshold") is not None:
             score = request(
                 session,
@@ -197,7 +247,7 @@ def _submit(
             value = score["probs"][0] if "probs" in score else score["distances"][0]
             fires = float(value >= goal["threshold"] if "probs" in score else value <= goal["threshold"])
     try:
-        return request(session, keys.endpoint("learner", "jobs"), job)["job_id"], fires
+        return request(session, keys.endpoint("learner", "jobs"), job)["job_id"], fires, goal_id
     except ServiceError as exc:
         raise RuntimeError(f"the learner refused the job for {job['name']}: {exc}") from exc
 
