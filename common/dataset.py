@@ -212,11 +212,13 @@ def extend_negatives(
     n_new = n_old + sum(len(images) for images, _ in added.values())
     manifest = json.loads(json.dumps(ds.manifest))
     offset = n_old
+    order: list[str] = []  # the order the new images are written in: the manifest's, like their indices
     for task in manifest["tasks"]:
         if task["task_id"] in added:
             count = len(added[task["task_id"]][0])
             task["negatives"] = task["negatives"] + list(range(offset, offset + count))
             offset += count
+            order.append(task["task_id"])
     manifest["num_images"] = n_new
     manifest["dataset_id"] = f"{ds.version}-{tag}"
     manifest["parent"] = ds.version
@@ -224,8 +226,8 @@ def extend_negatives(
         "tasks": {task_id: len(images) for task_id, (images, _) in added.items()}
     }
     for name, old, parts in (
-        (IMAGES, ds.images, [images for images, _ in added.values()]),
-        (STATES, ds.states, [np.asarray(states, ds.states.dtype) for _, states in added.values()]),
+        (IMAGES, ds.images, [added[t][0] for t in order]),
+        (STATES, ds.states, [np.asarray(added[t][1], ds.states.dtype) for t in order]),
     ):
         tmp = out / f".{name}.tmp.npy"
         array = np.lib.format.open_memmap(tmp, mode="w+", dtype=old.dtype, shape=(n_new, *old.shape[1:]))

@@ -361,15 +361,19 @@ class Service(Generic[ConfigT]):
             self._wake.set()
 
         payload = message.encode() if isinstance(message, Record) else codec.encode(message or {})
-        self.session.get(
-            key,
-            zenoh.handlers.Callback(replies.append, on_done),
-            payload=payload,
-            timeout=timeout,
-            priority=QUERY_PRIORITY,
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-        )
+        try:
+            self.session.get(
+                key,
+                zenoh.handlers.Callback(replies.append, on_done),
+                payload=payload,
+                timeout=timeout,
+                priority=QUERY_PRIORITY,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        except zenoh.ZError as exc:  # a key that is not a key expression, a closing session: no replies
+            self.log.warning("query %s could not be sent: %s", key, exc)
+            on_done()
         return future
 
     def check_stop(self) -> None:

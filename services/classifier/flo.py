@@ -10,6 +10,8 @@ serve many goals and threads.
 
 from __future__ import annotations
 
+import copy
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -126,12 +128,27 @@ class FloClassifier:
             meta=meta,
         )
 
+    def _own_net(self) -> GoalNet:
+        """This thread's copy of the net. ``functional_call`` swaps the given tensors into the module while it
+        runs, so two threads calling it on one module (the classifier's loop, its adapter and its bulk scorer)
+        would each compute with a mix of the other's parameters."""
+        local = self.__dict__.setdefault("_threads", threading.local())
+        net = getattr(local, "net", None)
+        if net is None:
+            net = local.net = copy.deepcopy(self.net)
+        return net
+
     def adapt(self, images: np.ndarray, steps: int | None = None) -> Params:
         """Adapted parameters for the goal shown by ``images`` (uint8 [K,64,64,3])."""
         if len(images) == 0:
             raise ValueError("adapt needs at least one goal image")
         return fast_adapt(
-            self.net, self.params, images, self.test_steps if steps is None else steps, self.inner, self.lrs
+            self._own_net(),
+            self.params,
+            images,
+            self.test_steps if steps is None else steps,
+            self.inner,
+            self.lrs,
         )
 
     def refine(
@@ -151,9 +168,10 @@ class FloClassifier:
         inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
         under the returned params)."""
         labels = np.asarray(labels, dtype=np.int64)
-        x = _fast(self.net.prepare(to_input(np.concatenate([positives, images]))))
+        net = self._own_net()
+        x = _fast(net.prepare(to_input(np.concatenate([positives, images]))))
         with torch.no_grad():
-            features = functional_call(self.net, adapted, (x,), {"prepared": True, "features_only": True})
+            features = functional_call(net, adapted, (x,), {"prepared": True, "features_only": True})
         y = torch.from_numpy(np.concatenate([np.ones(len(positives), np.int64), labels]))
         pos, neg = y == 1, y == 0
         names = [k for k in adapted if k.startswith("head.")]
@@ -164,7 +182,7 @@ class FloClassifier:
             leaves = [p.requires_grad_(True) for p in cur]
             with torch.enable_grad():
                 head = {k[len("head.") :]: v for k, v in zip(names, leaves, strict=True)}
-                logits = functional_call(self.net.head, head, (features,))
+                logits = functional_call(net.head, head, (features,))
                 p_goal = torch.softmax(logits.detach(), dim=1)[:, 1]
                 if bool(((p_goal >= threshold) == pos).all()) or step == max_steps:
                     break
@@ -181,7 +199,7 @@ class FloClassifier:
 
     def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:
         """P(goal) under ``adapted`` for uint8 images [N,64,64,3] (float32 [N])."""
-        return goal_probs(self.net, adapted, images)
+        return goal_probs(self._own_net(), adapted, images)
 
     def reward(self, probs: np.ndarray) -> np.ndarray:
         """Sec. 4.2: 0 below the threshold, the probability above it."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import re
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -34,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from common import codec
+from common.client import ServiceError
 from common.files import atomic_path
 from common.keys import RELIABLE
 from common.messages import (
@@ -54,6 +56,9 @@ from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE, RequestEr
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
 from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, scoring_subgoal
 
+GOAL_ID = re.compile(r"[0-9a-f]{1,64}")
+"""What a goal id looks like (a content hash, or a random id of older goals): only such ids are looked up
+on the bus, and they are safe as key chunks and file names."""
 BULK_IMAGES = 64
 """Score requests with more images than this are scored on a worker thread of their own (torch computes
 outside the GIL, so the service loop goes on answering the small ones meanwhile)."""
@@ -119,11 +124,13 @@ class Goal:
     """Subgoal -> (images, labels) it was corrected with (persisted)."""
     uncorrected: dict[int, Any] = field(default_factory=dict)
     """Subgoal -> its adaptation from the examples alone, kept for the next correction."""
+    stale: bool = False
+    """Another instance announced a newer version: fetch it on the next score."""
 
     @property
     def nbytes(self) -> int:
         """Bytes of its images (examples and feedback), in memory and in its goal file."""
-        return sum(ex.nbytes for ex in self.examples) + sum(i.nbytes for i, _ in self.feedback.values())
+        return sum(ex.nbytes for ex in self.examples) + sum(i.nbytes for i, _ in list(self.feedback.values()))
 
     def describe(self) -> GoalInfo:
         return GoalInfo(
@@ -181,6 +188,7 @@ class ClassifierService(Service[ClassifierConfig]):
         self.subscribe(self.keys.events("classifier"), self._on_goal_event)
         self.scored = 0  # score requests answered (the share of each instance shows in info)
         self._fetching: dict[str, list[tuple[ScoreRequest, Future[ScoreReply]]]] = {}
+        self._adapting: dict[str, Future[AdaptReply]] = {}  # goal id -> its adaptation under way
         self.queryable(self.keys.endpoint("classifier", "feedback"), self.feedback, request=FeedbackRequest)
         self.events = self.publisher(self.keys.events("classifier"), RELIABLE)
         self.queryable(self.keys.endpoint("classifier", "goals"), self.list_goals)
@@ -235,6 +243,8 @@ class ClassifierService(Service[ClassifierConfig]):
             done: Future[AdaptReply] = Future()
             done.set_result(_adapt_reply(held))
             return done
+        if goal_id in self._adapting:  # the same goal already on its way (a client asking again)
+            return self._adapting[goal_id]
         nbytes = sum(ex.nbytes for ex in examples)
         self._check_room(nbytes)
         goal = Goal(
@@ -250,7 +260,9 @@ class ClassifierService(Service[ClassifierConfig]):
         with self._pending_lock:
             self._pending = (self._pending[0] + 1, self._pending[1] + nbytes)
         future = self.adapter.submit(self._adapt_and_keep, goal, metric)
+        self._adapting[goal_id] = future
         future.add_done_callback(lambda _done: self._settle(1, nbytes))
+        future.add_done_callback(lambda _done: self._adapting.pop(goal_id, None))
         return future
 
     def _settle(self, goals: int, nbytes: int) -> None:
@@ -266,6 +278,9 @@ class ClassifierService(Service[ClassifierConfig]):
         self.check_stop()
         goal.adapted = adapted
         goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
+        held = self.goals.get(goal.goal_id)
+        if held is not None:  # fetched from another instance meanwhile: that one (maybe corrected) stays
+            return _adapt_reply(held)
         self._save_goal(goal)
         self.goals[goal.goal_id] = goal
         self.log.info(
@@ -358,6 +373,8 @@ class ClassifierService(Service[ClassifierConfig]):
         after = p_all[-len(request.images) :]
         want = np.concatenate([np.ones(len(examples), bool), labels == 1])
         self.check_stop()
+        if self.goals.get(goal.goal_id) is not goal:  # forgotten (or replaced) while it was being corrected
+            raise RequestError(NOT_FOUND, f"goal {goal.goal_id!r} was forgotten meanwhile")
         goal.feedback[index] = (images, labels)
         adapted = list(goal.adapted)
         adapted[index] = params
@@ -387,7 +404,9 @@ class ClassifierService(Service[ClassifierConfig]):
         small = []
         self.scored += len(requests)
         for i, request in enumerate(requests):
-            if isinstance(request.goal_id, str) and request.goal_id not in self.goals:
+            goal_id = request.goal_id
+            held = self.goals.get(goal_id) if isinstance(goal_id, str) else None
+            if isinstance(goal_id, str) and GOAL_ID.fullmatch(goal_id) and (held is None or held.stale):
                 replies[i] = self._fetch_then_score(request)
             elif len(request.images) > BULK_IMAGES:
                 replies[i] = self.bulk.submit(self._score_one, request)
@@ -421,29 +440,36 @@ class ClassifierService(Service[ClassifierConfig]):
 
     def _fetched(self, goal_id: str, done: Future[list[Any]]) -> None:  # the service loop
         waiting = self._fetching.pop(goal_id, [])
-        found = [r for r in done.result() if isinstance(r, dict)]
-        if found and goal_id not in self.goals:
-            newest = max(found, key=lambda r: int(r.get("version", 1)))
-            try:
-                goal = goal_from_wire(newest)
-                self._check_room(goal.nbytes)
-            except (KeyError, TypeError, ValueError, RequestError) as exc:
-                error = (
-                    exc if isinstance(exc, RequestError) else RequestError(NOT_FOUND, f"unusable goal: {exc}")
+        error: RequestError | None = None
+        try:
+            replies = done.result()
+            held = self.goals.get(goal_id)
+            found = [r for r in replies if isinstance(r, dict) and isinstance(r.get("version"), int)]
+            newest = max(found, key=lambda r: int(r["version"]), default=None)
+            if newest is not None and (held is None or newest["version"] > held.version):
+                goal = goal_from_wire(newest, goal_id)
+                if held is None:
+                    self._check_room(goal.nbytes)
+                self.goals[goal_id] = goal
+                self._save_goal(goal)
+                self.log.info("goal %s (version %d) fetched from another instance", goal_id, goal.version)
+            elif held is not None:
+                held.stale = False  # nobody has a newer one: the copy held is the newest there is
+            elif any(isinstance(r, ServiceError) and r.code != NOT_FOUND for r in replies):
+                error = RequestError(
+                    UNAVAILABLE, f"goal {goal_id!r}: an instance that may hold it did not answer"
                 )
-                for _request, future in waiting:
-                    future.set_exception(error)
-                return
-            self.goals[goal_id] = goal
-            self._save_goal(goal)
-            self.log.info("goal %s (version %d) fetched from another instance", goal_id, goal.version)
+            else:
+                error = RequestError(
+                    NOT_FOUND, f"unknown goal {goal_id!r}; adapt one first (flo/classifier/adapt)"
+                )
+        except RequestError as exc:
+            error = exc
+        except Exception as exc:  # noqa: BLE001 - a peer's unusable reply, a full disk: every waiter is answered
+            error = RequestError(UNAVAILABLE, f"goal {goal_id!r} could not be fetched: {exc}")
         for request, future in waiting:
-            if goal_id not in self.goals:
-                future.set_exception(
-                    RequestError(
-                        NOT_FOUND, f"unknown goal {goal_id!r}; adapt one first (flo/classifier/adapt)"
-                    )
-                )
+            if error is not None:
+                future.set_exception(error)
                 continue
             try:
                 future.set_result(self._score_one(request))
@@ -457,12 +483,13 @@ class ClassifierService(Service[ClassifierConfig]):
             self.log.info("goal %s forgotten (by another instance)", goal_id)
 
     def _on_goal_event(self, message: dict[str, Any], _key: str) -> None:
-        """Another instance made a new version (feedback): drop an older one, fetched again when next used."""
+        """Another instance made a new version (feedback): the copy held is stale, and the next score fetches
+        the newest (the stale copy, file included, stays until then, and serves if the fetch finds none)."""
         goal_id = message.get("goal_id")
         goal = self.goals.get(goal_id) if isinstance(goal_id, str) else None
-        if goal is not None and int(message.get("version", 1)) > goal.version:
-            del self.goals[goal.goal_id]
-            (self.goals_dir / f"{goal.goal_id}.npz").unlink(missing_ok=True)
+        version = message.get("version")
+        if goal is not None and isinstance(version, int) and version > goal.version:
+            goal.stale = True
 
     def _score_one(self, request: ScoreRequest) -> ScoreReply:
         reply = self._score_requests([request])[0]
@@ -652,10 +679,11 @@ def goal_to_wire(goal: Goal) -> dict[str, Any]:
     }
 
 
-def goal_from_wire(m: dict[str, Any]) -> Goal:
+def goal_from_wire(m: dict[str, Any], goal_id: str) -> Goal:
+    """A goal another instance handed out, under the id it was asked for (never a name from the reply)."""
     examples = [check_images("examples", ex, 1, MAX_K) for ex in m["examples"]]
     return Goal(
-        str(m["goal_id"]),
+        goal_id,
         str(m["name"]),
         str(m["domain"]),
         str(m["method"]),

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+import uuid
 import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ QUERIED = "flo-queried"
 the true shape (standing in for a person) and sent as feedback, then CEM runs again with the corrected goal,
 ``query_rounds`` times (so it spends that many more CEM budgets than the others). Not in the default set."""
 K_SHOT = 5
+RUN_TAG = uuid.uuid4().hex[:8]  # this process's runs: their queried goals are theirs alone
 VIDEO_TASKS = 3
 PAPER = {
     "pixel": (0.54, 0.34, 0.70),
@@ -135,6 +137,7 @@ def run_rope_eval(
                     queried[new_id] = (goal_id, round_ + 1, asked)
                     continue
                 status["result"]["queries"] = asked
+                request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
             record: dict[str, Any] = {"state": status["state"], "start_fires": fires}
             if status["state"] == "done":
                 result = status["result"]
@@ -230,7 +233,8 @@ def _submit(
                 "domain": "rope",
                 "method": "flo" if method == QUERIED else method,
                 "images": _goal_images(ds, task, spec.seed),
-                "name": job["name"],
+                # a queried goal collects labels: one of its own per run, never a corrected one from before
+                "name": job["name"] + (f"/{RUN_TAG}" if method == QUERIED else ""),
             },
             timeout=60,
         )

@@ -139,3 +139,32 @@ def test_feedback_makes_a_fooled_goal_reject_its_false_positive(
             assert reply["probs"][0] < threshold and reply["version"] == 2
     finally:
         mesh.close()
+
+
+def test_one_classifier_scores_and_adapts_from_several_threads_at_once() -> None:
+    """The service's loop, adapter and bulk worker share one FloClassifier: each must compute with its own
+    goal's parameters (functional_call swaps parameters into the module while it runs)."""
+    import threading
+
+    from services.classifier.flo import FloClassifier
+    from services.classifier.service import PRETRAINED
+
+    clf = FloClassifier.from_checkpoint(PRETRAINED / "rope" / "flo.safetensors")
+    rng = np.random.default_rng(9)
+    goals = [clf.adapt(rng.integers(0, 256, (5, 64, 64, 3), dtype=np.uint8)) for _ in range(2)]
+    images = rng.integers(0, 256, (96, 64, 64, 3), dtype=np.uint8)
+    alone = [clf.score(goal, images) for goal in goals]
+    results: list[list[np.ndarray]] = [[], []]
+
+    def work(i: int) -> None:
+        for _ in range(15):
+            results[i].append(clf.score(goals[i], images))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in range(2):
+        for got in results[i]:
+            np.testing.assert_allclose(got, alone[i], rtol=1e-5, atol=1e-6)
