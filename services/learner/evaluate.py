@@ -127,7 +127,11 @@ def run_rope_eval(
             if job_id in queried and status["state"] == "done":
                 goal_id, round_, asked = queried.pop(job_id)
                 if round_ < spec.query_rounds:  # label its best candidates, correct the goal, run again
-                    asked += _query(session, keys, goal_id, status["result"]["candidates"], spec.queries)
+                    try:
+                        asked += _query(session, keys, goal_id, status["result"]["candidates"], spec.queries)
+                    except ServiceError as exc:  # reported as this run's failure; the others go on
+                        runs[f"{task.task_id}/{method}"] = {"state": "failed", "error": f"feedback: {exc}"}
+                        continue
                     again = _job(
                         task, {"method": "flo", "goal_id": goal_id}, spec, f"{task.task_id}/{method}"
                     )
