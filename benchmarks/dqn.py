@@ -45,14 +45,14 @@ def _in_process(task: Any, images: np.ndarray, settings: DqnSettings) -> float:
     from services.classifier.baselines import FloMetric
     from services.classifier.flo import FloClassifier
     from services.classifier.service import checkpoint_path
-    from services.learner.reward import FloReward
+    from services.learner.reward import FixedScene, FloReward
 
     torch.set_num_threads(1)
     path = checkpoint_path("runs/classifier", "nav", "flo")
     assert path is not None, "no nav FLO checkpoint"
     metric = FloMetric(FloClassifier.from_checkpoint(path))
     # every episode from the task's start, as the bus job's actors do
-    env = _FixedScene(
+    env = FixedScene(
         FloReward(gymnasium.make("flo/Navigate-v0"), images, metric=metric, domain="nav"),
         {"init": task.init, "goal": task.goal},
     )
@@ -60,15 +60,6 @@ def _in_process(task: Any, images: np.ndarray, settings: DqnSettings) -> float:
     started = time.perf_counter()
     model.learn(settings.steps)
     return settings.steps / (time.perf_counter() - started)
-
-
-class _FixedScene(gymnasium.Wrapper[Any, Any, Any, Any]):
-    def __init__(self, env: gymnasium.Env[Any, Any], options: dict[str, Any]) -> None:
-        super().__init__(env)
-        self._options = options
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
-        return self.env.reset(seed=seed, options=self._options)
 
 
 def _over_bus(task: Any, images: np.ndarray, settings: DqnSettings) -> tuple[float, float, dict[str, Any]]:

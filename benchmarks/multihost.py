@@ -60,14 +60,19 @@ def _loopback(scratch: Path) -> list[float]:
         ServiceSpec("learner", LearnerConfig(runs_dir=str(scratch / "jobs"))),
     ]
     with Mesh(specs, listen=(endpoint,), procs=True):
-        done = subprocess.run(
-            [sys.executable, "-c", CLIENT.format(endpoint=endpoint, runs=RUNS)],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=600,
-            check=True,
-        )
+        return _client([], endpoint)
+
+
+def _client(prefix: list[str], endpoint: str) -> list[float]:
+    """Run the client (after ``prefix``, e.g. ``ip netns exec NS``); its job times."""
+    done = subprocess.run(
+        [*prefix, sys.executable, "-c", CLIENT.format(endpoint=endpoint, runs=RUNS)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -95,16 +100,7 @@ def _across(scratch: Path) -> list[float]:
             str(scratch / "jobs"),
             log=scratch / "l.log",
         )
-        code = CLIENT.format(endpoint=h.router_endpoint("workers"), runs=RUNS)
-        done = subprocess.run(
-            ["ip", "netns", "exec", h.ns["workers"], sys.executable, "-c", code],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=600,
-            check=True,
-        )
-        return json.loads(done.stdout.strip().splitlines()[-1])
+        return _client(["ip", "netns", "exec", h.ns["workers"]], h.router_endpoint("workers"))
     finally:
         h.down()
 

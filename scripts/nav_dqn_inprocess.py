@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import services.actors.envs  # noqa: F401  (registers the envs)
 from common.dataset import Dataset
 from services.learner.dqn import DqnSettings, sb3_kwargs
+from services.learner.reward import FixedScene
 
 EPISODE_STEPS = 30
 
@@ -43,15 +44,6 @@ def _episode(env: Any, model: Any, options: dict[str, Any], epsilon: float, rng:
         if trunc:
             break
     return visited
-
-
-class _FixedScene(gymnasium.Wrapper[Any, Any, Any, Any]):
-    def __init__(self, env: gymnasium.Env[Any, Any], options: dict[str, Any]) -> None:
-        super().__init__(env)
-        self.options = options
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
-        return self.env.reset(seed=seed, options=self.options)
 
 
 def main() -> None:
@@ -74,7 +66,7 @@ def main() -> None:
     for index in picks:
         task = tasks[index]
         options = {"init": task.init, "goal": task.goal}
-        env = _FixedScene(gymnasium.make("flo/Navigate-v0"), options)
+        env = FixedScene(gymnasium.make("flo/Navigate-v0"), options)
         model = DQN("MlpPolicy", env, **sb3_kwargs(settings, seed=args.seed))
         started = time.perf_counter()
         model.learn(settings.steps)

@@ -85,6 +85,17 @@ class FloReward(gymnasium.Wrapper[Any, Any, Any, Any]):
         super().close()
 
 
+class FixedScene(gymnasium.Wrapper[Any, Any, Any, Any]):
+    """Every episode starts from ``options`` (a task's ``{init, goal}``), as a learner job's actors do."""
+
+    def __init__(self, env: gymnasium.Env[Any, Any], options: dict[str, Any]) -> None:
+        super().__init__(env)
+        self.options = options
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        return self.env.reset(seed=seed, options=self.options)
+
+
 def _domain_of(env: gymnasium.Env[Any, Any]) -> str:
     from common.domains import DOMAINS
 
