@@ -37,6 +37,8 @@ QUERIED = "flo-queried"
 the true shape (standing in for a person) and sent as feedback, then CEM runs again with the corrected goal,
 ``query_rounds`` times (so it spends that many more CEM budgets than the others). Not in the default set."""
 K_SHOT = 5
+EVALUATE_WAIT_S = 300.0
+"""An actor answers an evaluate after the CEM shares queued before it (up to 256 rollouts each)."""
 RUN_TAG = uuid.uuid4().hex[:8]  # this process's runs: their queried goals are theirs alone
 VIDEO_TASKS = 3
 PAPER = {
@@ -82,7 +84,7 @@ def _start_image(session: zenoh.Session, keys: Keys, task: Task) -> np.ndarray:
         session,
         keys.endpoint("actors", "evaluate"),
         {"domain": "rope", "actions": np.zeros((1, 1, 4), np.float32), "init": task.init},
-        timeout=60,
+        timeout=EVALUATE_WAIT_S,
     )
     return np.asarray(reply["images"][0, 0])
 
@@ -181,7 +183,7 @@ def _replay(session: zenoh.Session, keys: Keys, task: Task, actions: Any, seed: 
         session,
         keys.endpoint("actors", "evaluate"),
         {"domain": "rope", "actions": np.asarray(actions, np.float32)[None], "init": task.init, "seed": seed},
-        timeout=60,
+        timeout=EVALUATE_WAIT_S,
     )
     return np.asarray(reply["images"][0])
 
