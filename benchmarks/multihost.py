@@ -13,7 +13,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from common.bus import free_tcp_endpoint
@@ -81,25 +80,7 @@ def _across(scratch: Path) -> list[float]:
     h = Hosts()
     try:
         h.up()
-        listen = ",".join(h.router_endpoint(host) for host in ("gpu", "workers"))
-        h.start("router", "-m", "flo", "router", "--listen", listen, log=scratch / "router.log")
-        time.sleep(1.0)
-        gpu, workers = ("--connect", h.router_endpoint("gpu")), ("--connect", h.router_endpoint("workers"))
-        classifier = ("--goals-dir", str(scratch / "goals"), "--checkpoint-dir", str(scratch / "none"))
-        h.start("gpu", "-m", "services.classifier", *gpu, *classifier, log=scratch / "classifier.log")
-        for i in (1, 2):
-            h.start(
-                "workers", "-m", "services.actors", *workers, "--no-stream", log=scratch / f"actor{i}.log"
-            )
-        h.start(
-            "workers",
-            "-m",
-            "services.learner",
-            *workers,
-            "--runs-dir",
-            str(scratch / "jobs"),
-            log=scratch / "l.log",
-        )
+        h.start_mesh(scratch, actors=(("--no-stream",), ("--no-stream",)))
         return _client(["ip", "netns", "exec", h.ns["workers"]], h.router_endpoint("workers"))
     finally:
         h.down()

@@ -97,6 +97,23 @@ class Hosts:
         assert done.returncode == 0, done.stdout + done.stderr
         return json.loads(done.stdout.strip().splitlines()[-1])
 
+    def start_mesh(self, logs: Path, actors: tuple[tuple[str, ...], ...]) -> None:
+        """The router, the classifier on ``gpu``, then on ``workers`` one actor per entry of ``actors`` (its
+        flags) and the learner, each as an operator would start it on its own machine."""
+        listen = ",".join(self.router_endpoint(host) for host in ("gpu", "workers"))
+        self.start("router", "-m", "flo", "router", "--listen", listen, log=logs / "router.log")
+        time.sleep(1.0)
+        gpu, workers = (
+            ("--connect", self.router_endpoint("gpu")),
+            ("--connect", self.router_endpoint("workers")),
+        )
+        classifier = ("--goals-dir", str(logs / "goals"), "--checkpoint-dir", str(logs / "none"))
+        self.start("gpu", "-m", "services.classifier", *gpu, *classifier, log=logs / "classifier.log")
+        for i, flags in enumerate(actors):
+            self.start("workers", "-m", "services.actors", *workers, *flags, log=logs / f"actor{i}.log")
+        runs = ("--runs-dir", str(logs / "jobs"))
+        self.start("workers", "-m", "services.learner", *workers, *runs, log=logs / "learner.log")
+
     def down(self) -> None:
         for proc in self.procs:
             proc.terminate()
@@ -118,42 +135,7 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Hosts]:
     h = Hosts()
     try:
         h.up()
-        listen = ",".join(h.router_endpoint(host) for host in ("gpu", "workers"))
-        h.start("router", "-m", "flo", "router", "--listen", listen, log=logs / "router.log")
-        time.sleep(1.0)
-        gpu = ("--connect", h.router_endpoint("gpu"))
-        workers = ("--connect", h.router_endpoint("workers"))
-        h.start(
-            "gpu",
-            "-m",
-            "services.classifier",
-            *gpu,
-            "--goals-dir",
-            str(logs / "goals"),
-            "--checkpoint-dir",
-            str(logs / "none"),
-            log=logs / "classifier.log",
-        )
-        h.start(
-            "workers",
-            "-m",
-            "services.actors",
-            *workers,
-            "--domain",
-            "rope",
-            "--no-stream",
-            log=logs / "rope.log",
-        )
-        h.start("workers", "-m", "services.actors", *workers, "--domain", "nav", log=logs / "nav.log")
-        h.start(
-            "workers",
-            "-m",
-            "services.learner",
-            *workers,
-            "--runs-dir",
-            str(logs / "jobs"),
-            log=logs / "learner.log",
-        )
+        h.start_mesh(logs, actors=(("--domain", "rope", "--no-stream"), ("--domain", "nav")))
         yield h
     finally:
         h.down()
