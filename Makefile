@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test test-slow lint bench fuzz models venv clean
+.PHONY: demo test test-slow lint bench fuzz compose-test models venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,13 +35,21 @@ test-slow: $(STAMP)
 fuzz: $(STAMP)
 	FLO_FUZZ_EXAMPLES=10000 $(BIN)/pytest tests/test_fuzz.py -s -p no:cacheprovider --timeout 3600
 
+# docker-compose.yml on a Docker engine of this machine, installed and started if missing (root; skips with a
+# message where none can start): build, up, services alive, a goal and a CEM job through it, a crash
+# restarted, down. scripts/compose_test.py.
+compose-test: $(STAMP)
+	$(BIN)/python scripts/compose_test.py
+
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks $(BENCH)
 
 # The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
 ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 1 --iterations 10000
 NAV_FLO := flo meta-train nav --iterations 3759 --threads 1
-ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --iterations 11000 --lr-drop-at 4500 8000 --threads 2
+# arrange: --own-negatives-fraction 0 keeps the random stream of the measured run (its own negatives are all of
+# its negatives, so the fraction changes nothing else; with 0.5 the same recipe sat at chance for 1,700 iterations)
+ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --iterations 11000 --lr-drop-at 4500 8000 --own-negatives-fraction 0 --threads 2
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope
 	$(BIN)/python scripts/ship_classifier.py rope --command "$(ROPE_FLO)" --ae-command "flo train-ae rope"

@@ -1,6 +1,7 @@
 """docker-compose.yml, exercised without a Docker engine: each service's command runs locally as a subprocess
 with the compose file's environment (the router endpoint pointed at a local router). This is also the one
-test per entry point that ``python -m services.<name>`` comes alive, answers and exits cleanly on SIGTERM."""
+test per entry point that ``python -m services.<name>`` comes alive, answers and exits cleanly on SIGTERM.
+On an engine, ``make compose-test`` (scripts/compose_test.py) runs the file itself."""
 
 from __future__ import annotations
 
@@ -44,13 +45,24 @@ def test_compose_has_router_and_every_service() -> None:
         )
 
 
+def test_a_plain_compose_up_publishes_the_router_port_and_host_networking_does_not() -> None:
+    assert "ports" not in compose()["services"]["router"]  # an engine refuses them on host networking
+    override = yaml.safe_load((COMPOSE.parent / "docker-compose.override.yml").read_text())["services"]
+    assert override == {"router": {"ports": ["7447:7447"]}}
+
+
 def test_the_host_network_override_covers_every_container() -> None:
     override = yaml.safe_load((COMPOSE.parent / "docker-compose.host.yml").read_text())["services"]
     assert set(override) == set(compose()["services"])
+    port = "${FLO_ROUTER_PORT:-7447}"  # compose substitutes it; make compose-test picks a free one
     for name, spec in override.items():
         assert spec["network_mode"] == "host"
-        if name != "router":
-            assert spec["environment"]["FLO_ZENOH_CONNECT"] == "tcp/127.0.0.1:7447"
+        assert spec["build"]["network"] == "host"
+        if name == "router":
+            assert spec["command"][:4] == ["python", "-m", "flo", "router"]
+            assert f"tcp/0.0.0.0:{port}" in spec["command"]
+        else:
+            assert spec["environment"]["FLO_ZENOH_CONNECT"] == f"tcp/127.0.0.1:{port}"
 
 
 def test_the_router_command_serves_a_mesh(tmp_path: Path) -> None:
