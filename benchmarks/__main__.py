@@ -18,6 +18,7 @@ MODULES = [
     "feedback",
     "flood",
     "multihost",
+    "planner",
     "metatrain",
 ]  # metatrain takes up to 20 min
 

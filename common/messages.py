@@ -250,8 +250,13 @@ class EvaluateRequest(Message):
         default=None, metadata={"expect": "a policy_update map", "omit_none": True}
     )
     steps: int = field(default=0, metadata={"expect": "an int"})
+    frames_from: int = field(default=0, metadata={"expect": "an int"})
+    """Only the frames from this step on come back (``images`` [B, T + 1 - frames_from, ...]); the steps
+    before are simulated without rendering where the domain can (arrangement): replaying a known prefix."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.frames_from, int) or not 0 <= self.frames_from <= MAX_EVAL_STEPS:
+            raise CodecError(f"frames_from must be an int in [0, {MAX_EVAL_STEPS}]")
         if (self.actions is None) == (self.policy is None):
             raise CodecError(
                 "give either actions (an array [B, T, action dims] or [T, action dims]) or a policy"
@@ -281,15 +286,18 @@ class EvaluateReply(Message):
     """Metric name -> float32 [B, T+1] (NaN where a step did not report it)."""
     policy_version: int
     images: np.ndarray | None = field(default=None, metadata={"omit_none": True})
-    """uint8 [B, T+1, 64, 64, 3], unless the request asked for none."""
+    """uint8 [B, T+1 - frames_from, 64, 64, 3], unless the request asked for none."""
     actions: np.ndarray | None = field(default=None, metadata={"omit_none": True})
     """[1, T, action dims]: the actions a policy rollout took."""
 
 
 # ---- learner -------------------------------------------------------------------------------------------
-ALGORITHMS = ("cem", "dqn")
+ALGORITHMS = ("cem", "dqn", "mpc")
+MPC_BUDGET = ("iterations", "population", "elites", "horizon")
+MODELS = ("learned", "sim")
 BUDGET_KEYS = {
     "cem": ("iterations", "population", "elites", "horizon"),
+    "mpc": (*MPC_BUDGET, "steps"),
     "dqn": (
         "steps",
         "learning_starts",
@@ -303,14 +311,16 @@ BUDGET_KEYS = {
         "checkpoint_every",
     ),
 }
-"""What a job's ``budget`` may set, per algorithm (the learner's ``CemSettings`` and ``DqnSettings``)."""
+"""What a job's ``budget`` may set, per algorithm (the learner's ``CemSettings`` and ``DqnSettings``, the
+planner's ``MpcSettings``)."""
 REWARD_METHODS = (*METHODS, "oracle")
 JOB_STATES = ("running", "done", "failed", "cancelled")
 
 
 @dataclass(frozen=True)
 class JobRequest(Message):
-    """``flo/learner/jobs``: start a job; the reply (a :class:`JobStarted`) comes at once."""
+    """``flo/learner/jobs`` (CEM, DQN) and ``flo/planner/jobs`` (MPC): start a job; the reply (a
+    :class:`JobStarted`) comes at once."""
 
     type_name: ClassVar[str] = "job_request"
     domain: str = field(metadata={"expect": "a domain name"})
@@ -318,7 +328,8 @@ class JobRequest(Message):
     """``{method: flo | pixel | ae | oracle, goal_id?, images?}``: a goal the classifier holds, or K images
     of success the learner adapts a goal from (``oracle`` needs neither: the task's true distance)."""
     task: dict[str, Any] = field(metadata={"expect": "a map {init, goal} or {data, task_id}"})
-    """The start scene and the goal state, inline (``{init, goal}``) or a dataset task (``{data, task_id}``)."""
+    """The start scene and the goal state, inline (``{init, goal}``) or a dataset task (``{data, task_id}``).
+    MPC: ``goal`` may be a list of goals, one per subgoal of a compound goal, in cascade order."""
     algorithm: str = field(default="cem", metadata={"expect": f"one of {ALGORITHMS}"})
     budget: dict[str, Any] = field(default_factory=dict, metadata={"expect": "a map of budget settings"})
     """CEM: ``{iterations, population, elites, horizon}`` (defaults 5, 128, 10, 3). DQN: ``{steps, ...}``
@@ -329,6 +340,9 @@ class JobRequest(Message):
     """CEM: the ``keep`` best-scored candidates of every iteration come back in the result as
     ``candidates`` (their final frames, states, scores and true distances): what the reward accepted,
     for mining the classifier's false positives."""
+    model: str = field(default="learned", metadata={"expect": f"one of {MODELS}"})
+    """MPC: what predicts a candidate's frames: the planner's video model, or the simulator itself (the
+    actors' ``evaluate``), which tells planner and model faults from classifier faults."""
 
     def __post_init__(self) -> None:
         _check_domain(self.domain)
@@ -358,6 +372,12 @@ class JobRequest(Message):
             raise CodecError(f"keep must be an int from 0 to {MAX_KEEP}")
         if self.keep and self.algorithm != "cem":
             raise CodecError("keep is for CEM jobs: a DQN job has no candidates")
+        if self.model not in MODELS:
+            raise CodecError(f"unknown model {self.model!r}; expected one of {MODELS}")
+        if self.model == "sim" and self.algorithm != "mpc":
+            raise CodecError("model is for MPC jobs")
+        if method == "oracle" and self.algorithm == "mpc" and self.model != "sim":
+            raise CodecError("an oracle cost needs the simulator's states: model sim")
 
 
 @dataclass(frozen=True)
@@ -405,6 +425,60 @@ class JobsReply(Message):
     """:class:`JobStatus` maps without ``result``."""
 
 
+# ---- planner -------------------------------------------------------------------------------------------
+MAX_CONTEXT = 2
+
+
+@dataclass(frozen=True)
+class PlanRequest(Message):
+    """``flo/planner/plan``: the next pushes toward a goal from the latest observations, with the video model."""
+
+    type_name: ClassVar[str] = "plan_request"
+    images: np.ndarray = field(metadata={"expect": f"{IMAGES} of 1 or {MAX_CONTEXT} context frames"})
+    """The latest observations, oldest first."""
+    goal_id: str = field(metadata={"expect": "a goal id (a string)"})
+    context_actions: np.ndarray | None = field(
+        default=None, metadata={"expect": "a float array [C - 1, 4]", "omit_none": True}
+    )
+    """With two context frames: the push that led from the first to the second."""
+    active: int = field(default=0, metadata={"expect": "an int (the episode's cascade position)"})
+    budget: dict[str, Any] = field(default_factory=dict, metadata={"expect": "a map of budget settings"})
+    """``{iterations, population, elites, horizon}`` (defaults 3, 200, 10, 3)."""
+    seed: int = field(default=0, metadata={"expect": "an int"})
+
+    def __post_init__(self) -> None:
+        check_images("images", self.images, 1, MAX_CONTEXT)
+        _check_int("active", self.active, 0, MAX_SUBGOALS)
+        pushes = np.zeros((0, 4)) if self.context_actions is None else self.context_actions
+        if (
+            pushes.shape != (len(self.images) - 1, 4)
+            or pushes.dtype.kind != "f"
+            or not np.isfinite(pushes).all()
+        ):
+            raise CodecError(
+                f"context_actions must be the {len(self.images) - 1} pushes [C - 1, 4] between the frames"
+            )
+        unknown = set(self.budget) - set(MPC_BUDGET)
+        numbers = all(isinstance(v, int) and not isinstance(v, bool) for v in self.budget.values())
+        if unknown or not numbers:
+            raise CodecError(f"a plan budget takes whole numbers {', '.join(MPC_BUDGET)}; got {self.budget}")
+
+
+@dataclass(frozen=True)
+class PlanReply(Message):
+    type_name: ClassVar[str] = "plan_reply"
+    actions: np.ndarray
+    """float32 [H, 4]: the cheapest push sequence found; execute the first and plan again."""
+    predicted: np.ndarray
+    """uint8 [H, 64, 64, 3]: the frames the video model predicts for it."""
+    scores: np.ndarray
+    """float32 [H]: the goal's probability (FLO) or distance (pixel, AE) on each predicted frame."""
+    cost: float
+    seconds: float
+    score_seconds: float
+    """The part of ``seconds`` spent waiting for the classifier."""
+
+
 REQUESTS: dict[str, type[Message]] = {
     "flo/classifier/adapt": AdaptRequest,
     "flo/classifier/score": ScoreRequest,
@@ -414,6 +488,10 @@ REQUESTS: dict[str, type[Message]] = {
     "flo/learner/jobs": JobRequest,
     "flo/learner/status": JobQuery,
     "flo/learner/cancel": JobQuery,
+    "flo/planner/plan": PlanRequest,
+    "flo/planner/jobs": JobRequest,
+    "flo/planner/status": JobQuery,
+    "flo/planner/cancel": JobQuery,
 }
 REPLIES: dict[str, type[Message]] = {
     "flo/classifier/adapt": AdaptReply,
@@ -425,5 +503,10 @@ REPLIES: dict[str, type[Message]] = {
     "flo/learner/status": JobStatus,
     "flo/learner/cancel": JobStatus,
     "flo/learner/list": JobsReply,
+    "flo/planner/plan": PlanReply,
+    "flo/planner/jobs": JobStarted,
+    "flo/planner/status": JobStatus,
+    "flo/planner/cancel": JobStatus,
+    "flo/planner/list": JobsReply,
 }
 """Each documented endpoint's records, by its key under the default prefix (for the protocol doc's test)."""

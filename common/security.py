@@ -77,11 +77,14 @@ PUBLIC_QUERIES = [
     "{p}/learner/jobs",
     "{p}/learner/status",
     "{p}/learner/list",
-    "{p}/planner/**",
+    "{p}/planner/plan",
+    "{p}/planner/jobs",
+    "{p}/planner/status",
+    "{p}/planner/list",
     "{p}/policy",
 ]
 """Endpoints anyone logged in may query (``forget`` and ``cancel`` are the operator's)."""
-OPERATOR_QUERIES = ["{p}/classifier/forget", "{p}/learner/cancel"]
+OPERATOR_QUERIES = ["{p}/classifier/forget", "{p}/learner/cancel", "{p}/planner/cancel"]
 DECLARATIONS = [
     "declare_subscriber",
     "declare_queryable",

@@ -214,16 +214,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser(
         "eval",
-        help="the paper's tables: rope CEM or navigation DQN with every reward on the test tasks",
+        help="the paper's tables: rope CEM, navigation DQN or arrangement MPC with every reward on the test tasks",
     )
-    ev.add_argument("domain", choices=["rope", "nav"])
+    ev.add_argument("domain", choices=["rope", "nav", "arrange"])
     ev.add_argument("--data", help="dataset (default data/<domain>); its test split is used")
     ev.add_argument("--methods", default="flo,pixel,ae,oracle", help="rewards to compare")
     ev.add_argument("--tasks", type=int, help="only the first N test tasks")
     ev.add_argument(
         "--quick",
         action="store_true",
-        help="rope: 5 tasks and a small CEM budget; nav: 1 trial of 20K env steps per task and method",
+        help="rope: 5 tasks and a small CEM budget; nav: 1 trial of 20K env steps per task and method; "
+        "arrange: 4 tasks and a small MPC budget",
+    )
+    ev.add_argument(
+        "--model",
+        choices=["learned", "sim"],
+        default="learned",
+        help="arrange: plan with the video model or the simulator itself (tells planner from classifier faults)",
     )
     ev.add_argument("--trials", type=int, help="nav: DQN runs per task and method (default 5)")
     ev.add_argument("--steps", type=int, help="nav: env steps per DQN run (default 50,000)")

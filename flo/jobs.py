@@ -22,7 +22,6 @@ from common.client import AliveWatcher
 from common.keys import Keys
 from flo.launcher import Mesh, ServiceSpec
 
-MESH_SERVICES = ["classifier", "actors", "actors", "learner"]
 DEMO_COUNTS = {
     "train_tasks": 1,
     "val_tasks": 1,
@@ -35,6 +34,7 @@ DEMO_COUNTS = {
 }
 DEMO_SEED = 2026  # test tasks made with a seed that no shipped classifier was trained or validated on
 DEMO_BUDGET = {"iterations": 4, "population": 64, "elites": 8, "horizon": 3}
+ARRANGE_QUICK_BUDGET = {"iterations": 2, "population": 100, "elites": 8, "horizon": 2, "steps": 6}
 NAV_QUICK_STEPS = 20_000  # env steps per DQN trial in `flo eval nav --quick` (the paper's: 50K)
 
 
@@ -54,21 +54,22 @@ def domain_mesh(
             yield session, bus.keys
         return
     endpoint = free_tcp_endpoint()
-    stream = domain == "nav"  # DQN learns from streamed episodes; CEM only asks for evaluations
+    stream = domain == "nav"  # DQN learns from streamed episodes; CEM and MPC only ask for evaluations
+    driver = "planner" if domain == "arrange" else "learner"
     specs = [
         ServiceSpec("classifier", classifier),
         ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
         ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
-        ServiceSpec("learner"),
+        ServiceSpec(driver),
     ]
     print(
-        f"starting a mesh on {endpoint}: classifier, 2 {domain} actors, learner (one process each)",
+        f"starting a mesh on {endpoint}: classifier, 2 {domain} actors, {driver} (one process each)",
         flush=True,
     )
     with Mesh(specs, listen=(endpoint,), procs=True) as mesh, open_session(mesh.client_bus) as session:
         watcher = AliveWatcher(session, mesh.client_bus.keys)
         started = time.monotonic()
-        if not watcher.wait_for(MESH_SERVICES, timeout=120):
+        if not watcher.wait_for(["classifier", "actors", "actors", driver], timeout=120):
             raise RuntimeError(f"services did not come alive: alive {sorted(watcher.alive)}")
         watcher.close()
         print(f"all alive in {time.monotonic() - started:.1f} s", flush=True)
@@ -90,6 +91,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.domain == "nav":
         return _eval_nav(args)
+    if args.domain == "arrange":
+        return _eval_arrange(args)
     spec = RopeEval(
         data=Path(args.data or "data/rope"),
         out=Path(args.out),
@@ -120,6 +123,30 @@ def _eval_nav(args: argparse.Namespace) -> int:
     )
     with domain_mesh(args, "nav") as (session, keys):
         table = run_nav_eval(session, keys, spec)
+    print(format_table(table))
+    print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")
+    return 0
+
+
+def _eval_arrange(args: argparse.Namespace) -> int:
+    from services.planner.evaluate import METHODS, ArrangeEval, format_table, run_arrange_eval
+
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    if args.methods == "flo,pixel,ae,oracle" and args.model != "sim":
+        methods = ("flo", "pixel", "ae")  # the default list: the oracle needs the simulator
+    if not methods or set(methods) - set(METHODS):
+        raise SystemExit(f"flo: unknown methods {sorted(set(methods) - set(METHODS))}; choose from {METHODS}")
+    spec = ArrangeEval(
+        data=Path(args.data or "data/arrange-big"),
+        out=Path(args.out),
+        methods=methods,
+        model=args.model,
+        tasks=4 if args.quick and args.tasks is None else args.tasks,
+        budget=ARRANGE_QUICK_BUDGET if args.quick else None,
+        seed=args.seed,
+    )
+    with domain_mesh(args, "arrange") as (session, keys):
+        table = run_arrange_eval(session, keys, spec)
     print(format_table(table))
     print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")
     return 0

@@ -28,12 +28,17 @@ from flo.launcher import Mesh, ServiceSpec
 from services.actors.service import ActorConfig
 from services.classifier.service import ClassifierConfig
 from services.learner.service import LearnerConfig
+from services.planner.service import PlannerConfig
 
 EXAMPLES = int(os.environ.get("FLO_FUZZ_EXAMPLES", "300"))
 CODES = {"bad_request", "not_found", "unavailable"}
 IMAGES = np.zeros((5, 64, 64, 3), np.uint8)
 ROPE = [[0.05 * i - 0.275, 0.0] for i in range(12)]
 TASK = {"init": {"pearls": ROPE, "colour": 0}, "goal": {"pearls": ROPE}}
+ARRANGE_TASK = {
+    "init": {"objects": [{"id": "red_cube", "pos": [0.0, 0.0]}, {"id": "blue_disc", "pos": [0.1, 0.0]}]},
+    "goal": {"relation": "left", "a": "red_cube", "b": "blue_disc"},
+}
 VALID: dict[tuple[str, str], dict[str, Any]] = {
     ("classifier", "adapt"): {"domain": "rope", "images": IMAGES, "method": "pixel"},
     ("classifier", "score"): {"goal_id": "nope", "images": IMAGES[:1]},
@@ -49,6 +54,18 @@ VALID: dict[tuple[str, str], dict[str, Any]] = {
     ("learner", "status"): {"job_id": "nope"},
     ("learner", "cancel"): {"job_id": "nope"},
     ("learner", "list"): {},
+    ("planner", "plan"): {"goal_id": "nope", "images": IMAGES[:1]},
+    ("planner", "jobs"): {  # no arrangement actor in this mesh: a job that starts fails at once
+        "domain": "arrange",
+        "algorithm": "mpc",
+        "model": "sim",
+        "reward": {"method": "oracle"},
+        "task": ARRANGE_TASK,
+        "budget": {"iterations": 1, "population": 2, "elites": 1, "horizon": 1, "steps": 1},
+    },
+    ("planner", "status"): {"job_id": "nope"},
+    ("planner", "cancel"): {"job_id": "nope"},
+    ("planner", "list"): {},
 }
 
 leaves = st.one_of(
@@ -109,11 +126,12 @@ def mesh(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[zenoh.Sessi
         ServiceSpec("classifier", ClassifierConfig(checkpoint_dir=str(tmp / "c"), goals_dir=str(tmp / "g"))),
         ServiceSpec("actors", ActorConfig(domain="rope", stream=False), instance="fuzz-actor"),
         ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp / "jobs"))),
+        ServiceSpec("planner", PlannerConfig(model_dir=str(tmp / "none"), runs_dir=str(tmp / "plans"))),
     ]
     with EmbeddedRouter(listen=(free_tcp_endpoint(),)) as router:
         with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
             watcher = AliveWatcher(s, m.client_bus.keys)
-            assert watcher.wait_for(["classifier", "actors", "learner"], timeout=60)
+            assert watcher.wait_for(["classifier", "actors", "learner", "planner"], timeout=60)
             watcher.close()
             yield s, m.client_bus.keys, m
 
@@ -149,7 +167,7 @@ def test_no_service_died_and_their_error_counts_are_shown(mesh) -> None:
     for reply in session.get(keys.info_all(), timeout=5):
         answer = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
         infos[answer["name"]] = answer
-    assert set(infos) >= {"classifier", "actors", "learner"}, infos
+    assert set(infos) >= {"classifier", "actors", "learner", "planner"}, infos
     # No reply was `internal` (the test above checks each one). Failures counted outside replies (in a job a
     # valid fuzzed request started, going wrong later) are printed, not asserted: once, in a full
     # `make test`, one was counted that no run of this file alone reproduced (4,000 examples tried).

@@ -292,15 +292,24 @@ class ActorService(Service[ActorConfig]):
         batch, steps = actions.shape[:2]
         if not (0 < batch <= MAX_EVAL_ROLLOUTS and 0 < steps <= MAX_EVAL_STEPS):
             raise RequestError(BAD_REQUEST, f"at most {MAX_EVAL_ROLLOUTS} rollouts of {MAX_EVAL_STEPS} steps")
+        if request.frames_from > steps:
+            raise RequestError(BAD_REQUEST, f"frames_from {request.frames_from} is past the {steps} steps")
+        # an env that can skip rendering (arrangement: render_frames) does so for the frames not sent back
+        env: Any = self.eval_env
+        skips = hasattr(env, "render_frames")
         images, states, metrics = [], [], []
         for b in range(batch):
             self.check_stop()  # a maximal request is ~16k steps: a stop must not wait for all of them
+            if skips:
+                env.render_frames = request.frames_from == 0
             try:
                 obs, info = self.eval_env.reset(seed=request.seed, options=request.options)
             except (KeyError, TypeError, ValueError, IndexError) as exc:
                 raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
             frames, st, mt = [self._image(obs, info)], [info["state"]], [_metrics(info)]
             for t in range(steps):
+                if skips:
+                    env.render_frames = t + 1 >= request.frames_from
                 action = actions[b, t]
                 if isinstance(space, gymnasium.spaces.Discrete):
                     action = np.int64(action)
@@ -313,9 +322,11 @@ class ActorService(Service[ActorConfig]):
                 st.append(info["state"])
                 mt.append(_metrics(info))
             if request.images:
-                images.append(np.stack(frames))
+                images.append(np.stack(frames[request.frames_from :]))
             states.append(np.stack(st).astype(np.float32))
             metrics.append(mt)
+        if skips:
+            env.render_frames = True
         names = sorted({k for per_rollout in metrics for m in per_rollout for k in m})
         return EvaluateReply(
             states=np.stack(states),

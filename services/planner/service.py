@@ -1,24 +1,411 @@
-"""The planner service: visual MPC with a learned video-prediction model and cascaded goals."""
+"""The planner service: visual MPC on object arrangement, with a learned video-prediction model or the
+simulator itself, against the classifier's goals (paper Sec. 5.1; docs/protocol.md).
+
+- ``flo/planner/plan``: :class:`~common.messages.PlanRequest` -> :class:`~common.messages.PlanReply`: the
+  next pushes toward a goal from the latest one or two observations, planned with the video model.
+- ``flo/planner/jobs``: a :class:`~common.messages.JobRequest` with ``algorithm: mpc`` -> ``{job_id}`` at
+  once: an MPC episode on an arrangement actor (:mod:`services.planner.episode`); ``status``, ``cancel``
+  and ``list`` as the learner's. Progress (the step, the active subgoal, the plan's cost) on
+  ``flo/events/planner``; finished jobs in ``<runs_dir>/<job_id>.json``.
+
+Planning takes about a second a step, so each job runs on a thread of its own and ``plan`` requests on a
+worker: the loop only answers. A job's request stays under ``<runs_dir>/active/`` while it runs; a planner
+that starts and finds one there was killed mid-episode, and marks it failed with that reason (an episode
+is not resumed: its start scene would have moved on under the replayed pushes anyway).
+"""
 
 from __future__ import annotations
 
+import concurrent.futures
+import json
+import threading
+import time
+import uuid
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
-from common.runtime import Service
+import numpy as np
+import torch
+import zenoh
+
+from common.client import ServiceError
+from common.files import atomic_write_bytes
+from common.keys import TELEMETRY
+from common.messages import (
+    MPC_BUDGET,
+    JobQuery,
+    JobRequest,
+    JobsReply,
+    JobStarted,
+    JobStatus,
+    PlanReply,
+    PlanRequest,
+)
+from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Service
+from services.planner.episode import (
+    Cancelled,
+    Episode,
+    EpisodeSpec,
+    Mesh,
+    Predictor,
+    check_goals,
+    plan_pushes,
+)
+from services.planner.mpc import MpcSettings
+
+PRETRAINED = Path(__file__).resolve().parent / "pretrained"
 
 
 @dataclass
 class PlannerConfig:
     """Planner service settings."""
 
-    horizon: int = field(default=10, metadata={"help": "planning horizon in actions"})
+    model_dir: str = field(
+        default="runs/planner/video",
+        metadata={"help": "a trained video model (<dir>/arrange/video.safetensors); else the shipped one"},
+    )
+    runs_dir: str = field(default="runs/planner", metadata={"help": "job records and the requests running"})
+    num_threads: int = field(default=1, metadata={"help": "torch threads for the video model"})
+
+
+class VideoPredictor:
+    """The trained video model (:mod:`services.planner.video_model`) as the planner's :class:`Predictor`."""
+
+    def __init__(self, path: Path) -> None:
+        from services.planner.video_model import load_video_model
+
+        self.model, self.meta = load_video_model(path)
+
+    def predict(self, context: np.ndarray, context_actions: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        from services.planner.video_model import predict_images
+
+        n = len(actions)
+        frames = np.broadcast_to(context, (n, *context.shape))
+        past = np.broadcast_to(np.asarray(context_actions, np.float32), (n, *np.shape(context_actions)))
+        return predict_images(self.model, frames, np.concatenate([past, actions], axis=1))
+
+
+class PlanJob:
+    """One MPC episode, run on its own thread; the service loop reads its fields under ``lock``."""
+
+    algorithm = "mpc"
+
+    def __init__(self, service: PlannerService, job_id: str, request: JobRequest, spec: EpisodeSpec) -> None:
+        self.service = service
+        self.job_id = job_id
+        self.request = request
+        self.spec = spec
+        self.method = str(request.reward["method"])
+        self.state = "running"
+        self.error: str | None = None
+        self.result: dict[str, Any] | None = None
+        self.created = time.time()
+        self.started = time.monotonic()
+        self.lock = threading.Lock()
+        self.latest: dict[str, Any] = {"step": 0, "steps": spec.settings.steps, "subgoals": len(spec.goals)}
+        self.cancelled = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=f"plan-{job_id}", daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def cancel(self) -> None:
+        self.cancelled.set()
+        with self.lock:
+            if self.state != "running":
+                return
+            self.state = "cancelled"
+        self.service.job_ended(self)
+
+    def _check(self) -> None:
+        if self.cancelled.is_set() or self.service.stop.is_set():
+            raise Cancelled
+
+    def _progress(self, episode: Episode) -> None:
+        with self.lock:
+            self.latest = {
+                "step": len(episode.actions),
+                "steps": self.spec.settings.steps,
+                "active": episode.active[-1],
+                "subgoals": len(self.spec.goals),
+                "fired": episode.fired[-1],
+                "holds": episode.holds[-1],
+                "cost": episode.costs[-1] if episode.costs else None,
+                "plan_seconds": episode.plan_seconds[-1] if episode.plan_seconds else None,
+            }
+        self.service.publish_progress(self)
+
+    def _run(self) -> None:
+        predictor = self.service.predictor if self.spec.model == "learned" else None
+        try:
+            episode = self.service.run_episode(self.spec, predictor, self._check, self._progress)
+            result = {**episode.outcome(self.spec), "seconds": time.monotonic() - self.started}
+        except Cancelled:
+            if not self.cancelled.is_set():  # the planner is stopping
+                self._end("failed", "the planner stopped mid-episode")
+            return
+        except ServiceError as exc:
+            self._end("failed", f"a request of the episode failed: {exc}")
+            return
+        except Exception as exc:  # noqa: BLE001 - a job's bug ends the job, not the service
+            self.service._count_error("job", f"job {self.job_id}", exc)
+            self._end("failed", f"internal error: {exc}")
+            return
+        self._end("done", None, result)
+
+    def _end(self, state: str, error: str | None, result: dict[str, Any] | None = None) -> None:
+        with self.lock:
+            if self.state != "running":
+                return
+            self.state, self.error, self.result = state, error, result
+        self.service.job_ended(self)
+
+    def status(self, with_result: bool = True) -> JobStatus:
+        with self.lock:
+            return JobStatus(
+                job_id=self.job_id,
+                name=self.request.name,
+                domain=self.request.domain,
+                algorithm=self.algorithm,
+                method=self.method,
+                state=self.state,
+                progress=dict(self.latest),
+                created=self.created,
+                elapsed_s=time.monotonic() - self.started,
+                result=self.result if with_result else None,
+                error=self.error,
+            )
 
 
 class PlannerService(Service[PlannerConfig]):
-    """Plans action sequences against classifier rewards on predicted frames."""
+    """Plans push sequences toward goals the classifier scores, on predicted or simulated frames."""
 
     name = "planner"
     Config = PlannerConfig
+
+    def setup(self) -> None:
+        torch.set_num_threads(max(1, self.config.num_threads))
+        self.runs_dir = Path(self.config.runs_dir)
+        self.jobs: dict[str, PlanJob] = {}
+        self.predictor, self.model_path = self._load_predictor()
+        self.events = self.publisher(self.keys.events("planner"), TELEMETRY)
+        self._actor_domains: dict[str, str | None] = {}
+        self._actors_lock = threading.Lock()
+        token_sub = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all("actors"), self._on_actor_token, history=True
+        )
+        self.resources.callback(token_sub.undeclare)
+        self.mesh = Mesh(self.session, self.keys, self.arrange_actors)
+        self.worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="plan")
+        self.resources.callback(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
+        self.queryable(self.keys.endpoint("planner", "plan"), self.plan, request=PlanRequest)
+        self.queryable(self.keys.endpoint("planner", "jobs"), self.start_job, request=JobRequest)
+        self.queryable(self.keys.endpoint("planner", "status"), self.job_status, request=JobQuery)
+        self.queryable(self.keys.endpoint("planner", "cancel"), self.cancel_job, request=JobQuery)
+        self.queryable(self.keys.endpoint("planner", "list"), self.list_jobs)
+        self._fail_interrupted()
+
+    def summary(self) -> dict[str, Any]:
+        running = sum(job.state == "running" for job in list(self.jobs.values()))
+        model = None if self.model_path is None else str(self.model_path)
+        return {**super().summary(), "video_model": model, "jobs": len(self.jobs), "running": running}
+
+    def _load_predictor(self) -> tuple[Predictor | None, Path | None]:
+        for root in (Path(self.config.model_dir), PRETRAINED):
+            path = root / "arrange" / "video.safetensors"
+            if path.is_file():
+                return VideoPredictor(path), path
+        self.log.warning(
+            "no video model under %s or %s: only model sim plans", self.config.model_dir, PRETRAINED
+        )
+        return None, None
+
+    def finish(self) -> None:
+        for job in list(self.jobs.values()):
+            job.cancelled.set()  # threads see the stop too; this ends them at their next request
+        for job in list(self.jobs.values()):
+            job.thread.join(timeout=5)
+
+    # ---- actors -----------------------------------------------------------------------------------
+    def _on_actor_token(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
+        _service, instance = self.keys.parse_alive(str(sample.key_expr))
+        with self._actors_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._actor_domains.setdefault(instance, None)
+            else:
+                self._actor_domains.pop(instance, None)
+
+    def arrange_actors(self) -> list[str]:
+        """The alive arrangement actors (each new one is asked its domain once, from the calling thread)."""
+        with self._actors_lock:
+            unknown = [a for a, d in self._actor_domains.items() if d is None]
+        for instance in unknown:
+            from common.client import request
+
+            try:
+                domain = str(request(self.session, self.keys.info("actors", instance))["config"]["domain"])
+            except (ServiceError, KeyError, TypeError):
+                continue
+            with self._actors_lock:
+                if instance in self._actor_domains:
+                    self._actor_domains[instance] = domain
+        with self._actors_lock:
+            return sorted(a for a, d in self._actor_domains.items() if d == "arrange")
+
+    # ---- plan -------------------------------------------------------------------------------------
+    def plan(self, request: PlanRequest) -> concurrent.futures.Future[PlanReply]:
+        if self.predictor is None:
+            raise RequestError(
+                UNAVAILABLE, "this planner has no video model (train one: flo train-video-model)"
+            )
+        settings = _settings(request.budget)
+        predictor = self.predictor
+        return self.worker.submit(self._plan, request, settings, predictor)
+
+    def _plan(self, request: PlanRequest, settings: MpcSettings, predictor: Predictor) -> PlanReply:
+        started, scored_before = time.monotonic(), self.mesh.score_seconds
+        context = request.images
+
+        context_actions = (
+            np.zeros((0, 4), np.float32) if request.context_actions is None else request.context_actions
+        )
+
+        def rollout(actions: np.ndarray) -> tuple[np.ndarray, None]:
+            return predictor.predict(context, context_actions, actions), None
+
+        def score(frames: np.ndarray, _distances: object) -> Any:
+            return self.mesh.score(request.goal_id, frames, request.active)
+
+        try:
+            chosen = plan_pushes(settings, np.random.default_rng(request.seed), rollout, score)
+        except ServiceError as exc:
+            raise RequestError(exc.code, f"the classifier could not score: {exc}") from exc
+        return PlanReply(
+            actions=chosen.actions,
+            predicted=chosen.predicted,
+            scores=chosen.scores,
+            cost=chosen.cost,
+            seconds=time.monotonic() - started,
+            score_seconds=self.mesh.score_seconds - scored_before,
+        )
+
+    def run_episode(
+        self, spec: EpisodeSpec, predictor: Predictor | None, check: Any, progress: Any
+    ) -> Episode:
+        from services.planner.episode import run_episode
+
+        return run_episode(spec, self.mesh, predictor, check, progress)
+
+    # ---- jobs -------------------------------------------------------------------------------------
+    def start_job(self, request: JobRequest) -> JobStarted:
+        spec = self._spec(request)
+        job = PlanJob(self, uuid.uuid4().hex[:12], request, spec)
+        self.jobs[job.job_id] = job
+        atomic_write_bytes(self.runs_dir / "active" / f"{job.job_id}.job", request.encode())
+        self.log.info("job %s: %s reward, model %s, %s", job.job_id, job.method, spec.model, spec.settings)
+        job.start()
+        return JobStarted(job_id=job.job_id)
+
+    def _spec(self, request: JobRequest) -> EpisodeSpec:
+        if request.algorithm != "mpc" or request.domain != "arrange":
+            raise RequestError(
+                UNAVAILABLE, f"{request.algorithm} on {request.domain}: this planner runs mpc on arrange"
+            )
+        if request.model == "learned" and self.predictor is None:
+            raise RequestError(UNAVAILABLE, "this planner has no video model: use model sim, or train one")
+        if request.reward.get("images") is not None:
+            raise RequestError(BAD_REQUEST, "a planning job takes a goal_id (adapt the goal first)")
+        if "init" not in request.task:
+            raise RequestError(BAD_REQUEST, "a planning job's task is {init, goal}")
+        init, goal = request.task["init"], request.task["goal"]
+        try:
+            goals = check_goals(
+                goal if isinstance(goal, list) else [goal], init if isinstance(init, dict) else {}
+            )
+        except ValueError as exc:
+            raise RequestError(BAD_REQUEST, f"task: {exc}") from exc
+        budget = dict(request.budget)
+        steps = budget.pop("steps", None)
+        settings = _settings(budget, steps)
+        goal_id = None if request.reward["method"] == "oracle" else str(request.reward["goal_id"])
+        return EpisodeSpec(init, goals, goal_id, settings, request.model, request.seed)
+
+    def _fail_interrupted(self) -> None:
+        """Jobs a previous planner left running end as failed, with the reason, not as forever running."""
+        for path in sorted((self.runs_dir / "active").glob("*.job")):
+            try:
+                request = JobRequest.decode(path.read_bytes())
+            except ValueError:
+                path.rename(path.with_suffix(".unreadable"))
+                continue
+            status = JobStatus(
+                job_id=path.stem,
+                name=request.name,
+                domain=request.domain,
+                algorithm=request.algorithm,
+                method=str(request.reward.get("method")),
+                state="failed",
+                progress={},
+                created=path.stat().st_mtime,
+                elapsed_s=0.0,
+                error="the planner stopped mid-episode (killed or restarted); an episode is not resumed",
+            )
+            atomic_write_bytes(
+                self.runs_dir / f"{path.stem}.json", json.dumps(status.to_wire(), indent=1).encode()
+            )
+            path.unlink()
+            self.log.warning("job %s was running when the planner stopped: marked failed", path.stem)
+
+    def _job(self, request: JobQuery) -> PlanJob:
+        job = self.jobs.get(request.job_id)
+        if job is None:
+            raise RequestError(NOT_FOUND, f"unknown job {request.job_id!r}")
+        return job
+
+    def job_status(self, request: JobQuery) -> JobStatus:
+        if request.job_id not in self.jobs:  # ended under an earlier run of the planner: its record
+            record = self.runs_dir / f"{request.job_id}.json"
+            if request.job_id.isalnum() and record.is_file():
+                return JobStatus.from_wire(json.loads(record.read_text()))
+        return self._job(request).status()
+
+    def cancel_job(self, request: JobQuery) -> JobStatus:
+        job = self._job(request)
+        job.cancel()
+        return job.status(with_result=False)
+
+    def list_jobs(self, _request: dict[str, Any]) -> JobsReply:
+        ordered = sorted(list(self.jobs.values()), key=lambda j: j.created)
+        return JobsReply(jobs=[j.status(with_result=False).to_wire() for j in ordered])
+
+    # ---- reports ----------------------------------------------------------------------------------
+    def publish_progress(self, job: PlanJob) -> None:
+        self.events.put(job.status(with_result=False).encode())
+
+    def job_ended(self, job: PlanJob) -> None:
+        """From the job's thread or the loop: publish, keep the record (without frames), drop the request."""
+        self.publish_progress(job)
+        self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
+        status = job.status().to_wire()
+        if status.get("result"):
+            status["result"] = {
+                k: np.asarray(v).tolist() if k == "actions" else v
+                for k, v in status["result"].items()
+                if k not in ("final_image", "frames", "predicted")
+            }
+        atomic_write_bytes(self.runs_dir / f"{job.job_id}.json", json.dumps(status, indent=1).encode())
+        (self.runs_dir / "active" / f"{job.job_id}.job").unlink(missing_ok=True)
+
+
+def _settings(budget: dict[str, Any], steps: Any = None) -> MpcSettings:
+    values = {k: int(v) for k, v in budget.items() if k in MPC_BUDGET}
+    if steps is not None:
+        values["steps"] = int(steps)
+    try:
+        return MpcSettings(**values)
+    except (TypeError, ValueError) as exc:
+        raise RequestError(BAD_REQUEST, f"budget: {exc}") from exc
 
 
 SERVICE = PlannerService

@@ -203,6 +203,26 @@ def test_evaluate_action_sequences_and_bad_requests(nav_actor) -> None:
     assert request(s, key, {"actions": actions[:1]})["states"].shape[:2] == (1, 4)
 
 
+def test_frames_from_replays_a_prefix_unrendered_and_returns_the_same_later_frames(router) -> None:
+    spec = ServiceSpec("actors", ActorConfig(domain="arrange", stream=False), instance="a1")
+    with Mesh([spec], connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        watcher = AliveWatcher(s, mesh.client_bus.keys)
+        assert watcher.wait_for(["actors"], timeout=30)
+        watcher.close()
+        key = mesh.client_bus.keys.endpoint("actors", "evaluate")
+        pushes = np.random.default_rng(0).uniform(-1, 1, (2, 4, 4)).astype(np.float32)
+        full = request(s, key, {"actions": pushes, "seed": 2})
+        tail = request(s, key, {"actions": pushes, "seed": 2, "frames_from": 3})
+        assert tail["images"].shape == (2, 2, 64, 64, 3)  # steps 3 and 4 of 0..4
+        np.testing.assert_array_equal(tail["images"], full["images"][:, 3:])
+        np.testing.assert_array_equal(tail["states"], full["states"])
+        again = request(s, key, {"actions": pushes, "seed": 2})  # rendering is back on for the next request
+        np.testing.assert_array_equal(again["images"], full["images"])
+        with pytest.raises(ServiceError) as err:
+            request(s, key, {"actions": pushes, "frames_from": 5})
+        assert err.value.code == BAD_REQUEST
+
+
 def test_killed_actor_is_noticed_and_a_replacement_joins(router, session: zenoh.Session) -> None:
     bus = router.client_config()
     watcher = AliveWatcher(session, bus.keys)

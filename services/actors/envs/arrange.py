@@ -301,6 +301,10 @@ class ArrangeEnv(gymnasium.Env):
         self.goal: dict[str, Any] | None = None
         self._slot_of: dict[str, int] = {}
         self._steps = 0
+        self.render_frames = True
+        """False: ``reset`` and ``step`` return a blank image instead of rendering one (replaying pushes
+        whose frames nobody looks at; rendering is about 60% of a step)."""
+        self._blank = np.zeros((image_size, image_size, 3), np.uint8)
 
     # ----- scene ---------------------------------------------------------------------------------------
 
@@ -470,6 +474,8 @@ class ArrangeEnv(gymnasium.Env):
         return info
 
     def render(self) -> np.ndarray:
+        if not self.render_frames:
+            return self._blank
         if self._renderer is None:
             self._renderer = ImageRenderer(self.model, "front", self.image_size)
         return self._renderer.render(self.data)

@@ -1,0 +1,124 @@
+"""One visual-MPC replanning step over the bus: ``flo/planner/plan`` with the default budget (3 CEM
+iterations of 200 push sequences of 3 pushes: 1,800 predicted frames, each scored by the classifier).
+
+The planner and the classifier run as processes of one torch thread each, so the step is what one core
+does, plus the bus. It prints the median step, the classifier's share of it (``score_seconds``: the time the
+planner waited for scores), and the same CEM with the model alone in this process (no scoring) as the
+baseline of the same run. Goal: a step <= 1 s.
+
+The goal is a FLO goal when an arrangement checkpoint is found (``runs/classifier``, or ``FLO_BENCH_ARRANGE``
+naming a checkpoint directory), else a pixel goal; the video model is the trained one when
+``runs/planner/video/arrange/video.safetensors`` exists, else a freshly initialised one of the same size
+(the same arithmetic, so the same time).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import zenoh
+
+from common.bus import free_tcp_endpoint
+from common.client import AliveWatcher, request
+from flo.launcher import Mesh, ServiceSpec
+from services.classifier.service import ClassifierConfig
+from services.planner.episode import plan_pushes
+from services.planner.mpc import MpcSettings
+from services.planner.service import PlannerConfig, VideoPredictor
+
+STEPS = 8
+TRAINED = Path("runs/planner/video/arrange/video.safetensors")
+
+
+def _video_model(scratch: Path) -> tuple[Path, str]:
+    target = scratch / "video" / "arrange" / "video.safetensors"
+    target.parent.mkdir(parents=True)
+    if TRAINED.is_file():
+        shutil.copy(TRAINED, target)
+        return scratch / "video", "trained"
+    from services.planner.video_model import VideoModel, VideoModelConfig, save_video_model
+
+    torch.manual_seed(0)
+    save_video_model(target, VideoModel(VideoModelConfig()), {"note": "untrained, for timing"})
+    return scratch / "video", "untrained (same size)"
+
+
+def _frames() -> np.ndarray:
+    from services.actors.envs.arrange import ArrangeEnv
+
+    env = ArrangeEnv(objects="test")
+    try:
+        return np.stack([env.reset(seed=i)[0] for i in range(6)])
+    finally:
+        env.close()
+
+
+def run() -> None:
+    checkpoints = os.environ.get("FLO_BENCH_ARRANGE", "runs/classifier")
+    method = "flo" if (Path(checkpoints) / "arrange" / "flo.safetensors").is_file() else "pixel"
+    frames = _frames()
+    with tempfile.TemporaryDirectory(prefix="flo-bench-planner-") as scratch_dir:
+        scratch = Path(scratch_dir)
+        model_dir, model_kind = _video_model(scratch)
+        classifier = ClassifierConfig(
+            checkpoint_dir=checkpoints, goals_dir=str(scratch / "goals"), num_threads=1
+        )
+        planner = PlannerConfig(model_dir=str(model_dir), runs_dir=str(scratch / "runs"), num_threads=1)
+        specs = [ServiceSpec("classifier", classifier), ServiceSpec("planner", planner)]
+        with (
+            Mesh(specs, listen=(free_tcp_endpoint(),), procs=True) as mesh,
+            zenoh.open(mesh.client_bus.to_zenoh()) as s,
+        ):
+            watcher = AliveWatcher(s, mesh.client_bus.keys)
+            assert watcher.wait_for(["classifier", "planner"], timeout=120)
+            watcher.close()
+            keys = mesh.client_bus.keys
+            goal = request(
+                s,
+                keys.endpoint("classifier", "adapt"),
+                {"domain": "arrange", "method": method, "images": frames[1:]},
+                timeout=60,
+            )
+            seconds, scoring = [], []
+            for i in range(STEPS + 1):  # the first is a warm-up
+                reply = request(
+                    s,
+                    keys.endpoint("planner", "plan"),
+                    {"images": frames[:1], "goal_id": goal["goal_id"], "seed": i},
+                    timeout=120,
+                )
+                if i:
+                    seconds.append(reply["seconds"])
+                    scoring.append(reply["score_seconds"])
+        torch.set_num_threads(1)
+        predictor = VideoPredictor(model_dir / "arrange" / "video.safetensors")
+        settings = MpcSettings()
+        model_only = []
+        for i in range(4):
+
+            def rollout(actions: np.ndarray) -> tuple[np.ndarray, None]:
+                return predictor.predict(frames[:1], np.zeros((0, 4), np.float32), actions), None
+
+            def score(images: np.ndarray, _distances: object) -> object:
+                from services.planner.episode import Scored
+
+                return Scored(np.full(len(images), 0.5), is_probability=True)
+
+            started = time.perf_counter()
+            plan_pushes(settings, np.random.default_rng(i), rollout, score)  # type: ignore[arg-type]
+            if i:
+                model_only.append(time.perf_counter() - started)
+    step, share = float(np.median(seconds)), float(np.median(scoring))
+    frames_scored = settings.iterations * settings.population * settings.horizon
+    print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
+    print(
+        f"planner: replanning step over the bus p50 {step:.3f} s (p90 {np.percentile(seconds, 90):.3f}), "
+        f"classifier {share:.3f} s ({100 * share / step:.0f} %); model-only CEM in-process "
+        f"{np.median(model_only):.3f} s; step / 1 s goal: {step:.2f}x"
+    )

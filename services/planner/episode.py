@@ -1,0 +1,378 @@
+"""One replanning step and one MPC episode on an arrangement actor, over the bus (no service loop).
+
+The planner service runs each job's episode on a thread of its own with these functions, so planning,
+which takes about a second a step, never holds up its loop. What talks to the bus is :class:`Mesh`: the
+actors' ``evaluate`` (execute pushes; the ``sim`` model) and the classifier's ``score``.
+
+An episode (``run_episode``): observe the start scene, score it against the active subgoal (a start that
+already fires moves the cascade on), then until every subgoal has fired or ``steps`` pushes are spent: plan
+(CEM over pushes, cost from the goal's scores on the frames the model predicts), execute the plan's first
+push, observe, score the observation. A scene is not something an actor can hand back, so "execute" replays
+every push so far from the start scene: MuJoCo is deterministic, and a push costs about a millisecond.
+
+Ground truth is judged from the executed states (``relation_holds``), never from the classifier. Each step
+records what the classifier said of the observation and what was true, which is what the evaluation's
+failure breakdown reads.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import itertools
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import zenoh
+
+from common.client import ServiceError, request
+from common.domains.arrange import relation_distance, relation_holds
+from common.keys import Keys
+from common.messages import MAX_EVAL_ROLLOUTS, MAX_SCORE_IMAGES, EvaluateReply, EvaluateRequest
+from services.planner.mpc import MpcSettings, PushCem, distance_cost, probability_cost, shifted
+
+EVALUATE_TIMEOUT_S = 120.0
+SCORE_TIMEOUT_S = 60.0
+
+
+class Predictor(Protocol):
+    """A video model as the planner uses it."""
+
+    def predict(self, context: np.ndarray, context_actions: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """uint8 context frames [C, 64, 64, 3] (oldest first), the C - 1 pushes between them [C - 1, 4],
+        and candidate pushes float32 [N, H, 4] -> the frames after each push, uint8 [N, H, 64, 64, 3]."""
+        ...
+
+
+class Cancelled(Exception):
+    """The job was cancelled or the planner is stopping."""
+
+
+@dataclass
+class Scored:
+    """A goal's scores of some frames: probabilities (FLO) or distances (pixel, AE, oracle)."""
+
+    values: np.ndarray
+    is_probability: bool
+    reply: dict[str, Any] = field(default_factory=dict)
+
+    def cost(self, horizon: int) -> np.ndarray:
+        per_frame = self.values.reshape(-1, horizon)
+        return probability_cost(per_frame) if self.is_probability else distance_cost(per_frame)
+
+
+class Mesh:
+    """The planner's requests to the actors and the classifier, from any thread."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, actors: Callable[[], list[str]]) -> None:
+        self.session = session
+        self.keys = keys
+        self.actors = actors
+        """The alive arrangement actors, in a stable order."""
+        self.score_seconds = 0.0
+
+    def evaluate(
+        self, init: dict[str, Any], actions: np.ndarray, seed: int, frames_from: int = 0
+    ) -> EvaluateReply:
+        """Roll out push sequences [B, T, 4] from ``init``, split over the alive actors (at most
+        ``MAX_EVAL_ROLLOUTS`` each), in parallel; frames from step ``frames_from`` on."""
+        actors = self.actors()
+        if not actors:
+            raise ServiceError("unavailable", "no arrangement actor is alive")
+        shares = max(len(actors), math.ceil(len(actions) / MAX_EVAL_ROLLOUTS))
+        bounds = np.linspace(0, len(actions), min(shares, len(actions)) + 1).astype(int)
+        parts = [actions[a:b] for a, b in itertools.pairwise(bounds.tolist())]
+
+        def run(i: int) -> EvaluateReply:
+            key = self.keys.instance_endpoint("actors", actors[i % len(actors)], "evaluate")
+            message = EvaluateRequest(
+                actions=parts[i], init=init, seed=seed, domain="arrange", frames_from=frames_from
+            )
+            return EvaluateReply.from_wire(request(self.session, key, message, timeout=EVALUATE_TIMEOUT_S))
+
+        if len(parts) == 1:
+            replies = [run(0)]
+        else:
+            with concurrent.futures.ThreadPoolExecutor(len(parts)) as pool:
+                replies = list(pool.map(run, range(len(parts))))
+        if any(r.images is None for r in replies):
+            raise ServiceError("internal", "an actor replied without images")
+        return EvaluateReply(
+            states=np.concatenate([r.states for r in replies]),
+            metrics={k: np.concatenate([r.metrics[k] for r in replies]) for k in replies[0].metrics},
+            policy_version=replies[0].policy_version,
+            images=np.concatenate([r.images for r in replies if r.images is not None]),
+        )
+
+    def score(self, goal_id: str, images: np.ndarray, active: int) -> Scored:
+        """The goal's scores of ``images`` at cascade position ``active``; the reply of the last chunk (its
+        ``advanced`` and ``done`` are about the last image)."""
+        started = time.monotonic()
+        values, reply = [], {}
+        for start in range(0, len(images), MAX_SCORE_IMAGES):
+            chunk = np.ascontiguousarray(images[start : start + MAX_SCORE_IMAGES])
+            reply = request(
+                self.session,
+                self.keys.endpoint("classifier", "score"),
+                {"goal_id": goal_id, "images": chunk, "active": active},
+                timeout=SCORE_TIMEOUT_S,
+            )
+            values.append(np.asarray(reply["probs"] if "probs" in reply else reply["distances"]))
+        self.score_seconds += time.monotonic() - started
+        return Scored(np.concatenate(values).astype(np.float64), "probs" in reply, reply)
+
+
+@dataclass
+class Plan:
+    actions: np.ndarray
+    """float32 [H, 4]."""
+    predicted: np.ndarray
+    """uint8 [H, 64, 64, 3]: what the model expects the plan to show."""
+    scores: np.ndarray
+    """float32 [H]: the goal's scores of ``predicted``."""
+    cost: float
+
+
+def plan_pushes(
+    settings: MpcSettings,
+    rng: np.random.Generator,
+    rollout: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]],
+    score: Callable[[np.ndarray, np.ndarray | None], Scored],
+    warm_start: np.ndarray | None = None,
+    check: Callable[[], None] = lambda: None,
+) -> Plan:
+    """CEM over push sequences. ``rollout(actions [N, H, 4])`` gives the frames after each push, uint8
+    [N, H, 64, 64, 3], and, from the simulator, the true distances to the goal [N, H]; ``score(frames
+    [N*H, 64, 64, 3], distances)`` scores them (the oracle scores by the distances)."""
+    cem = PushCem(settings, rng, warm_start)
+    h = settings.horizon
+    best: Plan | None = None
+    for _ in range(settings.iterations):
+        check()
+        actions = cem.sample()
+        frames, distances = rollout(actions)
+        scored = score(frames.reshape(-1, *frames.shape[2:]), distances)
+        costs = scored.cost(h)
+        cem.refit(actions, costs)
+        i = int(np.argmin(costs))
+        if best is None or costs[i] < best.cost:
+            values = scored.values.reshape(-1, h)[i]
+            best = Plan(actions[i].copy(), frames[i].copy(), values.astype(np.float32), float(costs[i]))
+    assert best is not None
+    return best
+
+
+def object_xy(init: dict[str, Any], state: np.ndarray, object_id: str) -> np.ndarray:
+    """Table xy of a scene object in an arrangement state (slots follow the scene's object order)."""
+    ids = [o["id"] for o in init["objects"]]
+    i = ids.index(object_id)
+    return np.asarray(state[2 * i : 2 * i + 2], np.float64)
+
+
+def goal_holds(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any]) -> bool:
+    return relation_holds(
+        goal["relation"], object_xy(init, state, goal["a"]), object_xy(init, state, goal["b"])
+    )
+
+
+def goal_distance(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any]) -> float:
+    a, b = object_xy(init, state, goal["a"]), object_xy(init, state, goal["b"])
+    return relation_distance(goal["relation"], a, b)
+
+
+def reached_in_order(holds: Sequence[Sequence[bool]]) -> bool:
+    """Success by the ground truth: each goal held at some observation, in order (at or after the one where
+    the goal before it held), and the last one holds at the end. A single goal: it holds at the end. Two
+    relations of the same pair cannot hold at once, so a sequence of them is judged this way, not by all
+    holding at the end."""
+    t = 0
+    for j in range(len(holds[0]) - 1):
+        t = next((i for i in range(t, len(holds)) if holds[i][j]), -1)
+        if t < 0:
+            return False
+    return bool(holds[-1][-1])
+
+
+@dataclass
+class EpisodeSpec:
+    init: dict[str, Any]
+    goals: list[dict[str, Any]]
+    """One per subgoal, in cascade order (what success is judged by)."""
+    goal_id: str | None
+    """The classifier's goal (compound for several subgoals); None: the oracle."""
+    settings: MpcSettings
+    model: str
+    """``learned`` (``predictor``) or ``sim`` (the actors' evaluate)."""
+    seed: int = 0
+
+
+@dataclass
+class Episode:
+    """What an episode did, step by step (index 0 is the start observation)."""
+
+    actions: list[np.ndarray] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+    active: list[int] = field(default_factory=list)
+    """The subgoal each observation was scored against."""
+    fired: list[bool] = field(default_factory=list)
+    """The classifier said the active subgoal was reached in that observation."""
+    holds: list[list[bool]] = field(default_factory=list)
+    """Per observation, whether each goal's relation truly holds."""
+    costs: list[float] = field(default_factory=list)
+    predicted: list[np.ndarray] = field(default_factory=list)
+    """Per replanning step, the frames the model predicted for the chosen plan."""
+    plan_seconds: list[float] = field(default_factory=list)
+    score_seconds: list[float] = field(default_factory=list)
+    position: int = 0
+    """The cascade position after the last observation."""
+
+    def outcome(self, spec: EpisodeSpec) -> dict[str, Any]:
+        """The result: success by the ground truth, and whose fault a failure was (paper Sec. 5.1)."""
+        final = self.holds[-1]
+        success = reached_in_order(self.holds)
+        false_positive = any(
+            f and not h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True)
+        )
+        # a miss: the active subgoal truly held in an observation, and the classifier did not say so
+        missed = any((not f) and h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True))
+        fault = None if success else ("classifier" if false_positive or missed else "planner")
+        distances = [goal_distance(spec.init, self.states[-1], g) for g in spec.goals]
+        return {
+            "success": success,
+            "goals_hold": final,
+            "fault": fault,
+            "false_positive": false_positive,
+            "missed": missed,
+            "classifier_done": self.position >= len(spec.goals),
+            "steps": len(self.actions),
+            "final_distances": distances,
+            "active": self.active,
+            "fired": self.fired,
+            "actions": np.asarray(self.actions, np.float32).reshape(-1, 4),
+            "final_image": self.frames[-1],
+            "frames": np.stack(self.frames),
+            "predicted": np.stack(self.predicted)
+            if self.predicted
+            else np.zeros((0, 0, 64, 64, 3), np.uint8),
+            "plan_seconds": float(np.median(self.plan_seconds)) if self.plan_seconds else None,
+            "score_seconds": float(np.median(self.score_seconds)) if self.score_seconds else None,
+        }
+
+
+def run_episode(
+    spec: EpisodeSpec,
+    mesh: Mesh,
+    predictor: Predictor | None,
+    check: Callable[[], None],
+    progress: Callable[[Episode], None],
+) -> Episode:
+    """Plan, execute, observe until every subgoal fired or the steps are spent. ``check`` raises
+    :class:`Cancelled` to stop between requests; ``progress`` is called after each observation."""
+    return _Runner(spec, mesh, predictor, check, progress).run()
+
+
+class _Runner:
+    def __init__(
+        self,
+        spec: EpisodeSpec,
+        mesh: Mesh,
+        predictor: Predictor | None,
+        check: Callable[[], None],
+        progress: Callable[[Episode], None],
+    ) -> None:
+        self.spec, self.mesh, self.predictor = spec, mesh, predictor
+        self.check, self.progress = check, progress
+        self.rng = np.random.default_rng(spec.seed)
+        self.episode = Episode()
+        self.history = np.zeros((0, 4), np.float32)
+        """The pushes executed so far."""
+
+    def run(self) -> Episode:
+        spec, episode = self.spec, self.episode
+        plan: np.ndarray | None = None
+        self.observe()
+        while episode.position < len(spec.goals) and len(episode.actions) < spec.settings.steps:
+            self.check()
+            started, scored_before = time.monotonic(), self.mesh.score_seconds
+            active = episode.position
+            warm = None if plan is None else shifted(plan)
+            chosen = plan_pushes(spec.settings, self.rng, self.rollout, self.score, warm, self.check)
+            plan = chosen.actions
+            episode.costs.append(chosen.cost)
+            episode.predicted.append(chosen.predicted)
+            episode.plan_seconds.append(time.monotonic() - started)
+            episode.score_seconds.append(self.mesh.score_seconds - scored_before)
+            self.history = np.concatenate([self.history, plan[:1]])
+            episode.actions.append(plan[0])
+            self.observe()
+            if episode.position > active:
+                plan = None  # a new subgoal: the old plan's tail aimed at the last one
+        return episode
+
+    def observe(self) -> None:
+        """Execute the pushes so far from the start scene and score the observation."""
+        spec, episode = self.spec, self.episode
+        t = len(self.history)
+        # a rollout of no push is not a request the actors take: the start is frame 0 of one push
+        pushes = self.history if t else np.zeros((1, 4), np.float32)
+        reply = self.mesh.evaluate(spec.init, pushes[None], spec.seed, frames_from=t)
+        assert reply.images is not None
+        frame, state = reply.images[0, 0], reply.states[0, t]
+        active = min(episode.position, len(spec.goals) - 1)
+        if spec.goal_id is None:
+            fired = goal_holds(spec.init, state, spec.goals[active])
+        else:
+            fired = bool(self.mesh.score(spec.goal_id, frame[None], episode.position).reply.get("advanced"))
+        episode.frames.append(frame)
+        episode.states.append(state)
+        episode.active.append(active)
+        episode.fired.append(fired)
+        episode.holds.append([goal_holds(spec.init, state, g) for g in spec.goals])
+        if fired:
+            episode.position += 1
+        self.progress(episode)
+
+    def rollout(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The frames after each candidate push (and, from the simulator, the true distances)."""
+        spec, h = self.spec, actions.shape[1]
+        if spec.model == "sim":
+            past = np.broadcast_to(self.history, (len(actions), *self.history.shape))
+            # the executed prefix is replayed without rendering: only the candidates' frames come back
+            full = np.concatenate([past, actions], axis=1)
+            reply = self.mesh.evaluate(spec.init, full, spec.seed, frames_from=len(self.history) + 1)
+            assert reply.images is not None
+            goal = spec.goals[self.episode.position]
+            distances = np.array([[goal_distance(spec.init, s, goal) for s in r[-h:]] for r in reply.states])
+            return reply.images, distances
+        assert self.predictor is not None
+        context = np.stack(self.episode.frames[-2:])
+        return self.predictor.predict(
+            context, self.history[len(self.history) - len(context) + 1 :], actions
+        ), None
+
+    def score(self, frames: np.ndarray, distances: np.ndarray | None) -> Scored:
+        if self.spec.goal_id is None:  # the oracle: jobs refuse it without the simulator
+            assert distances is not None
+            return Scored(distances.reshape(-1), is_probability=False)
+        return self.mesh.score(self.spec.goal_id, frames, self.episode.position)
+
+
+def check_goals(goals: Sequence[Any], init: dict[str, Any]) -> list[dict[str, Any]]:
+    """A task's goal(s) as a list of ``{relation, a, b}`` naming objects of the scene; ValueError if not."""
+    from common.domains.arrange import RELATIONS
+
+    ids = [o.get("id") for o in init.get("objects", []) if isinstance(o, dict)]
+    checked = []
+    for goal in goals:
+        if not isinstance(goal, dict) or goal.get("relation") not in RELATIONS:
+            raise ValueError(f"a goal is {{relation, a, b}} with a relation of {RELATIONS}; got {goal!r}")
+        if goal.get("a") not in ids or goal.get("b") not in ids or goal["a"] == goal["b"]:
+            raise ValueError(f"goal {goal} names objects not in the scene {ids}")
+        checked.append({"relation": goal["relation"], "a": goal["a"], "b": goal["b"]})
+    if not checked:
+        raise ValueError("a task needs at least one goal")
+    return checked

@@ -1,0 +1,323 @@
+"""``flo eval arrange``: visual MPC on the arrangement test tasks, every goal method, three settings (paper
+Sec. 5.1), through the services on the bus.
+
+Each test task of the dataset (held-out objects) is run in three settings:
+
+- ``single``: the task's start scene with its two objects only;
+- ``distractors``: the same with distractors: the scene's own, or two held-out objects placed at random;
+- ``sequence``: two tasks in sequence on the same two objects, the task's relation first and then the
+  relation of the other test task of its pair (a compound goal, paper Sec. 4.3). Success: the first relation
+  held at some step, and the second holds at the end.
+
+Each method adapts its goal from 5 of the task's success images (5 per subgoal). ``pixel`` and ``ae`` goals
+get a threshold so that their cascade can fire: the median distance, to the goal, of 10 other success
+images of the task (held out from the 5), which calibrates them as FLO's threshold is calibrated on
+validation tasks. ``oracle`` plans with the true distance (``--model sim`` only).
+
+Success is the ground truth's (``relation_holds`` on the executed states); a failure is the classifier's
+fault when it fired where the relation did not hold or did not fire where it held, else the planner's (with
+``--model learned``: the planner's or the video model's). Results, a Markdown table, a figure and an MP4 per
+setting go under ``runs/eval/``; a rerun resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.client import ServiceError, request
+from common.dataset import Dataset, Task
+from common.files import atomic_path, atomic_write_bytes
+from common.keys import Keys
+
+SETTINGS = ("single", "distractors", "sequence")
+METHODS = ("flo", "pixel", "ae", "oracle")
+K_SHOT = 5
+CALIBRATION_IMAGES = 10
+VIDEO_EPISODES = 4  # per setting
+EVALUATE_WAIT_S = 300.0
+
+
+@dataclass(frozen=True)
+class ArrangeEval:
+    data: Path
+    out: Path
+    methods: tuple[str, ...] = ("flo", "pixel", "ae")
+    settings: tuple[str, ...] = SETTINGS
+    model: str = "learned"
+    tasks: int | None = None
+    budget: dict[str, int] | None = None
+    """MPC budget of every job (None: the planner's defaults)."""
+    seed: int = 0
+    concurrent: int = 2
+    timeout_s: float = 3 * 3600.0
+
+    @property
+    def results_path(self) -> Path:
+        return self.out / f"arrange-{self.model}-seed{self.seed}.json"
+
+
+def _rng(seed: int, *names: str) -> np.random.Generator:
+    return np.random.default_rng([seed, *(zlib.crc32(n.encode()) for n in names)])
+
+
+def _goal_images(ds: Dataset, task: Task, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """5 success images of the task and up to 10 others of it (for calibrating distance thresholds)."""
+    picks = _rng(seed, task.task_id).permutation(task.positives)
+    shots, rest = np.sort(picks[:K_SHOT]), np.sort(picks[K_SHOT : K_SHOT + CALIBRATION_IMAGES])
+    return np.ascontiguousarray(ds.images[shots]), np.ascontiguousarray(ds.images[rest])
+
+
+def _partner(tasks: Sequence[Task], task: Task) -> Task:
+    """The other test task of the same object pair (its second relation)."""
+    same = [t for t in tasks if t.meta.get("unit") == task.meta.get("unit") and t.task_id != task.task_id]
+    if not same:
+        raise ValueError(f"{task.task_id}: no other test task on its pair for the sequence setting")
+    return same[0]
+
+
+def scene(ds: Dataset, tasks: Sequence[Task], task: Task, setting: str, seed: int) -> dict[str, Any]:
+    """The episode's ``{init, goals, subgoal_tasks}`` for one task and setting."""
+    from services.actors.envs.arrange import TEST_OBJECTS, object_shape, sample_free_xy
+
+    assert task.init is not None and task.goal is not None
+    objects = [dict(o) for o in task.init["objects"]]
+    init = {"objects": objects[:2], "pusher": list(task.init["pusher"])}
+    if setting == "single":
+        return {"init": init, "goals": [task.goal], "subgoal_tasks": [task]}
+    if setting == "sequence":
+        other = _partner(tasks, task)
+        return {"init": init, "goals": [task.goal, other.goal], "subgoal_tasks": [task, other]}
+    distractors = objects[2:]
+    if not distractors:
+        rng = _rng(seed, task.task_id, "distractors")
+        placed = [(np.array(o["pos"]), object_shape(o["id"]).radius) for o in objects[:2]]
+        pool = [o for o in TEST_OBJECTS if o not in (task.goal["a"], task.goal["b"])]
+        for i in rng.choice(len(pool), size=2, replace=False):
+            radius = object_shape(pool[int(i)]).radius
+            xy = sample_free_xy(rng, radius, placed)
+            if xy is not None:
+                placed.append((xy, radius))
+                distractors.append(
+                    {"id": pool[int(i)], "pos": xy.tolist(), "yaw": float(rng.uniform(0, np.pi))}
+                )
+    init["objects"] = objects[:2] + distractors
+    return {"init": init, "goals": [task.goal], "subgoal_tasks": [task]}
+
+
+def _adapt(
+    session: zenoh.Session,
+    keys: Keys,
+    ds: Dataset,
+    subgoal_tasks: Sequence[Task],
+    method: str,
+    spec: ArrangeEval,
+    name: str,
+) -> str | None:
+    """The goal's id (None for the oracle). Distance goals get their calibrated threshold."""
+    if method == "oracle":
+        return None
+    shots, held_out = zip(*(_goal_images(ds, t, spec.seed) for t in subgoal_tasks), strict=True)
+    adapt = keys.endpoint("classifier", "adapt")
+    threshold = None
+    if method in ("pixel", "ae"):
+        bounds = []
+        for examples, others in zip(shots, held_out, strict=True):
+            single = request(
+                session, adapt, {"domain": "arrange", "method": method, "images": examples}, timeout=60
+            )
+            scored = request(
+                session,
+                keys.endpoint("classifier", "score"),
+                {"goal_id": single["goal_id"], "images": others},
+            )
+            bounds.append(float(np.median(scored["distances"])))
+            request(session, keys.endpoint("classifier", "forget"), {"goal_id": single["goal_id"]})
+        threshold = float(np.mean(bounds))
+    images: Any = list(shots) if len(shots) > 1 else shots[0]
+    message: dict[str, Any] = {"domain": "arrange", "method": method, "images": images, "name": name}
+    if threshold is not None:
+        message["threshold"] = threshold
+    return str(request(session, adapt, message, timeout=60)["goal_id"])
+
+
+def run_arrange_eval(
+    session: zenoh.Session, keys: Keys, spec: ArrangeEval, say: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Run (or finish) the evaluation on a mesh with a classifier, arrangement actors and a planner."""
+    ds = Dataset.open(spec.data)
+    if ds.domain != "arrange":
+        raise ValueError(f"{spec.data} is a {ds.domain} dataset, not arrange")
+    if "oracle" in spec.methods and spec.model != "sim":
+        raise ValueError("the oracle plans with the simulator's states: use --model sim")
+    all_tests = ds.tasks("test")
+    tasks = all_tests[: spec.tasks]
+    state: dict[str, Any] = {"dataset": ds.version, "seed": spec.seed, "model": spec.model, "runs": {}}
+    if spec.results_path.is_file():
+        state = json.loads(spec.results_path.read_text())
+        say(f"resuming: {len(state['runs'])} runs already in {spec.results_path}")
+    runs: dict[str, Any] = state["runs"]
+    todo = [
+        (t, s, m)
+        for s in spec.settings
+        for t in tasks
+        for m in spec.methods
+        if f"{t.task_id}/{s}/{m}" not in runs
+    ]
+    shown: dict[str, list[dict[str, Any]]] = {}  # setting -> episodes kept for the figure and the MP4
+    running: dict[str, tuple[Task, str, str, str | None, dict[str, Any]]] = {}
+    started = time.monotonic()
+    total = len(tasks) * len(spec.settings) * len(spec.methods)
+    while todo or running:
+        while todo and len(running) < spec.concurrent:
+            task, setting, method = todo.pop(0)
+            name = f"{task.task_id}/{setting}/{method}"
+            episode = scene(ds, all_tests, task, setting, spec.seed)
+            try:
+                goal_id = _adapt(session, keys, ds, episode["subgoal_tasks"], method, spec, name)
+            except (
+                ServiceError
+            ) as exc:  # e.g. no AE checkpoint for arrange: that method fails, the rest go on
+                runs[name] = {"state": "failed", "error": f"adapt: {exc}"}
+                say(f"{name}: failed to adapt its goal: {exc}")
+                continue
+            job: dict[str, Any] = {
+                "domain": "arrange",
+                "algorithm": "mpc",
+                "model": spec.model,
+                "task": {"init": episode["init"], "goal": episode["goals"]},
+                "reward": {"method": method} if goal_id is None else {"method": method, "goal_id": goal_id},
+                "seed": spec.seed,
+                "name": name,
+            }
+            if spec.budget:
+                job["budget"] = spec.budget
+            job_id = request(session, keys.endpoint("planner", "jobs"), job)["job_id"]
+            running[job_id] = (task, setting, method, goal_id, episode)
+        time.sleep(0.5)
+        for job_id, (task, setting, method, goal_id, episode) in list(running.items()):
+            status = request(session, keys.endpoint("planner", "status"), {"job_id": job_id}, timeout=30)
+            if status["state"] == "running":
+                continue
+            del running[job_id]
+            if goal_id is not None:
+                request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
+            name = f"{task.task_id}/{setting}/{method}"
+            record: dict[str, Any] = {"state": status["state"]}
+            if status["state"] == "done":
+                result = status["result"]
+                record |= {
+                    k: result[k]
+                    for k in ("success", "fault", "false_positive", "missed", "steps", "final_distances")
+                }
+                record |= {"start_fires": bool(result["fired"][0]), "plan_seconds": result["plan_seconds"]}
+                record["seconds"] = result["seconds"]
+                kept = shown.setdefault(setting, [])
+                if len(kept) < VIDEO_EPISODES * len(spec.methods):
+                    kept.append(
+                        {
+                            "name": name,
+                            "method": method,
+                            "frames": np.asarray(result["frames"]),
+                            "goals": [_goal_images(ds, t, spec.seed)[0] for t in episode["subgoal_tasks"]],
+                            "success": result["success"],
+                        }
+                    )
+            else:
+                record["error"] = status.get("error")
+            runs[name] = record
+            with atomic_path(spec.results_path) as tmp:
+                tmp.write_text(json.dumps(state, indent=1))
+            done = sum(1 for key in runs if key.split("/")[1] in spec.settings)
+            outcome = (
+                ("success" if record["success"] else f"failed ({record['fault']} fault)")
+                if record["state"] == "done"
+                else f"{record['state']}: {record.get('error')}"
+            )
+            say(f"[{done}/{total}] {name}: {outcome}  ({time.monotonic() - started:.0f} s)")
+        if time.monotonic() - started > spec.timeout_s:
+            raise TimeoutError(f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}")
+    table = summarise(runs, tasks, spec)
+    stem = spec.out / f"arrange-{spec.model}-seed{spec.seed}"
+    atomic_write_bytes(stem.with_suffix(".md"), format_table(table).encode())
+    if shown:
+        _figure(shown, stem.with_suffix(".png"))
+        from services.learner.video import write_mp4
+
+        for setting, episodes in shown.items():
+            write_mp4(stem.parent / f"{stem.name}-{setting}.mp4", [e["frames"] for e in episodes], fps=2)
+    return table
+
+
+def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) -> dict[str, Any]:
+    table: dict[str, Any] = {"model": spec.model, "settings": {}}
+    for setting in spec.settings:
+        rows = {}
+        for method in spec.methods:
+            records = [runs.get(f"{t.task_id}/{setting}/{method}") for t in tasks]
+            done = [r for r in records if r is not None and r["state"] == "done"]
+            successes = sum(bool(r["success"]) for r in done)
+            rows[method] = {
+                "tasks": len(tasks),
+                "done": len(done),
+                "success": successes / len(done) if done else None,
+                "classifier_faults": sum(r["fault"] == "classifier" for r in done),
+                "planner_faults": sum(r["fault"] == "planner" for r in done),
+                "start_fires": sum(r["start_fires"] for r in done),
+                "plan_seconds": float(np.median([r["plan_seconds"] for r in done if r["plan_seconds"]]))
+                if any(r["plan_seconds"] for r in done)
+                else None,
+            }
+        table["settings"][setting] = rows
+    return table
+
+
+def format_table(table: dict[str, Any]) -> str:
+    lines = [
+        f"Object arrangement, visual MPC (model: {table['model']}); success by the ground-truth relation",
+        "",
+        "| setting | method | success | done | classifier faults | planner faults | start fires | s / replan |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for setting, rows in table["settings"].items():
+        for method, r in rows.items():
+            success = "-" if r["success"] is None else f"{100 * r['success']:.0f} %"
+            seconds = "-" if r["plan_seconds"] is None else f"{r['plan_seconds']:.2f}"
+            lines.append(
+                f"| {setting} | {method} | {success} | {r['done']}/{r['tasks']} | {r['classifier_faults']} | "
+                f"{r['planner_faults']} | {r['start_fires']} | {seconds} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _figure(shown: dict[str, list[dict[str, Any]]], path: Path, frames_shown: int = 6) -> None:
+    """Per kept episode: its goal images (2 per subgoal) beside frames of the executed trajectory."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    episodes = [e for setting in shown.values() for e in setting]
+    cols = 4 + frames_shown
+    fig, axes = plt.subplots(len(episodes), cols, figsize=(cols * 1.1, len(episodes) * 1.2), squeeze=False)
+    for row, e in zip(axes, episodes, strict=True):
+        goals = [g[i] for g in e["goals"] for i in range(2)][:4]
+        picks = np.linspace(0, len(e["frames"]) - 1, min(frames_shown, len(e["frames"]))).astype(int)
+        images = goals + [None] * (4 - len(goals)) + [e["frames"][i] for i in picks]
+        for ax in row:
+            ax.axis("off")
+        for ax, image in zip(row, images, strict=False):
+            if image is not None:
+                ax.imshow(image)
+        row[0].set_title(e["name"] + (" ok" if e["success"] else " x"), fontsize=5, loc="left")
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    plt.close(fig)

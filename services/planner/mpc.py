@@ -1,0 +1,113 @@
+"""Sampling-based MPC over sequences of arrangement pushes, as pure numpy (no bus, no torch, no MuJoCo).
+
+A candidate is ``horizon`` pushes, each ``[start x, start y, push x, push y]`` in [-1, 1] (the arrangement
+env's action). CEM draws a population, a model predicts the frames each candidate leads to, the goal scores
+every predicted frame, and the ``elites`` cheapest refit a diagonal Gaussian per action entry. The planner
+executes the first push of the best candidate, observes, and plans again (receding horizon), warm-starting
+from the rest of the previous plan.
+
+The cost is the authors' (docs/design-notes.md, "Planner"): ``-log(p + 1e-5)`` of the goal's probability on
+each predicted frame, the last frame weighted ``LAST_WEIGHT`` times the others, averaged. For the distance
+goals (pixel, AE) the distance takes the place of ``-log p``; for the oracle, the true distance to the goal
+region (only the simulator knows it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+ACTION_DIM = 4
+LAST_WEIGHT = 100.0
+PROB_FLOOR = 1e-5
+INIT_STD = 0.6  # the first population spreads over most of the table (actions are clipped to [-1, 1])
+MIN_STD = 0.05
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """One replanning step's budget (the authors': 3 iterations of 200 samples, 10 elites) and the episode's
+    length."""
+
+    iterations: int = 3
+    population: int = 200
+    elites: int = 10
+    horizon: int = 3
+    """Pushes per candidate sequence."""
+    steps: int = 12
+    """Pushes executed per episode at most (per subgoal of a cascade it is shared)."""
+
+    def __post_init__(self) -> None:
+        values = (self.iterations, self.population, self.elites, self.horizon, self.steps)
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+            raise ValueError("MPC's iterations, population, elites, horizon and steps are whole numbers")
+        if not (1 <= self.iterations <= 20 and 2 <= self.population <= 2048 and 1 <= self.horizon <= 10):
+            raise ValueError("MPC needs 1-20 iterations, a population of 2-2048 and a horizon of 1-10")
+        if not 1 <= self.elites < self.population:
+            raise ValueError("MPC needs at least one elite and fewer elites than its population")
+        if not 1 <= self.steps <= 100:
+            raise ValueError("an MPC episode executes 1-100 pushes")
+
+
+def frame_weights(horizon: int) -> np.ndarray:
+    """float64 [horizon]: 1 for each predicted frame but the last, ``LAST_WEIGHT`` for the last."""
+    weights = np.ones(horizon)
+    weights[-1] = LAST_WEIGHT
+    return weights
+
+
+def probability_cost(probs: np.ndarray) -> np.ndarray:
+    """[N, H] probabilities of the goal on each predicted frame -> float64 [N] costs."""
+    p = np.asarray(probs, dtype=np.float64)
+    return (-np.log(p + PROB_FLOOR) * frame_weights(p.shape[1])).mean(axis=1)
+
+
+def distance_cost(distances: np.ndarray) -> np.ndarray:
+    """[N, H] distances to the goal on each predicted frame -> float64 [N] costs."""
+    d = np.asarray(distances, dtype=np.float64)
+    return (d * frame_weights(d.shape[1])).mean(axis=1)
+
+
+class PushCem:
+    """CEM over push sequences for one replanning step: ``sample``, score, ``refit``; ``best`` at the end."""
+
+    def __init__(
+        self, settings: MpcSettings, rng: np.random.Generator, warm_start: np.ndarray | None = None
+    ) -> None:
+        self.settings = settings
+        self.rng = rng
+        shape = (settings.horizon, ACTION_DIM)
+        self.mean = np.zeros(shape)
+        self.std = np.full(shape, INIT_STD)
+        self.warm_start = None if warm_start is None else np.asarray(warm_start, np.float64).reshape(shape)
+        self.best_actions: np.ndarray | None = None
+        self.best_cost = np.inf
+
+    def sample(self) -> np.ndarray:
+        """The next population, float32 [population, horizon, 4]; the first one holds the warm start."""
+        n = self.settings.population
+        population = self.mean + self.std * self.rng.standard_normal((n, *self.mean.shape))
+        if self.warm_start is not None:
+            population[0] = self.warm_start
+            self.warm_start = None
+        return np.clip(population, -1.0, 1.0).astype(np.float32)
+
+    def refit(self, actions: np.ndarray, costs: np.ndarray) -> None:
+        """Fit the Gaussian to the ``elites`` cheapest candidates; remember the cheapest ever seen."""
+        costs = np.asarray(costs, dtype=np.float64)
+        if len(costs) != len(actions):
+            raise ValueError(f"{len(costs)} costs for {len(actions)} candidates")
+        order = np.argsort(costs, kind="stable")
+        elite = np.asarray(actions, dtype=np.float64)[order[: self.settings.elites]]
+        self.mean = elite.mean(axis=0)
+        self.std = np.maximum(elite.std(axis=0), MIN_STD)
+        if costs[order[0]] < self.best_cost:
+            self.best_cost = float(costs[order[0]])
+            self.best_actions = np.asarray(actions[order[0]], dtype=np.float32)
+
+
+def shifted(plan: np.ndarray) -> np.ndarray:
+    """A plan's remaining pushes after its first was executed, with a zero push (nothing moves) appended."""
+    plan = np.asarray(plan, dtype=np.float32)
+    return np.concatenate([plan[1:], np.zeros((1, plan.shape[1]), np.float32)])

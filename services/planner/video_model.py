@@ -1,0 +1,318 @@
+"""The planner's action-conditioned video-prediction model: from context frames and a sequence of pushes,
+the frames that follow.
+
+A frame is cut into 8x8-pixel patches, 64 tokens on an 8x8 grid. One step, per token unless said:
+
+- the last frame's patch goes through a linear encoder;
+- the push goes through an "action map": a learned embedding of the token's position plus the push's
+  start, end and vector, two layers deep, so a token can tell whether the arm or the pushed object will
+  cover it (the camera is fixed, so positions can be learned outright);
+- a token-mixing layer (a learned 64x64 matrix, as in MLP-Mixer) reaches across the whole frame, and a
+  GRU per token carries a state from step to step (what the arm hid, what was pushed where);
+- a decoder gives each pixel generated RGB and two masks: one mixes the last frame with the latest true
+  frame (the context's newest, SNA's background source), the other mixes the result with the generated
+  pixels.
+
+Most of a frame does not change after a push, and the masks copy it exactly; that is what beats copying the
+last frame, which is wrong wherever the arm or an object moved. The true frame brings back what the arm
+covered in a predicted frame, which the last frame has lost (without it, objects the arm passed over faded
+from step to step). The masks start near zero, so a fresh model is close to copying the last frame. Steps
+are predicted autoregressively (each prediction is the next step's input), as the planner uses them.
+
+The design is set by the speed budget: the planner's CEM predicts ~200 candidates x 3-5 steps x 3
+iterations per replanning step, so a frame must cost about 0.5 ms at batch 200 on one thread (``benchmark``
+measures it). A convolutional U-Net at 8-64 px with a mask decoder cost about 3 ms a frame on our two-core
+machines, four times this model measured beside it, and mostly in memory traffic rather than arithmetic.
+Here every layer is a matrix product over tokens, a large batch runs in chunks of ``CHUNK`` candidates so
+that its activations stay in cache, and patches are channel-major (colour, row, column), so the masks
+broadcast over colours without a copy.
+
+Images here are float32 [B, 3, H, W] in [0, 1] (``services.classifier.model.to_input`` of uint8 frames),
+what the goal classifiers take; :func:`predict_images` is the uint8 wrapper the planner calls.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from common.domains import IMAGE_SIZE
+from services.classifier.checkpoint import load_tensors, save_tensors
+from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
+
+VIDEO_FORMAT = "flo-video-model"
+CHECKPOINT_FILE = "video.safetensors"
+ACTION_DIM = 4
+PUSH_FEATURES = 6  # start, end and vector of a push (push_features)
+CHUNK = 40  # candidates per forward pass at inference: larger batches fall out of cache and run slower
+MASK_BIAS = -3.0  # initial mask logits: a fresh model copies ~90% of the last frame
+
+
+@dataclass(frozen=True)
+class VideoModelConfig:
+    """Architecture of the video model (widths are per token)."""
+
+    patch: int = 8
+    """Patch side in pixels; the image is a grid of (image_size / patch)^2 tokens."""
+    width: int = 80
+    """Features of the encoded frame and of the action map."""
+    hidden: int = 64
+    """The recurrent state."""
+    action_width: int = 64
+    """Hidden layer of the action map."""
+    decoder: int = 96
+    """Hidden layer of the decoder."""
+    image_size: int = IMAGE_SIZE
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> VideoModelConfig:
+        return cls(**doc)
+
+
+def push_features(actions: Tensor) -> Tensor:
+    """[..., 4] arrangement actions -> [..., 6]: the push's start and end on the table (in units of the push
+    reach, as the env clips the end) and its vector. The end is given outright because the arm's pose after
+    a push is a function of it."""
+    start, vector = actions[..., :2], actions[..., 2:]
+    end = (start + vector * (PUSH_LENGTH / PUSH_REACH)).clamp(-1.0, 1.0)
+    return torch.cat([start, end, vector], -1)
+
+
+def to_tokens(frames: Tensor, patch: int) -> Tensor:
+    """Images [B, 3, H, W] -> tokens [N, B, 3 * patch^2]: N patches row-major, token-major (see
+    :class:`VideoModel`), each patch channel-major."""
+    b, c, h, w = frames.shape
+    x = frames.reshape(b, c, h // patch, patch, w // patch, patch).permute(2, 4, 0, 1, 3, 5)
+    return x.reshape((h // patch) * (w // patch), b, c * patch * patch)
+
+
+def from_tokens(tokens: Tensor, patch: int, size: int) -> Tensor:
+    """Inverse of :func:`to_tokens`: [N, B, 3 * patch^2] -> [B, 3, size, size]."""
+    g, b = size // patch, tokens.shape[1]
+    x = tokens.reshape(g, g, b, 3, patch, patch).permute(2, 3, 0, 4, 1, 5)
+    return x.reshape(b, 3, size, size)
+
+
+class TokenMix(nn.Module):
+    """A learned linear map across tokens, the same for every feature (MLP-Mixer's token mixing)."""
+
+    def __init__(self, tokens: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(tokens)
+        self.weight = nn.Parameter(torch.empty(tokens, tokens).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.zeros(tokens, 1))
+
+    def forward(self, x: Tensor) -> Tensor:  # [N, B, F], token-major: one matrix product, no copies
+        n = x.shape[0]
+        return torch.addmm(self.bias, self.weight, x.reshape(n, -1)).view_as(x)
+
+
+class VideoModel(nn.Module):
+    """See the module docstring; :meth:`rollout` is the whole model, :meth:`step` one frame.
+
+    Inside, tensors are token-major, [tokens, batch, features]: per-token layers are matrix products over
+    rows either way, and token mixing is then one matrix product without a transpose."""
+
+    def __init__(self, config: VideoModelConfig = VideoModelConfig()) -> None:
+        super().__init__()
+        if config.image_size % config.patch:
+            raise ValueError(f"image size {config.image_size} is not a multiple of the patch {config.patch}")
+        self.config = config
+        tokens, pixels = config.grid**2, config.patch**2
+        w, hid, aw, dec = config.width, config.hidden, config.action_width, config.decoder
+        self.encode = nn.Linear(3 * pixels, w)
+        self.position = nn.Parameter(torch.randn(tokens, 1, aw) * 0.5)
+        self.action_in = nn.Linear(PUSH_FEATURES, aw)
+        self.action_out = nn.Linear(aw, w)
+        self.mix_in = TokenMix(tokens)
+        self.input_gru = nn.Linear(w, 3 * hid)  # update and reset gates, candidate: the input's part
+        self.state_gates = nn.Linear(hid, 2 * hid, bias=False)
+        self.state_candidate = nn.Linear(hid, hid, bias=False)
+        self.mix_state = TokenMix(tokens)
+        self.decode_state = nn.Linear(hid, dec)
+        self.decode_frame = nn.Linear(w, dec, bias=False)
+        self.generate = nn.Linear(dec, 3 * pixels)
+        self.mask = nn.Linear(dec, pixels)
+        self.background = nn.Linear(dec, pixels)
+        nn.init.constant_(self.mask.bias, MASK_BIAS)
+        nn.init.constant_(self.background.bias, MASK_BIAS)
+
+    def initial_state(self, batch: int) -> Tensor:
+        return self.position.new_zeros(self.config.grid**2, batch, self.config.hidden)
+
+    def step(
+        self, last: Tensor, observed: Tensor, action: Tensor, state: Tensor, out: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Tokens of the frame after ``action`` [B, 4] from tokens of ``last`` [N, B, 3 * patch^2] and of the
+        latest true frame ``observed`` (written into ``out`` when given: no copy to stack the steps); returns
+        them and the next state."""
+        n, b, _ = last.shape
+        hid, pixels = self.config.hidden, self.config.patch**2
+        frame = F.relu(self.encode(last))
+        push = F.relu(self.position + self.action_in(push_features(action)))
+        z = F.relu(frame + self.action_out(push))
+        z = z + F.relu(self.mix_in(z))
+        zin = self.input_gru(z)
+        update, reset = torch.sigmoid(zin[..., : 2 * hid] + self.state_gates(state)).chunk(2, -1)
+        candidate = torch.tanh(zin[..., 2 * hid :] + self.state_candidate(reset * state))
+        state = torch.lerp(state, candidate, update)
+        s = state + F.relu(self.mix_state(state))
+        d = F.relu(self.decode_state(s) + self.decode_frame(frame))
+        generated = torch.sigmoid(self.generate(d)).view(n, b, 3, pixels)
+        mask = torch.sigmoid(self.mask(d)).view(n, b, 1, pixels)
+        keep = torch.sigmoid(self.background(d)).view(n, b, 1, pixels)
+        base = torch.lerp(last.view(n, b, 3, pixels), observed.view(n, b, 3, pixels), keep)
+        if out is None:
+            return torch.lerp(base, generated, mask).view(n, b, 3 * pixels), state
+        torch.lerp(base, generated, mask, out=out.view(n, b, 3, pixels))
+        return out, state
+
+    def rollout_tokens(self, context: Tensor, actions: Tensor) -> Tensor:
+        """Context tokens [C, N, B, 3 * patch^2] and pushes [B, C - 1 + T, 4] -> tokens [C - 1 + T, N, B, ...]
+        of the frame after every push (see :meth:`rollout_all`)."""
+        c, b = context.shape[0], context.shape[2]
+        if c < 1 or actions.shape[0] != b or actions.shape[1] < c - 1 or actions.shape[-1] != ACTION_DIM:
+            raise ValueError(
+                f"need >= 1 context frame and pushes [B, >= C - 1, 4] for its batch of {b}, "
+                f"got {c} frames and pushes {list(actions.shape)}"
+            )
+        last, state = context[0], self.initial_state(b)
+        if torch.is_grad_enabled():  # autograd cannot track writes into one buffer
+            out = []
+            for t in range(actions.shape[1]):
+                predicted, state = self.step(last, context[min(t, c - 1)], actions[:, t], state)
+                out.append(predicted)
+                last = context[t + 1] if t + 1 < c else predicted
+            return torch.stack(out)
+        frames = last.new_empty(actions.shape[1], *last.shape)
+        for t in range(actions.shape[1]):
+            _, state = self.step(last, context[min(t, c - 1)], actions[:, t], state, out=frames[t])
+            last = context[t + 1] if t + 1 < c else frames[t]
+        return frames
+
+    def rollout_all(self, frames: Tensor, actions: Tensor) -> Tensor:
+        """Frames [B, C, 3, H, W] (C >= 1 context frames in [0, 1], oldest first) and pushes [B, C - 1 + T, 4]
+        (the C - 1 between the context frames, then the T to predict) -> [B, C - 1 + T, 3, H, W]: the frame
+        after every push. The first C - 1 are one-step predictions of context frames (each step's input is
+        the true frame there); the last T are autoregressive (each prediction is the next step's input)."""
+        b, c = frames.shape[:2]
+        p, size = self.config.patch, self.config.image_size
+        context = to_tokens(frames.transpose(0, 1).flatten(0, 1), p).unflatten(1, (c, b)).transpose(0, 1)
+        tokens = self.rollout_tokens(context, actions)
+        k = tokens.shape[0]
+        return from_tokens(tokens.transpose(0, 1).flatten(1, 2), p, size).unflatten(0, (k, b)).transpose(0, 1)
+
+    def rollout(self, frames: Tensor, actions: Tensor) -> Tensor:
+        """Like :meth:`rollout_all`, only the T predicted frames: [B, T, 3, H, W]."""
+        return self.rollout_all(frames, actions)[:, frames.shape[1] - 1 :]
+
+
+def predict_images(model: VideoModel, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """uint8 context frames [B, C, H, W, 3] and pushes [B, C - 1 + T, 4] -> uint8 predictions
+    [B, T, H, W, 3], in chunks of ``CHUNK`` candidates (see the module docstring). Context frames that every
+    candidate shares (``np.broadcast_to`` of one context, as CEM's are) are converted once."""
+    frames = np.asarray(frames)
+    if frames.ndim != 5 or frames.shape[-1] != 3:
+        raise ValueError(f"expected uint8 frames [B, C, H, W, 3], got shape {list(frames.shape)}")
+    acts = torch.as_tensor(np.asarray(actions, np.float32))
+    p, c = model.config.patch, frames.shape[1]
+    shared = None
+    if frames.strides[0] == 0:  # contiguous: layers take a broadcast batch for a batched product, 3x slower
+        shared = _images_to_tokens(frames[:1], p).expand(-1, -1, min(CHUNK, len(frames)), -1).contiguous()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(frames), CHUNK):
+            b = len(frames[i : i + CHUNK])
+            if shared is None:
+                context = _images_to_tokens(frames[i : i + CHUNK], p)
+            else:
+                context = shared if b == shared.shape[2] else shared[:, :, :b].contiguous()
+            y = model.rollout_tokens(context, acts[i : i + CHUNK])[c - 1 :]
+            out.append(_tokens_to_images(y.mul_(255.0).add_(0.5).to(torch.uint8), p))  # rounds: y in [0, 1]
+    return np.concatenate(out)
+
+
+# Moving colour-interleaved bytes one by one is what costs here: a plain permute between images and tokens
+# ran at ~0.1 ms a frame, a fifth of the model's budget. So OpenCV splits or merges the colour planes, and
+# patches move as whole machine words (a row of 8 pixels of one colour is one int64), 2-3x faster.
+_WORDS = {8: torch.int64, 4: torch.int32, 2: torch.int16, 1: torch.uint8}
+
+
+def _word(patch: int) -> torch.dtype:
+    return _WORDS[next(u for u in (8, 4, 2, 1) if patch % u == 0)]
+
+
+def _images_to_tokens(images: np.ndarray, patch: int) -> Tensor:
+    """uint8 images [B, C, H, W, 3] -> float tokens [C, N, B, 3 * patch^2] in [0, 1]."""
+    b, c, h, w, _ = images.shape
+    g, p = h // patch, patch
+    planes = np.stack(cv2.split(np.ascontiguousarray(images).reshape(b * c * h, w, 3)))
+    words = torch.from_numpy(planes).view(3, b, c, g, p, g, p).view(_word(p))
+    # [3, B, C, gy, py, gx, px] -> [C, gy, gx, B, 3, py, px]
+    tokens = words.permute(2, 3, 5, 1, 0, 4, 6).contiguous().view(torch.uint8)
+    return tokens.reshape(c, g * g, b, 3 * p * p).float().div_(255.0)
+
+
+def _tokens_to_images(tokens: Tensor, patch: int) -> np.ndarray:
+    """uint8 tokens [T, N, B, 3 * patch^2] -> uint8 images [B, T, H, W, 3]."""
+    t, n, b = tokens.shape[:3]
+    g, p = math.isqrt(n), patch
+    size = g * p
+    words = tokens.view(t, g, g, b, 3, p, p).view(_word(p))
+    # [T, gy, gx, B, 3, py, px] -> [3, B, T, gy, py, gx, px]: colour planes of every frame stacked
+    planes = words.permute(4, 3, 0, 1, 5, 2, 6).contiguous().view(torch.uint8).reshape(3, b * t * size, size)
+    a = planes.numpy()
+    return np.asarray(cv2.merge([a[0], a[1], a[2]])).reshape(b, t, size, size, 3)
+
+
+# ---- checkpoints ---------------------------------------------------------------------------------------
+
+
+def save_video_model(
+    path: str | Path, model: VideoModel, meta: dict[str, Any], dtype: torch.dtype = torch.float32
+) -> Path:
+    """The model's tensors and ``meta`` (plus its architecture under ``"model"``) in one safetensors file of
+    kind ``flo-video-model``; float16 halves a shipped file."""
+    doc = {**meta, "model": asdict(model.config)}
+    return save_tensors(path, dict(model.state_dict()), doc, kind=VIDEO_FORMAT, dtype=dtype)
+
+
+def load_video_model(path: str | Path) -> tuple[VideoModel, dict[str, Any]]:
+    """A model in eval mode without gradients, and the checkpoint's metadata; CheckpointError when the
+    file is not a video model."""
+    tensors, meta = load_tensors(path, kind=VIDEO_FORMAT)
+    model = VideoModel(VideoModelConfig.from_json(meta["model"]))
+    model.load_state_dict({k: v.float() for k, v in tensors.items()})
+    return model.eval().requires_grad_(False), meta
+
+
+def benchmark(model: VideoModel, batch: int = 200, steps: int = 5, repeats: int = 5) -> float:
+    """Milliseconds per predicted frame (best of ``repeats``) for ``batch`` candidates of ``steps`` pushes
+    from one uint8 context frame, through :func:`predict_images`. CPU time of this process, so that other
+    work on a shared machine does not count; with one torch thread, what one core spends."""
+    rng = np.random.default_rng(0)
+    size = model.config.image_size
+    frames = np.broadcast_to(
+        rng.integers(0, 256, (1, 1, size, size, 3), dtype=np.uint8), (batch, 1, size, size, 3)
+    )
+    actions = rng.uniform(-1, 1, (batch, steps, ACTION_DIM)).astype(np.float32)
+    predict_images(model, frames, actions)  # warm-up: the first calls pick kernels and allocate
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.process_time()
+        predict_images(model, frames, actions)
+        best = min(best, time.process_time() - t0)
+    return 1000.0 * best / (batch * steps)

@@ -1,0 +1,259 @@
+"""The planner over a real bus: MPC episodes on arrangement actors (MuJoCo), goals from the classifier."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.bus import BusConfig
+from common.client import AliveWatcher, ServiceError, request
+from common.domains.arrange import relation_holds
+from common.runtime import BAD_REQUEST
+from flo.launcher import Mesh, ServiceSpec
+from services.actors.service import ActorConfig
+from services.classifier.service import ClassifierConfig
+from services.planner.mpc import LAST_WEIGHT, MpcSettings, PushCem, probability_cost
+from services.planner.service import PlannerConfig
+
+# a left of b is one short push away: a sits 0.13 m left of b and 0.07 m too far behind it (28 degrees off)
+EASY = {
+    "init": {
+        "objects": [
+            {"id": "red_cube", "pos": [-0.06, 0.05], "yaw": 0.0},
+            {"id": "blue_disc", "pos": [0.07, -0.02], "yaw": 0.0},
+        ],
+        "pusher": [0.0, -0.2, 0.09],
+    },
+    "goal": {"relation": "left", "a": "red_cube", "b": "blue_disc"},
+}
+SIM_BUDGET = {"iterations": 3, "population": 100, "elites": 8, "horizon": 1, "steps": 4}
+
+
+@pytest.fixture
+def mesh(router: Any, tmp_path: Path) -> Iterator[tuple[Mesh, BusConfig, zenoh.Session]]:
+    specs = [
+        ServiceSpec(
+            "classifier", ClassifierConfig(checkpoint_dir=str(tmp_path / "c"), goals_dir=str(tmp_path / "g"))
+        ),
+        ServiceSpec("actors", ActorConfig(domain="arrange", stream=False), instance="a1"),
+        ServiceSpec("planner", PlannerConfig(model_dir=str(tmp_path / "none"), runs_dir=str(tmp_path / "p"))),
+    ]
+    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
+        watcher = AliveWatcher(s, m.client_bus.keys)
+        assert watcher.wait_for(["classifier", "actors", "planner"], timeout=60)
+        watcher.close()
+        yield m, m.client_bus, s
+
+
+def _run(s: zenoh.Session, bus: BusConfig, job: dict[str, Any], timeout: float = 180) -> dict[str, Any]:
+    job_id = request(s, bus.keys.endpoint("planner", "jobs"), job)["job_id"]
+    deadline = time.monotonic() + timeout
+    while (status := request(s, bus.keys.endpoint("planner", "status"), {"job_id": job_id}))[
+        "state"
+    ] == "running":
+        assert time.monotonic() < deadline, f"job still running: {status['progress']}"
+        time.sleep(0.2)
+    return status
+
+
+def test_costs_weight_the_last_frame_and_cem_refits_to_the_cheapest() -> None:
+    probs = np.array([[0.9, 0.1], [0.1, 0.9]])
+    cost = probability_cost(probs)
+    assert cost[1] < cost[0]  # ending at the goal beats passing it
+    assert cost[0] == pytest.approx((-math.log(0.9 + 1e-5) - LAST_WEIGHT * math.log(0.1 + 1e-5)) / 2)
+    settings = MpcSettings(iterations=1, population=50, elites=5, horizon=2)
+    cem = PushCem(settings, np.random.default_rng(0), warm_start=np.full((2, 4), 0.5))
+    actions = cem.sample()
+    assert actions.shape == (50, 2, 4) and np.all(np.abs(actions) <= 1)
+    assert np.allclose(actions[0], 0.5)  # the previous plan's tail is a candidate
+    costs = np.linalg.norm(actions - 0.3, axis=(1, 2))
+    cem.refit(actions, costs)
+    assert np.linalg.norm(cem.mean - 0.3) < np.linalg.norm(actions.mean(axis=0) - 0.3)
+    assert cem.best_cost == pytest.approx(costs.min())
+
+
+def test_mpc_with_the_simulator_solves_an_easy_task(mesh: tuple[Mesh, BusConfig, zenoh.Session]) -> None:
+    _m, bus, s = mesh
+    a, b = (np.array(o["pos"]) for o in EASY["init"]["objects"])
+    assert not relation_holds("left", a, b)
+    status = _run(
+        s,
+        bus,
+        {
+            "domain": "arrange",
+            "algorithm": "mpc",
+            "model": "sim",
+            "task": EASY,
+            "reward": {"method": "oracle"},
+            "budget": SIM_BUDGET,
+            "name": "easy",
+        },
+    )
+    assert status["state"] == "done", status.get("error")
+    result = status["result"]
+    assert result["success"] and result["goals_hold"] == [True], result["final_distances"]
+    assert result["fault"] is None and 1 <= result["steps"] <= SIM_BUDGET["steps"]
+    assert result["frames"].shape == (result["steps"] + 1, 64, 64, 3)
+    assert status["progress"]["step"] == result["steps"]
+
+
+def test_a_cascade_moves_from_its_first_subgoal_to_its_second(
+    mesh: tuple[Mesh, BusConfig, zenoh.Session],
+) -> None:
+    """A compound pixel goal whose first subgoal is the start frame itself (it fires there) and whose second
+    is the goal frame: the planner moves on to the second and reports it as the active subgoal."""
+    _m, bus, s = mesh
+    start = request(
+        s,
+        bus.keys.endpoint("actors", "evaluate"),
+        {"domain": "arrange", "actions": np.zeros((1, 1, 4), np.float32), "init": EASY["init"]},
+        timeout=60,
+    )["images"][0, 0]
+    other = np.ascontiguousarray(np.flip(start, axis=1))  # anything far from the start
+    goal = request(
+        s,
+        bus.keys.endpoint("classifier", "adapt"),
+        {
+            "domain": "arrange",
+            "method": "pixel",
+            "images": [np.stack([start] * 5), np.stack([other] * 5)],
+            "threshold": 1e-3,
+        },
+        timeout=60,
+    )
+    assert goal["subgoals"] == 2
+    task = {"init": EASY["init"], "goal": [EASY["goal"], EASY["goal"]]}
+    budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 1}
+    status = _run(
+        s,
+        bus,
+        {
+            "domain": "arrange",
+            "algorithm": "mpc",
+            "model": "sim",
+            "task": task,
+            "reward": {"method": "pixel", "goal_id": goal["goal_id"]},
+            "budget": budget,
+        },
+    )
+    assert status["state"] == "done", status.get("error")
+    result = status["result"]
+    assert result["active"][:2] == [0, 1] and result["fired"][0]
+    assert status["progress"]["active"] == 1 and status["progress"]["subgoals"] == 2
+
+
+def test_bad_plan_and_job_requests_get_bad_request_and_the_planner_serves_on(
+    mesh: tuple[Mesh, BusConfig, zenoh.Session],
+) -> None:
+    _m, bus, s = mesh
+    plan = bus.keys.endpoint("planner", "plan")
+    bad_plans = [
+        {"goal_id": "x", "images": np.zeros((3, 64, 64, 3), np.uint8)},  # three context frames
+        {"goal_id": "x", "images": np.zeros((1, 64, 64, 3), np.float32)},
+        {"goal_id": "x", "images": np.zeros((2, 64, 64, 3), np.uint8)},  # no push between the two
+        {"goal_id": "x", "images": np.zeros((1, 64, 64, 3), np.uint8), "budget": {"population": "big"}},
+        {"images": np.zeros((1, 64, 64, 3), np.uint8)},
+    ]
+    for message in bad_plans:
+        with pytest.raises(ServiceError) as err:
+            request(s, plan, message)
+        assert err.value.code == BAD_REQUEST, message
+    jobs = bus.keys.endpoint("planner", "jobs")
+    base = {"domain": "arrange", "algorithm": "mpc", "model": "sim", "reward": {"method": "oracle"}}
+    bad_jobs = [
+        {
+            **base,
+            "task": {"init": EASY["init"], "goal": {"relation": "over", "a": "red_cube", "b": "blue_disc"}},
+        },
+        {
+            **base,
+            "task": {"init": EASY["init"], "goal": {"relation": "left", "a": "red_cube", "b": "green_bar"}},
+        },
+        {**base, "task": EASY, "budget": {"population": 1}},
+        {**base, "task": EASY, "model": "learned"},  # an oracle needs the simulator
+        {**base, "task": EASY, "model": "dream"},
+    ]
+    for message in bad_jobs:
+        with pytest.raises(ServiceError) as err:
+            request(s, jobs, message)
+        assert err.value.code == BAD_REQUEST, message
+    assert request(s, bus.keys.endpoint("planner", "list"), {})["jobs"] == []
+
+
+def test_a_planner_killed_mid_episode_leaves_its_job_failed_with_a_reason(
+    router: Any, tmp_path: Path
+) -> None:
+    runs = tmp_path / "planner"
+    bus = router.client_config()
+    env = os.environ | {"FLO_ZENOH_MODE": "client", "FLO_ZENOH_CONNECT": router.listen[0], "MUJOCO_GL": "egl"}
+
+    def planner() -> subprocess.Popen[bytes]:
+        cmd = [
+            sys.executable,
+            "-m",
+            "services.planner",
+            "--runs-dir",
+            str(runs),
+            "--model-dir",
+            str(tmp_path),
+        ]
+        return subprocess.Popen(cmd, env=env, stderr=subprocess.DEVNULL)
+
+    specs = [ServiceSpec("actors", ActorConfig(domain="arrange", stream=False), instance="a1")]
+    with Mesh(specs, connect=router.listen), zenoh.open(bus.to_zenoh()) as s:
+        watcher = AliveWatcher(s, bus.keys)
+        proc = planner()
+        try:
+            assert watcher.wait_for(["actors", "planner"], timeout=60)
+            budget = {"iterations": 20, "population": 400, "elites": 8, "horizon": 3, "steps": 50}
+            job = {
+                "domain": "arrange",
+                "algorithm": "mpc",
+                "model": "sim",
+                "task": EASY,
+                "reward": {"method": "oracle"},
+                "budget": budget,
+                "name": "killed",
+            }
+            job_id = request(s, bus.keys.endpoint("planner", "jobs"), job)["job_id"]
+            time.sleep(1.0)
+            assert (
+                request(s, bus.keys.endpoint("planner", "status"), {"job_id": job_id})["state"] == "running"
+            )
+            proc.kill()
+            proc.wait(timeout=10)
+            proc = planner()
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    status = request(s, bus.keys.endpoint("planner", "status"), {"job_id": job_id})
+                    break
+                except ServiceError:
+                    assert time.monotonic() < deadline, "the restarted planner never answered"
+                    time.sleep(0.5)
+            assert status["state"] == "failed" and "stopped mid-episode" in status["error"]
+        finally:
+            proc.kill()
+            proc.wait(timeout=10)
+            watcher.close()
+
+
+def test_a_sequence_succeeds_when_its_goals_held_in_order_and_the_last_holds_at_the_end() -> None:
+    from services.planner.episode import reached_in_order
+
+    assert reached_in_order([[False], [True]])
+    assert not reached_in_order([[True], [False]])  # a single goal must hold at the end
+    assert reached_in_order([[False, False], [True, False], [False, True]])
+    assert not reached_in_order([[False, True], [True, False], [False, False]])
+    assert not reached_in_order([[False, True], [False, False], [False, True]])  # the first never held
+    assert not reached_in_order([[False, False], [False, True], [True, False], [False, False]])

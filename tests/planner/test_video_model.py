@@ -1,0 +1,175 @@
+"""The planner's video model on real arrangement rollouts (MuJoCo): it beats copying the last frame after a
+short training on a tiny set, its checkpoint round-trips, training resumes exactly, and rollouts come over a
+real bus from a live actor, through ``flo train-video-model`` too."""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from common.client import AliveWatcher
+from common.records import ChunkBuilder, RolloutChunk
+from flo.cli import main
+from flo.launcher import Mesh, ServiceSpec
+from services.actors.envs import arrange
+from services.actors.service import ActorConfig
+from services.classifier.checkpoint import CheckpointError, save_tensors
+from services.planner.train_video import STATE_FILE, VideoTrainConfig, evaluate, train_video_model
+from services.planner.video_data import (
+    PUSH_LENGTH,
+    PUSH_REACH,
+    ClipCutter,
+    Clips,
+    CollectConfig,
+    collect_in_process,
+    collect_over_bus,
+)
+from services.planner.video_model import (
+    VideoModel,
+    VideoModelConfig,
+    from_tokens,
+    load_video_model,
+    predict_images,
+    save_video_model,
+    to_tokens,
+)
+
+SMALL = VideoModelConfig(width=48, hidden=32, action_width=32, decoder=64)
+
+
+@pytest.fixture(scope="module")
+def clips() -> Clips:
+    """A tiny real dataset: 48 clips of 4 pushes, half of them aimed at objects."""
+    return collect_in_process(CollectConfig(clips=48, clip_steps=4, held_out=0.2, seed=3))
+
+
+def test_push_scale_is_the_envs() -> None:
+    push_length = inspect.signature(arrange.ArrangeEnv).parameters["push_length"].default
+    assert (PUSH_REACH, PUSH_LENGTH) == (arrange.PUSH_REACH, push_length)
+
+
+def test_tokens_round_trip_and_the_uint8_path_matches_the_float_one() -> None:
+    torch.manual_seed(0)
+    frames = torch.rand(3, 2, 3, 64, 64)
+    assert torch.equal(from_tokens(to_tokens(frames[:, 0], 8), 8, 64), frames[:, 0])
+    model = VideoModel(SMALL).eval()
+    actions = torch.rand(3, 4, 4) * 2 - 1  # 1 between the two context frames, 3 to predict
+    images = (frames * 255).round().to(torch.uint8)
+    predicted = predict_images(model, images.permute(0, 1, 3, 4, 2).numpy(), actions.numpy())
+    with torch.no_grad():
+        expected = model.rollout(images.float() / 255, actions)
+    assert predicted.shape == (3, 3, 64, 64, 3) and predicted.dtype == np.uint8
+    assert np.abs(predicted.astype(int) - (expected.permute(0, 1, 3, 4, 2) * 255).numpy()).max() <= 0.51
+
+
+def test_trained_on_a_tiny_set_beats_copying_the_last_frame(clips: Clips, tmp_path: Path) -> None:
+    config = VideoTrainConfig(
+        iterations=150, batch=16, horizon=3, lr=3e-3, eval_every=0, checkpoint_every=0, model=SMALL
+    )
+    result = train_video_model(clips, tmp_path, config, progress=False)
+    assert result.completed and result.evaluation is not None
+    ev = result.evaluation
+    assert len(ev.model_mse) == clips.steps and ev.windows == int(clips.held_out.sum())
+    assert all(m < 0.9 * c for m, c in zip(ev.model_mse, ev.copy_mse, strict=True)), ev.table()
+    assert ev.beats_copy()
+    for name in ("video.safetensors", "eval.md", "eval.json", "strip.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    model, meta = load_video_model(tmp_path / "video.safetensors")
+    assert meta["evaluation"]["model_mse"] == ev.model_mse  # the table travels with the model
+    assert evaluate(model, clips.split(held_out=True)).model_mse == pytest.approx(ev.model_mse)
+
+
+def test_checkpoint_round_trip(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    model = VideoModel(SMALL).eval()
+    path = save_video_model(tmp_path / "video.safetensors", model, {"domain": "arrange"})
+    loaded, meta = load_video_model(path)
+    assert loaded.config == SMALL and meta["domain"] == "arrange"
+    frames, actions = torch.rand(2, 1, 3, 64, 64), torch.rand(2, 3, 4) * 2 - 1
+    with torch.no_grad():
+        assert torch.equal(loaded.rollout(frames, actions), model.rollout(frames, actions))
+    save_tensors(tmp_path / "other.safetensors", {"w": torch.zeros(1)}, {})  # a classifier's kind
+    with pytest.raises(CheckpointError):
+        load_video_model(tmp_path / "other.safetensors")
+
+
+def test_training_resumes_where_it_stopped(clips: Clips, tmp_path: Path) -> None:
+    # A constant rate, so the schedule does not depend on the iteration count that changes on resume.
+    config = VideoTrainConfig(
+        iterations=6, batch=4, horizon=2, final_lr=1e-3, eval_every=0, checkpoint_every=0, model=SMALL
+    )
+    train_video_model(clips, tmp_path / "whole", config, progress=False)
+    train_video_model(clips, tmp_path / "parts", replace(config, iterations=3), progress=False)
+    train_video_model(clips, tmp_path / "parts", config, progress=False)
+    whole = torch.load(tmp_path / "whole" / STATE_FILE, weights_only=True)
+    parts = torch.load(tmp_path / "parts" / STATE_FILE, weights_only=True)
+    assert parts["iteration"] == whole["iteration"] == 6
+    for name, value in whole["params"].items():
+        assert torch.equal(parts["params"][name], value), name
+    with pytest.raises(CheckpointError, match="horizon"):
+        train_video_model(clips, tmp_path / "parts", replace(config, horizon=3), progress=False)
+
+
+def test_clip_cutter_cuts_episodes_across_chunks_and_restarts_after_a_gap() -> None:
+    def chunk(steps: list[int], episode: int = 0) -> RolloutChunk:
+        builder = ChunkBuilder("a1", "arrange", 16)
+        for s in steps:
+            builder.add(
+                {},
+                episode=episode,
+                step=s,
+                image=np.full((64, 64, 3), s, np.uint8),
+                obs=np.zeros(0, np.float32),
+                action=np.full(4, s / 10, np.float32),
+                state=np.zeros(14, np.float32),
+                terminated=False,
+                truncated=False,
+                policy_version=0,
+            )
+        return RolloutChunk.decode(builder.encode(seq=0))
+
+    cutter = ClipCutter(steps=2)
+    assert cutter.add(chunk([0, 1])) == []
+    ((key, images, actions, _),) = cutter.add(chunk([2, 3]))
+    assert key == ("a1", 0) and list(images[:, 0, 0, 0]) == [0, 1, 2]
+    assert np.allclose(actions[:, 0], [0.1, 0.2])  # the pushes that led to frames 1 and 2
+    done = cutter.add(chunk([4, 7, 8, 9]))  # 5 and 6 lost: a clip restarts at 7
+    assert [list(c[1][:, 0, 0, 0]) for c in done] == [[2, 3, 4], [7, 8, 9]]
+
+
+def test_collects_over_the_bus_from_a_live_actor(router, tmp_path: Path) -> None:
+    spec = ServiceSpec("actors", ActorConfig(domain="arrange", seed=5), instance="v1")
+    config = CollectConfig(clips=4, clip_steps=3, aimed_share=0.5, held_out=0.3, seed=1)
+    with Mesh([spec], connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as session:
+        watcher = AliveWatcher(session, mesh.client_bus.keys)
+        assert watcher.wait_for(["actors"], timeout=30)
+        watcher.close()
+        collected = collect_over_bus(session, mesh.client_bus.keys, config)
+    assert collected.images.shape == (4, 4, 64, 64, 3) and collected.actions.shape == (4, 3, 4)
+    assert collected.meta["actors"] == ["v1"] and collected.meta["source"] == "bus"
+    assert collected.aimed.sum(1).tolist()[:2] == [0, 0]  # the streamed random clips come first
+    assert collected.held_out.any() and not collected.held_out.all()
+    # the arm moves with every push, so consecutive frames differ
+    assert (np.abs(np.diff(collected.images.astype(int), axis=1)).max(axis=(2, 3, 4)) > 0).all()
+    path = collected.save(tmp_path / "rollouts.npz")
+    loaded = Clips.load(path)
+    assert loaded.version == collected.version and np.array_equal(loaded.images, collected.images)
+
+
+def test_train_video_model_command_collects_over_the_bus_then_trains(tmp_path: Path) -> None:
+    data, runs = tmp_path / "data", tmp_path / "runs"
+    argv = ["train-video-model", "arrange", "--data", str(data), "--runs", str(runs), "--actors", "1"]
+    tiny = ["--clips", "4", "--clip-steps", "3", "--held-out", "0.3", "--iterations", "3", "--batch", "2"]
+    assert main([*argv, *tiny, "--horizon", "2", "--width", "16", "--hidden", "16", "--eval-every", "0"]) == 0
+    assert Clips.load(data / "rollouts.npz").meta["source"] == "bus"
+    out = runs / "arrange"
+    assert (out / "video.safetensors").exists() and (out / "strip.png").exists()
+    (out / "eval.md").unlink()
+    assert main([*argv, "--eval-only"]) == 0
+    assert (out / "eval.md").exists()
