@@ -8,8 +8,8 @@ baseline of the same run. Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found (``runs/classifier``, or ``FLO_BENCH_ARRANGE``
 naming a checkpoint directory), else a pixel goal; the video model is the trained one when
-``runs/planner/video/arrange/video.safetensors`` exists, else a freshly initialised one of the same size
-(the same arithmetic, so the same time).
+``runs/planner/video/arrange/video.safetensors`` exists, else the shipped one, else a freshly initialised one
+of the same size (the same arithmetic, so the same time).
 """
 
 from __future__ import annotations
@@ -30,18 +30,19 @@ from flo.launcher import Mesh, ServiceSpec
 from services.classifier.service import ClassifierConfig
 from services.planner.episode import plan_pushes
 from services.planner.mpc import MpcSettings
-from services.planner.service import PlannerConfig, VideoPredictor
+from services.planner.service import PRETRAINED, PlannerConfig, VideoPredictor
 
 STEPS = 8
-TRAINED = Path("runs/planner/video/arrange/video.safetensors")
+TRAINED = [Path("runs/planner/video/arrange/video.safetensors"), PRETRAINED / "arrange" / "video.safetensors"]
 
 
 def _video_model(scratch: Path) -> tuple[Path, str]:
     target = scratch / "video" / "arrange" / "video.safetensors"
     target.parent.mkdir(parents=True)
-    if TRAINED.is_file():
-        shutil.copy(TRAINED, target)
-        return scratch / "video", "trained"
+    for trained in TRAINED:
+        if trained.is_file():
+            shutil.copy(trained, target)
+            return scratch / "video", f"trained ({trained})"
     from services.planner.video_model import VideoModel, VideoModelConfig, save_video_model
 
     torch.manual_seed(0)
