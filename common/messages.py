@@ -143,7 +143,7 @@ class ScoreReply(Message):
     """The episode's position for its next request: ``active + 1`` when the last image fired it."""
     subgoals: int
     advanced: bool
-    """The last image (the current observation) fired the active subgoal."""
+    """The last image (the current observation) fired the active subgoal of a compound goal."""
     done: bool
     """Every subgoal of a compound goal has fired (``next_active == subgoals``)."""
     probs: np.ndarray | None = field(default=None, metadata={"omit_none": True})
@@ -152,6 +152,9 @@ class ScoreReply(Message):
     """float32 [N], pixel and ae goals: the distance to the nearest example."""
     version: int = 1
     """The goal's version these images were scored with (each feedback request makes a new one)."""
+    fired: bool = False
+    """The last image passed the active subgoal's threshold (a single goal too: it has no cascade to
+    advance)."""
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from common.bus import free_tcp_endpoint
+
 ROOT = Path(__file__).resolve().parent.parent
 LOGS = ROOT / "runs" / "compose-test"
 DOCKER = "/usr/bin/docker"  # the machine's /usr/local/bin/docker client has no compose plugin
@@ -75,9 +77,15 @@ class Failed(Exception):
     """A check of the deployment failed."""
 
 
-def run(cmd: list[str], log: str | None = None, **kwargs: Any) -> subprocess.CompletedProcess[str]:
-    """Run a command; on failure its output goes to the log and the step fails with its tail."""
-    done = subprocess.run(cmd, cwd=ROOT, text=True, capture_output=True, **kwargs)
+def run(
+    cmd: list[str], log: str | None = None, timeout: float = 1800, **kwargs: Any
+) -> subprocess.CompletedProcess[str]:
+    """Run a command; on failure its output goes to the log and the step fails with its tail (a command
+    that hangs fails after ``timeout``)."""
+    try:
+        done = subprocess.run(cmd, cwd=ROOT, text=True, capture_output=True, timeout=timeout, **kwargs)
+    except subprocess.TimeoutExpired as exc:
+        raise Failed(f"`{' '.join(cmd[:4])} ...` still running after {timeout:.0f} s") from exc
     if log is not None:
         (LOGS / log).write_text(done.stdout + done.stderr)
     if done.returncode != 0:
@@ -87,7 +95,10 @@ def run(cmd: list[str], log: str | None = None, **kwargs: Any) -> subprocess.Com
 
 
 def ok(cmd: list[str]) -> bool:
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True).returncode == 0
+    try:
+        return subprocess.run(cmd, cwd=ROOT, capture_output=True, timeout=60).returncode == 0
+    except subprocess.TimeoutExpired:
+        return False
 
 
 class Steps:
@@ -114,11 +125,13 @@ def ensure_engine() -> None:
             raise Skip("no Docker engine, and no root apt-get to install docker.io and docker-compose")
         print("compose-test: installing docker.io, docker-compose and debootstrap with apt", flush=True)
         env = os.environ | {"DEBIAN_FRONTEND": "noninteractive"}
+        subprocess.run(["apt-get", "update", "-q"], env=env, capture_output=True, timeout=600)
         done = subprocess.run(
             ["apt-get", "install", "-y", "-q", "docker.io", "docker-compose", "debootstrap"],
             env=env,
             capture_output=True,
             text=True,
+            timeout=1200,
         )
         if done.returncode != 0:
             raise Skip(f"apt-get could not install the engine: {done.stderr.strip().splitlines()[-1:]}")
@@ -141,7 +154,11 @@ def ensure_engine() -> None:
 
 
 def apt_mirror() -> str:
-    """The Debian mirror apt is configured with (debootstrap fetches from the same place)."""
+    """The Debian mirror apt is configured with (debootstrap fetches from the same place); the public one
+    on a host that is not Debian."""
+    os_release = Path("/etc/os-release")
+    if not (os_release.exists() and "ID=debian" in os_release.read_text()):
+        return "http://deb.debian.org/debian"
     for path in [Path("/etc/apt/sources.list.d/debian.sources"), Path("/etc/apt/sources.list")]:
         if path.exists():
             for line in path.read_text().splitlines():
@@ -350,7 +367,9 @@ def check_mesh(port: int, env: dict[str, str], scratch: Path, step: Steps) -> di
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--port", type=int, default=7447, help="the router's port on the host")
+    parser.add_argument(
+        "--port", type=int, default=0, help="the router's port on the host (default: a free one)"
+    )
     parser.add_argument("--keep-up", action="store_true", help="leave the mesh running at the end")
     args = parser.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -363,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     except Skip as exc:
         print(f"compose-test: SKIPPED: {exc}", flush=True)
         return 0
+    port = args.port or int(free_tcp_endpoint().rsplit(":", 1)[1])  # host networking: 7447 may be in use
     scratch = Path(tempfile.mkdtemp(prefix="flo-compose-"))
     env: dict[str, str] = {}
     try:
@@ -371,11 +391,11 @@ def main(argv: list[str] | None = None) -> int:
         with step("wheelhouse"):
             print(f"compose-test: wheelhouse {wheelhouse} {ensure_wheelhouse(wheelhouse)}", flush=True)
         with serve(wheelhouse) as find_links, step("project image (docker-compose build)"):
-            env = compose_env(args.port, find_links, scratch)
+            env = compose_env(port, find_links, scratch)
             run([*COMPOSE, "build", "router"], log="build.log", env=env)
         with step("docker-compose up -d"):
             run([*COMPOSE, "up", "-d", "--no-build"], log="up.log", env=env)
-        report = check_mesh(args.port, env, scratch, step)
+        report = check_mesh(port, env, scratch, step)
         print(f"compose-test: {json.dumps(report)}", flush=True)
     except Failed as exc:
         print(f"compose-test: FAILED: {exc}", file=sys.stderr, flush=True)
@@ -387,7 +407,11 @@ def main(argv: list[str] | None = None) -> int:
             if not args.keep_up:
                 with step("docker-compose down"):
                     subprocess.run(
-                        [*COMPOSE, "down", "--timeout", "10"], cwd=ROOT, env=env, capture_output=True
+                        [*COMPOSE, "down", "--timeout", "10"],
+                        cwd=ROOT,
+                        env=env,
+                        capture_output=True,
+                        timeout=300,
                     )
         shutil.rmtree(scratch, ignore_errors=True)
         total = sum(step.times.values())

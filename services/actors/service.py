@@ -298,35 +298,37 @@ class ActorService(Service[ActorConfig]):
         env: Any = self.eval_env
         skips = hasattr(env, "render_frames")
         images, states, metrics = [], [], []
-        for b in range(batch):
-            self.check_stop()  # a maximal request is ~16k steps: a stop must not wait for all of them
-            if skips:
-                env.render_frames = request.frames_from == 0
-            try:
-                obs, info = self.eval_env.reset(seed=request.seed, options=request.options)
-            except (KeyError, TypeError, ValueError, IndexError) as exc:
-                raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
-            frames, st, mt = [self._image(obs, info)], [info["state"]], [_metrics(info)]
-            for t in range(steps):
+        try:
+            for b in range(batch):
+                self.check_stop()  # a maximal request is ~16k steps: a stop must not wait for all of them
                 if skips:
-                    env.render_frames = t + 1 >= request.frames_from
-                action = actions[b, t]
-                if isinstance(space, gymnasium.spaces.Discrete):
-                    action = np.int64(action)
-                    if not space.contains(action):
-                        raise RequestError(BAD_REQUEST, f"action {int(action)} outside {space}")
-                elif isinstance(space, gymnasium.spaces.Box):
-                    action = np.clip(action.astype(np.float32), space.low, space.high)
-                obs, _r, _term, _trunc, info = self.eval_env.step(action)
-                frames.append(self._image(obs, info))
-                st.append(info["state"])
-                mt.append(_metrics(info))
-            if request.images:
-                images.append(np.stack(frames[request.frames_from :]))
-            states.append(np.stack(st).astype(np.float32))
-            metrics.append(mt)
-        if skips:
-            env.render_frames = True
+                    env.render_frames = request.frames_from == 0
+                try:
+                    obs, info = self.eval_env.reset(seed=request.seed, options=request.options)
+                except (KeyError, TypeError, ValueError, IndexError) as exc:
+                    raise RequestError(BAD_REQUEST, f"cannot restore the scene: {exc}") from exc
+                frames, st, mt = [self._image(obs, info)], [info["state"]], [_metrics(info)]
+                for t in range(steps):
+                    if skips:
+                        env.render_frames = t + 1 >= request.frames_from
+                    action = actions[b, t]
+                    if isinstance(space, gymnasium.spaces.Discrete):
+                        action = np.int64(action)
+                        if not space.contains(action):
+                            raise RequestError(BAD_REQUEST, f"action {int(action)} outside {space}")
+                    elif isinstance(space, gymnasium.spaces.Box):
+                        action = np.clip(action.astype(np.float32), space.low, space.high)
+                    obs, _r, _term, _trunc, info = self.eval_env.step(action)
+                    frames.append(self._image(obs, info))
+                    st.append(info["state"])
+                    mt.append(_metrics(info))
+                if request.images:
+                    images.append(np.stack(frames[request.frames_from :]))
+                states.append(np.stack(st).astype(np.float32))
+                metrics.append(mt)
+        finally:
+            if skips:  # also after a failed rollout: the next request renders again
+                env.render_frames = True
         names = sorted({k for per_rollout in metrics for m in per_rollout for k in m})
         return EvaluateReply(
             states=np.stack(states),

@@ -554,6 +554,7 @@ class ClassifierService(Service[ClassifierConfig]):
                     probs=None if part.distance is not None else np.asarray(part.confidence, np.float32),
                     distances=None if part.distance is None else np.asarray(part.distance, np.float32),
                     version=goal.version,
+                    fired=bool(fired),
                 )
             )
         return replies

@@ -58,6 +58,8 @@ class Scored:
     values: np.ndarray
     is_probability: bool
     reply: dict[str, Any] = field(default_factory=dict)
+    seconds: float = 0.0
+    """Spent waiting for the classifier."""
 
     def cost(self, horizon: int) -> np.ndarray:
         per_frame = self.values.reshape(-1, horizon)
@@ -72,7 +74,6 @@ class Mesh:
         self.keys = keys
         self.actors = actors
         """The alive arrangement actors, in a stable order."""
-        self.score_seconds = 0.0
 
     def evaluate(
         self, init: dict[str, Any], actions: np.ndarray, seed: int, frames_from: int = 0
@@ -121,8 +122,8 @@ class Mesh:
                 timeout=SCORE_TIMEOUT_S,
             )
             values.append(np.asarray(reply["probs"] if "probs" in reply else reply["distances"]))
-        self.score_seconds += time.monotonic() - started
-        return Scored(np.concatenate(values).astype(np.float64), "probs" in reply, reply)
+        values_all = np.concatenate(values).astype(np.float64)
+        return Scored(values_all, "probs" in reply, reply, time.monotonic() - started)
 
 
 @dataclass
@@ -290,6 +291,7 @@ class _Runner:
         self.episode = Episode()
         self.history = np.zeros((0, 4), np.float32)
         """The pushes executed so far."""
+        self.scored_s = 0.0  # of the current replanning step (each job has its own runner)
 
     def run(self) -> Episode:
         spec, episode = self.spec, self.episode
@@ -297,7 +299,7 @@ class _Runner:
         self.observe()
         while episode.position < len(spec.goals) and len(episode.actions) < spec.settings.steps:
             self.check()
-            started, scored_before = time.monotonic(), self.mesh.score_seconds
+            started, self.scored_s = time.monotonic(), 0.0
             active = episode.position
             warm = None if plan is None else shifted(plan)
             chosen = plan_pushes(spec.settings, self.rng, self.rollout, self.score, warm, self.check)
@@ -305,7 +307,7 @@ class _Runner:
             episode.costs.append(chosen.cost)
             episode.predicted.append(chosen.predicted)
             episode.plan_seconds.append(time.monotonic() - started)
-            episode.score_seconds.append(self.mesh.score_seconds - scored_before)
+            episode.score_seconds.append(self.scored_s)
             self.history = np.concatenate([self.history, plan[:1]])
             episode.actions.append(plan[0])
             self.observe()
@@ -326,7 +328,8 @@ class _Runner:
         if spec.goal_id is None:
             fired = goal_holds(spec.init, state, spec.goals[active])
         else:
-            fired = bool(self.mesh.score(spec.goal_id, frame[None], episode.position).reply.get("advanced"))
+            # `fired`, not `advanced`: a single goal has no cascade to advance, and still fires
+            fired = bool(self.mesh.score(spec.goal_id, frame[None], episode.position).reply.get("fired"))
         episode.frames.append(frame)
         episode.states.append(state)
         episode.active.append(active)
@@ -358,7 +361,9 @@ class _Runner:
         if self.spec.goal_id is None:  # the oracle: jobs refuse it without the simulator
             assert distances is not None
             return Scored(distances.reshape(-1), is_probability=False)
-        return self.mesh.score(self.spec.goal_id, frames, self.episode.position)
+        scored = self.mesh.score(self.spec.goal_id, frames, self.episode.position)
+        self.scored_s += scored.seconds
+        return scored
 
 
 def check_goals(goals: Sequence[Any], init: dict[str, Any]) -> list[dict[str, Any]]:

@@ -180,13 +180,18 @@ def run_arrange_eval(
         while todo and len(running) < spec.concurrent:
             task, setting, method = todo.pop(0)
             name = f"{task.task_id}/{setting}/{method}"
-            episode = scene(ds, all_tests, task, setting, spec.seed)
+            try:
+                episode = scene(ds, all_tests, task, setting, spec.seed)
+            except ValueError as exc:  # a pair with one test task has no sequence
+                runs[name] = {"state": "skipped", "error": str(exc)}
+                _save(spec, state)
+                say(f"{name}: skipped: {exc}")
+                continue
             try:
                 goal_id = _adapt(session, keys, ds, episode["subgoal_tasks"], method, spec, name)
-            except (
-                ServiceError
-            ) as exc:  # e.g. no AE checkpoint for arrange: that method fails, the rest go on
+            except ServiceError as exc:  # e.g. no AE checkpoint for arrange: the method fails, the rest go on
                 runs[name] = {"state": "failed", "error": f"adapt: {exc}"}
+                _save(spec, state)
                 say(f"{name}: failed to adapt its goal: {exc}")
                 continue
             job: dict[str, Any] = {
@@ -200,16 +205,27 @@ def run_arrange_eval(
             }
             if spec.budget:
                 job["budget"] = spec.budget
-            job_id = request(session, keys.endpoint("planner", "jobs"), job)["job_id"]
+            try:
+                job_id = request(session, keys.endpoint("planner", "jobs"), job)["job_id"]
+            except ServiceError as exc:
+                _forget(session, keys, goal_id)
+                runs[name] = {"state": "failed", "error": f"the planner refused the job: {exc}"}
+                _save(spec, state)
+                say(f"{name}: the planner refused the job: {exc}")
+                continue
             running[job_id] = (task, setting, method, goal_id, episode)
         time.sleep(0.5)
         for job_id, (task, setting, method, goal_id, episode) in list(running.items()):
-            status = request(session, keys.endpoint("planner", "status"), {"job_id": job_id}, timeout=30)
+            try:
+                status = request(session, keys.endpoint("planner", "status"), {"job_id": job_id}, timeout=30)
+            except ServiceError as exc:
+                if exc.code != "not_found":
+                    continue  # a planner restarting: ask again (the evaluation's own timeout bounds it)
+                status = {"state": "failed", "error": f"the planner lost the job: {exc}"}
             if status["state"] == "running":
                 continue
             del running[job_id]
-            if goal_id is not None:
-                request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
+            _forget(session, keys, goal_id)
             name = f"{task.task_id}/{setting}/{method}"
             record: dict[str, Any] = {"state": status["state"]}
             if status["state"] == "done":
@@ -221,7 +237,7 @@ def run_arrange_eval(
                 record |= {"start_fires": bool(result["fired"][0]), "plan_seconds": result["plan_seconds"]}
                 record["seconds"] = result["seconds"]
                 kept = shown.setdefault(setting, [])
-                if len(kept) < VIDEO_EPISODES * len(spec.methods):
+                if "frames" in result and len(kept) < VIDEO_EPISODES * len(spec.methods):
                     kept.append(
                         {
                             "name": name,
@@ -234,8 +250,7 @@ def run_arrange_eval(
             else:
                 record["error"] = status.get("error")
             runs[name] = record
-            with atomic_path(spec.results_path) as tmp:
-                tmp.write_text(json.dumps(state, indent=1))
+            _save(spec, state)
             done = sum(1 for key in runs if key.split("/")[1] in spec.settings)
             outcome = (
                 ("success" if record["success"] else f"failed ({record['fault']} fault)")
@@ -255,6 +270,19 @@ def run_arrange_eval(
         for setting, episodes in shown.items():
             write_mp4(stem.parent / f"{stem.name}-{setting}.mp4", [e["frames"] for e in episodes], fps=2)
     return table
+
+
+def _save(spec: ArrangeEval, state: dict[str, Any]) -> None:
+    with atomic_path(spec.results_path) as tmp:
+        tmp.write_text(json.dumps(state, indent=1))
+
+
+def _forget(session: zenoh.Session, keys: Keys, goal_id: str | None) -> None:
+    if goal_id is not None:
+        try:
+            request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
+        except ServiceError:
+            pass  # a goal left behind costs disk, not results
 
 
 def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) -> dict[str, Any]:

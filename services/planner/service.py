@@ -33,6 +33,7 @@ from common.client import ServiceError
 from common.files import atomic_write_bytes
 from common.keys import TELEMETRY
 from common.messages import (
+    MAX_EVAL_STEPS,
     MPC_BUDGET,
     JobQuery,
     JobRequest,
@@ -222,8 +223,7 @@ class PlannerService(Service[PlannerConfig]):
         return None, None
 
     def finish(self) -> None:
-        for job in list(self.jobs.values()):
-            job.cancelled.set()  # threads see the stop too; this ends them at their next request
+        # the stop event ends each job at its next check, as failed with the reason (not as cancelled)
         for job in list(self.jobs.values()):
             job.thread.join(timeout=5)
 
@@ -264,7 +264,7 @@ class PlannerService(Service[PlannerConfig]):
         return self.worker.submit(self._plan, request, settings, predictor)
 
     def _plan(self, request: PlanRequest, settings: MpcSettings, predictor: Predictor) -> PlanReply:
-        started, scored_before = time.monotonic(), self.mesh.score_seconds
+        started, waited = time.monotonic(), [0.0]
         context = request.images
 
         context_actions = (
@@ -275,7 +275,9 @@ class PlannerService(Service[PlannerConfig]):
             return predictor.predict(context, context_actions, actions), None
 
         def score(frames: np.ndarray, _distances: object) -> Any:
-            return self.mesh.score(request.goal_id, frames, request.active)
+            scored = self.mesh.score(request.goal_id, frames, request.active)
+            waited[0] += scored.seconds
+            return scored
 
         try:
             chosen = plan_pushes(settings, np.random.default_rng(request.seed), rollout, score)
@@ -287,7 +289,7 @@ class PlannerService(Service[PlannerConfig]):
             scores=chosen.scores,
             cost=chosen.cost,
             seconds=time.monotonic() - started,
-            score_seconds=self.mesh.score_seconds - scored_before,
+            score_seconds=waited[0],
         )
 
     def run_episode(
@@ -301,8 +303,8 @@ class PlannerService(Service[PlannerConfig]):
     def start_job(self, request: JobRequest) -> JobStarted:
         spec = self._spec(request)
         job = PlanJob(self, uuid.uuid4().hex[:12], request, spec)
-        self.jobs[job.job_id] = job
         atomic_write_bytes(self.runs_dir / "active" / f"{job.job_id}.job", request.encode())
+        self.jobs[job.job_id] = job
         self.log.info("job %s: %s reward, model %s, %s", job.job_id, job.method, spec.model, spec.settings)
         job.start()
         return JobStarted(job_id=job.job_id)
@@ -328,6 +330,12 @@ class PlannerService(Service[PlannerConfig]):
         budget = dict(request.budget)
         steps = budget.pop("steps", None)
         settings = _settings(budget, steps)
+        longest = settings.steps + (settings.horizon if request.model == "sim" else 0)
+        if longest > MAX_EVAL_STEPS:  # every push so far is replayed from the start scene
+            raise RequestError(
+                BAD_REQUEST,
+                f"steps (+ horizon with model sim) must be at most {MAX_EVAL_STEPS}, got {longest}",
+            )
         goal_id = None if request.reward["method"] == "oracle" else str(request.reward["goal_id"])
         return EpisodeSpec(init, goals, goal_id, settings, request.model, request.seed)
 
@@ -399,10 +407,10 @@ class PlannerService(Service[PlannerConfig]):
 
 
 def _settings(budget: dict[str, Any], steps: Any = None) -> MpcSettings:
-    values = {k: int(v) for k, v in budget.items() if k in MPC_BUDGET}
-    if steps is not None:
-        values["steps"] = int(steps)
     try:
+        values = {k: int(v) for k, v in budget.items() if k in MPC_BUDGET}
+        if steps is not None:
+            values["steps"] = int(steps)
         return MpcSettings(**values)
     except (TypeError, ValueError) as exc:
         raise RequestError(BAD_REQUEST, f"budget: {exc}") from exc

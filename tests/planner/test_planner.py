@@ -132,6 +132,28 @@ def test_a_cascade_moves_from_its_first_subgoal_to_its_second(
         timeout=60,
     )
     assert goal["subgoals"] == 2
+    single = request(
+        s,
+        bus.keys.endpoint("classifier", "adapt"),
+        {"domain": "arrange", "method": "pixel", "images": np.stack([start] * 5), "threshold": 1e-3},
+        timeout=60,
+    )
+    budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 3}
+    status = _run(
+        s,
+        bus,
+        {
+            "domain": "arrange",
+            "algorithm": "mpc",
+            "model": "sim",
+            "task": EASY,
+            "reward": {"method": "pixel", "goal_id": single["goal_id"]},
+            "budget": budget,
+        },
+    )
+    # a single goal has no cascade to advance, yet its firing at the start ends the episode there
+    assert status["result"]["classifier_done"] and status["result"]["steps"] == 0
+    assert status["result"]["fault"] == "classifier" and status["result"]["false_positive"]
     task = {"init": EASY["init"], "goal": [EASY["goal"], EASY["goal"]]}
     budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 1}
     status = _run(
@@ -182,6 +204,7 @@ def test_bad_plan_and_job_requests_get_bad_request_and_the_planner_serves_on(
         {**base, "task": EASY, "budget": {"population": 1}},
         {**base, "task": EASY, "model": "learned"},  # an oracle needs the simulator
         {**base, "task": EASY, "model": "dream"},
+        {**base, "task": EASY, "budget": {"steps": 63, "horizon": 3}},  # past the actors' 64-push rollouts
     ]
     for message in bad_jobs:
         with pytest.raises(ServiceError) as err:
