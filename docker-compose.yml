@@ -60,7 +60,7 @@ services:
 
   planner:
     <<: *flo-service
-    command: ["python", "-m", "services.planner"]
+    command: ["python", "-m", "services.planner", "--runs-dir", "/runs/planner"]
     environment:
       FLO_ZENOH_MODE: client
       FLO_ZENOH_CONNECT: tcp/router:7447
