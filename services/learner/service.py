@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import functools
 import itertools
-import json
 import math
 import queue
 import shutil
@@ -53,6 +52,7 @@ from common.domains import IMAGE_SHAPE
 from common.domains.nav import NUM_DISTRACTORS
 from common.domains.rope import NUM_PEARLS, rope_distance, state_pearls
 from common.files import atomic_write_bytes
+from common.jobs import JobBook
 from common.keys import RELIABLE, TELEMETRY
 from common.messages import (
     MAX_EVAL_ROLLOUTS,
@@ -60,7 +60,6 @@ from common.messages import (
     EvaluateRequest,
     JobQuery,
     JobRequest,
-    JobsReply,
     JobStarted,
     JobStatus,
     ScoreRequest,
@@ -367,13 +366,14 @@ class LearnerService(Service[LearnerConfig]):
     def setup(self) -> None:
         torch.set_num_threads(max(1, self.config.num_threads))
         self.run_id = uuid.uuid4().hex[:8]  # this start of the learner: the policy source of its jobs
-        self.jobs: dict[str, CemJob | DqnJob] = {}
         self._later: list[tuple[float, Any]] = []
         self.actors: dict[
             str, str | None
         ] = {}  # alive actor instance -> its domain (None until its info came)
         self._alive: queue.Queue[tuple[str, bool]] = queue.Queue()
         self.runs_dir = Path(self.config.runs_dir)
+        self.book: JobBook[CemJob | DqnJob] = JobBook(self.runs_dir)
+        self.jobs = self.book.jobs
         self.events = self.publisher(self.keys.events("learner"), TELEMETRY)
         self.policies = self.latest_publisher(self.keys.policy(), RELIABLE)
         token_sub = self.session.liveliness().declare_subscriber(
@@ -393,9 +393,9 @@ class LearnerService(Service[LearnerConfig]):
         )
         self.resources.callback(classifier_sub.undeclare)
         self.queryable(self.keys.endpoint("learner", "jobs"), self.start_job, request=JobRequest)
-        self.queryable(self.keys.endpoint("learner", "status"), self.job_status, request=JobQuery)
-        self.queryable(self.keys.endpoint("learner", "cancel"), self.cancel_job, request=JobQuery)
-        self.queryable(self.keys.endpoint("learner", "list"), self.list_jobs)
+        self.queryable(self.keys.endpoint("learner", "status"), self.book.status, request=JobQuery)
+        self.queryable(self.keys.endpoint("learner", "cancel"), self.book.cancel, request=JobQuery)
+        self.queryable(self.keys.endpoint("learner", "list"), self.book.list)
         self._resume_jobs()
 
     def summary(self) -> dict[str, Any]:
@@ -554,28 +554,6 @@ class LearnerService(Service[LearnerConfig]):
                     return {"init": t.init, "goal": t.goal}
         raise RequestError(NOT_FOUND, f"no task {task['task_id']!r} in {task['data']}")
 
-    def _job(self, request: JobQuery) -> CemJob | DqnJob:
-        job = self.jobs.get(request.job_id)
-        if job is None:
-            raise RequestError(NOT_FOUND, f"unknown job {request.job_id!r}")
-        return job
-
-    def job_status(self, request: JobQuery) -> JobStatus:
-        if request.job_id not in self.jobs:  # ended under an earlier run of the learner: its record
-            record = self.runs_dir / f"{request.job_id}.json"
-            if request.job_id.isalnum() and record.is_file():
-                return JobStatus.from_wire(json.loads(record.read_text()))
-        return self._job(request).status()
-
-    def cancel_job(self, request: JobQuery) -> JobStatus:
-        job = self._job(request)
-        job.cancel()
-        return job.status(with_result=False)
-
-    def list_jobs(self, _request: dict[str, Any]) -> JobsReply:
-        ordered = sorted(self.jobs.values(), key=lambda j: j.created)
-        return JobsReply(jobs=[j.status(with_result=False).to_wire() for j in ordered])
-
     # ---- reports ----------------------------------------------------------------------------------
     def publish_progress(self, job: CemJob | DqnJob) -> None:
         self.events.put(job.status(with_result=False).encode())
@@ -583,16 +561,7 @@ class LearnerService(Service[LearnerConfig]):
     def job_ended(self, job: CemJob | DqnJob) -> None:
         self.publish_progress(job)
         self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
-        status = job.status().to_wire()
-        if status.get("result"):  # JSON: the actions as lists; images and candidates only in status replies
-            result = {
-                k: v for k, v in status["result"].items() if k not in ("final_image", "frames", "candidates")
-            }
-            if result.get("actions") is not None:
-                result["actions"] = np.asarray(result["actions"]).tolist()
-            status["result"] = result
-        atomic_write_bytes(self.runs_dir / f"{job.job_id}.json", json.dumps(status, indent=1).encode())
-        (self.runs_dir / "active" / f"{job.job_id}.job").unlink(missing_ok=True)
+        self.book.record(job)  # images and candidates only in status replies
         if isinstance(job, DqnJob):
             shutil.rmtree(job.checkpoints, ignore_errors=True)
             job.release()

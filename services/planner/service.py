@@ -31,19 +31,19 @@ import zenoh
 
 from common.client import ServiceError
 from common.files import atomic_write_bytes
+from common.jobs import JobBook
 from common.keys import TELEMETRY
 from common.messages import (
     MAX_EVAL_STEPS,
     MPC_BUDGET,
     JobQuery,
     JobRequest,
-    JobsReply,
     JobStarted,
     JobStatus,
     PlanReply,
     PlanRequest,
 )
-from common.runtime import BAD_REQUEST, NOT_FOUND, UNAVAILABLE, RequestError, Service
+from common.runtime import BAD_REQUEST, UNAVAILABLE, RequestError, Service
 from services.planner.episode import (
     Cancelled,
     Episode,
@@ -188,7 +188,8 @@ class PlannerService(Service[PlannerConfig]):
     def setup(self) -> None:
         torch.set_num_threads(max(1, self.config.num_threads))
         self.runs_dir = Path(self.config.runs_dir)
-        self.jobs: dict[str, PlanJob] = {}
+        self.book: JobBook[PlanJob] = JobBook(self.runs_dir)
+        self.jobs = self.book.jobs
         self.predictor, self.model_path = self._load_predictor()
         self.events = self.publisher(self.keys.events("planner"), TELEMETRY)
         self._actor_domains: dict[str, str | None] = {}
@@ -202,9 +203,9 @@ class PlannerService(Service[PlannerConfig]):
         self.resources.callback(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
         self.queryable(self.keys.endpoint("planner", "plan"), self.plan, request=PlanRequest)
         self.queryable(self.keys.endpoint("planner", "jobs"), self.start_job, request=JobRequest)
-        self.queryable(self.keys.endpoint("planner", "status"), self.job_status, request=JobQuery)
-        self.queryable(self.keys.endpoint("planner", "cancel"), self.cancel_job, request=JobQuery)
-        self.queryable(self.keys.endpoint("planner", "list"), self.list_jobs)
+        self.queryable(self.keys.endpoint("planner", "status"), self.book.status, request=JobQuery)
+        self.queryable(self.keys.endpoint("planner", "cancel"), self.book.cancel, request=JobQuery)
+        self.queryable(self.keys.endpoint("planner", "list"), self.book.list)
         self._fail_interrupted()
 
     def summary(self) -> dict[str, Any]:
@@ -365,28 +366,6 @@ class PlannerService(Service[PlannerConfig]):
             path.unlink()
             self.log.warning("job %s was running when the planner stopped: marked failed", path.stem)
 
-    def _job(self, request: JobQuery) -> PlanJob:
-        job = self.jobs.get(request.job_id)
-        if job is None:
-            raise RequestError(NOT_FOUND, f"unknown job {request.job_id!r}")
-        return job
-
-    def job_status(self, request: JobQuery) -> JobStatus:
-        if request.job_id not in self.jobs:  # ended under an earlier run of the planner: its record
-            record = self.runs_dir / f"{request.job_id}.json"
-            if request.job_id.isalnum() and record.is_file():
-                return JobStatus.from_wire(json.loads(record.read_text()))
-        return self._job(request).status()
-
-    def cancel_job(self, request: JobQuery) -> JobStatus:
-        job = self._job(request)
-        job.cancel()
-        return job.status(with_result=False)
-
-    def list_jobs(self, _request: dict[str, Any]) -> JobsReply:
-        ordered = sorted(list(self.jobs.values()), key=lambda j: j.created)
-        return JobsReply(jobs=[j.status(with_result=False).to_wire() for j in ordered])
-
     # ---- reports ----------------------------------------------------------------------------------
     def publish_progress(self, job: PlanJob) -> None:
         self.events.put(job.status(with_result=False).encode())
@@ -395,15 +374,7 @@ class PlannerService(Service[PlannerConfig]):
         """From the job's thread or the loop: publish, keep the record (without frames), drop the request."""
         self.publish_progress(job)
         self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
-        status = job.status().to_wire()
-        if status.get("result"):
-            status["result"] = {
-                k: np.asarray(v).tolist() if k == "actions" else v
-                for k, v in status["result"].items()
-                if k not in ("final_image", "frames", "predicted")
-            }
-        atomic_write_bytes(self.runs_dir / f"{job.job_id}.json", json.dumps(status, indent=1).encode())
-        (self.runs_dir / "active" / f"{job.job_id}.job").unlink(missing_ok=True)
+        self.book.record(job)
 
 
 def _settings(budget: dict[str, Any], steps: Any = None) -> MpcSettings:
