@@ -292,14 +292,39 @@ def rope_task(scratch: Path) -> tuple[Any, np.ndarray]:
     return task, np.asarray(ds.images[np.sort(task.positives[:5])])
 
 
-def check_mesh(port: int, env: dict[str, str], scratch: Path, step: Steps) -> dict[str, Any]:
+def connect(port: int, env: dict[str, str], timeout: float = 90) -> Any:
+    """A client session to the router container, once it listens: ``up -d`` returns when the containers
+    have started, before the router's Python has imported Zenoh and bound its port."""
+    import zenoh
+
     from common.bus import BusConfig, open_session
+
+    config = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return open_session(config)
+        except zenoh.ZError as exc:
+            router = containers(env, "router")
+            state = router[0]["State"] if router else {"Status": "missing"}
+            if state.get("Status") != "running" or time.monotonic() > deadline:
+                logs = run([*COMPOSE, "logs", "--no-color", "--tail", "20", "router"], env=env).stdout
+                raise Failed(
+                    f"no router at tcp/127.0.0.1:{port} ({exc}); its container is {state.get('Status')}, "
+                    f"its last lines:\n  " + "\n  ".join(logs.strip().splitlines())
+                ) from exc
+            time.sleep(0.5)
+
+
+def check_mesh(port: int, env: dict[str, str], scratch: Path, step: Steps) -> dict[str, Any]:
     from common.client import AliveWatcher, request
     from common.keys import Keys
 
     keys = Keys()
     report: dict[str, Any] = {}
-    with open_session(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as session:
+    with step("the router listening"):
+        session = connect(port, env)
+    with session:
         watcher = AliveWatcher(session, keys)
         with step("every service alive on the bus"):
             if not watcher.wait_for(SERVICES, timeout=120):
@@ -385,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     port = args.port or int(free_tcp_endpoint().rsplit(":", 1)[1])  # host networking: 7447 may be in use
     scratch = Path(tempfile.mkdtemp(prefix="flo-compose-"))
     env: dict[str, str] = {}
+    failed = False
     try:
         with step("base image"):
             print(f"compose-test: base image {ensure_base_image()}", flush=True)
@@ -397,13 +423,18 @@ def main(argv: list[str] | None = None) -> int:
             run([*COMPOSE, "up", "-d", "--no-build"], log="up.log", env=env)
         report = check_mesh(port, env, scratch, step)
         print(f"compose-test: {json.dumps(report)}", flush=True)
-    except Failed as exc:
-        print(f"compose-test: FAILED: {exc}", file=sys.stderr, flush=True)
+    except Exception as exc:  # noqa: BLE001 - a check that failed, or a request that raised: both end the run with logs
+        failed = True
+        what = str(exc) if isinstance(exc, Failed) else f"{type(exc).__name__}: {exc}"
+        print(f"compose-test: FAILED: {what}", file=sys.stderr, flush=True)
         return 1
     finally:
         if env:
             with contextlib.suppress(Failed):
-                run([*COMPOSE, "logs", "--no-color"], log="services.log", env=env)
+                logs = run([*COMPOSE, "logs", "--no-color"], log="services.log", env=env).stdout
+                if failed:  # CI keeps only what is printed
+                    print("compose-test: the services' last lines:", file=sys.stderr)
+                    print("\n".join(logs.strip().splitlines()[-40:]), file=sys.stderr, flush=True)
             if not args.keep_up:
                 with step("docker-compose down"):
                     subprocess.run(
