@@ -115,7 +115,8 @@ class ConvLN(nn.Module):
         self.norm = nn.GroupNorm(1, c_out)
 
     def forward(self, x: Tensor) -> Tensor:
-        return F.relu(self.norm(self.conv(x)))
+        # in place where nothing records the graph: on a scoring batch this output is the largest tensor
+        return F.relu(self.norm(self.conv(x)), inplace=not torch.is_grad_enabled())
 
 
 def spatial_soft_argmax(x: Tensor) -> Tensor:
