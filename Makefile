@@ -58,7 +58,7 @@ models: $(STAMP)
 	$(BIN)/flo datagen arrange --out data/arrange-big --count train_tasks=880 && $(BIN)/$(ARRANGE_FLO)
 	$(BIN)/flo train-ae arrange --data data/arrange-big --runs runs/big64
 	$(BIN)/python scripts/ship_classifier.py arrange --runs runs/big64 --data data/arrange-big \
-		--command "$(ARRANGE_FLO)" --ae-command "flo train-ae arrange --data data/arrange-big --runs runs/big64"
+		--command "$(ARRANGE_FLO)" --datagen "flo datagen arrange --out data/arrange-big --count train_tasks=880"
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

@@ -37,6 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", help="dataset the checkpoint was trained on (default data/<domain>)")
     parser.add_argument("--command", required=True, help="the exact command that made the FLO checkpoint")
     parser.add_argument("--ae-command", help="the exact command that made the autoencoder, if shipped")
+    parser.add_argument(
+        "--datagen", help="the exact command that made --data (default: flo datagen's defaults)"
+    )
     args = parser.parse_args(argv)
     source = Path(args.runs) / args.domain
     data = Path(args.data or f"data/{args.domain}")
@@ -75,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         "domain": args.domain,
         "files": files,
         "dataset": Dataset.open(data).version,
-        "datagen": f"flo datagen {args.domain}" + ("" if args.data is None else f" --out {args.data}"),
+        "datagen": args.datagen
+        or f"flo datagen {args.domain}" + ("" if args.data is None else f" --out {args.data}"),
         "commit": commit,
         "date": datetime.date.today().isoformat(),
         "test_auc": aucs,

@@ -13,7 +13,7 @@ from services.classifier.evaluate import eval_classifier
 from services.classifier.service import AE_FILE, FLO_FILE, PRETRAINED
 
 UNUSED_SEED = 4242
-SHIPPED = {"rope": 0.90, "nav": 0.90}
+SHIPPED = {"rope": 0.90, "nav": 0.90, "arrange": 0.85}
 """Domain -> the few-shot AUC its shipped FLO checkpoint must reach on fresh test tasks."""
 FRESH_TEST_TASKS = {
     "rope": {
@@ -32,6 +32,8 @@ FRESH_TEST_TASKS = {
         "negatives": 25,
         "pool_negatives": 5,
     },
+    # held-out objects, 2 relations on each of 5 pairs
+    "arrange": {"train_tasks": 1, "val_tasks": 1, "test_tasks": 10, "test_pairs": 5, "relations_per_pair": 2},
 }
 
 
