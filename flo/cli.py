@@ -232,6 +232,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="learned",
         help="arrange: plan with the video model or the simulator itself (tells planner from classifier faults)",
     )
+    ev.add_argument(
+        "--settings",
+        default="single,distractors,sequence",
+        help="arrange: which of single, distractors, sequence to run (default all three)",
+    )
     ev.add_argument("--trials", type=int, help="nav: DQN runs per task and method (default 5)")
     ev.add_argument("--steps", type=int, help="nav: env steps per DQN run (default 50,000)")
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")

@@ -129,17 +129,23 @@ def _eval_nav(args: argparse.Namespace) -> int:
 
 
 def _eval_arrange(args: argparse.Namespace) -> int:
-    from services.planner.evaluate import METHODS, ArrangeEval, format_table, run_arrange_eval
+    from services.planner.evaluate import METHODS, SETTINGS, ArrangeEval, format_table, run_arrange_eval
 
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.methods == "flo,pixel,ae,oracle" and args.model != "sim":
         methods = ("flo", "pixel", "ae")  # the default list: the oracle needs the simulator
     if not methods or set(methods) - set(METHODS):
         raise SystemExit(f"flo: unknown methods {sorted(set(methods) - set(METHODS))}; choose from {METHODS}")
+    settings = tuple(x.strip() for x in args.settings.split(",") if x.strip())
+    if not settings or set(settings) - set(SETTINGS):
+        raise SystemExit(
+            f"flo: unknown settings {sorted(set(settings) - set(SETTINGS))}; choose from {SETTINGS}"
+        )
     spec = ArrangeEval(
         data=Path(args.data or "data/arrange-big"),
         out=Path(args.out),
         methods=methods,
+        settings=settings,
         model=args.model,
         tasks=4 if args.quick and args.tasks is None else args.tasks,
         budget=ARRANGE_QUICK_BUDGET if args.quick else None,
