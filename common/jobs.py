@@ -8,7 +8,9 @@ service decides what a start does with those: the learner resumes them, the plan
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -40,6 +42,27 @@ class JobBook(Generic[J]):
     def __init__(self, runs_dir: Path) -> None:
         self.runs_dir = runs_dir
         self.jobs: dict[str, J] = {}
+        self._lock_fd: int | None = None
+
+    def claim(self) -> bool:
+        """Whether this service may take over what ``active/`` holds: True unless another live service (of
+        this process or another) uses the same ``runs_dir``, whose running jobs those requests are. Held
+        until :meth:`release`; a process that dies lets go of it with its files."""
+        active = self.runs_dir / "active"
+        active.mkdir(parents=True, exist_ok=True)
+        fd = os.open(active / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return False
+        self._lock_fd = fd
+        return True
+
+    def release(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
     def job(self, job_id: str) -> J:
         job = self.jobs.get(job_id)

@@ -396,7 +396,11 @@ class LearnerService(Service[LearnerConfig]):
         self.queryable(self.keys.endpoint("learner", "status"), self.book.status, request=JobQuery)
         self.queryable(self.keys.endpoint("learner", "cancel"), self.book.cancel, request=JobQuery)
         self.queryable(self.keys.endpoint("learner", "list"), self.book.list)
-        self._resume_jobs()
+        if self.book.claim():
+            self.resources.callback(self.book.release)
+            self._resume_jobs()
+        else:  # what active/ holds is that learner's, running now: resuming it here would run it twice
+            self.log.warning("another learner uses %s: its running jobs are left alone", self.runs_dir)
 
     def summary(self) -> dict[str, Any]:
         running = sum(job.state == "running" for job in self.jobs.values())

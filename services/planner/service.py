@@ -206,7 +206,11 @@ class PlannerService(Service[PlannerConfig]):
         self.queryable(self.keys.endpoint("planner", "status"), self.book.status, request=JobQuery)
         self.queryable(self.keys.endpoint("planner", "cancel"), self.book.cancel, request=JobQuery)
         self.queryable(self.keys.endpoint("planner", "list"), self.book.list)
-        self._fail_interrupted()
+        if self.book.claim():
+            self.resources.callback(self.book.release)
+            self._fail_interrupted()
+        else:  # what active/ holds is that planner's, running now
+            self.log.warning("another planner uses %s: its running jobs are left alone", self.runs_dir)
 
     def summary(self) -> dict[str, Any]:
         running = sum(job.state == "running" for job in list(self.jobs.values()))
