@@ -7,7 +7,8 @@ For each test task (two objects of its start scene, the arm where the start has 
 at ``--points`` positions on the straight line from its start to a position inside the relation (sampled as
 the dataset samples positives), without simulation; each scene is rendered and scored by the goal adapted from
 the task's 5 goal images (the ones ``flo eval arrange`` uses at seed 0). Prints p and the relation's distance
-(0: it holds) at each point.
+(0: it holds) at each point. Then, as a check that the goal does not react to the arm alone, p over
+``--pushes`` random pushes from the start that moved no object (so the relation is what it was).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--points", type=int, default=9, help="positions on each path, start and end included"
     )
+    parser.add_argument("--pushes", type=int, default=40, help="random pushes from each start (arm check)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     ds = Dataset.open(args.data)
@@ -64,6 +66,16 @@ def main(argv: list[str] | None = None) -> int:
                 + "  | distance: "
                 + " ".join(f"{x:.2f}" for x in distances)
             )
+            still = []
+            for _ in range(args.pushes):
+                env.reset(options={"init": init, "goal": task.goal})
+                before = env.state()[:4].copy()  # the two objects' xy
+                frame = env.step(rng.uniform(-1.0, 1.0, 4).astype(np.float32))[0]
+                if np.abs(env.state()[:4] - before).max() < 0.002:
+                    still.append(frame)
+            if still:
+                q = goal_probs(clf.net, adapted, np.stack(still))
+                print(f"    arm only: {len(still)} pushes moved nothing, p {q.min():.3f}-{q.max():.3f}")
     finally:
         env.close()
     return 0
