@@ -237,6 +237,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="single,distractors,sequence",
         help="arrange: which of single, distractors, sequence to run (default all three)",
     )
+    ev.add_argument(
+        "--flo-threshold",
+        choices=["checkpoint", "calibrated"],
+        default="checkpoint",
+        help="arrange: FLO fires at the checkpoint's threshold (default) or, as pixel and AE do, at the median "
+        "score of 10 held-out success images of the task",
+    )
     ev.add_argument("--trials", type=int, help="nav: DQN runs per task and method (default 5)")
     ev.add_argument("--steps", type=int, help="nav: env steps per DQN run (default 50,000)")
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")

@@ -146,6 +146,7 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         out=Path(args.out),
         methods=methods,
         settings=settings,
+        flo_threshold=args.flo_threshold,
         model=args.model,
         tasks=4 if args.quick and args.tasks is None else args.tasks,
         budget=ARRANGE_QUICK_BUDGET if args.quick else None,

@@ -12,7 +12,7 @@ Each test task of the dataset (held-out objects) is run in three settings:
 Each method adapts its goal from 5 of the task's success images (5 per subgoal). ``pixel`` and ``ae`` goals
 get a threshold so that their cascade can fire: the median distance, to the goal, of 10 other success
 images of the task (held out from the 5), which calibrates them as FLO's threshold is calibrated on
-validation tasks. ``oracle`` plans with the true distance (``--model sim`` only).
+validation tasks. ``--flo-threshold calibrated`` gives FLO goals the same rule (the median p of those 10). ``oracle`` plans with the true distance (``--model sim`` only).
 
 Success is the ground truth's (``relation_holds`` on the executed states); a failure is the classifier's
 fault when it fired where the relation did not hold or did not fire where it held, else the planner's (with
@@ -57,6 +57,9 @@ class ArrangeEval:
     budget: dict[str, int] | None = None
     """MPC budget of every job (None: the planner's defaults)."""
     seed: int = 0
+    flo_threshold: str = "checkpoint"
+    """``checkpoint``: FLO goals fire at the threshold chosen on validation tasks (the paper's way);
+    ``calibrated``: at the median p of the task's 10 held-out success images, the rule pixel and AE get."""
     concurrent: int = 2
     timeout_s: float = 3 * 3600.0
 
@@ -128,7 +131,7 @@ def _adapt(
     shots, held_out = zip(*(_goal_images(ds, t, spec.seed) for t in subgoal_tasks), strict=True)
     adapt = keys.endpoint("classifier", "adapt")
     threshold = None
-    if method in ("pixel", "ae"):
+    if method in ("pixel", "ae") or (method == "flo" and spec.flo_threshold == "calibrated"):
         bounds = []
         for examples, others in zip(shots, held_out, strict=True):
             single = request(
@@ -139,7 +142,7 @@ def _adapt(
                 keys.endpoint("classifier", "score"),
                 {"goal_id": single["goal_id"], "images": others},
             )
-            bounds.append(float(np.median(scored["distances"])))
+            bounds.append(float(np.median(scored["probs" if method == "flo" else "distances"])))
             request(session, keys.endpoint("classifier", "forget"), {"goal_id": single["goal_id"]})
         threshold = float(np.mean(bounds))
     images: Any = list(shots) if len(shots) > 1 else shots[0]
@@ -160,9 +163,20 @@ def run_arrange_eval(
         raise ValueError("the oracle plans with the simulator's states: use --model sim")
     all_tests = ds.tasks("test")
     tasks = all_tests[: spec.tasks]
-    state: dict[str, Any] = {"dataset": ds.version, "seed": spec.seed, "model": spec.model, "runs": {}}
+    state: dict[str, Any] = {
+        "dataset": ds.version,
+        "seed": spec.seed,
+        "model": spec.model,
+        "flo_threshold": spec.flo_threshold,
+        "runs": {},
+    }
     if spec.results_path.is_file():
         state = json.loads(spec.results_path.read_text())
+        if state.get("flo_threshold", "checkpoint") != spec.flo_threshold:
+            raise ValueError(
+                f"{spec.results_path} was run with --flo-threshold {state.get('flo_threshold', 'checkpoint')}; "
+                "give that or another --out"
+            )
         say(f"resuming: {len(state['runs'])} runs already in {spec.results_path}")
     runs: dict[str, Any] = state["runs"]
     todo = [
