@@ -152,6 +152,11 @@ def _adapt(
     return str(request(session, adapt, message, timeout=60)["goal_id"])
 
 
+def _parts(runs: dict[str, Any]) -> list[list[str]]:
+    """``task/setting/method`` keys, split."""
+    return [key.split("/") for key in runs]
+
+
 def run_arrange_eval(
     session: zenoh.Session, keys: Keys, spec: ArrangeEval, say: Callable[[str], None] = print
 ) -> dict[str, Any]:
@@ -190,6 +195,7 @@ def run_arrange_eval(
     running: dict[str, tuple[Task, str, str, str | None, dict[str, Any]]] = {}
     started = time.monotonic()
     total = len(tasks) * len(spec.settings) * len(spec.methods)
+    ids = {t.task_id for t in tasks}
     while todo or running:
         while todo and len(running) < spec.concurrent:
             task, setting, method = todo.pop(0)
@@ -265,7 +271,8 @@ def run_arrange_eval(
                 record["error"] = status.get("error")
             runs[name] = record
             _save(spec, state)
-            done = sum(1 for key in runs if key.split("/")[1] in spec.settings)
+            # of this run's tasks, settings and methods (the file may hold other methods' runs too)
+            done = sum(1 for t, s, m in _parts(runs) if s in spec.settings and m in spec.methods and t in ids)
             outcome = (
                 ("success" if record["success"] else f"failed ({record['fault']} fault)")
                 if record["state"] == "done"
@@ -301,9 +308,12 @@ def _forget(session: zenoh.Session, keys: Keys, goal_id: str | None) -> None:
 
 def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) -> dict[str, Any]:
     table: dict[str, Any] = {"model": spec.model, "settings": {}}
+    # every method the results file holds (an earlier run may have had others), in the usual order
+    held = {key.split("/")[2] for key in runs}
+    methods = [m for m in METHODS if m in held or m in spec.methods]
     for setting in spec.settings:
         rows = {}
-        for method in spec.methods:
+        for method in methods:
             records = [runs.get(f"{t.task_id}/{setting}/{method}") for t in tasks]
             done = [r for r in records if r is not None and r["state"] == "done"]
             successes = sum(bool(r["success"]) for r in done)
