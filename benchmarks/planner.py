@@ -27,6 +27,7 @@ import zenoh
 from common.bus import free_tcp_endpoint
 from common.client import AliveWatcher, request
 from flo.launcher import Mesh, ServiceSpec
+from services.classifier.flo import SCORE_BATCH
 from services.classifier.service import ClassifierConfig
 from services.planner.episode import plan_pushes
 from services.planner.mpc import MpcSettings
@@ -115,6 +116,7 @@ def run() -> None:
             plan_pushes(settings, np.random.default_rng(i), rollout, score)  # type: ignore[arg-type]
             if i:
                 model_only.append(time.perf_counter() - started)
+    by_batch = _scoring_by_batch(frames, settings.iterations * settings.population * settings.horizon)
     step, share = float(np.median(seconds)), float(np.median(scoring))
     frames_scored = settings.iterations * settings.population * settings.horizon
     print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
@@ -123,3 +125,41 @@ def run() -> None:
         f"classifier {share:.3f} s ({100 * share / step:.0f} %); model-only CEM in-process "
         f"{np.median(model_only):.3f} s; step / 1 s goal: {step:.2f}x"
     )
+    if by_batch:
+        small, large = by_batch[SCORE_BATCH], by_batch[LARGE_BATCH]
+        print(
+            f"planner: the step's frames scored in-process on one thread (shipped arrangement FLO): "
+            f"{SCORE_BATCH} a pass {small:.3f} s, {LARGE_BATCH} a pass {large:.3f} s ({small / large:.2f}x)"
+        )
+
+
+LARGE_BATCH = 256  # what scoring used before SCORE_BATCH
+
+
+def _scoring_by_batch(frames: np.ndarray, n: int) -> dict[int, float]:
+    """Seconds to score ``n`` frames with the shipped arrangement FLO goal, by images per forward pass
+    (best of 3; the frames' content does not change the arithmetic)."""
+    import services.classifier.flo as flo
+    from services.classifier.service import FLO_FILE
+    from services.classifier.service import PRETRAINED as CLASSIFIERS
+
+    path = CLASSIFIERS / "arrange" / FLO_FILE
+    if not path.is_file():
+        return {}
+    clf = flo.FloClassifier.from_checkpoint(path)
+    adapted = clf.adapt(frames[1:])
+    images = np.ascontiguousarray(np.resize(frames, (n, *frames.shape[1:])))
+    out = {}
+    try:
+        for batch in (SCORE_BATCH, LARGE_BATCH):
+            flo.SCORE_BATCH = batch
+            clf.score(adapted, images[:batch])
+            times = []
+            for _ in range(3):
+                started = time.perf_counter()
+                clf.score(adapted, images)
+                times.append(time.perf_counter() - started)
+            out[batch] = min(times)
+    finally:
+        flo.SCORE_BATCH = SCORE_BATCH
+    return out
