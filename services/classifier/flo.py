@@ -68,8 +68,7 @@ REFINE_MAX_STEPS = 50
 
 SCORE_BATCH = 48
 """Images per forward pass when scoring: larger batches fall out of cache (the first layer's output is
-64x32x32 floats an image at 64 filters); 1,800 arrangement frames on one thread took 1.9 s at 48, 2.5-3.3 s
-at 256."""
+64x32x32 floats an image at 64 filters). ``make bench BENCH=planner`` times 48 against 256."""
 
 
 def goal_probs(net: GoalNet, params: Params, images: np.ndarray | Tensor) -> np.ndarray:
