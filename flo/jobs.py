@@ -11,7 +11,7 @@ import contextlib
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -76,14 +76,21 @@ def domain_mesh(
         yield session, mesh.client_bus.keys
 
 
+def _listed(
+    text: str, allowed: Sequence[str], what: str, shown: Sequence[str] | None = None
+) -> tuple[str, ...]:
+    """A comma-separated option's names, each one of ``allowed`` (the error lists ``shown``, default all)."""
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in allowed]
+    if unknown or not names:
+        raise SystemExit(f"flo: unknown {what} {unknown}; choose from {', '.join(shown or allowed)}")
+    return names
+
+
 def _methods(text: str) -> tuple[str, ...]:
     from services.learner.evaluate import METHODS, QUERIED
 
-    names = tuple(m.strip() for m in text.split(",") if m.strip())
-    unknown = [m for m in names if m not in (*METHODS, QUERIED)]
-    if unknown or not names:
-        raise SystemExit(f"flo: unknown methods {unknown}; choose from {', '.join(METHODS)}")
-    return names
+    return _listed(text, (*METHODS, QUERIED), "methods", shown=METHODS)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -131,16 +138,10 @@ def _eval_nav(args: argparse.Namespace) -> int:
 def _eval_arrange(args: argparse.Namespace) -> int:
     from services.planner.evaluate import METHODS, SETTINGS, ArrangeEval, format_table, run_arrange_eval
 
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    methods = _listed(args.methods, METHODS, "methods")
     if args.methods == "flo,pixel,ae,oracle" and args.model != "sim":
         methods = ("flo", "pixel", "ae")  # the default list: the oracle needs the simulator
-    if not methods or set(methods) - set(METHODS):
-        raise SystemExit(f"flo: unknown methods {sorted(set(methods) - set(METHODS))}; choose from {METHODS}")
-    settings = tuple(x.strip() for x in args.settings.split(",") if x.strip())
-    if not settings or set(settings) - set(SETTINGS):
-        raise SystemExit(
-            f"flo: unknown settings {sorted(set(settings) - set(SETTINGS))}; choose from {SETTINGS}"
-        )
+    settings = _listed(args.settings, SETTINGS, "settings")
     spec = ArrangeEval(
         data=Path(args.data or "data/arrange-big"),
         out=Path(args.out),
