@@ -259,7 +259,9 @@ class PolicyUpdate(Record):
     ReLU between layers, applied to the observation; discrete domains act by argmax, continuous by tanh.
 
     A learner job's update also carries how to act with it: ``epsilon`` (the exploration schedule's value
-    at this version: a random action with that probability), ``options`` (the env's ``reset`` options: the
+    at this version: a random action with that probability), ``explore_mu`` (0: each random action lasts one
+    step; above 1: it is held for a zeta(``explore_mu``)-distributed number of steps, ez-greedy, see
+    :mod:`common.explore`; discrete actions only), ``options`` (the env's ``reset`` options: the
     job's scene, where every episode starts), ``actors`` (the instances it is meant for; empty: every
     actor of the domain) and ``step_limits`` (per instance: it acts until it has taken that many steps under
     this ``source``, then waits for a newer update; absent: no limit). The limits are the learner's flow
@@ -278,10 +280,15 @@ class PolicyUpdate(Record):
     options: dict[str, Any] = field(default_factory=dict)
     actors: list[str] = field(default_factory=list)
     step_limits: dict[str, int] = field(default_factory=dict)
+    explore_mu: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.epsilon <= 1.0:
             raise codec.CodecError(f"{self.type_name}.epsilon must be in [0, 1], got {self.epsilon}")
+        if not (self.explore_mu == 0.0 or 1.0 < self.explore_mu <= 10.0):
+            raise codec.CodecError(
+                f"{self.type_name}.explore_mu must be 0 or in (1, 10], got {self.explore_mu}"
+            )
         if not all(isinstance(v, int) and v >= 0 for v in self.step_limits.values()):
             raise codec.CodecError(f"{self.type_name}.step_limits must map instances to ints >= 0")
 

@@ -1,7 +1,7 @@
 """Navigation DQN in one process (SB3's own ``learn()``), no bus: the reference the bus job is compared with.
 
-For each test task of ``--data``: a DQN run with the job's settings (``DqnSettings``), every episode from the
-task's start pose, rewarded by the true success (the oracle), then the greedy episode that ``flo eval nav``
+For each test task of ``--data``: a DQN run with the job's settings (``DqnSettings``: n-step returns, and the
+actors' ez-greedy exploration in place of SB3's epsilon-greedy), every episode from the task's start pose, rewarded by the true success (the oracle), then the greedy episode that ``flo eval nav``
 judges, and ``--episodes`` episodes at the final exploration rate. Prints one line per task and the totals,
 and writes them as JSON to ``--out``.
 
@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import services.actors.envs  # noqa: F401  (registers the envs)
 from common.dataset import Dataset
+from common.explore import Explorer
 from services.learner.dqn import DqnSettings, sb3_kwargs
 from services.learner.reward import FixedScene
 
@@ -46,20 +47,60 @@ def _episode(env: Any, model: Any, options: dict[str, Any], epsilon: float, rng:
     return visited
 
 
+def _dqn(env: Any, settings: DqnSettings, args: argparse.Namespace) -> Any:
+    """SB3's DQN with the actors' exploration: ez-greedy instead of its own epsilon-greedy."""
+    from stable_baselines3 import DQN
+
+    class ExtendedDQN(DQN):
+        explorer = Explorer(env.action_space.n, np.random.default_rng(args.seed), mu=settings.explore_mu)
+
+        def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
+            epsilon = 1.0 if self.num_timesteps < learning_starts else self.exploration_rate
+            obs = self._last_obs
+            assert obs is not None
+            action = self.explorer.choose(
+                epsilon, lambda: int(self.policy.predict(obs, deterministic=True)[0][0])
+            )
+            return np.array([action]), np.array([action])
+
+    return ExtendedDQN(
+        "MlpPolicy", _ResetHook(env, ExtendedDQN.explorer), **sb3_kwargs(settings, seed=args.seed)
+    )
+
+
+class _ResetHook(gymnasium.Wrapper[Any, Any, Any, Any]):
+    """Drops the explorer's held action when an episode starts, as an actor does."""
+
+    def __init__(self, env: Any, explorer: Explorer) -> None:
+        super().__init__(env)
+        self.explorer = explorer
+
+    def reset(self, **kwargs: Any) -> Any:
+        self.explorer.reset()
+        return self.env.reset(**kwargs)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/nav")
     parser.add_argument("--steps", type=int, default=DqnSettings.steps)
     parser.add_argument("--learning-rate", type=float, default=DqnSettings.learning_rate)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--n-steps", type=int, default=DqnSettings.n_steps, help="n-step returns")
+    parser.add_argument(
+        "--explore-mu",
+        type=float,
+        default=DqnSettings.explore_mu,
+        help="ez-greedy's exponent (0: epsilon-greedy)",
+    )
     parser.add_argument("--tasks", type=int, nargs="*", help="test task indices (default: all)")
     parser.add_argument("--episodes", type=int, default=20, help="episodes at the final exploration rate")
     parser.add_argument("--out", type=Path, default=Path("runs/nav-inprocess.json"))
     args = parser.parse_args()
-    from stable_baselines3 import DQN
-
     torch.set_num_threads(1)
-    settings = DqnSettings(steps=args.steps, learning_rate=args.learning_rate)
+    settings = DqnSettings(
+        steps=args.steps, learning_rate=args.learning_rate, n_steps=args.n_steps, explore_mu=args.explore_mu
+    )
     tasks = Dataset.open(args.data).tasks("test")
     picks = args.tasks if args.tasks else range(len(tasks))
     results: dict[str, Any] = {"settings": vars(args) | {"out": str(args.out)}, "tasks": {}}
@@ -67,7 +108,7 @@ def main() -> None:
         task = tasks[index]
         options = {"init": task.init, "goal": task.goal}
         env = FixedScene(gymnasium.make("flo/Navigate-v0"), options)
-        model = DQN("MlpPolicy", env, **sb3_kwargs(settings, seed=args.seed))
+        model = _dqn(env, settings, args)
         started = time.perf_counter()
         model.learn(settings.steps)
         seconds = time.perf_counter() - started

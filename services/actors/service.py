@@ -10,7 +10,7 @@ Per instance:
 - ``flo/policy``: :class:`~common.records.PolicyUpdate` s meant for this actor (its domain, and its instance
   when the update names actors) replace the acting policy when newer than it (or from a new source: another
   learner job or run); every step reports the version it was acted with (version 0 is uniform random
-  actions) and every chunk the update's source. An update's ``epsilon`` makes acting epsilon-greedy, its
+  actions) and every chunk the update's source. An update's ``epsilon`` makes acting epsilon-greedy (ez-greedy with its ``explore_mu``), its
   ``step_limits`` cap the steps this actor takes under its source (the actor idles, its last steps sent,
   until a newer update raises the limit); a new
   source's ``options`` become the scene every episode starts from (a learner job's task), and the episodes
@@ -36,6 +36,7 @@ import numpy as np
 
 import services.actors.envs  # noqa: F401  (registers the domains with gymnasium)
 from common.domains import METRIC_KEYS, domain
+from common.explore import Explorer
 from common.keys import RELIABLE_BULK
 from common.messages import MAX_EVAL_ROLLOUTS, MAX_EVAL_STEPS, EvaluateReply, EvaluateRequest
 from common.records import ChunkBuilder, PolicyUpdate
@@ -71,6 +72,8 @@ class _Slot:
     needs_reset: bool = True
     seeded: bool = False
     obs: Any = None
+    explorer: Explorer | None = None
+    """The slot's ez-greedy state (discrete actions), reset when an episode starts."""
 
 
 def instance_rng(seed: int, instance: str) -> np.random.Generator:
@@ -88,6 +91,7 @@ class Policy:
         self.version = 0
         self.source = ""
         self.epsilon = 0.0
+        self.explore_mu = 0.0
         self.step_limit: int | None = None  # of steps under this source (None: no limit)
         self.layers: list[tuple[np.ndarray, np.ndarray]] = []
 
@@ -105,10 +109,18 @@ class Policy:
         self.version = update.version
         self.source = update.source
         self.epsilon = update.epsilon
+        self.explore_mu = update.explore_mu
 
-    def act(self, obs: np.ndarray) -> Any:
+    def act(self, obs: np.ndarray, explorer: Explorer | None = None) -> Any:
+        """The action for ``obs``: epsilon-greedy, or ez-greedy through ``explorer`` when the update asks."""
+        if self.layers and explorer is not None and self.explore_mu > 0:
+            explorer.mu = self.explore_mu
+            return np.int64(explorer.choose(self.epsilon, lambda: int(self.greedy(obs))))
         if not self.layers or (self.epsilon > 0 and self.rng.random() < self.epsilon):
             return self.space.sample()
+        return self.greedy(obs)
+
+    def greedy(self, obs: np.ndarray) -> Any:
         x = np.asarray(obs, dtype=np.float32).reshape(-1)
         if np.asarray(obs).dtype == np.uint8:
             x = x / 255.0
@@ -144,6 +156,8 @@ class ActorService(Service[ActorConfig]):
         self.policy = Policy(self.slots[0].env.action_space, self.rng)
         for slot in self.slots:
             slot.env.action_space.seed(int(self.rng.integers(1 << 31)))
+            if isinstance(slot.env.action_space, gymnasium.spaces.Discrete):
+                slot.explorer = Explorer(int(slot.env.action_space.n), self.rng)
         self.seq = 0
         self.scene: dict[str, Any] | None = None  # reset options of every episode (a learner job's task)
         self.source_steps = 0  # steps taken under the policy's source (its update may limit them)
@@ -209,9 +223,11 @@ class ActorService(Service[ActorConfig]):
             slot.seeded = True
             slot.obs = obs
             slot.needs_reset = False
+            if slot.explorer is not None:
+                slot.explorer.reset()
             self._publish(slot, obs, info, self.no_action, False, False)
             return True
-        action = self.policy.act(slot.obs)
+        action = self.policy.act(slot.obs, slot.explorer)
         obs, _reward, terminated, truncated, info = slot.env.step(action)
         slot.step += 1
         slot.obs = obs

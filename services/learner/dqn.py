@@ -25,6 +25,7 @@ import torch
 from stable_baselines3 import DQN
 from stable_baselines3.common.logger import Logger, configure
 
+from common.explore import DEFAULT_MU
 from common.files import atomic_write_bytes
 
 BATCH_SIZE = 32
@@ -47,7 +48,12 @@ class DqnSettings:
     target_update_interval: int = 500
     exploration_fraction: float = 0.3
     final_epsilon: float = 0.05
+    explore_mu: float = DEFAULT_MU
+    """The actors' ez-greedy exponent: an exploratory action is held for a zeta(mu)-distributed number of
+    steps (0: SB3's plain epsilon-greedy, one step each). See :mod:`common.explore`."""
     learning_rate: float = 1e-4
+    n_steps: int = 3
+    """n-step returns (SB3's ``NStepReplayBuffer``); a return never runs past an episode's or a chunk's end."""
     publish_every: int = 250
     """Env steps between two published weight versions (SB3's own actor would use new weights every step)."""
     max_policy_lag: int = 8
@@ -65,20 +71,25 @@ class DqnSettings:
             self.publish_every,
             self.max_policy_lag,
             self.checkpoint_every,
+            self.n_steps,
         )
         if not all(isinstance(v, int) for v in ints):
             raise ValueError(
                 "steps, learning_starts, train_freq, target_update_interval, publish_every, "
-                "max_policy_lag and checkpoint_every are whole numbers"
+                "max_policy_lag, checkpoint_every and n_steps are whole numbers"
             )
         if not (1 <= self.steps <= 1_000_000 and 0 <= self.learning_starts and self.train_freq >= 1):
             raise ValueError("DQN needs 1 to 1,000,000 steps, learning_starts >= 0 and train_freq >= 1")
         if min(self.target_update_interval, self.publish_every, self.checkpoint_every) < 1:
             raise ValueError("target_update_interval, publish_every and checkpoint_every must be >= 1")
+        if not 1 <= self.n_steps <= 30:
+            raise ValueError("n_steps must be in [1, 30]")
         if self.max_policy_lag < 0:
             raise ValueError("max_policy_lag must be >= 0")
         if not (0 < self.exploration_fraction <= 1 and 0 <= self.final_epsilon <= 1):
             raise ValueError("exploration_fraction must be in (0, 1] and final_epsilon in [0, 1]")
+        if not (self.explore_mu == 0 or 1 < self.explore_mu <= 10):
+            raise ValueError("explore_mu must be 0 (plain epsilon-greedy) or in (1, 10]")
         if not 0 < self.learning_rate < 1:
             raise ValueError("learning_rate must be in (0, 1)")
 
@@ -98,6 +109,7 @@ def sb3_kwargs(settings: DqnSettings, seed: int) -> dict[str, Any]:
         "seed": seed,
         "device": "cpu",
         "policy_kwargs": POLICY_KWARGS,
+        "n_steps": settings.n_steps,
     }
 
 
@@ -153,18 +165,26 @@ class QLearner:
         rewards: np.ndarray,
         next_obs: np.ndarray,
         terminated: np.ndarray,
+        cuts: np.ndarray | None = None,
     ) -> None:
-        """Transitions ``obs[i] --actions[i]--> next_obs[i]`` with ``rewards[i]``, in the order they were acted."""
+        """Transitions ``obs[i] --actions[i]--> next_obs[i]`` with ``rewards[i]``, in the order they were acted.
+
+        ``cuts[i]``: transition ``i + 1`` does not follow ``i`` (an episode's or a chunk's end, a gap), so no
+        n-step return runs on past ``i``; by default only the last one. Stored as SB3's timeout flag, which
+        bootstraps from ``next_obs[i]`` like any transition that is not terminal."""
         model, buffer = self.model, self.model.replay_buffer
         assert buffer is not None
+        if cuts is None:
+            cuts = np.arange(len(actions)) == len(actions) - 1
         for i in range(len(actions)):
+            cut = bool(cuts[i]) and not bool(terminated[i])
             buffer.add(
                 obs[i : i + 1],
                 next_obs[i : i + 1],
                 np.asarray(actions[i : i + 1]).reshape(1, -1),
                 np.asarray(rewards[i : i + 1], np.float32),
                 np.asarray(terminated[i : i + 1], np.float32),
-                [{}],
+                [{"TimeLimit.truncated": cut}],
             )
             self.steps += 1
             model.num_timesteps = self.steps

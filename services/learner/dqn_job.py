@@ -68,6 +68,7 @@ class _Batch:
     next_obs: np.ndarray
     terminated: np.ndarray
     ends: np.ndarray  # the episode ended at this step (terminated or truncated)
+    cuts: np.ndarray  # the next row does not follow this one (an end, a dropped step, the chunk's last)
     episodes: np.ndarray
     success: np.ndarray  # the true success of the next state (the oracle reward, and the progress' metric)
     images: np.ndarray  # the next states' frames, which the classifier rewards
@@ -236,6 +237,7 @@ class DqnJob(AdaptsGoal):
             weights=self.learner.weights(),
             source=self.source,
             epsilon=self.learner.epsilon,
+            explore_mu=float(self.settings.explore_mu),
             options={"init": self.init, "goal": self.goal},
             actors=self.actors,
             step_limits=limits,
@@ -313,6 +315,8 @@ class DqnJob(AdaptsGoal):
             return None
         info = chunk.info.get("success")
         success = np.zeros(len(rows), bool) if info is None else np.nan_to_num(info[rows]) > 0.5
+        ends = chunk.terminated[rows] | chunk.truncated[rows]
+        cuts = ends | np.append(np.diff(rows) != 1, True)
         self._scoring_steps += len(rows)
         return _Batch(
             actor=chunk.actor,
@@ -320,7 +324,8 @@ class DqnJob(AdaptsGoal):
             actions=chunk.action[rows].astype(np.int64),
             next_obs=chunk.obs[rows].astype(np.float32),
             terminated=chunk.terminated[rows],
-            ends=chunk.terminated[rows] | chunk.truncated[rows],
+            ends=ends,
+            cuts=cuts,
             episodes=chunk.episode[rows],
             success=success,
             images=np.ascontiguousarray(chunk.image[rows]),
@@ -347,7 +352,7 @@ class DqnJob(AdaptsGoal):
         self._scoring_steps -= len(batch.actions)
         if self.state != "running" or self.phase == "evaluating":
             return
-        self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated)
+        self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated, batch.cuts)
         for episode, reward, success, end in zip(
             batch.episodes.tolist(),
             rewards.tolist(),

@@ -249,3 +249,34 @@ def test_killed_actor_is_noticed_and_a_replacement_joins(router, session: zenoh.
             replacement.terminate()
             replacement.wait(10)
         watcher.close()
+
+
+def test_an_update_with_explore_mu_holds_its_exploratory_actions(nav_actor) -> None:
+    bus, s = nav_actor
+    sub = s.declare_subscriber(bus.keys.rollouts("a1"), zenoh.handlers.FifoChannel(64))
+    weights = [np.zeros((4, 4), np.float32), np.zeros(4, np.float32)]
+    pub = s.declare_publisher(
+        bus.keys.policy(), congestion_control=RELIABLE.congestion, priority=RELIABLE.priority
+    )
+    pub.put(
+        PolicyUpdate(
+            version=4, domain="nav", kind="mlp", weights=weights, epsilon=1.0, explore_mu=2.0
+        ).encode()
+    )
+    deadline = time.monotonic() + 30
+    acted: list[RolloutStep] = []
+    while time.monotonic() < deadline and len(acted) < 600:
+        acted += [st for st in receive(sub, 1, timeout=1) if st.policy_version == 4 and st.step > 0]
+    sub.undeclare()
+    pub.undeclare()
+    runs, count = [], 1
+    for a, b in itertools.pairwise(acted):
+        if a.episode == b.episode and int(a.action) == int(b.action):
+            count += 1
+        else:
+            runs.append(count)
+            count = 1
+    # Single uniform steps over 4 actions give a mean run of 4/3; held ones run longer.
+    assert len(acted) >= 600 and np.mean(runs) > 1.8
+    with pytest.raises(Exception, match="explore_mu"):
+        PolicyUpdate(version=5, domain="nav", kind="mlp", explore_mu=0.5)
