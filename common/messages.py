@@ -310,6 +310,7 @@ BUDGET_KEYS = {
         "final_epsilon",
         "explore_mu",
         "learning_rate",
+        "gamma",
         "n_steps",
         "publish_every",
         "max_policy_lag",

@@ -86,6 +86,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=DqnSettings.steps)
     parser.add_argument("--learning-rate", type=float, default=DqnSettings.learning_rate)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--gamma", type=float, default=DqnSettings.gamma)
     parser.add_argument("--n-steps", type=int, default=DqnSettings.n_steps, help="n-step returns")
     parser.add_argument(
         "--explore-mu",
@@ -99,7 +100,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     settings = DqnSettings(
-        steps=args.steps, learning_rate=args.learning_rate, n_steps=args.n_steps, explore_mu=args.explore_mu
+        steps=args.steps,
+        learning_rate=args.learning_rate,
+        n_steps=args.n_steps,
+        explore_mu=args.explore_mu,
+        gamma=args.gamma,
     )
     tasks = Dataset.open(args.data).tasks("test")
     picks = args.tasks if args.tasks else range(len(tasks))

@@ -29,7 +29,6 @@ from common.explore import DEFAULT_MU
 from common.files import atomic_write_bytes
 
 BATCH_SIZE = 32
-GAMMA = 0.99
 POLICY_KWARGS = {"optimizer_kwargs": {"fused": True}}
 """SB3's default Q-network (64-64 MLP) and Adam, fused: the same update in fewer kernel calls, which is
 most of a gradient step's cost on a network this small (3.1 -> 2.3 ms a step on our 2-core machines)."""
@@ -52,6 +51,7 @@ class DqnSettings:
     """The actors' ez-greedy exponent: an exploratory action is held for a zeta(mu)-distributed number of
     steps (0: SB3's plain epsilon-greedy, one step each). See :mod:`common.explore`."""
     learning_rate: float = 1e-4
+    gamma: float = 0.99
     n_steps: int = 3
     """n-step returns (SB3's ``NStepReplayBuffer``); a return never runs past an episode's or a chunk's end."""
     publish_every: int = 250
@@ -90,6 +90,8 @@ class DqnSettings:
             raise ValueError("exploration_fraction must be in (0, 1] and final_epsilon in [0, 1]")
         if not (self.explore_mu == 0 or 1 < self.explore_mu <= 10):
             raise ValueError("explore_mu must be 0 (plain epsilon-greedy) or in (1, 10]")
+        if not 0 < self.gamma < 1:
+            raise ValueError("gamma must be in (0, 1)")
         if not 0 < self.learning_rate < 1:
             raise ValueError("learning_rate must be in (0, 1)")
 
@@ -101,7 +103,7 @@ def sb3_kwargs(settings: DqnSettings, seed: int) -> dict[str, Any]:
         "buffer_size": settings.steps,
         "learning_starts": settings.learning_starts,
         "batch_size": BATCH_SIZE,
-        "gamma": GAMMA,
+        "gamma": settings.gamma,
         "train_freq": settings.train_freq,
         "target_update_interval": settings.target_update_interval,
         "exploration_fraction": settings.exploration_fraction,

@@ -123,7 +123,8 @@ def test_a_sigkilled_learner_resumes_its_dqn_job_with_counters_intact(router, tm
             bus = m.client_bus
             watcher = AliveWatcher(s, bus.keys)
             assert watcher.wait_for(["actors", "learner"], timeout=60)
-            job_id = request(s, bus.keys.endpoint("learner", "jobs"), _job(budget))["job_id"]
+            # A learner process just started, on a loaded machine, may take longer than the default to answer.
+            job_id = request(s, bus.keys.endpoint("learner", "jobs"), _job(budget), timeout=60)["job_id"]
             deadline = time.monotonic() + 60
             while (before := _status(s, bus, job_id)["progress"])["env_steps"] < 900:
                 assert time.monotonic() < deadline, before

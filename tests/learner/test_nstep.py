@@ -6,12 +6,13 @@ import gymnasium
 import numpy as np
 import pytest
 
-from services.learner.dqn import GAMMA, DqnSettings, QLearner
+from services.learner.dqn import DqnSettings, QLearner
 
 
 def test_an_n_step_return_stops_at_a_cut_and_bootstraps_there() -> None:
     spaces = gymnasium.spaces.Box(-1, 1, (4,), np.float32), gymnasium.spaces.Discrete(4)
-    learner = QLearner(DqnSettings(steps=100, n_steps=3), *spaces)
+    settings = DqnSettings(steps=100, n_steps=3)
+    learner = QLearner(settings, *spaces)
     obs = np.arange(6 * 4, dtype=np.float32).reshape(6, 4) / 100
     rewards = np.array([0, 0, 0, 1, 0, 0], np.float32)
     cuts = np.array([0, 0, 1, 0, 0, 1], bool)  # transitions 0-2 and 3-5 come from two chunks
@@ -22,5 +23,5 @@ def test_an_n_step_return_stops_at_a_cut_and_bootstraps_there() -> None:
     # 0 and 1 stop at the cut (2) and never see transition 3's reward; 3 starts there.
     assert samples.rewards[:, 0].tolist() == pytest.approx([0, 0, 0, 1])
     np.testing.assert_allclose(samples.next_observations[0], obs[2] + 1)  # bootstraps from the cut's next obs
-    np.testing.assert_allclose(samples.discounts[:, 0], [GAMMA**3, GAMMA**2, GAMMA, GAMMA**3], rtol=1e-6)
+    np.testing.assert_allclose(samples.discounts[:, 0], settings.gamma ** np.array([3, 2, 1, 3]), rtol=1e-6)
     assert samples.dones[:, 0].tolist() == [0, 0, 0, 0]  # a cut is not an episode's end

@@ -1,0 +1,93 @@
+"""Where a navigation goal's reward fires in its room: FLO adapted from the 5 goal images that
+``flo eval nav`` gives the task, scored on poses drawn over the whole room.
+
+Per test task: the share of success poses (target in the lower third of the view) the goal rewards
+(recall), the share of other poses it rewards (false-positive rate), and the precision over all the poses
+drawn, which is what a DQN run meets: a reward that fires in many places a policy can reach teaches it to go
+there instead of to the target.
+
+    python scripts/nav_reward_map.py --data data/nav --poses 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common.dataset import Dataset
+from services.actors.envs.navigate import AGENT_RADIUS, HALF_ROOM, Layout, NavigateEnv, pose_free
+from services.classifier.baselines import FloMetric
+from services.classifier.cascade import goal_rewards
+from services.classifier.flo import FloClassifier
+from services.classifier.service import checkpoint_path
+from services.learner.evaluate import _goal_images
+
+
+def _poses(
+    env: NavigateEnv, layout: Layout, n: int, rng: np.random.Generator
+) -> list[tuple[float, float, float]]:
+    """``n`` free poses over the room, then as many success poses again (facing the target from 40-90)."""
+    lim = HALF_ROOM - AGENT_RADIUS
+    tx, ty = layout.xy[0]
+    room: list[tuple[float, float, float]] = []
+    near: list[tuple[float, float, float]] = []
+    while len(room) < n:
+        x, y = rng.uniform(-lim, lim, 2)
+        if pose_free(layout, x, y):
+            room.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
+    while len(near) < n // 4:
+        d, bearing = rng.uniform(40, 90), rng.uniform(-math.pi, math.pi)
+        x, y = tx + d * math.cos(bearing), ty + d * math.sin(bearing)
+        yaw = math.atan2(ty - y, tx - x) + rng.uniform(-0.4, 0.4)
+        if pose_free(layout, x, y):
+            near.append((float(x), float(y), float(yaw)))
+    return room + near
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="data/nav")
+    parser.add_argument("--poses", type=int, default=2000, help="poses drawn over the room per task")
+    parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
+    args = parser.parse_args()
+    ds = Dataset.open(args.data)
+    path = checkpoint_path("runs/classifier", "nav", "flo")  # what the classifier service would use
+    if path is None:
+        raise SystemExit("no navigation FLO checkpoint")
+    classifier = FloClassifier.from_checkpoint(path)
+    metric = FloMetric(classifier)
+    env = NavigateEnv()
+    rng = np.random.default_rng(args.seed)
+    print(f"{path}; {args.poses} room poses + {args.poses // 4} success poses per task")
+    print("task  recall  false-pos rate  precision (room poses)")
+    for index, task in enumerate(ds.tasks("test")):
+        env.reset(options={"init": task.init, "goal": task.goal})
+        layout = env.layout
+        poses = _poses(env, layout, args.poses, rng)
+        frames = np.stack([env.set_pose(*p).copy() for p in poses])
+        success = np.array([_success(env, p) for p in poses])
+        goal = metric.adapt(_goal_images(ds, task, args.seed))
+        scores = metric.score(goal, frames)
+        fired = goal_rewards(scores, classifier.threshold) > 0
+        room = np.arange(len(poses)) < args.poses
+        recall = fired[success].mean() if success.any() else float("nan")
+        fpr = fired[~success].mean()
+        hits = fired & room
+        precision = (hits & success).sum() / max(hits.sum(), 1)
+        print(f"{index:4d}  {recall:6.2f}  {fpr:14.3f}  {precision:9.2f}  ({hits.sum()} fired)", flush=True)
+    env.close()
+
+
+def _success(env: NavigateEnv, pose: tuple[float, float, float]) -> bool:
+    env.pose = pose
+    return env.success()
+
+
+if __name__ == "__main__":
+    main()
