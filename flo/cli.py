@@ -8,10 +8,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import json
 import logging
 import os
 import sys
 import threading
+from typing import Any
 
 import zenoh
 
@@ -246,6 +248,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--trials", type=int, help="nav: DQN runs per task and method (default 5)")
     ev.add_argument("--steps", type=int, help="nav: env steps per DQN run (default 50,000)")
+    ev.add_argument(
+        "--budget",
+        type=_json_object,
+        help="nav: other DQN settings for every job, as JSON, e.g. '{\"gamma\": 0.95}' (keys as a job's budget)",
+    )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
     add_bus_args(ev)
@@ -329,3 +336,13 @@ if __name__ == "__main__":
 
 
 __all__ = ["main"]
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from exc
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError("expected a JSON object")
+    return value

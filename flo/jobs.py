@@ -125,7 +125,7 @@ def _eval_nav(args: argparse.Namespace) -> int:
         methods=_methods(args.methods),
         tasks=args.tasks,
         trials=args.trials or (1 if args.quick else 5),
-        budget={"steps": steps} if steps else None,
+        budget=({"steps": steps} if steps else {}) | (args.budget or {}) or None,
         seed=args.seed,
     )
     with domain_mesh(args, "nav") as (session, keys):

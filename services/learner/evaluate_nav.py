@@ -4,7 +4,8 @@ For each test task, method and trial, the goal is adapted from 5 of the task's p
 ``ae``; the ``oracle`` takes the true success as a sparse reward, a row the paper did not have), and a DQN job
 learns from scratch with its own seed (the trial's), every episode starting from the task's stored start
 pose. A trial succeeds when the learned greedy policy, played once from that start, visits a state with the
-target in the lower third of the view. Trials are kept in ``<out>/nav-seed<S>.json`` as they finish, so a
+target in the lower third of the view; a failed trial whose greedy episode its own learned reward fired on
+counts as *fooled* (the policy went where the goal fires and the target is not). Trials are kept in ``<out>/nav-seed<S>.json`` as they finish, so a
 rerun skips what is done; the Markdown table, a PNG (goal images, start, each method's first successful or
 last greedy frame) and an MP4 per method (the greedy episodes of trial 0) go beside it.
 """
@@ -101,6 +102,13 @@ def _adapt(
     return {"method": method, "goal_id": goal["goal_id"]}, float(score["rewards"][0] > 0)
 
 
+def _fires(session: zenoh.Session, keys: Keys, goal_id: str, frames: Any) -> bool:
+    """Whether the goal rewards any frame of an episode (uint8 [T, 64, 64, 3])."""
+    images = np.ascontiguousarray(np.asarray(frames, np.uint8))
+    reply = request(session, keys.endpoint("classifier", "score"), {"goal_id": goal_id, "images": images})
+    return bool(np.any(np.asarray(reply["rewards"]) > 0))
+
+
 def run_nav_eval(
     session: zenoh.Session, keys: Keys, spec: NavEval, say: Callable[[str], None] = print
 ) -> dict[str, Any]:
@@ -112,6 +120,11 @@ def run_nav_eval(
     state: dict[str, Any] = {"dataset": ds.version, "seed": spec.seed, "budget": spec.budget, "runs": {}}
     if spec.results_path.is_file():
         state = json.loads(spec.results_path.read_text())
+        if state.get("budget") != spec.budget:
+            raise ValueError(
+                f"{spec.results_path} was run with budget {state.get('budget')}, not {spec.budget}: "
+                "use another --out"
+            )
         say(f"resuming: {len(state['runs'])} trials already in {spec.results_path}")
     runs: dict[str, Any] = state["runs"]
     todo = [
@@ -178,6 +191,9 @@ def run_nav_eval(
                     for k in ("success", "first_success_step", "min_target_distance", "training_success_rate")
                 }
                 record |= {"seconds": result["seconds"], "env_steps": result["env_steps"]}
+                reward = rewards[task.task_id, method][0]
+                if "goal_id" in reward:  # where the learned reward fired on the greedy episode
+                    record["greedy_fires"] = _fires(session, keys, reward["goal_id"], result["frames"])
                 if trial == 0:
                     finals.setdefault(task.task_id, {})[method] = np.asarray(result["final_image"])
                     episodes.setdefault(method, []).append(np.asarray(result["frames"]))
@@ -220,6 +236,11 @@ def summarise(
                 for t in tasks
             ),
             "start_fires": float(np.mean(fires)) if fires else None,
+            "fooled": (
+                float(np.mean([r["greedy_fires"] and not r["success"] for r in judged]))
+                if (judged := [r for r in done if "greedy_fires" in r])
+                else None
+            ),
             "steps_per_s": float(np.median([r["steps_per_s"] for r in done])) if done else None,
             "dropped_stale": sum(r["dropped_stale"] for r in done),
             "gaps": sum(r["gaps"] for r in done),
@@ -235,14 +256,17 @@ def format_table(table: dict[str, Any]) -> str:
     lines = [
         f"{table['tasks']} test tasks; success: the greedy policy visits the target in the lower third of the view",
         "",
-        "| method | success rate | tasks solved (any trial) | start fires | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "fooled: the greedy episode failed, yet its own reward fired on it (it went where the goal fires and the "
+        "target is not)",
+        "",
+        "| method | success rate | tasks solved (any trial) | start fires | fooled | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, r in table["methods"].items():
         rate = "—" if r["steps_per_s"] is None else f"{r['steps_per_s']:.0f}"
         lines.append(
             f"| {method} | {pct(r['success_rate'])} | {r['tasks_solved']}/{table['tasks']} | "
-            f"{pct(r['start_fires'])} | {r['done']}/{r['trials']} | {rate} | {r['dropped_stale']} | {r['gaps']} | "
+            f"{pct(r['start_fires'])} | {pct(r.get('fooled'))} | {r['done']}/{r['trials']} | {rate} | {r['dropped_stale']} | {r['gaps']} | "
             f"{pct(r['paper'])} |"
         )
     return "\n".join(lines) + "\n"
