@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.dataset import Dataset
-from services.actors.envs.navigate import AGENT_RADIUS, HALF_ROOM, Layout, NavigateEnv, pose_free
+from services.actors.envs.navigate import Layout, NavigateEnv, pose_free, random_free_pose
 from services.classifier.baselines import FloMetric
 from services.classifier.cascade import goal_rewards
 from services.classifier.flo import FloClassifier
@@ -32,15 +32,10 @@ from services.learner.evaluate import _goal_images
 def _poses(
     env: NavigateEnv, layout: Layout, n: int, rng: np.random.Generator
 ) -> list[tuple[float, float, float]]:
-    """``n`` free poses over the room, then as many success poses again (facing the target from 40-90)."""
-    lim = HALF_ROOM - AGENT_RADIUS
+    """``n`` free poses over the room, then n // 4 success poses (facing the target from 40-90 units)."""
     tx, ty = layout.xy[0]
-    room: list[tuple[float, float, float]] = []
+    room = [random_free_pose(layout, rng) for _ in range(n)]
     near: list[tuple[float, float, float]] = []
-    while len(room) < n:
-        x, y = rng.uniform(-lim, lim, 2)
-        if pose_free(layout, x, y):
-            room.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
     while len(near) < n // 4:
         d, bearing = rng.uniform(40, 90), rng.uniform(-math.pi, math.pi)
         x, y = tx + d * math.cos(bearing), ty + d * math.sin(bearing)

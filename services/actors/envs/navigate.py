@@ -167,6 +167,15 @@ def pose_free(layout: Layout, x: float, y: float) -> bool:
     return bool(gaps.min() >= AGENT_RADIUS + OBJECT_RADIUS)
 
 
+def random_free_pose(layout: Layout, rng: np.random.Generator) -> tuple[float, float, float]:
+    """A pose drawn uniformly over the room's free floor, any heading (walls and objects close up included)."""
+    lim = HALF_ROOM - AGENT_RADIUS
+    while True:
+        x, y = rng.uniform(-lim, lim, 2)
+        if pose_free(layout, x, y):
+            return float(x), float(y), float(rng.uniform(-math.pi, math.pi))
+
+
 def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
