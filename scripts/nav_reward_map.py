@@ -48,11 +48,12 @@ def _poses(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/nav")
+    parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--poses", type=int, default=2000, help="poses drawn over the room per task")
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
     args = parser.parse_args()
     ds = Dataset.open(args.data)
-    path = checkpoint_path("runs/classifier", "nav", "flo")  # what the classifier service would use
+    path = Path(args.checkpoint) if args.checkpoint else checkpoint_path("runs/classifier", "nav", "flo")
     if path is None:
         raise SystemExit("no navigation FLO checkpoint")
     classifier = FloClassifier.from_checkpoint(path)
