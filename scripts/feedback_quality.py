@@ -19,8 +19,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.dataset import Dataset
-from services.classifier.flo import FloClassifier
-from services.classifier.service import checkpoint_path
+from services.classifier.service import load_flo
 
 
 def main() -> None:
@@ -30,10 +29,7 @@ def main() -> None:
     parser.add_argument("--tasks", type=int, default=15)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    path = args.checkpoint or checkpoint_path("runs/classifier", "rope", "flo")
-    if path is None:
-        raise SystemExit("no rope FLO checkpoint")
-    clf = FloClassifier.from_checkpoint(path)
+    path, clf = load_flo("rope", args.checkpoint)
     ds = Dataset.open(args.data)
     steps, settled, change = [], 0, []
     for task in ds.tasks("test")[: args.tasks]:

@@ -24,8 +24,7 @@ from common.dataset import Dataset
 from services.actors.envs.navigate import Layout, NavigateEnv, pose_free, random_free_pose
 from services.classifier.baselines import FloMetric
 from services.classifier.cascade import goal_rewards
-from services.classifier.flo import FloClassifier
-from services.classifier.service import checkpoint_path
+from services.classifier.service import load_flo
 from services.learner.evaluate import _goal_images
 
 
@@ -53,10 +52,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
     args = parser.parse_args()
     ds = Dataset.open(args.data)
-    path = Path(args.checkpoint) if args.checkpoint else checkpoint_path("runs/classifier", "nav", "flo")
-    if path is None:
-        raise SystemExit("no navigation FLO checkpoint")
-    classifier = FloClassifier.from_checkpoint(path)
+    path, classifier = load_flo("nav", args.checkpoint)
     metric = FloMetric(classifier)
     env = NavigateEnv()
     rng = np.random.default_rng(args.seed)

@@ -30,7 +30,7 @@ import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -56,6 +56,9 @@ from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE, RequestEr
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
 from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, scoring_subgoal
 
+if TYPE_CHECKING:
+    from services.classifier.flo import FloClassifier
+
 GOAL_ID = re.compile(r"[0-9a-f]{1,64}")
 """What a goal id looks like (a content hash, or a random id of older goals): only such ids are looked up
 on the bus, and they are safe as key chunks and file names."""
@@ -79,6 +82,19 @@ def checkpoint_path(
         if (base / domain / name).is_file():
             return base / domain / name
     return None
+
+
+def load_flo(
+    domain: str, path: str | Path | None = None, checkpoint_dir: str | Path = "runs/classifier"
+) -> tuple[Path, FloClassifier]:
+    """The FLO checkpoint ``path`` (default: the one the service would use for ``domain``) and the
+    :class:`FloClassifier` loaded from it, for scripts that score as the service does."""
+    from services.classifier.flo import FloClassifier
+
+    found = Path(path) if path else checkpoint_path(checkpoint_dir, domain, "flo")
+    if found is None:
+        raise SystemExit(f"no {domain} FLO checkpoint under {checkpoint_dir} and none shipped")
+    return found, FloClassifier.from_checkpoint(found)
 
 
 @dataclass
