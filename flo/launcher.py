@@ -3,7 +3,8 @@
 Tests use :class:`Mesh` to start services in-process; ``flo up`` uses it for real runs. Processes are started
 with ``spawn`` and open their sessions only after they start (Zenoh runs on tokio, which does not survive
 ``fork``). Each child asks the kernel to send it SIGTERM when its parent dies, so a killed launcher leaves no
-orphans.
+orphans; a watchdog thread and, for a child that cannot run Python any more, a reaper process
+(:mod:`flo.reaper`) make sure of it.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import logging
 import multiprocessing
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -30,6 +33,7 @@ log = logging.getLogger(__name__)
 
 SERVICE_CLASSES = {name: f"services.{name}.service" for name in SERVICES}
 STOP_TIMEOUT_S = 5.0
+ORPHAN_POLL_S = 0.5
 BACKOFF_S = 1.0  # the first restart's delay; it doubles with each quick exit in a row
 BACKOFF_MAX_S = 30.0
 STABLE_S = 60.0  # a process that ran this long before it exited starts again after BACKOFF_S
@@ -239,6 +243,7 @@ def _process_main(
     supervisor: dict[str, Any] | None = None,
 ) -> None:
     _die_with_parent(parent_pid)
+    reaper = _start_reaper(parent_pid)
     if supervisor:  # the service's info reports them (`flo status`)
         os.environ["FLO_RESTARTS"] = str(supervisor["restarts"])
         if supervisor["last_exit"]:
@@ -252,6 +257,8 @@ def _process_main(
     cls = service_class(name)
     typed = cls.Config(**config) if config is not None else cls.Config()
     run_service(cls, BusConfig.from_dict(bus), typed, stop, instance)
+    reaper.kill()
+    reaper.wait()
 
 
 def _as_dict(config: Any) -> dict[str, Any] | None:
@@ -275,12 +282,24 @@ def _die_with_parent(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def _start_reaper(parent_pid: int) -> subprocess.Popen[bytes]:
+    """The last resort, for a service that cannot stop itself once its launcher is gone: see flo.reaper.
+
+    Started from the main thread: the reaper dies with the thread that started it (PR_SET_PDEATHSIG)."""
+    grace_s = STOP_TIMEOUT_S + 2 * ORPHAN_POLL_S  # after the service's own watchdog would have exited
+    reaper = os.path.join(os.path.dirname(__file__), "reaper.py")
+    return subprocess.Popen(
+        [sys.executable, "-I", "-S", reaper, str(os.getpid()), str(parent_pid), str(grace_s)],
+        stdin=subprocess.DEVNULL,
+    )
+
+
 def _exit_when_orphaned(parent_pid: int, stop: threading.Event) -> None:
     """Stop when the launcher is gone; if the graceful stop hangs, exit anyway: nobody is left to kill us.
 
     Keeps watching during a normal stop too: a stop that hangs while the launcher is killed must still end."""
     while os.getppid() == parent_pid:
-        time.sleep(0.5)
+        time.sleep(ORPHAN_POLL_S)
     stop.set()
     time.sleep(STOP_TIMEOUT_S)
     log.error(

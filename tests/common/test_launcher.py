@@ -172,6 +172,41 @@ def test_orphaned_child_exits_even_if_its_service_never_stops() -> None:
     assert not survivors([int(out.stdout)], timeout=20)
 
 
+def test_orphaned_child_dies_even_while_native_code_holds_the_gil() -> None:
+    # The grandchild ignores SIGTERM and blocks in a C call that keeps the GIL (PyDLL does not release it),
+    # so its own watchdog thread never runs: only the reaper, a separate process, can end it.
+    grandchild = (
+        "import ctypes, os, signal, threading\n"
+        "from flo.launcher import _exit_when_orphaned, _start_reaper\n"
+        "reaper = _start_reaper(os.getppid())\n"
+        "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+        "threading.Thread(target=_exit_when_orphaned, args=(os.getppid(), threading.Event()), daemon=True).start()\n"
+        "print(reaper.pid, flush=True)\n"
+        "ctypes.PyDLL('libc.so.6').pause()\n"
+    )
+    parent = (
+        "import subprocess, sys\n"
+        f"p = subprocess.Popen([sys.executable, '-c', {grandchild!r}], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)\n"
+        "reaper = p.stdout.readline().strip()\n"
+        "print(p.pid, reaper)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", parent], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    service, reaper = (int(pid) for pid in out.stdout.split())
+    assert not survivors([service, reaper], timeout=20)
+
+
+def test_a_reaper_dies_with_its_service() -> None:
+    service = (
+        "import os\n"
+        "from flo.launcher import _start_reaper\n"
+        "print(_start_reaper(os.getppid()).pid, flush=True)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", service], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert not survivors([int(out.stdout)], timeout=10)
+
+
 def test_a_supervised_mesh_restarts_a_killed_service_under_its_name() -> None:
     endpoint = free_tcp_endpoint()
     with Mesh(specs_for(["planner"]), listen=(endpoint,), procs=True, restart=True) as mesh:
