@@ -31,6 +31,7 @@ from common.entry import configure_logging, install_signal_handlers
 from common.keys import SERVICES, Keys
 from flo import jobs
 from flo.launcher import Mesh, specs_for
+from services.learner.results import DEFAULT_CHECKPOINTS
 
 log = logging.getLogger("flo")
 
@@ -255,6 +256,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
+    ev.add_argument(
+        "--checkpoints",
+        default=DEFAULT_CHECKPOINTS,
+        help="the classifier's checkpoint directory, holding <domain>/flo.safetensors (default: %(default)s; "
+        "a domain it lacks falls back to the shipped checkpoint, as in the service)",
+    )
     add_bus_args(ev)
     ev.set_defaults(func=jobs.cmd_eval)
 

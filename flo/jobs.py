@@ -21,6 +21,7 @@ from common.bus import bus_config_from, free_tcp_endpoint, open_session
 from common.client import AliveWatcher
 from common.keys import Keys
 from flo.launcher import Mesh, ServiceSpec
+from services.learner.results import DEFAULT_CHECKPOINTS
 
 DEMO_COUNTS = {
     "train_tasks": 1,
@@ -76,6 +77,18 @@ def domain_mesh(
         yield session, mesh.client_bus.keys
 
 
+def _eval_classifier(args: argparse.Namespace) -> Any:
+    """The classifier config of `flo eval --checkpoints DIR` (None for the default: the service's own, which
+    also lets the evaluation run on a mesh at --connect)."""
+    from services.classifier.service import ClassifierConfig
+
+    if args.checkpoints == DEFAULT_CHECKPOINTS:
+        return None
+    if not Path(args.checkpoints).is_dir():
+        raise SystemExit(f"flo: --checkpoints {args.checkpoints}: no such directory")
+    return ClassifierConfig(checkpoint_dir=args.checkpoints)
+
+
 def _listed(
     text: str, allowed: Sequence[str], what: str, shown: Sequence[str] | None = None
 ) -> tuple[str, ...]:
@@ -107,8 +120,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         tasks=5 if args.quick and args.tasks is None else args.tasks,
         budget=DEMO_BUDGET if args.quick else None,
         seed=args.seed,
+        checkpoints=args.checkpoints,
     )
-    with domain_mesh(args, "rope") as (session, keys):
+    with domain_mesh(args, "rope", classifier=_eval_classifier(args)) as (session, keys):
         table = run_rope_eval(session, keys, spec)
     print(format_table(table))
     print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")
@@ -127,8 +141,9 @@ def _eval_nav(args: argparse.Namespace) -> int:
         trials=args.trials or (1 if args.quick else 5),
         budget=({"steps": steps} if steps else {}) | (args.budget or {}) or None,
         seed=args.seed,
+        checkpoints=args.checkpoints,
     )
-    with domain_mesh(args, "nav") as (session, keys):
+    with domain_mesh(args, "nav", classifier=_eval_classifier(args)) as (session, keys):
         table = run_nav_eval(session, keys, spec)
     print(format_table(table))
     print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")
@@ -152,8 +167,9 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         tasks=4 if args.quick and args.tasks is None else args.tasks,
         budget=ARRANGE_QUICK_BUDGET if args.quick else None,
         seed=args.seed,
+        checkpoints=args.checkpoints,
     )
-    with domain_mesh(args, "arrange") as (session, keys):
+    with domain_mesh(args, "arrange", classifier=_eval_classifier(args)) as (session, keys):
         table = run_arrange_eval(session, keys, spec)
     print(format_table(table))
     print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")

@@ -315,7 +315,12 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
         )
         if spec.eval_tasks and "eval" not in row:
             eval_spec = RopeEval(
-                data=spec.data, out=rdir / "eval", methods=("flo",), tasks=spec.eval_tasks, seed=spec.seed
+                data=spec.data,
+                out=rdir / "eval",
+                methods=("flo",),
+                tasks=spec.eval_tasks,
+                seed=spec.seed,
+                checkpoints=str(checkpoint.parent.parent),
             )
             with _classifier_mesh(args, checkpoint) as (session, keys):
                 result_table = run_rope_eval(session, keys, eval_spec, say=say)

@@ -29,6 +29,7 @@ from common.dataset import Dataset, Task
 from common.domains.rope import NEGATIVE_MARGIN, rope_distance
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
+from services.learner.results import DEFAULT_CHECKPOINTS, open_results
 from services.learner.video import write_mp4
 
 METHODS = ("flo", "pixel", "ae", "oracle")
@@ -66,6 +67,8 @@ class RopeEval:
     queries: int = 5
     """flo-queried: candidates labelled per round."""
     query_rounds: int = 2
+    checkpoints: str = DEFAULT_CHECKPOINTS
+    """The classifier service's checkpoint directory (recorded; a resumed run must use the same)."""
 
     @property
     def results_path(self) -> Path:
@@ -97,10 +100,13 @@ def run_rope_eval(
     if ds.domain != "rope":
         raise ValueError(f"{spec.data} is a {ds.domain} dataset, not rope")
     tasks = ds.tasks("test")[: spec.tasks]
-    state: dict[str, Any] = {"dataset": ds.version, "seed": spec.seed, "budget": spec.budget, "runs": {}}
-    if spec.results_path.is_file():
-        state = json.loads(spec.results_path.read_text())
-        say(f"resuming: {len(state['runs'])} runs already in {spec.results_path}")
+    settings = {
+        "dataset": ds.version,
+        "seed": spec.seed,
+        "budget": spec.budget,
+        "checkpoints": spec.checkpoints,
+    }
+    state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]
     todo: list[tuple[Task, str]] = [
         (t, m) for t in tasks for m in spec.methods if f"{t.task_id}/{m}" not in runs

@@ -28,6 +28,7 @@ from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
 from common.runtime import UNAVAILABLE
 from services.learner.evaluate import K_SHOT, _goal_images
+from services.learner.results import DEFAULT_CHECKPOINTS, open_results
 from services.learner.video import write_mp4
 
 METHODS = ("flo", "pixel", "ae", "oracle")
@@ -51,6 +52,8 @@ class NavEval:
     concurrent: int = 2
     """Jobs in flight at once (the learner shares the navigation actors among them)."""
     timeout_s: float = 6 * 3600.0
+    checkpoints: str = DEFAULT_CHECKPOINTS
+    """The classifier service's checkpoint directory (recorded; a resumed run must use the same)."""
 
     @property
     def results_path(self) -> Path:
@@ -117,15 +120,13 @@ def run_nav_eval(
     if ds.domain != "nav":
         raise ValueError(f"{spec.data} is a {ds.domain} dataset, not nav")
     tasks = ds.tasks("test")[: spec.tasks]
-    state: dict[str, Any] = {"dataset": ds.version, "seed": spec.seed, "budget": spec.budget, "runs": {}}
-    if spec.results_path.is_file():
-        state = json.loads(spec.results_path.read_text())
-        if state.get("budget") != spec.budget:
-            raise ValueError(
-                f"{spec.results_path} was run with budget {state.get('budget')}, not {spec.budget}: "
-                "use another --out"
-            )
-        say(f"resuming: {len(state['runs'])} trials already in {spec.results_path}")
+    settings = {
+        "dataset": ds.version,
+        "seed": spec.seed,
+        "budget": spec.budget,
+        "checkpoints": spec.checkpoints,
+    }
+    state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]
     todo = [
         (t, m, trial)

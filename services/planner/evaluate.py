@@ -37,6 +37,7 @@ from common.client import ServiceError, request
 from common.dataset import Dataset, Task
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
+from services.learner.results import DEFAULT_CHECKPOINTS, open_results
 
 SETTINGS = ("single", "distractors", "sequence")
 METHODS = ("flo", "pixel", "ae", "oracle")
@@ -62,6 +63,8 @@ class ArrangeEval:
     ``calibrated``: at the median p of the task's 10 held-out success images, the rule pixel and AE get."""
     concurrent: int = 2
     timeout_s: float = 3 * 3600.0
+    checkpoints: str = DEFAULT_CHECKPOINTS
+    """The classifier service's checkpoint directory (recorded; a resumed run must use the same)."""
 
     @property
     def results_path(self) -> Path:
@@ -168,21 +171,14 @@ def run_arrange_eval(
         raise ValueError("the oracle plans with the simulator's states: use --model sim")
     all_tests = ds.tasks("test")
     tasks = all_tests[: spec.tasks]
-    state: dict[str, Any] = {
+    settings = {
         "dataset": ds.version,
         "seed": spec.seed,
         "model": spec.model,
         "flo_threshold": spec.flo_threshold,
-        "runs": {},
+        "checkpoints": spec.checkpoints,
     }
-    if spec.results_path.is_file():
-        state = json.loads(spec.results_path.read_text())
-        if state.get("flo_threshold", "checkpoint") != spec.flo_threshold:
-            raise ValueError(
-                f"{spec.results_path} was run with --flo-threshold {state.get('flo_threshold', 'checkpoint')}; "
-                "give that or another --out"
-            )
-        say(f"resuming: {len(state['runs'])} runs already in {spec.results_path}")
+    state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]
     todo = [
         (t, s, m)

@@ -1,0 +1,29 @@
+"""An evaluation's results file: started fresh, or resumed only under the settings it was started with."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+DEFAULT_CHECKPOINTS = "runs/classifier"
+LEGACY = {"checkpoints": DEFAULT_CHECKPOINTS, "flo_threshold": "checkpoint"}
+"""What a results file written before a setting was recorded ran with."""
+
+
+def open_results(path: Path, settings: dict[str, Any], say: Callable[[str], None]) -> dict[str, Any]:
+    """The state of the evaluation at ``path``: ``settings`` and no runs, or what the file holds.
+
+    A resumed evaluation must be the same experiment: a setting that differs from the file's is refused
+    (mixing trials of two budgets or two classifiers in one table would make it mean neither)."""
+    if not path.is_file():
+        return {**settings, "runs": {}}
+    state: dict[str, Any] = json.loads(path.read_text())
+    for key, value in settings.items():
+        recorded = state.get(key, LEGACY.get(key))
+        if recorded != value:
+            raise ValueError(f"{path} was run with {key} {recorded!r}, not {value!r}: use another --out")
+    state.update(settings)  # records the ones an older file lacks
+    say(f"resuming: {len(state['runs'])} runs already in {path}")
+    return state
