@@ -8,6 +8,8 @@ in the lower third of the view become the task's own negatives in a new dataset 
 with ``flo meta-train nav --data OUT --init-from CHECKPOINT --meta-lr 3e-4 ...``.
 
     python scripts/nav_mine_poses.py --data data/nav --out data/nav-p1
+    python scripts/nav_mine_poses.py --data data/nav-p1 --out data/nav-p2 --tag p2 --seed 1 \
+        --checkpoint runs/nav-p1/nav/flo.safetensors
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--poses", type=int, default=1000, help="room poses scored per training task")
     parser.add_argument("--keep", type=int, default=8, help="false positives kept per task, at most")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="the poses' draw (another per round)")
+    parser.add_argument("--tag", default="p1", help="appended to the dataset id (one per round)")
     args = parser.parse_args()
     ds = Dataset.open(args.data)
     path, classifier = load_flo("nav", args.checkpoint)
@@ -68,7 +71,7 @@ def main() -> None:
             )
     env.close()
     record = {"checkpoint": str(path), "poses_per_task": args.poses, "keep": args.keep, "seed": args.seed}
-    out = extend_negatives(ds, args.out, added, tag="p1", record=record)
+    out = extend_negatives(ds, args.out, added, tag=args.tag, record=record)
     rate = false_total / max(fired_total, 1)
     print(
         f"{len(tasks)} training tasks, {args.poses} poses each: the goal fired on {fired_total}, of them "
