@@ -155,6 +155,9 @@ class ScoreReply(Message):
     fired: bool = False
     """The last image passed the active subgoal's threshold (a single goal too: it has no cascade to
     advance)."""
+    hits: np.ndarray | None = field(default=None, metadata={"omit_none": True})
+    """bool [N]: which images pass the active subgoal's threshold (what a learner's reward fires on; a
+    distance reward is never positive, so its sign does not say). None for a goal without a threshold."""
 
 
 @dataclass(frozen=True)
@@ -315,6 +318,7 @@ BUDGET_KEYS = {
         "publish_every",
         "max_policy_lag",
         "checkpoint_every",
+        "keep_false_positives",
     ),
 }
 """What a job's ``budget`` may set, per algorithm (the learner's ``CemSettings`` and ``DqnSettings``, the

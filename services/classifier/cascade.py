@@ -22,6 +22,13 @@ from services.classifier.baselines import GoalMetric, GoalScores
 from services.classifier.reward import thresholded_reward
 
 
+def hits(scores: GoalScores, threshold: float) -> np.ndarray:
+    """Which observations of ``scores`` count as reaching the goal (bool [N])."""
+    if scores.distance is not None:
+        return np.asarray(scores.distance) <= threshold
+    return np.asarray(scores.confidence) >= threshold
+
+
 def fires(scores: GoalScores, threshold: float, index: int = -1) -> bool:
     """Whether observation ``index`` of ``scores`` counts as reaching the goal."""
     if scores.distance is not None:

@@ -54,7 +54,7 @@ from common.messages import (
 )
 from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE, RequestError, Service
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
-from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, scoring_subgoal
+from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, hits, scoring_subgoal
 
 if TYPE_CHECKING:
     from services.classifier.flo import FloClassifier
@@ -571,6 +571,7 @@ class ClassifierService(Service[ClassifierConfig]):
                     distances=None if part.distance is None else np.asarray(part.distance, np.float32),
                     version=goal.version,
                     fired=bool(fired),
+                    hits=None if goal.threshold is None else hits(part, goal.threshold),
                 )
             )
         return replies

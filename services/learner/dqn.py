@@ -34,6 +34,9 @@ POLICY_KWARGS = {"optimizer_kwargs": {"fused": True}}
 most of a gradient step's cost on a network this small (3.1 -> 2.3 ms a step on our 2-core machines)."""
 
 
+MAX_KEPT_FALSE_POSITIVES = 256  # 3 MB of frames in a result
+
+
 @dataclass(frozen=True)
 class DqnSettings:
     """One DQN run. Defaults: the paper's 50K env steps of 30-step episodes; SB3's DQN with the schedule that
@@ -61,6 +64,9 @@ class DqnSettings:
     dropped (and counted), so the replay buffer holds no experience from a policy ~2,000 steps stale."""
     checkpoint_every: int = 10_000
     """Env steps between checkpoints (weights, optimiser, replay buffer, counters)."""
+    keep_false_positives: int = 0
+    """Frames the reward fired on while the true success did not, kept as a uniform sample and returned in the
+    result (hard negatives for the classifier when the job runs on a training task; see scripts/nav_mine_dqn.py)."""
 
     def __post_init__(self) -> None:
         ints = (
@@ -72,12 +78,15 @@ class DqnSettings:
             self.max_policy_lag,
             self.checkpoint_every,
             self.n_steps,
+            self.keep_false_positives,
         )
         if not all(isinstance(v, int) for v in ints):
             raise ValueError(
                 "steps, learning_starts, train_freq, target_update_interval, publish_every, "
-                "max_policy_lag, checkpoint_every and n_steps are whole numbers"
+                "max_policy_lag, checkpoint_every, n_steps and keep_false_positives are whole numbers"
             )
+        if not 0 <= self.keep_false_positives <= MAX_KEPT_FALSE_POSITIVES:
+            raise ValueError(f"keep_false_positives is 0 to {MAX_KEPT_FALSE_POSITIVES} frames")
         if not (1 <= self.steps <= 1_000_000 and 0 <= self.learning_starts and self.train_freq >= 1):
             raise ValueError("DQN needs 1 to 1,000,000 steps, learning_starts >= 0 and train_freq >= 1")
         if min(self.target_update_interval, self.publish_every, self.checkpoint_every) < 1:

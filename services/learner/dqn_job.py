@@ -58,6 +58,28 @@ reward replies included.)"""
 STALL_S = 5.0  # no experience for this long while training: publish again (a lost update, a gone actor)
 
 
+class FrameSample:
+    """A uniform sample of at most ``size`` frames out of all those added (reservoir sampling)."""
+
+    def __init__(self, size: int, seed: int) -> None:
+        self.size = size
+        self.seen = 0
+        self._kept: list[np.ndarray] = []
+        self._rng = np.random.default_rng(seed)
+
+    def add(self, frames: np.ndarray) -> None:
+        for frame in frames:
+            self.seen += 1
+            if len(self._kept) < self.size:
+                self._kept.append(frame.copy())
+            elif (j := int(self._rng.integers(self.seen))) < self.size:
+                self._kept[j] = frame.copy()
+
+    def frames(self, shape: tuple[int, ...]) -> np.ndarray:
+        """The sample, uint8 ``[n, *shape]``."""
+        return np.stack(self._kept) if self._kept else np.zeros((0, *shape), np.uint8)
+
+
 @dataclass
 class _Batch:
     """Transitions of one chunk, waiting for their rewards."""
@@ -129,6 +151,8 @@ class DqnJob(AdaptsGoal):
             "malformed": 0,
             "resumed": 0,
             "stalls": 0,
+            "rewarded": 0,  # transitions the reward fired on (reward > 0)
+            "rewarded_false": 0,  # of them, those whose state the ground truth calls no success
         }
         self._published_at = 0
         self._checkpointed_at = 0
@@ -139,6 +163,7 @@ class DqnJob(AdaptsGoal):
         self._last_data = time.monotonic()
         self._received: dict[str, int] = {}  # steps received from each actor under this job's source
         self.goal_version = 1  # the newest goal version a score reply came with (feedback makes new ones)
+        self.false_positives = FrameSample(settings.keep_false_positives, request.seed)
 
     # ---- life -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -277,7 +302,7 @@ class DqnJob(AdaptsGoal):
         if batch is None:
             return
         if self.method == "oracle":
-            self._add(batch, batch.success.astype(np.float32))
+            self._add(batch, batch.success.astype(np.float32), batch.success)
             return
         self._score(batch)
 
@@ -337,6 +362,7 @@ class DqnJob(AdaptsGoal):
         try:
             reply = done.result()
             rewards = np.asarray(reply["rewards"], np.float32)
+            hits = rewards > 0 if reply.get("hits") is None else np.asarray(reply["hits"], bool)
             self.goal_version = max(self.goal_version, int(reply.get("version", 1)))
         except (ServiceError, KeyError) as exc:
             if self.transient.should_retry(exc):
@@ -346,13 +372,19 @@ class DqnJob(AdaptsGoal):
                 self._fail(f"the classifier could not score: {exc}")
             return
         self.transient.succeeded()
-        self._add(batch, rewards)
+        self._add(batch, rewards, hits)
 
-    def _add(self, batch: _Batch, rewards: np.ndarray) -> None:
+    def _add(self, batch: _Batch, rewards: np.ndarray, hits: np.ndarray) -> None:
+        """``hits``: the transitions whose next frame the goal fires on (its threshold passed)."""
         self._scoring_steps -= len(batch.actions)
         if self.state != "running" or self.phase == "evaluating":
             return
         self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated, batch.cuts)
+        wrong = hits & ~batch.success
+        self.counters["rewarded"] += int(hits.sum())
+        self.counters["rewarded_false"] += int(wrong.sum())
+        if self.settings.keep_false_positives and wrong.any():
+            self.false_positives.add(batch.images[wrong])
         for episode, reward, success, end in zip(
             batch.episodes.tolist(),
             rewards.tolist(),
@@ -462,6 +494,8 @@ class DqnJob(AdaptsGoal):
             **{k: v for k, v in self.counters.items() if k != "version"},
             "retries": self.transient.retries,
         }
+        if self.settings.keep_false_positives:
+            self.result["false_positives"] = self.false_positives.frames(frames.shape[1:])
         self.state = self.phase = "done"
         self.service.job_ended(self)
 
@@ -487,7 +521,16 @@ class DqnJob(AdaptsGoal):
             "actors": list(self.actors),
             **{
                 k: self.counters[k]
-                for k in ("dropped_stale", "gaps", "foreign", "malformed", "resumed", "stalls")
+                for k in (
+                    "dropped_stale",
+                    "gaps",
+                    "foreign",
+                    "malformed",
+                    "resumed",
+                    "stalls",
+                    "rewarded",
+                    "rewarded_false",
+                )
             },
             "retries": self.transient.retries,
             "goal_version": self.goal_version,

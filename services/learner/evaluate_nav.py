@@ -102,14 +102,21 @@ def _adapt(
     score = request(
         session, keys.endpoint("classifier", "score"), {"goal_id": goal["goal_id"], "images": start[None]}
     )
-    return {"method": method, "goal_id": goal["goal_id"]}, float(score["rewards"][0] > 0)
+    return {"method": method, "goal_id": goal["goal_id"]}, float(_hits(score)[0])
 
 
 def _fires(session: zenoh.Session, keys: Keys, goal_id: str, frames: Any) -> bool:
     """Whether the goal rewards any frame of an episode (uint8 [T, 64, 64, 3])."""
     images = np.ascontiguousarray(np.asarray(frames, np.uint8))
     reply = request(session, keys.endpoint("classifier", "score"), {"goal_id": goal_id, "images": images})
-    return bool(np.any(np.asarray(reply["rewards"]) > 0))
+    return bool(np.any(_hits(reply)))
+
+
+def _hits(reply: dict[str, Any]) -> np.ndarray:
+    """The images a score reply's goal fires on (pixel and AE rewards are minus a distance, never > 0)."""
+    if reply.get("hits") is not None:
+        return np.asarray(reply["hits"], bool)
+    return np.asarray(reply["rewards"]) > 0
 
 
 def run_nav_eval(
@@ -185,6 +192,8 @@ def run_nav_eval(
                 "start_fires": rewards[task.task_id, method][1],
                 **{k: progress[k] for k in ("dropped_stale", "gaps", "steps_per_s")},
             }
+            if method != "oracle":  # the oracle's reward is the truth: it cannot be exploited
+                record |= {k: progress[k] for k in ("rewarded", "rewarded_false") if k in progress}
             if status["state"] == "done":
                 result = status["result"]
                 record |= {
@@ -242,6 +251,12 @@ def summarise(
                 if (judged := [r for r in done if "greedy_fires" in r])
                 else None
             ),
+            "exploited": (
+                sum(r["rewarded_false"] for r in counted) / rewarded
+                if (counted := [r for r in done if "rewarded" in r])
+                and (rewarded := sum(r["rewarded"] for r in counted))
+                else None
+            ),
             "steps_per_s": float(np.median([r["steps_per_s"] for r in done])) if done else None,
             "dropped_stale": sum(r["dropped_stale"] for r in done),
             "gaps": sum(r["gaps"] for r in done),
@@ -260,14 +275,17 @@ def format_table(table: dict[str, Any]) -> str:
         "fooled: the greedy episode failed, yet its own reward fired on it (it went where the goal fires and the "
         "target is not)",
         "",
-        "| method | success rate | tasks solved (any trial) | start fires | fooled | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "exploited: of the training transitions the reward fired on, the share whose state the ground truth "
+        "calls no success",
+        "",
+        "| method | success rate | tasks solved (any trial) | start fires | fooled | exploited | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, r in table["methods"].items():
         rate = "—" if r["steps_per_s"] is None else f"{r['steps_per_s']:.0f}"
         lines.append(
             f"| {method} | {pct(r['success_rate'])} | {r['tasks_solved']}/{table['tasks']} | "
-            f"{pct(r['start_fires'])} | {pct(r.get('fooled'))} | {r['done']}/{r['trials']} | {rate} | {r['dropped_stale']} | {r['gaps']} | "
+            f"{pct(r['start_fires'])} | {pct(r.get('fooled'))} | {pct(r.get('exploited'))} | {r['done']}/{r['trials']} | {rate} | {r['dropped_stale']} | {r['gaps']} | "
             f"{pct(r['paper'])} |"
         )
     return "\n".join(lines) + "\n"

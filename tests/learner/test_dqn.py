@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -18,6 +19,8 @@ from common.client import AliveWatcher, ServiceError, request
 from common.runtime import BAD_REQUEST, UNAVAILABLE
 from flo.launcher import Mesh, ServiceSpec
 from services.actors.service import ActorConfig
+from services.classifier.service import ClassifierConfig
+from services.learner.dqn_job import FrameSample
 from services.learner.service import LearnerConfig
 
 # The target 140 units straight ahead of the start: two steps forward put it in the lower third of the view.
@@ -84,16 +87,73 @@ def test_dqn_learns_a_trivially_rewarded_goal_from_the_bus(mesh, tmp_path: Path)
     assert result["success"], result  # the greedy policy reaches the target from the start
     assert result["env_steps"] == TINY["steps"] and result["updates"] == (1500 - 200) // 4
     assert progress["gaps"] == 0 and progress["malformed"] == 0
+    assert progress["rewarded"] > 0 and progress["rewarded_false"] == 0  # the oracle's reward is the truth
+    assert "false_positives" not in result  # not asked for
     assert progress["version"] > 10  # weights went out while it learned
     assert (tmp_path / "jobs" / f"{job_id}.json").exists()
     assert list((tmp_path / "jobs" / "tensorboard" / job_id).glob("events.out.tfevents.*"))
     assert not (tmp_path / "jobs" / "active" / f"{job_id}.job").exists()
 
 
+def test_a_dqn_job_counts_and_samples_what_its_reward_fires_on_wrongly(router, tmp_path: Path) -> None:
+    # A pixel goal made of the start view: it fires whenever the agent stands at the start, where the target
+    # is not yet in the lower third of the view, so every rewarded transition is a false positive.
+    specs = [
+        ServiceSpec("classifier", ClassifierConfig(goals_dir=str(tmp_path / "goals"))),
+        ServiceSpec("actors", ActorConfig(domain="nav"), instance="n1"),
+        ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp_path / "jobs"))),
+    ]
+    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
+        bus = m.client_bus
+        watcher = AliveWatcher(s, bus.keys)
+        assert watcher.wait_for(["classifier", "actors", "learner"], timeout=60)
+        watcher.close()
+        start = request(
+            s,
+            bus.keys.endpoint("actors", "evaluate"),
+            {"domain": "nav", "actions": np.full((1, 1), 3, np.int64), **TASK},
+            timeout=60,
+        )["images"][0, 0]
+        goal = request(
+            s,
+            bus.keys.endpoint("classifier", "adapt"),
+            {"domain": "nav", "method": "pixel", "images": np.stack([start] * 5), "threshold": 1e-3},
+            timeout=60,
+        )
+        job = _job(TINY | {"keep_false_positives": 16}) | {
+            "reward": {"method": "pixel", "goal_id": goal["goal_id"]}
+        }
+        status = _wait(s, bus, request(s, bus.keys.endpoint("learner", "jobs"), job)["job_id"])
+    assert status["state"] == "done", status.get("error")
+    progress, kept = status["progress"], status["result"]["false_positives"]
+    assert progress["rewarded_false"] == progress["rewarded"] > 0
+    assert kept.shape == (min(16, progress["rewarded"]), 64, 64, 3) and kept.dtype == np.uint8
+    assert all(np.array_equal(frame, start) for frame in kept)
+
+
+def test_a_frame_sample_is_uniform_over_all_it_was_given() -> None:
+    counts = np.zeros(100)
+    for seed in range(200):
+        sample = FrameSample(10, seed)
+        for start in range(0, 100, 7):  # in batches, as chunks come
+            sample.add(np.arange(start, min(start + 7, 100), dtype=np.uint8).reshape(-1, 1))
+        kept = sample.frames((1,))
+        assert kept.shape == (10, 1) and len(set(kept[:, 0].tolist())) == 10 and sample.seen == 100
+        counts[kept[:, 0]] += 1
+    assert counts.min() > 0 and counts[:50].sum() / counts.sum() == pytest.approx(0.5, abs=0.05)
+    assert FrameSample(10, 0).frames((64, 64, 3)).shape == (0, 64, 64, 3)
+
+
 def test_bad_dqn_requests_are_refused_and_the_learner_keeps_serving(mesh) -> None:
     bus, s = mesh
     key = bus.keys.endpoint("learner", "jobs")
-    for budget in ({"steps": 0}, {"steps": 2.5}, {"epochs": 3}, {"final_epsilon": 3.0}):
+    for budget in (
+        {"steps": 0},
+        {"steps": 2.5},
+        {"epochs": 3},
+        {"final_epsilon": 3.0},
+        {"keep_false_positives": 10_000},
+    ):
         with pytest.raises(ServiceError) as err:
             request(s, key, _job(budget))
         assert err.value.code == BAD_REQUEST, budget
