@@ -20,7 +20,7 @@ from common.files import atomic_write_bytes
 from common.messages import JobQuery, JobsReply, JobStatus
 from common.runtime import NOT_FOUND, RequestError
 
-IMAGE_RESULTS = ("final_image", "frames", "predicted", "candidates", "false_positives")
+IMAGE_RESULTS = ("final_image", "frames", "predicted", "candidates", "false_positives", "false_positive_obs")
 """Result fields that status replies carry and records leave out (images: megabytes of them)."""
 
 

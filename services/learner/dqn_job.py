@@ -59,25 +59,28 @@ STALL_S = 5.0  # no experience for this long while training: publish again (a lo
 
 
 class FrameSample:
-    """A uniform sample of at most ``size`` frames out of all those added (reservoir sampling)."""
+    """A uniform sample of at most ``size`` (frame, observation) pairs out of all those added (reservoir
+    sampling)."""
 
     def __init__(self, size: int, seed: int) -> None:
         self.size = size
         self.seen = 0
-        self._kept: list[np.ndarray] = []
+        self._kept: list[tuple[np.ndarray, np.ndarray]] = []
         self._rng = np.random.default_rng(seed)
 
-    def add(self, frames: np.ndarray) -> None:
-        for frame in frames:
+    def add(self, frames: np.ndarray, observations: np.ndarray) -> None:
+        for pair in zip(frames, observations, strict=True):
             self.seen += 1
             if len(self._kept) < self.size:
-                self._kept.append(frame.copy())
+                self._kept.append((pair[0].copy(), pair[1].copy()))
             elif (j := int(self._rng.integers(self.seen))) < self.size:
-                self._kept[j] = frame.copy()
+                self._kept[j] = (pair[0].copy(), pair[1].copy())
 
-    def frames(self, shape: tuple[int, ...]) -> np.ndarray:
-        """The sample, uint8 ``[n, *shape]``."""
-        return np.stack(self._kept) if self._kept else np.zeros((0, *shape), np.uint8)
+    def arrays(self, frame_shape: tuple[int, ...], obs_dim: int) -> tuple[np.ndarray, np.ndarray]:
+        """The sample: frames uint8 ``[n, *frame_shape]`` and observations float32 ``[n, obs_dim]``."""
+        if not self._kept:
+            return np.zeros((0, *frame_shape), np.uint8), np.zeros((0, obs_dim), np.float32)
+        return np.stack([f for f, _ in self._kept]), np.stack([o for _, o in self._kept]).astype(np.float32)
 
 
 @dataclass
@@ -384,7 +387,7 @@ class DqnJob(AdaptsGoal):
         self.counters["rewarded"] += int(hits.sum())
         self.counters["rewarded_false"] += int(wrong.sum())
         if self.settings.keep_false_positives and wrong.any():
-            self.false_positives.add(batch.images[wrong])
+            self.false_positives.add(batch.images[wrong], batch.next_obs[wrong])
         for episode, reward, success, end in zip(
             batch.episodes.tolist(),
             rewards.tolist(),
@@ -495,7 +498,8 @@ class DqnJob(AdaptsGoal):
             "retries": self.transient.retries,
         }
         if self.settings.keep_false_positives:
-            self.result["false_positives"] = self.false_positives.frames(frames.shape[1:])
+            images, poses = self.false_positives.arrays(frames.shape[1:], OBS_DIM)
+            self.result |= {"false_positives": images, "false_positive_obs": poses}
         self.state = self.phase = "done"
         self.service.job_ended(self)
 

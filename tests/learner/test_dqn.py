@@ -125,10 +125,13 @@ def test_a_dqn_job_counts_and_samples_what_its_reward_fires_on_wrongly(router, t
         }
         status = _wait(s, bus, request(s, bus.keys.endpoint("learner", "jobs"), job)["job_id"])
     assert status["state"] == "done", status.get("error")
-    progress, kept = status["progress"], status["result"]["false_positives"]
+    progress, result = status["progress"], status["result"]
+    kept, obs = result["false_positives"], result["false_positive_obs"]
     assert progress["rewarded_false"] == progress["rewarded"] > 0
     assert kept.shape == (min(16, progress["rewarded"]), 64, 64, 3) and kept.dtype == np.uint8
     assert all(np.array_equal(frame, start) for frame in kept)
+    start_obs = [TASK["init"]["agent"]["pos"][0] / 300, 0.0, 1.0, 0.0]  # [x/300, y/300, cos yaw, sin yaw]
+    assert obs.shape == (len(kept), 4) and np.allclose(obs, start_obs, atol=1e-4)
 
 
 def test_a_frame_sample_is_uniform_over_all_it_was_given() -> None:
@@ -136,12 +139,17 @@ def test_a_frame_sample_is_uniform_over_all_it_was_given() -> None:
     for seed in range(200):
         sample = FrameSample(10, seed)
         for start in range(0, 100, 7):  # in batches, as chunks come
-            sample.add(np.arange(start, min(start + 7, 100), dtype=np.uint8).reshape(-1, 1))
-        kept = sample.frames((1,))
+            ids = np.arange(start, min(start + 7, 100))
+            sample.add(ids.astype(np.uint8).reshape(-1, 1), np.stack([ids, -ids], axis=1))
+        kept, obs = sample.arrays((1,), 2)
         assert kept.shape == (10, 1) and len(set(kept[:, 0].tolist())) == 10 and sample.seen == 100
+        assert np.array_equal(obs[:, 0], kept[:, 0]) and np.array_equal(
+            obs[:, 1], -obs[:, 0]
+        )  # kept in pairs
         counts[kept[:, 0]] += 1
     assert counts.min() > 0 and counts[:50].sum() / counts.sum() == pytest.approx(0.5, abs=0.05)
-    assert FrameSample(10, 0).frames((64, 64, 3)).shape == (0, 64, 64, 3)
+    empty_frames, empty_obs = FrameSample(10, 0).arrays((64, 64, 3), 4)
+    assert empty_frames.shape == (0, 64, 64, 3) and empty_obs.shape == (0, 4)
 
 
 def test_bad_dqn_requests_are_refused_and_the_learner_keeps_serving(mesh) -> None:
