@@ -8,6 +8,11 @@
 Both run ``BENCH_DQN_STEPS`` env steps (default 50,000, the paper's run) from the first nav test task of a
 small dataset made here. Printed: env steps/s of each (the job's from its training start), their ratio (goal:
 the bus >= 0.8x the baseline), and the bus run's wall time from the request to the result (goal: <= 40 s).
+
+Then what such a run costs in CPU, part by part, each timed alone in this process on one thread: an env
+step (physics and its 64x64 frame), scoring a frame with FLO (batches of 32, as chunks come), and one SB3
+gradient step; their sum over the run, divided by the machine's cores, is the least wall time any
+arrangement of processes could reach, before the bus and Python's own costs.
 """
 
 from __future__ import annotations
@@ -99,6 +104,44 @@ def _over_bus(task: Any, images: np.ndarray, settings: DqnSettings) -> tuple[flo
             return rate, wall, status["progress"]
 
 
+def _costs(task: Any, images: np.ndarray, settings: DqnSettings) -> dict[str, float]:
+    """Seconds per env step, per scored frame and per gradient step, each measured alone on one thread."""
+    from stable_baselines3 import DQN
+
+    import services.actors.envs  # noqa: F401  (registers the envs)
+    from services.classifier.flo import FloClassifier
+    from services.classifier.service import checkpoint_path
+    from services.learner.reward import FixedScene
+
+    torch.set_num_threads(1)
+    env = FixedScene(gymnasium.make("flo/Navigate-v0"), {"init": task.init, "goal": task.goal})
+    env.reset(seed=0)
+    frames: list[np.ndarray] = []
+    started = time.perf_counter()
+    for _ in range(1000):
+        _obs, _r, terminated, truncated, _info = env.step(env.action_space.sample())
+        frames.append(np.asarray(env.render()))
+        if terminated or truncated:
+            env.reset()
+    step_s = (time.perf_counter() - started) / 1000
+    path = checkpoint_path("runs/classifier", "nav", "flo")
+    assert path is not None, "no nav FLO checkpoint"
+    classifier = FloClassifier.from_checkpoint(path)
+    goal = classifier.adapt(images)
+    batch = np.stack(frames[:32])
+    classifier.score(goal, batch)
+    started = time.perf_counter()
+    for _ in range(20):
+        classifier.score(goal, batch)
+    score_s = (time.perf_counter() - started) / (20 * len(batch))
+    model = DQN("MlpPolicy", env, **sb3_kwargs(settings, seed=0))
+    model.learn(settings.learning_starts + 200)
+    started = time.perf_counter()
+    model.train(gradient_steps=500, batch_size=model.batch_size)
+    sgd_s = (time.perf_counter() - started) / 500
+    return {"env step": step_s, "score a frame": score_s, "gradient step": sgd_s}
+
+
 def run() -> None:
     settings = DqnSettings(steps=STEPS)
     with tempfile.TemporaryDirectory(prefix="flo-bench-nav-") as scratch:
@@ -117,3 +160,14 @@ def run() -> None:
     )
     print(f"bus / in-process: {bus_rate / local_rate:.2f}x   goal >= 0.8x")
     print(f"{STEPS}-step navigation run over the bus: {wall:.1f} s   goal <= 40 s")
+    costs = _costs(task, images, settings)
+    counts = {"env step": STEPS, "score a frame": STEPS, "gradient step": STEPS // settings.train_freq}
+    total = 0.0
+    for part, seconds in costs.items():
+        cpu = seconds * counts[part]
+        total += cpu
+        print(f"  {part}: {seconds * 1e3:.2f} ms x {counts[part]} = {cpu:.1f} CPU-s")
+    cores = len(os.sched_getaffinity(0))
+    print(
+        f"  sum {total:.1f} CPU-s: on {cores} cores at least {total / cores:.1f} s a run (bus run: {wall:.1f} s)"
+    )
