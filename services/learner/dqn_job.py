@@ -154,7 +154,7 @@ class DqnJob(AdaptsGoal):
             "malformed": 0,
             "resumed": 0,
             "stalls": 0,
-            "rewarded": 0,  # transitions the reward fired on (reward > 0)
+            "rewarded": 0,  # transitions whose next frame the goal fires on (passes its threshold)
             "rewarded_false": 0,  # of them, those whose state the ground truth calls no success
         }
         self._published_at = 0
