@@ -160,6 +160,14 @@ class ScoreReply(Message):
     distance reward is never positive, so its sign does not say). None for a goal without a threshold."""
 
 
+def score_hits(reply: dict[str, Any]) -> np.ndarray:
+    """The images a score reply's goal fires on: its ``hits``, else (a goal without a threshold) the images
+    rewarded above 0. Pixel and AE rewards are minus a distance and never above 0, so only ``hits`` says it."""
+    if reply.get("hits") is not None:
+        return np.asarray(reply["hits"], bool)
+    return np.asarray(reply["rewards"]) > 0
+
+
 @dataclass(frozen=True)
 class GoalInfo(Message):
     type_name: ClassVar[str] = "goal_info"

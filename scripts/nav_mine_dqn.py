@@ -29,16 +29,16 @@ from common.bus import add_bus_args
 from common.client import request
 from common.dataset import Dataset, Task, extend_negatives
 from flo.jobs import domain_mesh
-from services.actors.envs.navigate import NavigateEnv
+from services.actors.envs.navigate import HALF_ROOM, NavigateEnv
 from services.classifier.service import ClassifierConfig
 from services.learner.evaluate import _goal_images
 
-POSE_SCALE = 300.0  # the policy's observation is [x/300, y/300, cos yaw, sin yaw]
 CONCURRENT = 2  # jobs at once: one per navigation actor
 
 
 def _pose(obs: np.ndarray) -> tuple[float, float, float]:
-    return float(obs[0]) * POSE_SCALE, float(obs[1]) * POSE_SCALE, math.atan2(float(obs[3]), float(obs[2]))
+    """The agent's pose from the policy's observation ``[x, y] / HALF_ROOM, cos yaw, sin yaw``."""
+    return float(obs[0]) * HALF_ROOM, float(obs[1]) * HALF_ROOM, math.atan2(float(obs[3]), float(obs[2]))
 
 
 def _start(session: Any, keys: Any, ds: Dataset, task: Task, args: argparse.Namespace) -> str:

@@ -39,6 +39,7 @@ from common.messages import (
     JobRequest,
     JobStatus,
     ScoreRequest,
+    score_hits,
 )
 from common.records import PolicyUpdate, RolloutChunk
 from services.learner.dqn import DqnSettings, QLearner
@@ -365,7 +366,7 @@ class DqnJob(AdaptsGoal):
         try:
             reply = done.result()
             rewards = np.asarray(reply["rewards"], np.float32)
-            hits = rewards > 0 if reply.get("hits") is None else np.asarray(reply["hits"], bool)
+            hits = score_hits(reply)
             self.goal_version = max(self.goal_version, int(reply.get("version", 1)))
         except (ServiceError, KeyError) as exc:
             if self.transient.should_retry(exc):

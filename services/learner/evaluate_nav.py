@@ -26,6 +26,7 @@ from common.client import ServiceError, request
 from common.dataset import Dataset, Task
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
+from common.messages import score_hits
 from common.runtime import UNAVAILABLE
 from services.learner.evaluate import K_SHOT, _goal_images
 from services.learner.results import DEFAULT_CHECKPOINTS, open_results
@@ -102,21 +103,14 @@ def _adapt(
     score = request(
         session, keys.endpoint("classifier", "score"), {"goal_id": goal["goal_id"], "images": start[None]}
     )
-    return {"method": method, "goal_id": goal["goal_id"]}, float(_hits(score)[0])
+    return {"method": method, "goal_id": goal["goal_id"]}, float(score_hits(score)[0])
 
 
 def _fires(session: zenoh.Session, keys: Keys, goal_id: str, frames: Any) -> bool:
     """Whether the goal rewards any frame of an episode (uint8 [T, 64, 64, 3])."""
     images = np.ascontiguousarray(np.asarray(frames, np.uint8))
     reply = request(session, keys.endpoint("classifier", "score"), {"goal_id": goal_id, "images": images})
-    return bool(np.any(_hits(reply)))
-
-
-def _hits(reply: dict[str, Any]) -> np.ndarray:
-    """The images a score reply's goal fires on (pixel and AE rewards are minus a distance, never > 0)."""
-    if reply.get("hits") is not None:
-        return np.asarray(reply["hits"], bool)
-    return np.asarray(reply["rewards"]) > 0
+    return bool(np.any(score_hits(reply)))
 
 
 def run_nav_eval(
