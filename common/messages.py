@@ -412,6 +412,41 @@ class JobQuery(Message):
     job_id: str = field(metadata={"expect": "a job id (a string)"})
 
 
+MAX_CANDIDATES = 64
+
+
+@dataclass(frozen=True)
+class CandidatesQuery(Message):
+    """``flo/learner/candidates``: a running DQN job's candidate successes, for a person to label."""
+
+    type_name: ClassVar[str] = "candidates_query"
+    job_id: str = field(metadata={"expect": "a job id (a string)"})
+    n: int = field(default=16, metadata={"expect": f"an int in [1, {MAX_CANDIDATES}]"})
+
+    def __post_init__(self) -> None:
+        _check_int("n", self.n, 1, MAX_CANDIDATES)
+
+
+@dataclass(frozen=True)
+class CandidatesReply(Message):
+    """A uniform sample of the frames the job's reward fired on since the last such query (each frame is in
+    at most one reply)."""
+
+    type_name: ClassVar[str] = "candidates_reply"
+    job_id: str
+    images: np.ndarray
+    """uint8 [n, 64, 64, 3]."""
+    obs: np.ndarray
+    """float32 [n, obs_dim]: the agent's observation (pose) at each frame."""
+    true_success: np.ndarray
+    """bool [n]: the simulator's own judgement of each frame's state (what a person's label stands in for)."""
+    fired: int
+    """Frames the reward fired on since the last query; the sample is drawn from them."""
+    env_steps: int
+    goal_version: int
+    """The newest goal version the job has scored with."""
+
+
 @dataclass(frozen=True)
 class JobStatus(Message):
     """A job as the learner holds it; ``result`` once it is done."""

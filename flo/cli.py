@@ -254,6 +254,18 @@ def build_parser() -> argparse.ArgumentParser:
         type=_json_object,
         help="nav: other DQN settings for every job, as JSON, e.g. '{\"gamma\": 0.95}' (keys as a job's budget)",
     )
+    ev.add_argument(
+        "--queries",
+        type=int,
+        default=16,
+        help="nav, method flo-queried: candidate successes labelled per query (the simulator answers)",
+    )
+    ev.add_argument(
+        "--query-every",
+        type=int,
+        default=10_000,
+        help="nav, method flo-queried: env steps between two queries of a running DQN job",
+    )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
     ev.add_argument(

@@ -142,7 +142,11 @@ def _eval_nav(args: argparse.Namespace) -> int:
         budget=({"steps": steps} if steps else {}) | (args.budget or {}) or None,
         seed=args.seed,
         checkpoints=args.checkpoints,
+        queries=args.queries,
+        query_every=args.query_every,
     )
+    if not (1 <= spec.queries <= 64 and spec.query_every >= 1):
+        raise SystemExit("flo: --queries is 1 to 64 and --query-every at least 1 env step")
     with domain_mesh(args, "nav", classifier=_eval_classifier(args)) as (session, keys):
         table = run_nav_eval(session, keys, spec)
     print(format_table(table))

@@ -202,6 +202,23 @@ class QLearner:
             model._current_progress_remaining = 1.0 - min(self.steps / self.settings.steps, 1.0)
             model._on_step()
 
+    @property
+    def next_row(self) -> int:
+        """The replay buffer row the next transition goes to (the buffer holds the whole run: no wrap)."""
+        buffer = self.model.replay_buffer
+        assert buffer is not None
+        return int(buffer.pos)
+
+    def set_rewards(self, rows: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+        """Overwrite the rewards of stored transitions (a corrected goal's); returns the old ones. SB3's
+        n-step buffer sums the rewards when it samples a batch, so the returns follow."""
+        buffer = self.model.replay_buffer
+        assert buffer is not None
+        rows = np.asarray(rows)
+        before = buffer.rewards[rows, 0].copy()
+        buffer.rewards[rows, 0] = np.asarray(rewards, np.float32)
+        return before
+
     def gradient_steps_due(self) -> int:
         """Gradient steps SB3's ``learn()`` would have run by now and this learner has not."""
         if self.steps < self.settings.learning_starts:

@@ -12,6 +12,13 @@ For each chunk the job:
 3. asks the classifier to reward the transitions' next frames in one batch (``oracle``: the true success);
 4. adds them to SB3's replay buffer and runs the gradient steps SB3's own loop would have by now.
 
+A FLO goal can change while the job runs (``flo/classifier/feedback`` makes a new version). The first score
+reply under a new version starts a relabel: the frames the goal fired on so far (kept, up to
+``MAX_RELABEL_FRAMES``) are scored again and their transitions' rewards in the replay buffer overwritten, so
+the job no longer learns from rewards the correction took back. A reply scored under an older version than
+the buffer follows is asked again. ``flo/learner/candidates`` hands out a sample of the frames the reward
+fired on, for a person to label and send back as feedback.
+
 Every ``publish_every`` env steps it publishes a new weight version (with the exploration rate), every
 ``checkpoint_every`` steps it checkpoints; at the budget it stops listening, and an actor plays the greedy
 policy once from the task's start: the job succeeds when that episode visits a state with the target in
@@ -34,6 +41,8 @@ from common.client import ServiceError
 from common.codec import CodecError
 from common.domains.nav import NUM_ACTIONS, OBS_DIM
 from common.messages import (
+    MAX_CANDIDATES,
+    CandidatesReply,
     EvaluateReply,
     EvaluateRequest,
     JobRequest,
@@ -57,31 +66,44 @@ beyond what the job has received from them, so experience is at most about two v
 arrives. (Not blocking on the bus instead: a learner that stops reading stalls the router's links, its
 reward replies included.)"""
 STALL_S = 5.0  # no experience for this long while training: publish again (a lost update, a gone actor)
+MAX_RELABEL_FRAMES = 16_384
+"""Frames a FLO job keeps of those its goal fired on, to score again when the goal is corrected (200 MB at
+most; beyond, the rest are counted in ``fired_unkept`` and keep the rewards they were given)."""
+RELABEL_BATCH = 512  # frames per score request of a relabel
 
 
 class FrameSample:
-    """A uniform sample of at most ``size`` (frame, observation) pairs out of all those added (reservoir
-    sampling)."""
+    """A uniform sample of at most ``size`` rows out of all those added (reservoir sampling); a row is one
+    entry of each column given to :meth:`add` (a frame, its observation, ...)."""
 
     def __init__(self, size: int, seed: int) -> None:
         self.size = size
         self.seen = 0
-        self._kept: list[tuple[np.ndarray, np.ndarray]] = []
+        self._kept: list[tuple[np.ndarray, ...]] = []
         self._rng = np.random.default_rng(seed)
 
-    def add(self, frames: np.ndarray, observations: np.ndarray) -> None:
-        for pair in zip(frames, observations, strict=True):
+    def add(self, *columns: np.ndarray) -> None:
+        for row in zip(*columns, strict=True):
             self.seen += 1
             if len(self._kept) < self.size:
-                self._kept.append((pair[0].copy(), pair[1].copy()))
+                self._kept.append(tuple(np.array(v) for v in row))
             elif (j := int(self._rng.integers(self.seen))) < self.size:
-                self._kept[j] = (pair[0].copy(), pair[1].copy())
+                self._kept[j] = tuple(np.array(v) for v in row)
 
-    def arrays(self, frame_shape: tuple[int, ...], obs_dim: int) -> tuple[np.ndarray, np.ndarray]:
-        """The sample: frames uint8 ``[n, *frame_shape]`` and observations float32 ``[n, obs_dim]``."""
+    def arrays(self, *empty: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The sample, one array per column; ``empty``: each column's array when nothing was kept."""
         if not self._kept:
-            return np.zeros((0, *frame_shape), np.uint8), np.zeros((0, obs_dim), np.float32)
-        return np.stack([f for f, _ in self._kept]), np.stack([o for _, o in self._kept]).astype(np.float32)
+            return empty
+        return tuple(np.stack(column) for column in zip(*self._kept, strict=True))
+
+    def take(self, n: int, *empty: np.ndarray) -> tuple[np.ndarray, ...]:
+        """At most ``n`` rows drawn from the sample without replacement; then start a new sample."""
+        columns = self.arrays(*empty)
+        if self._kept:
+            rows = np.sort(self._rng.permutation(len(self._kept))[:n])
+            columns = tuple(c[rows] for c in columns)
+        self.seen, self._kept = 0, []
+        return columns
 
 
 @dataclass
@@ -157,6 +179,10 @@ class DqnJob(AdaptsGoal):
             "stalls": 0,
             "rewarded": 0,  # transitions whose next frame the goal fires on (passes its threshold)
             "rewarded_false": 0,  # of them, those whose state the ground truth calls no success
+            "relabels": 0,  # passes that scored the fired frames again under a newer goal version
+            "relabelled": 0,  # frames those passes scored
+            "fired_unkept": 0,  # fired frames beyond MAX_RELABEL_FRAMES: never relabelled
+            "withdrawn": 0,  # rewards a relabel set to 0 (the corrected goal no longer fires there)
         }
         self._published_at = 0
         self._checkpointed_at = 0
@@ -168,6 +194,13 @@ class DqnJob(AdaptsGoal):
         self._received: dict[str, int] = {}  # steps received from each actor under this job's source
         self.goal_version = 1  # the newest goal version a score reply came with (feedback makes new ones)
         self.false_positives = FrameSample(settings.keep_false_positives, request.seed)
+        self.candidates = FrameSample(MAX_CANDIDATES, request.seed + 1)
+        self._fired_rows: list[np.ndarray] = []  # replay rows whose next frame the goal fired on ...
+        self._fired_frames: list[np.ndarray] = []  # ... and those frames (FLO goals: what a relabel rescores)
+        self._fired_kept = 0
+        self._buffer_version: int | None = None  # the goal version the replay buffer's rewards follow
+        self._relabelling = False
+        self._relabel_version = 0  # the oldest goal version the running relabel's replies came with
 
     # ---- life -------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -367,7 +400,7 @@ class DqnJob(AdaptsGoal):
             reply = done.result()
             rewards = np.asarray(reply["rewards"], np.float32)
             hits = score_hits(reply)
-            self.goal_version = max(self.goal_version, int(reply.get("version", 1)))
+            version = int(reply.get("version", 1))
         except (ServiceError, KeyError) as exc:
             if self.transient.should_retry(exc):
                 self.service.log.warning("job %s: scoring failed (%s); asking again", self.job_id, exc)
@@ -376,6 +409,15 @@ class DqnJob(AdaptsGoal):
                 self._fail(f"the classifier could not score: {exc}")
             return
         self.transient.succeeded()
+        self.goal_version = max(self.goal_version, version)
+        if self._buffer_version is None:
+            self._buffer_version = version
+        elif version < self._buffer_version:  # scored before a correction the buffer already follows
+            self._score(batch)
+            return
+        elif version > self._buffer_version:
+            self._buffer_version = version
+            self._relabel()
         self._add(batch, rewards, hits)
 
     def _add(self, batch: _Batch, rewards: np.ndarray, hits: np.ndarray) -> None:
@@ -383,7 +425,12 @@ class DqnJob(AdaptsGoal):
         self._scoring_steps -= len(batch.actions)
         if self.state != "running" or self.phase == "evaluating":
             return
+        first_row = self.learner.next_row
         self.learner.add(batch.obs, batch.actions, rewards, batch.next_obs, batch.terminated, batch.cuts)
+        if hits.any() and self.method != "oracle":
+            self.candidates.add(batch.images[hits], batch.next_obs[hits], batch.success[hits])
+            if self.method == "flo":
+                self._keep_fired(first_row + np.flatnonzero(hits), batch.images[hits])
         wrong = hits & ~batch.success
         self.counters["rewarded"] += int(hits.sum())
         self.counters["rewarded_false"] += int(wrong.sum())
@@ -416,6 +463,83 @@ class DqnJob(AdaptsGoal):
         if steps >= self.settings.steps:
             self.learner.save(self.checkpoints, self.counters)
             self._end_training()
+
+    # ---- a corrected goal ---------------------------------------------------------------------------
+    def _keep_fired(self, rows: np.ndarray, frames: np.ndarray) -> None:
+        room = MAX_RELABEL_FRAMES - self._fired_kept
+        self.counters["fired_unkept"] += max(0, len(rows) - room)
+        if room > 0:
+            self._fired_rows.append(rows[:room])
+            self._fired_frames.append(np.ascontiguousarray(frames[:room]))
+            self._fired_kept += min(room, len(rows))
+
+    def _relabel(self) -> None:
+        """Score every kept fired frame again (under the goal's version now) and overwrite its reward."""
+        if self._relabelling or not self._fired_rows:
+            return
+        self._relabelling = True
+        self.counters["relabels"] += 1
+        rows, frames = np.concatenate(self._fired_rows), np.concatenate(self._fired_frames)
+        self._fired_rows, self._fired_frames = [rows], [frames]
+        self.service.log.info(
+            "job %s: goal version %s; relabelling %d frames", self.job_id, self._buffer_version, len(rows)
+        )
+        self._relabel_from(rows, frames, 0)
+
+    def _relabel_from(self, rows: np.ndarray, frames: np.ndarray, start: int) -> None:
+        if self.state != "running" or self.phase == "evaluating":
+            self._relabelling = False
+            return
+        if start >= len(rows):
+            self._relabelling = False
+            if self._relabel_version < (self._buffer_version or 0):  # corrected again meanwhile
+                self._relabel()
+            return
+        if start == 0:
+            self._relabel_version = self._buffer_version or 0
+        part = slice(start, start + RELABEL_BATCH)
+        request = ScoreRequest(goal_id=self.goal_id, images=frames[part])
+        self.service.query(self.service.score_key(), request).add_done_callback(
+            lambda done: self._relabelled(rows, frames, start, done)
+        )
+
+    def _relabelled(
+        self, rows: np.ndarray, frames: np.ndarray, start: int, done: Future[dict[str, Any]]
+    ) -> None:
+        try:
+            reply = done.result()
+            rewards = np.asarray(reply["rewards"], np.float32)
+            version = int(reply.get("version", 1))
+        except (ServiceError, KeyError) as exc:
+            if self.transient.should_retry(exc):
+                self.service.retry_later(lambda: self._relabel_from(rows, frames, start), RETRY_DELAY_S)
+            else:
+                self._fail(f"the classifier could not score: {exc}")
+            return
+        self.transient.succeeded()
+        part = slice(start, start + RELABEL_BATCH)
+        if self.learner.model.replay_buffer is not None:
+            before = self.learner.set_rewards(rows[part], rewards)
+            self.counters["withdrawn"] += int(((before > 0) & (rewards == 0)).sum())
+        self.counters["relabelled"] += len(rewards)
+        self._relabel_version = min(self._relabel_version, version)
+        self._relabel_from(rows, frames, start + RELABEL_BATCH)
+
+    def take_candidates(self, n: int) -> CandidatesReply:
+        """Up to ``n`` of the frames the reward fired on since the last call, drawn uniformly."""
+        fired = self.candidates.seen
+        images, obs, success = self.candidates.take(
+            n, np.zeros((0, 64, 64, 3), np.uint8), np.zeros((0, OBS_DIM), np.float32), np.zeros(0, bool)
+        )
+        return CandidatesReply(
+            job_id=self.job_id,
+            images=np.ascontiguousarray(images, np.uint8),
+            obs=obs.astype(np.float32),
+            true_success=success.astype(bool),
+            fired=fired,
+            env_steps=self.learner.steps,
+            goal_version=self.goal_version,
+        )
 
     def _log(self) -> None:
         progress = self.progress()
@@ -499,8 +623,10 @@ class DqnJob(AdaptsGoal):
             "retries": self.transient.retries,
         }
         if self.settings.keep_false_positives:
-            images, poses = self.false_positives.arrays(frames.shape[1:], OBS_DIM)
-            self.result |= {"false_positives": images, "false_positive_obs": poses}
+            images, poses = self.false_positives.arrays(
+                np.zeros((0, *frames.shape[1:]), np.uint8), np.zeros((0, OBS_DIM), np.float32)
+            )
+            self.result |= {"false_positives": images, "false_positive_obs": poses.astype(np.float32)}
         self.state = self.phase = "done"
         self.service.job_ended(self)
 
@@ -535,6 +661,10 @@ class DqnJob(AdaptsGoal):
                     "stalls",
                     "rewarded",
                     "rewarded_false",
+                    "relabels",
+                    "relabelled",
+                    "fired_unkept",
+                    "withdrawn",
                 )
             },
             "retries": self.transient.retries,

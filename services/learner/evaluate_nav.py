@@ -5,8 +5,14 @@ For each test task, method and trial, the goal is adapted from 5 of the task's p
 learns from scratch with its own seed (the trial's), every episode starting from the task's stored start
 pose. A trial succeeds when the learned greedy policy, played once from that start, visits a state with the
 target in the lower third of the view; a failed trial whose greedy episode its own learned reward fired on
-counts as *fooled* (the policy went where the goal fires and the target is not). Trials are kept in ``<out>/nav-seed<S>.json`` as they finish, so a
-rerun skips what is done; the Markdown table, a PNG (goal images, start, each method's first successful or
+counts as *fooled* (the policy went where the goal fires and the target is not).
+
+``flo-queried`` (not in the default set) is FLO with live active queries: every ``query_every`` env steps the
+driver takes ``queries`` of the running job's candidate successes (``flo/learner/candidates``), labels them
+with the simulator's judgement (standing in for a person) and sends them to ``flo/classifier/feedback``; the
+job relabels its replay buffer under each new goal version and trains on. Each trial has its own goal, and
+the labels it spent are recorded. Trials are kept in ``<out>/nav-seed<S>.json`` as they finish, so a rerun
+skips what is done; the Markdown table, a PNG (goal images, start, each method's first successful or
 last greedy frame) and an MP4 per method (the greedy episodes of trial 0) go beside it.
 """
 
@@ -28,11 +34,13 @@ from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
 from common.messages import score_hits
 from common.runtime import UNAVAILABLE
-from services.learner.evaluate import K_SHOT, _goal_images
+from services.learner.dqn import DqnSettings
+from services.learner.evaluate import K_SHOT, QUERIED, RUN_TAG, _goal_images
 from services.learner.results import DEFAULT_CHECKPOINTS, open_results
 from services.learner.video import write_mp4
 
 METHODS = ("flo", "pixel", "ae", "oracle")
+QUERY_DEFAULTS = (16, 10_000)  # (labels per query, env steps between queries)
 PAPER = {"pixel": 0.330, "ae": 0.440, "flo": 0.778}
 """The paper's Fig. 5: success rate over its 9 test tasks x 5 trials (judged by a person)."""
 NOOP = 3
@@ -55,6 +63,10 @@ class NavEval:
     timeout_s: float = 6 * 3600.0
     checkpoints: str = DEFAULT_CHECKPOINTS
     """The classifier service's checkpoint directory (recorded; a resumed run must use the same)."""
+    queries: int = QUERY_DEFAULTS[0]
+    """``flo-queried``: candidates labelled per query."""
+    query_every: int = QUERY_DEFAULTS[1]
+    """``flo-queried``: env steps between queries (the last one at least this long before the budget ends)."""
 
     @property
     def results_path(self) -> Path:
@@ -84,7 +96,14 @@ def _status(session: zenoh.Session, keys: Keys, job_id: str, tries: int = 5) -> 
 
 
 def _adapt(
-    session: zenoh.Session, keys: Keys, ds: Dataset, task: Task, method: str, spec: NavEval, start: np.ndarray
+    session: zenoh.Session,
+    keys: Keys,
+    ds: Dataset,
+    task: Task,
+    method: str,
+    spec: NavEval,
+    start: np.ndarray,
+    trial: int,
 ) -> tuple[dict[str, Any], float]:
     """The job's reward and whether the task's start already fires the goal (NaN for the oracle)."""
     if method == "oracle":
@@ -94,16 +113,51 @@ def _adapt(
         keys.endpoint("classifier", "adapt"),
         {
             "domain": "nav",
-            "method": method,
+            "method": "flo" if method == QUERIED else method,
             "images": _goal_images(ds, task, spec.seed),
-            "name": task.task_id,
+            # a queried goal collects labels: one of its own per trial and run, never one corrected before
+            "name": task.task_id + (f"/{trial}/{RUN_TAG}" if method == QUERIED else ""),
         },
         timeout=60,
     )
     score = request(
         session, keys.endpoint("classifier", "score"), {"goal_id": goal["goal_id"], "images": start[None]}
     )
-    return {"method": method, "goal_id": goal["goal_id"]}, float(score_hits(score)[0])
+    return {"method": "flo" if method == QUERIED else method, "goal_id": goal["goal_id"]}, float(
+        score_hits(score)[0]
+    )
+
+
+@dataclass
+class _Queried:
+    """A ``flo-queried`` trial's goal and the labels spent on it so far."""
+
+    goal_id: str
+    next_at: int
+    asked: int = 0
+    false: int = 0  # of them, labelled not a success
+
+
+def _query(session: zenoh.Session, keys: Keys, job_id: str, queried: _Queried, n: int) -> None:
+    """Label up to ``n`` of the job's candidate successes with the simulator's judgement; send them back."""
+    reply = request(session, keys.endpoint("learner", "candidates"), {"job_id": job_id, "n": n})
+    truth = np.asarray(reply["true_success"], bool)
+    if len(truth):
+        request(
+            session,
+            keys.endpoint("classifier", "feedback"),
+            {"goal_id": queried.goal_id, "images": reply["images"], "labels": truth.astype(np.int64)},
+            timeout=60,
+        )
+    queried.asked += len(truth)
+    queried.false += int((~truth).sum())
+
+
+def _forget(session: zenoh.Session, keys: Keys, goal_id: str) -> None:
+    try:
+        request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
+    except ServiceError:
+        pass  # a goal left behind costs the classifier's disk, not the evaluation
 
 
 def _fires(session: zenoh.Session, keys: Keys, goal_id: str, frames: Any) -> bool:
@@ -126,6 +180,7 @@ def run_nav_eval(
         "seed": spec.seed,
         "budget": spec.budget,
         "checkpoints": spec.checkpoints,
+        "queries": [spec.queries, spec.query_every],
     }
     state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]
@@ -138,7 +193,9 @@ def run_nav_eval(
     ]
     total = len(tasks) * len(spec.methods) * spec.trials
     starts: dict[str, np.ndarray] = {}
-    rewards: dict[tuple[str, str], tuple[dict[str, Any], float]] = {}  # one goal per task and method
+    rewards: dict[tuple[str, ...], tuple[dict[str, Any], float]] = {}  # one goal per task and method
+    queried: dict[str, _Queried] = {}  # job id -> its flo-queried goal (one per trial: feedback changes it)
+    steps = int((spec.budget or {}).get("steps", DqnSettings().steps))
     finals: dict[str, dict[str, np.ndarray]] = {}
     episodes: dict[str, list[np.ndarray]] = {}  # method -> greedy episodes of trial 0
     running: dict[str, tuple[Task, str, int]] = {}
@@ -148,10 +205,11 @@ def run_nav_eval(
             task, method, trial = todo.pop(0)
             if task.task_id not in starts:
                 starts[task.task_id] = _start_image(session, keys, task)
-            if (task.task_id, method) not in rewards:
+            goal_key = (task.task_id, method) + ((str(trial),) if method == QUERIED else ())
+            if goal_key not in rewards:
                 try:
-                    rewards[task.task_id, method] = _adapt(
-                        session, keys, ds, task, method, spec, starts[task.task_id]
+                    rewards[goal_key] = _adapt(
+                        session, keys, ds, task, method, spec, starts[task.task_id], trial
                     )
                 except (
                     ServiceError
@@ -162,7 +220,7 @@ def run_nav_eval(
             job = {
                 "domain": "nav",
                 "algorithm": "dqn",
-                "reward": rewards[task.task_id, method][0],
+                "reward": rewards[goal_key][0],
                 "task": {"init": task.init, "goal": task.goal},
                 "seed": spec.seed + trial,
                 "name": f"{task.task_id}/{method}/{trial}",
@@ -174,20 +232,34 @@ def run_nav_eval(
             except ServiceError as exc:
                 raise RuntimeError(f"the learner refused the job for {job['name']}: {exc}") from exc
             running[job_id] = (task, method, trial)
+            if method == QUERIED:
+                queried[job_id] = _Queried(rewards[goal_key][0]["goal_id"], spec.query_every)
         time.sleep(1.0)
         for job_id, (task, method, trial) in list(running.items()):
             status = _status(session, keys, job_id)
+            goal_key = (task.task_id, method) + ((str(trial),) if method == QUERIED else ())
             if status["state"] == "running":
+                query = queried.get(job_id)
+                at = int(status["progress"]["env_steps"])
+                if query is not None and query.next_at <= min(at, steps - spec.query_every):
+                    try:
+                        _query(session, keys, job_id, query, spec.queries)
+                    except ServiceError as exc:  # this trial goes on without that query; said, not hidden
+                        say(f"{task.task_id} {method} trial {trial}: a query failed ({exc})")
+                    query.next_at = (at // spec.query_every + 1) * spec.query_every
                 continue
             del running[job_id]
             progress = status["progress"]
             record: dict[str, Any] = {
                 "state": status["state"],
-                "start_fires": rewards[task.task_id, method][1],
+                "start_fires": rewards[goal_key][1],
                 **{k: progress[k] for k in ("dropped_stale", "gaps", "steps_per_s")},
             }
             if method != "oracle":  # the oracle's reward is the truth: it cannot be exploited
                 record |= {k: progress[k] for k in ("rewarded", "rewarded_false") if k in progress}
+            if (query := queried.pop(job_id, None)) is not None:
+                record |= {"queries": query.asked, "queried_false": query.false}
+                record |= {k: progress[k] for k in ("goal_version", "relabels", "withdrawn")}
             if status["state"] == "done":
                 result = status["result"]
                 record |= {
@@ -195,7 +267,7 @@ def run_nav_eval(
                     for k in ("success", "first_success_step", "min_target_distance", "training_success_rate")
                 }
                 record |= {"seconds": result["seconds"], "env_steps": result["env_steps"]}
-                reward = rewards[task.task_id, method][0]
+                reward = rewards[goal_key][0]
                 if "goal_id" in reward:  # where the learned reward fired on the greedy episode
                     record["greedy_fires"] = _fires(session, keys, reward["goal_id"], result["frames"])
                 if trial == 0:
@@ -203,6 +275,8 @@ def run_nav_eval(
                     episodes.setdefault(method, []).append(np.asarray(result["frames"]))
             else:
                 record["error"] = status.get("error")
+            if query is not None:  # its goal was this trial's alone
+                _forget(session, keys, query.goal_id)
             runs[f"{task.task_id}/{method}/{trial}"] = record
             with atomic_path(spec.results_path) as tmp:
                 tmp.write_text(json.dumps(state, indent=1))
@@ -251,6 +325,11 @@ def summarise(
                 and (rewarded := sum(r["rewarded"] for r in counted))
                 else None
             ),
+            "labels": (
+                float(np.mean([r["queries"] for r in asked]))
+                if (asked := [r for r in done if "queries" in r])
+                else None
+            ),
             "steps_per_s": float(np.median([r["steps_per_s"] for r in done])) if done else None,
             "dropped_stale": sum(r["dropped_stale"] for r in done),
             "gaps": sum(r["gaps"] for r in done),
@@ -272,14 +351,19 @@ def format_table(table: dict[str, Any]) -> str:
         "exploited: of the training transitions the reward fired on, the share whose state the ground truth "
         "calls no success",
         "",
-        "| method | success rate | tasks solved (any trial) | start fires | fooled | exploited | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "labels: candidate successes labelled per trial (flo-queried: the simulator answers for a person)",
+        "",
+        "| method | success rate | tasks solved (any trial) | start fires | fooled | exploited | labels | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, r in table["methods"].items():
         rate = "—" if r["steps_per_s"] is None else f"{r['steps_per_s']:.0f}"
+        labels = "—" if r.get("labels") is None else f"{r['labels']:.0f}"
         lines.append(
             f"| {method} | {pct(r['success_rate'])} | {r['tasks_solved']}/{table['tasks']} | "
-            f"{pct(r['start_fires'])} | {pct(r.get('fooled'))} | {pct(r.get('exploited'))} | {r['done']}/{r['trials']} | {rate} | {r['dropped_stale']} | {r['gaps']} | "
+            f"{pct(r['start_fires'])} | {pct(r.get('fooled'))} | {pct(r.get('exploited'))} | "
+            f"{labels} | {r['done']}/{r['trials']} | {rate} | "
+            f"{r['dropped_stale']} | {r['gaps']} | "
             f"{pct(r['paper'])} |"
         )
     return "\n".join(lines) + "\n"

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_CHECKPOINTS = "runs/classifier"
-LEGACY = {"checkpoints": DEFAULT_CHECKPOINTS, "flo_threshold": "checkpoint"}
+LEGACY = {"checkpoints": DEFAULT_CHECKPOINTS, "flo_threshold": "checkpoint", "queries": [16, 10_000]}
 """What a results file written before a setting was recorded ran with."""
 
 

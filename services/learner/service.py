@@ -3,6 +3,8 @@
 - ``flo/learner/jobs``: :class:`~common.messages.JobRequest` -> ``{job_id}`` at once; the job runs in the
   background, beside any others.
 - ``flo/learner/status`` / ``flo/learner/cancel``: ``{job_id}``; ``flo/learner/list``: ``{}``.
+- ``flo/learner/candidates``: ``{job_id, n}`` -> a running DQN job's candidate successes (frames its reward
+  fired on), for a person to label and send to ``flo/classifier/feedback``.
 - ``flo/events/learner``: :class:`~common.messages.JobStatus` maps (without ``result``) as jobs progress.
 
 A job never blocks the service loop: every request it makes to actors and to the classifier is
@@ -56,6 +58,8 @@ from common.jobs import JobBook
 from common.keys import RELIABLE, TELEMETRY
 from common.messages import (
     MAX_EVAL_ROLLOUTS,
+    CandidatesQuery,
+    CandidatesReply,
     EvaluateReply,
     EvaluateRequest,
     JobQuery,
@@ -396,6 +400,7 @@ class LearnerService(Service[LearnerConfig]):
         self.queryable(self.keys.endpoint("learner", "status"), self.book.status, request=JobQuery)
         self.queryable(self.keys.endpoint("learner", "cancel"), self.book.cancel, request=JobQuery)
         self.queryable(self.keys.endpoint("learner", "list"), self.book.list)
+        self.queryable(self.keys.endpoint("learner", "candidates"), self.candidates, request=CandidatesQuery)
         if self.book.claim():
             self.resources.callback(self.book.release)
             self._resume_jobs()
@@ -557,6 +562,19 @@ class LearnerService(Service[LearnerConfig]):
                 if t.task_id == task["task_id"]:
                     return {"init": t.init, "goal": t.goal}
         raise RequestError(NOT_FOUND, f"no task {task['task_id']!r} in {task['data']}")
+
+    def candidates(self, request: CandidatesQuery) -> CandidatesReply:
+        job = self.book.job(request.job_id)
+        if not isinstance(job, DqnJob):
+            raise RequestError(
+                BAD_REQUEST,
+                "candidates are a DQN job's; a CEM job returns its best candidates in its result (budget keep)",
+            )
+        if job.state != "running":
+            raise RequestError(
+                BAD_REQUEST, f"job {job.job_id} is {job.state}: candidates come from running jobs"
+            )
+        return job.take_candidates(request.n)
 
     # ---- reports ----------------------------------------------------------------------------------
     def publish_progress(self, job: CemJob | DqnJob) -> None:

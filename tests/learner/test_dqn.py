@@ -141,15 +141,24 @@ def test_a_frame_sample_is_uniform_over_all_it_was_given() -> None:
         for start in range(0, 100, 7):  # in batches, as chunks come
             ids = np.arange(start, min(start + 7, 100))
             sample.add(ids.astype(np.uint8).reshape(-1, 1), np.stack([ids, -ids], axis=1))
-        kept, obs = sample.arrays((1,), 2)
+        kept, obs = sample.arrays(np.zeros((0, 1)), np.zeros((0, 2)))
         assert kept.shape == (10, 1) and len(set(kept[:, 0].tolist())) == 10 and sample.seen == 100
         assert np.array_equal(obs[:, 0], kept[:, 0]) and np.array_equal(
             obs[:, 1], -obs[:, 0]
         )  # kept in pairs
         counts[kept[:, 0]] += 1
     assert counts.min() > 0 and counts[:50].sum() / counts.sum() == pytest.approx(0.5, abs=0.05)
-    empty_frames, empty_obs = FrameSample(10, 0).arrays((64, 64, 3), 4)
-    assert empty_frames.shape == (0, 64, 64, 3) and empty_obs.shape == (0, 4)
+    empty = np.zeros((0, 64, 64, 3), np.uint8), np.zeros((0, 4), np.float32)
+    frames, obs = FrameSample(10, 0).arrays(*empty)
+    assert frames.shape == (0, 64, 64, 3) and obs.shape == (0, 4)
+
+
+def test_taking_from_a_frame_sample_draws_without_replacement_and_starts_a_new_sample() -> None:
+    sample = FrameSample(10, 0)
+    sample.add(np.arange(30).reshape(-1, 1), np.arange(30) % 2 == 0)
+    (ids, even) = sample.take(4, np.zeros((0, 1), int), np.zeros(0, bool))
+    assert len(set(ids[:, 0].tolist())) == 4 and np.array_equal(even, ids[:, 0] % 2 == 0)
+    assert sample.seen == 0 and sample.take(4, np.zeros((0, 1), int), np.zeros(0, bool))[0].shape == (0, 1)
 
 
 def test_bad_dqn_requests_are_refused_and_the_learner_keeps_serving(mesh) -> None:
@@ -234,3 +243,68 @@ def test_a_sigkilled_learner_resumes_its_dqn_job_with_counters_intact(router, tm
     finally:
         learner.kill()
         learner.wait()
+
+
+def test_a_person_labels_a_running_jobs_candidates_and_the_job_relabels_its_replay(
+    router, tmp_path: Path
+) -> None:
+    # A FLO goal of the view two steps ahead of the start (the target in the lower third: a success). The job
+    # hands out what its reward fired on; labelled by the simulator's judgement and sent back as feedback,
+    # they make a new goal version, and the job scores again every frame its goal fired on so far.
+    specs = [
+        ServiceSpec("classifier", ClassifierConfig(goals_dir=str(tmp_path / "goals"))),
+        ServiceSpec("actors", ActorConfig(domain="nav"), instance="n1"),
+        ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp_path / "jobs"))),
+    ]
+    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
+        bus = m.client_bus
+        watcher = AliveWatcher(s, bus.keys)
+        assert watcher.wait_for(["classifier", "actors", "learner"], timeout=60)
+        watcher.close()
+        ahead = request(
+            s,
+            bus.keys.endpoint("actors", "evaluate"),
+            {"domain": "nav", "actions": np.zeros((1, 2), np.int64), **TASK},
+            timeout=60,
+        )["images"][0, -1]
+        goal = request(
+            s,
+            bus.keys.endpoint("classifier", "adapt"),
+            {"domain": "nav", "method": "flo", "images": np.stack([ahead] * 5)},
+            timeout=60,
+        )
+        job = _job(TINY | {"steps": 2500}) | {"reward": {"method": "flo", "goal_id": goal["goal_id"]}}
+        job_id = request(s, bus.keys.endpoint("learner", "jobs"), job)["job_id"]
+        key = bus.keys.endpoint("learner", "candidates")
+        deadline = time.monotonic() + 120
+        while (progress := _status(s, bus, job_id)["progress"])["rewarded"] < 20:
+            assert time.monotonic() < deadline and progress["env_steps"] < 2500, progress
+            time.sleep(0.2)
+        reply = request(s, key, {"job_id": job_id, "n": 8})
+        images, obs, truth = reply["images"], reply["obs"], reply["true_success"]
+        assert 0 < len(images) <= 8 and images.shape[1:] == (64, 64, 3) and images.dtype == np.uint8
+        assert obs.shape == (len(images), 4) and truth.dtype == bool and reply["fired"] >= len(images)
+        fired_before = _status(s, bus, job_id)["progress"]["rewarded"]
+        feedback = request(
+            s,
+            bus.keys.endpoint("classifier", "feedback"),
+            {"goal_id": goal["goal_id"], "images": images, "labels": truth.astype(np.int64)},
+            timeout=60,
+        )
+        assert feedback["version"] == 2
+        with pytest.raises(ServiceError) as bad:
+            request(s, key, {"job_id": job_id, "n": 0})
+        assert bad.value.code == BAD_REQUEST
+        status = _wait(s, bus, job_id)
+        with pytest.raises(ServiceError) as ended:
+            request(s, key, {"job_id": job_id})
+        assert ended.value.code == BAD_REQUEST and "done" in str(ended.value)
+        with pytest.raises(ServiceError) as unknown:
+            request(s, key, {"job_id": "nope"})
+        assert unknown.value.code == "not_found"
+    assert status["state"] == "done", status.get("error")
+    progress = status["progress"]
+    assert progress["goal_version"] == 2
+    # every frame fired on before the correction was scored again (with those after it, before the pass)
+    assert progress["relabels"] >= 1 and progress["relabelled"] >= fired_before
+    assert progress["fired_unkept"] == 0 and 0 <= progress["withdrawn"] <= progress["relabelled"]
