@@ -7,6 +7,13 @@ drawn, which is what a DQN run meets: a reward that fires in many places a polic
 there instead of to the target.
 
     python scripts/nav_reward_map.py --data data/nav --poses 2000
+
+``--feedback N`` measures what a correction does (what ``flo eval nav --methods flo-queried`` sends): the
+poses are split in two halves; N of the first half's frames the goal fires on, drawn uniformly, are labelled
+by the true success and sent through the classifier's feedback correction; recall and false-positive rate are
+then measured on the second half, before and after.
+
+    python scripts/nav_reward_map.py --data data/nav --poses 2000 --feedback 64
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +58,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--poses", type=int, default=2000, help="poses drawn over the room per task")
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
+    parser.add_argument("--feedback", type=int, default=0, help="labels per correction (0: no correction)")
     args = parser.parse_args()
     ds = Dataset.open(args.data)
     path, classifier = load_flo("nav", args.checkpoint)
@@ -57,16 +66,24 @@ def main() -> None:
     env = NavigateEnv()
     rng = np.random.default_rng(args.seed)
     print(f"{path}; {args.poses} room poses + {args.poses // 4} success poses per task")
-    print("task  recall  false-pos rate  precision (room poses)")
+    if args.feedback:
+        print(f"correction: {args.feedback} labels from half the poses; measured on the other half")
+        print("task  recall before -> after  false-pos rate before -> after  labels (false)  steps")
+    else:
+        print("task  recall  false-pos rate  precision (room poses)")
     for index, task in enumerate(ds.tasks("test")):
         env.reset(options={"init": task.init, "goal": task.goal})
         layout = env.layout
         poses = _poses(env, layout, args.poses, rng)
         frames = np.stack([env.set_pose(*p).copy() for p in poses])
         success = np.array([_success(env, p) for p in poses])
-        goal = metric.adapt(_goal_images(ds, task, args.seed))
+        examples = _goal_images(ds, task, args.seed)
+        goal = metric.adapt(examples)
         scores = metric.score(goal, frames)
         fired = goal_rewards(scores, classifier.threshold) > 0
+        if args.feedback:
+            _correct(classifier, goal, examples, frames, success, fired, args.feedback, index, rng)
+            continue
         room = np.arange(len(poses)) < args.poses
         recall = fired[success].mean() if success.any() else float("nan")
         fpr = fired[~success].mean()
@@ -74,6 +91,33 @@ def main() -> None:
         precision = (hits & success).sum() / max(hits.sum(), 1)
         print(f"{index:4d}  {recall:6.2f}  {fpr:14.3f}  {precision:9.2f}  ({hits.sum()} fired)", flush=True)
     env.close()
+
+
+def _correct(
+    classifier: Any,
+    goal: Any,
+    examples: np.ndarray,
+    frames: np.ndarray,
+    success: np.ndarray,
+    fired: np.ndarray,
+    n: int,
+    index: int,
+    rng: np.random.Generator,
+) -> None:
+    """Correct ``goal`` with ``n`` labelled frames it fires on (first half); measure on the second half."""
+    half = rng.permutation(len(frames)) < len(frames) // 2
+    asked = np.flatnonzero(half & fired)
+    asked = rng.permutation(asked)[:n]
+    labels = success[asked].astype(np.int64)
+    params, steps, _ = classifier.refine(goal, examples, frames[asked], labels, classifier.threshold)
+    after = classifier.reward(classifier.score(params, frames[~half])) > 0
+    before, truth = fired[~half], success[~half]
+    print(
+        f"{index:4d}  {before[truth].mean():6.2f} -> {after[truth].mean():4.2f}  "
+        f"{before[~truth].mean():17.3f} -> {after[~truth].mean():5.3f}  "
+        f"{len(asked):6d} ({int((labels == 0).sum())})  {steps:5d}",
+        flush=True,
+    )
 
 
 def _success(env: NavigateEnv, pose: tuple[float, float, float]) -> bool:

@@ -11,6 +11,7 @@ serve many goals and threads.
 from __future__ import annotations
 
 import copy
+import math
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,8 +64,13 @@ def fast_adapt(
     return {k: p.detach() for k, p in zip(names, cur, strict=True)}
 
 
-REFINE_MAX_STEPS = 50
+REFINE_MAX_STEPS = 200
 """Corrective steps a feedback re-adaptation may take (head only: each well under the cost of an inner step)."""
+REFINE_STEP_SCALE = 0.1
+"""A corrective step is this fraction of an inner step. At the inner loop's own step size, 50 steps over 64
+labels of navigation candidates wrecked goals (recall 1.00 -> 0.00 on one test room, false-positive rate
+0.007 -> 0.88 on another); a tenth of it settled in 5-104 steps and kept recall (``python
+scripts/nav_reward_map.py --feedback 64``)."""
 
 SCORE_BATCH = 48
 """Images per forward pass when scoring: larger batches fall out of cache (the first layer's output is
@@ -164,7 +170,8 @@ class FloClassifier:
         """Correct an adapted goal with labelled images (feedback). Gradient steps on the goal's
         ``positives`` and the labelled ``images`` (label 1: success, 0: not), the positive and the negative
         cross-entropy averaged apart so that one correction weighs as much as the examples, until every
-        image is on its side of ``threshold`` or after ``max_steps``. Only the fully connected head moves,
+        image is on its side of ``threshold`` or after ``max_steps``; a step that raised the loss is taken
+        back and the step size halved. Only the fully connected head moves,
         on conv features computed once: a step is a small MLP's (well under a millisecond), where a full
         inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
         under the returned params)."""
@@ -177,10 +184,11 @@ class FloClassifier:
         pos, neg = y == 1, y == 0
         names = [k for k in adapted if k.startswith("head.")]
         cur = [adapted[k].detach() for k in names]
+        scale = REFINE_STEP_SCALE
         step_sizes = [self.inner.lr if self.lrs is None else self.lrs[k].detach() for k in names]
-        step = 0
+        step, last_loss, last = 0, math.inf, cur
         for step in range(max_steps + 1):
-            leaves = [p.requires_grad_(True) for p in cur]
+            leaves = [p.detach().requires_grad_(True) for p in cur]
             with torch.enable_grad():
                 head = {k[len("head.") :]: v for k, v in zip(names, leaves, strict=True)}
                 logits = functional_call(net.head, head, (features,))
@@ -189,11 +197,17 @@ class FloClassifier:
                     break
                 ce = F.cross_entropy(logits, y, reduction="none")
                 loss = ce[pos].mean() + (ce[neg].mean() if bool(neg.any()) else 0.0)
+                if float(loss.detach()) > last_loss:  # overshot: back to the last point, with half the step
+                    cur, scale = last, scale / 2
+                    continue
                 grads = torch.autograd.grad(loss, leaves)
             with torch.no_grad():
                 if self.inner.clip > 0:
                     grads = tuple(g.clamp_(-self.inner.clip, self.inner.clip) for g in grads)
-                cur = [p.detach() - lr * g for p, g, lr in zip(leaves, grads, step_sizes, strict=True)]
+                last, last_loss = [p.detach() for p in leaves], float(loss.detach())
+                cur = [
+                    p.detach() - scale * lr * g for p, g, lr in zip(leaves, grads, step_sizes, strict=True)
+                ]
         refined = dict(adapted)
         refined.update({k: p.detach() for k, p in zip(names, cur, strict=True)})
         return refined, step, p_goal.numpy().astype(np.float32)
