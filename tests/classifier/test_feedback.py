@@ -168,3 +168,25 @@ def test_one_classifier_scores_and_adapts_from_several_threads_at_once() -> None
     for i in range(2):
         for got in results[i]:
             np.testing.assert_allclose(got, alone[i], rtol=1e-5, atol=1e-6)
+
+
+def test_a_correction_with_many_labels_keeps_the_goal_on_its_held_out_positives(rope: Dataset) -> None:
+    # What a learner's queries send: dozens of labels at once, most of them images the goal should reject.
+    from services.classifier.service import load_flo
+
+    _path, clf = load_flo("rope", None)
+    task = rope.tasks("test")[0]
+    examples, positives = rope.images[task.positives[:5]], rope.images[task.positives[5:]]
+    negatives = rope.images[rope.negatives(task)]
+    goal = clf.adapt(examples)
+    labelled = np.concatenate([negatives[:20], positives[:3]])
+    labels = np.array([0] * 20 + [1] * 3)
+    refined, steps, _probs = clf.refine(goal, examples, labelled, labels, clf.threshold)
+    assert 0 <= steps <= 200
+
+    def fired(params: object, images: np.ndarray) -> np.ndarray:
+        return clf.score(params, images) >= clf.threshold
+
+    assert fired(refined, examples).all()
+    assert fired(refined, positives[3:]).mean() >= fired(goal, positives[3:]).mean() - 0.25
+    assert fired(refined, negatives[20:]).mean() <= fired(goal, negatives[20:]).mean() + 0.1
