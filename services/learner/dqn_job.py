@@ -39,6 +39,7 @@ import numpy as np
 
 from common.client import ServiceError
 from common.codec import CodecError
+from common.domains import IMAGE_SHAPE
 from common.domains.nav import NUM_ACTIONS, OBS_DIM
 from common.messages import (
     MAX_CANDIDATES,
@@ -529,7 +530,7 @@ class DqnJob(AdaptsGoal):
         """Up to ``n`` of the frames the reward fired on since the last call, drawn uniformly."""
         fired = self.candidates.seen
         images, obs, success = self.candidates.take(
-            n, np.zeros((0, 64, 64, 3), np.uint8), np.zeros((0, OBS_DIM), np.float32), np.zeros(0, bool)
+            n, np.zeros((0, *IMAGE_SHAPE), np.uint8), np.zeros((0, OBS_DIM), np.float32), np.zeros(0, bool)
         )
         return CandidatesReply(
             job_id=self.job_id,
