@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -78,6 +79,21 @@ def mesh(router, tmp_path: Path) -> Iterator[tuple[BusConfig, zenoh.Session]]:
         yield m.client_bus, s
 
 
+@contextlib.contextmanager
+def _rewarded_mesh(router: Any, tmp_path: Path) -> Iterator[tuple[BusConfig, zenoh.Session]]:
+    """A classifier beside the navigation actor and the learner: jobs with learned rewards."""
+    specs = [
+        ServiceSpec("classifier", ClassifierConfig(goals_dir=str(tmp_path / "goals"))),
+        ServiceSpec("actors", ActorConfig(domain="nav"), instance="n1"),
+        ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp_path / "jobs"))),
+    ]
+    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
+        watcher = AliveWatcher(s, m.client_bus.keys)
+        assert watcher.wait_for(["classifier", "actors", "learner"], timeout=60)
+        watcher.close()
+        yield m.client_bus, s
+
+
 def test_dqn_learns_a_trivially_rewarded_goal_from_the_bus(mesh, tmp_path: Path) -> None:
     bus, s = mesh
     job_id = request(s, bus.keys.endpoint("learner", "jobs"), _job(TINY))["job_id"]
@@ -98,16 +114,7 @@ def test_dqn_learns_a_trivially_rewarded_goal_from_the_bus(mesh, tmp_path: Path)
 def test_a_dqn_job_counts_and_samples_what_its_reward_fires_on_wrongly(router, tmp_path: Path) -> None:
     # A pixel goal made of the start view: it fires whenever the agent stands at the start, where the target
     # is not yet in the lower third of the view, so every rewarded transition is a false positive.
-    specs = [
-        ServiceSpec("classifier", ClassifierConfig(goals_dir=str(tmp_path / "goals"))),
-        ServiceSpec("actors", ActorConfig(domain="nav"), instance="n1"),
-        ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp_path / "jobs"))),
-    ]
-    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
-        bus = m.client_bus
-        watcher = AliveWatcher(s, bus.keys)
-        assert watcher.wait_for(["classifier", "actors", "learner"], timeout=60)
-        watcher.close()
+    with _rewarded_mesh(router, tmp_path) as (bus, s):
         start = request(
             s,
             bus.keys.endpoint("actors", "evaluate"),
@@ -251,16 +258,7 @@ def test_a_person_labels_a_running_jobs_candidates_and_the_job_relabels_its_repl
     # A FLO goal of the view two steps ahead of the start (the target in the lower third: a success). The job
     # hands out what its reward fired on; labelled by the simulator's judgement and sent back as feedback,
     # they make a new goal version, and the job scores again every frame its goal fired on so far.
-    specs = [
-        ServiceSpec("classifier", ClassifierConfig(goals_dir=str(tmp_path / "goals"))),
-        ServiceSpec("actors", ActorConfig(domain="nav"), instance="n1"),
-        ServiceSpec("learner", LearnerConfig(runs_dir=str(tmp_path / "jobs"))),
-    ]
-    with Mesh(specs, connect=router.listen) as m, zenoh.open(m.client_bus.to_zenoh()) as s:
-        bus = m.client_bus
-        watcher = AliveWatcher(s, bus.keys)
-        assert watcher.wait_for(["classifier", "actors", "learner"], timeout=60)
-        watcher.close()
+    with _rewarded_mesh(router, tmp_path) as (bus, s):
         ahead = request(
             s,
             bus.keys.endpoint("actors", "evaluate"),
