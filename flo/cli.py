@@ -31,7 +31,7 @@ from common.entry import configure_logging, install_signal_handlers
 from common.keys import SERVICES, Keys
 from flo import jobs
 from flo.launcher import Mesh, specs_for
-from services.learner.results import DEFAULT_CHECKPOINTS
+from services.learner.results import DEFAULT_CHECKPOINTS, QUERY_DEFAULTS
 
 log = logging.getLogger("flo")
 
@@ -257,14 +257,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--queries",
         type=int,
-        default=16,
-        help="nav, method flo-queried: candidate successes labelled per query (the simulator answers)",
+        default=QUERY_DEFAULTS[0],
+        help="nav, method flo-queried: candidate successes labelled per query (the simulator answers; "
+        "default %(default)s)",
     )
     ev.add_argument(
         "--query-every",
         type=int,
-        default=10_000,
-        help="nav, method flo-queried: env steps between two queries of a running DQN job",
+        default=QUERY_DEFAULTS[1],
+        help="nav, method flo-queried: env steps between two queries of a running DQN job (default %(default)s)",
     )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")

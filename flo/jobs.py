@@ -130,6 +130,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _eval_nav(args: argparse.Namespace) -> int:
+    from common.messages import MAX_CANDIDATES
     from services.learner.evaluate_nav import NavEval, format_table, run_nav_eval
 
     steps = args.steps or (NAV_QUICK_STEPS if args.quick else None)
@@ -145,8 +146,8 @@ def _eval_nav(args: argparse.Namespace) -> int:
         queries=args.queries,
         query_every=args.query_every,
     )
-    if not (1 <= spec.queries <= 64 and spec.query_every >= 1):
-        raise SystemExit("flo: --queries is 1 to 64 and --query-every at least 1 env step")
+    if not (1 <= spec.queries <= MAX_CANDIDATES and spec.query_every >= 1):
+        raise SystemExit(f"flo: --queries is 1 to {MAX_CANDIDATES} and --query-every at least 1 env step")
     with domain_mesh(args, "nav", classifier=_eval_classifier(args)) as (session, keys):
         table = run_nav_eval(session, keys, spec)
     print(format_table(table))

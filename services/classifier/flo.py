@@ -68,9 +68,9 @@ REFINE_MAX_STEPS = 200
 """Corrective steps a feedback re-adaptation may take (head only: each well under the cost of an inner step)."""
 REFINE_STEP_SCALE = 0.1
 """A corrective step is this fraction of an inner step. At the inner loop's own step size, 50 steps over 64
-labels of navigation candidates wrecked goals (recall 1.00 -> 0.00 on one test room, false-positive rate
-0.007 -> 0.88 on another); a tenth of it settled in 5-104 steps and kept recall (``python
-scripts/nav_reward_map.py --feedback 64``)."""
+labelled frames a navigation goal fired on wrecked goals (recall 1.00 -> 0.00 on one test room, false-positive
+rate 0.007 -> 0.88 on another); a tenth of it kept recall on every room, 0.95 at worst (``python
+scripts/nav_reward_map.py --poses 2000 --feedback 64``)."""
 
 SCORE_BATCH = 48
 """Images per forward pass when scoring: larger batches fall out of cache (the first layer's output is

@@ -485,6 +485,7 @@ class DqnJob(AdaptsGoal):
         self.service.log.info(
             "job %s: goal version %s; relabelling %d frames", self.job_id, self._buffer_version, len(rows)
         )
+        self._relabel_version = self._buffer_version or 0
         self._relabel_from(rows, frames, 0)
 
     def _relabel_from(self, rows: np.ndarray, frames: np.ndarray, start: int) -> None:
@@ -496,8 +497,6 @@ class DqnJob(AdaptsGoal):
             if self._relabel_version < (self._buffer_version or 0):  # corrected again meanwhile
                 self._relabel()
             return
-        if start == 0:
-            self._relabel_version = self._buffer_version or 0
         part = slice(start, start + RELABEL_BATCH)
         request = ScoreRequest(goal_id=self.goal_id, images=frames[part])
         self.service.query(self.service.score_key(), request).add_done_callback(
@@ -507,6 +506,8 @@ class DqnJob(AdaptsGoal):
     def _relabelled(
         self, rows: np.ndarray, frames: np.ndarray, start: int, done: Future[dict[str, Any]]
     ) -> None:
+        if self.state != "running":  # ended meanwhile: its replay buffer is gone
+            return
         try:
             reply = done.result()
             rewards = np.asarray(reply["rewards"], np.float32)
@@ -519,9 +520,8 @@ class DqnJob(AdaptsGoal):
             return
         self.transient.succeeded()
         part = slice(start, start + RELABEL_BATCH)
-        if self.learner.model.replay_buffer is not None:
-            before = self.learner.set_rewards(rows[part], rewards)
-            self.counters["withdrawn"] += int(((before > 0) & (rewards == 0)).sum())
+        before = self.learner.set_rewards(rows[part], rewards)
+        self.counters["withdrawn"] += int(((before > 0) & (rewards == 0)).sum())
         self.counters["relabelled"] += len(rewards)
         self._relabel_version = min(self._relabel_version, version)
         self._relabel_from(rows, frames, start + RELABEL_BATCH)

@@ -36,11 +36,10 @@ from common.messages import score_hits
 from common.runtime import UNAVAILABLE
 from services.learner.dqn import DqnSettings
 from services.learner.evaluate import K_SHOT, QUERIED, RUN_TAG, _goal_images
-from services.learner.results import DEFAULT_CHECKPOINTS, open_results
+from services.learner.results import DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, open_results
 from services.learner.video import write_mp4
 
 METHODS = ("flo", "pixel", "ae", "oracle")
-QUERY_DEFAULTS = (16, 10_000)  # (labels per query, env steps between queries)
 PAPER = {"pixel": 0.330, "ae": 0.440, "flo": 0.778}
 """The paper's Fig. 5: success rate over its 9 test tasks x 5 trials (judged by a person)."""
 NOOP = 3
@@ -108,12 +107,13 @@ def _adapt(
     """The job's reward and whether the task's start already fires the goal (NaN for the oracle)."""
     if method == "oracle":
         return {"method": "oracle"}, float("nan")
+    reward_method = "flo" if method == QUERIED else method
     goal = request(
         session,
         keys.endpoint("classifier", "adapt"),
         {
             "domain": "nav",
-            "method": "flo" if method == QUERIED else method,
+            "method": reward_method,
             "images": _goal_images(ds, task, spec.seed),
             # a queried goal collects labels: one of its own per trial and run, never one corrected before
             "name": task.task_id + (f"/{trial}/{RUN_TAG}" if method == QUERIED else ""),
@@ -123,9 +123,7 @@ def _adapt(
     score = request(
         session, keys.endpoint("classifier", "score"), {"goal_id": goal["goal_id"], "images": start[None]}
     )
-    return {"method": "flo" if method == QUERIED else method, "goal_id": goal["goal_id"]}, float(
-        score_hits(score)[0]
-    )
+    return {"method": reward_method, "goal_id": goal["goal_id"]}, float(score_hits(score)[0])
 
 
 @dataclass
@@ -151,6 +149,11 @@ def _query(session: zenoh.Session, keys: Keys, job_id: str, queried: _Queried, n
         )
     queried.asked += len(truth)
     queried.false += int((~truth).sum())
+
+
+def _goal_key(task: Task, method: str, trial: int) -> tuple[str, ...]:
+    """One goal per task and method; a ``flo-queried`` goal is one trial's (its feedback changes it)."""
+    return (task.task_id, method) + ((str(trial),) if method == QUERIED else ())
 
 
 def _forget(session: zenoh.Session, keys: Keys, goal_id: str) -> None:
@@ -193,7 +196,7 @@ def run_nav_eval(
     ]
     total = len(tasks) * len(spec.methods) * spec.trials
     starts: dict[str, np.ndarray] = {}
-    rewards: dict[tuple[str, ...], tuple[dict[str, Any], float]] = {}  # one goal per task and method
+    rewards: dict[tuple[str, ...], tuple[dict[str, Any], float]] = {}  # by _goal_key
     queried: dict[str, _Queried] = {}  # job id -> its flo-queried goal (one per trial: feedback changes it)
     steps = int((spec.budget or {}).get("steps", DqnSettings().steps))
     finals: dict[str, dict[str, np.ndarray]] = {}
@@ -205,7 +208,7 @@ def run_nav_eval(
             task, method, trial = todo.pop(0)
             if task.task_id not in starts:
                 starts[task.task_id] = _start_image(session, keys, task)
-            goal_key = (task.task_id, method) + ((str(trial),) if method == QUERIED else ())
+            goal_key = _goal_key(task, method, trial)
             if goal_key not in rewards:
                 try:
                     rewards[goal_key] = _adapt(
@@ -237,7 +240,7 @@ def run_nav_eval(
         time.sleep(1.0)
         for job_id, (task, method, trial) in list(running.items()):
             status = _status(session, keys, job_id)
-            goal_key = (task.task_id, method) + ((str(trial),) if method == QUERIED else ())
+            goal_key = _goal_key(task, method, trial)
             if status["state"] == "running":
                 query = queried.get(job_id)
                 at = int(status["progress"]["env_steps"])

@@ -8,7 +8,9 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_CHECKPOINTS = "runs/classifier"
-LEGACY = {"checkpoints": DEFAULT_CHECKPOINTS, "flo_threshold": "checkpoint", "queries": [16, 10_000]}
+QUERY_DEFAULTS = (16, 10_000)
+"""``flo eval nav --methods flo-queried``: labels per query, env steps between queries."""
+LEGACY = {"checkpoints": DEFAULT_CHECKPOINTS, "flo_threshold": "checkpoint", "queries": list(QUERY_DEFAULTS)}
 """What a results file written before a setting was recorded ran with."""
 
 
