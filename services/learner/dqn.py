@@ -54,7 +54,11 @@ class DqnSettings:
     """The actors' ez-greedy exponent: an exploratory action is held for a zeta(mu)-distributed number of
     steps (0: SB3's plain epsilon-greedy, one step each). See :mod:`common.explore`."""
     learning_rate: float = 1e-4
-    gamma: float = 0.99
+    gamma: float = 0.9
+    """0.9, not SB3's 0.99: with the true reward on 10 training tasks (``scripts/nav_dqn_inprocess.py --split
+    train``) the greedy policy reached 8/10 targets against 5/10, and the policy at the final epsilon 86.5 %
+    of episodes against 50.5 %. A 30-step episode needs no longer horizon, and the smaller values leave wider
+    gaps between the best action and the rest (at 0.99 the greedy policy more often turned in place)."""
     n_steps: int = 3
     """n-step returns (SB3's ``NStepReplayBuffer``); a return never runs past an episode's or a chunk's end."""
     publish_every: int = 250

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -178,10 +178,15 @@ def run_nav_eval(
     if ds.domain != "nav":
         raise ValueError(f"{spec.data} is a {ds.domain} dataset, not nav")
     tasks = ds.tasks("test")[: spec.tasks]
+    try:
+        dqn = DqnSettings(**(spec.budget or {}))
+    except TypeError as e:
+        raise ValueError(f"not a DQN budget: {e}") from None
     settings = {
         "dataset": ds.version,
         "seed": spec.seed,
         "budget": spec.budget,
+        "dqn": asdict(dqn),  # with the defaults a budget leaves unset, which change
         "checkpoints": spec.checkpoints,
         "queries": [spec.queries, spec.query_every],
     }

@@ -5,12 +5,20 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from dataclasses import asdict
 from typing import Any
+
+from services.learner.dqn import DqnSettings
 
 DEFAULT_CHECKPOINTS = "runs/classifier"
 QUERY_DEFAULTS = (16, 10_000)
 """``flo eval nav --methods flo-queried``: labels per query, env steps between queries."""
-LEGACY = {"checkpoints": DEFAULT_CHECKPOINTS, "flo_threshold": "checkpoint", "queries": list(QUERY_DEFAULTS)}
+LEGACY = {
+    "checkpoints": DEFAULT_CHECKPOINTS,
+    "flo_threshold": "checkpoint",
+    "queries": list(QUERY_DEFAULTS),
+    "dqn": asdict(DqnSettings(gamma=0.99)),
+}
 """What a results file written before a setting was recorded ran with."""
 
 

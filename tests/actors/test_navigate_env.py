@@ -103,6 +103,25 @@ def test_seeded_determinism() -> None:
     b.close()
 
 
+def test_without_rendering_the_same_poses_and_rewards() -> None:
+    """render_mode=None (the oracle's fast path) skips the frame and changes nothing else."""
+    rendered, bare = NavigateEnv(), NavigateEnv(render_mode=None)
+    actions = np.random.default_rng(3).integers(0, 4, size=30)
+    traces = []
+    for env in (rendered, bare):
+        obs, info = env.reset(seed=5)
+        trace = [(obs, 0.0, info["success"])]
+        for act in actions:
+            obs, reward, _, _, info = env.step(act)
+            trace.append((obs, reward, info["success"]))
+        traces.append(trace)
+    for (o1, r1, s1), (o2, r2, s2) in zip(*traces):
+        assert np.array_equal(o1, o2) and r1 == r2 and s1 == s2
+    assert not bare.render().any() and rendered.render().any()
+    rendered.close()
+    bare.close()
+
+
 def test_truncates_at_30_steps(env: NavigateEnv) -> None:
     env.reset(seed=0)
     for t in range(1, 31):

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
 
+from services.learner.dqn import DqnSettings
 from services.learner.results import open_results
 
 SETTINGS = {"dataset": "nav-x", "seed": 0, "budget": None, "checkpoints": "runs/nav-p1"}
@@ -47,3 +49,15 @@ def test_a_file_from_before_checkpoints_were_recorded_ran_with_the_default(tmp_p
     )
     with pytest.raises(ValueError, match="checkpoints"):
         open_results(path, SETTINGS, print)
+
+
+def test_a_file_from_before_the_dqn_settings_were_recorded_is_not_resumed_under_new_defaults(
+    tmp_path: Path,
+) -> None:
+    """``budget: None`` meant the defaults of the day; gamma's default has changed since (0.99 -> 0.9)."""
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({**SETTINGS, "runs": {}}))
+    with pytest.raises(ValueError, match="was run with dqn"):
+        open_results(path, {**SETTINGS, "dqn": asdict(DqnSettings())}, print)
+    old = asdict(DqnSettings(gamma=0.99))
+    assert open_results(path, {**SETTINGS, "dqn": old}, print)["dqn"] == old
