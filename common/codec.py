@@ -53,7 +53,12 @@ def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_MESSAGE
             max_map_len=MAX_CONTAINER_ITEMS,
             max_ext_len=0,
         )
-    except Exception as exc:  # msgpack raises many types (ExtraData, StackError, UnicodeDecodeError, ...)
+    except msgpack.ExtraData as exc:  # a whole message and then more: say how much, to tell a mix-up apart
+        raise CodecError(
+            f"not a msgpack message: ExtraData: a complete message, then {len(exc.extra)} more bytes "
+            f"({len(payload)} in all)"
+        ) from exc
+    except Exception as exc:  # msgpack raises many types (StackError, UnicodeDecodeError, ...)
         raise CodecError(f"not a msgpack message: {type(exc).__name__}: {exc}") from exc
     if not isinstance(message, dict):
         raise CodecError(f"a message is a map, got {type(message).__name__}")

@@ -632,9 +632,12 @@ def _request_of(query: zenoh.Query) -> Request:
     payload = query.payload
     if payload is None:
         return {}
+    data = payload.to_bytes()
     try:
-        return codec.decode(payload.to_bytes())
+        return codec.decode(data)
     except codec.CodecError as exc:
+        # Logged with the bytes' head: an undecodable request from one of our own services is a bus fault.
+        log.warning("undecodable request on %s: %s; first bytes %s", query.key_expr, exc, data[:24].hex())
         raise RequestError(BAD_REQUEST, str(exc)) from exc
 
 

@@ -71,6 +71,7 @@ def test_garbage_bytes_raise_codec_error_only(payload: bytes) -> None:
         (msgpack.packb({"a": 1}), "protocol version"),
         (msgpack.packb({"v": 99}), "protocol version"),
         (msgpack.packb({"v": 1, 3: 1}), "not a msgpack"),
+        (msgpack.packb({"v": 1}) + b"tail", "a complete message, then 4 more bytes"),
         (msgpack.packb({"v": 1, "a": {"dtype": "|O", "shape": [1], "data": b"x" * 8}}), "not allowed"),
         (msgpack.packb({"v": 1, "a": {"dtype": "nope", "shape": [1], "data": b"x"}}), "dtype"),
         (msgpack.packb({"v": 1, "a": {"dtype": "<f4", "shape": [3], "data": b"x" * 8}}), "needs 12"),
