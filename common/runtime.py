@@ -598,10 +598,13 @@ class Service(Generic[ConfigT]):
         self.log.error("%s on %s", what, key, exc_info=exc)
 
     def _handle_sample(self, endpoint: _Endpoint, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
         try:
-            message = codec.decode(sample.payload.to_bytes())
+            message = codec.decode(data)
         except codec.CodecError as exc:
-            self.log.warning("dropping malformed sample on %s: %s", sample.key_expr, exc)
+            self.log.warning(
+                "dropping malformed sample on %s: %s; first bytes %s", sample.key_expr, exc, data[:24].hex()
+            )
             return
         try:
             endpoint.handler(message, str(sample.key_expr))
