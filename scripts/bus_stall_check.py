@@ -1,11 +1,13 @@
-"""Do large queries survive a receiver that stalls? A check of the bus under the failure class of Zenoh's
-shared-memory transport (eclipse-zenoh/zenoh#2628: a chunk whose receiver is descheduled for over ~100 ms is
-invalidated, and the query is dropped).
+"""Do large messages arrive intact when a process stalls? A check of the bus under load, with Zenoh's
+shared-memory transport on (Zenoh's default) and off (what ``common.bus.BusConfig`` sets).
 
-A router here, a queryable in a spawned process that answers each query with the SHA-256 of its payload, and
-``--threads`` clients querying it back to back with payloads of 4 KB to 200 KB, while the queryable process is
-stopped (SIGSTOP) for ``--stall-ms`` every ``--every-ms``. Counts the replies that are right, wrong (a payload
-that changed on the way) and missing, with Zenoh's shared memory on and then off.
+A router here and two spawned processes joined through it, as on a mesh:
+- **put**: a publisher sends 20-400 KB samples (reliable, BLOCK), each prefixed with the SHA-256 of the rest,
+  to a subscriber that checks them;
+- **query**: clients here ask a queryable there for the SHA-256 of 4-200 KB payloads, ``--threads`` at once.
+Every ``--every-ms`` one of the two processes is stopped (SIGSTOP) for ``--stall-ms``, the publisher and the
+subscriber in turn: what a loaded 2-core machine does to a service now and then. Counts what arrived right,
+changed on the way (wrong) or not at all (missing).
 
     python scripts/bus_stall_check.py --seconds 25
 """
@@ -17,6 +19,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import queue
 import signal
 import sys
 import threading
@@ -28,45 +31,82 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.bus import free_tcp_endpoint
+from common.bus import BusConfig, free_tcp_endpoint
+
+KEY = "check/stall"
 
 
 def _config(mode: str, shm: bool, listen: str | None = None, connect: str | None = None) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    conf.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
+    """BusConfig's session, with Zenoh's shared memory put back on for ``shm``."""
+    bus = BusConfig(mode=mode, listen=(listen,) if listen else (), connect=(connect,) if connect else ())
+    conf = bus.to_zenoh()
+    if shm:
+        conf.insert_json5("transport/shared_memory/enabled", "true")
     return conf
 
 
-def _hasher(endpoint: str, shm: bool, ready: Any) -> None:
+def _subscriber(endpoint: str, shm: bool, ready: Any, counts_out: Any) -> None:
     session = zenoh.open(_config("client", shm, connect=endpoint))
+    counts = {"right": 0, "wrong": 0}
 
-    def answer(query: zenoh.Query) -> None:
-        data = query.payload.to_bytes() if query.payload is not None else b""
-        query.reply(query.key_expr, hashlib.sha256(data).hexdigest().encode())
+    def check(sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        counts["right" if hashlib.sha256(data[32:]).digest() == data[:32] else "wrong"] += 1
 
-    session.declare_queryable("check/hash", answer)
+    session.declare_subscriber(f"{KEY}/put", check)
+    session.declare_queryable(f"{KEY}/query", _answer_with_hash)
     ready.set()
     while True:
-        time.sleep(1)
+        time.sleep(0.25)
+        counts_out.put(dict(counts))
 
 
-def run(shm: bool, args: argparse.Namespace) -> dict[str, int]:
+def _answer_with_hash(query: zenoh.Query) -> None:
+    data = query.payload.to_bytes() if query.payload is not None else b""
+    query.reply(query.key_expr, hashlib.sha256(data).hexdigest().encode())
+
+
+def _publisher(endpoint: str, shm: bool, ready: Any, sent_out: Any) -> None:
+    session = zenoh.open(_config("client", shm, connect=endpoint))
+    publisher = session.declare_publisher(
+        f"{KEY}/put", congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+    )
+    ready.set()
+    time.sleep(1.0)  # the subscriber's route settles
+    sent = 0
+    while True:
+        body = os.urandom(20_000 + (sent * 104_729) % 380_000)
+        publisher.put(hashlib.sha256(body).digest() + body)
+        sent += 1
+        if sent % 20 == 0:
+            sent_out.put(sent)
+
+
+def _latest(q: Any, default: Any) -> Any:
+    value = default
+    while True:
+        try:
+            value = q.get_nowait()
+        except queue.Empty:
+            return value
+
+
+def run(shm: bool, args: argparse.Namespace) -> dict[str, Any]:
     endpoint = free_tcp_endpoint()
     router = zenoh.open(_config("router", shm, listen=endpoint))
-    ready = mp.get_context("spawn").Event()
-    hasher = mp.get_context("spawn").Process(target=_hasher, args=(endpoint, shm, ready), daemon=True)
-    hasher.start()
-    if not ready.wait(30):
-        raise RuntimeError("the queryable did not start")
+    spawn = mp.get_context("spawn")
+    sub_ready, pub_ready, counts_q, sent_q = spawn.Event(), spawn.Event(), spawn.Queue(), spawn.Queue()
+    sub = spawn.Process(target=_subscriber, args=(endpoint, shm, sub_ready, counts_q), daemon=True)
+    sub.start()
+    if not sub_ready.wait(30):
+        raise RuntimeError("the subscriber did not start")
+    pub = spawn.Process(target=_publisher, args=(endpoint, shm, pub_ready, sent_q), daemon=True)
+    pub.start()
+    if not pub_ready.wait(30):
+        raise RuntimeError("the publisher did not start")
     client = zenoh.open(_config("client", shm, connect=endpoint))
-    time.sleep(1.0)  # routes settle
-    counts = {"right": 0, "wrong": 0, "missing": 0}
+    time.sleep(1.5)
+    queries = {"right": 0, "wrong": 0, "missing": 0}
     lock = threading.Lock()
     end = time.monotonic() + args.seconds
 
@@ -75,47 +115,50 @@ def run(shm: bool, args: argparse.Namespace) -> dict[str, int]:
         while time.monotonic() < end:
             data = os.urandom(4_000 + (seed * 7_919 + i * 104_729) % 196_000)
             i += 1
-            replies = [
+            got = [
                 r.ok.payload.to_bytes().decode()
-                for r in client.get("check/hash", payload=data, timeout=5.0)
+                for r in client.get(f"{KEY}/query", payload=data, timeout=5.0)
                 if r.ok
             ]
             outcome = (
-                "missing"
-                if not replies
-                else "right"
-                if replies[0] == hashlib.sha256(data).hexdigest()
-                else "wrong"
+                "missing" if not got else "right" if got[0] == hashlib.sha256(data).hexdigest() else "wrong"
             )
             with lock:
-                counts[outcome] += 1
+                queries[outcome] += 1
 
     threads = [threading.Thread(target=query_loop, args=(k,)) for k in range(args.threads)]
     for t in threads:
         t.start()
+    stalls = 0
     while time.monotonic() < end:
         time.sleep(args.every_ms / 1000)
-        os.kill(hasher.pid, signal.SIGSTOP)
+        victim = (sub, pub)[stalls % 2]
+        os.kill(victim.pid, signal.SIGSTOP)
         time.sleep(args.stall_ms / 1000)
-        os.kill(hasher.pid, signal.SIGCONT)
+        os.kill(victim.pid, signal.SIGCONT)
+        stalls += 1
     for t in threads:
         t.join()
-    hasher.kill()
+    os.kill(pub.pid, signal.SIGSTOP)  # no more puts: what was sent is what the subscriber should have
+    sent = _latest(sent_q, 0)
+    time.sleep(2.0)
+    puts = _latest(counts_q, {"right": 0, "wrong": 0})
+    for process in (pub, sub):
+        process.kill()
     client.close()
     router.close()
-    return counts
+    return {"stalls": stalls, "put": {**puts, "sent (to the last 20)": sent}, "query": queries}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=25.0, help="per setting")
-    parser.add_argument("--threads", type=int, default=8, help="queries in flight")
-    parser.add_argument("--stall-ms", type=float, default=250.0)
+    parser.add_argument("--threads", type=int, default=4, help="queries in flight")
+    parser.add_argument("--stall-ms", type=float, default=300.0)
     parser.add_argument("--every-ms", type=float, default=200.0, help="running time between two stalls")
     args = parser.parse_args()
     for shm in (True, False):
-        counts = run(shm, args)
-        print(f"shared memory {'on ' if shm else 'off'}: {counts}", flush=True)
+        print(f"shared memory {'on ' if shm else 'off'}: {json.dumps(run(shm, args))}", flush=True)
 
 
 if __name__ == "__main__":
