@@ -135,7 +135,8 @@ def main() -> None:
         rng = np.random.default_rng(args.seed)
         greedy, actions, stuck_at = _episode(env.unwrapped, model, options, 0.0, rng)
         noisy = [
-            _episode(env.unwrapped, model, options, settings.final_epsilon, rng)[0] for _ in range(args.episodes)
+            _episode(env.unwrapped, model, options, settings.final_epsilon, rng)[0]
+            for _ in range(args.episodes)
         ]
         row = {
             "greedy": greedy,
