@@ -104,6 +104,7 @@ def run(shm: bool, args: argparse.Namespace) -> dict[str, Any]:
     pub.start()
     if not pub_ready.wait(30):
         raise RuntimeError("the publisher did not start")
+    assert sub.pid is not None and pub.pid is not None
     client = zenoh.open(_config("client", shm, connect=endpoint))
     time.sleep(1.5)
     queries = {"right": 0, "wrong": 0, "missing": 0}
@@ -132,10 +133,10 @@ def run(shm: bool, args: argparse.Namespace) -> dict[str, Any]:
     stalls = 0
     while time.monotonic() < end:
         time.sleep(args.every_ms / 1000)
-        victim = (sub, pub)[stalls % 2]
-        os.kill(victim.pid, signal.SIGSTOP)
+        victim = (sub.pid, pub.pid)[stalls % 2]
+        os.kill(victim, signal.SIGSTOP)
         time.sleep(args.stall_ms / 1000)
-        os.kill(victim.pid, signal.SIGCONT)
+        os.kill(victim, signal.SIGCONT)
         stalls += 1
     for t in threads:
         t.join()
