@@ -101,8 +101,12 @@ class Hosts:
         """The router, the classifier on ``gpu``, then on ``workers`` one actor per entry of ``actors`` (its
         flags) and the learner, each as an operator would start it on its own machine."""
         listen = ",".join(self.router_endpoint(host) for host in ("gpu", "workers"))
-        self.start("router", "-m", "flo", "router", "--listen", listen, log=logs / "router.log")
-        time.sleep(1.0)
+        router = self.start("router", "-m", "flo", "router", "--listen", listen, log=logs / "router.log")
+        # The others exit if the router is not there yet: wait until it listens (seconds on a loaded machine).
+        deadline = time.monotonic() + 60
+        while "listening on" not in (logs / "router.log").read_text(errors="replace"):
+            assert router.poll() is None and time.monotonic() < deadline, (logs / "router.log").read_text()
+            time.sleep(0.1)
         gpu, workers = (
             ("--connect", self.router_endpoint("gpu")),
             ("--connect", self.router_endpoint("workers")),
