@@ -199,7 +199,7 @@ def run_nav_eval(
         for m in spec.methods
         if f"{t.task_id}/{m}/{trial}" not in runs
     ]
-    total = len(tasks) * len(spec.methods) * spec.trials
+    total = len(runs) + len(todo)  # with the runs of other methods a resumed file already holds
     starts: dict[str, np.ndarray] = {}
     rewards: dict[tuple[str, ...], tuple[dict[str, Any], float]] = {}  # by _goal_key
     queried: dict[str, _Queried] = {}  # job id -> its flo-queried goal (one per trial: feedback changes it)
