@@ -295,7 +295,10 @@ def run_nav_eval(
             )
         if time.monotonic() - started > spec.timeout_s:
             raise TimeoutError(f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}")
-    table = summarise(runs, tasks, spec.methods, spec.trials)
+    # The table shows every method the file holds, also those a run into the same --out asked for earlier.
+    held = {key.split("/")[1] for key in runs}
+    shown = [*spec.methods, *(m for m in (*METHODS, QUERIED) if m in held and m not in spec.methods)]
+    table = summarise(runs, tasks, shown, spec.trials)
     atomic_write_bytes(spec.out / f"nav-seed{spec.seed}.md", format_table(table).encode())
     if finals:
         _figure(ds, tasks, spec, starts, finals, spec.out / f"nav-seed{spec.seed}.png")
