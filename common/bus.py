@@ -79,7 +79,7 @@ class BusConfig:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
         # Zenoh's shared memory (on by default for payloads >= 3 KB between processes of one host) hands
-        # receivers corrupted payloads when a process stalls: 65 of 3,120 samples in
+        # receivers corrupted payloads when a process stalls: 21 of 2,304 samples in
         # scripts/bus_stall_check.py, 9 rollout chunks of a DQN job under load. Loopback TCP copies instead.
         conf.insert_json5("transport/shared_memory/enabled", "false")
         if self.secure:

@@ -186,7 +186,7 @@ class NavigateEnv(gymnasium.Env[np.ndarray, np.int64]):
     Actions (Discrete(4)): 0 forward 25 units, 1 turn left 15 deg, 2 turn right 15 deg, 3 no-op.
     Observation (as in the paper, the agent's pose): float32 ``[x / 300, y / 300, cos yaw, sin yaw]``.
     ``info["image"]``: the first-person uint8 [64, 64, 3] frame, which learned rewards are computed from
-    (with ``render_mode=None`` nothing is rendered and it stays black: 10x faster, for the oracle alone).
+    (with ``render_mode=None`` it stays black: no frame is rendered, most of a step's cost, for the oracle).
     ``info["state"]`` (float32 [18]): agent x, y (units), yaw (rad, in [-pi, pi)); target x, y; distractors
     1..4 x, y (indices 5..12); target kind (13); distractor kinds (14..17), kinds indexing :data:`KINDS`.
     ``info["success"]``: :func:`in_lower_third` for the target; the reward is that indicator (the ground
