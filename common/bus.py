@@ -4,8 +4,7 @@ Settings come, lowest precedence first, from a JSON5 Zenoh config file, then env
 (``FLO_ZENOH_CONFIG``, ``FLO_ZENOH_MODE``, ``FLO_ZENOH_CONNECT``, ``FLO_ZENOH_LISTEN``, ``FLO_PREFIX``), then the
 command-line flags every entry point shares (``--config``, ``--mode``, ``--connect``, ``--listen``,
 ``--prefix``). Multicast scouting is off unless asked for: sessions find each other through explicit
-endpoints, so tests on one machine never see another run's services. Zenoh's shared-memory transport is
-always off (it corrupts payloads when a process stalls; see ``to_zenoh``).
+endpoints, so tests on one machine never see another run's services.
 
 ``--secure DIR`` (``FLO_SECURE``; a directory made by ``flo certs``, :mod:`common.security`) puts every link
 on TLS with the lab's CA and logs in with a user and password: a router listening on ``tls/...`` with the
@@ -78,10 +77,6 @@ class BusConfig:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
-        # Zenoh's shared memory (on by default for payloads >= 3 KB between processes of one host) hands
-        # receivers corrupted payloads when a process stalls: 21 of 2,304 samples in
-        # scripts/bus_stall_check.py, 9 rollout chunks of a DQN job under load. Loopback TCP copies instead.
-        conf.insert_json5("transport/shared_memory/enabled", "false")
         if self.secure:
             self._secure(conf, connect)
         return conf

@@ -1,5 +1,5 @@
 """Do large messages arrive intact when a process stalls? A check of the bus under load, with Zenoh's
-shared-memory transport on (Zenoh's default) and off (what ``common.bus.BusConfig`` sets).
+shared-memory transport on (Zenoh's default, which ``common.bus.BusConfig`` keeps) and off.
 
 A router here and two spawned processes joined through it, as on a mesh:
 - **put**: a publisher sends 20-400 KB samples (reliable, BLOCK), each prefixed with the SHA-256 of the rest,
@@ -37,11 +37,10 @@ KEY = "check/stall"
 
 
 def _config(mode: str, shm: bool, listen: str | None = None, connect: str | None = None) -> zenoh.Config:
-    """BusConfig's session, with Zenoh's shared memory put back on for ``shm``."""
+    """BusConfig's session, with Zenoh's shared memory on or off."""
     bus = BusConfig(mode=mode, listen=(listen,) if listen else (), connect=(connect,) if connect else ())
     conf = bus.to_zenoh()
-    if shm:
-        conf.insert_json5("transport/shared_memory/enabled", "true")
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
     return conf
 
 

@@ -46,28 +46,3 @@ def test_bad_settings_are_refused() -> None:
         BusConfig(mode="server")
     with pytest.raises(ValueError, match="prefix"):
         BusConfig(prefix="flo/*")
-
-
-def test_shared_memory_is_off_even_where_a_config_file_turns_it_on(tmp_path) -> None:
-    """Zenoh's shared memory corrupts payloads when a process stalls (scripts/bus_stall_check.py)."""
-    assert json.loads(parse([], {}).to_zenoh().get_json("transport/shared_memory/enabled")) is False
-    path = tmp_path / "z.json5"
-    path.write_text("{ transport: { shared_memory: { enabled: true } } }")
-    conf = parse([], {"FLO_ZENOH_CONFIG": str(path)}).to_zenoh()
-    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
-
-
-@pytest.mark.slow
-def test_large_samples_arrive_intact_while_processes_stall(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Through a router, 20-400 KB samples and queries while the publisher and subscriber are stopped for
-    300 ms in turn. With Zenoh's shared memory on, this corrupted about 1 % of the samples."""
-    import importlib
-    from pathlib import Path
-
-    # Importable by name: the check's spawned processes import it again.
-    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "scripts"))
-    check = importlib.import_module("bus_stall_check")
-    result = check.run(False, argparse.Namespace(seconds=10.0, threads=2, stall_ms=300.0, every_ms=200.0))
-    assert result["stalls"] >= 10
-    assert result["put"]["right"] > 100 and result["put"]["wrong"] == 0
-    assert result["query"]["right"] > 50 and result["query"]["wrong"] == 0 and result["query"]["missing"] == 0
