@@ -1,6 +1,6 @@
 """Navigation DQN in one process (SB3's own ``learn()``), no bus: the reference the bus job is compared with.
 
-For each test task of ``--data``: a DQN run with the job's settings (``DqnSettings``: n-step returns, and the
+For each task of ``--data``'s ``--split`` (default test): a DQN run with the job's settings (``DqnSettings``: n-step returns, and the
 actors' ez-greedy exploration in place of SB3's epsilon-greedy), every episode from the task's start pose, rewarded by the true success (the oracle), then the greedy episode that ``flo eval nav``
 judges, and ``--episodes`` episodes at the final exploration rate. Prints one line per task and the totals,
 and writes them as JSON to ``--out``.
