@@ -6,6 +6,14 @@ command-line flags every entry point shares (``--config``, ``--mode``, ``--conne
 ``--prefix``). Multicast scouting is off unless asked for: sessions find each other through explicit
 endpoints, so tests on one machine never see another run's services.
 
+Two of Zenoh's defaults lose data on a loaded machine, so every session changes them
+(``scripts/bus_stall_check.py`` measures both):
+- a reliable (BLOCK) message that waits 5 s for queue space closes the link, and everything queued on it is
+  lost; a receiver busy for a few seconds is enough. flo waits ``BLOCK_WAIT_BEFORE_CLOSE_US`` (60 s) instead,
+  unless the config file sets its own value; a dead peer is still noticed by its lease (10 s);
+- the shared-memory transport hands receivers corrupted payloads when a process stalls: it is always off
+  (loopback TCP copies instead).
+
 ``--secure DIR`` (``FLO_SECURE``; a directory made by ``flo certs``, :mod:`common.security`) puts every link
 on TLS with the lab's CA and logs in with a user and password: a router listening on ``tls/...`` with the
 router certificate and the users' dictionary, every other session as ``--user`` (``FLO_USER``; a service's
@@ -29,6 +37,8 @@ from common.keys import DEFAULT_PREFIX, Keys
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_ROUTER = "tls/localhost:7447"
 MODES = ("peer", "client", "router")
+WAIT_BEFORE_CLOSE = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+BLOCK_WAIT_BEFORE_CLOSE_US = 60_000_000
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,11 @@ class BusConfig:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        # With 5 s (Zenoh's), a receiver stalled 7 s at a time lost 2,100 of 3,660 BLOCK samples; with 60 s, none.
+        if conf.get_json(WAIT_BEFORE_CLOSE) == _ZENOH_DEFAULTS.get_json(WAIT_BEFORE_CLOSE):
+            conf.insert_json5(WAIT_BEFORE_CLOSE, json.dumps(BLOCK_WAIT_BEFORE_CLOSE_US))
+        # Shared memory corrupted 7-21 of ~6,400 samples under 300 ms stalls (0 with it off), whatever the wait.
+        conf.insert_json5("transport/shared_memory/enabled", "false")
         if self.secure:
             self._secure(conf, connect)
         return conf
@@ -103,6 +118,9 @@ class BusConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> BusConfig:
         return cls(**{**values, "connect": tuple(values["connect"]), "listen": tuple(values["listen"])})
+
+
+_ZENOH_DEFAULTS = zenoh.Config()
 
 
 def _split(value: str | None) -> tuple[str, ...]:

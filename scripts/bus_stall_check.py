@@ -1,5 +1,5 @@
-"""Do large messages arrive intact when a process stalls? A check of the bus under load, with Zenoh's
-shared-memory transport on (Zenoh's default, which ``common.bus.BusConfig`` keeps) and off.
+"""Do large messages arrive intact, and at all, when a process stalls? A check of the bus under load, with
+``common.bus.BusConfig``'s sessions and Zenoh's shared-memory transport on and off (BusConfig keeps it off).
 
 A router here and two spawned processes joined through it, as on a mesh:
 - **put**: a publisher sends 20-400 KB samples (reliable, BLOCK), each prefixed with the SHA-256 of the rest,
@@ -7,9 +7,12 @@ A router here and two spawned processes joined through it, as on a mesh:
 - **query**: clients here ask a queryable there for the SHA-256 of 4-200 KB payloads, ``--threads`` at once.
 Every ``--every-ms`` one of the two processes is stopped (SIGSTOP) for ``--stall-ms``, the publisher and the
 subscriber in turn: what a loaded 2-core machine does to a service now and then. Counts what arrived right,
-changed on the way (wrong) or not at all (missing).
+changed on the way (wrong) or not at all (sent minus received; queries: missing).
 
-    python scripts/bus_stall_check.py --seconds 25
+    python scripts/bus_stall_check.py --seconds 25                  # short stalls: shared memory's corruption
+    python scripts/bus_stall_check.py --seconds 30 --stall-ms 7000 --every-ms 2000   # stalls past 5 s
+    python scripts/bus_stall_check.py --seconds 30 --stall-ms 7000 --every-ms 2000 \
+        --set transport/link/tx/queue/congestion_control/block/wait_before_close=5000000   # Zenoh's 5 s
 """
 
 from __future__ import annotations
@@ -36,16 +39,24 @@ from common.bus import BusConfig, free_tcp_endpoint
 KEY = "check/stall"
 
 
-def _config(mode: str, shm: bool, listen: str | None = None, connect: str | None = None) -> zenoh.Config:
-    """BusConfig's session, with Zenoh's shared memory on or off."""
+def _config(
+    mode: str,
+    shm: bool,
+    listen: str | None = None,
+    connect: str | None = None,
+    settings: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """BusConfig's session, with Zenoh's shared memory on or off and ``--set``'s settings on top."""
     bus = BusConfig(mode=mode, listen=(listen,) if listen else (), connect=(connect,) if connect else ())
     conf = bus.to_zenoh()
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(shm))
+    for key, value in (settings or {}).items():
+        conf.insert_json5(key, json.dumps(value))
     return conf
 
 
-def _subscriber(endpoint: str, shm: bool, ready: Any, counts_out: Any) -> None:
-    session = zenoh.open(_config("client", shm, connect=endpoint))
+def _subscriber(endpoint: str, shm: bool, settings: dict[str, Any], ready: Any, counts_out: Any) -> None:
+    session = zenoh.open(_config("client", shm, connect=endpoint, settings=settings))
     counts = {"right": 0, "wrong": 0}
 
     def check(sample: zenoh.Sample) -> None:
@@ -65,8 +76,8 @@ def _answer_with_hash(query: zenoh.Query) -> None:
     query.reply(query.key_expr, hashlib.sha256(data).hexdigest().encode())
 
 
-def _publisher(endpoint: str, shm: bool, ready: Any, sent_out: Any) -> None:
-    session = zenoh.open(_config("client", shm, connect=endpoint))
+def _publisher(endpoint: str, shm: bool, settings: dict[str, Any], ready: Any, sent_out: Any) -> None:
+    session = zenoh.open(_config("client", shm, connect=endpoint, settings=settings))
     publisher = session.declare_publisher(
         f"{KEY}/put", congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
     )
@@ -92,19 +103,19 @@ def _latest(q: Any, default: Any) -> Any:
 
 def run(shm: bool, args: argparse.Namespace) -> dict[str, Any]:
     endpoint = free_tcp_endpoint()
-    router = zenoh.open(_config("router", shm, listen=endpoint))
+    router = zenoh.open(_config("router", shm, listen=endpoint, settings=args.set))
     spawn = mp.get_context("spawn")
     sub_ready, pub_ready, counts_q, sent_q = spawn.Event(), spawn.Event(), spawn.Queue(), spawn.Queue()
-    sub = spawn.Process(target=_subscriber, args=(endpoint, shm, sub_ready, counts_q), daemon=True)
+    sub = spawn.Process(target=_subscriber, args=(endpoint, shm, args.set, sub_ready, counts_q), daemon=True)
     sub.start()
     if not sub_ready.wait(30):
         raise RuntimeError("the subscriber did not start")
-    pub = spawn.Process(target=_publisher, args=(endpoint, shm, pub_ready, sent_q), daemon=True)
+    pub = spawn.Process(target=_publisher, args=(endpoint, shm, args.set, pub_ready, sent_q), daemon=True)
     pub.start()
     if not pub_ready.wait(30):
         raise RuntimeError("the publisher did not start")
     assert sub.pid is not None and pub.pid is not None
-    client = zenoh.open(_config("client", shm, connect=endpoint))
+    client = zenoh.open(_config("client", shm, connect=endpoint, settings=args.set))
     time.sleep(1.5)
     queries = {"right": 0, "wrong": 0, "missing": 0}
     lock = threading.Lock()
@@ -147,7 +158,8 @@ def run(shm: bool, args: argparse.Namespace) -> dict[str, Any]:
         process.kill()
     client.close()
     router.close()
-    return {"stalls": stalls, "put": {**puts, "sent (to the last 20)": sent}, "query": queries}
+    lost = max(0, sent - puts["right"] - puts["wrong"])  # a lower bound: up to 19 sends are not yet reported
+    return {"stalls": stalls, "put": {**puts, "sent (to the last 20)": sent, "lost": lost}, "query": queries}
 
 
 def main() -> None:
@@ -156,8 +168,21 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=4, help="queries in flight")
     parser.add_argument("--stall-ms", type=float, default=300.0)
     parser.add_argument("--every-ms", type=float, default=200.0, help="running time between two stalls")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="a Zenoh setting for every session, e.g. transport/link/tx/queue/congestion_control/block/"
+        "wait_before_close=60000000",
+    )
+    parser.add_argument("--shm", choices=["both", "on", "off"], default="both")
     args = parser.parse_args()
-    for shm in (True, False):
+    try:
+        args.set = {key: json.loads(value) for key, value in (item.split("=", 1) for item in args.set)}
+    except ValueError:
+        parser.error("--set takes KEY=JSON")
+    for shm in {"both": (True, False), "on": (True,), "off": (False,)}[args.shm]:
         print(f"shared memory {'on ' if shm else 'off'}: {json.dumps(run(shm, args))}", flush=True)
 
 
