@@ -6,7 +6,9 @@
 
 The card records the commands, the dataset id, the commit, the date, each file's size and sha256, and the
 few-shot test AUC (K = 5, held-out test tasks of ``--data``) at evaluation seeds 0 and 1, of the files as
-shipped. The autoencoder (4M parameters, 15.9 MB) is shipped in float16 to keep the package small.
+shipped. The autoencoder (4M parameters, 15.9 MB in float32) is shipped with its large matrices in 4 bits
+and the rest in float16 (2.5 MB), so that one per domain fits the package; the card also records how far the
+shipped autoencoder's distances lie from the float32 one's on the test images (``ae_storage``).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from common.dataset import Dataset
@@ -52,17 +55,20 @@ def main(argv: list[str] | None = None) -> int:
     for name, command in ((FLO_FILE, args.command), (AE_FILE, args.ae_command)):
         if command is None or not (source / name).is_file():
             continue
-        if name == AE_FILE:  # 4M parameters: float16 keeps the package budget (its AUC is re-measured below)
+        if name == AE_FILE:  # 4M parameters: 4 bits keep the package budget (checked below)
             tensors, meta = load_tensors(source / name, kind=AE_FORMAT)
             meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
-            save_tensors(
-                target / name, tensors, meta | {"stored_as": "float16"}, kind=AE_FORMAT, dtype=torch.float16
-            )
+            save_tensors(target / name, tensors, meta | {"stored_as": "int4"}, kind=AE_FORMAT, int4=True)
         else:
             shutil.copyfile(source / name, target / name)
         blob = (target / name).read_bytes()
         files[name] = {"command": command, "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
-    # Measured on the files as shipped (the autoencoder in float16).
+    ae_storage = (
+        _ae_storage_check(source / AE_FILE, target / AE_FILE, Dataset.open(data))
+        if AE_FILE in files
+        else None
+    )
+    # Measured on the files as shipped (the autoencoder in 4 bits).
     aucs, ae_aucs, starts = {}, {}, {}
     for seed in (0, 1):
         png = source / f"ship-roc-seed{seed}.png"
@@ -84,11 +90,34 @@ def main(argv: list[str] | None = None) -> int:
         "date": datetime.date.today().isoformat(),
         "test_auc": aucs,
         **({"ae_test_auc": ae_aucs} if ae_aucs else {}),
+        **({"ae_storage": ae_storage} if ae_storage else {}),
         "test_start_fires": starts,
     }
     atomic_write_bytes(target / "card.json", (json.dumps(card, indent=1) + "\n").encode())
     print(json.dumps(card, indent=1))
     return 0
+
+
+def _ae_storage_check(original: Path, shipped: Path, data: Dataset, k: int = 5) -> dict[str, float]:
+    """The AE baseline's distances under both files (every test image's code to each test task's nearest goal
+    code, its first ``k`` positives as the goal): their median relative difference and rank correlation."""
+    from scipy.stats import spearmanr
+
+    from services.classifier.autoencoder import encode, load_autoencoder
+
+    tasks = data.tasks("test")
+    ids = np.unique(np.concatenate([t.positives for t in tasks] + [data.pool("test")]))
+    row = {int(i): n for n, i in enumerate(ids)}
+    distances = []
+    for path in (original, shipped):
+        codes = torch.from_numpy(encode(load_autoencoder(path)[0], np.asarray(data.images[ids])))
+        goals = [codes[[row[int(i)] for i in t.positives[:k]]] for t in tasks]
+        distances.append(torch.cat([torch.cdist(codes, g).min(dim=1).values for g in goals]).numpy())
+    relative = np.abs(distances[1] - distances[0]) / np.maximum(distances[0], 1e-6)
+    return {
+        "median_relative_distance_difference": round(float(np.median(relative)), 4),
+        "distance_rank_correlation": round(float(spearmanr(distances[0], distances[1])[0]), 4),
+    }
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ moved into place with ``os.replace``, so a crash mid-write leaves the previous f
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -33,17 +34,34 @@ class CheckpointError(ValueError):
     """A file is not a checkpoint this code can read."""
 
 
+Q4_GROUP = 32
+"""Weights per float16 scale in 4-bit storage, at most: a row whose length it does not divide gets the largest
+power of two that does (8 at least)."""
+Q4_MIN_ELEMENTS = 65_536
+"""Smaller tensors stay float16 under ``int4`` storage: they are a small part of any file."""
+Q4_SUFFIX, Q4_SCALE_SUFFIX = "#q4", "#q4scale"
+
+
 def save_tensors(
     path: str | Path,
     tensors: dict[str, Tensor],
     meta: dict[str, Any],
     kind: str = FORMAT,
     dtype: torch.dtype = torch.float32,
+    int4: bool = False,
 ) -> Path:
     """Tensors plus a JSON metadata document in one safetensors file. ``dtype`` float16 halves a file that is
-    shipped (the loaders' ``load_state_dict`` casts back to the modules' float32)."""
+    shipped (the loaders' ``load_state_dict`` casts back to the modules' float32). ``int4`` also stores every
+    matrix of ``Q4_MIN_ELEMENTS`` or more in 4 bits (:func:`quantize_int4`), what makes the autoencoders, whose
+    first dense layer alone has 3.3M weights, fit the package; :func:`load_tensors` restores them."""
     doc = {"format": kind, "format_version": FORMAT_VERSION, **meta}
-    flat = {k: v.detach().to("cpu", dtype).contiguous() for k, v in tensors.items()}
+    flat: dict[str, Tensor] = {}
+    for name, value in tensors.items():
+        value = value.detach().to("cpu", torch.float32)
+        if int4 and value.dim() == 2 and value.numel() >= Q4_MIN_ELEMENTS and _q4_group(value.shape[1]) >= 8:
+            flat[name + Q4_SUFFIX], flat[name + Q4_SCALE_SUFFIX] = quantize_int4(value)
+        else:
+            flat[name] = value.to(torch.float16 if int4 else dtype).contiguous()
     with atomic_path(path) as tmp:
         save_file(flat, tmp, metadata={META_KEY: json.dumps(doc)})
     return Path(path)
@@ -67,7 +85,42 @@ def load_tensors(path: str | Path, kind: str = FORMAT) -> tuple[dict[str, Tensor
         raise CheckpointError(
             f"{path}: format version {meta['format_version']} is newer than {FORMAT_VERSION}"
         )
+    for name in [k for k in tensors if k.endswith(Q4_SUFFIX)]:
+        base = name[: -len(Q4_SUFFIX)]
+        scale = tensors.pop(base + Q4_SCALE_SUFFIX, None)
+        if scale is None:
+            raise CheckpointError(f"{path}: 4-bit tensor {base!r} has no scales")
+        tensors[base] = dequantize_int4(tensors.pop(name), scale)
     return tensors, meta
+
+
+def quantize_int4(weight: Tensor) -> tuple[Tensor, Tensor]:
+    """A matrix as symmetric 4-bit integers, two to a byte, with one float16 scale per group of ``Q4_GROUP``
+    weights (or fewer, see there) of a row: ``(packed uint8 [rows, cols / 2], scales float16 [rows, cols / Q4_GROUP])``."""
+    rows, cols = weight.shape
+    group = _q4_group(cols)
+    if group < 2:
+        raise ValueError(f"a row of {cols} weights cannot be packed two to a byte")
+    groups = weight.reshape(rows, cols // group, group)
+    scale = (groups.abs().amax(dim=2, keepdim=True) / 7).to(torch.float16)
+    safe = scale.float().clamp_min(torch.finfo(torch.float16).tiny)
+    q = (groups / safe).round().clamp(-8, 7).to(torch.int16).reshape(rows, cols) + 8  # 0..15
+    packed = (q[:, 0::2] | (q[:, 1::2] << 4)).to(torch.uint8)
+    return packed.contiguous(), scale.reshape(rows, cols // group).contiguous()
+
+
+def _q4_group(cols: int) -> int:
+    return math.gcd(cols, Q4_GROUP)
+
+
+def dequantize_int4(packed: Tensor, scale: Tensor) -> Tensor:
+    rows, half = packed.shape
+    if scale.dim() != 2 or scale.shape[0] != rows or (2 * half) % scale.shape[1]:
+        raise CheckpointError(f"4-bit tensor of {tuple(packed.shape)} with scales of {tuple(scale.shape)}")
+    as_int = packed.to(torch.int16)
+    q = torch.stack([as_int & 0xF, as_int >> 4], dim=2).reshape(rows, 2 * half) - 8
+    group = 2 * half // scale.shape[1]
+    return (q.reshape(rows, -1, group).float() * scale.float().unsqueeze(2)).reshape(rows, 2 * half)
 
 
 def save_state(path: str | Path, state: dict[str, Any]) -> Path:

@@ -110,3 +110,38 @@ def test_a_failed_save_keeps_the_old_file(tmp_path: Path, monkeypatch: pytest.Mo
         save_tensors(target, {"w": torch.zeros(2)}, {})
     assert load_tensors(target)[0]["w"].tolist() == [1.0, 1.0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.safetensors"]
+
+
+def test_int4_storage_packs_large_matrices_and_restores_them_to_within_one_step(tmp_path: Path) -> None:
+    gen = torch.Generator().manual_seed(0)
+    tensors = {
+        "big": torch.randn(300, 256, generator=gen) * 0.02,  # 76,800 weights: 4 bits
+        "odd": torch.randn(1000, 200, generator=gen),  # 200 = 8 x 25: groups of 8
+        "small": torch.randn(64, 27, generator=gen),  # stays float16
+        "bias": torch.randn(300, generator=gen),
+    }
+    path = save_tensors(
+        tmp_path / "ae.safetensors", tensors, {"note": "x"}, kind="flo-autoencoder", int4=True
+    )
+    with checkpoint.safe_open(str(path), framework="pt") as f:
+        stored = set(f.keys())
+    assert {"big#q4", "big#q4scale", "odd#q4", "small", "bias"} <= stored and "big" not in stored
+    back, meta = load_tensors(path, kind="flo-autoencoder")
+    assert meta["note"] == "x" and set(back) == set(tensors)
+    for name, value in tensors.items():
+        assert back[name].shape == value.shape and back[name].is_floating_point()
+    for name, group in (("big", 32), ("odd", 8)):
+        w = tensors[name]
+        step = w.reshape(w.shape[0], -1, group).abs().amax(dim=2, keepdim=True) / 7
+        err = (back[name] - w).abs().reshape(w.shape[0], -1, group)
+        assert bool((err <= step / 2 + 1e-3 * step.abs() + 1e-7).all())  # rounding: half a step at most
+    assert torch.allclose(back["small"].float(), tensors["small"], atol=1e-2)
+    assert path.stat().st_size < 0.4 * 2 * sum(v.numel() for v in tensors.values())  # well under float16
+
+
+def test_a_4_bit_tensor_without_its_scales_is_refused(tmp_path: Path) -> None:
+    packed, _ = checkpoint.quantize_int4(torch.randn(4, 64))
+    bare = tmp_path / "bare.safetensors"
+    save_file({"w#q4": packed}, str(bare), metadata={"flo": json.dumps({"format": "flo-classifier"})})
+    with pytest.raises(CheckpointError, match="no scales"):
+        load_tensors(bare)
