@@ -57,15 +57,17 @@ ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope
 	$(BIN)/python scripts/ship_classifier.py rope --command "$(ROPE_FLO)" --ae-command "flo train-ae rope"
-	$(BIN)/flo datagen nav && $(BIN)/$(NAV_FLO) && $(BIN)/flo train-ae nav  # the AE is not shipped (size)
+	$(BIN)/flo datagen nav && $(BIN)/$(NAV_FLO) && $(BIN)/flo train-ae nav
 	$(BIN)/$(NAV_MINE) && $(BIN)/$(NAV_P1_FLO)
 	$(BIN)/python scripts/ship_classifier.py nav --runs runs/nav-p1 --data data/nav-p1 \
 		--command "$(NAV_FLO), then $(NAV_P1_FLO)" --datagen "flo datagen nav && $(NAV_MINE)"
 	cp runs/nav-p1/nav/flo.safetensors runs/classifier/nav/flo.safetensors  # what the service here uses
+	$(BIN)/python scripts/ship_classifier.py nav --ae-only --ae-command "flo train-ae nav"
 	$(BIN)/flo datagen arrange --out data/arrange-big --count train_tasks=880 && $(BIN)/$(ARRANGE_FLO)
 	$(BIN)/flo train-ae arrange --data data/arrange-big --runs runs/big64
 	$(BIN)/python scripts/ship_classifier.py arrange --runs runs/big64 --data data/arrange-big \
-		--command "$(ARRANGE_FLO)" --datagen "flo datagen arrange --out data/arrange-big --count train_tasks=880"
+		--command "$(ARRANGE_FLO)" --datagen "flo datagen arrange --out data/arrange-big --count train_tasks=880" \
+		--ae-command "flo train-ae arrange --data data/arrange-big --runs runs/big64"
 
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

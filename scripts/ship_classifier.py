@@ -3,6 +3,7 @@
 
     python scripts/ship_classifier.py rope --command "flo meta-train rope --until-auc 0.95" \\
         --ae-command "flo train-ae rope"
+    python scripts/ship_classifier.py nav --ae-only --ae-command "flo train-ae nav"   # beside the shipped FLO
 
 The card records the commands, the dataset id, the commit, the date, each file's size and sha256, and the
 few-shot test AUC (K = 5, held-out test tasks of ``--data``) at evaluation seeds 0 and 1, of the files as
@@ -38,14 +39,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("domain", choices=["rope", "nav", "arrange"])
     parser.add_argument("--runs", default="runs/classifier", help="checkpoint root (default runs/classifier)")
     parser.add_argument("--data", help="dataset the checkpoint was trained on (default data/<domain>)")
-    parser.add_argument("--command", required=True, help="the exact command that made the FLO checkpoint")
+    parser.add_argument("--command", help="the exact command that made the FLO checkpoint")
     parser.add_argument("--ae-command", help="the exact command that made the autoencoder, if shipped")
     parser.add_argument(
         "--datagen", help="the exact command that made --data (default: flo datagen's defaults)"
     )
+    parser.add_argument(
+        "--ae-only",
+        action="store_true",
+        help="add --runs' autoencoder beside the FLO checkpoint already shipped, keeping its card's record",
+    )
     args = parser.parse_args(argv)
     source = Path(args.runs) / args.domain
     data = Path(args.data or f"data/{args.domain}")
+    if args.ae_only:
+        return ship_autoencoder(args.domain, source, data, args.ae_command)
+    if args.command is None:
+        parser.error("--command is required (the exact command that made the FLO checkpoint)")
     if not (source / FLO_FILE).is_file():
         print(f"no {FLO_FILE} in {source}", file=sys.stderr)
         return 2
@@ -69,24 +79,14 @@ def main(argv: list[str] | None = None) -> int:
         else None
     )
     # Measured on the files as shipped (the autoencoder in 4 bits).
-    aucs, ae_aucs, starts = {}, {}, {}
-    for seed in (0, 1):
-        png = source / f"ship-roc-seed{seed}.png"
-        rows = eval_classifier(args.domain, target / FLO_FILE, data, seed=seed, out_png=png)
-        flo = next(r for r in rows if r.method == "flo")
-        aucs[f"seed{seed}"] = round(flo.auc, 4)
-        starts[f"seed{seed}"] = None if flo.start_fires is None else round(flo.start_fires, 4)
-        ae = next((r for r in rows if r.method == "ae"), None)
-        if ae is not None:
-            ae_aucs[f"seed{seed}"] = round(ae.auc, 4)
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    aucs, ae_aucs, starts = _test_aucs(args.domain, target, data, source)
     card = {
         "domain": args.domain,
         "files": files,
         "dataset": Dataset.open(data).version,
         "datagen": args.datagen
         or f"flo datagen {args.domain}" + ("" if args.data is None else f" --out {args.data}"),
-        "commit": commit,
+        "commit": _commit(),
         "date": datetime.date.today().isoformat(),
         "test_auc": aucs,
         **({"ae_test_auc": ae_aucs} if ae_aucs else {}),
@@ -96,6 +96,58 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_bytes(target / "card.json", (json.dumps(card, indent=1) + "\n").encode())
     print(json.dumps(card, indent=1))
     return 0
+
+
+def ship_autoencoder(domain: str, source: Path, data: Path, command: str | None) -> int:
+    """``--ae-only``: the autoencoder of ``source`` in 4 bits beside the shipped FLO checkpoint; the card gains
+    its file record, test AUC, storage check and the dataset, commit and date it was shipped with."""
+    target = PRETRAINED / domain
+    card_path = target / "card.json"
+    if command is None or not (source / AE_FILE).is_file() or not card_path.is_file():
+        print(f"--ae-only needs --ae-command, {source / AE_FILE} and a shipped {card_path}", file=sys.stderr)
+        return 2
+    card = json.loads(card_path.read_text())
+    tensors, meta = load_tensors(source / AE_FILE, kind=AE_FORMAT)
+    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
+    save_tensors(target / AE_FILE, tensors, meta | {"stored_as": "int4"}, kind=AE_FORMAT, int4=True)
+    blob = (target / AE_FILE).read_bytes()
+    card["files"][AE_FILE] = {
+        "command": command,
+        "bytes": len(blob),
+        "sha256": hashlib.sha256(blob).hexdigest(),
+    }
+    card["ae_storage"] = _ae_storage_check(source / AE_FILE, target / AE_FILE, Dataset.open(data))
+    card["ae_test_auc"] = _test_aucs(domain, target, data, source)[1]
+    card["ae_shipped"] = {
+        "dataset": Dataset.open(data).version,
+        "commit": _commit(),
+        "date": str(datetime.date.today()),
+    }
+    atomic_write_bytes(card_path, (json.dumps(card, indent=1) + "\n").encode())
+    print(json.dumps(card, indent=1))
+    return 0
+
+
+def _test_aucs(
+    domain: str, target: Path, data: Path, plots: Path
+) -> tuple[dict[str, float], dict[str, float], dict[str, float | None]]:
+    """FLO's and the autoencoder's few-shot test AUC and FLO's start-fires share, seeds 0 and 1, of the files
+    in ``target`` as shipped; ROC plots go to ``plots``."""
+    aucs, ae_aucs, starts = {}, {}, {}
+    for seed in (0, 1):
+        png = plots / f"ship-roc-seed{seed}.png"
+        rows = eval_classifier(domain, target / FLO_FILE, data, seed=seed, out_png=png)
+        flo = next(r for r in rows if r.method == "flo")
+        aucs[f"seed{seed}"] = round(flo.auc, 4)
+        starts[f"seed{seed}"] = None if flo.start_fires is None else round(flo.start_fires, 4)
+        ae = next((r for r in rows if r.method == "ae"), None)
+        if ae is not None:
+            ae_aucs[f"seed{seed}"] = round(ae.auc, 4)
+    return aucs, ae_aucs, starts
+
+
+def _commit() -> str:
+    return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
 
 
 def _ae_storage_check(original: Path, shipped: Path, data: Dataset, k: int = 5) -> dict[str, float]:
