@@ -7,7 +7,7 @@ planner waited for scores), and the same CEM with the model alone in this proces
 baseline of the same run. Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found (``runs/classifier``, or ``FLO_BENCH_ARRANGE``
-naming a checkpoint directory), else a pixel goal; the video model is the trained one when
+naming a checkpoint directory, else the shipped one, as the classifier service looks), else a pixel goal; the video model is the trained one when
 ``runs/planner/video/arrange/video.safetensors`` exists, else the shipped one, else a freshly initialised one
 of the same size (the same arithmetic, so the same time).
 """
@@ -28,7 +28,7 @@ from common.bus import free_tcp_endpoint
 from common.client import AliveWatcher, request
 from flo.launcher import Mesh, ServiceSpec
 from services.classifier.flo import SCORE_BATCH
-from services.classifier.service import ClassifierConfig
+from services.classifier.service import ClassifierConfig, checkpoint_path
 from services.planner.episode import plan_pushes
 from services.planner.mpc import MpcSettings
 from services.planner.service import PRETRAINED, PlannerConfig, VideoPredictor
@@ -63,7 +63,7 @@ def _frames() -> np.ndarray:
 
 def run() -> None:
     checkpoints = os.environ.get("FLO_BENCH_ARRANGE", "runs/classifier")
-    method = "flo" if (Path(checkpoints) / "arrange" / "flo.safetensors").is_file() else "pixel"
+    method = "flo" if checkpoint_path(checkpoints, "arrange", "flo") is not None else "pixel"
     frames = _frames()
     with tempfile.TemporaryDirectory(prefix="flo-bench-planner-") as scratch_dir:
         scratch = Path(scratch_dir)
