@@ -14,6 +14,10 @@ by the true success and sent through the classifier's feedback correction; recal
 then measured on the second half, before and after.
 
     python scripts/nav_reward_map.py --data data/nav --poses 2000 --feedback 64
+
+``--sheet PNG`` draws one row per test task: its 5 goal images, then the room poses it rewards most among those
+that are no success (its likeliest exploits), each with its probability. The printed table then also gives
+the median probability of the rewarded false and true poses: a higher threshold only helps where they differ.
 """
 
 from __future__ import annotations
@@ -59,7 +63,10 @@ def main() -> None:
     parser.add_argument("--poses", type=int, default=2000, help="poses drawn over the room per task")
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
     parser.add_argument("--feedback", type=int, default=0, help="labels per correction (0: no correction)")
+    parser.add_argument("--sheet", help="PNG of each task's goal images beside its top false positives")
+    parser.add_argument("--sheet-columns", type=int, default=8, help="false positives per task on the sheet")
     args = parser.parse_args()
+    rows: list[np.ndarray] = []
     ds = Dataset.open(args.data)
     path, classifier = load_flo("nav", args.checkpoint)
     metric = FloMetric(classifier)
@@ -70,7 +77,7 @@ def main() -> None:
         print(f"correction: {args.feedback} labels from half the poses; measured on the other half")
         print("task  recall before -> after  false-pos rate before -> after  labels (false)  steps")
     else:
-        print("task  recall  false-pos rate  precision (room poses)")
+        print("task  recall  false-pos rate  precision (room poses)  median p: false / true rewarded")
     for index, task in enumerate(ds.tasks("test")):
         env.reset(options={"init": task.init, "goal": task.goal})
         layout = env.layout
@@ -89,8 +96,39 @@ def main() -> None:
         fpr = fired[~success].mean()
         hits = fired & room
         precision = (hits & success).sum() / max(hits.sum(), 1)
-        print(f"{index:4d}  {recall:6.2f}  {fpr:14.3f}  {precision:9.2f}  ({hits.sum()} fired)", flush=True)
+        p = np.asarray(scores.confidence, dtype=np.float64)
+        false_p, true_p = p[fired & ~success], p[fired & success]
+        medians = " / ".join(f"{np.median(v):.2f}" if len(v) else "-" for v in (false_p, true_p))
+        print(
+            f"{index:4d}  {recall:6.2f}  {fpr:14.3f}  {precision:9.2f}  ({hits.sum()} fired)  {medians}",
+            flush=True,
+        )
+        if args.sheet:
+            worst = np.flatnonzero(fired & ~success)
+            worst = worst[np.argsort(-p[worst])][: args.sheet_columns]
+            rows.append(_sheet_row(examples, frames[worst], p[worst], args.sheet_columns))
     env.close()
+    if args.sheet and rows:
+        import matplotlib.image
+
+        matplotlib.image.imsave(args.sheet, np.concatenate(rows, axis=0))
+        print(f"sheet: {args.sheet} (rows: test tasks; 5 goal images, then false positives by probability)")
+
+
+def _sheet_row(goal: np.ndarray, false_pos: np.ndarray, probs: np.ndarray, columns: int) -> np.ndarray:
+    """One strip: the goal images, a gap, then the false positives, each with a bar for its probability along
+    its bottom edge (the bar's length is p), blank where there are fewer than ``columns``."""
+    size = goal.shape[1]
+    tiles = [g for g in goal] + [np.full_like(goal[0], 255)]
+    for k in range(columns):
+        tile = np.full_like(goal[0], 40)
+        if k < len(false_pos):
+            tile = false_pos[k].copy()
+            tile[-3:, :] = 0
+            tile[-3:, : round(float(probs[k]) * size)] = (255, 60, 60)
+        tiles.append(tile)
+    row = np.concatenate([np.pad(t, ((1, 1), (1, 1), (0, 0)), constant_values=255) for t in tiles], axis=1)
+    return row
 
 
 def _correct(
