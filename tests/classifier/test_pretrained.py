@@ -51,8 +51,10 @@ def test_shipped_classifier_classifies_fresh_test_tasks(domain: str, tmp_path: P
     )
     flo = next(r for r in rows if r.method == "flo")
     assert flo.auc >= SHIPPED[domain], f"{domain}: shipped FLO AUC {flo.auc:.3f} on fresh test tasks"
-    if AE_FILE in card["files"]:  # a shipped autoencoder loads beside it and is evaluated too
-        assert any(r.method == "ae" for r in rows)
+    # every domain ships its autoencoder baseline beside FLO; it loads (4-bit storage) and is evaluated too
+    assert AE_FILE in card["files"] and (PRETRAINED / domain / AE_FILE).is_file(), f"no shipped {domain} AE"
+    assert any(r.method == "ae" for r in rows)
+    assert card["ae_storage"]["distance_rank_correlation"] >= 0.99  # 4 bits kept the baseline's distances
 
 
 def test_shipped_checkpoints_fit_the_package_budget() -> None:
