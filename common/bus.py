@@ -87,7 +87,7 @@ class BusConfig:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
-        # With 5 s (Zenoh's), a receiver stalled 7 s at a time lost 2,100 of 3,660 BLOCK samples; with 60 s, none.
+        # With 5 s (Zenoh's), a receiver stalled 7 s at a time lost 2,143 of 3,660 BLOCK samples; with 60 s, none.
         if conf.get_json(WAIT_BEFORE_CLOSE) == _ZENOH_DEFAULTS.get_json(WAIT_BEFORE_CLOSE):
             conf.insert_json5(WAIT_BEFORE_CLOSE, json.dumps(BLOCK_WAIT_BEFORE_CLOSE_US))
         # Shared memory corrupted 7-21 of ~6,400 samples under 300 ms stalls (0 with it off), whatever the wait.

@@ -51,9 +51,10 @@ def save_tensors(
     int4: bool = False,
 ) -> Path:
     """Tensors plus a JSON metadata document in one safetensors file. ``dtype`` float16 halves a file that is
-    shipped (the loaders' ``load_state_dict`` casts back to the modules' float32). ``int4`` also stores every
-    matrix of ``Q4_MIN_ELEMENTS`` or more in 4 bits (:func:`quantize_int4`), what makes the autoencoders, whose
-    first dense layer alone has 3.3M weights, fit the package; :func:`load_tensors` restores them."""
+    shipped (the loaders' ``load_state_dict`` casts back to the modules' float32). ``int4`` stores every matrix
+    of ``Q4_MIN_ELEMENTS`` or more in 4 bits (:func:`quantize_int4`) and the rest in float16: what makes the
+    autoencoders, whose first dense layer alone has 3.3M weights, fit the package. :func:`load_tensors`
+    restores the 4-bit ones to float32."""
     doc = {"format": kind, "format_version": FORMAT_VERSION, **meta}
     flat: dict[str, Tensor] = {}
     for name, value in tensors.items():
