@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -65,14 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, command in ((FLO_FILE, args.command), (AE_FILE, args.ae_command)):
         if command is None or not (source / name).is_file():
             continue
-        if name == AE_FILE:  # 4M parameters: 4 bits keep the package budget (checked below)
-            tensors, meta = load_tensors(source / name, kind=AE_FORMAT)
-            meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
-            save_tensors(target / name, tensors, meta | {"stored_as": "int4"}, kind=AE_FORMAT, int4=True)
+        if name == AE_FILE:
+            _store_autoencoder(source / name, target / name)
         else:
             shutil.copyfile(source / name, target / name)
-        blob = (target / name).read_bytes()
-        files[name] = {"command": command, "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+        files[name] = _file_record(target / name, command)
     ae_storage = (
         _ae_storage_check(source / AE_FILE, target / AE_FILE, Dataset.open(data))
         if AE_FILE in files
@@ -107,15 +105,8 @@ def ship_autoencoder(domain: str, source: Path, data: Path, command: str | None)
         print(f"--ae-only needs --ae-command, {source / AE_FILE} and a shipped {card_path}", file=sys.stderr)
         return 2
     card = json.loads(card_path.read_text())
-    tensors, meta = load_tensors(source / AE_FILE, kind=AE_FORMAT)
-    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
-    save_tensors(target / AE_FILE, tensors, meta | {"stored_as": "int4"}, kind=AE_FORMAT, int4=True)
-    blob = (target / AE_FILE).read_bytes()
-    card["files"][AE_FILE] = {
-        "command": command,
-        "bytes": len(blob),
-        "sha256": hashlib.sha256(blob).hexdigest(),
-    }
+    _store_autoencoder(source / AE_FILE, target / AE_FILE)
+    card["files"][AE_FILE] = _file_record(target / AE_FILE, command)
     card["ae_storage"] = _ae_storage_check(source / AE_FILE, target / AE_FILE, Dataset.open(data))
     card["ae_test_auc"] = _test_aucs(domain, target, data, source)[1]
     card["ae_shipped"] = {
@@ -126,6 +117,19 @@ def ship_autoencoder(domain: str, source: Path, data: Path, command: str | None)
     atomic_write_bytes(card_path, (json.dumps(card, indent=1) + "\n").encode())
     print(json.dumps(card, indent=1))
     return 0
+
+
+def _store_autoencoder(source: Path, target: Path) -> None:
+    """4M parameters: its large matrices in 4 bits keep the package budget (``_ae_storage_check`` measures
+    what that costs)."""
+    tensors, meta = load_tensors(source, kind=AE_FORMAT)
+    meta = {k: v for k, v in meta.items() if k not in ("format", "format_version")}
+    save_tensors(target, tensors, meta | {"stored_as": "int4"}, kind=AE_FORMAT, int4=True)
+
+
+def _file_record(path: Path, command: str) -> dict[str, Any]:
+    blob = path.read_bytes()
+    return {"command": command, "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
 
 
 def _test_aucs(
