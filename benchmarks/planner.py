@@ -6,10 +6,10 @@ does, plus the bus. It prints the median step, the classifier's share of it (``s
 planner waited for scores), and the same CEM with the model alone in this process (no scoring) as the
 baseline of the same run. Goal: a step <= 1 s.
 
-The goal is a FLO goal when an arrangement checkpoint is found (``runs/classifier``, or ``FLO_BENCH_ARRANGE``
-naming a checkpoint directory, else the shipped one, as the classifier service looks), else a pixel goal; the video model is the trained one when
-``runs/planner/video/arrange/video.safetensors`` exists, else the shipped one, else a freshly initialised one
-of the same size (the same arithmetic, so the same time).
+The goal is a FLO goal when an arrangement checkpoint is found where the classifier service looks
+(``runs/classifier``, or ``FLO_BENCH_ARRANGE`` naming a checkpoint directory, else the shipped one), else a
+pixel goal; the video model is the trained one when ``runs/planner/video/arrange/video.safetensors`` exists,
+else the shipped one, else a freshly initialised one of the same size (the same arithmetic, so the same time).
 """
 
 from __future__ import annotations

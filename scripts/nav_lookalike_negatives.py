@@ -4,8 +4,8 @@ positive frames the target.
 ``python scripts/nav_reward_map.py --sheet ...`` shows what a navigation goal fires on in a test room: on the
 tasks DQN is fooled most (test tasks 4 and 7, a blue and a green ball), a distractor of the target's colour and
 another shape, seen from where a positive sees the target. A training task's negatives are views 100-200 units
-from its target, shared room views and other targets' positives, so nothing asks a goal adapted from five
-images of one object to reject the same view of its neighbour.
+from its target, shared room views and other targets' positives (other rooms'), so nothing asks a goal adapted
+from five images of one object to reject the same view of its neighbour in the same room.
 
 For each training task of ``--data``: ``--per-distractor`` views of each distractor, 70-90 units away,
 facing it within +-30 deg with nothing in the line of sight (as the datagen frames positives), and
@@ -39,6 +39,20 @@ def lookalike(target: int, kind: int) -> bool:
     return kind % len(COLOURS) == target % len(COLOURS) or kind // len(COLOURS) == target // len(COLOURS)
 
 
+def _view_of(
+    env: NavigateEnv, framed: Layout, rng: np.random.Generator, counts: dict[str, int]
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A frame (and state) of ``framed``'s first object as a positive frames a target, that is no success of
+    the real target; None after ``TRIES`` draws that all were (counted in ``counts``)."""
+    for _ in range(TRIES):
+        frame = env.set_pose(*facing_pose(rng, framed, POSITIVE_RANGE, positive=True)).copy()
+        if not env.success():
+            return frame, env.state()
+        counts["redrawn"] += 1
+    counts["given_up"] += 1
+    return None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/nav")
@@ -66,17 +80,11 @@ def main() -> None:
             order = [d, *(i for i in range(len(layout.kinds)) if i != d)]
             framed = Layout([layout.kinds[i] for i in order], layout.xy[order])
             for _ in range(args.per_lookalike if similar else args.per_distractor):
-                for _ in range(TRIES):
-                    frame = env.set_pose(*facing_pose(rng, framed, POSITIVE_RANGE, positive=True)).copy()
-                    if not env.success():
-                        break
-                    counts["redrawn"] += 1
-                else:
-                    counts["given_up"] += 1
-                    continue
-                frames.append(frame)
-                states.append(env.state())
-                counts["lookalike" if similar else "other"] += 1
+                view = _view_of(env, framed, rng, counts)
+                if view is not None:
+                    frames.append(view[0])
+                    states.append(view[1])
+                    counts["lookalike" if similar else "other"] += 1
         if frames:
             added[task.task_id] = (np.stack(frames), np.stack(states))
         if (index + 1) % 20 == 0:

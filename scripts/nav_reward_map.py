@@ -119,16 +119,14 @@ def _sheet_row(goal: np.ndarray, false_pos: np.ndarray, probs: np.ndarray, colum
     """One strip: the goal images, a gap, then the false positives, each with a bar for its probability along
     its bottom edge (the bar's length is p), blank where there are fewer than ``columns``."""
     size = goal.shape[1]
-    tiles = [g for g in goal] + [np.full_like(goal[0], 255)]
+    tiles = [*goal, np.full_like(goal[0], 255)]
     for k in range(columns):
-        tile = np.full_like(goal[0], 40)
+        tile = false_pos[k].copy() if k < len(false_pos) else np.full_like(goal[0], 40)
         if k < len(false_pos):
-            tile = false_pos[k].copy()
             tile[-3:, :] = 0
             tile[-3:, : round(float(probs[k]) * size)] = (255, 60, 60)
         tiles.append(tile)
-    row = np.concatenate([np.pad(t, ((1, 1), (1, 1), (0, 0)), constant_values=255) for t in tiles], axis=1)
-    return row
+    return np.concatenate([np.pad(t, ((1, 1), (1, 1), (0, 0)), constant_values=255) for t in tiles], axis=1)
 
 
 def _correct(
