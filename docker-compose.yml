@@ -1,7 +1,7 @@
 # Full runs: `docker compose up`. A Zenoh router and one container per service, all connected to it, all from
 # the project's own image (the router is `flo router`, so nothing has to be pulled but the base image).
 # `eclipse/zenoh:1.10.2` with `command: ["-l", "tcp/0.0.0.0:7447"]` works as the router too, but with Zenoh's
-# defaults: a link blocked 5 s closes and loses what it queued (`flo router` waits 60 s; common/bus.py).
+# defaults: a link blocked 5 s closes and loses what it queued (`flo router` waits 15 s; common/bus.py).
 # Where bridge networks are not allowed: `docker-compose -f docker-compose.yml -f docker-compose.host.yml up`.
 # `make compose-test` (scripts/compose_test.py) runs it on a real engine; tests/test_compose.py starts every
 # command below as a local subprocess (with this environment, the router endpoint pointed at a local router).

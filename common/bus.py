@@ -9,8 +9,10 @@ endpoints, so tests on one machine never see another run's services.
 Two of Zenoh's defaults lose data on a loaded machine, so every session changes them
 (``scripts/bus_stall_check.py`` measures both):
 - a reliable (BLOCK) message that waits 5 s for queue space closes the link, and everything queued on it is
-  lost; a receiver busy for a few seconds is enough. flo waits ``BLOCK_WAIT_BEFORE_CLOSE_US`` (60 s) instead,
-  unless the config file sets its own value; a dead peer is still noticed by its lease (10 s);
+  lost; a receiver busy for a few seconds is enough. flo waits ``BLOCK_WAIT_BEFORE_CLOSE_US`` (15 s) instead,
+  unless the config file sets its own value. Not longer: a peer cut off the network holds a router's BLOCK
+  traffic to it for that long, and its lease does not end that wait (with 60 s a cut link left a learner
+  unanswering for 36 s, tests/common/test_multihost.py);
 - the shared-memory transport hands receivers corrupted payloads when a process stalls: it is always off
   (loopback TCP copies instead).
 
@@ -38,7 +40,7 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_ROUTER = "tls/localhost:7447"
 MODES = ("peer", "client", "router")
 WAIT_BEFORE_CLOSE = "transport/link/tx/queue/congestion_control/block/wait_before_close"
-BLOCK_WAIT_BEFORE_CLOSE_US = 60_000_000
+BLOCK_WAIT_BEFORE_CLOSE_US = 15_000_000
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,7 @@ class BusConfig:
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
-        # With 5 s (Zenoh's), a receiver stalled 7 s at a time lost 2,143 of 3,660 BLOCK samples; with 60 s, none.
+        # With 5 s (Zenoh's), a receiver stalled 7 s at a time lost 2,143 of 3,660 BLOCK samples; with 15 s or 60 s, none.
         if conf.get_json(WAIT_BEFORE_CLOSE) == _ZENOH_DEFAULTS.get_json(WAIT_BEFORE_CLOSE):
             conf.insert_json5(WAIT_BEFORE_CLOSE, json.dumps(BLOCK_WAIT_BEFORE_CLOSE_US))
         # Shared memory corrupted 7-21 of ~6,400 samples under 300 ms stalls (0 with it off), whatever the wait.
