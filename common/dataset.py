@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from common.domains import DOMAINS
+from common.domains import DOMAINS, similar_concepts
 
 FORMAT_NAME = "flo-dataset"
 FORMAT_VERSION = 1
@@ -158,6 +158,24 @@ class Dataset:
             ]
         negatives = np.unique(np.concatenate(parts))
         return negatives[~np.isin(negatives, task.positives)]
+
+    def similar_negatives(self, task: Task) -> np.ndarray:
+        """The positives of the other tasks of ``task``'s split whose concept looks like its own
+        (:func:`common.domains.similar_concepts`; navigation: a kind of the same colour or shape). They are
+        among its failures when the negatives rule adds other positives, and empty otherwise."""
+        concept = task.meta.get("concept")
+        if concept is None or not self.negatives_rule.other_positives:
+            return np.zeros(0, np.int64)
+        parts = [
+            other.positives
+            for other in self._tasks[task.split]
+            if other.meta.get("concept") is not None
+            and similar_concepts(self.domain, concept, other.meta["concept"])
+        ]
+        if not parts:
+            return np.zeros(0, np.int64)
+        similar = np.unique(np.concatenate(parts))
+        return similar[~np.isin(similar, task.positives)]
 
     def __repr__(self) -> str:
         counts = {s: len(t) for s, t in self._tasks.items()}

@@ -1,7 +1,7 @@
 """Where a navigation goal's reward fires in its room: FLO adapted from the 5 goal images that
 ``flo eval nav`` gives the task, scored on poses drawn over the whole room.
 
-Per test task: the share of success poses (target in the lower third of the view) the goal rewards
+Per test task (``--split`` for another split's rooms): the share of success poses (target in the lower third of the view) the goal rewards
 (recall), the share of other poses it rewards (false-positive rate), and the precision over all the poses
 drawn, which is what a DQN run meets: a reward that fires in many places a policy can reach teaches it to go
 there instead of to the target.
@@ -62,6 +62,8 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--poses", type=int, default=2000, help="poses drawn over the room per task")
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"), help="whose rooms")
+    parser.add_argument("--tasks", type=int, help="only the split's first N tasks")
     parser.add_argument("--feedback", type=int, default=0, help="labels per correction (0: no correction)")
     parser.add_argument("--sheet", help="PNG of each task's goal images beside its top false positives")
     parser.add_argument("--sheet-columns", type=int, default=8, help="false positives per task on the sheet")
@@ -78,7 +80,7 @@ def main() -> None:
         print("task  recall before -> after  false-pos rate before -> after  labels (false)  steps")
     else:
         print("task  recall  false-pos rate  precision (room poses)  median p: false / true rewarded")
-    for index, task in enumerate(ds.tasks("test")):
+    for index, task in enumerate(ds.tasks(args.split)[: args.tasks]):
         env.reset(options={"init": task.init, "goal": task.goal})
         layout = env.layout
         poses = _poses(env, layout, args.poses, rng)

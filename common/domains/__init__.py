@@ -47,6 +47,16 @@ METRIC_KEYS = tuple(dict.fromkeys(k for d in DOMAINS.values() for k in d.metrics
 """Every domain's streamed metric names, once each."""
 
 
+def similar_concepts(domain_name: str, a: str, b: str) -> bool:
+    """Whether two of a domain's task concepts are look-alikes (only navigation defines any: kinds sharing a
+    colour or a shape)."""
+    if domain_name == "nav":
+        from common.domains import nav
+
+        return nav.similar_concepts(a, b)
+    return False
+
+
 def domain(name: object) -> Domain:
     """The domain called ``name``; a ValueError naming the known ones otherwise."""
     if not isinstance(name, str) or name not in DOMAINS:

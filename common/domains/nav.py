@@ -47,6 +47,15 @@ def in_lower_third(agent_x: float, agent_y: float, agent_yaw: float, x: float, y
     return uv is not None and 0.0 <= uv[0] <= 1.0 and 2.0 / 3.0 <= uv[1] <= 1.0
 
 
+def similar_concepts(a: str, b: str) -> bool:
+    """Two target kinds (``"colour-shape"``, a task's ``meta["concept"]``) that differ but share their colour
+    or their shape: the look-alikes a goal must tell from its target (a green drum for a green ball)."""
+    if a == b:
+        return False
+    (colour_a, shape_a), (colour_b, shape_b) = a.split("-", 1), b.split("-", 1)
+    return colour_a == colour_b or shape_a == shape_b
+
+
 def target_distance(agent_x: float, agent_y: float, x: float, y: float) -> float:
     """Straight-line distance (units) from the agent to the target on the floor."""
     return float(math.hypot(x - agent_x, y - agent_y))

@@ -153,6 +153,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="share of each query's negatives drawn from the task's own (rope: its start and path shapes)",
     )
     mt.add_argument(
+        "--similar-negatives-fraction",
+        type=float,
+        metavar="F",
+        help="share of each query's negatives drawn from look-alike concepts' positives (nav: same colour or shape)",
+    )
+    mt.add_argument(
         "--lr-drop-at",
         dest="lr_drops",
         type=int,

@@ -3,8 +3,10 @@
 Meta-training queries hold ``query_positives`` held-out positives and as many negatives (balanced, as the
 authors subsample a task's failures), drawn from ``Dataset.negatives(task)``; with an
 ``own_negatives_fraction``, that share of them comes from the task's own ``negatives`` (rope: its start and
-the shapes on the way to its goal), which are otherwise a few among its thousands of failures. Evaluation
-queries hold every remaining positive and an equal number of negatives, drawn from all its failures.
+the shapes on the way to its goal), which are otherwise a few among its thousands of failures; with a
+``similar_negatives_fraction``, that share comes from the positives of look-alike concepts
+(``Dataset.similar_negatives``; navigation: kinds of the target's colour or shape). Evaluation queries hold
+every remaining positive and an equal number of negatives, drawn from all its failures.
 """
 
 from __future__ import annotations
@@ -33,24 +35,37 @@ class EpisodeSampler:
 
     ``own_negatives_fraction`` of each training query's negatives are drawn from the task's own negatives
     (where it has some): a fraction f of n negatives is floor(f n) of them, plus one with probability
-    f n - floor(f n), so that on average exactly f of them are; the rest come from all its failures (own
-    ones included), as without it. Evaluation episodes ignore it."""
+    f n - floor(f n), so that on average exactly f of them are; ``similar_negatives_fraction`` likewise
+    draws from the positives of look-alike concepts; the rest come from all its failures (own and similar
+    ones included), as without them. Evaluation episodes ignore both."""
 
     def __init__(
-        self, ds: Dataset, tasks: Sequence[Task], k_shot: int, own_negatives_fraction: float = 0.0
+        self,
+        ds: Dataset,
+        tasks: Sequence[Task],
+        k_shot: int,
+        own_negatives_fraction: float = 0.0,
+        similar_negatives_fraction: float = 0.0,
     ) -> None:
         usable = [t for t in tasks if len(t.positives) > k_shot]
         if not usable:
             raise ValueError(f"no task has more than K={k_shot} positives")
         if not 0.0 <= own_negatives_fraction <= 1.0:
             raise ValueError(f"own_negatives_fraction must be in [0, 1], got {own_negatives_fraction}")
+        if not 0.0 <= similar_negatives_fraction <= 1.0 - own_negatives_fraction:
+            raise ValueError(
+                f"similar_negatives_fraction must be in [0, 1 - own_negatives_fraction], got "
+                f"{similar_negatives_fraction} beside {own_negatives_fraction}"
+            )
         self.ds = ds
         self.tasks = usable
         self.skipped = len(tasks) - len(usable)
         self.k_shot = k_shot
         self.own_negatives_fraction = own_negatives_fraction
+        self.similar_negatives_fraction = similar_negatives_fraction
         self._negatives: dict[str, np.ndarray] = {}
         self._own: dict[str, np.ndarray] = {}
+        self._similar: dict[str, np.ndarray] = {}
 
     def negatives(self, task: Task) -> np.ndarray:
         if task.task_id not in self._negatives:
@@ -67,12 +82,19 @@ class EpisodeSampler:
             self._own[task.task_id] = own[~np.isin(own, task.positives)]
         return self._own[task.task_id]
 
-    def _own_count(self, task: Task, query_negatives: int, rng: np.random.Generator) -> int:
-        """How many of ``query_negatives`` to draw from the task's own negatives (no draw at fraction 0, so
-        the random stream is the one sampling had before the fraction existed)."""
-        if self.own_negatives_fraction == 0.0 or len(self.own_negatives(task)) == 0:
+    def similar_negatives(self, task: Task) -> np.ndarray:
+        """Positives of look-alike concepts (``Dataset.similar_negatives``); may be empty."""
+        if task.task_id not in self._similar:
+            self._similar[task.task_id] = self.ds.similar_negatives(task)
+        return self._similar[task.task_id]
+
+    @staticmethod
+    def _share_count(fraction: float, available: int, query_negatives: int, rng: np.random.Generator) -> int:
+        """How many of ``query_negatives`` to draw from a part holding ``available`` images (no draw at
+        fraction 0, so the random stream is the one sampling had before the fraction existed)."""
+        if fraction == 0.0 or available == 0:
             return 0
-        share = self.own_negatives_fraction * query_negatives
+        share = fraction * query_negatives
         count = int(np.floor(share))
         if share > count and rng.random() < share - count:
             count += 1
@@ -82,15 +104,20 @@ class EpisodeSampler:
         self, task: Task, query_positives: int, query_negatives: int, rng: np.random.Generator
     ) -> Episode:
         """Fixed-size episode; query images are drawn with replacement only when a task has too few. Its
-        own negatives come first among the query's negatives."""
+        own negatives come first among the query's negatives, then the similar ones."""
         pos = rng.permutation(task.positives)
         support, rest = pos[: self.k_shot], pos[self.k_shot :]
         qpos = rng.choice(rest, query_positives, replace=len(rest) < query_positives)
-        n_own = self._own_count(task, query_negatives, rng)
+        own = self.own_negatives(task)
+        n_own = self._share_count(self.own_negatives_fraction, len(own), query_negatives, rng)
+        similar = self.similar_negatives(task) if self.similar_negatives_fraction else own[:0]
+        n_similar = self._share_count(self.similar_negatives_fraction, len(similar), query_negatives, rng)
         neg = self.negatives(task)
-        qneg = rng.choice(neg, query_negatives - n_own, replace=len(neg) < query_negatives - n_own)
+        n_rest = query_negatives - n_own - n_similar
+        qneg = rng.choice(neg, n_rest, replace=len(neg) < n_rest)
+        if n_similar:
+            qneg = np.concatenate([rng.choice(similar, n_similar, replace=len(similar) < n_similar), qneg])
         if n_own:
-            own = self.own_negatives(task)
             qneg = np.concatenate([rng.choice(own, n_own, replace=len(own) < n_own), qneg])
         query = np.concatenate([qpos, qneg])
         labels = np.concatenate([np.ones(len(qpos), np.int64), np.zeros(len(qneg), np.int64)])

@@ -79,6 +79,10 @@ class MetaTrainConfig:
     meta-train rope --until-auc 0.95`` stopped at 8,000 iterations (val AUC 0.953) at test AUC 0.930 with
     no test start firing (another seed's dataset: AUC 0.938, none). A state or checkpoint saved before this
     field existed reads as 0.0, what that code did."""
+    similar_negatives_fraction: float = 0.0
+    """Share of each query's negatives drawn from the positives of look-alike concepts (navigation: kinds of
+    the target's colour or shape, ``Dataset.similar_negatives``); 0 for domains that define none. See
+    docs/design-notes.md, "Look-alike concepts in the query"."""
     inner_lr: float = 0.2
     """Inner step size on the loss reduced by ``inner_reduction`` (see ``InnerConfig.lr``)."""
     inner_reduction: str = "mean"
@@ -156,6 +160,7 @@ class MetaTrainConfig:
             raise ValueError(f"unknown meta-train config fields {sorted(unknown)}")
         doc = dict(doc)
         doc.setdefault("own_negatives_fraction", 0.0)  # saved before the field existed: none were drawn
+        doc.setdefault("similar_negatives_fraction", 0.0)
         if doc.get("net") is not None:
             doc["net"] = NetConfig.from_json(doc["net"])
         for name in ("brightness", "lr_drops"):
@@ -270,7 +275,9 @@ def meta_train(
     ds = Dataset.open(dataset_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    train = EpisodeSampler(ds, ds.tasks("train"), config.k_shot, config.own_negatives_fraction)
+    train = EpisodeSampler(
+        ds, ds.tasks("train"), config.k_shot, config.own_negatives_fraction, config.similar_negatives_fraction
+    )
     val = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
     if train.skipped or val.skipped:
         log.warning("skipping %d train / %d val tasks with <= K positives", train.skipped, val.skipped)

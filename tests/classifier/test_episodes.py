@@ -71,3 +71,44 @@ def test_tasks_without_own_negatives_and_bad_fractions(tmp_path: Path, ds: Datas
     for bad in (-0.1, 1.5):
         with pytest.raises(ValueError, match="own_negatives_fraction"):
             EpisodeSampler(ds, ds.tasks("train"), 5, own_negatives_fraction=bad)
+
+
+def test_similar_concepts_share_a_colour_or_a_shape() -> None:
+    from common.domains import nav, similar_concepts
+
+    assert nav.similar_concepts("green-ball", "green-drum") and nav.similar_concepts("green-ball", "red-ball")
+    assert not nav.similar_concepts("green-ball", "red-drum")
+    assert not nav.similar_concepts("green-ball", "green-ball")  # the same concept is no failure at all
+    assert similar_concepts("nav", "blue-pill", "blue-cube") and not similar_concepts("rope", "a-b", "a-c")
+
+
+def test_a_share_of_negatives_comes_from_look_alike_concepts(tmp_path: Path) -> None:
+    """On real navigation tasks: the look-alikes are the positives of other kinds of the target's colour or
+    shape, and a similar fraction of 0.4 draws 2 of each query's 5 negatives from them."""
+    from common.domains.nav import similar_concepts
+    from services.actors.datagen import runner
+
+    counts = {"train_tasks": 16, "val_tasks": 1, "test_tasks": 1, "positives": 3, "negatives": 2}
+    counts |= {"pool_negatives": 2, "eval_pool_negatives": 1}
+    nav = Dataset.open(
+        runner.generate("nav", tmp_path / "nav", counts=counts, seed=3, workers=1, progress=False)
+    )
+    train = nav.tasks("train")
+    task = next(
+        t for t in train if any(similar_concepts(t.meta["concept"], o.meta["concept"]) for o in train)
+    )
+    similar = nav.similar_negatives(task)
+    expected = [o.positives for o in train if similar_concepts(task.meta["concept"], o.meta["concept"])]
+    np.testing.assert_array_equal(similar, np.unique(np.concatenate(expected)))
+    assert np.isin(similar, nav.negatives(task)).all() and not np.isin(similar, task.positives).any()
+
+    sampler = EpisodeSampler(nav, train, 2, own_negatives_fraction=0.2, similar_negatives_fraction=0.4)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        ep = sampler.train_episode(task, 1, 5, rng)
+        negatives = ep.query[ep.labels == 0]
+        assert len(negatives) == 5 and np.isin(negatives, nav.negatives(task)).all()
+        assert np.isin(negatives[:1], task.negatives).all()  # own first, then the look-alikes
+        assert np.isin(negatives[1:3], similar).all()
+    with pytest.raises(ValueError, match="similar_negatives_fraction"):
+        EpisodeSampler(nav, train, 2, own_negatives_fraction=0.7, similar_negatives_fraction=0.4)

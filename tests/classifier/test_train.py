@@ -158,8 +158,9 @@ def test_old_states_resume_only_without_own_negatives(squares: Path, tmp_path: P
     meta_train(squares, tmp_path, replace(TINY, iterations=5), stop_event=stop, progress=False)
     state = load_state(tmp_path / STATE_FILE)
     old = json.loads(state["config"])
-    del old["own_negatives_fraction"]
+    del old["own_negatives_fraction"], old["similar_negatives_fraction"]
     assert MetaTrainConfig.from_json(old).own_negatives_fraction == 0.0
+    assert MetaTrainConfig.from_json(old).similar_negatives_fraction == 0.0
     save_state(tmp_path / STATE_FILE, {**state, "config": json.dumps(old)})
     with pytest.raises(CheckpointError, match="own_negatives_fraction"):
         meta_train(squares, tmp_path, replace(TINY, iterations=5), progress=False)
