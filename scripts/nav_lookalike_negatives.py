@@ -7,7 +7,8 @@ another shape, seen from where a positive sees the target. A training task's neg
 from its target, shared room views and other targets' positives (other rooms'), so nothing asks a goal adapted
 from five images of one object to reject the same view of its neighbour in the same room.
 
-For each training task of ``--data``: ``--per-distractor`` views of each distractor, 70-90 units away,
+For each training task of ``--data``: ``--per-distractor`` views of each distractor, 70-90 units away
+(``--range``: close-ups too, which no positive shows and which a policy walking up to an object meets),
 facing it within +-30 deg with nothing in the line of sight (as the datagen frames positives), and
 ``--per-lookalike`` instead for a distractor that shares the target's colour or shape; a view that shows the
 target in the lower third (a success) is drawn again. They become the task's own negatives in a new dataset
@@ -40,12 +41,16 @@ def lookalike(target: int, kind: int) -> bool:
 
 
 def _view_of(
-    env: NavigateEnv, framed: Layout, rng: np.random.Generator, counts: dict[str, int]
+    env: NavigateEnv,
+    framed: Layout,
+    rng: np.random.Generator,
+    counts: dict[str, int],
+    span: tuple[float, float] = POSITIVE_RANGE,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """A frame (and state) of ``framed``'s first object as a positive frames a target, that is no success of
-    the real target; None after ``TRIES`` draws that all were (counted in ``counts``)."""
+    """A frame (and state) of ``framed``'s first object from ``span`` units, as a positive frames a target,
+    that is no success of the real target; None after ``TRIES`` draws that all were (counted in ``counts``)."""
     for _ in range(TRIES):
-        frame = env.set_pose(*facing_pose(rng, framed, POSITIVE_RANGE, positive=True)).copy()
+        frame = env.set_pose(*facing_pose(rng, framed, span, positive=True)).copy()
         if not env.success():
             return frame, env.state()
         counts["redrawn"] += 1
@@ -60,6 +65,14 @@ def main() -> None:
     parser.add_argument("--per-distractor", type=int, default=1, help="views of each other distractor")
     parser.add_argument(
         "--per-lookalike", type=int, default=4, help="views of a same-colour or same-shape one"
+    )
+    parser.add_argument(
+        "--range",
+        type=float,
+        nargs=2,
+        default=POSITIVE_RANGE,
+        metavar=("MIN", "MAX"),
+        help="distance of the views from the distractor (default: the positives' 70-90 units)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tag", default="la", help="appended to the dataset id")
@@ -80,7 +93,7 @@ def main() -> None:
             order = [d, *(i for i in range(len(layout.kinds)) if i != d)]
             framed = Layout([layout.kinds[i] for i in order], layout.xy[order])
             for _ in range(args.per_lookalike if similar else args.per_distractor):
-                view = _view_of(env, framed, rng, counts)
+                view = _view_of(env, framed, rng, counts, tuple(args.range))
                 if view is not None:
                     frames.append(view[0])
                     states.append(view[1])
@@ -90,7 +103,12 @@ def main() -> None:
         if (index + 1) % 20 == 0:
             print(f"[{index + 1}/{len(tasks)}] {counts}", flush=True)
     env.close()
-    record = {"per_distractor": args.per_distractor, "per_lookalike": args.per_lookalike, "seed": args.seed}
+    record = {
+        "per_distractor": args.per_distractor,
+        "per_lookalike": args.per_lookalike,
+        "range": list(args.range),
+        "seed": args.seed,
+    }
     out = extend_negatives(ds, args.out, added, tag=args.tag, record=record | counts)
     print(
         f"{len(tasks)} training tasks: {counts['lookalike']} views of same-colour or same-shape distractors and "
