@@ -159,6 +159,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="share of each query's negatives drawn from look-alike concepts' positives (nav: same colour or shape)",
     )
     mt.add_argument(
+        "--feature-pretrain",
+        dest="feature_pretrain_iterations",
+        type=int,
+        metavar="N",
+        help="first train the conv layers N steps to name each training positive's concept (fresh runs)",
+    )
+    mt.add_argument(
         "--lr-drop-at",
         dest="lr_drops",
         type=int,

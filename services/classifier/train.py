@@ -32,6 +32,7 @@ from services.classifier.episodes import EpisodeSampler, gather
 from services.classifier.evaluate import EpisodeScores, pooled_auc, score_episodes, task_aucs
 from services.classifier.flo import INNER_LR_PREFIX, FloClassifier
 from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss
+from services.classifier.pretrain import pretrain_features
 from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
 from services.classifier.reward import choose_threshold
 
@@ -83,6 +84,9 @@ class MetaTrainConfig:
     """Share of each query's negatives drawn from the positives of look-alike concepts (navigation: kinds of
     the target's colour or shape, ``Dataset.similar_negatives``); 0 for domains that define none. See
     docs/design-notes.md, "Look-alike concepts in the query"."""
+    feature_pretrain_iterations: int = 0
+    """Adam steps that first train the conv layers to name each training positive's concept
+    (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
     inner_lr: float = 0.2
     """Inner step size on the loss reduced by ``inner_reduction`` (see ``InnerConfig.lr``)."""
     inner_reduction: str = "mean"
@@ -161,6 +165,7 @@ class MetaTrainConfig:
         doc = dict(doc)
         doc.setdefault("own_negatives_fraction", 0.0)  # saved before the field existed: none were drawn
         doc.setdefault("similar_negatives_fraction", 0.0)
+        doc.setdefault("feature_pretrain_iterations", 0)
         if doc.get("net") is not None:
             doc["net"] = NetConfig.from_json(doc["net"])
         for name in ("brightness", "lr_drops"):
@@ -303,8 +308,20 @@ def meta_train(
         gen.set_state(saved["torch_rng"])
         start = int(saved["iteration"])
         log.info("resuming %s at iteration %d", out, start)
-    elif config.init_from is not None:
-        _init_from(config.init_from, net, net_cfg, config.inner, lrs)
+    else:
+        if config.init_from is not None:
+            _init_from(config.init_from, net, net_cfg, config.inner, lrs)
+        if config.feature_pretrain_iterations:
+            # its own random streams, so that meta-training draws what it would have without it
+            pretrain_features(
+                net,
+                ds,
+                config.feature_pretrain_iterations,
+                config.seed + 1,
+                config.brightness,
+                config.translate,
+                progress,
+            )
 
     def save(iteration: int) -> None:
         save_state(

@@ -5,6 +5,7 @@ configs' defaults and the seed they accept is used."""
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import shutil
 import signal
@@ -17,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.dataset import Dataset
 from services.classifier.autoencoder import AEConfig, load_autoencoder
 from services.classifier.checkpoint import CheckpointError, load_state, save_state
 from services.classifier.cli import config_from_args, register
@@ -295,3 +297,22 @@ def test_train_ae_uses_its_seed(squares: Path, tmp_path: Path) -> None:
     one, two, again = weights
     assert any(not torch.equal(one[k], two[k]) for k in one)
     assert all(torch.equal(one[k], again[k]) for k in one)
+
+
+def test_feature_pretraining_names_concepts_and_leaves_the_head(squares: Path, tmp_path: Path) -> None:
+    """The conv layers learn to tell the training tasks apart (each squares task is its own concept: a
+    place); the head keeps its initialisation; a fresh run with it meta-trains as usual."""
+    from services.classifier.model import build
+    from services.classifier.pretrain import concept_labels, pretrain_features
+
+    ds = Dataset.open(squares)
+    images, labels, names = concept_labels(ds)
+    assert len(names) == len(ds.tasks("train")) and len(images) == len(labels)
+    net = build(TINY.net, seed=0)
+    head, convs = copy.deepcopy(net.head.state_dict()), copy.deepcopy(net.convs.state_dict())
+    accuracy = pretrain_features(net, ds, 150, seed=0, brightness=(1.0, 1.0), translate=0, progress=False)
+    assert accuracy > 3.0 / len(names)  # chance is 1 / 24
+    assert all(torch.equal(v, net.head.state_dict()[k]) for k, v in head.items())
+    assert not all(torch.equal(v, net.convs.state_dict()[k]) for k, v in convs.items())
+    cfg = replace(TINY, iterations=4, val_every=0, feature_pretrain_iterations=20)
+    assert meta_train(squares, tmp_path, cfg, progress=False).completed
