@@ -32,8 +32,8 @@ from services.classifier.episodes import EpisodeSampler, gather
 from services.classifier.evaluate import EpisodeScores, pooled_auc, score_episodes, task_aucs
 from services.classifier.flo import INNER_LR_PREFIX, FloClassifier
 from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss
-from services.classifier.pretrain import pretrain_features
 from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
+from services.classifier.pretrain import pretrain_features
 from services.classifier.reward import choose_threshold
 
 log = logging.getLogger(__name__)
