@@ -8,10 +8,10 @@ and on little else.
 
     python scripts/nav_concept_confusion.py --data data/nav --checkpoint runs/nav-x/nav/flo.safetensors
 
-``--probe SECONDS`` also trains a linear layer for that long on the checkpoint's frozen conv features to
-name the shape of each training positive's target, and reports its accuracy on the test tasks' positives;
-then the same network trained from scratch (all layers) for as long, which says what the architecture can
-learn at all.
+``--probe STEPS`` also trains a linear layer for that many Adam steps on the checkpoint's frozen conv features
+to name the shape of each training positive's target, and reports its accuracy on the test tasks' positives;
+then the same network trained from scratch (all layers) for as many steps, which says what the architecture
+can learn at all.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import copy
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +56,8 @@ def _positives_by_shape(tasks: list[Task]) -> tuple[np.ndarray, np.ndarray, list
     return index, labels, shapes
 
 
-def _probe(net: GoalNet, ds: Dataset, seconds: float, train_all: bool) -> tuple[float, int]:
-    """Shape accuracy on the test positives after ``seconds`` of Adam on the training positives."""
+def _probe(net: GoalNet, ds: Dataset, steps: int, train_all: bool) -> float:
+    """Shape accuracy on the test positives after ``steps`` Adam steps on the training positives."""
     torch.manual_seed(0)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     x_train, y_train, shapes = _positives_by_shape(ds.tasks("train"))
@@ -68,20 +67,18 @@ def _probe(net: GoalNet, ds: Dataset, seconds: float, train_all: bool) -> tuple[
     params = [*head.parameters(), *(net.convs.parameters() if train_all else [])]
     net.requires_grad_(train_all)
     opt = torch.optim.Adam(params, lr=1e-3)
-    started, steps = time.perf_counter(), 0
-    while time.perf_counter() - started < seconds:
+    for _ in range(steps):
         pick = rng.choice(len(x_train), 64)
         x = augment(to_input(gather(ds.images, x_train[pick])), gen)
         loss = F.cross_entropy(head(net(x, features_only=True)), torch.as_tensor(y_train[pick]))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        steps += 1
     with torch.no_grad():
         order = np.argsort(x_test)
         features = net(to_input(gather(ds.images, x_test[order])), features_only=True)
         accuracy = float((head(features).argmax(1).numpy() == y_test[order]).mean())
-    return accuracy, steps
+    return accuracy
 
 
 def main() -> None:
@@ -89,7 +86,7 @@ def main() -> None:
     parser.add_argument("--data", default="data/nav")
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
-    parser.add_argument("--probe", type=float, default=0.0, metavar="SECONDS", help="also the shape probes")
+    parser.add_argument("--probe", type=int, default=0, metavar="STEPS", help="also the shape probes")
     args = parser.parse_args()
     torch.set_num_threads(1)
     ds = Dataset.open(args.data)
