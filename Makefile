@@ -46,22 +46,23 @@ bench: $(STAMP)
 
 # The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
 ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 1 --iterations 10000
-NAV_FLO := flo meta-train nav --iterations 3759 --threads 1
-# nav, round 1 of hard negatives: the round-0 goal's false positives over training rooms become those tasks' own
-# negatives; meta-training continues from round 0 (DQN success 2/9 -> 8/18, docs/design-notes.md)
-NAV_MINE := python scripts/nav_mine_poses.py --data data/nav --out data/nav-p1 --checkpoint runs/classifier/nav/flo.safetensors
-NAV_P1_FLO := flo meta-train nav --data data/nav-p1 --runs runs/nav-p1 --init-from runs/classifier/nav/flo.safetensors --meta-lr 3e-4 --iterations 1200 --val-every 400 --checkpoint-every 400 --threads 1 --seed 1
+# nav: 300 training tasks, close-up views of each room's distractors as its own negatives, conv layers first
+# pretrained to name the target's kind, 30 % of each query's negatives from kinds of the target's colour or shape
+# (docs/design-notes.md, "Shape, not only colour"). The autoencoder trains on the default data/nav.
+NAV_DATA := flo datagen nav --out data/nav-big --count train_tasks=300
+NAV_NEAR := python scripts/nav_lookalike_negatives.py --data data/nav-big --out data/nav-big-near --per-distractor 8 --per-lookalike 12 --range 25 90 --tag near
+NAV_FLO := flo meta-train nav --data data/nav-big-near --runs runs/nav-pt-near --feature-pretrain 3000 --iterations 6000 --val-every 1000 --checkpoint-every 500 --threads 1 --seed 4 --own-negatives-fraction 0.5 --similar-negatives-fraction 0.3
 # arrange: --own-negatives-fraction 0 keeps the random stream of the measured run (its own negatives are all of
 # its negatives, so the fraction changes nothing else; with 0.5 the same recipe sat at chance for 1,700 iterations)
 ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --iterations 11000 --lr-drop-at 4500 8000 --own-negatives-fraction 0 --threads 2
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope
 	$(BIN)/python scripts/ship_classifier.py rope --command "$(ROPE_FLO)" --ae-command "flo train-ae rope"
-	$(BIN)/flo datagen nav && $(BIN)/$(NAV_FLO) && $(BIN)/flo train-ae nav
-	$(BIN)/$(NAV_MINE) && $(BIN)/$(NAV_P1_FLO)
-	$(BIN)/python scripts/ship_classifier.py nav --runs runs/nav-p1 --data data/nav-p1 \
-		--command "$(NAV_FLO), then $(NAV_P1_FLO)" --datagen "flo datagen nav && $(NAV_MINE)"
-	cp runs/nav-p1/nav/flo.safetensors runs/classifier/nav/flo.safetensors  # what the service here uses
+	$(BIN)/$(NAV_DATA) && $(BIN)/$(NAV_NEAR) && $(BIN)/$(NAV_FLO)
+	$(BIN)/flo datagen nav && $(BIN)/flo train-ae nav
+	$(BIN)/python scripts/ship_classifier.py nav --runs runs/nav-pt-near --data data/nav-big-near \
+		--command "$(NAV_FLO)" --datagen "$(NAV_DATA) && $(NAV_NEAR)"
+	mkdir -p runs/classifier/nav && cp runs/nav-pt-near/nav/flo.safetensors runs/classifier/nav/  # what the service here uses
 	$(BIN)/python scripts/ship_classifier.py nav --ae-only --ae-command "flo train-ae nav"
 	$(BIN)/flo datagen arrange --out data/arrange-big --count train_tasks=880 && $(BIN)/$(ARRANGE_FLO)
 	$(BIN)/flo train-ae arrange --data data/arrange-big --runs runs/big64
