@@ -33,6 +33,7 @@ from services.classifier.cascade import goal_rewards
 from services.classifier.episodes import gather
 from services.classifier.maml import augment
 from services.classifier.model import GoalNet, build, to_input
+from services.classifier.pretrain import feature_width
 from services.classifier.service import load_flo
 from services.learner.evaluate import _goal_images
 
@@ -63,7 +64,7 @@ def _probe(net: GoalNet, ds: Dataset, steps: int, train_all: bool) -> float:
     x_train, y_train, shapes = _positives_by_shape(ds.tasks("train"))
     x_test, y_test, test_shapes = _positives_by_shape(ds.tasks("test"))
     y_test = np.array([shapes.index(test_shapes[y]) for y in y_test])
-    head = torch.nn.Linear(net.head[0].in_features, len(shapes))
+    head = torch.nn.Linear(feature_width(net), len(shapes))
     params = [*head.parameters(), *(net.convs.parameters() if train_all else [])]
     net.requires_grad_(train_all)
     opt = torch.optim.Adam(params, lr=1e-3)
@@ -112,15 +113,10 @@ def main() -> None:
         print(f"{index:4d}  {concept:14s}" + "".join(row), flush=True)
     print(f"mean  {'':14s}" + "".join(f"{np.mean(shares[g]):13.2f}" for g in GROUPS))
     if args.probe:
-        accuracy, steps = _probe(copy.deepcopy(classifier.net), ds, args.probe, train_all=False)
-        print(
-            f"linear shape probe on the checkpoint's conv features: test accuracy {accuracy:.3f} ({steps} steps)"
-        )
-        fresh = build(classifier.net.config, seed=0)
-        accuracy, steps = _probe(fresh, ds, args.probe, train_all=True)
-        print(
-            f"the same net trained from scratch to name the shape: test accuracy {accuracy:.3f} ({steps} steps)"
-        )
+        accuracy = _probe(copy.deepcopy(classifier.net), ds, args.probe, train_all=False)
+        print(f"linear shape probe on the checkpoint's conv features, {args.probe} steps: {accuracy:.3f}")
+        accuracy = _probe(build(classifier.net.config, seed=0), ds, args.probe, train_all=True)
+        print(f"the same net trained from scratch to name the shape, {args.probe} steps: {accuracy:.3f}")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,13 @@ BATCH = 64
 LR = 1e-3
 
 
+def feature_width(net: GoalNet) -> int:
+    """Width of what the conv layers hand the head (the head's first layer's input)."""
+    first = net.head[0]
+    assert isinstance(first, torch.nn.Linear)
+    return first.in_features
+
+
 def concept_labels(ds: Dataset) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Every training positive with the index of its concept, and the concepts' names."""
     images: list[int] = []
@@ -58,8 +65,7 @@ def pretrain_features(
         raise ValueError(
             f"feature pretraining needs at least 2 training concepts, {ds.path} has {len(names)}"
         )
-    width = net.head[0].in_features
-    probe = torch.nn.Linear(width, len(names))
+    probe = torch.nn.Linear(feature_width(net), len(names))
     opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
