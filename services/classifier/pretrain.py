@@ -1,12 +1,12 @@
 """Supervised pretraining of a goal classifier's conv layers on the training tasks' concepts.
 
-Meta-training alone left the navigation net blind to shape: a linear probe on its conv features told the 5
-shapes apart on 71 % of held-out positives, and goals fired on 28-58 % of the positives of other kinds of
-their target's colour (docs/design-notes.md, "Shape, not only colour"). The same net trained from scratch to
-name the shape reached 96 % in 150 s. So before meta-training, the conv layers learn to name each training
-positive's concept (``meta["concept"]``, else its task) through a throwaway linear layer, with meta-training's
-augmentation; the paper starts its real-robot net from pretrained VGG filters for the same reason. Meta-training
-then starts from those conv layers, with the net's own head as it was initialised.
+Meta-training alone left the navigation net telling colour better than shape: its goals fired on 26-56 % of
+the positives of other kinds of their target's colour and almost never on other colours
+(``scripts/nav_concept_confusion.py``; docs/design-notes.md, "Shape, not only colour"). So before
+meta-training, the conv layers learn to name each training positive's concept (``meta["concept"]``, else its
+task) through a throwaway linear layer, with meta-training's augmentation; the paper starts its real-robot
+net from pretrained VGG filters for the same reason. Meta-training then starts from those conv layers, with
+the net's own head as it was initialised.
 """
 
 from __future__ import annotations
