@@ -29,15 +29,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.dataset import Dataset, extend_negatives
+from common.domains.nav import similar_concepts
 from services.actors.datagen.nav import POSITIVE_RANGE, facing_pose
-from services.actors.envs.navigate import COLOURS, Layout, NavigateEnv
+from services.actors.envs.navigate import KINDS, Layout, NavigateEnv
 
 TRIES = 50  # draws per view before a distractor is given up (one the target keeps in view)
-
-
-def lookalike(target: int, kind: int) -> bool:
-    """Same colour or same shape (kind = shape * colours + colour)."""
-    return kind % len(COLOURS) == target % len(COLOURS) or kind // len(COLOURS) == target // len(COLOURS)
 
 
 def _view_of(
@@ -88,7 +84,7 @@ def main() -> None:
         layout = env.layout
         frames, states = [], []
         for d in range(1, len(layout.kinds)):
-            similar = lookalike(layout.kinds[0], layout.kinds[d])
+            similar = similar_concepts(KINDS[layout.kinds[0]], KINDS[layout.kinds[d]])
             # the distractor in the target's place, so that facing_pose frames it as a positive
             order = [d, *(i for i in range(len(layout.kinds)) if i != d)]
             framed = Layout([layout.kinds[i] for i in order], layout.xy[order])

@@ -110,7 +110,7 @@ class EpisodeSampler:
         qpos = rng.choice(rest, query_positives, replace=len(rest) < query_positives)
         own = self.own_negatives(task)
         n_own = self._share_count(self.own_negatives_fraction, len(own), query_negatives, rng)
-        similar = self.similar_negatives(task) if self.similar_negatives_fraction else own[:0]
+        similar = self.similar_negatives(task) if self.similar_negatives_fraction else np.zeros(0, np.int64)
         n_similar = self._share_count(self.similar_negatives_fraction, len(similar), query_negatives, rng)
         neg = self.negatives(task)
         n_rest = query_negatives - n_own - n_similar

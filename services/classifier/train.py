@@ -83,7 +83,7 @@ class MetaTrainConfig:
     similar_negatives_fraction: float = 0.0
     """Share of each query's negatives drawn from the positives of look-alike concepts (navigation: kinds of
     the target's colour or shape, ``Dataset.similar_negatives``); 0 for domains that define none. See
-    docs/design-notes.md, "Look-alike concepts in the query"."""
+    docs/design-notes.md, "Shape, not only colour"."""
     feature_pretrain_iterations: int = 0
     """Adam steps that first train the conv layers to name each training positive's concept
     (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
