@@ -67,8 +67,23 @@ def _in_process(task: Any, images: np.ndarray, settings: DqnSettings) -> float:
     return settings.steps / (time.perf_counter() - started)
 
 
-def _over_bus(task: Any, images: np.ndarray, settings: DqnSettings) -> tuple[float, float, dict[str, Any]]:
-    """(env steps/s from the job's training start, wall seconds request to result, final progress)."""
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu_s() -> float:
+    """This process's CPU seconds: the embedded router's threads and the status polling."""
+    times = os.times()
+    return times.user + times.system
+
+
+def _over_bus(
+    task: Any, images: np.ndarray, settings: DqnSettings
+) -> tuple[float, float, dict[str, Any], dict[str, float]]:
+    """(env steps/s from the job's training start, wall seconds request to result, final progress, CPU seconds
+    each process used from the request to the result)."""
     endpoint = free_tcp_endpoint()
     with tempfile.TemporaryDirectory(prefix="flo-bench-dqn-") as runs:
         specs = [
@@ -90,6 +105,8 @@ def _over_bus(task: Any, images: np.ndarray, settings: DqnSettings) -> tuple[flo
                 "task": {"init": task.init, "goal": task.goal},
                 "budget": {"steps": settings.steps},
             }
+            pids = {f"{e['name']}/{e['instance']}": e["pid"] for e in mesh.status()}
+            cpu_before = {name: _cpu_s(pid) for name, pid in pids.items()} | {"router+client": _own_cpu_s()}
             started = time.perf_counter()
             job_id = request(s, keys.endpoint("learner", "jobs"), job)["job_id"]
             rate = 0.0
@@ -100,8 +117,10 @@ def _over_bus(task: Any, images: np.ndarray, settings: DqnSettings) -> tuple[flo
                     rate = status["progress"]["steps_per_s"]
                 time.sleep(0.5)
             wall = time.perf_counter() - started
+            cpu_after = {name: _cpu_s(pid) for name, pid in pids.items()} | {"router+client": _own_cpu_s()}
             assert status["state"] == "done", status
-            return rate, wall, status["progress"]
+            cpu = {name: cpu_after[name] - cpu_before[name] for name in cpu_before}
+            return rate, wall, status["progress"], cpu
 
 
 def _costs(task: Any, images: np.ndarray, settings: DqnSettings) -> dict[str, float]:
@@ -149,10 +168,14 @@ def run() -> None:
         ds = Dataset.open(data)
         task = ds.tasks("test")[0]
         images = np.ascontiguousarray(ds.images[task.positives[:5]])
-    bus_rate, wall, progress = _over_bus(task, images, settings)
+    bus_rate, wall, progress, by_process = _over_bus(task, images, settings)
     print(
         f"over the bus: {bus_rate:.0f} env steps/s while training; {STEPS} steps in {wall:.1f} s request to result "
         f"(dropped for lag {progress['dropped_stale']}, gaps {progress['gaps']}, stalls {progress['stalls']})"
+    )
+    print(
+        f"  CPU-s by process over that run ({sum(by_process.values()):.1f} in all): "
+        + ", ".join(f"{name} {seconds:.1f}" for name, seconds in by_process.items())
     )
     local_rate = _in_process(task, images, settings)
     print(

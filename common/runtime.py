@@ -330,7 +330,9 @@ class Service(Generic[ConfigT]):
         payload = message.encode() if isinstance(message, Record) else codec.encode(message or {})
         self.session.get(
             key,
-            zenoh.handlers.Callback(on_reply, on_done),
+            # Direct: both callbacks only hand over. Indirect, zenoh starts a Python thread for every query,
+            # which cost the learner a few percent of its loop on a navigation job (~1,700 score queries).
+            zenoh.handlers.Callback(on_reply, on_done, indirect=False),
             payload=payload,
             timeout=timeout,
             priority=QUERY_PRIORITY,
@@ -364,7 +366,7 @@ class Service(Generic[ConfigT]):
         try:
             self.session.get(
                 key,
-                zenoh.handlers.Callback(replies.append, on_done),
+                zenoh.handlers.Callback(replies.append, on_done, indirect=False),
                 payload=payload,
                 timeout=timeout,
                 priority=QUERY_PRIORITY,

@@ -10,6 +10,10 @@ with ``flo meta-train nav --data OUT --init-from CHECKPOINT --meta-lr 3e-4 ...``
     python scripts/nav_mine_poses.py --data data/nav --out data/nav-p1
     python scripts/nav_mine_poses.py --data data/nav-p1 --out data/nav-p2 --tag p2 --seed 1 \
         --checkpoint runs/nav-p1/nav/flo.safetensors
+
+``--walks`` draws the poses from random walks out of each task's start instead
+(``services.actors.envs.navigate.random_walk_poses``): a false positive there is what a DQN run meets before it
+has looked further, and can hold it for the whole run.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.dataset import Dataset, extend_negatives
-from services.actors.envs.navigate import NavigateEnv, random_free_pose
+from services.actors.envs.navigate import NavigateEnv, random_free_pose, random_walk_poses
 from services.classifier.baselines import FloMetric
 from services.classifier.cascade import goal_rewards
 from services.classifier.service import load_flo
@@ -37,6 +41,11 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--poses", type=int, default=1000, help="room poses scored per training task")
     parser.add_argument("--keep", type=int, default=8, help="false positives kept per task, at most")
+    parser.add_argument(
+        "--walks",
+        action="store_true",
+        help="draw the poses from random walks out of each task's start (what a policy meets first)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="the poses' draw (another per round)")
     parser.add_argument("--tag", default="p1", help="appended to the dataset id (one per round)")
     args = parser.parse_args()
@@ -50,7 +59,10 @@ def main() -> None:
     fired_total = false_total = 0
     for index, task in enumerate(tasks):
         env.reset(options={"init": task.init, "goal": task.goal})
-        poses = [random_free_pose(env.layout, rng) for _ in range(args.poses)]
+        if args.walks:
+            poses = random_walk_poses(env, task.init, task.goal, args.poses, rng)
+        else:
+            poses = [random_free_pose(env.layout, rng) for _ in range(args.poses)]
         frames, states, success = [], [], []
         for pose in poses:
             frames.append(env.set_pose(*pose).copy())
@@ -70,7 +82,13 @@ def main() -> None:
                 flush=True,
             )
     env.close()
-    record = {"checkpoint": str(path), "poses_per_task": args.poses, "keep": args.keep, "seed": args.seed}
+    record = {
+        "checkpoint": str(path),
+        "poses_per_task": args.poses,
+        "walks": args.walks,
+        "keep": args.keep,
+        "seed": args.seed,
+    }
     out = extend_negatives(ds, args.out, added, tag=args.tag, record=record)
     rate = false_total / max(fired_total, 1)
     print(

@@ -15,6 +15,11 @@ then measured on the second half, before and after.
 
     python scripts/nav_reward_map.py --data data/nav --poses 2000 --feedback 64
 
+``--walks`` draws the room poses from random walks out of the task's start instead (30-step episodes, each
+random action held for 4 steps on average, as ez-greedy exploration holds them): the views a DQN run meets first, where
+a false positive near the start can keep it from ever looking further (``flo eval nav`` reports trials whose
+policy never came nearer the target than its start).
+
 ``--sheet PNG`` draws one row per test task: its 5 goal images, then the room poses it rewards most among those
 that are no success (its likeliest exploits), each with its probability. The printed table then also gives
 the median probability of the rewarded false and true poses: a higher threshold only helps where they differ.
@@ -33,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.dataset import Dataset
-from services.actors.envs.navigate import Layout, NavigateEnv, pose_free, random_free_pose
+from services.actors.envs.navigate import Layout, NavigateEnv, pose_free, random_free_pose, random_walk_poses
 from services.classifier.baselines import FloMetric
 from services.classifier.cascade import goal_rewards
 from services.classifier.service import load_flo
@@ -64,6 +69,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
     parser.add_argument("--split", default="test", choices=("train", "val", "test"), help="whose rooms")
     parser.add_argument("--tasks", type=int, help="only the split's first N tasks")
+    parser.add_argument("--walks", action="store_true", help="room poses from random walks out of the start")
     parser.add_argument("--feedback", type=int, default=0, help="labels per correction (0: no correction)")
     parser.add_argument("--sheet", help="PNG of each task's goal images beside its top false positives")
     parser.add_argument("--sheet-columns", type=int, default=8, help="false positives per task on the sheet")
@@ -74,7 +80,8 @@ def main() -> None:
     metric = FloMetric(classifier)
     env = NavigateEnv()
     rng = np.random.default_rng(args.seed)
-    print(f"{path}; {args.poses} room poses + {args.poses // 4} success poses per task")
+    where = "poses on random walks from the start" if args.walks else "room poses"
+    print(f"{path}; {args.poses} {where} + {args.poses // 4} success poses per task")
     if args.feedback:
         print(f"correction: {args.feedback} labels from half the poses; measured on the other half")
         print("task  recall before -> after  false-pos rate before -> after  labels (false)  steps")
@@ -84,6 +91,8 @@ def main() -> None:
         env.reset(options={"init": task.init, "goal": task.goal})
         layout = env.layout
         poses = _poses(env, layout, args.poses, rng)
+        if args.walks:
+            poses[: args.poses] = random_walk_poses(env, task.init, task.goal, args.poses, rng)
         frames = np.stack([env.set_pose(*p).copy() for p in poses])
         success = np.array([_success(env, p) for p in poses])
         examples = _goal_images(ds, task, args.seed)

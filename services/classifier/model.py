@@ -90,8 +90,14 @@ def standardize_images(x: Tensor) -> Tensor:
     iterations (rope and nav). Standardising over all channels at once did not help. It also makes the
     classifier invariant to the brightness changes the augmentation simulates.
     """
-    var, mean = torch.var_mean(x, dim=(-2, -1), keepdim=True)
-    return (x - mean) / (var.sqrt() + STD_EPS)
+    # The variance as a dot product of the centred pixels: torch.var_mean over the last two dims spends 6x as
+    # long on a scoring batch, a quarter of all the classifier service's time (same values to ~1e-6).
+    flat = x.flatten(-2)
+    centred = flat - flat.mean(dim=-1, keepdim=True)
+    var = torch.linalg.vecdot(centred, centred).unsqueeze(-1) / (flat.shape[-1] - 1)
+    if torch.is_grad_enabled():
+        return (centred / (var.sqrt() + STD_EPS)).view_as(x)
+    return centred.div_(var.sqrt_().add_(STD_EPS)).view_as(x)
 
 
 def to_input(images: np.ndarray | Tensor) -> Tensor:

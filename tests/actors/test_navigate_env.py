@@ -28,6 +28,8 @@ from services.actors.envs.navigate import (
     TURN_STEP_DEG,
     Layout,
     NavigateEnv,
+    pose_free,
+    random_walk_poses,
 )
 
 # The target at the origin; distractors (no red among them) in the corners.
@@ -199,3 +201,15 @@ def test_init_restores_layout_and_pose(env: NavigateEnv) -> None:
 
 def test_catalogue_is_distinct() -> None:
     assert len(KINDS) == len(set(KINDS)) == len(SHAPES) * len(COLOURS) >= 8
+
+
+def test_random_walk_poses_start_from_the_start(env: NavigateEnv) -> None:
+    start = {"pos": [-100.0, 0.0], "yaw": 0.0}
+    init = {**LAYOUT, "agent": start}
+    poses = random_walk_poses(env, init, {}, 65, np.random.default_rng(0))
+    assert len(poses) == 65
+    # 30-step walks: each walk's first pose is one step from the start; no pose overlaps an object
+    for first in (poses[0], poses[30], poses[60]):
+        assert math.dist(first[:2], start["pos"]) <= FORWARD_STEP + 1e-6
+    assert all(pose_free(env.layout, x, y) for x, y, _ in poses)
+    assert len({(round(x), round(y), round(yaw, 3)) for x, y, yaw in poses}) > 10  # it moves and turns

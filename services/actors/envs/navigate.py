@@ -176,6 +176,23 @@ def random_free_pose(layout: Layout, rng: np.random.Generator) -> tuple[float, f
             return float(x), float(y), float(rng.uniform(-math.pi, math.pi))
 
 
+def random_walk_poses(
+    env: NavigateEnv, init: dict[str, Any], goal: dict[str, Any], n: int, rng: np.random.Generator
+) -> list[tuple[float, float, float]]:
+    """``n`` poses visited by 30-step random walks from the start of the scene ``init``/``goal``, each random
+    action held for a geometric number of steps (4 on average, as ez-greedy exploration holds them): the
+    views an exploring policy meets first. Leaves ``env`` in that scene."""
+    poses: list[tuple[float, float, float]] = []
+    while len(poses) < n:
+        env.reset(options={"init": init, "goal": goal})
+        for step in range(30):
+            if step == 0 or rng.random() < 0.25:
+                action = int(rng.integers(4))
+            env.step(action)
+            poses.append(env.pose)
+    return poses[:n]
+
+
 def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
