@@ -1,6 +1,6 @@
 """Does a navigation goal know its target's shape, or only its colour?
 
-Per test task: FLO adapted from the 5 goal images that ``flo eval nav`` gives it, scored on positives of the
+Per test task (``--split val``: per validation task, to choose between checkpoints): FLO adapted from the 5 goal images that ``flo eval nav`` gives it, scored on positives of the
 *training* tasks (other rooms, the target framed 70-90 units away), grouped by how their target kind relates
 to the goal's: the same kind, the same colour and another shape, the same shape and another colour, or
 neither. It prints the share of each group the goal fires on: a goal that knows shape fires on the first
@@ -88,6 +88,9 @@ def main() -> None:
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--seed", type=int, default=0, help="the goal images' seed, as flo eval nav's")
     parser.add_argument("--probe", type=int, default=0, metavar="STEPS", help="also the shape probes")
+    parser.add_argument(
+        "--split", default="test", choices=("val", "test"), help="whose goals (val: to choose)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     ds = Dataset.open(args.data)
@@ -95,10 +98,10 @@ def main() -> None:
     metric = FloMetric(classifier)
     train = ds.tasks("train")
     rng = np.random.default_rng(args.seed)
-    print(f"{path}: share of training positives the test goal fires on, by their kind")
+    print(f"{path}: share of training positives the {args.split} goal fires on, by their kind")
     print(f"task  {'target':14s}" + "".join(f"{g:>13s}" for g in GROUPS))
     shares: dict[str, list[float]] = {g: [] for g in GROUPS}
-    for index, task in enumerate(ds.tasks("test")):
+    for index, task in enumerate(ds.tasks(args.split)):
         concept = task.meta["concept"]
         goal = metric.adapt(_goal_images(ds, task, args.seed))
         row = []
