@@ -7,7 +7,8 @@
 
 Both run ``BENCH_DQN_STEPS`` env steps (default 50,000, the paper's run) from the first nav test task of a
 small dataset made here. Printed: env steps/s of each (the job's from its training start), their ratio (goal:
-the bus >= 0.8x the baseline), and the bus run's wall time from the request to the result (goal: <= 40 s).
+the bus >= 0.8x the baseline), and the bus run's wall time from the request to the result (goal: <= 40 s), with
+the CPU seconds each process used meanwhile. ``BENCH_DQN_BUS_ONLY=1`` stops there.
 
 Then what such a run costs in CPU, part by part, each timed alone in this process on one thread: an env
 step (physics and its 64x64 frame), scoring a frame with FLO (batches of 32, as chunks come), and one SB3
@@ -38,6 +39,9 @@ from services.learner.dqn import DqnSettings, sb3_kwargs
 from services.learner.service import LearnerConfig
 
 STEPS = int(os.environ.get("BENCH_DQN_STEPS", "50000"))
+BUS_ONLY = os.environ.get("BENCH_DQN_BUS_ONLY") == "1"
+"""Only the run over the bus: what two commits are compared by, run back to back (this machine's speed drifts
+by 20-30 % over an hour, more than most changes make)."""
 COUNTS = {"train_tasks": 1, "val_tasks": 1, "test_tasks": 1, "positives": 10, "negatives": 5}
 COUNTS |= {"pool_negatives": 5, "eval_pool_negatives": 5}
 
@@ -177,6 +181,8 @@ def run() -> None:
         f"  CPU-s by process over that run ({sum(by_process.values()):.1f} in all): "
         + ", ".join(f"{name} {seconds:.1f}" for name, seconds in by_process.items())
     )
+    if BUS_ONLY:
+        return
     local_rate = _in_process(task, images, settings)
     print(
         f"in one process (SB3 learn(), FloReward with an in-process FloMetric): {local_rate:.0f} env steps/s"

@@ -218,8 +218,8 @@ class RopeEnv(gymnasium.Env):
     def settle(self, steps: int) -> None:
         """Let physics run ``steps`` steps with the gripper released."""
         self.data.eq_active[self._grasp_eqs] = 0
-        for _ in range(steps):
-            mujoco.mj_step(self.model, self.data)
+        if steps > 0:
+            mujoco.mj_step(self.model, self.data, nstep=steps)  # one call: the same steps, less Python
 
     def render_image(self) -> np.ndarray:
         self._image = self._renderer.render(self.data)
