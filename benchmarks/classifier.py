@@ -1,5 +1,6 @@
 """Classifier speed: adapt K=5 latency on one core, and scoring throughput over the bus at batch 64 against
-the in-process forward pass in the same run.
+the in-process forward pass in the same run, and the image standardisation against the ``torch.var_mean`` form
+it replaced.
 
 Uses ``runs/classifier/nav/flo.safetensors`` when it exists; otherwise meta-trains a 2-iteration checkpoint on
 a tiny generated dataset (speed does not depend on how well the weights were trained).
@@ -20,6 +21,7 @@ from common.bus import free_tcp_endpoint
 from common.client import AliveWatcher, request
 from flo.launcher import Mesh, ServiceSpec
 from services.classifier.flo import FloClassifier
+from services.classifier.model import STD_EPS, standardize_images, to_input
 from services.classifier.service import FLO_FILE, ClassifierConfig
 
 ADAPT_TRIALS = 40
@@ -98,6 +100,25 @@ def bus_images_per_s(ckpt: Path, scratch: Path, images: np.ndarray) -> float:
         return sum(counts) / (time.perf_counter() - start)
 
 
+def standardize_ms(images: np.ndarray, rounds: int = 200) -> tuple[float, float]:
+    """Median ms to standardise a scoring batch: ``standardize_images`` against the ``torch.var_mean`` form it
+    replaced, interleaved so that both see the same machine."""
+    x = to_input(images[:BATCH])
+
+    def var_mean_form(x: torch.Tensor) -> torch.Tensor:
+        var, mean = torch.var_mean(x, dim=(-2, -1), keepdim=True)
+        return (x - mean) / (var.sqrt() + STD_EPS)
+
+    times: dict[str, list[float]] = {"now": [], "var_mean": []}
+    with torch.no_grad():
+        for _ in range(rounds):
+            for name, fn in (("now", standardize_images), ("var_mean", var_mean_form)):
+                started = time.perf_counter()
+                fn(x.clone())
+                times[name].append(time.perf_counter() - started)
+    return tuple(float(np.median(times[k])) * 1e3 for k in ("now", "var_mean"))  # type: ignore[return-value]
+
+
 def run() -> None:
     torch.set_num_threads(1)
     images = np.random.default_rng(0).integers(0, 256, (BATCH + 16, 64, 64, 3), dtype=np.uint8)
@@ -111,6 +132,11 @@ def run() -> None:
             print(
                 f"adapt K=5, {steps} steps, 1 thread: p50 {p50:.1f} ms p99 {p99:.1f} ms   goal p50 <= 50 ms"
             )
+        now_ms, var_mean_ms = standardize_ms(images)
+        print(
+            f"standardise a batch of {BATCH}: {now_ms:.3f} ms, the var_mean form {var_mean_ms:.3f} ms "
+            f"({var_mean_ms / now_ms:.1f}x)"
+        )
         local = in_process_images_per_s(clf, images)
         remote = bus_images_per_s(ckpt, scratch, images)
         print(
