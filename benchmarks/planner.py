@@ -131,14 +131,20 @@ def run() -> None:
             f"planner: the step's frames scored in-process on one thread (shipped arrangement FLO): "
             f"{SCORE_BATCH} a pass {small:.3f} s, {LARGE_BATCH} a pass {large:.3f} s ({small / large:.2f}x)"
         )
+        bf16, gap = by_batch["bf16"], by_batch["bf16 max |dp|"]
+        print(
+            f"planner: the same under bfloat16 autocast (not used by the service): {bf16:.3f} s "
+            f"({small / bf16:.2f}x faster), probabilities within {gap:.4f} of float32's"
+        )
 
 
 LARGE_BATCH = 256  # what scoring used before SCORE_BATCH
 
 
-def _scoring_by_batch(frames: np.ndarray, n: int) -> dict[int, float]:
+def _scoring_by_batch(frames: np.ndarray, n: int) -> dict[int | str, float]:
     """Seconds to score ``n`` frames with the shipped arrangement FLO goal, by images per forward pass
-    (best of 3; the frames' content does not change the arithmetic)."""
+    (best of 3; the frames' content does not change the arithmetic), and at ``SCORE_BATCH`` under bfloat16
+    autocast with its largest probability difference (a lead: on CPUs with AMX it is faster)."""
     import services.classifier.flo as flo
     from services.classifier.service import FLO_FILE
     from services.classifier.service import PRETRAINED as CLASSIFIERS
@@ -149,17 +155,26 @@ def _scoring_by_batch(frames: np.ndarray, n: int) -> dict[int, float]:
     clf = flo.FloClassifier.from_checkpoint(path)
     adapted = clf.adapt(frames[1:])
     images = np.ascontiguousarray(np.resize(frames, (n, *frames.shape[1:])))
-    out = {}
+    out: dict[int | str, float] = {}
+
+    def best_of_3() -> tuple[float, np.ndarray]:
+        clf.score(adapted, images[:SCORE_BATCH])
+        times = []
+        for _ in range(3):
+            started = time.perf_counter()
+            probs = clf.score(adapted, images)
+            times.append(time.perf_counter() - started)
+        return min(times), probs
+
     try:
         for batch in (SCORE_BATCH, LARGE_BATCH):
             flo.SCORE_BATCH = batch
-            clf.score(adapted, images[:batch])
-            times = []
-            for _ in range(3):
-                started = time.perf_counter()
-                clf.score(adapted, images)
-                times.append(time.perf_counter() - started)
-            out[batch] = min(times)
+            out[batch], probs = best_of_3()
+            if batch == SCORE_BATCH:
+                exact = probs
     finally:
         flo.SCORE_BATCH = SCORE_BATCH
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out["bf16"], probs = best_of_3()
+    out["bf16 max |dp|"] = float(np.abs(probs - exact).max())
     return out

@@ -85,7 +85,9 @@ def goal_probs(net: GoalNet, params: Params, images: np.ndarray | Tensor) -> np.
         for i in range(0, n, SCORE_BATCH):
             x = _fast(net.prepare(to_input(images[i : i + SCORE_BATCH])))
             logits = functional_call(net, params, (x,), {"prepared": True})
-            out[i : i + SCORE_BATCH] = torch.softmax(logits, dim=1)[:, 1].numpy()
+            out[i : i + SCORE_BATCH] = (
+                torch.softmax(logits, dim=1)[:, 1].float().numpy()
+            )  # bf16 under autocast
     return out
 
 
