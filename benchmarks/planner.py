@@ -18,6 +18,7 @@ import os
 import shutil
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -116,7 +117,7 @@ def run() -> None:
             plan_pushes(settings, np.random.default_rng(i), rollout, score)  # type: ignore[arg-type]
             if i:
                 model_only.append(time.perf_counter() - started)
-    by_batch = _scoring_by_batch(frames, settings.iterations * settings.population * settings.horizon)
+    in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
     step, share = float(np.median(seconds)), float(np.median(scoring))
     frames_scored = settings.iterations * settings.population * settings.horizon
     print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
@@ -125,40 +126,47 @@ def run() -> None:
         f"classifier {share:.3f} s ({100 * share / step:.0f} %); model-only CEM in-process "
         f"{np.median(model_only):.3f} s; step / 1 s goal: {step:.2f}x"
     )
-    if by_batch:
-        small, large = by_batch[SCORE_BATCH], by_batch[LARGE_BATCH]
+    if in_process is not None:
+        small, large = in_process.by_batch[SCORE_BATCH], in_process.by_batch[LARGE_BATCH]
         print(
             f"planner: the step's frames scored in-process on one thread (shipped arrangement FLO): "
             f"{SCORE_BATCH} a pass {small:.3f} s, {LARGE_BATCH} a pass {large:.3f} s ({small / large:.2f}x)"
         )
-        bf16, gap = by_batch["bf16"], by_batch["bf16 max |dp|"]
         print(
-            f"planner: the same under bfloat16 autocast (not used by the service): {bf16:.3f} s "
-            f"({small / bf16:.2f}x faster), probabilities within {gap:.4f} of float32's"
+            f"planner: the same under bfloat16 autocast (not used by the service): {in_process.bf16_s:.3f} s "
+            f"({small / in_process.bf16_s:.2f}x faster), probabilities within {in_process.bf16_gap:.4f} of float32's"
         )
 
 
 LARGE_BATCH = 256  # what scoring used before SCORE_BATCH
 
 
-def _scoring_by_batch(frames: np.ndarray, n: int) -> dict[int | str, float]:
-    """Seconds to score ``n`` frames with the shipped arrangement FLO goal, by images per forward pass
-    (best of 3; the frames' content does not change the arithmetic), and at ``SCORE_BATCH`` under bfloat16
-    autocast with its largest probability difference (a lead: on CPUs with AMX it is faster)."""
+@dataclass
+class ScoringTimes:
+    by_batch: dict[int, float]
+    """Seconds by images per forward pass."""
+    bf16_s: float
+    """Seconds at ``SCORE_BATCH`` under bfloat16 autocast (a lead: faster on CPUs with AMX)."""
+    bf16_gap: float
+    """Its largest probability difference from float32's."""
+
+
+def _scoring(frames: np.ndarray, n: int) -> ScoringTimes | None:
+    """Seconds to score ``n`` frames with the shipped arrangement FLO goal (best of 3; the frames' content does
+    not change the arithmetic); None without that checkpoint."""
     import services.classifier.flo as flo
     from services.classifier.service import FLO_FILE
     from services.classifier.service import PRETRAINED as CLASSIFIERS
 
     path = CLASSIFIERS / "arrange" / FLO_FILE
     if not path.is_file():
-        return {}
+        return None
     clf = flo.FloClassifier.from_checkpoint(path)
     adapted = clf.adapt(frames[1:])
     images = np.ascontiguousarray(np.resize(frames, (n, *frames.shape[1:])))
-    out: dict[int | str, float] = {}
 
     def best_of_3() -> tuple[float, np.ndarray]:
-        clf.score(adapted, images[:SCORE_BATCH])
+        clf.score(adapted, images[: flo.SCORE_BATCH])
         times = []
         for _ in range(3):
             started = time.perf_counter()
@@ -166,15 +174,13 @@ def _scoring_by_batch(frames: np.ndarray, n: int) -> dict[int | str, float]:
             times.append(time.perf_counter() - started)
         return min(times), probs
 
+    by_batch = {}
     try:
-        for batch in (SCORE_BATCH, LARGE_BATCH):
+        for batch in (LARGE_BATCH, SCORE_BATCH):  # the service's batch last: its probabilities are `exact`
             flo.SCORE_BATCH = batch
-            out[batch], probs = best_of_3()
-            if batch == SCORE_BATCH:
-                exact = probs
+            by_batch[batch], exact = best_of_3()
     finally:
         flo.SCORE_BATCH = SCORE_BATCH
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out["bf16"], probs = best_of_3()
-    out["bf16 max |dp|"] = float(np.abs(probs - exact).max())
-    return out
+        bf16_s, probs = best_of_3()
+    return ScoringTimes(by_batch, bf16_s, float(np.abs(probs - exact).max()))
