@@ -102,7 +102,8 @@ def bus_images_per_s(ckpt: Path, scratch: Path, images: np.ndarray) -> float:
 
 def standardize_ms(images: np.ndarray, rounds: int = 200) -> tuple[float, float]:
     """Median ms to standardise a scoring batch: ``standardize_images`` against the ``torch.var_mean`` form it
-    replaced, interleaved so that both see the same machine."""
+    replaced, interleaved so that both see the same machine. Each time includes copying the batch, which the
+    in-place form needs (the same copy for both)."""
     x = to_input(images[:BATCH])
 
     def var_mean_form(x: torch.Tensor) -> torch.Tensor:
@@ -116,7 +117,7 @@ def standardize_ms(images: np.ndarray, rounds: int = 200) -> tuple[float, float]
                 started = time.perf_counter()
                 fn(x.clone())
                 times[name].append(time.perf_counter() - started)
-    return tuple(float(np.median(times[k])) * 1e3 for k in ("now", "var_mean"))  # type: ignore[return-value]
+    return float(np.median(times["now"])) * 1e3, float(np.median(times["var_mean"])) * 1e3
 
 
 def run() -> None:
