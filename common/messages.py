@@ -311,7 +311,7 @@ MPC_BUDGET = ("iterations", "population", "elites", "horizon")
 MODELS = ("learned", "sim")
 BUDGET_KEYS = {
     "cem": ("iterations", "population", "elites", "horizon"),
-    "mpc": (*MPC_BUDGET, "steps"),
+    "mpc": (*MPC_BUDGET, "steps", "stop_on_goal"),
     "dqn": (
         "steps",
         "learning_starts",

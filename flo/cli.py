@@ -252,7 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--budget",
         type=_json_object,
-        help="nav: other DQN settings for every job, as JSON, e.g. '{\"gamma\": 0.95}' (keys as a job's budget)",
+        help="nav: other DQN settings for every job, as JSON, e.g. '{\"gamma\": 0.95}'; arrange: MPC settings, "
+        "e.g. '{\"stop_on_goal\": 1}' (keys as a job's budget)",
     )
     ev.add_argument(
         "--queries",

@@ -170,7 +170,7 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         flo_threshold=args.flo_threshold,
         model=args.model,
         tasks=4 if args.quick and args.tasks is None else args.tasks,
-        budget=ARRANGE_QUICK_BUDGET if args.quick else None,
+        budget={**(ARRANGE_QUICK_BUDGET if args.quick else {}), **(args.budget or {})} or None,
         seed=args.seed,
         checkpoints=args.checkpoints,
     )

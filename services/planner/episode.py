@@ -5,9 +5,11 @@ which takes about a second a step, never holds up its loop. What talks to the bu
 actors' ``evaluate`` (execute pushes; the ``sim`` model) and the classifier's ``score``.
 
 An episode (``run_episode``): observe the start scene, score it against the active subgoal (a start that
-already fires moves the cascade on), then until every subgoal has fired or ``steps`` pushes are spent: plan
-(CEM over pushes, cost from the goal's scores on the frames the model predicts), execute the plan's first
-push, observe, score the observation. A scene is not something an actor can hand back, so "execute" replays
+already fires moves the cascade on), then until ``steps`` pushes are spent: plan (CEM over pushes, cost
+from the goal's scores on the frames the model predicts), execute the plan's first push, observe, score the
+observation. A subgoal that fires hands over to the next; the last one ends the episode when it fires
+(``stop_on_goal``, the default) or stays active to the end, the planner raising its probability further;
+the final frame is what counts. A scene is not something an actor can hand back, so "execute" replays
 every push so far from the start scene: MuJoCo is deterministic, and a push costs about a millisecond.
 
 Ground truth is judged from the executed states (``relation_holds``), never from the classifier. Each step
@@ -229,14 +231,21 @@ class Episode:
     plan_seconds: list[float] = field(default_factory=list)
     score_seconds: list[float] = field(default_factory=list)
     position: int = 0
-    """The cascade position after the last observation."""
+    """The active subgoal after the last observation."""
+    done: bool = False
+    """The last subgoal fired in the last observation."""
 
     def outcome(self, spec: EpisodeSpec) -> dict[str, Any]:
         """The result: success by the ground truth, and whose fault a failure was (paper Sec. 5.1)."""
         final = self.holds[-1]
         success = reached_in_order(self.holds)
+        # the paper's rule: a firing the episode acted on (a hand-over, or the end) where the goal did not
+        # hold; with the last subgoal planned on to the end, that is its firing in the final frame
+        last = len(spec.goals) - 1
+        acted_on = [a < last or i == len(self.fired) - 1 for i, a in enumerate(self.active)]
         false_positive = any(
-            f and not h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True)
+            f and not h[a] and c
+            for f, h, a, c in zip(self.fired, self.holds, self.active, acted_on, strict=True)
         )
         # a miss: the active subgoal truly held in an observation, and the classifier did not say so
         missed = any((not f) and h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True))
@@ -248,7 +257,7 @@ class Episode:
             "fault": fault,
             "false_positive": false_positive,
             "missed": missed,
-            "classifier_done": self.position >= len(spec.goals),
+            "classifier_done": self.done,
             "steps": len(self.actions),
             "final_distances": distances,
             "active": self.active,
@@ -271,7 +280,8 @@ def run_episode(
     check: Callable[[], None],
     progress: Callable[[Episode], None],
 ) -> Episode:
-    """Plan, execute, observe until every subgoal fired or the steps are spent. ``check`` raises
+    """Plan, execute, observe until the steps are spent (or, with ``stop_on_goal``, the last subgoal
+    fired). ``check`` raises
     :class:`Cancelled` to stop between requests; ``progress`` is called after each observation."""
     return _Runner(spec, mesh, predictor, check, progress).run()
 
@@ -297,7 +307,8 @@ class _Runner:
         spec, episode = self.spec, self.episode
         plan: np.ndarray | None = None
         self.observe()
-        while episode.position < len(spec.goals) and len(episode.actions) < spec.settings.steps:
+        stop_on_goal = bool(spec.settings.stop_on_goal)
+        while len(episode.actions) < spec.settings.steps and not (episode.done and stop_on_goal):
             self.check()
             started, self.scored_s = time.monotonic(), 0.0
             active = episode.position
@@ -324,7 +335,7 @@ class _Runner:
         reply = self.mesh.evaluate(spec.init, pushes[None], spec.seed, frames_from=t)
         assert reply.images is not None
         frame, state = reply.images[0, 0], reply.states[0, t]
-        active = min(episode.position, len(spec.goals) - 1)
+        active = episode.position
         if spec.goal_id is None:
             fired = goal_holds(spec.init, state, spec.goals[active])
         else:
@@ -335,7 +346,8 @@ class _Runner:
         episode.active.append(active)
         episode.fired.append(fired)
         episode.holds.append([goal_holds(spec.init, state, g) for g in spec.goals])
-        if fired:
+        episode.done = fired and active == len(spec.goals) - 1
+        if fired and not episode.done:
             episode.position += 1
         self.progress(episode)
 

@@ -177,6 +177,7 @@ def run_arrange_eval(
         "model": spec.model,
         "flo_threshold": spec.flo_threshold,
         "checkpoints": spec.checkpoints,
+        "budget": spec.budget or {},
     }
     state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]

@@ -37,9 +37,13 @@ class MpcSettings:
     """Pushes per candidate sequence."""
     steps: int = 12
     """Pushes executed per episode at most (per subgoal of a cascade it is shared)."""
+    stop_on_goal: int = 1
+    """1: the episode ends once its last subgoal fires. 0: it plans on until ``steps`` pushes are spent
+    (the goal still active, so the planner keeps pushing its probability up); the final frame is what is
+    judged either way. Earlier subgoals of a cascade hand over when they fire in both."""
 
     def __post_init__(self) -> None:
-        values = (self.iterations, self.population, self.elites, self.horizon, self.steps)
+        values = (self.iterations, self.population, self.elites, self.horizon, self.steps, self.stop_on_goal)
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
             raise ValueError("MPC's iterations, population, elites, horizon and steps are whole numbers")
         if not (1 <= self.iterations <= 20 and 2 <= self.population <= 2048 and 1 <= self.horizon <= 10):
@@ -48,6 +52,8 @@ class MpcSettings:
             raise ValueError("MPC needs at least one elite and fewer elites than its population")
         if not 1 <= self.steps <= 100:
             raise ValueError("an MPC episode executes 1-100 pushes")
+        if self.stop_on_goal not in (0, 1):
+            raise ValueError(f"stop_on_goal is 0 or 1, got {self.stop_on_goal}")
 
 
 def frame_weights(horizon: int) -> np.ndarray:

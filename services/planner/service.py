@@ -383,7 +383,7 @@ class PlannerService(Service[PlannerConfig]):
 
 def _settings(budget: dict[str, Any], steps: Any = None) -> MpcSettings:
     try:
-        values = {k: int(v) for k, v in budget.items() if k in MPC_BUDGET}
+        values = {k: int(v) for k, v in budget.items() if k in (*MPC_BUDGET, "stop_on_goal")}
         if steps is not None:
             values["steps"] = int(steps)
         return MpcSettings(**values)

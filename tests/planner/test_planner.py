@@ -139,21 +139,26 @@ def test_a_cascade_moves_from_its_first_subgoal_to_its_second(
         timeout=60,
     )
     budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 3}
-    status = _run(
-        s,
-        bus,
-        {
-            "domain": "arrange",
-            "algorithm": "mpc",
-            "model": "sim",
-            "task": EASY,
-            "reward": {"method": "pixel", "goal_id": single["goal_id"]},
-            "budget": budget,
-        },
-    )
-    # a single goal has no cascade to advance, yet its firing at the start ends the episode there
-    assert status["result"]["classifier_done"] and status["result"]["steps"] == 0
-    assert status["result"]["fault"] == "classifier" and status["result"]["false_positive"]
+    for stop_on_goal, steps in ((1, 0), (0, 3)):
+        status = _run(
+            s,
+            bus,
+            {
+                "domain": "arrange",
+                "algorithm": "mpc",
+                "model": "sim",
+                "task": EASY,
+                "reward": {"method": "pixel", "goal_id": single["goal_id"]},
+                "budget": budget | {"stop_on_goal": stop_on_goal},
+            },
+        )
+        # a single goal has no cascade to advance: its firing at the start ends the episode there with
+        # stop_on_goal (the default); without, the planner plans on, and only the final frame's firing counts
+        result = status["result"]
+        assert result["fired"][0] and result["steps"] == steps, (stop_on_goal, result["steps"])
+        assert result["classifier_done"] == result["fired"][-1]
+        assert result["false_positive"] == (result["fired"][-1] and not result["goals_hold"][0])
+    assert status["result"]["fault"] == ("classifier" if status["result"]["false_positive"] else "planner")
     task = {"init": EASY["init"], "goal": [EASY["goal"], EASY["goal"]]}
     budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 1}
     status = _run(
