@@ -3,8 +3,9 @@ iterations of 200 push sequences of 3 pushes: 1,800 predicted frames, each score
 
 The planner and the classifier run as processes of one torch thread each, so the step is what one core
 does, plus the bus. It prints the median step, the classifier's share of it (``score_seconds``: the time the
-planner waited for scores), and the same CEM with the model alone in this process (no scoring) as the
-baseline of the same run. Goal: a step <= 1 s.
+planner waited for scores), once with CEM's candidates scored in float32 and once in bfloat16 (the planner's
+``candidate_precision``; ``auto``, its default, picks bfloat16 on CPUs with bf16 units), and the same CEM
+with the model alone in this process (no scoring) as the baseline of the same run. Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found where the classifier service looks
 (``runs/classifier``, or ``FLO_BENCH_ARRANGE`` naming a checkpoint directory, else the shipped one), else a
@@ -27,12 +28,13 @@ import zenoh
 
 from common.bus import free_tcp_endpoint
 from common.client import AliveWatcher, request
+from common.messages import SCORE_PRECISIONS
 from flo.launcher import Mesh, ServiceSpec
 from services.classifier.flo import SCORE_BATCH
 from services.classifier.service import ClassifierConfig, checkpoint_path
 from services.planner.episode import plan_pushes
 from services.planner.mpc import MpcSettings
-from services.planner.service import PRETRAINED, PlannerConfig, VideoPredictor
+from services.planner.service import PRETRAINED, PlannerConfig, VideoPredictor, resolve_precision
 
 STEPS = 8
 TRAINED = [Path("runs/planner/video/arrange/video.safetensors"), PRETRAINED / "arrange" / "video.safetensors"]
@@ -62,43 +64,61 @@ def _frames() -> np.ndarray:
         env.close()
 
 
+def _steps(
+    checkpoints: str, method: str, frames: np.ndarray, model_dir: Path, scratch: Path, precision: str
+) -> tuple[list[float], list[float]]:
+    """Seconds of ``STEPS`` replanning steps over the bus (after a warm-up) and the classifier's part of
+    each, with the planner's candidates scored at ``precision``."""
+    classifier = ClassifierConfig(
+        checkpoint_dir=checkpoints, goals_dir=str(scratch / f"goals-{precision}"), num_threads=1
+    )
+    planner = PlannerConfig(
+        model_dir=str(model_dir),
+        runs_dir=str(scratch / f"runs-{precision}"),
+        num_threads=1,
+        candidate_precision=precision,
+    )
+    specs = [ServiceSpec("classifier", classifier), ServiceSpec("planner", planner)]
+    with (
+        Mesh(specs, listen=(free_tcp_endpoint(),), procs=True) as mesh,
+        zenoh.open(mesh.client_bus.to_zenoh()) as s,
+    ):
+        watcher = AliveWatcher(s, mesh.client_bus.keys)
+        assert watcher.wait_for(["classifier", "planner"], timeout=120)
+        watcher.close()
+        keys = mesh.client_bus.keys
+        goal = request(
+            s,
+            keys.endpoint("classifier", "adapt"),
+            {"domain": "arrange", "method": method, "images": frames[1:]},
+            timeout=60,
+        )
+        seconds, scoring = [], []
+        for i in range(STEPS + 1):  # the first is a warm-up
+            reply = request(
+                s,
+                keys.endpoint("planner", "plan"),
+                {"images": frames[:1], "goal_id": goal["goal_id"], "seed": i},
+                timeout=120,
+            )
+            if i:
+                seconds.append(reply["seconds"])
+                scoring.append(reply["score_seconds"])
+    return seconds, scoring
+
+
 def run() -> None:
     checkpoints = os.environ.get("FLO_BENCH_ARRANGE", "runs/classifier")
     method = "flo" if checkpoint_path(checkpoints, "arrange", "flo") is not None else "pixel"
     frames = _frames()
+    service_precision = resolve_precision("auto")
     with tempfile.TemporaryDirectory(prefix="flo-bench-planner-") as scratch_dir:
         scratch = Path(scratch_dir)
         model_dir, model_kind = _video_model(scratch)
-        classifier = ClassifierConfig(
-            checkpoint_dir=checkpoints, goals_dir=str(scratch / "goals"), num_threads=1
-        )
-        planner = PlannerConfig(model_dir=str(model_dir), runs_dir=str(scratch / "runs"), num_threads=1)
-        specs = [ServiceSpec("classifier", classifier), ServiceSpec("planner", planner)]
-        with (
-            Mesh(specs, listen=(free_tcp_endpoint(),), procs=True) as mesh,
-            zenoh.open(mesh.client_bus.to_zenoh()) as s,
-        ):
-            watcher = AliveWatcher(s, mesh.client_bus.keys)
-            assert watcher.wait_for(["classifier", "planner"], timeout=120)
-            watcher.close()
-            keys = mesh.client_bus.keys
-            goal = request(
-                s,
-                keys.endpoint("classifier", "adapt"),
-                {"domain": "arrange", "method": method, "images": frames[1:]},
-                timeout=60,
-            )
-            seconds, scoring = [], []
-            for i in range(STEPS + 1):  # the first is a warm-up
-                reply = request(
-                    s,
-                    keys.endpoint("planner", "plan"),
-                    {"images": frames[:1], "goal_id": goal["goal_id"], "seed": i},
-                    timeout=120,
-                )
-                if i:
-                    seconds.append(reply["seconds"])
-                    scoring.append(reply["score_seconds"])
+        steps = {
+            precision: _steps(checkpoints, method, frames, model_dir, scratch, precision)
+            for precision in SCORE_PRECISIONS
+        }
         torch.set_num_threads(1)
         predictor = VideoPredictor(model_dir / "arrange" / "video.safetensors")
         settings = MpcSettings()
@@ -118,13 +138,20 @@ def run() -> None:
             if i:
                 model_only.append(time.perf_counter() - started)
     in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
-    step, share = float(np.median(seconds)), float(np.median(scoring))
     frames_scored = settings.iterations * settings.population * settings.horizon
     print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
+    for precision, (seconds, scoring) in steps.items():
+        step, share = float(np.median(seconds)), float(np.median(scoring))
+        used = " (what the service uses on this CPU)" if precision == service_precision else ""
+        print(
+            f"planner: candidates scored in {precision}{used}: replanning step over the bus p50 {step:.3f} s "
+            f"(p90 {np.percentile(seconds, 90):.3f}), classifier {share:.3f} s ({100 * share / step:.0f} %); "
+            f"step / 1 s goal: {step:.2f}x"
+        )
+    exact, fast = (float(np.median(steps[p][0])) for p in SCORE_PRECISIONS)
     print(
-        f"planner: replanning step over the bus p50 {step:.3f} s (p90 {np.percentile(seconds, 90):.3f}), "
-        f"classifier {share:.3f} s ({100 * share / step:.0f} %); model-only CEM in-process "
-        f"{np.median(model_only):.3f} s; step / 1 s goal: {step:.2f}x"
+        f"planner: bfloat16 candidates / float32 step: {fast / exact:.2f}x; model-only CEM in-process "
+        f"{np.median(model_only):.3f} s"
     )
     if in_process is not None:
         small, large = in_process.by_batch[SCORE_BATCH], in_process.by_batch[LARGE_BATCH]
@@ -133,7 +160,7 @@ def run() -> None:
             f"{SCORE_BATCH} a pass {small:.3f} s, {LARGE_BATCH} a pass {large:.3f} s ({small / large:.2f}x)"
         )
         print(
-            f"planner: the same under bfloat16 autocast (not used by the service): {in_process.bf16_s:.3f} s "
+            f"planner: the same under bfloat16 autocast: {in_process.bf16_s:.3f} s "
             f"({small / in_process.bf16_s:.2f}x faster), probabilities within {in_process.bf16_gap:.4f} of float32's"
         )
 
@@ -146,7 +173,7 @@ class ScoringTimes:
     by_batch: dict[int, float]
     """Seconds by images per forward pass."""
     bf16_s: float
-    """Seconds at ``SCORE_BATCH`` under bfloat16 autocast (a lead: faster on CPUs with AMX)."""
+    """Seconds at ``SCORE_BATCH`` under bfloat16 autocast (what candidates get on CPUs with bf16 units)."""
     bf16_gap: float
     """Its largest probability difference from float32's."""
 

@@ -116,6 +116,9 @@ class AdaptReply(Message):
     subgoals: int
 
 
+SCORE_PRECISIONS = ("float32", "bfloat16")
+
+
 @dataclass(frozen=True)
 class ScoreRequest(Message):
     """``flo/classifier/score``: images against a goal, at the caller's position in the goal's cascade."""
@@ -126,10 +129,15 @@ class ScoreRequest(Message):
     """A goal id; anything that is not one of this instance's goals (missing, not a string) is ``not_found``."""
     active: int = field(default=0, metadata={"expect": "an int (the episode's cascade position)"})
     """The episode's cascade position: the subgoal to score against (0 at the start of an episode)."""
+    precision: str = field(default="float32", metadata={"expect": f"one of {SCORE_PRECISIONS}"})
+    """``bfloat16``: a FLO goal's net runs under bfloat16 autocast (about 2x faster on CPUs with bf16
+    units, probabilities within a few thousandths): for ranking many candidates, not for deciding a reward."""
 
     def __post_init__(self) -> None:
         check_images("images", self.images, 1, MAX_SCORE_IMAGES)
         _check_int("active", self.active, 0, MAX_SUBGOALS)
+        if self.precision not in SCORE_PRECISIONS:
+            raise CodecError(f"precision must be one of {SCORE_PRECISIONS}, got {self.precision!r}")
 
 
 @dataclass(frozen=True)

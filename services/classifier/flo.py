@@ -85,7 +85,7 @@ def goal_probs(net: GoalNet, params: Params, images: np.ndarray | Tensor) -> np.
         for i in range(0, n, SCORE_BATCH):
             x = _fast(net.prepare(to_input(images[i : i + SCORE_BATCH])))
             logits = functional_call(net, params, (x,), {"prepared": True})
-            # .float(): under bfloat16 autocast (make bench BENCH=planner) the logits are bf16
+            # .float(): under bfloat16 autocast (a score request's precision) the logits are bf16
             out[i : i + SCORE_BATCH] = torch.softmax(logits, dim=1)[:, 1].float().numpy()
     return out
 

@@ -515,7 +515,7 @@ class ClassifierService(Service[ClassifierConfig]):
 
     def _score_requests(self, requests: list[ScoreRequest]) -> list[ScoreReply | Exception]:
         replies: list[ScoreReply | Exception] = [RequestError(BAD_REQUEST, "not scored")] * len(requests)
-        groups: dict[tuple[str, int], list[int]] = {}
+        groups: dict[tuple[str, int, str], list[int]] = {}
         for i, request in enumerate(requests):
             goal = self.goals.get(request.goal_id) if isinstance(request.goal_id, str) else None
             if goal is None:
@@ -528,27 +528,34 @@ class ClassifierService(Service[ClassifierConfig]):
                 )
             else:
                 index = scoring_subgoal(request.active, len(goal.examples))
-                groups.setdefault((goal.goal_id, index), []).append(i)
-        for (goal_id, index), members in groups.items():
+                groups.setdefault((goal.goal_id, index, request.precision), []).append(i)
+        for (goal_id, index, precision), members in groups.items():
             try:
-                for i, reply in zip(
-                    members,
-                    self._score_group(self.goals[goal_id], index, [requests[i] for i in members]),
-                    strict=True,
-                ):
+                scored = self._score_group(
+                    self.goals[goal_id], index, [requests[i] for i in members], precision
+                )
+                for i, reply in zip(members, scored, strict=True):
                     replies[i] = reply
             except RequestError as exc:
                 for i in members:
                     replies[i] = exc
         return replies
 
-    def _score_group(self, goal: Goal, index: int, requests: list[ScoreRequest]) -> list[ScoreReply]:
+    def _score_group(
+        self, goal: Goal, index: int, requests: list[ScoreRequest], precision: str = "float32"
+    ) -> list[ScoreReply]:
         metric = self.metric(goal.domain, goal.method)
         if goal.adapted is None:  # a goal loaded from disk: adapt on first use
             goal.adapted = [self._adapt_one(metric, goal, i) for i in range(len(goal.examples))]
             goal.checkpoint = self.checkpoints.get((goal.domain, goal.method))
         n_sub = len(goal.examples)
-        scores = metric.score(goal.adapted[index], np.concatenate([r.images for r in requests]))
+        # bfloat16 for FLO nets only: a pixel or AE distance is a sum over thousands of terms, which bf16
+        # would round away
+        fast = precision == "bfloat16" and goal.method == "flo"
+        import torch  # as in setup: this module imports torch only where it computes
+
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast):
+            scores = metric.score(goal.adapted[index], np.concatenate([r.images for r in requests]))
         replies = []
         offset = 0
         for request in requests:

@@ -71,11 +71,20 @@ class Scored:
 class Mesh:
     """The planner's requests to the actors and the classifier, from any thread."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, actors: Callable[[], list[str]]) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        actors: Callable[[], list[str]],
+        candidate_precision: str = "float32",
+    ) -> None:
         self.session = session
         self.keys = keys
         self.actors = actors
         """The alive arrangement actors, in a stable order."""
+        self.candidate_precision = candidate_precision
+        """How the classifier scores the frames of CEM's candidates (``ScoreRequest.precision``);
+        observations, which decide whether a goal fired, are always scored in float32."""
 
     def evaluate(
         self, init: dict[str, Any], actions: np.ndarray, seed: int, frames_from: int = 0
@@ -110,17 +119,21 @@ class Mesh:
             images=np.concatenate([r.images for r in replies if r.images is not None]),
         )
 
-    def score(self, goal_id: str, images: np.ndarray, active: int) -> Scored:
-        """The goal's scores of ``images`` at cascade position ``active``; the reply of the last chunk (its
-        ``advanced`` and ``done`` are about the last image)."""
+    def score(self, goal_id: str, images: np.ndarray, active: int, candidates: bool = False) -> Scored:
+        """The goal's scores of ``images`` at cascade position ``active`` (CEM's ``candidates`` at
+        ``candidate_precision``); the reply of the last chunk (its ``advanced`` and ``done`` are about the
+        last image)."""
         started = time.monotonic()
         values, reply = [], {}
+        message: dict[str, Any] = {"goal_id": goal_id, "active": active}
+        if candidates and self.candidate_precision != "float32":
+            message["precision"] = self.candidate_precision
         for start in range(0, len(images), MAX_SCORE_IMAGES):
             chunk = np.ascontiguousarray(images[start : start + MAX_SCORE_IMAGES])
             reply = request(
                 self.session,
                 self.keys.endpoint("classifier", "score"),
-                {"goal_id": goal_id, "images": chunk, "active": active},
+                message | {"images": chunk},
                 timeout=SCORE_TIMEOUT_S,
             )
             values.append(np.asarray(reply["probs"] if "probs" in reply else reply["distances"]))
@@ -373,7 +386,7 @@ class _Runner:
         if self.spec.goal_id is None:  # the oracle: jobs refuse it without the simulator
             assert distances is not None
             return Scored(distances.reshape(-1), is_probability=False)
-        scored = self.mesh.score(self.spec.goal_id, frames, self.episode.position)
+        scored = self.mesh.score(self.spec.goal_id, frames, self.episode.position, candidates=True)
         self.scored_s += scored.seconds
         return scored
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
+import re
 import threading
 import time
 import uuid
@@ -36,6 +37,7 @@ from common.keys import TELEMETRY
 from common.messages import (
     MAX_EVAL_STEPS,
     MPC_BUDGET,
+    SCORE_PRECISIONS,
     JobQuery,
     JobRequest,
     JobStarted,
@@ -68,6 +70,13 @@ class PlannerConfig:
     )
     runs_dir: str = field(default="runs/planner", metadata={"help": "job records and the requests running"})
     num_threads: int = field(default=1, metadata={"help": "torch threads for the video model"})
+    candidate_precision: str = field(
+        default="auto",
+        metadata={
+            "help": "how the classifier scores CEM's candidate frames: float32, bfloat16 (about 2x faster "
+            "on CPUs with bf16 units) or auto (bfloat16 where this CPU has them)"
+        },
+    )
 
 
 class VideoPredictor:
@@ -198,7 +207,8 @@ class PlannerService(Service[PlannerConfig]):
             self.keys.alive_all("actors"), self._on_actor_token, history=True
         )
         self.resources.callback(token_sub.undeclare)
-        self.mesh = Mesh(self.session, self.keys, self.arrange_actors)
+        self.candidate_precision = resolve_precision(self.config.candidate_precision)
+        self.mesh = Mesh(self.session, self.keys, self.arrange_actors, self.candidate_precision)
         self.worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="plan")
         self.resources.callback(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
         self.queryable(self.keys.endpoint("planner", "plan"), self.plan, request=PlanRequest)
@@ -215,7 +225,13 @@ class PlannerService(Service[PlannerConfig]):
     def summary(self) -> dict[str, Any]:
         running = sum(job.state == "running" for job in list(self.jobs.values()))
         model = None if self.model_path is None else str(self.model_path)
-        return {**super().summary(), "video_model": model, "jobs": len(self.jobs), "running": running}
+        return {
+            **super().summary(),
+            "video_model": model,
+            "candidate_precision": self.candidate_precision,
+            "jobs": len(self.jobs),
+            "running": running,
+        }
 
     def _load_predictor(self) -> tuple[Predictor | None, Path | None]:
         for root in (Path(self.config.model_dir), PRETRAINED):
@@ -280,7 +296,7 @@ class PlannerService(Service[PlannerConfig]):
             return predictor.predict(context, context_actions, actions), None
 
         def score(frames: np.ndarray, _distances: object) -> Any:
-            scored = self.mesh.score(request.goal_id, frames, request.active)
+            scored = self.mesh.score(request.goal_id, frames, request.active, candidates=True)
             waited[0] += scored.seconds
             return scored
 
@@ -379,6 +395,24 @@ class PlannerService(Service[PlannerConfig]):
         self.publish_progress(job)
         self.log.info("job %s %s%s", job.job_id, job.state, f": {job.error}" if job.error else "")
         self.book.record(job)
+
+
+def cpu_has_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU computes bfloat16 natively (AMX or AVX-512 BF16, Linux's flags); else autocast to
+    bf16 only converts, and is slower than float32."""
+    try:
+        flags = Path(cpuinfo).read_text()
+    except OSError:
+        return False
+    return bool(re.search(r"\b(amx_bf16|avx512_bf16)\b", flags))
+
+
+def resolve_precision(setting: str) -> str:
+    if setting == "auto":
+        return "bfloat16" if cpu_has_bf16() else "float32"
+    if setting not in SCORE_PRECISIONS:
+        raise ValueError(f"candidate_precision is auto or one of {SCORE_PRECISIONS}, got {setting!r}")
+    return setting
 
 
 def _settings(budget: dict[str, Any], steps: Any = None) -> MpcSettings:

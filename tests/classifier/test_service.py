@@ -85,6 +85,7 @@ def test_bad_request_matrix_each_followed_by_a_good_request(classifier) -> None:
         ({"goal_id": goal["goal_id"], "images": images(2)[..., :2]}, BAD_REQUEST),
         ({"goal_id": goal["goal_id"], "images": images(1025, 0)}, BAD_REQUEST),  # oversized
         ({"goal_id": goal["goal_id"], "images": images(2).astype(np.int16)}, BAD_REQUEST),
+        ({"goal_id": goal["goal_id"], "images": images(2), "precision": "float16"}, BAD_REQUEST),
     ]
     for bad, code in bad_scores:
         with pytest.raises(ServiceError) as err:
@@ -295,3 +296,28 @@ def test_bulk_score_requests_are_scored_beside_small_ones(classifier) -> None:
     with pytest.raises(ServiceError) as err:  # an error on the bulk worker is still a reply
         request(s, key(bus, "score"), {"goal_id": "nope", "images": bulk})
     assert err.value.code == NOT_FOUND
+
+
+def test_bfloat16_scores_stay_close_to_float32_and_leave_distances_exact(router, tmp_path: Path) -> None:
+    """The planner's candidates may be scored in bfloat16 (a shipped FLO net); pixel goals ignore it."""
+    config = ClassifierConfig(checkpoint_dir=str(tmp_path / "none"), goals_dir=str(tmp_path / "goals"))
+    with (
+        Mesh([ServiceSpec("classifier", config)], connect=router.listen) as mesh,
+        zenoh.open(mesh.client_bus.to_zenoh()) as s,
+    ):
+        watcher = AliveWatcher(s, mesh.client_bus.keys)
+        assert watcher.wait_for(["classifier"], timeout=30)
+        watcher.close()
+        bus = mesh.client_bus
+        shown = images(40)
+        for method, field in (("flo", "probs"), ("pixel", "distances")):
+            goal = request(s, key(bus, "adapt"), {"domain": "arrange", "method": method, "images": images(5)})
+            exact, fast = (
+                request(s, key(bus, "score"), {"goal_id": goal["goal_id"], "images": shown, "precision": p})
+                for p in ("float32", "bfloat16")
+            )
+            gap = np.abs(exact[field] - fast[field]).max()
+            if method == "flo":
+                assert 0 < gap < 0.02 and fast[field].dtype == np.float32
+            else:
+                assert gap == 0
