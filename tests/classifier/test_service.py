@@ -28,11 +28,11 @@ def images(n: int, value: int | None = None) -> np.ndarray:
 
 
 class Classifier:
-    def __init__(self, router, tmp_path: Path) -> None:
+    def __init__(self, router, tmp_path: Path, pretrained: bool = False) -> None:
         self.router = router
-        # no shipped checkpoints either: the matrix checks the reply for a missing one
+        # by default no shipped checkpoints either: the matrix checks the reply for a missing one
         self.config = ClassifierConfig(
-            checkpoint_dir=str(tmp_path / "ckpt"), goals_dir=str(tmp_path / "goals"), pretrained=False
+            checkpoint_dir=str(tmp_path / "ckpt"), goals_dir=str(tmp_path / "goals"), pretrained=pretrained
         )
 
     def start(self) -> Mesh:
@@ -300,24 +300,21 @@ def test_bulk_score_requests_are_scored_beside_small_ones(classifier) -> None:
 
 def test_bfloat16_scores_stay_close_to_float32_and_leave_distances_exact(router, tmp_path: Path) -> None:
     """The planner's candidates may be scored in bfloat16 (a shipped FLO net); pixel goals ignore it."""
-    config = ClassifierConfig(checkpoint_dir=str(tmp_path / "none"), goals_dir=str(tmp_path / "goals"))
-    with (
-        Mesh([ServiceSpec("classifier", config)], connect=router.listen) as mesh,
-        zenoh.open(mesh.client_bus.to_zenoh()) as s,
-    ):
-        watcher = AliveWatcher(s, mesh.client_bus.keys)
-        assert watcher.wait_for(["classifier"], timeout=30)
-        watcher.close()
-        bus = mesh.client_bus
-        shown = images(40)
-        for method, field in (("flo", "probs"), ("pixel", "distances")):
-            goal = request(s, key(bus, "adapt"), {"domain": "arrange", "method": method, "images": images(5)})
-            exact, fast = (
-                request(s, key(bus, "score"), {"goal_id": goal["goal_id"], "images": shown, "precision": p})
-                for p in ("float32", "bfloat16")
-            )
-            gap = np.abs(exact[field] - fast[field]).max()
-            if method == "flo":
-                assert 0 < gap < 0.02 and fast[field].dtype == np.float32
-            else:
-                assert gap == 0
+    mesh = Classifier(router, tmp_path, pretrained=True).start()
+    bus, shown = mesh.client_bus, images(40)
+    try:
+        with zenoh.open(bus.to_zenoh()) as s:
+            for method, field in (("flo", "probs"), ("pixel", "distances")):
+                adapt = {"domain": "arrange", "method": method, "images": images(5)}
+                goal_id = request(s, key(bus, "adapt"), adapt)["goal_id"]
+                exact, fast = (
+                    request(s, key(bus, "score"), {"goal_id": goal_id, "images": shown, "precision": p})
+                    for p in ("float32", "bfloat16")
+                )
+                gap = np.abs(exact[field] - fast[field]).max()
+                if method == "flo":
+                    assert 0 < gap < 0.02 and fast[field].dtype == np.float32
+                else:
+                    assert gap == 0
+    finally:
+        mesh.close()
