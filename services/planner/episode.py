@@ -294,8 +294,8 @@ def run_episode(
     progress: Callable[[Episode], None],
 ) -> Episode:
     """Plan, execute, observe until the steps are spent (or, with ``stop_on_goal``, the last subgoal
-    fired). ``check`` raises
-    :class:`Cancelled` to stop between requests; ``progress`` is called after each observation."""
+    fired). ``check`` raises :class:`Cancelled` to stop between requests; ``progress`` is called after each
+    observation."""
     return _Runner(spec, mesh, predictor, check, progress).run()
 
 
