@@ -74,6 +74,9 @@ def main() -> None:
     parser.add_argument("--margin", type=float, default=0.02, help="m: a false positive lies this far out")
     parser.add_argument("--keep", type=int, default=8, help="false positives kept per task, at most")
     parser.add_argument("--seed", type=int, default=0, help="the placements' draw (another per round)")
+    parser.add_argument(
+        "--steps", type=int, help="inner steps to adapt each goal (default: the checkpoint's)"
+    )
     parser.add_argument("--tag", default="m1", help="appended to the dataset id (one per round)")
     args = parser.parse_args()
     if (args.out is None) == (args.measure is None):
@@ -100,7 +103,8 @@ def main() -> None:
         pairs = [state_pair(s) for s in states]
         holds = np.array([relation_holds(goal["relation"], a, b) for a, b in pairs])
         clear = np.array([relation_distance(goal["relation"], a, b) >= args.margin for a, b in pairs])
-        probs = classifier.score(classifier.adapt(_goal_images(ds, task, args.seed)), np.stack(frames))
+        adapted = classifier.adapt(_goal_images(ds, task, args.seed), args.steps)
+        probs = classifier.score(adapted, np.stack(frames))
         fired = probs >= classifier.threshold
         false = np.flatnonzero(fired & clear)
         fired_total += int(fired.sum())
@@ -140,6 +144,7 @@ def main() -> None:
         "margin": args.margin,
         "keep": args.keep,
         "seed": args.seed,
+        "steps": args.steps,
     }
     out = extend_negatives(ds, args.out, added, tag=args.tag, record=record)
     print(
