@@ -114,9 +114,12 @@ def cmd_train_ae(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from services.classifier.evaluate import eval_classifier, format_table
+    from services.classifier.service import PRETRAINED
 
     data, out = _dirs(args)
-    png = out / f"roc-seed{args.seed}.png"
+    # beside the checkpoint, unless that is the installed package's shipped one
+    shipped = out.resolve().is_relative_to(PRETRAINED)
+    png = (Path("runs/eval-classifier") / args.domain if shipped else out) / f"roc-seed{args.seed}.png"
     rows = eval_classifier(args.domain, out / "flo.safetensors", data, seed=args.seed, out_png=png)
     print(format_table(rows))
     print(f"ROC curves: {png}")

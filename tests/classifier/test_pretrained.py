@@ -60,3 +60,19 @@ def test_shipped_classifier_classifies_fresh_test_tasks(domain: str, tmp_path: P
 def test_shipped_checkpoints_fit_the_package_budget() -> None:
     files = [p for p in PRETRAINED.rglob("*") if p.is_file()]
     assert sum(p.stat().st_size for p in files) <= 10 * 1024 * 1024, files
+
+
+def test_evaluating_a_shipped_checkpoint_writes_nothing_into_the_package(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from flo.cli import main
+
+    data = generate(
+        "arrange", tmp_path / "arrange", counts=FRESH_TEST_TASKS["arrange"], seed=UNUSED_SEED, progress=False
+    )
+    before = sorted(PRETRAINED.rglob("*"))
+    monkeypatch.chdir(tmp_path)
+    argv = ["eval-classifier", "arrange", "--data", str(data), "--runs", str(PRETRAINED)]
+    assert main(argv) == 0
+    assert sorted(PRETRAINED.rglob("*")) == before
+    assert (tmp_path / "runs" / "eval-classifier" / "arrange" / "roc-seed0.png").is_file()
