@@ -148,7 +148,7 @@ def run() -> None:
             f"(p90 {np.percentile(seconds, 90):.3f}), classifier {share:.3f} s ({100 * share / step:.0f} %); "
             f"step / 1 s goal: {step:.2f}x"
         )
-    exact, fast = (float(np.median(steps[p][0])) for p in SCORE_PRECISIONS)
+    exact, fast = (float(np.median(steps[p][0])) for p in ("float32", "bfloat16"))
     print(
         f"planner: bfloat16 candidates / float32 step: {fast / exact:.2f}x; model-only CEM in-process "
         f"{np.median(model_only):.3f} s"

@@ -69,7 +69,7 @@ def main() -> None:
         help="only measure the goals of this split's tasks; write nothing",
     )
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
-    parser.add_argument("--poses", type=int, default=120, help="placements scored per training task")
+    parser.add_argument("--poses", type=int, default=120, help="placements scored per task")
     parser.add_argument("--radius", type=float, default=0.30, help="m: placements of a within this of b")
     parser.add_argument("--margin", type=float, default=0.02, help="m: a false positive lies this far out")
     parser.add_argument("--keep", type=int, default=8, help="false positives kept per task, at most")
@@ -90,7 +90,7 @@ def main() -> None:
     added: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     tasks = ds.tasks(args.measure or "train")
     objects = TEST_OBJECTS if args.measure == "test" else TRAIN_OBJECTS
-    fired_total = false_total = clear_total = holds_total = caught_total = 0
+    fired_total = wrong_total = far_total = holds_total = caught_total = 0
     by_angle = np.zeros((len(ANGLE_BANDS), 2), np.int64)  # placements, fired
     for index, task in enumerate(tasks):
         goal = task.goal
@@ -106,30 +106,30 @@ def main() -> None:
         adapted = classifier.adapt(_goal_images(ds, task, args.seed), args.steps)
         probs = classifier.score(adapted, np.stack(frames))
         fired = probs >= classifier.threshold
-        false = np.flatnonzero(fired & clear)
+        far = np.flatnonzero(fired & clear)  # the false positives a negative may be made of
         fired_total += int(fired.sum())
-        false_total += len(false)
-        clear_total += int((fired & ~holds).sum())
+        wrong_total += int((fired & ~holds).sum())
+        far_total += len(far)
         holds_total += int(holds.sum())
+        caught_total += int((fired & holds).sum())
         angles = np.array([angle_off(goal["relation"], a, b) for a, b in pairs])
         for k, (lo, hi) in enumerate(ANGLE_BANDS):
             band = (angles >= lo) & (angles < hi)
             by_angle[k] += (int(band.sum()), int((fired & band).sum()))
-        caught_total += int((fired & holds).sum())
-        if len(false) and args.out is not None:
-            picks = false[np.argsort(-probs[false], kind="stable")[: args.keep]]
+        if len(far) and args.out is not None:
+            picks = far[np.argsort(-probs[far], kind="stable")[: args.keep]]
             added[task.task_id] = (np.stack([frames[i] for i in picks]), np.stack([states[i] for i in picks]))
         if (index + 1) % 50 == 0:
             print(
-                f"[{index + 1}/{len(tasks)}] fired {fired_total}, of them {clear_total} with the relation "
-                f"not holding, {false_total} at least {args.margin} m out",
+                f"[{index + 1}/{len(tasks)}] fired {fired_total}, of them {wrong_total} with the relation "
+                f"not holding, {far_total} at least {args.margin} m out",
                 flush=True,
             )
     env.close()
-    rate = false_total / max(fired_total, 1)
+    rate = far_total / max(fired_total, 1)
     print(
         f"{len(tasks)} {args.measure or 'train'} tasks, {args.poses} placements each: the goal fired on "
-        f"{fired_total}, of them {clear_total} with the relation not holding and {false_total} ({rate:.0%}) at "
+        f"{fired_total}, of them {wrong_total} with the relation not holding and {far_total} ({rate:.0%}) at "
         f"least {args.margin} m from it; it fired on {caught_total} of the {holds_total} where it holds "
         f"(recall {caught_total / max(holds_total, 1):.2f})"
     )

@@ -21,6 +21,7 @@ running learner keeps its objective.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -551,10 +552,7 @@ class ClassifierService(Service[ClassifierConfig]):
         n_sub = len(goal.examples)
         # bfloat16 for FLO nets only: a pixel or AE distance is a sum over thousands of terms, which bf16
         # would round away
-        fast = precision == "bfloat16" and goal.method == "flo"
-        import torch  # as in setup: this module imports torch only where it computes
-
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast):
+        with _bfloat16() if precision == "bfloat16" and goal.method == "flo" else contextlib.nullcontext():
             scores = metric.score(goal.adapted[index], np.concatenate([r.images for r in requests]))
         replies = []
         offset = 0
@@ -719,6 +717,12 @@ def goal_from_wire(m: dict[str, Any], goal_id: str) -> Goal:
         version=int(m["version"]),
         feedback={int(i): (np.asarray(images), np.asarray(labels)) for i, images, labels in m["feedback"]},
     )
+
+
+def _bfloat16() -> Any:
+    import torch  # as in setup: this module imports torch only where it computes
+
+    return torch.autocast("cpu", dtype=torch.bfloat16)
 
 
 def _rows(scores: GoalScores, start: int, stop: int) -> GoalScores:

@@ -45,7 +45,9 @@ class MpcSettings:
     def __post_init__(self) -> None:
         values = (self.iterations, self.population, self.elites, self.horizon, self.steps, self.stop_on_goal)
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
-            raise ValueError("MPC's iterations, population, elites, horizon and steps are whole numbers")
+            raise ValueError(
+                "MPC's iterations, population, elites, horizon, steps and stop_on_goal are whole numbers"
+            )
         if not (1 <= self.iterations <= 20 and 2 <= self.population <= 2048 and 1 <= self.horizon <= 10):
             raise ValueError("MPC needs 1-20 iterations, a population of 2-2048 and a horizon of 1-10")
         if not 1 <= self.elites < self.population:

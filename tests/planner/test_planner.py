@@ -66,6 +66,21 @@ def _run(s: zenoh.Session, bus: BusConfig, job: dict[str, Any], timeout: float =
     return status
 
 
+def _sim_job(
+    task: dict[str, Any], reward: dict[str, Any], budget: dict[str, int], **more: Any
+) -> dict[str, Any]:
+    """An MPC job planning with the simulator as its model."""
+    return {
+        "domain": "arrange",
+        "algorithm": "mpc",
+        "model": "sim",
+        "task": task,
+        "reward": reward,
+        "budget": budget,
+        **more,
+    }
+
+
 def test_costs_weight_the_last_frame_and_cem_refits_to_the_cheapest() -> None:
     probs = np.array([[0.9, 0.1], [0.1, 0.9]])
     cost = probability_cost(probs)
@@ -86,19 +101,7 @@ def test_mpc_with_the_simulator_solves_an_easy_task(mesh: tuple[Mesh, BusConfig,
     _m, bus, s = mesh
     a, b = (np.array(o["pos"]) for o in EASY["init"]["objects"])
     assert not relation_holds("left", a, b)
-    status = _run(
-        s,
-        bus,
-        {
-            "domain": "arrange",
-            "algorithm": "mpc",
-            "model": "sim",
-            "task": EASY,
-            "reward": {"method": "oracle"},
-            "budget": SIM_BUDGET,
-            "name": "easy",
-        },
-    )
+    status = _run(s, bus, _sim_job(EASY, {"method": "oracle"}, SIM_BUDGET, name="easy"))
     assert status["state"] == "done", status.get("error")
     result = status["result"]
     assert result["success"] and result["goals_hold"] == [True], result["final_distances"]
@@ -139,40 +142,20 @@ def test_a_cascade_moves_from_its_first_subgoal_to_its_second(
         timeout=60,
     )
     budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 3}
-    for stop_on_goal, steps in ((1, 0), (0, 3)):
-        status = _run(
-            s,
-            bus,
-            {
-                "domain": "arrange",
-                "algorithm": "mpc",
-                "model": "sim",
-                "task": EASY,
-                "reward": {"method": "pixel", "goal_id": single["goal_id"]},
-                "budget": budget | {"stop_on_goal": stop_on_goal},
-            },
-        )
-        # a single goal has no cascade to advance: its firing at the start ends the episode there with
-        # stop_on_goal (the default); without, the planner plans on, and only the final frame's firing counts
-        result = status["result"]
-        assert result["fired"][0] and result["steps"] == steps, (stop_on_goal, result["steps"])
-        assert result["classifier_done"] == result["fired"][-1]
-        assert result["false_positive"] == (result["fired"][-1] and not result["goals_hold"][0])
-    assert status["result"]["fault"] == ("classifier" if status["result"]["false_positive"] else "planner")
+    reward = {"method": "pixel", "goal_id": single["goal_id"]}
+    # a single goal has no cascade to advance: its firing at the start ends the episode there with
+    # stop_on_goal (the default); without, the planner plans on, and only the final frame's firing counts.
+    # This goal fires on the exact start frame alone, and every push moves the arm, so nothing fires after it.
+    stopped = _run(s, bus, _sim_job(EASY, reward, budget | {"stop_on_goal": 1}))["result"]
+    assert stopped["steps"] == 0 and stopped["classifier_done"]
+    assert stopped["false_positive"] and stopped["fault"] == "classifier"
+    planned_on = _run(s, bus, _sim_job(EASY, reward, budget | {"stop_on_goal": 0}))["result"]
+    assert planned_on["steps"] == 3 and planned_on["fired"] == [True, False, False, False]
+    assert not planned_on["classifier_done"] and not planned_on["false_positive"]
+    assert planned_on["fault"] == "planner"
     task = {"init": EASY["init"], "goal": [EASY["goal"], EASY["goal"]]}
     budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 1}
-    status = _run(
-        s,
-        bus,
-        {
-            "domain": "arrange",
-            "algorithm": "mpc",
-            "model": "sim",
-            "task": task,
-            "reward": {"method": "pixel", "goal_id": goal["goal_id"]},
-            "budget": budget,
-        },
-    )
+    status = _run(s, bus, _sim_job(task, {"method": "pixel", "goal_id": goal["goal_id"]}, budget))
     assert status["state"] == "done", status.get("error")
     result = status["result"]
     assert result["active"][:2] == [0, 1] and result["fired"][0]
@@ -244,15 +227,7 @@ def test_a_planner_killed_mid_episode_leaves_its_job_failed_with_a_reason(
         try:
             assert watcher.wait_for(["actors", "planner"], timeout=60)
             budget = {"iterations": 20, "population": 400, "elites": 8, "horizon": 3, "steps": 50}
-            job = {
-                "domain": "arrange",
-                "algorithm": "mpc",
-                "model": "sim",
-                "task": EASY,
-                "reward": {"method": "oracle"},
-                "budget": budget,
-                "name": "killed",
-            }
+            job = _sim_job(EASY, {"method": "oracle"}, budget, name="killed")
             job_id = request(s, bus.keys.endpoint("planner", "jobs"), job)["job_id"]
             time.sleep(1.0)
             assert (
