@@ -169,6 +169,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="first train the conv layers N steps to name each training positive's concept (fresh runs)",
     )
     mt.add_argument(
+        "--feature-pretrain-target",
+        choices=["concept", "position"],
+        help="what --feature-pretrain teaches: each positive's concept (default) or, for arrangement, where "
+        "the object of each colour and shape stands",
+    )
+    mt.add_argument(
         "--lr-drop-at",
         dest="lr_drops",
         type=int,

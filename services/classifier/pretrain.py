@@ -7,6 +7,13 @@ meta-training, the conv layers learn to name each training positive's concept (`
 task) through a throwaway linear layer, with meta-training's augmentation; the paper starts its real-robot
 net from pretrained VGG filters for the same reason. Meta-training then starts from those conv layers, with
 the net's own head as it was initialised.
+
+Arrangement goals are relations between two objects, and meta-training alone left them unsure of direction
+(docs/design-notes.md, "Mining the arrangement classifier's false positives"). There the conv layers can
+instead learn to say *where* each object is (``target="position"``): a throwaway linear layer reads, from what
+the conv layers hand the head, the table position of the object of each colour and of each shape in the
+image, so that detectors bind what an object looks like to where it stands. Colour and shape are separate
+outputs so that they carry over to the held-out objects, which combine seen colours and shapes anew.
 """
 
 from __future__ import annotations
@@ -27,6 +34,9 @@ log = logging.getLogger(__name__)
 
 BATCH = 64
 LR = 1e-3
+TARGETS = ("concept", "position")
+POSITION_SCALE = 0.2
+"""Table positions (metres, within about +-0.3) are divided by this for the regression."""
 
 
 def feature_width(net: GoalNet) -> int:
@@ -49,6 +59,45 @@ def concept_labels(ds: Dataset) -> tuple[np.ndarray, np.ndarray, list[str]]:
     return np.asarray(images, np.int64), np.asarray(labels, np.int64), list(names)
 
 
+def position_labels(ds: Dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Arrangement: the training images without distractors, and per image the table position of the object
+    of each colour and of each shape (``[N, A, 2]``) with a mask of those that are one object's alone.
+
+    A task's images all show its unit's pair (``meta["a"]``, ``meta["b"]``: ``<colour>_<shape>``) at
+    ``states[:, 0:2]`` and ``[2:4]``. Distractors are left out: the state does not say what they are, so an
+    attribute they share would have no single position."""
+    seen: dict[int, tuple[str, str]] = {}
+    for task in ds.tasks("train"):
+        if "a" not in task.meta or "b" not in task.meta:
+            raise ValueError(
+                f"position pretraining needs meta a and b (arrangement tasks); {task.task_id} has none"
+            )
+        for i in (*task.positives, *task.negatives):
+            seen.setdefault(int(i), (str(task.meta["a"]), str(task.meta["b"])))
+    states = np.asarray(ds.states)
+    index = [i for i in sorted(seen) if states[i, -1] == 0]  # the last state entry counts the distractors
+    attributes = sorted({part for pair in seen.values() for name in pair for part in _colour_shape(name)})
+    column = {name: k for k, name in enumerate(attributes)}
+    targets = np.zeros((len(index), len(attributes), 2), np.float32)
+    mask = np.zeros((len(index), len(attributes)), bool)
+    for row, i in enumerate(index):
+        a, b = seen[i]
+        for part_a, part_b in zip(_colour_shape(a), _colour_shape(b), strict=True):
+            if part_a == part_b:
+                continue  # two red objects: "the red one" has no single position
+            targets[row, column[part_a]] = states[i, 0:2] / POSITION_SCALE
+            targets[row, column[part_b]] = states[i, 2:4] / POSITION_SCALE
+            mask[row, [column[part_a], column[part_b]]] = True
+    return np.asarray(index, np.int64), targets, mask, attributes
+
+
+def _colour_shape(name: str) -> tuple[str, str]:
+    colour, _, shape = name.partition("_")
+    if not shape:
+        raise ValueError(f"object name {name!r} is not <colour>_<shape>")
+    return f"colour:{colour}", f"shape:{shape}"
+
+
 def pretrain_features(
     net: GoalNet,
     ds: Dataset,
@@ -57,9 +106,15 @@ def pretrain_features(
     brightness: tuple[float, float],
     translate: int,
     progress: bool = True,
+    target: str = "concept",
 ) -> float:
-    """Train ``net``'s conv layers for ``iterations`` Adam steps to name each training positive's concept;
-    returns the accuracy over the last 50 batches. The head is left as it was."""
+    """Train ``net``'s conv layers for ``iterations`` Adam steps to name each training positive's concept
+    (``target="concept"``) or to place each object's colour and shape (``"position"``); returns the accuracy
+    (position: the mean error in metres) over the last 50 batches. The head is left as it was."""
+    if target == "position":
+        return _pretrain_positions(net, ds, iterations, seed, brightness, progress)
+    if target != "concept":
+        raise ValueError(f"unknown pretraining target {target!r}; expected one of {TARGETS}")
     images, labels, names = concept_labels(ds)
     if len(names) < 2:
         raise ValueError(
@@ -86,3 +141,45 @@ def pretrain_features(
     accuracy = float(np.mean(correct)) if correct else float("nan")
     log.info("pretrained %s conv features on %d concepts: accuracy %.3f", ds.domain, len(names), accuracy)
     return accuracy
+
+
+def _pretrain_positions(
+    net: GoalNet,
+    ds: Dataset,
+    iterations: int,
+    seed: int,
+    brightness: tuple[float, float],
+    progress: bool,
+) -> float:
+    # no translation: a shifted image would move every object away from its label
+    images, targets, mask, attributes = position_labels(ds)
+    if len(images) == 0:
+        raise ValueError(f"position pretraining found no training image without distractors in {ds.path}")
+    probe = torch.nn.Linear(feature_width(net), 2 * len(attributes))
+    opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    errors: list[float] = []
+    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} positions", disable=not progress)
+    for _ in bar:
+        pick = rng.choice(len(images), BATCH, replace=len(images) < BATCH)
+        x = augment(to_input(gather(ds.images, images[pick])), gen, brightness, 0)
+        y, m = torch.as_tensor(targets[pick]), torch.as_tensor(mask[pick])
+        out = probe(net(x, features_only=True)).view(len(pick), len(attributes), 2)
+        loss = ((out - y) ** 2).sum(-1)[m].mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            error = float((out - y).norm(dim=-1)[m].mean()) * POSITION_SCALE
+        errors = [*errors[-49:], error]
+        bar.set_postfix(loss=f"{loss.item():.3f}", err_m=f"{np.mean(errors):.3f}", refresh=False)
+    net.zero_grad(set_to_none=True)
+    error = float(np.mean(errors)) if errors else float("nan")
+    log.info(
+        "pretrained %s conv features on %d attributes' positions: error %.3f m",
+        ds.domain,
+        len(attributes),
+        error,
+    )
+    return error

@@ -87,6 +87,9 @@ class MetaTrainConfig:
     feature_pretrain_iterations: int = 0
     """Adam steps that first train the conv layers to name each training positive's concept
     (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
+    feature_pretrain_target: str = "concept"
+    """What that pretraining teaches: 'concept' (name each positive's concept) or 'position' (arrangement:
+    where the object of each colour and of each shape stands)."""
     inner_lr: float = 0.2
     """Inner step size on the loss reduced by ``inner_reduction`` (see ``InnerConfig.lr``)."""
     inner_reduction: str = "mean"
@@ -166,6 +169,7 @@ class MetaTrainConfig:
         doc.setdefault("own_negatives_fraction", 0.0)  # saved before the field existed: none were drawn
         doc.setdefault("similar_negatives_fraction", 0.0)
         doc.setdefault("feature_pretrain_iterations", 0)
+        doc.setdefault("feature_pretrain_target", "concept")
         if doc.get("net") is not None:
             doc["net"] = NetConfig.from_json(doc["net"])
         for name in ("brightness", "lr_drops"):
@@ -321,6 +325,7 @@ def meta_train(
                 config.brightness,
                 config.translate,
                 progress,
+                config.feature_pretrain_target,
             )
 
     def save(iteration: int) -> None:

@@ -316,3 +316,48 @@ def test_feature_pretraining_names_concepts_and_leaves_the_head(squares: Path, t
     assert not all(torch.equal(v, net.convs.state_dict()[k]) for k, v in convs.items())
     cfg = replace(TINY, iterations=4, val_every=0, feature_pretrain_iterations=20)
     assert meta_train(squares, tmp_path, cfg, progress=False).completed
+
+
+def test_position_pretraining_places_each_colour_and_shape(tmp_path: Path) -> None:
+    """Arrangement: the labels are the pair's table positions, by colour and by shape, only where that
+    attribute is one object's and the image has no distractors; the regression learns them (its error falls
+    well below the error of knowing nothing) and the head keeps its initialisation."""
+    from services.actors.datagen.runner import generate
+    from services.classifier.model import build
+    from services.classifier.pretrain import POSITION_SCALE, position_labels, pretrain_features
+
+    counts = {"train_tasks": 4, "val_tasks": 0, "test_tasks": 0, "relations_per_pair": 2}
+    ds = Dataset.open(
+        generate(
+            "arrange",
+            tmp_path / "ds",
+            counts=counts | {"positives": 8, "negatives": 12},
+            seed=3,
+            workers=1,
+            progress=False,
+        )
+    )
+    images, targets, mask, attributes = position_labels(ds)
+    assert len(images) > 0 and all(ds.states[i][-1] == 0 for i in images)
+    pair = {
+        int(i): (t.meta["a"], t.meta["b"]) for t in ds.tasks("train") for i in (*t.positives, *t.negatives)
+    }
+    for row, i in enumerate(images):
+        (colour_a, shape_a), (colour_b, shape_b) = (name.split("_") for name in pair[int(i)])
+        expect = {f"colour:{colour_a}": 0, f"colour:{colour_b}": 2} if colour_a != colour_b else {}
+        expect |= {f"shape:{shape_a}": 0, f"shape:{shape_b}": 2} if shape_a != shape_b else {}
+        assert {attributes[k] for k in np.flatnonzero(mask[row])} == set(expect)
+        for name, at in expect.items():
+            got = targets[row, attributes.index(name)] * POSITION_SCALE
+            np.testing.assert_allclose(got, ds.states[i][at : at + 2], rtol=1e-5)
+
+    net = build(NetConfig(arch="arrange", filters=8, fc=(16,)), seed=0)
+    head = copy.deepcopy(net.head.state_dict())
+    error = pretrain_features(
+        net, ds, 150, seed=0, brightness=(1.0, 1.0), translate=0, progress=False, target="position"
+    )
+    spread = float(np.linalg.norm(targets - targets[mask].mean(0), axis=-1)[mask].mean()) * POSITION_SCALE
+    assert error < 0.6 * spread
+    assert all(torch.equal(v, net.head.state_dict()[k]) for k, v in head.items())
+    with pytest.raises(ValueError, match="pretraining target"):
+        pretrain_features(net, ds, 1, seed=0, brightness=(1.0, 1.0), translate=0, target="colour")
