@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     target = PRETRAINED / args.domain
     target.mkdir(parents=True, exist_ok=True)
+    # Without --ae-command the shipped autoencoder stays, and so does what its card says of it.
+    kept = _kept_autoencoder(target) if args.ae_command is None else {}
     files = {}
     for name, command in ((FLO_FILE, args.command), (AE_FILE, args.ae_command)):
         if command is None or not (source / name).is_file():
@@ -80,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     aucs, ae_aucs, starts = _test_aucs(args.domain, target, data, source)
     card = {
         "domain": args.domain,
-        "files": files,
+        "files": files | kept.pop("files", {}),
         "dataset": Dataset.open(data).version,
         "datagen": args.datagen
         or f"flo datagen {args.domain}" + ("" if args.data is None else f" --out {args.data}"),
@@ -90,10 +92,28 @@ def main(argv: list[str] | None = None) -> int:
         **({"ae_test_auc": ae_aucs} if ae_aucs else {}),
         **({"ae_storage": ae_storage} if ae_storage else {}),
         "test_start_fires": starts,
+        **kept,
     }
     atomic_write_bytes(target / "card.json", (json.dumps(card, indent=1) + "\n").encode())
     print(json.dumps(card, indent=1))
     return 0
+
+
+def _kept_autoencoder(target: Path) -> dict[str, Any]:
+    """The shipped autoencoder's part of the card in ``target``: its file record, storage check and the
+    dataset, commit and date it was shipped with (its test AUC is measured again with the new card)."""
+    card_path = target / "card.json"
+    if not (target / AE_FILE).is_file() or not card_path.is_file():
+        return {}
+    card = json.loads(card_path.read_text())
+    if AE_FILE not in card.get("files", {}):
+        return {}
+    shipped = card.get("ae_shipped") or {k: card[k] for k in ("dataset", "commit", "date") if k in card}
+    return {
+        "files": {AE_FILE: card["files"][AE_FILE]},
+        **({"ae_storage": card["ae_storage"]} if "ae_storage" in card else {}),
+        "ae_shipped": shipped,
+    }
 
 
 def ship_autoencoder(domain: str, source: Path, data: Path, command: str | None) -> int:
