@@ -52,9 +52,10 @@ ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 1 --iterations 10000
 NAV_DATA := flo datagen nav --out data/nav-big --count train_tasks=300
 NAV_NEAR := python scripts/nav_lookalike_negatives.py --data data/nav-big --out data/nav-big-near --per-distractor 8 --per-lookalike 12 --range 25 90 --tag near
 NAV_FLO := flo meta-train nav --data data/nav-big-near --runs runs/nav-pt-near --feature-pretrain 3000 --iterations 6000 --val-every 1000 --checkpoint-every 500 --threads 1 --seed 4 --own-negatives-fraction 0.5 --similar-negatives-fraction 0.3
-# arrange: --own-negatives-fraction 0 keeps the random stream of the measured run (its own negatives are all of
-# its negatives, so the fraction changes nothing else; with 0.5 the same recipe sat at chance for 1,700 iterations)
-ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --iterations 11000 --lr-drop-at 4500 8000 --own-negatives-fraction 0 --threads 2
+# arrange: conv layers first pretrained to say where the object of each colour and shape stands (docs/design-notes.md,
+# "Where objects stand"); --own-negatives-fraction 0 keeps the random stream of the measured run (its own negatives
+# are all of its negatives, so the fraction changes nothing else)
+ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --feature-pretrain 2000 --feature-pretrain-target position --iterations 3000 --lr-drop-at 2200 --val-every 500 --checkpoint-every 500 --own-negatives-fraction 0 --threads 1
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope
 	$(BIN)/python scripts/ship_classifier.py rope --command "$(ROPE_FLO)" --ae-command "flo train-ae rope"
