@@ -19,6 +19,7 @@ outputs so that they carry over to the held-out objects, which combine seen colo
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -120,25 +121,14 @@ def pretrain_features(
         raise ValueError(
             f"feature pretraining needs at least 2 training concepts, {ds.path} has {len(names)}"
         )
-    probe = torch.nn.Linear(feature_width(net), len(names))
-    opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
-    rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
-    correct: list[float] = []
-    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} features", disable=not progress)
-    for _ in bar:
-        pick = rng.choice(len(images), BATCH, replace=len(images) < BATCH)
-        x = augment(to_input(gather(ds.images, images[pick])), gen, brightness, translate)
+
+    def name_concepts(logits: torch.Tensor, pick: np.ndarray) -> tuple[torch.Tensor, float]:
         y = torch.as_tensor(labels[pick])
-        logits = probe(net(x, features_only=True))
-        loss = F.cross_entropy(logits, y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        correct = [*correct[-49:], float((logits.argmax(1) == y).float().mean())]
-        bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{np.mean(correct):.2f}", refresh=False)
-    net.zero_grad(set_to_none=True)
-    accuracy = float(np.mean(correct)) if correct else float("nan")
+        return F.cross_entropy(logits, y), float((logits.argmax(1) == y).float().mean())
+
+    accuracy = _fit_probe(
+        net, ds, images, len(names), name_concepts, iterations, seed, brightness, translate, "acc", progress
+    )
     log.info("pretrained %s conv features on %d concepts: accuracy %.3f", ds.domain, len(names), accuracy)
     return accuracy
 
@@ -151,31 +141,20 @@ def _pretrain_positions(
     brightness: tuple[float, float],
     progress: bool,
 ) -> float:
-    # no translation: a shifted image would move every object away from its label
     images, targets, mask, attributes = position_labels(ds)
     if len(images) == 0:
         raise ValueError(f"position pretraining found no training image without distractors in {ds.path}")
-    probe = torch.nn.Linear(feature_width(net), 2 * len(attributes))
-    opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
-    rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
-    errors: list[float] = []
-    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} positions", disable=not progress)
-    for _ in bar:
-        pick = rng.choice(len(images), BATCH, replace=len(images) < BATCH)
-        x = augment(to_input(gather(ds.images, images[pick])), gen, brightness, 0)
+
+    def place(out: torch.Tensor, pick: np.ndarray) -> tuple[torch.Tensor, float]:
+        out = out.view(len(pick), len(attributes), 2)
         y, m = torch.as_tensor(targets[pick]), torch.as_tensor(mask[pick])
-        out = probe(net(x, features_only=True)).view(len(pick), len(attributes), 2)
-        loss = ((out - y) ** 2).sum(-1)[m].mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        with torch.no_grad():
-            error = float((out - y).norm(dim=-1)[m].mean()) * POSITION_SCALE
-        errors = [*errors[-49:], error]
-        bar.set_postfix(loss=f"{loss.item():.3f}", err_m=f"{np.mean(errors):.3f}", refresh=False)
-    net.zero_grad(set_to_none=True)
-    error = float(np.mean(errors)) if errors else float("nan")
+        error = float((out.detach() - y).norm(dim=-1)[m].mean()) * POSITION_SCALE
+        return ((out - y) ** 2).sum(-1)[m].mean(), error
+
+    # no translation: a shifted image would move every object away from its label
+    error = _fit_probe(
+        net, ds, images, 2 * len(attributes), place, iterations, seed, brightness, 0, "err_m", progress
+    )
     log.info(
         "pretrained %s conv features on %d attributes' positions: error %.3f m",
         ds.domain,
@@ -183,3 +162,38 @@ def _pretrain_positions(
         error,
     )
     return error
+
+
+def _fit_probe(
+    net: GoalNet,
+    ds: Dataset,
+    images: np.ndarray,
+    outputs: int,
+    objective: Callable[[torch.Tensor, np.ndarray], tuple[torch.Tensor, float]],
+    iterations: int,
+    seed: int,
+    brightness: tuple[float, float],
+    translate: int,
+    metric: str,
+    progress: bool,
+) -> float:
+    """Adam on ``net``'s conv layers and a throwaway linear layer of ``outputs`` on what they hand the head;
+    ``objective(probe outputs, picked rows of images)`` gives the loss and a metric. Returns the metric's mean
+    over the last 50 batches."""
+    probe = torch.nn.Linear(feature_width(net), outputs)
+    opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    recent: list[float] = []
+    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} features", disable=not progress)
+    for _ in bar:
+        pick = rng.choice(len(images), BATCH, replace=len(images) < BATCH)
+        x = augment(to_input(gather(ds.images, images[pick])), gen, brightness, translate)
+        loss, value = objective(probe(net(x, features_only=True)), pick)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        recent = [*recent[-49:], value]
+        bar.set_postfix({"loss": f"{loss.item():.3f}", metric: f"{np.mean(recent):.3f}"}, refresh=False)
+    net.zero_grad(set_to_none=True)
+    return float(np.mean(recent)) if recent else float("nan")
