@@ -166,11 +166,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         dest="feature_pretrain_iterations",
         type=int,
         metavar="N",
-        help="first train the conv layers N steps to name each training positive's concept (fresh runs)",
+        help="first train the conv layers N steps on what --feature-pretrain-target says (fresh runs)",
     )
     mt.add_argument(
         "--feature-pretrain-target",
-        choices=["concept", "position"],
+        choices=["concept", "position"],  # pretrain.TARGETS (that module imports torch)
         help="what --feature-pretrain teaches: each positive's concept (default) or, for arrangement, where "
         "the object of each colour and shape stands",
     )

@@ -1,4 +1,4 @@
-"""Supervised pretraining of a goal classifier's conv layers on the training tasks' concepts.
+"""Supervised pretraining of a goal classifier's conv layers: on concepts, or on where objects stand.
 
 Meta-training alone left the navigation net telling colour better than shape: its goals fired on 26-56 % of
 the positives of other kinds of their target's colour and almost never on other colours
@@ -127,7 +127,18 @@ def pretrain_features(
         return F.cross_entropy(logits, y), float((logits.argmax(1) == y).float().mean())
 
     accuracy = _fit_probe(
-        net, ds, images, len(names), name_concepts, iterations, seed, brightness, translate, "acc", progress
+        net,
+        ds,
+        images,
+        len(names),
+        name_concepts,
+        iterations,
+        seed,
+        brightness,
+        translate,
+        "acc",
+        progress,
+        "concepts",
     )
     log.info("pretrained %s conv features on %d concepts: accuracy %.3f", ds.domain, len(names), accuracy)
     return accuracy
@@ -153,7 +164,18 @@ def _pretrain_positions(
 
     # no translation: a shifted image would move every object away from its label
     error = _fit_probe(
-        net, ds, images, 2 * len(attributes), place, iterations, seed, brightness, 0, "err_m", progress
+        net,
+        ds,
+        images,
+        2 * len(attributes),
+        place,
+        iterations,
+        seed,
+        brightness,
+        0,
+        "err_m",
+        progress,
+        "positions",
     )
     log.info(
         "pretrained %s conv features on %d attributes' positions: error %.3f m",
@@ -176,6 +198,7 @@ def _fit_probe(
     translate: int,
     metric: str,
     progress: bool,
+    what: str,
 ) -> float:
     """Adam on ``net``'s conv layers and a throwaway linear layer of ``outputs`` on what they hand the head;
     ``objective(probe outputs, picked rows of images)`` gives the loss and a metric. Returns the metric's mean
@@ -185,7 +208,7 @@ def _fit_probe(
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     recent: list[float] = []
-    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} features", disable=not progress)
+    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} {what}", disable=not progress)
     for _ in bar:
         pick = rng.choice(len(images), BATCH, replace=len(images) < BATCH)
         x = augment(to_input(gather(ds.images, images[pick])), gen, brightness, translate)

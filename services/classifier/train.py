@@ -85,7 +85,7 @@ class MetaTrainConfig:
     the target's colour or shape, ``Dataset.similar_negatives``); 0 for domains that define none. See
     docs/design-notes.md, "Shape, not only colour"."""
     feature_pretrain_iterations: int = 0
-    """Adam steps that first train the conv layers to name each training positive's concept
+    """Adam steps that first train the conv layers on ``feature_pretrain_target``
     (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
     feature_pretrain_target: str = "concept"
     """What that pretraining teaches: 'concept' (name each positive's concept) or 'position' (arrangement:
