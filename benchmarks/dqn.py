@@ -8,7 +8,9 @@
 Both run ``BENCH_DQN_STEPS`` env steps (default 50,000, the paper's run) from the first nav test task of a
 small dataset made here. Printed: env steps/s of each (the job's from its training start), their ratio (goal:
 the bus >= 0.8x the baseline), and the bus run's wall time from the request to the result (goal: <= 40 s), with
-the CPU seconds each process used meanwhile. ``BENCH_DQN_BUS_ONLY=1`` stops there.
+the CPU seconds each process used meanwhile. The bus run is made twice, first with the classifier's score
+cache off (every frame scored), then on (its default), and the second's share of frames looked up rather
+than scored is printed. ``BENCH_DQN_BUS_ONLY=1`` stops there.
 
 Then what such a run costs in CPU, part by part, each timed alone in this process on one thread: an env
 step (physics and its 64x64 frame), scoring a frame with FLO (batches of 32, as chunks come), and one SB3
@@ -30,11 +32,12 @@ import torch
 import zenoh
 
 from common.bus import free_tcp_endpoint
-from common.client import AliveWatcher, request
+from common.client import AliveWatcher, request, request_all
 from common.dataset import Dataset
 from flo.launcher import Mesh, ServiceSpec
 from services.actors.datagen.runner import generate
 from services.actors.service import ActorConfig
+from services.classifier.service import ClassifierConfig
 from services.learner.dqn import DqnSettings, sb3_kwargs
 from services.learner.service import LearnerConfig
 
@@ -84,14 +87,16 @@ def _own_cpu_s() -> float:
 
 
 def _over_bus(
-    task: Any, images: np.ndarray, settings: DqnSettings
-) -> tuple[float, float, dict[str, Any], dict[str, float]]:
+    task: Any, images: np.ndarray, settings: DqnSettings, score_cache: int | None = None
+) -> tuple[float, float, dict[str, Any], dict[str, float], dict[str, int]]:
     """(env steps/s from the job's training start, wall seconds request to result, final progress, CPU seconds
-    each process used from the request to the result)."""
+    each process used from the request to the result, the classifier's score-cache counts); ``score_cache``:
+    the classifier's cache size (None: its default)."""
     endpoint = free_tcp_endpoint()
+    classifier = None if score_cache is None else ClassifierConfig(score_cache=score_cache)
     with tempfile.TemporaryDirectory(prefix="flo-bench-dqn-") as runs:
         specs = [
-            ServiceSpec("classifier"),
+            ServiceSpec("classifier", classifier),
             ServiceSpec("actors", ActorConfig(domain="nav"), instance="bench-n1"),
             ServiceSpec("actors", ActorConfig(domain="nav"), instance="bench-n2"),
             ServiceSpec("learner", LearnerConfig(runs_dir=runs)),
@@ -124,7 +129,8 @@ def _over_bus(
             cpu_after = {name: _cpu_s(pid) for name, pid in pids.items()} | {"router+client": _own_cpu_s()}
             assert status["state"] == "done", status
             cpu = {name: cpu_after[name] - cpu_before[name] for name in cpu_before}
-            return rate, wall, status["progress"], cpu
+            (info,) = [r for r in request_all(s, keys.info_all("classifier")) if r.get("ok")]
+            return rate, wall, status["progress"], cpu, info["config"]["cached_scores"]
 
 
 def _costs(task: Any, images: np.ndarray, settings: DqnSettings) -> dict[str, float]:
@@ -172,15 +178,21 @@ def run() -> None:
         ds = Dataset.open(data)
         task = ds.tasks("test")[0]
         images = np.ascontiguousarray(ds.images[task.positives[:5]])
-    bus_rate, wall, progress, by_process = _over_bus(task, images, settings)
-    print(
-        f"over the bus: {bus_rate:.0f} env steps/s while training; {STEPS} steps in {wall:.1f} s request to result "
-        f"(dropped for lag {progress['dropped_stale']}, gaps {progress['gaps']}, stalls {progress['stalls']})"
-    )
-    print(
-        f"  CPU-s by process over that run ({sum(by_process.values()):.1f} in all): "
-        + ", ".join(f"{name} {seconds:.1f}" for name, seconds in by_process.items())
-    )
+    runs = {}
+    for label, cache in (("score cache off", 0), ("score cache on", None)):
+        bus_rate, wall, progress, by_process, cached = _over_bus(task, images, settings, cache)
+        runs[label] = wall, sum(by_process.values())
+        print(
+            f"over the bus, {label}: {bus_rate:.0f} env steps/s while training; {STEPS} steps in {wall:.1f} s "
+            f"request to result (dropped for lag {progress['dropped_stale']}, gaps {progress['gaps']}, "
+            f"stalls {progress['stalls']}); frames scored {cached['misses']}, looked up {cached['hits']}"
+        )
+        print(
+            f"  CPU-s by process over that run ({sum(by_process.values()):.1f} in all): "
+            + ", ".join(f"{name} {seconds:.1f}" for name, seconds in by_process.items())
+        )
+    (off_wall, off_cpu), (on_wall, on_cpu) = runs.values()
+    print(f"score cache on / off: wall {on_wall / off_wall:.2f}x, CPU {on_cpu / off_cpu:.2f}x")
     if BUS_ONLY:
         return
     local_rate = _in_process(task, images, settings)

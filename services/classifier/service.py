@@ -56,6 +56,7 @@ from common.messages import (
 from common.runtime import BAD_REQUEST, LIMIT, NOT_FOUND, UNAVAILABLE, RequestError, Service
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, GoalScores, PixelMetric
 from services.classifier.cascade import advance, cascade_rewards, fires, goal_rewards, hits, scoring_subgoal
+from services.classifier.score_cache import ScoreCache
 
 if TYPE_CHECKING:
     from services.classifier.flo import FloClassifier
@@ -117,6 +118,13 @@ class ClassifierConfig:
         default=256.0,
         metadata={
             "help": "MB of goal images (examples and feedback) held and stored at once; beyond: `limit`"
+        },
+    )
+    score_cache: int = field(
+        default=131_072,
+        metadata={
+            "help": "scores of images already scored against a goal, kept and looked up by content "
+            "(about 100 bytes each; 0: off)"
         },
     )
 
@@ -204,6 +212,7 @@ class ClassifierService(Service[ClassifierConfig]):
         self.subscribe(self.keys.forgotten(), self._on_forgotten)
         self.subscribe(self.keys.events("classifier"), self._on_goal_event)
         self.scored = 0  # score requests answered (the share of each instance shows in info)
+        self.score_cache = ScoreCache(self.config.score_cache)
         self._fetching: dict[str, list[tuple[ScoreRequest, Future[ScoreReply]]]] = {}
         self._adapting: dict[str, Future[AdaptReply]] = {}  # goal id -> its adaptation under way
         self.queryable(self.keys.endpoint("classifier", "feedback"), self.feedback, request=FeedbackRequest)
@@ -213,7 +222,13 @@ class ClassifierService(Service[ClassifierConfig]):
 
     def summary(self) -> dict[str, Any]:
         loaded = {f"{d}/{m}": path for (d, m), path in self.checkpoints.items()}
-        return {**super().summary(), "goals": len(self.goals), "checkpoints": loaded, "scored": self.scored}
+        return {
+            **super().summary(),
+            "goals": len(self.goals),
+            "checkpoints": loaded,
+            "scored": self.scored,
+            "cached_scores": self.score_cache.stats(),
+        }
 
     # ---- metrics ------------------------------------------------------------------------------------
     def metric(self, domain: str, method: str) -> GoalMetric:
@@ -552,8 +567,14 @@ class ClassifierService(Service[ClassifierConfig]):
         n_sub = len(goal.examples)
         # bfloat16 for FLO nets only: a pixel or AE distance is a sum over thousands of terms, which bf16
         # would round away
-        with _bfloat16() if precision == "bfloat16" and goal.method == "flo" else contextlib.nullcontext():
-            scores = metric.score(goal.adapted[index], np.concatenate([r.images for r in requests]))
+        bf16 = precision == "bfloat16" and goal.method == "flo"
+        adapted = goal.adapted[index]
+        with _bfloat16() if bf16 else contextlib.nullcontext():
+            scores = self.score_cache.score(
+                (goal.goal_id, goal.version, index, bf16),
+                np.concatenate([r.images for r in requests]),
+                lambda images: metric.score(adapted, images),
+            )
         replies = []
         offset = 0
         for request in requests:

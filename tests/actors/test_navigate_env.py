@@ -124,6 +124,40 @@ def test_without_rendering_the_same_poses_and_rewards() -> None:
     bare.close()
 
 
+def test_a_pose_seen_before_gives_the_frame_a_render_gives() -> None:
+    """Frames are kept by pose: episodes from one start repeat poses, and each repeat is the render's frame."""
+    walker = NavigateEnv()
+    actions = np.random.default_rng(4).integers(0, 4, size=30)
+    poses, frames = [], []
+    for _episode in range(3):  # the same start and actions: every pose of episodes 2 and 3 is a repeat
+        _obs, start = walker.reset(
+            options={"init": {**LAYOUT, "agent": {"pos": [100.0, 0.0], "yaw": math.pi}}}
+        )
+        for act in actions:
+            _obs, _r, _t, _tr, info = walker.step(act)
+            poses.append(walker.pose)
+            frames.append(info["image"])
+    assert len(walker._frames) < len(poses) / 3 + 1
+    assert frames[0] is not frames[30]  # each step owns its frame
+    fresh = NavigateEnv()
+    fresh.reset(options={"init": LAYOUT})
+    for pose, frame in zip(poses, frames, strict=True):
+        fresh._frames.clear()
+        assert np.array_equal(fresh.set_pose(*pose), frame)
+    # the start pose again with the target moved nearer: rendered anew, not taken from the old layout
+    moved = {
+        **LAYOUT,
+        "target": {"kind": "red-ball", "pos": [40.0, 0.0]},
+        "agent": {"pos": [100.0, 0.0], "yaw": math.pi},
+    }
+    _obs, again = walker.reset(options={"init": moved})
+    _obs, expected = fresh.reset(options={"init": moved})
+    assert np.array_equal(again["image"], expected["image"])
+    assert red_mask(again["image"]).sum() > red_mask(start["image"]).sum()
+    walker.close()
+    fresh.close()
+
+
 def test_truncates_at_30_steps(env: NavigateEnv) -> None:
     env.reset(seed=0)
     for t in range(1, 31):
