@@ -3,9 +3,10 @@ iterations of 200 push sequences of 3 pushes: 1,800 predicted frames, each score
 
 The planner and the classifier run as processes of one torch thread each, so the step is what one core
 does, plus the bus. It prints the median step, the classifier's share of it (``score_seconds``: the time the
-planner waited for scores), once with CEM's candidates scored in float32 and once in bfloat16 (the planner's
-``candidate_precision``; ``auto``, its default, picks bfloat16 on CPUs with bf16 units), and the same CEM
-with the model alone in this process (no scoring) as the baseline of the same run. Goal: a step <= 1 s.
+planner waited for scores), once with CEM's candidates predicted and scored in float32 and once in bfloat16
+(the planner's ``candidate_precision``; ``auto``, its default, picks bfloat16 on CPUs with bf16 units), and
+the same CEM with the model alone in this process (no scoring), in both precisions, as the baseline of the
+same run. Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found where the classifier service looks
 (``runs/classifier``, or ``FLO_BENCH_ARRANGE`` naming a checkpoint directory, else the shipped one), else a
@@ -120,23 +121,27 @@ def run() -> None:
             for precision in SCORE_PRECISIONS
         }
         torch.set_num_threads(1)
-        predictor = VideoPredictor(model_dir / "arrange" / "video.safetensors")
         settings = MpcSettings()
-        model_only = []
-        for i in range(4):
+        model_only: dict[str, list[float]] = {}
+        for precision in SCORE_PRECISIONS:
+            predictor = VideoPredictor(model_dir / "arrange" / "video.safetensors", precision)
+            model_only[precision] = []
+            for i in range(4):
 
-            def rollout(actions: np.ndarray) -> tuple[np.ndarray, None]:
-                return predictor.predict(frames[:1], np.zeros((0, 4), np.float32), actions), None
+                def rollout(
+                    actions: np.ndarray, model: VideoPredictor = predictor
+                ) -> tuple[np.ndarray, None]:
+                    return model.predict(frames[:1], np.zeros((0, 4), np.float32), actions), None
 
-            def score(images: np.ndarray, _distances: object) -> object:
-                from services.planner.episode import Scored
+                def score(images: np.ndarray, _distances: object) -> object:
+                    from services.planner.episode import Scored
 
-                return Scored(np.full(len(images), 0.5), is_probability=True)
+                    return Scored(np.full(len(images), 0.5), is_probability=True)
 
-            started = time.perf_counter()
-            plan_pushes(settings, np.random.default_rng(i), rollout, score)  # type: ignore[arg-type]
-            if i:
-                model_only.append(time.perf_counter() - started)
+                started = time.perf_counter()
+                plan_pushes(settings, np.random.default_rng(i), rollout, score)  # type: ignore[arg-type]
+                if i:
+                    model_only[precision].append(time.perf_counter() - started)
     in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
     frames_scored = settings.iterations * settings.population * settings.horizon
     print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
@@ -149,9 +154,10 @@ def run() -> None:
             f"step / 1 s goal: {step:.2f}x"
         )
     exact, fast = (float(np.median(steps[p][0])) for p in ("float32", "bfloat16"))
+    model_exact, model_fast = (float(np.median(model_only[p])) for p in ("float32", "bfloat16"))
     print(
         f"planner: bfloat16 candidates / float32 step: {fast / exact:.2f}x; model-only CEM in-process "
-        f"{np.median(model_only):.3f} s"
+        f"float32 {model_exact:.3f} s, bfloat16 {model_fast:.3f} s ({model_fast / model_exact:.2f}x)"
     )
     if in_process is not None:
         small, large = in_process.by_batch[SCORE_BATCH], in_process.by_batch[LARGE_BATCH]

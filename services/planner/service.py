@@ -73,19 +73,23 @@ class PlannerConfig:
     candidate_precision: str = field(
         default="auto",
         metadata={
-            "help": "how the classifier scores CEM's candidate frames: float32, bfloat16 (about 2x faster "
-            "on CPUs with bf16 units) or auto (bfloat16 where this CPU has them)"
+            "help": "how the video model predicts CEM's candidate frames and the classifier scores them: "
+            "float32, bfloat16 (about 1.5-2x faster on CPUs with bf16 units) or auto (bfloat16 where this "
+            "CPU has them)"
         },
     )
 
 
 class VideoPredictor:
-    """The trained video model (:mod:`services.planner.video_model`) as the planner's :class:`Predictor`."""
+    """The trained video model (:mod:`services.planner.video_model`) as the planner's :class:`Predictor`;
+    ``precision`` bfloat16 computes its predictions in bfloat16 (about 1.5x faster on CPUs with bf16 units)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, precision: str = "float32") -> None:
         from services.planner.video_model import load_video_model
 
         self.model, self.meta = load_video_model(path)
+        if precision == "bfloat16":
+            self.model = self.model.to(torch.bfloat16)
 
     def predict(self, context: np.ndarray, context_actions: np.ndarray, actions: np.ndarray) -> np.ndarray:
         from services.planner.video_model import predict_images
@@ -199,6 +203,7 @@ class PlannerService(Service[PlannerConfig]):
         self.runs_dir = Path(self.config.runs_dir)
         self.book: JobBook[PlanJob] = JobBook(self.runs_dir)
         self.jobs = self.book.jobs
+        self.candidate_precision = resolve_precision(self.config.candidate_precision)
         self.predictor, self.model_path = self._load_predictor()
         self.events = self.publisher(self.keys.events("planner"), TELEMETRY)
         self._actor_domains: dict[str, str | None] = {}
@@ -207,7 +212,6 @@ class PlannerService(Service[PlannerConfig]):
             self.keys.alive_all("actors"), self._on_actor_token, history=True
         )
         self.resources.callback(token_sub.undeclare)
-        self.candidate_precision = resolve_precision(self.config.candidate_precision)
         self.mesh = Mesh(self.session, self.keys, self.arrange_actors, self.candidate_precision)
         self.worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="plan")
         self.resources.callback(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
@@ -237,7 +241,7 @@ class PlannerService(Service[PlannerConfig]):
         for root in (Path(self.config.model_dir), PRETRAINED):
             path = root / "arrange" / "video.safetensors"
             if path.is_file():
-                return VideoPredictor(path), path
+                return VideoPredictor(path, self.candidate_precision), path
         self.log.warning(
             "no video model under %s or %s: only model sim plans", self.config.model_dir, PRETRAINED
         )

@@ -223,25 +223,29 @@ class VideoModel(nn.Module):
 def predict_images(model: VideoModel, frames: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """uint8 context frames [B, C, H, W, 3] and pushes [B, C - 1 + T, 4] -> uint8 predictions
     [B, T, H, W, 3], in chunks of ``CHUNK`` candidates (see the module docstring). Context frames that every
-    candidate shares (``np.broadcast_to`` of one context, as CEM's are) are converted once."""
+    candidate shares (``np.broadcast_to`` of one context, as CEM's are) are converted once. A model cast to
+    bfloat16 computes in it (``scripts/video_precision.py`` measures what that costs in error)."""
     frames = np.asarray(frames)
     if frames.ndim != 5 or frames.shape[-1] != 3:
         raise ValueError(f"expected uint8 frames [B, C, H, W, 3], got shape {list(frames.shape)}")
-    acts = torch.as_tensor(np.asarray(actions, np.float32))
+    dtype = model.encode.weight.dtype
+    acts = torch.as_tensor(np.asarray(actions, np.float32)).to(dtype)
     p, c = model.config.patch, frames.shape[1]
     shared = None
     if frames.strides[0] == 0:  # contiguous: layers take a broadcast batch for a batched product, 3x slower
-        shared = _images_to_tokens(frames[:1], p).expand(-1, -1, min(CHUNK, len(frames)), -1).contiguous()
+        shared = _images_to_tokens(frames[:1], p).to(dtype).expand(-1, -1, min(CHUNK, len(frames)), -1)
+        shared = shared.contiguous()
     out = []
     with torch.inference_mode():
         for i in range(0, len(frames), CHUNK):
             b = len(frames[i : i + CHUNK])
             if shared is None:
-                context = _images_to_tokens(frames[i : i + CHUNK], p)
+                context = _images_to_tokens(frames[i : i + CHUNK], p).to(dtype)
             else:
                 context = shared if b == shared.shape[2] else shared[:, :, :b].contiguous()
             y = model.rollout_tokens(context, acts[i : i + CHUNK])[c - 1 :]
-            out.append(_tokens_to_images(y.mul_(255.0).add_(0.5).to(torch.uint8), p))  # rounds: y in [0, 1]
+            # rounds (y is in [0, 1]); in float32: bfloat16 would round 255.5 (a value of 1) to 256, which wraps
+            out.append(_tokens_to_images(y.float().mul_(255.0).add_(0.5).to(torch.uint8), p))
     return np.concatenate(out)
 
 
