@@ -124,7 +124,7 @@ class ClassifierConfig:
         default=131_072,
         metadata={
             "help": "scores of images already scored against a goal, kept and looked up by content "
-            "(about 100 bytes each; 0: off)"
+            "(about 210 bytes each; 0: off)"
         },
     )
 

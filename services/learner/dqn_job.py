@@ -243,9 +243,11 @@ class DqnJob(AdaptsGoal):
             self.service.job_ended(self)
 
     def release(self) -> None:
-        """After the job ended: close its TensorBoard writer and let the replay buffer go."""
+        """After the job ended: close its TensorBoard writer and let the replay buffer and the fired frames
+        kept for relabelling go (up to 200 MB a job, held for as long as the learner keeps the job)."""
         self.learner.logger.close()
         self.learner.model.replay_buffer = None
+        self._fired_rows, self._fired_frames = [], []
 
     def poll(self) -> None:
         """The job moves on chunks and replies; on a clock only when they stop coming."""
