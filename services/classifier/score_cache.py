@@ -4,10 +4,9 @@ A DQN run on navigation starts every episode from the same pose and, once its ex
 much the same path again and again: most of the frames it sends to be scored have been scored before
 (``make bench BENCH=dqn`` prints the share). Every metric scores an image on its own (FLO's layer norms are
 per image), so a score looked up is the score that would be computed, to the float rounding by which batches
-of different sizes already differ. It
-is keyed by the goal, its version (feedback makes a new one), the subgoal, the precision and a SHA-1 of the
-image's bytes (7 us for a 64x64 frame, against 0.2 ms for the navigation FLO net and 1 ms for the AE), and
-it forgets the least recently used entries beyond its capacity.
+of different sizes already differ. It is keyed by the goal, its version (feedback makes a new one), the
+subgoal, the precision and a SHA-1 of the image's bytes (7 us for a 64x64 frame, against 0.2 ms for the
+navigation FLO net and 1 ms for the AE), and it forgets the least recently used entries beyond its capacity.
 """
 
 from __future__ import annotations
