@@ -33,7 +33,7 @@ from common.messages import SCORE_PRECISIONS
 from flo.launcher import Mesh, ServiceSpec
 from services.classifier.flo import SCORE_BATCH
 from services.classifier.service import ClassifierConfig, checkpoint_path
-from services.planner.episode import plan_pushes
+from services.planner.episode import Scored, plan_pushes
 from services.planner.mpc import MpcSettings
 from services.planner.service import PRETRAINED, PlannerConfig, VideoPredictor, resolve_precision
 
@@ -108,6 +108,25 @@ def _steps(
     return seconds, scoring
 
 
+def _model_only_steps(predictor: VideoPredictor, frames: np.ndarray, settings: MpcSettings) -> list[float]:
+    """Seconds of 3 replanning steps (after a warm-up) with ``predictor`` and a constant score: the model's
+    share of a step, in this process."""
+
+    def rollout(actions: np.ndarray) -> tuple[np.ndarray, None]:
+        return predictor.predict(frames[:1], np.zeros((0, 4), np.float32), actions), None
+
+    def score(images: np.ndarray, _distances: object) -> Scored:
+        return Scored(np.full(len(images), 0.5), is_probability=True)
+
+    seconds = []
+    for i in range(4):
+        started = time.perf_counter()
+        plan_pushes(settings, np.random.default_rng(i), rollout, score)
+        if i:
+            seconds.append(time.perf_counter() - started)
+    return seconds
+
+
 def run() -> None:
     checkpoints = os.environ.get("FLO_BENCH_ARRANGE", "runs/classifier")
     method = "flo" if checkpoint_path(checkpoints, "arrange", "flo") is not None else "pixel"
@@ -122,26 +141,12 @@ def run() -> None:
         }
         torch.set_num_threads(1)
         settings = MpcSettings()
-        model_only: dict[str, list[float]] = {}
-        for precision in SCORE_PRECISIONS:
-            predictor = VideoPredictor(model_dir / "arrange" / "video.safetensors", precision)
-            model_only[precision] = []
-            for i in range(4):
-
-                def rollout(
-                    actions: np.ndarray, model: VideoPredictor = predictor
-                ) -> tuple[np.ndarray, None]:
-                    return model.predict(frames[:1], np.zeros((0, 4), np.float32), actions), None
-
-                def score(images: np.ndarray, _distances: object) -> object:
-                    from services.planner.episode import Scored
-
-                    return Scored(np.full(len(images), 0.5), is_probability=True)
-
-                started = time.perf_counter()
-                plan_pushes(settings, np.random.default_rng(i), rollout, score)  # type: ignore[arg-type]
-                if i:
-                    model_only[precision].append(time.perf_counter() - started)
+        model_only = {
+            precision: _model_only_steps(
+                VideoPredictor(model_dir / "arrange" / "video.safetensors", precision), frames, settings
+            )
+            for precision in SCORE_PRECISIONS
+        }
     in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
     frames_scored = settings.iterations * settings.population * settings.horizon
     print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
