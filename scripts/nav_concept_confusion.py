@@ -31,6 +31,7 @@ from common.dataset import Dataset, Task
 from services.classifier.baselines import FloMetric
 from services.classifier.cascade import goal_rewards
 from services.classifier.episodes import gather
+from services.classifier.flo import FloClassifier
 from services.classifier.maml import augment
 from services.classifier.model import GoalNet, build, to_input
 from services.classifier.pretrain import feature_width
@@ -116,6 +117,8 @@ def main() -> None:
         print(f"{index:4d}  {concept:14s}" + "".join(row), flush=True)
     print(f"mean  {'':14s}" + "".join(f"{np.mean(shares[g]):13.2f}" for g in GROUPS))
     if args.probe:
+        if not isinstance(classifier, FloClassifier):
+            raise SystemExit(f"{path} is an ensemble; --probe needs one net's checkpoint")
         accuracy = _probe(copy.deepcopy(classifier.net), ds, args.probe, train_all=False)
         print(f"linear shape probe on the checkpoint's conv features, {args.probe} steps: {accuracy:.3f}")
         accuracy = _probe(build(classifier.net.config, seed=0), ds, args.probe, train_all=True)

@@ -26,7 +26,7 @@ import torch
 from common.domains.arrange import RELATIONS, relation_distance, relation_holds, state_pair
 from common.domains.rope import rope_distance, state_pearls
 from services.classifier.autoencoder import Autoencoder, encode
-from services.classifier.flo import FloClassifier
+from services.classifier.flo import FloClassifier, FloEnsemble
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ def _min_l2(goal: torch.Tensor, x: torch.Tensor) -> np.ndarray:
 class FloMetric:
     name = "flo"
 
-    def __init__(self, classifier: FloClassifier, steps: int | None = None) -> None:
+    def __init__(self, classifier: FloClassifier | FloEnsemble, steps: int | None = None) -> None:
         self.classifier = classifier
         self.steps = steps
 

@@ -68,8 +68,11 @@ def save_tensors(
     return Path(path)
 
 
-def load_tensors(path: str | Path, kind: str = FORMAT) -> tuple[dict[str, Tensor], dict[str, Any]]:
-    """Inverse of ``save_tensors``; refuses files of another format or a newer version."""
+def load_tensors(
+    path: str | Path, kind: str | tuple[str, ...] = FORMAT
+) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    """Inverse of ``save_tensors``; refuses files of a format not in ``kind`` or of a newer version."""
+    kinds = (kind,) if isinstance(kind, str) else kind
     path = Path(path)
     try:
         with safe_open(str(path), framework="pt") as f:
@@ -78,10 +81,11 @@ def load_tensors(path: str | Path, kind: str = FORMAT) -> tuple[dict[str, Tensor
     except (OSError, RuntimeError, SafetensorError) as e:
         raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from e
     if raw is None:
-        raise CheckpointError(f"{path}: no '{META_KEY}' metadata; not a {kind} checkpoint")
+        raise CheckpointError(f"{path}: no '{META_KEY}' metadata; not a {' or '.join(kinds)} checkpoint")
     meta = json.loads(raw)
-    if meta.get("format") != kind:
-        raise CheckpointError(f"{path}: format {meta.get('format')!r}, expected {kind!r}")
+    if meta.get("format") not in kinds:
+        expected = " or ".join(repr(k) for k in kinds)
+        raise CheckpointError(f"{path}: format {meta.get('format')!r}, expected {expected}")
     if int(meta.get("format_version", -1)) > FORMAT_VERSION:
         raise CheckpointError(
             f"{path}: format version {meta['format_version']} is newer than {FORMAT_VERSION}"

@@ -126,6 +126,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ensemble(args: argparse.Namespace) -> int:
+    from services.classifier.flo import FloEnsemble
+
+    _data, out = _dirs(args)
+    ensemble = FloEnsemble.from_members(args.members)
+    datasets = {m.meta.get("dataset") for m in ensemble.members}
+    if len(datasets) > 1:
+        print(f"note: the members were meta-trained on different datasets: {sorted(map(str, datasets))}")
+    path = ensemble.save(out / "flo.safetensors", sources=[str(m) for m in args.members])
+    thresholds = ", ".join(f"{m.threshold:.3f}" for m in ensemble.members)
+    print(f"{path}: {len(ensemble.members)} members (their thresholds {thresholds}); fires where all do")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("domain", choices=NAMES)
@@ -219,6 +233,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     ae.add_argument("--seed", type=int, help="initialisation and sampling")
     ae.add_argument("--iterations", type=int, help="Adam steps")
     ae.set_defaults(func=cmd_train_ae)
+
+    en = sub.add_parser(
+        "ensemble",
+        help="one FLO checkpoint from several meta-trained ones: its goals fire only where every member's does",
+    )
+    common(en)
+    en.add_argument(
+        "--members", nargs="+", required=True, metavar="CHECKPOINT", help="FLO checkpoints (2 or more)"
+    )
+    en.set_defaults(func=cmd_ensemble)
 
     ev = sub.add_parser("eval-classifier", help="few-shot ROC AUC / accuracy / FPR on held-out test tasks")
     common(ev)

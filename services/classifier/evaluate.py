@@ -25,7 +25,7 @@ from common.dataset import Dataset, Task
 from common.files import atomic_path
 from services.classifier.baselines import AEMetric, FloMetric, GoalMetric, PixelMetric, oracle_for
 from services.classifier.episodes import Episode, EpisodeSampler, gather
-from services.classifier.flo import FloClassifier
+from services.classifier.flo import load_classifier
 from services.classifier.reward import choose_threshold
 
 log = logging.getLogger(__name__)
@@ -159,7 +159,7 @@ def eval_classifier(
     ds = Dataset.open(dataset_dir)
     if ds.domain != domain:
         raise ValueError(f"{dataset_dir} is a {ds.domain} dataset, not {domain}")
-    clf = FloClassifier.from_checkpoint(checkpoint)
+    clf = load_classifier(checkpoint)
     if clf.meta.get("domain") != domain:
         raise ValueError(f"{checkpoint} was trained on {clf.meta.get('domain')}, not {domain}")
     if clf.meta.get("dataset_version") != ds.version:

@@ -109,6 +109,13 @@ class FloClassifier:
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> FloClassifier:
         tensors, meta = load_tensors(path)
+        return cls.from_tensors(path, tensors, meta)
+
+    @classmethod
+    def from_tensors(
+        cls, path: str | Path, tensors: dict[str, Tensor], meta: dict[str, Any]
+    ) -> FloClassifier:
+        """From a checkpoint's tensors and metadata (``path`` names it in errors)."""
         # Checkpoints written before input standardisation existed have no such field: they were raw-input nets.
         net_cfg = NetConfig.from_json(meta["net"])
         net = GoalNet(net_cfg)
@@ -220,3 +227,122 @@ class FloClassifier:
     def reward(self, probs: np.ndarray) -> np.ndarray:
         """Sec. 4.2: 0 below the threshold, the probability above it."""
         return thresholded_reward(probs, self.threshold)
+
+
+ENSEMBLE_FORMAT = "flo-ensemble"
+"""Checkpoint format of a :class:`FloEnsemble`: each member's tensors under ``m<i>/``, their metadata in a list."""
+
+
+def _logit(p: np.ndarray | float) -> np.ndarray:
+    q = np.clip(np.asarray(p, np.float64), 1e-7, 1 - 1e-7)
+    return np.log(q) - np.log1p(-q)
+
+
+@dataclass
+class FloEnsemble:
+    """Several independently meta-trained FLO nets that must all agree: a goal fires only where every member
+    fires at its own validation threshold. An optimiser turns any one net's rare false positives into its
+    objective; nets trained from other seeds rarely share them, so the AND keeps most true successes and
+    few exploits.
+
+    Each member's probability is moved in logit space so that its own threshold lands on 0.5, and the
+    ensemble's P(goal) is the smallest of those: at the threshold 0.5 that is the AND of the members, and
+    above it the reward is the least convinced member's. The same interface as :class:`FloClassifier`, so
+    ``FloMetric``, the service and the scripts take either."""
+
+    members: list[FloClassifier]
+    meta: dict[str, Any] = field(default_factory=dict)
+    threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        if len(self.members) < 2:
+            raise ValueError("an ensemble needs at least two members")
+        self._offsets = [float(_logit(m.threshold)) for m in self.members]
+
+    @classmethod
+    def from_members(cls, paths: list[str | Path]) -> FloEnsemble:
+        members = [FloClassifier.from_checkpoint(p) for p in paths]
+        domains = {m.meta.get("domain") for m in members}
+        if len(domains) > 1:
+            raise ValueError(f"the members were trained on different domains: {sorted(map(str, domains))}")
+        return cls(members, meta=_ensemble_meta(members, [str(p) for p in paths]))
+
+    @classmethod
+    def from_tensors(cls, path: str | Path, tensors: dict[str, Tensor], meta: dict[str, Any]) -> FloEnsemble:
+        members = []
+        for i, member_meta in enumerate(meta["members"]):
+            prefix = f"m{i}/"
+            own = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+            members.append(FloClassifier.from_tensors(f"{path} member {i}", own, member_meta))
+        return cls(members, meta=meta)
+
+    def save(self, path: str | Path, sources: list[str] | None = None) -> Path:
+        """One file holding every member (float32, as each member's own file)."""
+        from services.classifier.checkpoint import save_tensors
+
+        tensors: dict[str, Tensor] = {}
+        for i, m in enumerate(self.members):
+            # copies: members may share tensors (one net at two thresholds), and a file holds each once
+            tensors.update({f"m{i}/{k}": v.clone() for k, v in m.params.items()})
+            tensors.update({f"m{i}/{INNER_LR_PREFIX}{k}": v.clone() for k, v in (m.lrs or {}).items()})
+        meta = _ensemble_meta(self.members, sources or self.meta.get("sources", []))
+        return save_tensors(path, tensors, meta, kind=ENSEMBLE_FORMAT)
+
+    def adapt(self, images: np.ndarray, steps: int | None = None) -> Any:
+        """One adaptation per member (a list of their parameters)."""
+        return [m.adapt(images, steps) for m in self.members]
+
+    def combine(self, member_probs: list[np.ndarray]) -> np.ndarray:
+        """The ensemble's P(goal) from each member's (see the class)."""
+        shifted = np.stack([_logit(p) - off for p, off in zip(member_probs, self._offsets, strict=True)])
+        return (1.0 / (1.0 + np.exp(-shifted.min(axis=0)))).astype(np.float32)
+
+    def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
+        return self.combine([m.score(a, images) for m, a in zip(self.members, adapted, strict=True)])
+
+    def member_threshold(self, i: int, threshold: float) -> float:
+        """Member ``i``'s own threshold that ``threshold`` on the ensemble's probability stands for."""
+        return float(1.0 / (1.0 + np.exp(-(_logit(threshold) + self._offsets[i]))))
+
+    def refine(
+        self,
+        adapted: Any,
+        positives: np.ndarray,
+        images: np.ndarray,
+        labels: np.ndarray,
+        threshold: float,
+        max_steps: int = REFINE_MAX_STEPS,
+    ) -> tuple[Any, int, np.ndarray]:
+        """Each member corrected at its own threshold (see :meth:`FloClassifier.refine`); the steps of the
+        slowest, and the ensemble's P(goal) of ``positives`` then ``images``."""
+        out, probs, steps = [], [], 0
+        for i, (m, a) in enumerate(zip(self.members, adapted, strict=True)):
+            params, taken, p = m.refine(
+                a, positives, images, labels, self.member_threshold(i, threshold), max_steps
+            )
+            out.append(params)
+            probs.append(p)
+            steps = max(steps, taken)
+        return out, steps, self.combine(probs)
+
+    def reward(self, probs: np.ndarray) -> np.ndarray:
+        return thresholded_reward(probs, self.threshold)
+
+
+def _ensemble_meta(members: list[FloClassifier], sources: list[str]) -> dict[str, Any]:
+    """An ensemble's metadata: the first member's domain, dataset and training recipe (what readers of a
+    checkpoint's metadata look for), the ensemble's threshold, and every member's own metadata."""
+    first = members[0].meta
+    shared: dict[str, Any] = {k: first[k] for k in ("domain", "dataset_version", "train") if k in first}
+    own = [{**m.meta, "threshold": m.threshold} for m in members]
+    return {**shared, "threshold": 0.5, "members": own, "sources": sources}
+
+
+def load_classifier(path: str | Path) -> FloClassifier | FloEnsemble:
+    """The FLO checkpoint at ``path``: one meta-trained net, or an ensemble of them."""
+    from services.classifier.checkpoint import FORMAT
+
+    tensors, meta = load_tensors(path, kind=(FORMAT, ENSEMBLE_FORMAT))
+    if meta["format"] == ENSEMBLE_FORMAT:
+        return FloEnsemble.from_tensors(path, tensors, meta)
+    return FloClassifier.from_tensors(path, tensors, meta)

@@ -59,7 +59,7 @@ from services.classifier.cascade import advance, cascade_rewards, fires, goal_re
 from services.classifier.score_cache import ScoreCache
 
 if TYPE_CHECKING:
-    from services.classifier.flo import FloClassifier
+    from services.classifier.flo import FloClassifier, FloEnsemble
 
 GOAL_ID = re.compile(r"[0-9a-f]{1,64}")
 """What a goal id looks like (a content hash, or a random id of older goals): only such ids are looked up
@@ -88,15 +88,15 @@ def checkpoint_path(
 
 def load_flo(
     domain: str, path: str | Path | None = None, checkpoint_dir: str | Path = "runs/classifier"
-) -> tuple[Path, FloClassifier]:
+) -> tuple[Path, FloClassifier | FloEnsemble]:
     """The FLO checkpoint ``path`` (default: the one the service would use for ``domain``) and the
     :class:`FloClassifier` loaded from it, for scripts that score as the service does."""
-    from services.classifier.flo import FloClassifier
+    from services.classifier.flo import load_classifier
 
     found = Path(path) if path else checkpoint_path(checkpoint_dir, domain, "flo")
     if found is None:
         raise SystemExit(f"no {domain} FLO checkpoint under {checkpoint_dir} and none shipped")
-    return found, FloClassifier.from_checkpoint(found)
+    return found, load_classifier(found)
 
 
 @dataclass
@@ -250,9 +250,9 @@ class ClassifierService(Service[ClassifierConfig]):
         self.log.info("%s %s: %s", domain, method, path)
         self.checkpoints[(domain, method)] = str(path)
         if method == "flo":
-            from services.classifier.flo import FloClassifier
+            from services.classifier.flo import load_classifier
 
-            return FloMetric(FloClassifier.from_checkpoint(path))
+            return FloMetric(load_classifier(path))
         from services.classifier.autoencoder import load_autoencoder
 
         return AEMetric(load_autoencoder(path)[0])
