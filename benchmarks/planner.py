@@ -1,9 +1,11 @@
 """One visual-MPC replanning step over the bus: ``flo/planner/plan`` with the default budget (3 CEM
 iterations of 200 push sequences of 3 pushes: 1,800 predicted frames, each scored by the classifier).
 
-The planner and the classifier run as processes of one torch thread each, so the step is what one core
-does, plus the bus. It prints the median step, the classifier's share of it (``score_seconds``: the time the
-planner waited for scores), once with CEM's candidates predicted and scored in float32 and once in bfloat16
+The planner and the classifier run as processes of one torch thread each. Each population is predicted and
+scored in ``PIPELINE_PARTS`` parts, a part scored in the classifier's process while the planner predicts the
+next, so on two cores a step costs about the larger of the two. It prints the median step, the classifier's
+part of it (``score_seconds``: the sum of the parts' score requests), the same step with the population in
+one part (predicted, then scored) as the baseline of that, once with CEM's candidates predicted and scored in float32 and once in bfloat16
 (the planner's ``candidate_precision``; ``auto``, its default, picks bfloat16 on CPUs with bf16 units), and
 the same CEM with the model alone in this process (no scoring), in both precisions, as the baseline of the
 same run. Goal: a step <= 1 s.
@@ -33,7 +35,7 @@ from common.messages import SCORE_PRECISIONS
 from flo.launcher import Mesh, ServiceSpec
 from services.classifier.flo import SCORE_BATCH
 from services.classifier.service import ClassifierConfig, checkpoint_path
-from services.planner.episode import Scored, plan_pushes
+from services.planner.episode import PIPELINE_PARTS, Scored, plan_pushes
 from services.planner.mpc import MpcSettings
 from services.planner.service import PRETRAINED, PlannerConfig, VideoPredictor, resolve_precision
 
@@ -66,18 +68,26 @@ def _frames() -> np.ndarray:
 
 
 def _steps(
-    checkpoints: str, method: str, frames: np.ndarray, model_dir: Path, scratch: Path, precision: str
+    checkpoints: str,
+    method: str,
+    frames: np.ndarray,
+    model_dir: Path,
+    scratch: Path,
+    precision: str,
+    parts: int = PIPELINE_PARTS,
 ) -> tuple[list[float], list[float]]:
     """Seconds of ``STEPS`` replanning steps over the bus (after a warm-up) and the classifier's part of
-    each, with the planner's candidates scored at ``precision``."""
+    each, with the planner's candidates scored at ``precision``, each population in ``parts``."""
+    run = f"{precision}-{parts}"
     classifier = ClassifierConfig(
-        checkpoint_dir=checkpoints, goals_dir=str(scratch / f"goals-{precision}"), num_threads=1
+        checkpoint_dir=checkpoints, goals_dir=str(scratch / f"goals-{run}"), num_threads=1
     )
     planner = PlannerConfig(
         model_dir=str(model_dir),
-        runs_dir=str(scratch / f"runs-{precision}"),
+        runs_dir=str(scratch / f"runs-{run}"),
         num_threads=1,
         candidate_precision=precision,
+        pipeline_parts=parts,
     )
     specs = [ServiceSpec("classifier", classifier), ServiceSpec("planner", planner)]
     with (
@@ -121,7 +131,7 @@ def _model_only_steps(predictor: VideoPredictor, frames: np.ndarray, settings: M
     seconds = []
     for i in range(4):
         started = time.perf_counter()
-        plan_pushes(settings, np.random.default_rng(i), rollout, score)
+        plan_pushes(settings, np.random.default_rng(i), rollout, score, parts=1)
         if i:
             seconds.append(time.perf_counter() - started)
     return seconds
@@ -139,6 +149,7 @@ def run() -> None:
             precision: _steps(checkpoints, method, frames, model_dir, scratch, precision)
             for precision in SCORE_PRECISIONS
         }
+        sequential = _steps(checkpoints, method, frames, model_dir, scratch, service_precision, parts=1)
         torch.set_num_threads(1)
         settings = MpcSettings()
         model_only = {
@@ -158,6 +169,13 @@ def run() -> None:
             f"(p90 {np.percentile(seconds, 90):.3f}), classifier {share:.3f} s ({100 * share / step:.0f} %); "
             f"step / 1 s goal: {step:.2f}x"
         )
+    one_part = float(np.median(sequential[0]))
+    parted = float(np.median(steps[service_precision][0]))
+    print(
+        f"planner: {service_precision}, the population predicted then scored in one part: step p50 "
+        f"{one_part:.3f} s, classifier {np.median(sequential[1]):.3f} s; in {PIPELINE_PARTS} overlapping parts "
+        f"/ one part: {parted / one_part:.2f}x"
+    )
     exact, fast = (float(np.median(steps[p][0])) for p in ("float32", "bfloat16"))
     model_exact, model_fast = (float(np.median(model_only[p])) for p in ("float32", "bfloat16"))
     print(

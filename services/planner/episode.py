@@ -38,6 +38,10 @@ from services.planner.mpc import MpcSettings, PushCem, distance_cost, probabilit
 
 EVALUATE_TIMEOUT_S = 120.0
 SCORE_TIMEOUT_S = 60.0
+PIPELINE_PARTS = 4
+"""CEM's population is predicted and scored in this many parts, each part's frames scored (in the
+classifier's process) while the next part is predicted (in this one): on two cores a step costs about the
+larger of the two instead of their sum. 1: predict everything, then score it."""
 
 
 class Predictor(Protocol):
@@ -77,6 +81,7 @@ class Mesh:
         keys: Keys,
         actors: Callable[[], list[str]],
         candidate_precision: str = "float32",
+        pipeline_parts: int = PIPELINE_PARTS,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -85,6 +90,8 @@ class Mesh:
         self.candidate_precision = candidate_precision
         """How the classifier scores the frames of CEM's candidates (``ScoreRequest.precision``);
         observations, which decide whether a goal fired, are always scored in float32."""
+        self.pipeline_parts = pipeline_parts
+        """Parts each CEM population is predicted and scored in, overlapping (``PIPELINE_PARTS``)."""
 
     def evaluate(
         self, init: dict[str, Any], actions: np.ndarray, seed: int, frames_from: int = 0
@@ -159,26 +166,55 @@ def plan_pushes(
     score: Callable[[np.ndarray, np.ndarray | None], Scored],
     warm_start: np.ndarray | None = None,
     check: Callable[[], None] = lambda: None,
+    parts: int = PIPELINE_PARTS,
 ) -> Plan:
     """CEM over push sequences. ``rollout(actions [N, H, 4])`` gives the frames after each push, uint8
     [N, H, 64, 64, 3], and, from the simulator, the true distances to the goal [N, H]; ``score(frames
-    [N*H, 64, 64, 3], distances)`` scores them (the oracle scores by the distances)."""
+    [N*H, 64, 64, 3], distances)`` scores them (the oracle scores by the distances). Each population goes
+    through both in ``parts`` (see ``PIPELINE_PARTS``); ``score`` is called from a worker thread."""
     cem = PushCem(settings, rng, warm_start)
     h = settings.horizon
     best: Plan | None = None
-    for _ in range(settings.iterations):
-        check()
-        actions = cem.sample()
-        frames, distances = rollout(actions)
-        scored = score(frames.reshape(-1, *frames.shape[2:]), distances)
-        costs = scored.cost(h)
-        cem.refit(actions, costs)
-        i = int(np.argmin(costs))
-        if best is None or costs[i] < best.cost:
-            values = scored.values.reshape(-1, h)[i]
-            best = Plan(actions[i].copy(), frames[i].copy(), values.astype(np.float32), float(costs[i]))
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="plan-score") as scorer:
+        for _ in range(settings.iterations):
+            check()
+            actions = cem.sample()
+            frames, scored = _rollout_and_score(actions, rollout, score, parts, scorer)
+            costs = scored.cost(h)
+            cem.refit(actions, costs)
+            i = int(np.argmin(costs))
+            if best is None or costs[i] < best.cost:
+                values = scored.values.reshape(-1, h)[i]
+                best = Plan(actions[i].copy(), frames[i].copy(), values.astype(np.float32), float(costs[i]))
     assert best is not None
     return best
+
+
+def _rollout_and_score(
+    actions: np.ndarray,
+    rollout: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]],
+    score: Callable[[np.ndarray, np.ndarray | None], Scored],
+    parts: int,
+    scorer: concurrent.futures.Executor,
+) -> tuple[np.ndarray, Scored]:
+    """Frames [N, H, ...] of ``actions`` and their scores, part by part, each part scored on ``scorer``
+    while the next is rolled out. ``seconds`` is the sum of the parts' (time spent in the classifier)."""
+    bounds = np.linspace(0, len(actions), max(1, min(parts, len(actions))) + 1).astype(int)
+    frames, pending = [], []
+    try:
+        for a, b in itertools.pairwise(bounds.tolist()):
+            part, distances = rollout(actions[a:b])
+            frames.append(part)
+            pending.append(scorer.submit(score, part.reshape(-1, *part.shape[2:]), distances))
+        results = [f.result() for f in pending]
+    finally:
+        for f in pending:  # a failed rollout or score: nothing of this population is scored on after it
+            f.cancel()
+    last = results[-1]
+    values = np.concatenate([r.values for r in results])
+    return np.concatenate(frames), Scored(
+        values, last.is_probability, last.reply, sum(r.seconds for r in results)
+    )
 
 
 def object_xy(init: dict[str, Any], state: np.ndarray, object_id: str) -> np.ndarray:
@@ -326,7 +362,9 @@ class _Runner:
             started, self.scored_s = time.monotonic(), 0.0
             active = episode.position
             warm = None if plan is None else shifted(plan)
-            chosen = plan_pushes(spec.settings, self.rng, self.rollout, self.score, warm, self.check)
+            chosen = plan_pushes(
+                spec.settings, self.rng, self.rollout, self.score, warm, self.check, self.mesh.pipeline_parts
+            )
             plan = chosen.actions
             episode.costs.append(chosen.cost)
             episode.predicted.append(chosen.predicted)

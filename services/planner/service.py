@@ -47,6 +47,7 @@ from common.messages import (
 )
 from common.runtime import BAD_REQUEST, UNAVAILABLE, RequestError, Service
 from services.planner.episode import (
+    PIPELINE_PARTS,
     Cancelled,
     Episode,
     EpisodeSpec,
@@ -76,6 +77,13 @@ class PlannerConfig:
             "help": "how the video model predicts CEM's candidate frames and the classifier scores them: "
             "float32, bfloat16 (about 1.5-2x faster on CPUs with bf16 units) or auto (bfloat16 where this "
             "CPU has them)"
+        },
+    )
+    pipeline_parts: int = field(
+        default=PIPELINE_PARTS,
+        metadata={
+            "help": "parts each CEM population is predicted and scored in, each part scored while the next "
+            "is predicted (1: predict all, then score)"
         },
     )
 
@@ -212,7 +220,11 @@ class PlannerService(Service[PlannerConfig]):
             self.keys.alive_all("actors"), self._on_actor_token, history=True
         )
         self.resources.callback(token_sub.undeclare)
-        self.mesh = Mesh(self.session, self.keys, self.arrange_actors, self.candidate_precision)
+        if not 1 <= self.config.pipeline_parts <= 64:
+            raise ValueError(f"pipeline_parts is 1-64, got {self.config.pipeline_parts}")
+        self.mesh = Mesh(
+            self.session, self.keys, self.arrange_actors, self.candidate_precision, self.config.pipeline_parts
+        )
         self.worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="plan")
         self.resources.callback(lambda: self.worker.shutdown(wait=False, cancel_futures=True))
         self.queryable(self.keys.endpoint("planner", "plan"), self.plan, request=PlanRequest)
@@ -305,7 +317,13 @@ class PlannerService(Service[PlannerConfig]):
             return scored
 
         try:
-            chosen = plan_pushes(settings, np.random.default_rng(request.seed), rollout, score)
+            chosen = plan_pushes(
+                settings,
+                np.random.default_rng(request.seed),
+                rollout,
+                score,
+                parts=self.config.pipeline_parts,
+            )
         except ServiceError as exc:
             raise RequestError(exc.code, f"the classifier could not score: {exc}") from exc
         return PlanReply(

@@ -97,6 +97,35 @@ def test_costs_weight_the_last_frame_and_cem_refits_to_the_cheapest() -> None:
     assert cem.best_cost == pytest.approx(costs.min())
 
 
+def test_a_population_in_overlapping_parts_gives_the_plan_of_one_part() -> None:
+    """Each part is scored on a worker thread while the next is rolled out; the plan is the same."""
+    import threading
+
+    from services.planner.episode import Scored, plan_pushes
+
+    settings = MpcSettings(iterations=3, population=50, elites=5, horizon=2)
+    target = np.array([0.4, -0.2, 0.1, 0.3])
+    scorers: set[str] = set()
+
+    def rollout(actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # a frame per push whose pixels encode the action, and the distance of the action to the target
+        frames = np.broadcast_to(
+            ((actions + 1) * 100).astype(np.uint8)[..., None, None, :3], (*actions.shape[:2], 4, 4, 3)
+        )
+        return np.ascontiguousarray(frames), np.linalg.norm(actions - target, axis=2)
+
+    def score(frames: np.ndarray, distances: np.ndarray | None) -> Scored:
+        scorers.add(threading.current_thread().name)
+        assert distances is not None and len(frames) == distances.size
+        return Scored(distances.reshape(-1), is_probability=False, seconds=0.01)
+
+    plans = [plan_pushes(settings, np.random.default_rng(3), rollout, score, parts=k) for k in (1, 4)]
+    np.testing.assert_array_equal(plans[0].actions, plans[1].actions)
+    np.testing.assert_array_equal(plans[0].predicted, plans[1].predicted)
+    assert plans[0].cost == plans[1].cost
+    assert all(name.startswith("plan-score") for name in scorers)
+
+
 def test_mpc_with_the_simulator_solves_an_easy_task(mesh: tuple[Mesh, BusConfig, zenoh.Session]) -> None:
     _m, bus, s = mesh
     a, b = (np.array(o["pos"]) for o in EASY["init"]["objects"])
