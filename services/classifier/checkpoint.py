@@ -4,6 +4,8 @@
   a JSON document under the metadata key ``"flo"`` (format, net and inner-loop config, threshold, dataset
   version, training config, iteration). A net meta-trained with learned step sizes also holds
   ``inner_lr/<parameter>`` tensors, used in place of the inner-loop config's scalar rate.
+- Ensemble of classifiers (``flo ensemble``): format ``flo-ensemble``, member i's tensors named ``m<i>/...``
+  and each member's own metadata in the document's ``members`` list.
 - Training state (resume after an interrupt): ``torch.save`` of a dict of tensors and plain values, read
   back with ``torch.load(weights_only=True)``; RNG states that are not tensors are stored as JSON strings.
 
