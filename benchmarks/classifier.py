@@ -20,7 +20,7 @@ import zenoh
 from common.bus import free_tcp_endpoint
 from common.client import AliveWatcher, request
 from flo.launcher import Mesh, ServiceSpec
-from services.classifier.flo import FloClassifier
+from services.classifier.flo import FloClassifier, FloEnsemble, load_classifier
 from services.classifier.model import STD_EPS, standardize_images, to_input
 from services.classifier.service import FLO_FILE, ClassifierConfig
 
@@ -50,7 +50,7 @@ def checkpoint_dir(scratch: Path) -> Path:
     return scratch / "ckpt"
 
 
-def adapt_latency_ms(clf: FloClassifier, images: np.ndarray, steps: int) -> np.ndarray:
+def adapt_latency_ms(clf: FloClassifier | FloEnsemble, images: np.ndarray, steps: int) -> np.ndarray:
     clf.adapt(images[:5], steps)  # warm-up
     out = np.empty(ADAPT_TRIALS)
     for i in range(ADAPT_TRIALS):
@@ -60,7 +60,7 @@ def adapt_latency_ms(clf: FloClassifier, images: np.ndarray, steps: int) -> np.n
     return out
 
 
-def in_process_images_per_s(clf: FloClassifier, images: np.ndarray) -> float:
+def in_process_images_per_s(clf: FloClassifier | FloEnsemble, images: np.ndarray) -> float:
     adapted = clf.adapt(images[:5])
     clf.score(adapted, images[:BATCH])
     n, start = 0, time.perf_counter()
@@ -126,7 +126,7 @@ def run() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         scratch = Path(tmp)
         ckpt = checkpoint_dir(scratch)
-        clf = FloClassifier.from_checkpoint(ckpt / "nav" / FLO_FILE)
+        clf = load_classifier(ckpt / "nav" / FLO_FILE)  # an ensemble adapts every member, as the service does
         # The checkpoint's steps are what the service does; 10 (the authors' test-time count) for reference.
         for steps in sorted({clf.test_steps, 10}):
             p50, p99 = np.percentile(adapt_latency_ms(clf, images, steps), [50, 99])

@@ -55,14 +55,14 @@ def _in_process(task: Any, images: np.ndarray, settings: DqnSettings) -> float:
 
     import services.actors.envs  # noqa: F401  (registers the envs)
     from services.classifier.baselines import FloMetric
-    from services.classifier.flo import FloClassifier
+    from services.classifier.flo import load_classifier
     from services.classifier.service import checkpoint_path
     from services.learner.reward import FixedScene, FloReward
 
     torch.set_num_threads(1)
     path = checkpoint_path("runs/classifier", "nav", "flo")
     assert path is not None, "no nav FLO checkpoint"
-    metric = FloMetric(FloClassifier.from_checkpoint(path))
+    metric = FloMetric(load_classifier(path))
     # every episode from the task's start, as the bus job's actors do
     env = FixedScene(
         FloReward(gymnasium.make("flo/Navigate-v0"), images, metric=metric, domain="nav"),
@@ -138,7 +138,7 @@ def _costs(task: Any, images: np.ndarray, settings: DqnSettings) -> dict[str, fl
     from stable_baselines3 import DQN
 
     import services.actors.envs  # noqa: F401  (registers the envs)
-    from services.classifier.flo import FloClassifier
+    from services.classifier.flo import load_classifier
     from services.classifier.service import checkpoint_path
     from services.learner.reward import FixedScene
 
@@ -155,7 +155,7 @@ def _costs(task: Any, images: np.ndarray, settings: DqnSettings) -> dict[str, fl
     step_s = (time.perf_counter() - started) / 1000
     path = checkpoint_path("runs/classifier", "nav", "flo")
     assert path is not None, "no nav FLO checkpoint"
-    classifier = FloClassifier.from_checkpoint(path)
+    classifier = load_classifier(path)
     goal = classifier.adapt(images)
     batch = np.stack(frames[:32])
     classifier.score(goal, batch)

@@ -286,10 +286,10 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
         ckpt_dir = rdir / "classifier" / "rope"
         if not (ckpt_dir / "flo.safetensors").exists():
             say(f"round {r}: meta-training {spec.iterations} iterations from {checkpoint}")
-            from services.classifier.flo import FloClassifier
+            from services.classifier.flo import load_classifier
 
             # The checkpoint's own recipe, continued from its parameters at a lower rate.
-            recipe = MetaTrainConfig.from_json(FloClassifier.from_checkpoint(checkpoint).meta["train"])
+            recipe = MetaTrainConfig.from_json(load_classifier(checkpoint).meta["train"])
             config = replace(
                 recipe,
                 iterations=spec.iterations,

@@ -288,6 +288,11 @@ class FloEnsemble:
         meta = _ensemble_meta(self.members, sources or self.meta.get("sources", []))
         return save_tensors(path, tensors, meta, kind=ENSEMBLE_FORMAT)
 
+    @property
+    def test_steps(self) -> int:
+        """The first member's inner steps at test time (each member adapts with its own)."""
+        return self.members[0].test_steps
+
     def adapt(self, images: np.ndarray, steps: int | None = None) -> Any:
         """One adaptation per member (a list of their parameters)."""
         return [m.adapt(images, steps) for m in self.members]
