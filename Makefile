@@ -51,7 +51,13 @@ ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 1 --iterations 10000
 # (docs/design-notes.md, "Shape, not only colour"). The autoencoder trains on the default data/nav.
 NAV_DATA := flo datagen nav --out data/nav-big --count train_tasks=300
 NAV_NEAR := python scripts/nav_lookalike_negatives.py --data data/nav-big --out data/nav-big-near --per-distractor 8 --per-lookalike 12 --range 25 90 --tag near
-NAV_FLO := flo meta-train nav --data data/nav-big-near --runs runs/nav-pt-near --feature-pretrain 3000 --iterations 6000 --val-every 1000 --checkpoint-every 500 --threads 1 --seed 4 --own-negatives-fraction 0.5 --similar-negatives-fraction 0.3
+# Three nets of that recipe (seeds 4, 5, 6) make one ensemble, whose goals fire only where all three fire
+# (docs/design-notes.md, "An ensemble of FLO nets").
+NAV_RECIPE := --data data/nav-big-near --feature-pretrain 3000 --iterations 6000 --val-every 1000 --checkpoint-every 500 --threads 1 --own-negatives-fraction 0.5 --similar-negatives-fraction 0.3
+NAV_FLO := flo meta-train nav --runs runs/nav-pt-near --seed 4 $(NAV_RECIPE)
+NAV_FLO_5 := flo meta-train nav --runs runs/nav-ens-s5 --seed 5 $(NAV_RECIPE)
+NAV_FLO_6 := flo meta-train nav --runs runs/nav-ens-s6 --seed 6 $(NAV_RECIPE)
+NAV_ENSEMBLE := flo ensemble nav --runs runs/nav-ens3 --members runs/nav-pt-near/nav/flo.safetensors runs/nav-ens-s5/nav/flo.safetensors runs/nav-ens-s6/nav/flo.safetensors
 # arrange: conv layers first pretrained to say where the object of each colour and shape stands (docs/design-notes.md,
 # "Where objects stand"); --own-negatives-fraction 0 keeps the random stream of the measured run (its own negatives
 # are all of its negatives, so the fraction changes nothing else)
@@ -59,11 +65,12 @@ ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope
 	$(BIN)/python scripts/ship_classifier.py rope --command "$(ROPE_FLO)" --ae-command "flo train-ae rope"
-	$(BIN)/$(NAV_DATA) && $(BIN)/$(NAV_NEAR) && $(BIN)/$(NAV_FLO)
+	$(BIN)/$(NAV_DATA) && $(BIN)/$(NAV_NEAR) && $(BIN)/$(NAV_FLO) && $(BIN)/$(NAV_FLO_5) && $(BIN)/$(NAV_FLO_6)
+	$(BIN)/$(NAV_ENSEMBLE)
 	$(BIN)/flo datagen nav && $(BIN)/flo train-ae nav
-	$(BIN)/python scripts/ship_classifier.py nav --runs runs/nav-pt-near --data data/nav-big-near \
-		--command "$(NAV_FLO)" --datagen "$(NAV_DATA) && $(NAV_NEAR)"
-	mkdir -p runs/classifier/nav && cp runs/nav-pt-near/nav/flo.safetensors runs/classifier/nav/  # what the service here uses
+	$(BIN)/python scripts/ship_classifier.py nav --runs runs/nav-ens3 --data data/nav-big-near \
+		--command "$(NAV_FLO) && $(NAV_FLO_5) && $(NAV_FLO_6) && $(NAV_ENSEMBLE)" --datagen "$(NAV_DATA) && $(NAV_NEAR)"
+	mkdir -p runs/classifier/nav && cp runs/nav-ens3/nav/flo.safetensors runs/classifier/nav/  # what the service here uses
 	$(BIN)/python scripts/ship_classifier.py nav --ae-only --ae-command "flo train-ae nav"
 	$(BIN)/flo datagen arrange --out data/arrange-big --count train_tasks=880 && $(BIN)/$(ARRANGE_FLO)
 	$(BIN)/flo train-ae arrange --data data/arrange-big --runs runs/big64
