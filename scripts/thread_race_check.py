@@ -17,7 +17,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.classifier.flo import FloClassifier
+from services.classifier.flo import FloEnsemble, load_classifier
 from services.classifier.service import PRETRAINED
 
 ROUNDS = 15
@@ -28,7 +28,8 @@ def main() -> None:
     parser.add_argument("--shared-net", action="store_true", help="both threads compute with the one net")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    clf = FloClassifier.from_checkpoint(PRETRAINED / "rope" / "flo.safetensors")
+    shipped = load_classifier(PRETRAINED / "rope" / "flo.safetensors")
+    clf = shipped.members[0] if isinstance(shipped, FloEnsemble) else shipped  # one net
     if args.shared_net:
         clf._own_net = lambda: clf.net  # type: ignore[method-assign]
     rng = np.random.default_rng(9)

@@ -318,15 +318,30 @@ class FloEnsemble:
         threshold: float,
         max_steps: int = REFINE_MAX_STEPS,
     ) -> tuple[Any, int, np.ndarray]:
-        """Each member corrected at its own threshold (see :meth:`FloClassifier.refine`); the steps of the
-        slowest, and the ensemble's P(goal) of ``positives`` then ``images``."""
+        """The least correction that puts each image on its side: a success (label 1) must fire on every
+        member, so every member is corrected with it; a non-success needs only one member to reject it, so
+        it goes to the member that already likes it least. Each member is corrected at its own threshold
+        (see :meth:`FloClassifier.refine`) with the goal's positives and its share of the labels; a member
+        given none stays as it was. Returns the steps of the slowest and the ensemble's P(goal) of
+        ``positives`` then ``images``."""
+        labels = np.asarray(labels, dtype=np.int64)
+        member_probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
+        least = np.argmin(
+            np.stack([_logit(q) - off for q, off in zip(member_probs, self._offsets, strict=True)]), axis=0
+        )
+        both = np.concatenate([positives, images])
         out, probs, steps = [], [], 0
         for i, (m, a) in enumerate(zip(self.members, adapted, strict=True)):
-            params, taken, p = m.refine(
-                a, positives, images, labels, self.member_threshold(i, threshold), max_steps
+            mine = (labels == 1) | (least == i)
+            if not mine.any():
+                out.append(a)
+                probs.append(m.score(a, both))
+                continue
+            params, taken, _own = m.refine(
+                a, positives, images[mine], labels[mine], self.member_threshold(i, threshold), max_steps
             )
             out.append(params)
-            probs.append(p)
+            probs.append(m.score(params, both))
             steps = max(steps, taken)
         return out, steps, self.combine(probs)
 

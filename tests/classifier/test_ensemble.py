@@ -34,7 +34,9 @@ COUNTS = {
 
 @pytest.fixture(scope="module")
 def rope_net() -> FloClassifier:
-    return FloClassifier.from_checkpoint(ROPE)
+    """One meta-trained net: the shipped rope checkpoint's first member."""
+    shipped = load_classifier(ROPE)
+    return shipped.members[0] if isinstance(shipped, FloEnsemble) else shipped
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +85,10 @@ def test_an_ensemble_checkpoint_round_trips_and_a_single_net_loads_as_before(
         rtol=1e-5,
         atol=1e-6,
     )
-    assert isinstance(load_classifier(ROPE), FloClassifier)
+    single = tmp_path / "single.safetensors"
+    meta = {k: v for k, v in rope_net.meta.items() if k not in ("format", "format_version")}
+    save_tensors(single, rope_net.params, meta)
+    assert isinstance(load_classifier(single), FloClassifier)
     other = save_tensors(tmp_path / "other.safetensors", {}, {}, kind="something-else")
     with pytest.raises(CheckpointError, match="flo-classifier' or 'flo-ensemble"):
         load_classifier(other)

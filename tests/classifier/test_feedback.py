@@ -146,10 +146,10 @@ def test_one_classifier_scores_and_adapts_from_several_threads_at_once() -> None
     goal's parameters (functional_call swaps parameters into the module while it runs)."""
     import threading
 
-    from services.classifier.flo import FloClassifier
+    from services.classifier.flo import load_classifier
     from services.classifier.service import PRETRAINED
 
-    clf = FloClassifier.from_checkpoint(PRETRAINED / "rope" / "flo.safetensors")
+    clf = load_classifier(PRETRAINED / "rope" / "flo.safetensors")
     rng = np.random.default_rng(9)
     goals = [clf.adapt(rng.integers(0, 256, (5, 64, 64, 3), dtype=np.uint8)) for _ in range(2)]
     images = rng.integers(0, 256, (96, 64, 64, 3), dtype=np.uint8)
