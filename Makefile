@@ -45,7 +45,9 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks $(BENCH)
 
 # The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
+# rope: three nets of one recipe (seeds 0, 1, 2) in one ensemble, as for nav (docs/design-notes.md, "An ensemble")
 ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 1 --iterations 10000
+ROPE_ENSEMBLE := flo ensemble rope --runs runs/rope-ens3 --members runs/rope-ens-s0/rope/flo.safetensors runs/rope-ens-s1/rope/flo.safetensors runs/rope-ens-s2/rope/flo.safetensors
 # nav: 300 training tasks, close-up views of each room's distractors as its own negatives, conv layers first
 # pretrained to name the target's kind, 30 % of each query's negatives from kinds of the target's colour or shape
 # (docs/design-notes.md, "Shape, not only colour"). The autoencoder trains on the default data/nav.
@@ -63,8 +65,12 @@ NAV_ENSEMBLE := flo ensemble nav --runs runs/nav-ens3 --members runs/nav-pt-near
 # are all of its negatives, so the fraction changes nothing else)
 ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --feature-pretrain 2000 --feature-pretrain-target position --iterations 3000 --lr-drop-at 2200 --val-every 500 --checkpoint-every 500 --own-negatives-fraction 0 --threads 1
 models: $(STAMP)
-	$(BIN)/flo datagen rope && $(BIN)/$(ROPE_FLO) && $(BIN)/flo train-ae rope
-	$(BIN)/python scripts/ship_classifier.py rope --command "$(ROPE_FLO)" --ae-command "flo train-ae rope"
+	$(BIN)/flo datagen rope && $(BIN)/flo train-ae rope
+	for seed in 0 1 2; do $(BIN)/$(ROPE_FLO) --seed $$seed --runs runs/rope-ens-s$$seed || exit 1; done
+	$(BIN)/$(ROPE_ENSEMBLE) && cp runs/classifier/rope/ae.safetensors runs/rope-ens3/rope/
+	$(BIN)/python scripts/ship_classifier.py rope --runs runs/rope-ens3 --ae-command "flo train-ae rope" \
+		--command "for seed in 0 1 2: $(ROPE_FLO) --seed SEED --runs runs/rope-ens-sSEED; then $(ROPE_ENSEMBLE)"
+	cp runs/rope-ens3/rope/flo.safetensors runs/classifier/rope/  # what the service here uses
 	$(BIN)/$(NAV_DATA) && $(BIN)/$(NAV_NEAR) && $(BIN)/$(NAV_FLO) && $(BIN)/$(NAV_FLO_5) && $(BIN)/$(NAV_FLO_6)
 	$(BIN)/$(NAV_ENSEMBLE)
 	$(BIN)/flo datagen nav && $(BIN)/flo train-ae nav
