@@ -130,8 +130,18 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     from services.classifier.flo import FloEnsemble
 
     _data, out = _dirs(args)
-    ensemble = FloEnsemble.from_members(args.members)
-    datasets = {m.meta.get("dataset") for m in ensemble.members}
+    try:
+        ensemble = FloEnsemble.from_members(args.members)
+    except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
+        print(f"flo ensemble: {exc}", file=sys.stderr)
+        return 2
+    if ensemble.meta.get("domain") != args.domain:
+        print(
+            f"flo ensemble: the members are {ensemble.meta.get('domain')} nets, not {args.domain}",
+            file=sys.stderr,
+        )
+        return 2
+    datasets = {m.meta.get("dataset_version") for m in ensemble.members}
     if len(datasets) > 1:
         print(f"note: the members were meta-trained on different datasets: {sorted(map(str, datasets))}")
     path = ensemble.save(out / "flo.safetensors", sources=[str(m) for m in args.members])

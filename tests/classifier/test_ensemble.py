@@ -146,3 +146,21 @@ def test_the_service_adapts_scores_and_corrects_ensemble_goals(
             assert any(g["checkpoint"].endswith(f"ckpt/rope/{FLO_FILE}") for g in info["goals"])
     finally:
         mesh.close()
+
+
+def test_flo_ensemble_refuses_members_of_another_domain_or_an_ensemble(tmp_path: Path, capsys) -> None:
+    from flo.cli import main
+
+    nav = str(PRETRAINED / "nav" / FLO_FILE)  # itself an ensemble: not a member
+    assert main(["ensemble", "nav", "--runs", str(tmp_path), "--members", nav, nav]) == 2
+    assert "expected 'flo-classifier'" in capsys.readouterr().err
+    one = tmp_path / "one.safetensors"
+    shipped = load_classifier(ROPE)
+    net = shipped.members[0] if isinstance(shipped, FloEnsemble) else shipped
+    save_tensors(
+        one, net.params, {k: v for k, v in net.meta.items() if k not in ("format", "format_version")}
+    )
+    assert main(["ensemble", "nav", "--runs", str(tmp_path), "--members", str(one), str(one)]) == 2
+    assert "rope nets, not nav" in capsys.readouterr().err
+    assert main(["ensemble", "rope", "--runs", str(tmp_path), "--members", str(one), str(one)]) == 0
+    assert isinstance(load_classifier(tmp_path / "rope" / FLO_FILE), FloEnsemble)
