@@ -131,7 +131,7 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
 
     _data, out = _dirs(args)
     try:
-        ensemble = FloEnsemble.from_members(args.members)
+        ensemble = FloEnsemble.from_members(args.members, quorum=args.quorum)
     except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"flo ensemble: {exc}", file=sys.stderr)
         return 2
@@ -146,7 +146,9 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
         print(f"note: the members were meta-trained on different datasets: {sorted(map(str, datasets))}")
     path = ensemble.save(out / "flo.safetensors", sources=[str(m) for m in args.members])
     thresholds = ", ".join(f"{m.threshold:.3f}" for m in ensemble.members)
-    print(f"{path}: {len(ensemble.members)} members (their thresholds {thresholds}); fires where all do")
+    n = len(ensemble.members)
+    where = "all do" if ensemble.quorum == n else f"{ensemble.quorum} of them do"
+    print(f"{path}: {n} members (their thresholds {thresholds}); fires where {where}")
     return 0
 
 
@@ -246,11 +248,17 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
     en = sub.add_parser(
         "ensemble",
-        help="one FLO checkpoint from several meta-trained ones: its goals fire only where every member's does",
+        help="one FLO checkpoint from several meta-trained ones: its goals fire only where enough members' do",
     )
     common(en)
     en.add_argument(
         "--members", nargs="+", required=True, metavar="CHECKPOINT", help="FLO checkpoints (2 or more)"
+    )
+    en.add_argument(
+        "--quorum",
+        type=int,
+        metavar="K",
+        help="a goal fires where at least K members fire (default: all of them)",
     )
     en.set_defaults(func=cmd_ensemble)
 

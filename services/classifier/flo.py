@@ -240,32 +240,38 @@ def _logit(p: np.ndarray | float) -> np.ndarray:
 
 @dataclass
 class FloEnsemble:
-    """Several independently meta-trained FLO nets that must all agree: a goal fires only where every member
-    fires at its own validation threshold. An optimiser turns any one net's rare false positives into its
-    objective; nets trained from other seeds rarely share them, so the AND keeps most true successes and
-    few exploits.
+    """Several independently meta-trained FLO nets that vote: a goal fires only where at least ``quorum``
+    members (by default all of them) fire at their own validation thresholds. An optimiser turns any one
+    net's rare false positives into its objective; nets trained from other seeds rarely share them, so the
+    vote keeps most true successes and few exploits.
 
     Each member's probability is moved in logit space so that its own threshold lands on 0.5, and the
-    ensemble's P(goal) is the smallest of those: at the threshold 0.5 that is the AND of the members, and
-    above it the reward is the least convinced member's. The same interface as :class:`FloClassifier`, so
-    ``FloMetric``, the service and the scripts take either."""
+    ensemble's P(goal) is the ``quorum``-th largest of those: at the threshold 0.5 that fires exactly where
+    ``quorum`` members fire (all of them: the AND, and the reward is the least convinced member's). The same
+    interface as :class:`FloClassifier`, so ``FloMetric``, the service and the scripts take either."""
 
     members: list[FloClassifier]
     meta: dict[str, Any] = field(default_factory=dict)
     threshold: float = 0.5
+    quorum: int | None = None
 
     def __post_init__(self) -> None:
         if len(self.members) < 2:
             raise ValueError("an ensemble needs at least two members")
+        if self.quorum is None:
+            self.quorum = int(self.meta.get("quorum", len(self.members)))
+        if not 1 <= self.quorum <= len(self.members):
+            raise ValueError(f"quorum {self.quorum} is not between 1 and the {len(self.members)} members")
+        self.meta = {**self.meta, "quorum": self.quorum}
         self._offsets = [float(_logit(m.threshold)) for m in self.members]
 
     @classmethod
-    def from_members(cls, paths: list[str | Path]) -> FloEnsemble:
+    def from_members(cls, paths: list[str | Path], quorum: int | None = None) -> FloEnsemble:
         members = [FloClassifier.from_checkpoint(p) for p in paths]
         domains = {m.meta.get("domain") for m in members}
         if len(domains) > 1:
             raise ValueError(f"the members were trained on different domains: {sorted(map(str, domains))}")
-        return cls(members, meta=_ensemble_meta(members, [str(p) for p in paths]))
+        return cls(members, meta=_ensemble_meta(members, [str(p) for p in paths]), quorum=quorum)
 
     @classmethod
     def from_tensors(cls, path: str | Path, tensors: dict[str, Tensor], meta: dict[str, Any]) -> FloEnsemble:
@@ -285,7 +291,7 @@ class FloEnsemble:
             # copies: members may share tensors (one net at two thresholds), and a file holds each once
             tensors.update({f"m{i}/{k}": v.clone() for k, v in m.params.items()})
             tensors.update({f"m{i}/{INNER_LR_PREFIX}{k}": v.clone() for k, v in (m.lrs or {}).items()})
-        meta = _ensemble_meta(self.members, sources or self.meta.get("sources", []))
+        meta = {**_ensemble_meta(self.members, sources or self.meta.get("sources", [])), "quorum": self.quorum}
         return save_tensors(path, tensors, meta, kind=ENSEMBLE_FORMAT)
 
     @property
@@ -297,10 +303,16 @@ class FloEnsemble:
         """One adaptation per member (a list of their parameters)."""
         return [m.adapt(images, steps) for m in self.members]
 
+    def _shifted(self, member_probs: list[np.ndarray]) -> np.ndarray:
+        """Each member's logit with its own threshold moved to 0 (members x images)."""
+        return np.stack([_logit(p) - off for p, off in zip(member_probs, self._offsets, strict=True)])
+
     def combine(self, member_probs: list[np.ndarray]) -> np.ndarray:
         """The ensemble's P(goal) from each member's (see the class)."""
-        shifted = np.stack([_logit(p) - off for p, off in zip(member_probs, self._offsets, strict=True)])
-        return (1.0 / (1.0 + np.exp(-shifted.min(axis=0)))).astype(np.float32)
+        assert self.quorum is not None
+        shifted = self._shifted(member_probs)
+        voted = np.sort(shifted, axis=0)[len(self.members) - self.quorum]
+        return (1.0 / (1.0 + np.exp(-voted))).astype(np.float32)
 
     def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
         return self.combine([m.score(a, images) for m, a in zip(self.members, adapted, strict=True)])
@@ -318,21 +330,22 @@ class FloEnsemble:
         threshold: float,
         max_steps: int = REFINE_MAX_STEPS,
     ) -> tuple[Any, int, np.ndarray]:
-        """The least correction that puts each image on its side: a success (label 1) must fire on every
-        member, so every member is corrected with it; a non-success needs only one member to reject it, so
-        it goes to the member that already likes it least. Each member is corrected at its own threshold
-        (see :meth:`FloClassifier.refine`) with the goal's positives and its share of the labels; a member
-        given none stays as it was. Returns the steps of the slowest and the ensemble's P(goal) of
+        """The least correction that puts each image on its side: a success (label 1) must reach the quorum,
+        so every member is corrected with it; a non-success is rejected once ``members - quorum + 1``
+        members reject it, so it goes to those that already like it least. Each member is corrected at its
+        own threshold (see :meth:`FloClassifier.refine`) with the goal's positives and its share of the
+        labels; a member given none stays as it was. Returns the steps of the slowest and the ensemble's P(goal) of
         ``positives`` then ``images``."""
         labels = np.asarray(labels, dtype=np.int64)
         member_probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
-        least = np.argmin(
-            np.stack([_logit(q) - off for q, off in zip(member_probs, self._offsets, strict=True)]), axis=0
-        )
+        assert self.quorum is not None
+        # rank of each member among the members, by how little it likes each image (0: least)
+        rank = np.argsort(np.argsort(self._shifted(member_probs), axis=0), axis=0)
+        rejecters = len(self.members) - self.quorum + 1
         both = np.concatenate([positives, images])
         out, probs, steps = [], [], 0
         for i, (m, a) in enumerate(zip(self.members, adapted, strict=True)):
-            mine = (labels == 1) | (least == i)
+            mine = (labels == 1) | (rank[i] < rejecters)
             if not mine.any():
                 out.append(a)
                 probs.append(m.score(a, both))

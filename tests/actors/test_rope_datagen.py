@@ -16,8 +16,10 @@ from services.actors.datagen.rope import (
     FREEZE_DISPLACEMENT,
     GENERATOR,
     MIN_BEND,
+    NEAR_MAX_DISTANCE,
     NEGATIVE_MARGIN,
     find_task_shape,
+    turned,
 )
 from services.actors.datagen.runner import Unit, UnitResult
 from services.actors.envs.rope import RopeEnv
@@ -125,6 +127,46 @@ def test_own_negatives_are_the_start_and_the_shapes_on_the_way(
     assert np.ptp(negatives.mean(axis=1), axis=0).max() > 0.05
     positives = [rope_distance(p, goal) for p in pearls_of(task_result.states[task["positives"]])]
     assert np.median([rope_distance(p, goal) for p in negatives]) > 2 * np.median(positives)
+
+
+def test_twist_and_near_negatives_are_the_goal_turned_mirrored_or_bent_and_change_nothing_else(
+    units: list[Unit], task_result: UnitResult
+) -> None:
+    unit = next(u for u in units if u.split == "train" and u.kind == "task")
+    more = GENERATOR.run(
+        Unit(
+            unit.unit_id,
+            unit.split,
+            unit.kind,
+            unit.seed,
+            {**unit.params, "twist_negatives": 6, "near_negatives": 6},
+        )
+    )
+    before = len(task_result.images)
+    # the images a task had without them come first and are unchanged
+    np.testing.assert_array_equal(more.images[:before], task_result.images)
+    assert more.tasks[0]["negatives"] == list(range(more.tasks[0]["negatives"][0], before + 12))
+    goal = np.asarray(more.tasks[0]["goal"]["pearls"])
+    added = pearls_of(more.states[before:])
+    distances = np.array([rope_distance(p, goal) for p in added])
+    assert (distances >= NEGATIVE_MARGIN).all()
+    assert (distances[6:] <= NEAR_MAX_DISTANCE).all()
+    # a twist is the goal's shape up to a turn or a mirror image: turned back, it lies close to the goal
+    for pearls in added[:6]:
+        best = min(
+            rope_distance(turned(pearls, a, mirrored=m), goal)
+            for a in np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
+            for m in (False, True)
+        )
+        assert best < NEGATIVE_MARGIN
+
+
+def test_counts_added_later_keep_the_id_of_a_dataset_made_without_them() -> None:
+    counts = runner.resolve_counts(GENERATOR, TINY)
+    assert counts["twist_negatives"] == 0
+    old = runner.dataset_id("rope", GENERATOR.version, 0, TINY)
+    assert runner.plan_dataset_id(GENERATOR, 0, counts) == old
+    assert runner.plan_dataset_id(GENERATOR, 0, {**counts, "twist_negatives": 1}) != old
 
 
 def test_pool_negatives_are_not_the_task_shape(task_result: UnitResult, pool_result: UnitResult) -> None:

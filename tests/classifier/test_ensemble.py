@@ -1,4 +1,5 @@
-"""FLO ensembles (``flo ensemble``): a goal fires only where every member fires at its own threshold."""
+"""FLO ensembles (``flo ensemble``): a goal fires only where every member (or a quorum of them) fires at
+its own threshold."""
 
 from __future__ import annotations
 
@@ -67,6 +68,23 @@ def test_an_ensemble_fires_only_where_every_member_fires_at_its_own_threshold(
     # above the threshold the reward is the least convinced member's: ranked as the strict member ranks
     order = np.argsort(p[fired])
     assert (np.diff(combined[fired][order]) >= -1e-6).all()
+
+
+def test_a_quorum_fires_where_that_many_members_fire_and_is_kept_in_the_checkpoint(
+    rope_net: FloClassifier, rope_task: tuple[np.ndarray, np.ndarray], tmp_path: Path
+) -> None:
+    goal_images, images = rope_task
+    p = rope_net.score(rope_net.adapt(goal_images), images)
+    members = [dataclasses.replace(rope_net, threshold=float(np.quantile(p, q))) for q in (0.2, 0.5, 0.8)]
+    votes = sum((p >= m.threshold).astype(int) for m in members)
+    for quorum in (1, 2, 3):
+        ensemble = FloEnsemble(members, quorum=quorum)
+        fired = ensemble.reward(ensemble.score(ensemble.adapt(goal_images), images)) > 0
+        np.testing.assert_array_equal(fired, votes >= quorum)
+    loaded = load_classifier(FloEnsemble(members, quorum=2).save(tmp_path / "q2.safetensors"))
+    assert isinstance(loaded, FloEnsemble) and loaded.quorum == 2
+    with pytest.raises(ValueError, match="quorum 4"):
+        FloEnsemble(members, quorum=4)
 
 
 def test_an_ensemble_checkpoint_round_trips_and_a_single_net_loads_as_before(

@@ -16,6 +16,15 @@ within ``NEGATIVE_MARGIN`` of the goal are left out (positives lie up to about 0
 that close is redrawn. Without them the start, the same rope in the same orientation, was the one failure
 meta-training never showed: a classifier at test AUC 0.95 fired on the start of 77 % of the test tasks.
 
+Two more kinds of a task's own negatives, none by default (``--count twist_negatives=N near_negatives=N``),
+are the shapes an optimiser reaches that are not the goal (issue 10): ``twist_negatives`` are the goal
+shape turned by at least ``TWIST_MIN_ANGLE`` or mirrored, and ``near_negatives`` the goal shape bent
+``NEAR_BEND_SIGMA`` per bend (several times a positive's bend), each kept only when it lies at least
+``NEGATIVE_MARGIN`` from the goal (and a near miss at most ``NEAR_MAX_DISTANCE``), and drawn as a positive
+would be. The rope distance is not rotation-invariant, so a turned goal is a failure; CEM against a FLO
+reward ends on such shapes. They are drawn after every other image of the task, so a dataset without them
+holds the same tasks, images and states as before they existed.
+
 Beside its own, a task's negatives are the positives of the other tasks of its split and its split's pool
 (images after random primitives from random straight ropes), both added by the manifest's negatives rule
 (``common.dataset``).
@@ -45,6 +54,10 @@ TASK_MOVE = 0.4  # task drags move at most 0.4 * max_move = 10 cm per axis, so s
 MAX_TASK_PRIMITIVES = 30  # give up on a start rope after this many and draw another
 MIN_BEND = 0.03  # metres: rope_distance to a straight rope below which a shape is too plain to be a task
 BEND_SIGMA = 0.07  # radians of noise per bend for a positive's "small perturbation"
+TWIST_MIN_ANGLE = np.deg2rad(20.0)  # a turn of the goal shape smaller than this may lie within the margin
+NEAR_BEND_SIGMA = 0.2  # radians per bend: a near miss is bent about three times as much as a positive
+NEAR_MAX_DISTANCE = 3 * NEGATIVE_MARGIN  # metres: farther than this a bent goal is no longer a near miss
+MAX_DRAWS_PER_NEGATIVE = 50  # draws that may fall within the margin before a kind of negative gives up
 POOL_EPISODE = 10  # pool images per start rope (its first image is the straight rope itself)
 POOL_UNIT = 50  # pool images per unit
 SPLITS = ("train", "val", "test")
@@ -128,6 +141,57 @@ def path_renderings(
     return out
 
 
+def turned(shape: np.ndarray, angle: float, mirrored: bool = False) -> np.ndarray:
+    """``shape`` [n, 2] about its centre of mass: mirrored in its x axis first if asked, then turned."""
+    xy = np.asarray(shape, dtype=np.float64)[:, :2]
+    centre = xy.mean(axis=0)
+    xy = xy - centre
+    if mirrored:
+        xy = xy * np.array([1.0, -1.0])
+    c, s = np.cos(angle), np.sin(angle)
+    return xy @ np.array([[c, s], [-s, c]]) + centre
+
+
+def _kept_renderings(
+    env: RopeEnv, goal: np.ndarray, count: int, rng: np.random.Generator, draw: Any, max_distance: float
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Up to ``count`` renderings of shapes ``draw(rng)`` makes, each bent slightly and placed anywhere in
+    any colour as a positive is, kept where it lies between ``NEGATIVE_MARGIN`` and ``max_distance`` from
+    ``goal``. Fewer when the draws keep falling outside (a goal that is its own mirror image)."""
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    for _ in range(MAX_DRAWS_PER_NEGATIVE * count):
+        if len(out) == count:
+            break
+        pearls = random_translation(perturb_shape(draw(rng), rng, BEND_SIGMA), rng)
+        if NEGATIVE_MARGIN <= rope_distance(pearls, goal) <= max_distance:
+            out.append(render_pearls(env, pearls, rng))
+    return out
+
+
+def twist_renderings(
+    env: RopeEnv, goal: np.ndarray, count: int, rng: np.random.Generator
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The goal shape turned or mirrored (alternately), as negatives (see the module)."""
+    drawn = [0]
+
+    def draw(rng: np.random.Generator) -> np.ndarray:
+        drawn[0] += 1
+        if drawn[0] % 2:
+            return turned(goal, rng.uniform(TWIST_MIN_ANGLE, 2 * np.pi - TWIST_MIN_ANGLE))
+        return turned(goal, rng.uniform(0.0, 2 * np.pi), mirrored=True)
+
+    return _kept_renderings(env, goal, count, rng, draw, np.inf)
+
+
+def near_renderings(
+    env: RopeEnv, goal: np.ndarray, count: int, rng: np.random.Generator
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The goal shape bent more than a positive, as negatives (see the module)."""
+    return _kept_renderings(
+        env, goal, count, rng, lambda rng: perturb_shape(goal, rng, NEAR_BEND_SIGMA), NEAR_MAX_DISTANCE
+    )
+
+
 class RopeGenerator(DomainGenerator):
     domain = "rope"
     version = "2"  # 2: each task's own negatives are its start and path shapes; meta["start_image"]
@@ -142,7 +206,10 @@ class RopeGenerator(DomainGenerator):
         "val_pool_negatives": 100,
         "test_tasks": 30,
         "test_pool_negatives": 100,
+        "twist_negatives": 0,
+        "near_negatives": 0,
     }
+    unversioned = frozenset({"twist_negatives", "near_negatives"})  # added later; left out of the id when 0
     state_dim = STATE_DIM  # pearl (x, y), pearl 0 first, metres
 
     def plan(self, counts: dict[str, int], seed: int) -> list[Unit]:
@@ -156,7 +223,12 @@ class RopeGenerator(DomainGenerator):
                         split,
                         "task",
                         unit_seed(seed, split, "task", i),
-                        {"positives": counts["positives"], "path_negatives": counts["path_negatives"]},
+                        {
+                            "positives": counts["positives"],
+                            "path_negatives": counts["path_negatives"],
+                            "twist_negatives": counts.get("twist_negatives", 0),
+                            "near_negatives": counts.get("near_negatives", 0),
+                        },
                     )
                 )
             remaining, j = counts[pool_keys[split]], 0
@@ -190,11 +262,13 @@ class RopeGenerator(DomainGenerator):
         start_image = render_pearls(env, np.asarray(init["pearls"]), rng, init["colour"])
         n_neg = int(unit.params.get("path_negatives", 0))
         renderings = path_renderings(env, path, goal, max(n_neg - 1, 0), rng)
+        renderings += twist_renderings(env, goal, int(unit.params.get("twist_negatives", 0)), rng)
+        renderings += near_renderings(env, goal, int(unit.params.get("near_negatives", 0)), rng)
         images, states = zip(*positives, start_image, *renderings, strict=True)
         task: dict[str, Any] = {
             "name": f"rope shape {unit.unit_id}",
             "positives": list(range(n_pos)),
-            "negatives": list(range(n_pos, n_pos + min(n_neg, 1) + len(renderings))),
+            "negatives": list(range(n_pos, len(images))),
             "goal": {"pearls": goal.round(6).tolist()},
             "init": init,
             "meta": {

@@ -64,6 +64,9 @@ class DomainGenerator:
     domain: str = ""
     version: str = "1"
     defaults: dict[str, int] = {}
+    unversioned: frozenset[str] = frozenset()
+    """Counts added after datasets were made without them: left out of the dataset id when 0, so a dataset
+    made before they existed keeps its id."""
     state_dim: int = 0
 
     def plan(self, counts: dict[str, int], seed: int) -> list[Unit]:
@@ -100,6 +103,12 @@ def dataset_id(domain: str, version: str, seed: int, counts: dict[str, int]) -> 
     return f"{domain}-g{version}-s{seed}-{digest}"
 
 
+def plan_dataset_id(generator: DomainGenerator, seed: int, counts: dict[str, int]) -> str:
+    """The id of ``generator``'s dataset with these (resolved) counts; see ``DomainGenerator.unversioned``."""
+    kept = {k: v for k, v in counts.items() if v or k not in generator.unversioned}
+    return dataset_id(generator.domain, generator.version, seed, kept)
+
+
 def generate(
     domain: str,
     out_dir: str | Path,
@@ -120,7 +129,7 @@ def generate(
         "generator_version": generator.version,
         "seed": seed,
         "counts": counts,
-        "dataset_id": dataset_id(domain, generator.version, seed, counts),
+        "dataset_id": plan_dataset_id(generator, seed, counts),
     }
     if (out / fmt.MANIFEST).exists():
         existing = fmt.Dataset.open(out)
