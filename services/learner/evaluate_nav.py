@@ -21,7 +21,8 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -134,6 +135,15 @@ class _Queried:
     next_at: int
     asked: int = 0
     false: int = 0  # of them, labelled not a success
+    # the job's (rewarded, rewarded_false) counters at each query: what the reward fired on between two
+    # queries is one round of mining, and its exploitation should fall round over round
+    counters: list[tuple[int, int]] = field(default_factory=list)
+
+
+def _rounds(counters: list[tuple[int, int]], final: tuple[int, int]) -> list[list[int]]:
+    """[rewarded, of them wrong] per round: before the first query, between queries, after the last."""
+    marks = [(0, 0), *counters, final]
+    return [[b[0] - a[0], b[1] - a[1]] for a, b in pairwise(marks)]
 
 
 def _query(session: zenoh.Session, keys: Keys, job_id: str, queried: _Queried, n: int) -> None:
@@ -250,6 +260,8 @@ def run_nav_eval(
                 query = queried.get(job_id)
                 at = int(status["progress"]["env_steps"])
                 if query is not None and query.next_at <= min(at, steps - spec.query_every):
+                    progress = status["progress"]
+                    query.counters.append((int(progress["rewarded"]), int(progress["rewarded_false"])))
                     try:
                         _query(session, keys, job_id, query, spec.queries)
                     except ServiceError as exc:  # this trial goes on without that query; said, not hidden
@@ -267,6 +279,9 @@ def run_nav_eval(
                 record |= {k: progress[k] for k in ("rewarded", "rewarded_false") if k in progress}
             if (query := queried.pop(job_id, None)) is not None:
                 record |= {"queries": query.asked, "queried_false": query.false}
+                if "rewarded" in progress:
+                    final = (int(progress["rewarded"]), int(progress["rewarded_false"]))
+                    record["rounds"] = _rounds(query.counters, final)
                 record |= {k: progress[k] for k in ("goal_version", "relabels", "withdrawn")}
             if status["state"] == "done":
                 result = status["result"]
@@ -341,12 +356,25 @@ def summarise(
                 if (asked := [r for r in done if "queries" in r])
                 else None
             ),
+            "exploited_by_round": _exploited_by_round([r["rounds"] for r in done if "rounds" in r]),
             "steps_per_s": float(np.median([r["steps_per_s"] for r in done])) if done else None,
             "dropped_stale": sum(r["dropped_stale"] for r in done),
             "gaps": sum(r["gaps"] for r in done),
             "paper": PAPER.get(method),
         }
     return {"tasks": len(tasks), "methods": rows}
+
+
+def _exploited_by_round(trials: list[list[list[int]]]) -> list[float | None] | None:
+    """Pooled over trials: of what the reward fired on in round i, the share that was wrong."""
+    if not trials:
+        return None
+    shares: list[float | None] = []
+    for i in range(max(len(t) for t in trials)):
+        rewarded = sum(t[i][0] for t in trials if i < len(t))
+        wrong = sum(t[i][1] for t in trials if i < len(t))
+        shares.append(wrong / rewarded if rewarded else None)
+    return shares
 
 
 def format_table(table: dict[str, Any]) -> str:
@@ -377,6 +405,10 @@ def format_table(table: dict[str, Any]) -> str:
             f"{r['dropped_stale']} | {r['gaps']} | "
             f"{pct(r['paper'])} |"
         )
+    for method, r in table["methods"].items():
+        if r.get("exploited_by_round"):
+            rounds = ", ".join(pct(v) for v in r["exploited_by_round"])
+            lines += ["", f"{method}, exploited by round (before the first query, then after each): {rounds}"]
     return "\n".join(lines) + "\n"
 
 
