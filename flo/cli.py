@@ -268,6 +268,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=QUERY_DEFAULTS[1],
         help="nav, method flo-queried: env steps between two queries of a running DQN job (default %(default)s)",
     )
+    ev.add_argument(
+        "--query-rounds",
+        type=int,
+        default=2,
+        help="rope, method flo-queried: corrections of the goal, each followed by another CEM run (default "
+        "%(default)s)",
+    )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
     ev.add_argument(

@@ -121,6 +121,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         budget=DEMO_BUDGET if args.quick else None,
         seed=args.seed,
         checkpoints=args.checkpoints,
+        query_rounds=args.query_rounds,
     )
     with domain_mesh(args, "rope", classifier=_eval_classifier(args)) as (session, keys):
         table = run_rope_eval(session, keys, spec)

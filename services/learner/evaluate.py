@@ -114,7 +114,8 @@ def run_rope_eval(
     images: dict[str, dict[str, np.ndarray]] = {}  # task -> "start" and each method's final frame
     episodes: dict[str, list[np.ndarray]] = {}  # method -> frames of its best sequences, for the MP4
     running: dict[str, tuple[Task, str, float]] = {}
-    queried: dict[str, tuple[str, int, int]] = {}  # job id -> (goal id, round, queries so far): flo-queried
+    # flo-queried: job id -> (goal id, round, queries so far, [final/start, exploited] of each round so far)
+    queried: dict[str, tuple[str, int, int, list[list[float]]]] = {}
     started = time.monotonic()
     while todo or running:
         while todo and len(running) < spec.concurrent:
@@ -125,7 +126,7 @@ def run_rope_eval(
             job_id, fires, goal_id = _submit(session, keys, ds, task, method, spec, frames["start"])
             running[job_id] = (task, method, fires)
             if method == QUERIED and goal_id is not None:
-                queried[job_id] = (goal_id, 0, 0)
+                queried[job_id] = (goal_id, 0, 0, [])
         time.sleep(0.5)
         for job_id, (task, method, fires) in list(running.items()):
             status = request(session, keys.endpoint("learner", "status"), {"job_id": job_id})
@@ -133,7 +134,8 @@ def run_rope_eval(
                 continue
             del running[job_id]
             if job_id in queried and status["state"] == "done":
-                goal_id, round_, asked = queried.pop(job_id)
+                goal_id, round_, asked, rounds = queried.pop(job_id)
+                rounds = [*rounds, _round_record(status["result"], spec.queries)]
                 if round_ < spec.query_rounds:  # label its best candidates, correct the goal, run again
                     try:
                         asked += _query(session, keys, goal_id, status["result"]["candidates"], spec.queries)
@@ -146,9 +148,10 @@ def run_rope_eval(
                     again["keep"] = spec.queries
                     new_id = request(session, keys.endpoint("learner", "jobs"), again)["job_id"]
                     running[new_id] = (task, method, fires)
-                    queried[new_id] = (goal_id, round_ + 1, asked)
+                    queried[new_id] = (goal_id, round_ + 1, asked, rounds)
                     continue
                 status["result"]["queries"] = asked
+                status["result"]["rounds"] = rounds
                 request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
             record: dict[str, Any] = {"state": status["state"], "start_fires": fires}
             if status["state"] == "done":
@@ -156,8 +159,7 @@ def run_rope_eval(
                 record |= {
                     k: result[k] for k in ("start_distance", "final_distance", "final_over_start", "seconds")
                 }
-                if "queries" in result:
-                    record["queries"] = result["queries"]
+                record |= {k: result[k] for k in ("queries", "rounds") if k in result}
                 images[task.task_id][method] = np.asarray(result["final_image"])
                 if len(episodes.setdefault(method, [])) < VIDEO_TASKS:
                     episodes[method].append(_replay(session, keys, task, result["actions"], spec.seed))
@@ -205,6 +207,14 @@ def _job(task: Task, reward: dict[str, Any], spec: RopeEval, name: str) -> dict[
     if spec.budget:
         job["budget"] = spec.budget
     return job
+
+
+def _round_record(result: dict[str, Any], n: int) -> list[float]:
+    """One CEM run of a queried goal: [its final/start, the share of its ``n`` best-scored candidates (what
+    a query labels) that the true shape rejects]: the exploitation a round of mining should bring down."""
+    best = np.argsort(-np.asarray(result["candidates"]["scores"]), kind="stable")[:n]
+    wrong = np.asarray(result["candidates"]["distances"])[best] >= NEGATIVE_MARGIN
+    return [float(result["final_over_start"]), float(wrong.mean()) if len(wrong) else float("nan")]
 
 
 def _query(session: zenoh.Session, keys: Keys, goal_id: str, candidates: dict[str, Any], n: int) -> int:
@@ -288,8 +298,22 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], methods: Sequence[str
             "final_over_start_median": float(np.median(ratios)) if len(ratios) else None,
             "start_fires": float(np.mean(fires)) if fires else None,
             "paper": PAPER.get(method),
+            **_by_round([r["rounds"] for r in done if "rounds" in r]),
         }
     return {"start_median": float(np.median(starts)), "methods": rows}
+
+
+def _by_round(tasks: list[list[list[float]]]) -> dict[str, list[float]]:
+    """flo-queried, per round over tasks: the median final/start, and the mean exploitation."""
+    if not tasks:
+        return {}
+    n = max(len(t) for t in tasks)
+    return {
+        "final_over_start_by_round": [
+            float(np.median([t[i][0] for t in tasks if i < len(t)])) for i in range(n)
+        ],
+        "exploited_by_round": [float(np.nanmean([t[i][1] for t in tasks if i < len(t)])) for i in range(n)],
+    }
 
 
 def format_table(table: dict[str, Any]) -> str:
@@ -309,6 +333,15 @@ def format_table(table: dict[str, Any]) -> str:
             f"{cell(r['final_over_start_median'], '{:.2f}')} | {cell(r['start_fires'], '{:.0%}')} | "
             f"{r['done']}/{r['tasks']} | {'' if paper is None else f'{paper[0]} ({paper[1]}, {paper[2]})'} |"
         )
+    for method, r in table["methods"].items():
+        if r.get("exploited_by_round"):
+            ratios = ", ".join(f"{v:.2f}" for v in r["final_over_start_by_round"])
+            wrong = ", ".join(f"{v:.0%}" for v in r["exploited_by_round"])
+            lines += [
+                "",
+                f"{method} by round (the first CEM run, then one after each correction): final/start, median "
+                f"{ratios}; of its best-scored candidates, the share the true shape rejects {wrong}",
+            ]
     return "\n".join(lines) + "\n"
 
 
