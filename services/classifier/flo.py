@@ -291,7 +291,10 @@ class FloEnsemble:
             # copies: members may share tensors (one net at two thresholds), and a file holds each once
             tensors.update({f"m{i}/{k}": v.clone() for k, v in m.params.items()})
             tensors.update({f"m{i}/{INNER_LR_PREFIX}{k}": v.clone() for k, v in (m.lrs or {}).items()})
-        meta = {**_ensemble_meta(self.members, sources or self.meta.get("sources", [])), "quorum": self.quorum}
+        meta = {
+            **_ensemble_meta(self.members, sources or self.meta.get("sources", [])),
+            "quorum": self.quorum,
+        }
         return save_tensors(path, tensors, meta, kind=ENSEMBLE_FORMAT)
 
     @property

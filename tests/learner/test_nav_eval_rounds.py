@@ -32,4 +32,7 @@ def test_exploitation_by_round_is_pooled_over_trials_and_shown_in_the_table() ->
         "exploited_by_round": shares,
     }
     table = format_table({"tasks": 1, "methods": {"flo-queried": row}})
-    assert "flo-queried, exploited by round (before the first query, then after each): 25.0%, 6.7%, 10.0%" in table
+    assert (
+        "flo-queried, exploited by round (before the first query, then after each): 25.0%, 6.7%, 10.0%"
+        in table
+    )
