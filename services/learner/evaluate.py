@@ -209,18 +209,22 @@ def _job(task: Task, reward: dict[str, Any], spec: RopeEval, name: str) -> dict[
     return job
 
 
+def _best_labelled(candidates: dict[str, Any], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` best-scored candidates (indices) and the true shape's label of each (1: the goal)."""
+    best = np.argsort(-np.asarray(candidates["scores"]), kind="stable")[:n]
+    return best, (np.asarray(candidates["distances"])[best] < NEGATIVE_MARGIN).astype(np.int64)
+
+
 def _round_record(result: dict[str, Any], n: int) -> list[float]:
     """One CEM run of a queried goal: [its final/start, the share of its ``n`` best-scored candidates (what
     a query labels) that the true shape rejects]: the exploitation a round of mining should bring down."""
-    best = np.argsort(-np.asarray(result["candidates"]["scores"]), kind="stable")[:n]
-    wrong = np.asarray(result["candidates"]["distances"])[best] >= NEGATIVE_MARGIN
-    return [float(result["final_over_start"]), float(wrong.mean()) if len(wrong) else float("nan")]
+    _best, labels = _best_labelled(result["candidates"], n)
+    return [float(result["final_over_start"]), float((labels == 0).mean()) if len(labels) else float("nan")]
 
 
 def _query(session: zenoh.Session, keys: Keys, goal_id: str, candidates: dict[str, Any], n: int) -> int:
     """Label the ``n`` best-scored candidates by their true distance and send them as feedback."""
-    best = np.argsort(-np.asarray(candidates["scores"]), kind="stable")[:n]
-    labels = (np.asarray(candidates["distances"])[best] < NEGATIVE_MARGIN).astype(np.int64)
+    best, labels = _best_labelled(candidates, n)
     images = np.ascontiguousarray(np.asarray(candidates["images"])[best])
     request(
         session,

@@ -155,14 +155,15 @@ def turned(shape: np.ndarray, angle: float, mirrored: bool = False) -> np.ndarra
 def _kept_renderings(
     env: RopeEnv, goal: np.ndarray, count: int, rng: np.random.Generator, draw: Any, max_distance: float
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Up to ``count`` renderings of shapes ``draw(rng)`` makes, each bent slightly and placed anywhere in
-    any colour as a positive is, kept where it lies between ``NEGATIVE_MARGIN`` and ``max_distance`` from
-    ``goal``. Fewer when the draws keep falling outside (a goal that is its own mirror image)."""
+    """Up to ``count`` renderings of shapes ``draw(i, rng)`` makes (``i``: the draw's number), each bent
+    slightly and placed anywhere in any colour as a positive is, kept where it lies between
+    ``NEGATIVE_MARGIN`` and ``max_distance`` from ``goal``. Fewer when the draws keep falling outside (a goal
+    that is its own mirror image)."""
     out: list[tuple[np.ndarray, np.ndarray]] = []
-    for _ in range(MAX_DRAWS_PER_NEGATIVE * count):
+    for i in range(MAX_DRAWS_PER_NEGATIVE * count):
         if len(out) == count:
             break
-        pearls = random_translation(perturb_shape(draw(rng), rng, BEND_SIGMA), rng)
+        pearls = random_translation(perturb_shape(draw(i, rng), rng, BEND_SIGMA), rng)
         if NEGATIVE_MARGIN <= rope_distance(pearls, goal) <= max_distance:
             out.append(render_pearls(env, pearls, rng))
     return out
@@ -172,11 +173,9 @@ def twist_renderings(
     env: RopeEnv, goal: np.ndarray, count: int, rng: np.random.Generator
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The goal shape turned or mirrored (alternately), as negatives (see the module)."""
-    drawn = [0]
 
-    def draw(rng: np.random.Generator) -> np.ndarray:
-        drawn[0] += 1
-        if drawn[0] % 2:
+    def draw(i: int, rng: np.random.Generator) -> np.ndarray:
+        if i % 2 == 0:
             return turned(goal, rng.uniform(TWIST_MIN_ANGLE, 2 * np.pi - TWIST_MIN_ANGLE))
         return turned(goal, rng.uniform(0.0, 2 * np.pi), mirrored=True)
 
@@ -188,7 +187,7 @@ def near_renderings(
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The goal shape bent more than a positive, as negatives (see the module)."""
     return _kept_renderings(
-        env, goal, count, rng, lambda rng: perturb_shape(goal, rng, NEAR_BEND_SIGMA), NEAR_MAX_DISTANCE
+        env, goal, count, rng, lambda _i, rng: perturb_shape(goal, rng, NEAR_BEND_SIGMA), NEAR_MAX_DISTANCE
     )
 
 
