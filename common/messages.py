@@ -335,6 +335,8 @@ BUDGET_KEYS = {
         "max_policy_lag",
         "checkpoint_every",
         "keep_false_positives",
+        "snapshots",
+        "snapshot_every",
     ),
 }
 """What a job's ``budget`` may set, per algorithm (the learner's ``CemSettings`` and ``DqnSettings``, the

@@ -35,6 +35,7 @@ most of a gradient step's cost on a network this small (3.1 -> 2.3 ms a step on 
 
 
 MAX_KEPT_FALSE_POSITIVES = 256  # 3 MB of frames in a result
+MAX_SNAPSHOTS = 32  # greedy episodes played at a job's end
 
 
 @dataclass(frozen=True)
@@ -68,6 +69,12 @@ class DqnSettings:
     dropped (and counted), so the replay buffer holds no experience from a policy ~2,000 steps stale."""
     checkpoint_every: int = 10_000
     """Env steps between checkpoints (weights, optimiser, replay buffer, counters)."""
+    snapshots: int = 8
+    """Weight snapshots whose greedy episodes the job plays at its end, the final weights the last of them;
+    it keeps the one its own reward scores best (1: the final weights only). A greedy policy can end in a
+    loop (turn left, turn right, ...) short of a target its exploring actors reach most episodes."""
+    snapshot_every: int = 2_500
+    """Env steps between two snapshots (8 x 2,500: the last 17,500 of the default 50K steps)."""
     keep_false_positives: int = 0
     """Frames the reward fired on while the true success did not, kept as a uniform sample and returned in the
     result (hard negatives for the classifier when the job runs on a training task; see scripts/nav_mine_dqn.py)."""
@@ -83,11 +90,14 @@ class DqnSettings:
             self.checkpoint_every,
             self.n_steps,
             self.keep_false_positives,
+            self.snapshots,
+            self.snapshot_every,
         )
         if not all(isinstance(v, int) for v in ints):
             raise ValueError(
                 "steps, learning_starts, train_freq, target_update_interval, publish_every, "
-                "max_policy_lag, checkpoint_every, n_steps and keep_false_positives are whole numbers"
+                "max_policy_lag, checkpoint_every, n_steps, keep_false_positives, snapshots and "
+                "snapshot_every are whole numbers"
             )
         if not 0 <= self.keep_false_positives <= MAX_KEPT_FALSE_POSITIVES:
             raise ValueError(f"keep_false_positives is 0 to {MAX_KEPT_FALSE_POSITIVES} frames")
@@ -95,6 +105,8 @@ class DqnSettings:
             raise ValueError("DQN needs 1 to 1,000,000 steps, learning_starts >= 0 and train_freq >= 1")
         if min(self.target_update_interval, self.publish_every, self.checkpoint_every) < 1:
             raise ValueError("target_update_interval, publish_every and checkpoint_every must be >= 1")
+        if not (1 <= self.snapshots <= MAX_SNAPSHOTS and self.snapshot_every >= 1):
+            raise ValueError(f"snapshots must be in [1, {MAX_SNAPSHOTS}] and snapshot_every >= 1")
         if not 1 <= self.n_steps <= 30:
             raise ValueError("n_steps must be in [1, 30]")
         if self.max_policy_lag < 0:

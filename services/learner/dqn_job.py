@@ -20,9 +20,12 @@ the buffer follows is asked again. ``flo/learner/candidates`` hands out a sample
 fired on, for a person to label and send back as feedback.
 
 Every ``publish_every`` env steps it publishes a new weight version (with the exploration rate), every
-``checkpoint_every`` steps it checkpoints; at the budget it stops listening, and an actor plays the greedy
-policy once from the task's start: the job succeeds when that episode visits a state with the target in
-the lower third of the view (the paper's criterion).
+``checkpoint_every`` steps it checkpoints, and over its last steps it keeps ``snapshots`` copies of the
+weights, ``snapshot_every`` apart. At the budget it stops listening, and an actor plays each snapshot's
+greedy policy once from the task's start; the job's reward scores every episode's frames, and the snapshot
+whose episode earned the most (the latest of a tie) is the job's policy. Only the job's own reward chooses:
+the true success is recorded beside each episode, never used. The job succeeds when the chosen episode visits
+a state with the target in the lower third of the view (the paper's criterion).
 """
 
 from __future__ import annotations
@@ -189,6 +192,8 @@ class DqnJob(AdaptsGoal):
         self._checkpointed_at = 0
         self._train_clock: tuple[float, int] | None = None  # (monotonic, steps) when it first had actors
         self._eval_tries = 0  # the greedy episode runs on another actor each try
+        self._snapshots: list[tuple[int, list[np.ndarray]]] = []  # (env steps, weights), oldest first
+        self._played: list[dict[str, Any]] = []  # the snapshots' greedy episodes, in the same order
         self.transient = Transient()
         self._scoring_steps = 0  # transitions out for their rewards (so the budget is not overshot)
         self._last_data = time.monotonic()
@@ -455,6 +460,7 @@ class DqnJob(AdaptsGoal):
                 self.counters["episodes"] += 1
         self.learner.train()
         steps = self.learner.steps
+        self._snapshot_if_due()
         if steps - self._published_at >= self.settings.publish_every:
             self._published_at = steps
             self._publish()
@@ -557,25 +563,39 @@ class DqnJob(AdaptsGoal):
         self.learner.log(values)
 
     # ---- the end ----------------------------------------------------------------------------------
+    def _snapshot_if_due(self) -> None:
+        """Keep the weights at each ``snapshot_every`` boundary within the last ``snapshots - 1`` of them
+        (the final weights are the last snapshot, taken when training ends). A job resumed from a checkpoint
+        has only the snapshots taken since."""
+        every, steps = self.settings.snapshot_every, self.learner.steps
+        first = self.settings.steps - (self.settings.snapshots - 1) * every
+        due = steps // every * every
+        taken = self._snapshots[-1][0] if self._snapshots else -1
+        if max(first, self.settings.learning_starts + 1) <= due < self.settings.steps and due > taken:
+            self._snapshots.append((steps, self.learner.weights()))
+
     def _end_training(self) -> None:
         self.phase = "evaluating"
         self._stop_listening()
         self.service.publish_progress(self)
+        self._snapshots.append((self.learner.steps, self.learner.weights()))
         self._evaluate()
 
     def _evaluate(self) -> None:
-        """One greedy episode from the task's start on an alive navigation actor."""
+        """The greedy episode of the next snapshot not yet played, from the task's start on an alive
+        navigation actor."""
         if self.state != "running":
             return
         actors = self.service.actors_for(self.request.domain)
         if not actors:
             self.service.retry_later(self._evaluate)
             return
+        _, weights = self._snapshots[len(self._played)]
         policy = PolicyUpdate(
             version=self.counters["version"],
             domain=self.request.domain,
             kind="mlp",
-            weights=self.learner.weights(),
+            weights=weights,
             source=self.source,
         )
         request = EvaluateRequest(
@@ -604,20 +624,75 @@ class DqnJob(AdaptsGoal):
             else:
                 self._fail(f"the greedy evaluation failed: {exc}")
             return
+        assert reply.images is not None
         success = np.nan_to_num(reply.metrics.get("success", np.zeros((1, 1)))[0]) > 0.5
         distance = reply.metrics.get("target_distance")
+        episode = {
+            "frames": reply.images[0],
+            "success": success,
+            "distance": None if distance is None else distance[0],
+            "actions": np.asarray(reply.actions)[0] if reply.actions is not None else None,
+        }
+        if self.method == "oracle":
+            self._judged(episode, float(success.sum()))
+        else:
+            self._score_episode(episode)
+
+    def _score_episode(self, episode: dict[str, Any]) -> None:
+        if self.state != "running":
+            return
+        request = ScoreRequest(goal_id=self.goal_id, images=episode["frames"])
+        self.service.query(self.service.score_key(), request).add_done_callback(
+            lambda done: self._episode_scored(episode, done)
+        )
+
+    def _episode_scored(self, episode: dict[str, Any], done: Future[dict[str, Any]]) -> None:
+        if self.state != "running":
+            return
+        try:
+            rewards = np.asarray(done.result()["rewards"], np.float32)
+        except (ServiceError, KeyError) as exc:
+            if self.transient.should_retry(exc):
+                self.service.retry_later(lambda: self._score_episode(episode), RETRY_DELAY_S)
+            else:
+                self._fail(f"the classifier could not score the greedy episode: {exc}")
+            return
+        self.transient.succeeded()
+        self._judged(episode, float(rewards.sum()))
+
+    def _judged(self, episode: dict[str, Any], learned_return: float) -> None:
+        self._played.append(episode | {"learned_return": learned_return})
+        if len(self._played) < len(self._snapshots):
+            self._evaluate()
+            return
+        # max() keeps the first of equals: search from the latest snapshot back
+        chosen = max(reversed(range(len(self._played))), key=lambda i: self._played[i]["learned_return"])
+        self._finish(chosen)
+
+    def _finish(self, chosen: int) -> None:
+        played = self._played[chosen]
+        success, distance, frames = played["success"], played["distance"], played["frames"]
         hit = int(np.argmax(success)) if success.any() else None
-        assert reply.images is not None
-        frames = reply.images[0]
         elapsed = time.monotonic() - self.started
         self.result = {
             "success": bool(success.any()),
             "first_success_step": hit,
-            "final_target_distance": None if distance is None else float(distance[0, -1]),
-            "min_target_distance": None if distance is None else float(np.nanmin(distance[0])),
-            "actions": np.asarray(reply.actions)[0] if reply.actions is not None else None,
+            "final_target_distance": None if distance is None else float(distance[-1]),
+            "min_target_distance": None if distance is None else float(np.nanmin(distance)),
+            "actions": played["actions"],
             "final_image": frames[hit if hit is not None else -1],
             "frames": frames,
+            "policy_env_steps": self._snapshots[chosen][0],
+            # every snapshot's greedy episode: what chose (its learned return) beside what it got (success)
+            "snapshots": [
+                {
+                    "env_steps": step,
+                    "learned_return": episode["learned_return"],
+                    "success": bool(episode["success"].any()),
+                }
+                for (step, _), episode in zip(self._snapshots, self._played, strict=True)
+            ],
+            "final_weights_success": bool(self._played[-1]["success"].any()),
             "env_steps": self.learner.steps,
             "updates": self.learner.updates,
             "training_success_rate": self.progress()["success_rate"],
@@ -630,6 +705,7 @@ class DqnJob(AdaptsGoal):
                 np.zeros((0, *frames.shape[1:]), np.uint8), np.zeros((0, OBS_DIM), np.float32)
             )
             self.result |= {"false_positives": images, "false_positive_obs": poses.astype(np.float32)}
+        self._snapshots, self._played = [], []
         self.state = self.phase = "done"
         self.service.job_ended(self)
 

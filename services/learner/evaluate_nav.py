@@ -290,6 +290,11 @@ def run_nav_eval(
                     for k in ("success", "first_success_step", "min_target_distance", "training_success_rate")
                 }
                 record |= {"seconds": result["seconds"], "env_steps": result["env_steps"]}
+                record |= {
+                    k: result[k]
+                    for k in ("final_weights_success", "policy_env_steps", "snapshots")
+                    if k in result
+                }
                 reward = rewards[goal_key][0]
                 if "goal_id" in reward:  # where the learned reward fired on the greedy episode
                     record["greedy_fires"] = _fires(session, keys, reward["goal_id"], result["frames"])
@@ -335,6 +340,11 @@ def summarise(
             "done": len(done),
             "failed": sum(1 for r in recs if r and r["state"] != "done"),
             "success_rate": float(np.mean([r["success"] for r in done])) if done else None,
+            "final_weights_success_rate": (
+                float(np.mean([r["final_weights_success"] for r in judged]))
+                if (judged := [r for r in done if "final_weights_success" in r])
+                else None
+            ),
             "tasks_solved": sum(
                 any((r := runs.get(f"{t.task_id}/{method}/{k}")) and r.get("success") for k in range(trials))
                 for t in tasks
@@ -384,6 +394,9 @@ def format_table(table: dict[str, Any]) -> str:
     lines = [
         f"{table['tasks']} test tasks; success: the greedy policy visits the target in the lower third of the view",
         "",
+        "final weights: the same for the greedy policy of the job's last weights (success: of the snapshots' "
+        "greedy policies, the one the job's own reward scores best)",
+        "",
         "fooled: the greedy episode failed, yet its own reward fired on it (it went where the goal fires and the "
         "target is not)",
         "",
@@ -392,14 +405,15 @@ def format_table(table: dict[str, Any]) -> str:
         "",
         "labels: candidate successes labelled per trial (flo-queried: the simulator answers for a person)",
         "",
-        "| method | success rate | tasks solved (any trial) | start fires | fooled | exploited | labels | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| method | success rate | final weights | tasks solved (any trial) | start fires | fooled | exploited | labels | trials done | env steps/s, median | dropped (lag) | gaps | paper |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, r in table["methods"].items():
         rate = "—" if r["steps_per_s"] is None else f"{r['steps_per_s']:.0f}"
         labels = "—" if r.get("labels") is None else f"{r['labels']:.0f}"
         lines.append(
-            f"| {method} | {pct(r['success_rate'])} | {r['tasks_solved']}/{table['tasks']} | "
+            f"| {method} | {pct(r['success_rate'])} | {pct(r.get('final_weights_success_rate'))} | "
+            f"{r['tasks_solved']}/{table['tasks']} | "
             f"{pct(r['start_fires'])} | {pct(r.get('fooled'))} | {pct(r.get('exploited'))} | "
             f"{labels} | {r['done']}/{r['trials']} | {rate} | "
             f"{r['dropped_stale']} | {r['gaps']} | "

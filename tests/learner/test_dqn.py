@@ -96,11 +96,21 @@ def _rewarded_mesh(router: Any, tmp_path: Path) -> Iterator[tuple[BusConfig, zen
 
 def test_dqn_learns_a_trivially_rewarded_goal_from_the_bus(mesh, tmp_path: Path) -> None:
     bus, s = mesh
-    job_id = request(s, bus.keys.endpoint("learner", "jobs"), _job(TINY))["job_id"]
+    budget = TINY | {"snapshots": 4, "snapshot_every": 300}
+    job_id = request(s, bus.keys.endpoint("learner", "jobs"), _job(budget))["job_id"]
     status = _wait(s, bus, job_id)
     assert status["state"] == "done", status.get("error")
     result, progress = status["result"], status["progress"]
     assert result["success"], result  # the greedy policy reaches the target from the start
+    # Four snapshots' greedy episodes, the last of the final weights; the oracle's return is the count of
+    # true-success steps, and the chosen one is the latest of those that earned the most.
+    snapshots = result["snapshots"]
+    assert [round(s["env_steps"], -2) for s in snapshots] == [600, 900, 1200, 1500], snapshots
+    returns = [s["learned_return"] for s in snapshots]
+    chosen = max(i for i, r in enumerate(returns) if r == max(returns))
+    assert result["policy_env_steps"] == snapshots[chosen]["env_steps"]
+    assert result["success"] == snapshots[chosen]["success"] == (returns[chosen] > 0)
+    assert result["final_weights_success"] == snapshots[-1]["success"]
     assert result["env_steps"] == TINY["steps"] and result["updates"] == (1500 - 200) // 4
     assert progress["gaps"] == 0 and progress["malformed"] == 0
     assert progress["rewarded"] > 0 and progress["rewarded_false"] == 0  # the oracle's reward is the truth
