@@ -392,10 +392,10 @@ def format_table(table: dict[str, Any]) -> str:
         return "—" if value is None else f"{value:.1%}"
 
     lines = [
-        f"{table['tasks']} test tasks; success: the greedy policy visits the target in the lower third of the view",
+        f"{table['tasks']} test tasks; success: the greedy policy visits the target in the lower third of the view "
+        "(the policy: of the job's last weight snapshots, the one whose greedy episode its own reward scored best)",
         "",
-        "final weights: the same for the greedy policy of the job's last weights (success: of the snapshots' "
-        "greedy policies, the one the job's own reward scores best)",
+        "final weights: the same for the greedy policy of the job's last weights",
         "",
         "fooled: the greedy episode failed, yet its own reward fired on it (it went where the goal fires and the "
         "target is not)",

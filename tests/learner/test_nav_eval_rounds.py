@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.learner.evaluate_nav import _exploited_by_round, _rounds, format_table
+from services.learner.evaluate_nav import _exploited_by_round, _rounds, format_table, summarise
 
 
 def test_rounds_are_the_counters_between_queries() -> None:
@@ -36,3 +36,26 @@ def test_exploitation_by_round_is_pooled_over_trials_and_shown_in_the_table() ->
         "flo-queried, exploited by round (before the first query, then after each): 25.0%, 6.7%, 10.0%"
         in table
     )
+
+
+def test_the_final_weights_success_is_summarised_beside_the_chosen_snapshots() -> None:
+    # two trials: the chosen snapshot succeeded in both, the final weights in one; an older file has neither
+    runs = {
+        "t0/flo/0": {"state": "done", "success": True, "final_weights_success": False, **_COUNTS},
+        "t0/flo/1": {"state": "done", "success": True, "final_weights_success": True, **_COUNTS},
+        "t0/pixel/0": {"state": "done", "success": False, **_COUNTS},
+    }
+
+    class _Task:
+        task_id = "t0"
+
+    table = summarise(runs, [_Task()], ["flo", "pixel"], trials=2)  # type: ignore[list-item]
+    assert table["methods"]["flo"]["success_rate"] == 1.0
+    assert table["methods"]["flo"]["final_weights_success_rate"] == 0.5
+    assert table["methods"]["pixel"]["final_weights_success_rate"] is None
+    lines = format_table(table).splitlines()
+    assert any(line.startswith("| flo | 100.0% | 50.0% |") for line in lines)
+    assert any(line.startswith("| pixel | 0.0% | — |") for line in lines)
+
+
+_COUNTS = {"start_fires": 0.0, "steps_per_s": 900.0, "dropped_stale": 0, "gaps": 0}
