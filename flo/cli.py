@@ -275,6 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="rope, method flo-queried: corrections of the goal, each followed by another CEM run (default "
         "%(default)s)",
     )
+    ev.add_argument(
+        "--feedback-margin",
+        type=float,
+        default=0.0,
+        help="method flo-queried: how far (in logits) below its threshold the classifier pushes a frame "
+        "labelled wrong (default %(default)s: just under it; needs the evaluation's own mesh)",
+    )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")
     ev.add_argument(

@@ -82,11 +82,12 @@ def _eval_classifier(args: argparse.Namespace) -> Any:
     also lets the evaluation run on a mesh at --connect)."""
     from services.classifier.service import ClassifierConfig
 
-    if args.checkpoints == DEFAULT_CHECKPOINTS:
+    margin = getattr(args, "feedback_margin", 0.0)
+    if args.checkpoints == DEFAULT_CHECKPOINTS and margin == 0.0:
         return None
-    if not Path(args.checkpoints).is_dir():
+    if not Path(args.checkpoints).is_dir() and args.checkpoints != DEFAULT_CHECKPOINTS:
         raise SystemExit(f"flo: --checkpoints {args.checkpoints}: no such directory")
-    return ClassifierConfig(checkpoint_dir=args.checkpoints)
+    return ClassifierConfig(checkpoint_dir=args.checkpoints, feedback_margin=margin)
 
 
 def _listed(
@@ -122,6 +123,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         checkpoints=args.checkpoints,
         query_rounds=args.query_rounds,
+        feedback_margin=args.feedback_margin,
     )
     with domain_mesh(args, "rope", classifier=_eval_classifier(args)) as (session, keys):
         table = run_rope_eval(session, keys, spec)
@@ -146,6 +148,7 @@ def _eval_nav(args: argparse.Namespace) -> int:
         checkpoints=args.checkpoints,
         queries=args.queries,
         query_every=args.query_every,
+        feedback_margin=args.feedback_margin,
     )
     if not (1 <= spec.queries <= MAX_CANDIDATES and spec.query_every >= 1):
         raise SystemExit(f"flo: --queries is 1 to {MAX_CANDIDATES} and --query-every at least 1 env step")

@@ -174,12 +174,14 @@ class FloClassifier:
         labels: np.ndarray,
         threshold: float,
         max_steps: int = REFINE_MAX_STEPS,
+        margin: float = 0.0,
     ) -> tuple[Params, int, np.ndarray]:
         """Correct an adapted goal with labelled images (feedback). Gradient steps on the goal's
         ``positives`` and the labelled ``images`` (label 1: success, 0: not), the positive and the negative
         cross-entropy averaged apart so that one correction weighs as much as the examples, until every
         image is on its side of ``threshold`` or after ``max_steps``; a step that raised the loss is taken
-        back and the step size halved. Only the fully connected head moves,
+        back and the step size halved. ``margin`` (logit units): a non-success must fall that far below the
+        threshold's logit, not only under it, so that an optimiser's next candidate beside it is rejected too. Only the fully connected head moves,
         on conv features computed once: a step is a small MLP's (well under a millisecond), where a full
         inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
         under the returned params)."""
@@ -190,6 +192,7 @@ class FloClassifier:
             features = functional_call(net, adapted, (x,), {"prepared": True, "features_only": True})
         y = torch.from_numpy(np.concatenate([np.ones(len(positives), np.int64), labels]))
         pos, neg = y == 1, y == 0
+        below = float(_sigmoid(_logit(threshold) - margin))  # where a non-success must end
         names = [k for k in adapted if k.startswith("head.")]
         cur = [adapted[k].detach() for k in names]
         scale = REFINE_STEP_SCALE
@@ -201,7 +204,8 @@ class FloClassifier:
                 head = {k[len("head.") :]: v for k, v in zip(names, leaves, strict=True)}
                 logits = functional_call(net.head, head, (features,))
                 p_goal = torch.softmax(logits.detach(), dim=1)[:, 1]
-                if bool(((p_goal >= threshold) == pos).all()) or step == max_steps:
+                settled = bool((p_goal[pos] >= threshold).all()) and bool((p_goal[neg] < below).all())
+                if settled or step == max_steps:
                     break
                 ce = F.cross_entropy(logits, y, reduction="none")
                 loss = ce[pos].mean() + (ce[neg].mean() if bool(neg.any()) else 0.0)
@@ -236,6 +240,10 @@ ENSEMBLE_FORMAT = "flo-ensemble"
 def _logit(p: np.ndarray | float) -> np.ndarray:
     q = np.clip(np.asarray(p, np.float64), 1e-7, 1 - 1e-7)
     return np.log(q) - np.log1p(-q)
+
+
+def _sigmoid(z: np.ndarray | float) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-np.asarray(z, np.float64)))
 
 
 @dataclass
@@ -332,6 +340,7 @@ class FloEnsemble:
         labels: np.ndarray,
         threshold: float,
         max_steps: int = REFINE_MAX_STEPS,
+        margin: float = 0.0,
     ) -> tuple[Any, int, np.ndarray]:
         """The least correction that puts each image on its side: a success (label 1) must reach the quorum,
         so every member is corrected with it; a non-success is rejected once ``members - quorum + 1``
@@ -354,7 +363,13 @@ class FloEnsemble:
                 probs.append(m.score(a, both))
                 continue
             params, taken, _own = m.refine(
-                a, positives, images[mine], labels[mine], self.member_threshold(i, threshold), max_steps
+                a,
+                positives,
+                images[mine],
+                labels[mine],
+                self.member_threshold(i, threshold),
+                max_steps,
+                margin,
             )
             out.append(params)
             probs.append(m.score(params, both))

@@ -120,6 +120,13 @@ class ClassifierConfig:
             "help": "MB of goal images (examples and feedback) held and stored at once; beyond: `limit`"
         },
     )
+    feedback_margin: float = field(
+        default=0.0,
+        metadata={
+            "help": "feedback: how far (in logits) below the threshold a frame labelled wrong is pushed "
+            "(0: just under it)"
+        },
+    )
     score_cache: int = field(
         default=131_072,
         metadata={
@@ -127,6 +134,9 @@ class ClassifierConfig:
             "(about 210 bytes each; 0: off)"
         },
     )
+
+
+MAX_FEEDBACK_MARGIN = 10.0  # logits: p 0.5 -> 0.00005
 
 
 @dataclass
@@ -182,6 +192,8 @@ class ClassifierService(Service[ClassifierConfig]):
     def setup(self) -> None:
         import torch
 
+        if not 0.0 <= self.config.feedback_margin <= MAX_FEEDBACK_MARGIN:
+            raise ValueError(f"feedback_margin must be in [0, {MAX_FEEDBACK_MARGIN}] logits")
         torch.set_num_threads(max(1, self.config.num_threads))
         self.metrics: dict[tuple[str, str], GoalMetric] = {}
         self.metrics_lock = threading.Lock()
@@ -324,8 +336,7 @@ class ClassifierService(Service[ClassifierConfig]):
         )
         return _adapt_reply(goal)
 
-    @staticmethod
-    def _adapt_one(metric: GoalMetric, goal: Goal, index: int) -> Any:
+    def _adapt_one(self, metric: GoalMetric, goal: Goal, index: int) -> Any:
         """Subgoal ``index`` adapted from its examples, then corrected with its feedback (if any)."""
         examples = goal.examples[index]
         if isinstance(metric, FloMetric) and goal.steps is not None:
@@ -337,7 +348,7 @@ class ClassifierService(Service[ClassifierConfig]):
         if index in goal.feedback and isinstance(metric, FloMetric) and goal.threshold is not None:
             images, labels = goal.feedback[index]
             adapted, _steps, _probs = metric.classifier.refine(
-                adapted, examples, images, labels, goal.threshold
+                adapted, examples, images, labels, goal.threshold, margin=self.config.feedback_margin
             )
         return adapted
 
@@ -401,7 +412,14 @@ class ClassifierService(Service[ClassifierConfig]):
             images = np.ascontiguousarray(request.images)
         examples = goal.examples[index]
         assert goal.threshold is not None
-        params, steps, p_all = clf.refine(goal.uncorrected[index], examples, images, labels, goal.threshold)
+        params, steps, p_all = clf.refine(
+            goal.uncorrected[index],
+            examples,
+            images,
+            labels,
+            goal.threshold,
+            margin=self.config.feedback_margin,
+        )
         after = p_all[-len(request.images) :]
         want = np.concatenate([np.ones(len(examples), bool), labels == 1])
         self.check_stop()

@@ -67,6 +67,8 @@ class RopeEval:
     queries: int = 5
     """flo-queried: candidates labelled per round."""
     query_rounds: int = 2
+    feedback_margin: float = 0.0
+    """The classifier service's ``feedback_margin`` (recorded; a resumed run must use the same)."""
     checkpoints: str = DEFAULT_CHECKPOINTS
     """The classifier service's checkpoint directory (recorded; a resumed run must use the same)."""
 
@@ -105,6 +107,7 @@ def run_rope_eval(
         "seed": spec.seed,
         "budget": spec.budget,
         "checkpoints": spec.checkpoints,
+        "feedback_margin": spec.feedback_margin,
     }
     state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]

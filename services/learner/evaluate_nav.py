@@ -67,6 +67,8 @@ class NavEval:
     """``flo-queried``: candidates labelled per query."""
     query_every: int = QUERY_DEFAULTS[1]
     """``flo-queried``: env steps between queries (the last one at least this long before the budget ends)."""
+    feedback_margin: float = 0.0
+    """The classifier service's ``feedback_margin`` (recorded; a resumed run must use the same)."""
 
     @property
     def results_path(self) -> Path:
@@ -199,6 +201,7 @@ def run_nav_eval(
         "dqn": asdict(dqn),  # with the defaults a budget leaves unset, which change
         "checkpoints": spec.checkpoints,
         "queries": [spec.queries, spec.query_every],
+        "feedback_margin": spec.feedback_margin,
     }
     state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]

@@ -17,6 +17,7 @@ LEGACY = {
     "checkpoints": DEFAULT_CHECKPOINTS,
     "flo_threshold": "checkpoint",
     "queries": list(QUERY_DEFAULTS),
+    "feedback_margin": 0.0,
     "dqn": asdict(DqnSettings(gamma=0.99, snapshots=1)),
 }
 """What a results file written before a setting was recorded ran with."""

@@ -190,3 +190,22 @@ def test_a_correction_with_many_labels_keeps_the_goal_on_its_held_out_positives(
     assert fired(refined, examples).all()
     assert fired(refined, positives[3:]).mean() >= fired(goal, positives[3:]).mean() - 0.25
     assert fired(refined, negatives[20:]).mean() <= fired(goal, negatives[20:]).mean() + 0.1
+
+
+def test_a_margin_pushes_what_was_labelled_wrong_that_far_below_the_threshold(rope: Dataset) -> None:
+    from services.classifier.flo import _logit
+    from services.classifier.service import load_flo
+
+    _path, clf = load_flo("rope", None)
+    task = rope.tasks("test")[0]
+    examples = rope.images[task.positives[:5]]
+    goal = clf.adapt(examples)
+    # the negatives this goal likes best: the ones an optimiser would have found
+    negatives = rope.images[rope.negatives(task)]
+    wrong = negatives[np.argsort(-clf.score(goal, negatives))[:4]]
+    labels = np.zeros(len(wrong), np.int64)
+    _plain, _steps, p_plain = clf.refine(goal, examples, wrong, labels, clf.threshold)
+    _far, _steps, p_far = clf.refine(goal, examples, wrong, labels, clf.threshold, margin=2.0)
+    assert (p_far[:5] >= clf.threshold).all()  # the goal's own examples still fire
+    assert (_logit(p_far[5:]) < _logit(clf.threshold) - 2.0).all()
+    assert _logit(p_far[5:]).max() < _logit(p_plain[5:]).max()
