@@ -54,10 +54,11 @@ def test_a_file_from_before_checkpoints_were_recorded_ran_with_the_default(tmp_p
 def test_a_file_from_before_the_dqn_settings_were_recorded_is_not_resumed_under_new_defaults(
     tmp_path: Path,
 ) -> None:
-    """``budget: None`` meant the defaults of the day; gamma's default has changed since (0.99 -> 0.9)."""
+    """``budget: None`` meant the defaults of the day; gamma's default has changed since (0.99 -> 0.9), and
+    jobs then played only their final weights (``snapshots`` 1)."""
     path = tmp_path / "r.json"
     path.write_text(json.dumps({**SETTINGS, "runs": {}}))
     with pytest.raises(ValueError, match="was run with dqn"):
         open_results(path, {**SETTINGS, "dqn": asdict(DqnSettings())}, print)
-    old = asdict(DqnSettings(gamma=0.99))
+    old = asdict(DqnSettings(gamma=0.99, snapshots=1))
     assert open_results(path, {**SETTINGS, "dqn": old}, print)["dqn"] == old
