@@ -181,9 +181,9 @@ class FloClassifier:
         cross-entropy averaged apart so that one correction weighs as much as the examples, until every
         image is on its side of ``threshold`` or after ``max_steps``; a step that raised the loss is taken
         back and the step size halved. ``margin`` (logit units): a non-success must fall that far below the
-        threshold's logit, not only under it, so that an optimiser's next candidate beside it is rejected too. Only the fully connected head moves,
-        on conv features computed once: a step is a small MLP's (well under a millisecond), where a full
-        inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
+        threshold's logit, not only under it, so that an optimiser's next candidate beside it is rejected
+        too. Only the fully connected head moves, on conv features computed once: a step is a small MLP's
+        (well under a millisecond), where a full inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
         under the returned params)."""
         labels = np.asarray(labels, dtype=np.int64)
         net = self._own_net()

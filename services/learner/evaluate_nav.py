@@ -4,7 +4,8 @@ For each test task, method and trial, the goal is adapted from 5 of the task's p
 ``ae``; the ``oracle`` takes the true success as a sparse reward, a row the paper did not have), and a DQN job
 learns from scratch with its own seed (the trial's), every episode starting from the task's stored start
 pose. A trial succeeds when the learned greedy policy, played once from that start, visits a state with the
-target in the lower third of the view; a failed trial whose greedy episode its own learned reward fired on
+target in the lower third of the view (the job's policy is the one of its last weight snapshots whose greedy
+episode its own reward scored best; each trial also records whether the final weights' did); a failed trial whose greedy episode its own learned reward fired on
 counts as *fooled* (the policy went where the goal fires and the target is not).
 
 ``flo-queried`` (not in the default set) is FLO with live active queries: every ``query_every`` env steps the
