@@ -82,12 +82,12 @@ def _eval_classifier(args: argparse.Namespace) -> Any:
     also lets the evaluation run on a mesh at --connect)."""
     from services.classifier.service import ClassifierConfig
 
-    margin = getattr(args, "feedback_margin", 0.0)
-    if args.checkpoints == DEFAULT_CHECKPOINTS and margin == 0.0:
+    default = args.checkpoints == DEFAULT_CHECKPOINTS
+    if default and args.feedback_margin == 0.0:
         return None
-    if not Path(args.checkpoints).is_dir() and args.checkpoints != DEFAULT_CHECKPOINTS:
+    if not default and not Path(args.checkpoints).is_dir():
         raise SystemExit(f"flo: --checkpoints {args.checkpoints}: no such directory")
-    return ClassifierConfig(checkpoint_dir=args.checkpoints, feedback_margin=margin)
+    return ClassifierConfig(checkpoint_dir=args.checkpoints, feedback_margin=args.feedback_margin)
 
 
 def _listed(

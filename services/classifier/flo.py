@@ -323,14 +323,14 @@ class FloEnsemble:
         assert self.quorum is not None
         shifted = self._shifted(member_probs)
         voted = np.sort(shifted, axis=0)[len(self.members) - self.quorum]
-        return (1.0 / (1.0 + np.exp(-voted))).astype(np.float32)
+        return _sigmoid(voted).astype(np.float32)
 
     def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
         return self.combine([m.score(a, images) for m, a in zip(self.members, adapted, strict=True)])
 
     def member_threshold(self, i: int, threshold: float) -> float:
         """Member ``i``'s own threshold that ``threshold`` on the ensemble's probability stands for."""
-        return float(1.0 / (1.0 + np.exp(-(_logit(threshold) + self._offsets[i]))))
+        return float(_sigmoid(_logit(threshold) + self._offsets[i]))
 
     def refine(
         self,

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+
+from common.dataset import Task
 from services.learner.evaluate_nav import _exploited_by_round, _rounds, format_table, summarise
 
 
@@ -45,11 +48,9 @@ def test_the_final_weights_success_is_summarised_beside_the_chosen_snapshots() -
         "t0/flo/1": {"state": "done", "success": True, "final_weights_success": True, **_COUNTS},
         "t0/pixel/0": {"state": "done", "success": False, **_COUNTS},
     }
-
-    class _Task:
-        task_id = "t0"
-
-    table = summarise(runs, [_Task()], ["flo", "pixel"], trials=2)  # type: ignore[list-item]
+    none = np.zeros(0, np.int64)
+    task = Task(task_id="t0", split="test", name="t0", positives=none, negatives=none)
+    table = summarise(runs, [task], ["flo", "pixel"], trials=2)
     assert table["methods"]["flo"]["success_rate"] == 1.0
     assert table["methods"]["flo"]["final_weights_success_rate"] == 0.5
     assert table["methods"]["pixel"]["final_weights_success_rate"] is None
