@@ -319,7 +319,7 @@ MPC_BUDGET = ("iterations", "population", "elites", "horizon")
 MODELS = ("learned", "sim")
 BUDGET_KEYS = {
     "cem": ("iterations", "population", "elites", "horizon"),
-    "mpc": (*MPC_BUDGET, "steps", "stop_on_goal"),
+    "mpc": (*MPC_BUDGET, "steps", "stop_on_goal", "confirm", "confirm_wait_s"),
     "dqn": (
         "steps",
         "learning_starts",

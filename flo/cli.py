@@ -31,7 +31,7 @@ from common.entry import configure_logging, install_signal_handlers
 from common.keys import SERVICES, Keys
 from flo import jobs
 from flo.launcher import Mesh, specs_for
-from services.learner.results import DEFAULT_CHECKPOINTS, QUERY_DEFAULTS
+from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, QUERY_DEFAULTS
 
 log = logging.getLogger("flo")
 
@@ -274,6 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         help="rope, method flo-queried: corrections of the goal, each followed by another CEM run (default "
         "%(default)s)",
+    )
+    ev.add_argument(
+        "--confirm",
+        type=int,
+        default=CONFIRM_DEFAULT,
+        help="arrange, method flo-queried: firings per episode that wait for a verdict, given by the simulator "
+        "standing in for a person (default %(default)s)",
     )
     ev.add_argument(
         "--feedback-margin",

@@ -160,9 +160,16 @@ def _eval_nav(args: argparse.Namespace) -> int:
 
 
 def _eval_arrange(args: argparse.Namespace) -> int:
-    from services.planner.evaluate import METHODS, SETTINGS, ArrangeEval, format_table, run_arrange_eval
+    from services.planner.evaluate import (
+        METHODS,
+        QUERIED,
+        SETTINGS,
+        ArrangeEval,
+        format_table,
+        run_arrange_eval,
+    )
 
-    methods = _listed(args.methods, METHODS, "methods")
+    methods = _listed(args.methods, (*METHODS, QUERIED), "methods", shown=METHODS)
     if args.methods == "flo,pixel,ae,oracle" and args.model != "sim":
         methods = ("flo", "pixel", "ae")  # the default list: the oracle needs the simulator
     settings = _listed(args.settings, SETTINGS, "settings")
@@ -177,7 +184,10 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         budget={**(ARRANGE_QUICK_BUDGET if args.quick else {}), **(args.budget or {})} or None,
         seed=args.seed,
         checkpoints=args.checkpoints,
+        confirm=args.confirm,
     )
+    if not 1 <= spec.confirm <= 20:
+        raise SystemExit("flo: --confirm is 1 to 20 firings an episode")
     with domain_mesh(args, "arrange", classifier=_eval_classifier(args)) as (session, keys):
         table = run_arrange_eval(session, keys, spec)
     print(format_table(table))

@@ -38,6 +38,8 @@ from services.planner.mpc import MpcSettings, PushCem, distance_cost, probabilit
 
 EVALUATE_TIMEOUT_S = 120.0
 SCORE_TIMEOUT_S = 60.0
+CONFIRM_POLL_S = 0.2
+"""How often a firing that waits for its verdict scores its frame again (to see a new goal version)."""
 PIPELINE_PARTS = 4
 """CEM's population is predicted and scored in this many parts, each part's frames scored (in the
 classifier's process) while the next part is predicted (in this one): on two cores a step costs about the
@@ -271,7 +273,8 @@ class Episode:
     active: list[int] = field(default_factory=list)
     """The subgoal each observation was scored against."""
     fired: list[bool] = field(default_factory=list)
-    """The classifier said the active subgoal was reached in that observation."""
+    """The classifier said the active subgoal was reached in that observation (after the verdict, where the
+    firing waited for one)."""
     holds: list[list[bool]] = field(default_factory=list)
     """Per observation, whether each goal's relation truly holds."""
     costs: list[float] = field(default_factory=list)
@@ -283,6 +286,12 @@ class Episode:
     """The active subgoal after the last observation."""
     done: bool = False
     """The last subgoal fired in the last observation."""
+    confirmations: list[dict[str, Any]] = field(default_factory=list)
+    """Firings that waited for a verdict (``MpcSettings.confirm``): ``{step, subgoal, verdict, holds}``,
+    the verdict ``confirmed``, ``rejected`` or ``unanswered``; ``holds`` is the ground truth, for the
+    evaluation (the person answering may be wrong)."""
+    awaiting: dict[str, Any] | None = None
+    """The firing waiting for its verdict now: ``{step, subgoal, version, image}``."""
 
     def outcome(self, spec: EpisodeSpec) -> dict[str, Any]:
         """The result: success by the ground truth, and whose fault a failure was (paper Sec. 5.1)."""
@@ -319,6 +328,7 @@ class Episode:
             else np.zeros((0, 0, 64, 64, 3), np.uint8),
             "plan_seconds": float(np.median(self.plan_seconds)) if self.plan_seconds else None,
             "score_seconds": float(np.median(self.score_seconds)) if self.score_seconds else None,
+            "confirmations": self.confirmations,
         }
 
 
@@ -351,6 +361,7 @@ class _Runner:
         self.history = np.zeros((0, 4), np.float32)
         """The pushes executed so far."""
         self.scored_s = 0.0  # of the current replanning step (each job has its own runner)
+        self.confirm_left = spec.settings.confirm if spec.goal_id is not None else 0
 
     def run(self) -> Episode:
         spec, episode = self.spec, self.episode
@@ -387,20 +398,52 @@ class _Runner:
         assert reply.images is not None
         frame, state = reply.images[0, 0], reply.states[0, t]
         active = episode.position
+        version = 0
         if spec.goal_id is None:
             fired = goal_holds(spec.init, state, spec.goals[active])
         else:
             # `fired`, not `advanced`: a single goal has no cascade to advance, and still fires
-            fired = bool(self.mesh.score(spec.goal_id, frame[None], episode.position).reply.get("fired"))
+            scored = self.mesh.score(spec.goal_id, frame[None], episode.position).reply
+            fired, version = bool(scored.get("fired")), int(scored.get("version", 1))
         episode.frames.append(frame)
         episode.states.append(state)
         episode.active.append(active)
         episode.fired.append(fired)
         episode.holds.append([goal_holds(spec.init, state, g) for g in spec.goals])
+        if fired and self.confirm_left > 0:
+            self.confirm_left -= 1
+            fired = episode.fired[-1] = self.confirm(frame, version)
         episode.done = fired and active == len(spec.goals) - 1
         if fired and not episode.done:
             episode.position += 1
         self.progress(episode)
+
+    def confirm(self, frame: np.ndarray, version: int) -> bool:
+        """Wait for a verdict on the firing in the latest observation: a new goal version (someone sent
+        feedback) and the frame scored again under it. True: acted on (confirmed, or no verdict in time)."""
+        spec, episode = self.spec, self.episode
+        assert spec.goal_id is not None
+        step, active = len(episode.actions), episode.position
+        episode.awaiting = {"step": step, "subgoal": active, "version": version, "image": frame}
+        self.progress(episode)
+        deadline = time.monotonic() + spec.settings.confirm_wait_s
+        verdict, fired = "unanswered", True
+        try:
+            while time.monotonic() < deadline:
+                self.check()
+                time.sleep(CONFIRM_POLL_S)
+                scored = self.mesh.score(spec.goal_id, frame[None], active).reply
+                if int(scored.get("version", 1)) > version:
+                    fired = bool(scored.get("fired"))
+                    verdict = "confirmed" if fired else "rejected"
+                    break
+        finally:
+            episode.awaiting = None
+        if verdict == "unanswered":
+            self.confirm_left = 0  # nobody is answering: later firings do not wait for it again
+        holds = episode.holds[-1][active]
+        episode.confirmations.append({"step": step, "subgoal": active, "verdict": verdict, "holds": holds})
+        return fired
 
     def rollout(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The frames after each candidate push (and, from the simulator, the true distances)."""

@@ -9,6 +9,13 @@ Each test task of the dataset (held-out objects) is run in three settings:
   relation of the other test task of its pair (a compound goal, paper Sec. 4.3). Success: the first relation
   held at some step, and the second holds at the end.
 
+``flo-queried`` (not in the default set) is FLO whose firings a person confirms or rejects, the simulator's
+ground truth standing in for the person: each job waits on up to ``confirm`` firings (``MpcSettings.confirm``),
+the driver sends the frame's true label to ``flo/classifier/feedback``, and the episode acts on the firing
+only if the corrected goal still fires; otherwise it plans on against the corrected goal. Its table rows give
+the labels spent and, confirmation by confirmation, the share of firings the relation rejected (what the
+planner found that fools the goal; it should fall as the goal is corrected).
+
 Each method adapts its goal from 5 of the task's success images (5 per subgoal). ``pixel`` and ``ae`` goals
 get a threshold so that their cascade can fire: the median distance, to the goal, of 10 other success
 images of the task (held out from the 5), which calibrates them as FLO's threshold is calibrated on
@@ -37,7 +44,8 @@ from common.client import ServiceError, request
 from common.dataset import Dataset, Task
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
-from services.learner.results import DEFAULT_CHECKPOINTS, open_results
+from services.learner.evaluate import QUERIED
+from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, open_results
 
 SETTINGS = ("single", "distractors", "sequence")
 METHODS = ("flo", "pixel", "ae", "oracle")
@@ -61,6 +69,8 @@ class ArrangeEval:
     flo_threshold: str = "checkpoint"
     """``checkpoint``: FLO goals fire at the threshold chosen on validation tasks (the paper's way);
     ``calibrated``: at the median p of the task's 10 held-out success images, the rule pixel and AE get."""
+    confirm: int = CONFIRM_DEFAULT
+    """``flo-queried``: firings per episode the simulator confirms or rejects (the job's ``confirm``)."""
     concurrent: int = 2
     timeout_s: float = 3 * 3600.0
     checkpoints: str = DEFAULT_CHECKPOINTS
@@ -131,6 +141,8 @@ def _adapt(
     """The goal's id (None for the oracle). Distance goals get their calibrated threshold."""
     if method == "oracle":
         return None
+    if method == QUERIED:  # a FLO goal like any other; its feedback makes it this episode's own
+        method = "flo"
     shots, held_out = zip(*(_goal_images(ds, t, spec.seed) for t in subgoal_tasks), strict=True)
     adapt = keys.endpoint("classifier", "adapt")
     threshold = None
@@ -190,6 +202,7 @@ def run_arrange_eval(
     ]
     shown: dict[str, list[dict[str, Any]]] = {}  # setting -> episodes kept for the figure and the MP4
     running: dict[str, tuple[Task, str, str, str | None, dict[str, Any]]] = {}
+    answered: dict[str, set[tuple[int, int]]] = {}  # flo-queried job -> (step, subgoal) of firings labelled
     started = time.monotonic()
     total = len(tasks) * len(spec.settings) * len(spec.methods)
     ids = {t.task_id for t in tasks}
@@ -216,12 +229,14 @@ def run_arrange_eval(
                 "algorithm": "mpc",
                 "model": spec.model,
                 "task": {"init": episode["init"], "goal": episode["goals"]},
-                "reward": {"method": method} if goal_id is None else {"method": method, "goal_id": goal_id},
+                "reward": {"method": method}
+                if goal_id is None
+                else {"method": "flo" if method == QUERIED else method, "goal_id": goal_id},
                 "seed": spec.seed,
                 "name": name,
             }
-            if spec.budget:
-                job["budget"] = spec.budget
+            if spec.budget or method == QUERIED:
+                job["budget"] = (spec.budget or {}) | ({"confirm": spec.confirm} if method == QUERIED else {})
             try:
                 job_id = request(session, keys.endpoint("planner", "jobs"), job)["job_id"]
             except ServiceError as exc:
@@ -240,8 +255,14 @@ def run_arrange_eval(
                     continue  # a planner restarting: ask again (the evaluation's own timeout bounds it)
                 status = {"state": "failed", "error": f"the planner lost the job: {exc}"}
             if status["state"] == "running":
+                awaiting = status["progress"].get("awaiting")
+                if method == QUERIED and awaiting is not None and goal_id is not None:
+                    _answer(
+                        session, keys, goal_id, status["progress"], answered.setdefault(job_id, set()), say
+                    )
                 continue
             del running[job_id]
+            answered.pop(job_id, None)
             _forget(session, keys, goal_id)
             name = f"{task.task_id}/{setting}/{method}"
             record: dict[str, Any] = {"state": status["state"]}
@@ -251,7 +272,12 @@ def run_arrange_eval(
                     k: result[k]
                     for k in ("success", "fault", "false_positive", "missed", "steps", "final_distances")
                 }
-                record |= {"start_fires": bool(result["fired"][0]), "plan_seconds": result["plan_seconds"]}
+                confirmations = result.get("confirmations", [])
+                # the start's firing as the goal first scored it (a verdict may have taken it back)
+                start_fires = bool(result["fired"][0]) or any(c["step"] == 0 for c in confirmations)
+                record |= {"start_fires": start_fires, "plan_seconds": result["plan_seconds"]}
+                if method == QUERIED:
+                    record |= {"confirm": spec.confirm, "confirmations": confirmations}
                 record["seconds"] = result["seconds"]
                 kept = shown.setdefault(setting, [])
                 if "frames" in result and len(kept) < VIDEO_EPISODES * len(spec.methods):
@@ -290,6 +316,33 @@ def run_arrange_eval(
     return table
 
 
+def _answer(
+    session: zenoh.Session,
+    keys: Keys,
+    goal_id: str,
+    progress: dict[str, Any],
+    answered: set[tuple[int, int]],
+    say: Callable[[str], None],
+) -> None:
+    """Label the firing a job waits on with the ground truth of that observation (the person's answer)."""
+    awaiting = progress["awaiting"]
+    key = (int(awaiting["step"]), int(awaiting["subgoal"]))
+    if key in answered:
+        return
+    answered.add(key)
+    holds = bool(progress["holds"][key[1]])
+    message = {
+        "goal_id": goal_id,
+        "images": np.ascontiguousarray(np.asarray(awaiting["image"], np.uint8)[None]),
+        "labels": np.array([int(holds)], np.int64),
+        "subgoal": key[1],
+    }
+    try:
+        request(session, keys.endpoint("classifier", "feedback"), message, timeout=60)
+    except ServiceError as exc:  # the job acts on the firing when its wait runs out: said, not hidden
+        say(f"feedback on {goal_id} failed: {exc}")
+
+
 def _save(spec: ArrangeEval, state: dict[str, Any]) -> None:
     with atomic_path(spec.results_path) as tmp:
         tmp.write_text(json.dumps(state, indent=1))
@@ -307,7 +360,7 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) ->
     table: dict[str, Any] = {"model": spec.model, "settings": {}}
     # every method the results file holds (an earlier run may have had others), in the usual order
     held = {key.split("/")[2] for key in runs}
-    methods = [m for m in METHODS if m in held or m in spec.methods]
+    methods = [m for m in (*METHODS, QUERIED) if m in held or m in spec.methods]
     for setting in spec.settings:
         rows = {}
         for method in methods:
@@ -321,6 +374,10 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) ->
                 "classifier_faults": sum(r["fault"] == "classifier" for r in done),
                 "planner_faults": sum(r["fault"] == "planner" for r in done),
                 "start_fires": sum(r["start_fires"] for r in done),
+                "labels": float(np.mean([len(r["confirmations"]) for r in done]))
+                if done and method == QUERIED
+                else None,
+                "false_by_confirmation": _false_by_confirmation(done) if method == QUERIED else None,
                 "plan_seconds": float(np.median([r["plan_seconds"] for r in done if r["plan_seconds"]]))
                 if any(r["plan_seconds"] for r in done)
                 else None,
@@ -329,21 +386,43 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) ->
     return table
 
 
+def _false_by_confirmation(done: Sequence[dict[str, Any]]) -> list[list[int]]:
+    """[firings asked about, of them where the relation did not hold] for the 1st, 2nd, ... confirmation of
+    each episode: the planner's exploitation of the goal, round by round of its corrections."""
+    rounds: list[list[int]] = []
+    for r in done:
+        for i, c in enumerate(r["confirmations"]):
+            if i == len(rounds):
+                rounds.append([0, 0])
+            rounds[i][0] += 1
+            rounds[i][1] += int(not c["holds"])
+    return rounds
+
+
 def format_table(table: dict[str, Any]) -> str:
     lines = [
         f"Object arrangement, visual MPC (model: {table['model']}); success by the ground-truth relation",
         "",
-        "| setting | method | success | done | classifier faults | planner faults | start fires | s / replan |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| setting | method | success | done | classifier faults | planner faults | start fires | s / replan "
+        "| labels / episode |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    exploited = []
     for setting, rows in table["settings"].items():
         for method, r in rows.items():
             success = "-" if r["success"] is None else f"{100 * r['success']:.0f} %"
             seconds = "-" if r["plan_seconds"] is None else f"{r['plan_seconds']:.2f}"
+            labels = "-" if r.get("labels") is None else f"{r['labels']:.1f}"
             lines.append(
                 f"| {setting} | {method} | {success} | {r['done']}/{r['tasks']} | {r['classifier_faults']} | "
-                f"{r['planner_faults']} | {r['start_fires']} | {seconds} |"
+                f"{r['planner_faults']} | {r['start_fires']} | {seconds} | {labels} |"
             )
+            if r.get("false_by_confirmation"):
+                shares = ", ".join(f"{bad}/{asked}" for asked, bad in r["false_by_confirmation"])
+                exploited.append(f"- {setting}, {method}: {shares}")
+    if exploited:
+        lines += ["", "Firings a person was asked about, by confirmation (1st, 2nd, ...): wrong / asked", ""]
+        lines += exploited
     return "\n".join(lines) + "\n"
 
 

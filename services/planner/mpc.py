@@ -41,12 +41,29 @@ class MpcSettings:
     """1: the episode ends once its last subgoal fires. 0: it plans on until ``steps`` pushes are spent
     (the goal still active, so the planner keeps pushing its probability up); the final frame is what is
     judged either way. Earlier subgoals of a cascade hand over when they fire in both."""
+    confirm: int = 0
+    """Firings per episode that wait for a person's verdict before the episode acts on them (0: none). The
+    job shows the frame in its progress (``awaiting``); a label sent to ``flo/classifier/feedback`` makes a
+    new goal version, and the frame scored again under it decides: a firing corrected away is not acted
+    on, and planning goes on against the corrected goal."""
+    confirm_wait_s: int = 30
+    """How long a firing waits for its verdict; unanswered, it is acted on, and no later firing waits."""
 
     def __post_init__(self) -> None:
-        values = (self.iterations, self.population, self.elites, self.horizon, self.steps, self.stop_on_goal)
+        values = (
+            self.iterations,
+            self.population,
+            self.elites,
+            self.horizon,
+            self.steps,
+            self.stop_on_goal,
+            self.confirm,
+            self.confirm_wait_s,
+        )
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
             raise ValueError(
-                "MPC's iterations, population, elites, horizon, steps and stop_on_goal are whole numbers"
+                "MPC's iterations, population, elites, horizon, steps, stop_on_goal, confirm and "
+                "confirm_wait_s are whole numbers"
             )
         if not (1 <= self.iterations <= 20 and 2 <= self.population <= 2048 and 1 <= self.horizon <= 10):
             raise ValueError("MPC needs 1-20 iterations, a population of 2-2048 and a horizon of 1-10")
@@ -56,6 +73,8 @@ class MpcSettings:
             raise ValueError("an MPC episode executes 1-100 pushes")
         if self.stop_on_goal not in (0, 1):
             raise ValueError(f"stop_on_goal is 0 or 1, got {self.stop_on_goal}")
+        if not (0 <= self.confirm <= 20 and 1 <= self.confirm_wait_s <= 600):
+            raise ValueError("confirm is 0-20 firings and confirm_wait_s 1-600 seconds")
 
 
 def frame_weights(horizon: int) -> np.ndarray:

@@ -35,8 +35,8 @@ from common.files import atomic_write_bytes
 from common.jobs import JobBook
 from common.keys import TELEMETRY
 from common.messages import (
+    BUDGET_KEYS,
     MAX_EVAL_STEPS,
-    MPC_BUDGET,
     SCORE_PRECISIONS,
     JobQuery,
     JobRequest,
@@ -155,7 +155,10 @@ class PlanJob:
                 "holds": episode.holds[-1],
                 "cost": episode.costs[-1] if episode.costs else None,
                 "plan_seconds": episode.plan_seconds[-1] if episode.plan_seconds else None,
+                "confirmations": len(episode.confirmations),
             }
+            if episode.awaiting is not None:  # a person (or a notebook) answers with feedback on the goal
+                self.latest["awaiting"] = dict(episode.awaiting)
         self.service.publish_progress(self)
 
     def _run(self) -> None:
@@ -439,7 +442,7 @@ def resolve_precision(setting: str) -> str:
 
 def _settings(budget: dict[str, Any], steps: Any = None) -> MpcSettings:
     try:
-        values = {k: int(v) for k, v in budget.items() if k in (*MPC_BUDGET, "stop_on_goal")}
+        values = {k: int(v) for k, v in budget.items() if k in BUDGET_KEYS["mpc"]}
         if steps is not None:
             values["steps"] = int(steps)
         return MpcSettings(**values)

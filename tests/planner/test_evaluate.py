@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 import zenoh
 
 from common.client import AliveWatcher, request
-from common.dataset import Dataset
+from common.dataset import Dataset, Task
 from flo.launcher import Mesh, ServiceSpec
 from services.actors.datagen.runner import generate
 from services.classifier.flo import FloClassifier
@@ -59,3 +60,80 @@ def test_flo_goals_fire_at_the_checkpoint_threshold_or_at_the_held_out_positives
         # the calibration goal is forgotten: only the goal the episode uses is left
         goals = request(s, keys.endpoint("classifier", "goals"), {})["goals"]
         assert [g["goal_id"] for g in goals] == [goal_id]
+
+
+def test_the_driver_answers_a_waiting_firing_with_the_truth_of_its_frame_once(
+    router, dataset: Dataset, tmp_path: Path
+) -> None:
+    """``flo-queried``: a goal taught on a test task's start fires there, where the relation does not hold;
+    the driver labels the frame the job waits on as wrong, once, and the episode does not act on it."""
+    from services.actors.service import ActorConfig
+    from services.planner.evaluate import _answer, scene
+    from services.planner.service import PlannerConfig
+
+    specs = [
+        ServiceSpec(
+            "classifier",
+            ClassifierConfig(checkpoint_dir=str(tmp_path / "none"), goals_dir=str(tmp_path / "goals")),
+        ),
+        ServiceSpec("actors", ActorConfig(domain="arrange", stream=False), instance="a1"),
+        ServiceSpec("planner", PlannerConfig(model_dir=str(tmp_path / "none"), runs_dir=str(tmp_path / "p"))),
+    ]
+    tasks = dataset.tasks("test")
+    episode = scene(dataset, tasks, tasks[0], "single", seed=0)
+    with Mesh(specs, connect=router.listen) as mesh, zenoh.open(mesh.client_bus.to_zenoh()) as s:
+        keys = mesh.client_bus.keys
+        watcher = AliveWatcher(s, keys)
+        assert watcher.wait_for(["classifier", "actors", "planner"], timeout=60)
+        watcher.close()
+        evaluate = {"domain": "arrange", "actions": np.zeros((1, 1, 4), np.float32), "init": episode["init"]}
+        start = request(s, keys.endpoint("actors", "evaluate"), evaluate, timeout=60)["images"][0, 0]
+        adapt = {"domain": "arrange", "method": "flo", "images": np.stack([start] * 5)}
+        goal_id = request(s, keys.endpoint("classifier", "adapt"), adapt, timeout=60)["goal_id"]
+        job = {
+            "domain": "arrange",
+            "algorithm": "mpc",
+            "model": "sim",
+            "task": {"init": episode["init"], "goal": episode["goals"]},
+            "reward": {"method": "flo", "goal_id": goal_id},
+            "budget": {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 1, "confirm": 1},
+        }
+        job_id = request(s, keys.endpoint("planner", "jobs"), job)["job_id"]
+        answered: set[tuple[int, int]] = set()
+        said: list[str] = []
+        deadline = time.monotonic() + 120
+        while (status := request(s, keys.endpoint("planner", "status"), {"job_id": job_id}))[
+            "state"
+        ] == "running":
+            assert time.monotonic() < deadline, status["progress"]
+            if "awaiting" in status["progress"]:
+                _answer(s, keys, goal_id, status["progress"], answered, said.append)
+                _answer(s, keys, goal_id, status["progress"], answered, said.append)  # the same firing: no-op
+            time.sleep(0.1)
+        assert answered == {(0, 0)} and not said
+        goals = request(s, keys.endpoint("classifier", "goals"), {})["goals"]
+        assert next(g for g in goals if g["goal_id"] == goal_id)["version"] == 2  # one label, one version
+        result = status["result"]
+        assert result["confirmations"] == [{"step": 0, "subgoal": 0, "verdict": "rejected", "holds": False}]
+        assert result["fired"][0] is False and result["steps"] == 1
+
+
+def test_the_table_counts_labels_and_the_wrong_share_of_each_confirmation() -> None:
+    from services.planner.evaluate import format_table, summarise
+
+    def record(*holds: bool) -> dict[str, object]:
+        asked = [{"step": i, "subgoal": 0, "verdict": "x", "holds": h} for i, h in enumerate(holds)]
+        outcome = {"state": "done", "success": bool(holds) and holds[-1], "fault": None, "start_fires": False}
+        return outcome | {"plan_seconds": 1.0, "confirmations": asked}
+
+    tasks = [Task(f"t{i}", "test", f"t{i}", np.zeros(0, int), np.zeros(0, int)) for i in range(3)]
+    runs = {
+        "t0/single/flo-queried": record(False, True),
+        "t1/single/flo-queried": record(False, False, False),
+        "t2/single/flo-queried": record(),
+    }
+    spec = ArrangeEval(data=Path("x"), out=Path("y"), methods=("flo-queried",), settings=("single",))
+    row = summarise(runs, tasks, spec)["settings"]["single"]["flo-queried"]
+    assert row["labels"] == pytest.approx(5 / 3)
+    assert row["false_by_confirmation"] == [[2, 2], [2, 1], [1, 1]]
+    assert "- single, flo-queried: 2/2, 1/2, 1/1" in format_table(summarise(runs, tasks, spec))

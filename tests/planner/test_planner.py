@@ -191,6 +191,63 @@ def test_a_cascade_moves_from_its_first_subgoal_to_its_second(
     assert status["progress"]["active"] == 1 and status["progress"]["subgoals"] == 2
 
 
+def test_a_firing_waits_for_its_verdict_and_a_rejection_plans_on_against_the_corrected_goal(
+    mesh: tuple[Mesh, BusConfig, zenoh.Session],
+) -> None:
+    """A FLO goal taught on the start frame fires there. With ``confirm`` the job shows the frame and waits:
+    feedback marking it wrong makes a new goal version that no longer fires on it, and the episode plans on
+    instead of stopping. A firing nobody answers is acted on when its wait runs out."""
+    _m, bus, s = mesh
+    start = request(
+        s,
+        bus.keys.endpoint("actors", "evaluate"),
+        {"domain": "arrange", "actions": np.zeros((1, 1, 4), np.float32), "init": EASY["init"]},
+        timeout=60,
+    )["images"][0, 0]
+
+    def start_goal(name: str) -> str:  # goals are content-addressed: a name keeps two apart
+        message = {"domain": "arrange", "method": "flo", "images": np.stack([start] * 5), "name": name}
+        goal_id = str(request(s, bus.keys.endpoint("classifier", "adapt"), message, timeout=60)["goal_id"])
+        scored = request(
+            s, bus.keys.endpoint("classifier", "score"), {"goal_id": goal_id, "images": start[None]}
+        )
+        assert scored["fired"], "the goal must fire on its own example for this test"
+        return goal_id
+
+    budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 2, "confirm": 1}
+    goal_id = start_goal("rejected")
+    job = _sim_job(EASY, {"method": "flo", "goal_id": goal_id}, budget)
+    job_id = request(s, bus.keys.endpoint("planner", "jobs"), job)["job_id"]
+    deadline = time.monotonic() + 60
+    while (
+        "awaiting"
+        not in (status := request(s, bus.keys.endpoint("planner", "status"), {"job_id": job_id}))["progress"]
+    ):
+        assert status["state"] == "running" and time.monotonic() < deadline, status
+        time.sleep(0.1)
+    awaiting = status["progress"]["awaiting"]
+    assert awaiting["step"] == 0 and awaiting["subgoal"] == 0 and np.array_equal(awaiting["image"], start)
+    assert status["progress"]["holds"] == [False]  # what a person would see: not the goal yet
+    feedback = {"goal_id": goal_id, "images": start[None], "labels": [0]}
+    assert request(s, bus.keys.endpoint("classifier", "feedback"), feedback, timeout=60)["version"] == 2
+    deadline = time.monotonic() + 120
+    while (status := request(s, bus.keys.endpoint("planner", "status"), {"job_id": job_id}))[
+        "state"
+    ] == "running":
+        assert time.monotonic() < deadline, status["progress"]
+        time.sleep(0.2)
+    result = status["result"]
+    assert result["confirmations"] == [{"step": 0, "subgoal": 0, "verdict": "rejected", "holds": False}]
+    assert result["fired"][0] is False and result["steps"] >= 1  # not acted on: it planned on from the start
+
+    unanswered = _sim_job(
+        EASY, {"method": "flo", "goal_id": start_goal("unanswered")}, budget | {"confirm_wait_s": 1}
+    )
+    result = _run(s, bus, unanswered)["result"]
+    assert result["confirmations"] == [{"step": 0, "subgoal": 0, "verdict": "unanswered", "holds": False}]
+    assert result["steps"] == 0 and result["classifier_done"] and result["fault"] == "classifier"
+
+
 def test_bad_plan_and_job_requests_get_bad_request_and_the_planner_serves_on(
     mesh: tuple[Mesh, BusConfig, zenoh.Session],
 ) -> None:
@@ -222,6 +279,8 @@ def test_bad_plan_and_job_requests_get_bad_request_and_the_planner_serves_on(
         {**base, "task": EASY, "model": "learned"},  # an oracle needs the simulator
         {**base, "task": EASY, "model": "dream"},
         {**base, "task": EASY, "budget": {"steps": 63, "horizon": 3}},  # past the actors' 64-push rollouts
+        {**base, "task": EASY, "budget": {"confirm": 21}},
+        {**base, "task": EASY, "budget": {"confirm": 1, "confirm_wait_s": 0}},
     ]
     for message in bad_jobs:
         with pytest.raises(ServiceError) as err:
