@@ -31,7 +31,7 @@ from common.entry import configure_logging, install_signal_handlers
 from common.keys import SERVICES, Keys
 from flo import jobs
 from flo.launcher import Mesh, specs_for
-from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, QUERY_DEFAULTS
+from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, ROPE_QUERIES
 
 log = logging.getLogger("flo")
 
@@ -258,9 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--queries",
         type=int,
-        default=QUERY_DEFAULTS[0],
-        help="nav, method flo-queried: candidate successes labelled per query (the simulator answers; "
-        "default %(default)s)",
+        help="method flo-queried: candidate successes labelled per query (the simulator answers; nav: per "
+        f"query of a running DQN job, default {QUERY_DEFAULTS[0]}; rope: after each CEM run, default "
+        f"{ROPE_QUERIES})",
     )
     ev.add_argument(
         "--query-every",

@@ -20,8 +20,9 @@ import zenoh
 from common.bus import bus_config_from, free_tcp_endpoint, open_session
 from common.client import AliveWatcher
 from common.keys import Keys
+from common.messages import MAX_CANDIDATES
 from flo.launcher import Mesh, ServiceSpec
-from services.learner.results import DEFAULT_CHECKPOINTS
+from services.learner.results import DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, ROPE_QUERIES
 
 DEMO_COUNTS = {
     "train_tasks": 1,
@@ -123,8 +124,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         checkpoints=args.checkpoints,
         query_rounds=args.query_rounds,
+        queries=args.queries or ROPE_QUERIES,
         feedback_margin=args.feedback_margin,
     )
+    if not 1 <= spec.queries <= MAX_CANDIDATES:
+        raise SystemExit(f"flo: --queries is 1 to {MAX_CANDIDATES}")
     with domain_mesh(args, "rope", classifier=_eval_classifier(args)) as (session, keys):
         table = run_rope_eval(session, keys, spec)
     print(format_table(table))
@@ -133,7 +137,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _eval_nav(args: argparse.Namespace) -> int:
-    from common.messages import MAX_CANDIDATES
     from services.learner.evaluate_nav import NavEval, format_table, run_nav_eval
 
     steps = args.steps or (NAV_QUICK_STEPS if args.quick else None)
@@ -146,7 +149,7 @@ def _eval_nav(args: argparse.Namespace) -> int:
         budget=({"steps": steps} if steps else {}) | (args.budget or {}) or None,
         seed=args.seed,
         checkpoints=args.checkpoints,
-        queries=args.queries,
+        queries=args.queries or QUERY_DEFAULTS[0],
         query_every=args.query_every,
         feedback_margin=args.feedback_margin,
     )

@@ -29,7 +29,7 @@ from common.dataset import Dataset, Task
 from common.domains.rope import NEGATIVE_MARGIN, rope_distance
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
-from services.learner.results import DEFAULT_CHECKPOINTS, open_results
+from services.learner.results import DEFAULT_CHECKPOINTS, ROPE_QUERIES, open_results
 from services.learner.video import write_mp4
 
 METHODS = ("flo", "pixel", "ae", "oracle")
@@ -64,7 +64,7 @@ class RopeEval:
     concurrent: int = 4
     """Jobs in flight at once."""
     timeout_s: float = 1800.0
-    queries: int = 5
+    queries: int = ROPE_QUERIES
     """flo-queried: candidates labelled per round."""
     query_rounds: int = 2
     feedback_margin: float = 0.0

@@ -13,6 +13,8 @@ from services.learner.dqn import DqnSettings
 DEFAULT_CHECKPOINTS = "runs/classifier"
 QUERY_DEFAULTS = (16, 10_000)
 """``flo eval nav --methods flo-queried``: labels per query, env steps between queries."""
+ROPE_QUERIES = 5
+"""``flo eval rope --methods flo-queried``: candidates labelled after each CEM run."""
 CONFIRM_DEFAULT = 5
 """``flo eval arrange --methods flo-queried``: firings per episode that wait for a verdict."""
 LEGACY = {
