@@ -202,7 +202,8 @@ def run_arrange_eval(
     ]
     shown: dict[str, list[dict[str, Any]]] = {}  # setting -> episodes kept for the figure and the MP4
     running: dict[str, tuple[Task, str, str, str | None, dict[str, Any]]] = {}
-    answered: dict[str, set[tuple[int, int]]] = {}  # flo-queried job -> (step, subgoal) of firings labelled
+    # flo-queried job -> its labels by (step, subgoal) of the firing: the label and what the correction did
+    answered: dict[str, dict[tuple[int, int], dict[str, Any]]] = {}
     started = time.monotonic()
     total = len(tasks) * len(spec.settings) * len(spec.methods)
     ids = {t.task_id for t in tasks}
@@ -257,12 +258,10 @@ def run_arrange_eval(
             if status["state"] == "running":
                 awaiting = status["progress"].get("awaiting")
                 if method == QUERIED and awaiting is not None and goal_id is not None:
-                    _answer(
-                        session, keys, goal_id, status["progress"], answered.setdefault(job_id, set()), say
-                    )
+                    _answer(session, keys, goal_id, status["progress"], answered.setdefault(job_id, {}), say)
                 continue
             del running[job_id]
-            answered.pop(job_id, None)
+            labels = answered.pop(job_id, {})
             _forget(session, keys, goal_id)
             name = f"{task.task_id}/{setting}/{method}"
             record: dict[str, Any] = {"state": status["state"]}
@@ -278,6 +277,7 @@ def run_arrange_eval(
                 record |= {"start_fires": start_fires, "plan_seconds": result["plan_seconds"]}
                 if method == QUERIED:
                     record |= {"confirm": spec.confirm, "confirmations": confirmations}
+                    record["feedback"] = [labels[k] for k in sorted(labels)]
                 record["seconds"] = result["seconds"]
                 kept = shown.setdefault(setting, [])
                 if "frames" in result and len(kept) < VIDEO_EPISODES * len(spec.methods):
@@ -321,16 +321,18 @@ def _answer(
     keys: Keys,
     goal_id: str,
     progress: dict[str, Any],
-    answered: set[tuple[int, int]],
+    answered: dict[tuple[int, int], dict[str, Any]],
     say: Callable[[str], None],
 ) -> None:
-    """Label the firing a job waits on with the ground truth of that observation (the person's answer)."""
+    """Label the firing a job waits on with the ground truth of that observation (the person's answer);
+    ``answered`` gains the label and whether the correction put the frame (and the goal's examples) on
+    their side of the threshold (``settled``)."""
     awaiting = progress["awaiting"]
     key = (int(awaiting["step"]), int(awaiting["subgoal"]))
     if key in answered:
         return
-    answered.add(key)
     holds = bool(progress["holds"][key[1]])
+    answered[key] = {"step": key[0], "subgoal": key[1], "label": int(holds)}
     message = {
         "goal_id": goal_id,
         "images": np.ascontiguousarray(np.asarray(awaiting["image"], np.uint8)[None]),
@@ -338,9 +340,16 @@ def _answer(
         "subgoal": key[1],
     }
     try:
-        request(session, keys.endpoint("classifier", "feedback"), message, timeout=60)
+        reply = request(session, keys.endpoint("classifier", "feedback"), message, timeout=60)
     except ServiceError as exc:  # the job acts on the firing when its wait runs out: said, not hidden
+        answered[key]["error"] = str(exc)
         say(f"feedback on {goal_id} failed: {exc}")
+        return
+    answered[key] |= {
+        "settled": bool(reply["settled"]),
+        "p_before": float(reply["probs_before"][-1]),
+        "p_after": float(reply["probs_after"][-1]),
+    }
 
 
 def _save(spec: ArrangeEval, state: dict[str, Any]) -> None:

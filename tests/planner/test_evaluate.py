@@ -99,7 +99,7 @@ def test_the_driver_answers_a_waiting_firing_with_the_truth_of_its_frame_once(
             "budget": {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 1, "confirm": 1},
         }
         job_id = request(s, keys.endpoint("planner", "jobs"), job)["job_id"]
-        answered: set[tuple[int, int]] = set()
+        answered: dict[tuple[int, int], dict[str, object]] = {}
         said: list[str] = []
         deadline = time.monotonic() + 120
         while (status := request(s, keys.endpoint("planner", "status"), {"job_id": job_id}))[
@@ -110,7 +110,10 @@ def test_the_driver_answers_a_waiting_firing_with_the_truth_of_its_frame_once(
                 _answer(s, keys, goal_id, status["progress"], answered, said.append)
                 _answer(s, keys, goal_id, status["progress"], answered, said.append)  # the same firing: no-op
             time.sleep(0.1)
-        assert answered == {(0, 0)} and not said
+        assert list(answered) == [(0, 0)] and not said
+        # the goal's own examples are this very frame, so no correction puts both on their side
+        assert answered[(0, 0)]["label"] == 0 and answered[(0, 0)]["settled"] is False
+        assert answered[(0, 0)]["p_after"] < answered[(0, 0)]["p_before"]
         goals = request(s, keys.endpoint("classifier", "goals"), {})["goals"]
         assert next(g for g in goals if g["goal_id"] == goal_id)["version"] == 2  # one label, one version
         result = status["result"]
