@@ -175,6 +175,7 @@ class FloClassifier:
         threshold: float,
         max_steps: int = REFINE_MAX_STEPS,
         margin: float = 0.0,
+        whole_net: bool = False,
     ) -> tuple[Params, int, np.ndarray]:
         """Correct an adapted goal with labelled images (feedback). Gradient steps on the goal's
         ``positives`` and the labelled ``images`` (label 1: success, 0: not), the positive and the negative
@@ -182,7 +183,8 @@ class FloClassifier:
         image is on its side of ``threshold`` or after ``max_steps``; a step that raised the loss is taken
         back and the step size halved. ``margin`` (logit units): a non-success must fall that far below the
         threshold's logit, not only under it, so that an optimiser's next candidate beside it is rejected
-        too. Only the fully connected head moves, on conv features computed once: a step is a small MLP's
+        too. ``whole_net``: every layer moves, at a full forward and backward pass a step (for a goal whose
+        false positive the conv features do not tell from its examples, which no head can then separate). Only the fully connected head moves, on conv features computed once: a step is a small MLP's
         (well under a millisecond), where a full inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
         under the returned params)."""
         labels = np.asarray(labels, dtype=np.int64)
@@ -193,7 +195,7 @@ class FloClassifier:
         y = torch.from_numpy(np.concatenate([np.ones(len(positives), np.int64), labels]))
         pos, neg = y == 1, y == 0
         below = float(_sigmoid(_logit(threshold) - margin))  # where a non-success must end
-        names = [k for k in adapted if k.startswith("head.")]
+        names = [k for k in adapted if whole_net or k.startswith("head.")]
         cur = [adapted[k].detach() for k in names]
         scale = REFINE_STEP_SCALE
         step_sizes = [self.inner.lr if self.lrs is None else self.lrs[k].detach() for k in names]
@@ -201,8 +203,12 @@ class FloClassifier:
         for step in range(max_steps + 1):
             leaves = [p.detach().requires_grad_(True) for p in cur]
             with torch.enable_grad():
-                head = {k[len("head.") :]: v for k, v in zip(names, leaves, strict=True)}
-                logits = functional_call(net.head, head, (features,))
+                if whole_net:
+                    params = dict(zip(names, leaves, strict=True))
+                    logits = functional_call(net, params, (x,), {"prepared": True})
+                else:
+                    head = {k[len("head.") :]: v for k, v in zip(names, leaves, strict=True)}
+                    logits = functional_call(net.head, head, (features,))
                 p_goal = torch.softmax(logits.detach(), dim=1)[:, 1]
                 settled = bool((p_goal[pos] >= threshold).all()) and bool((p_goal[neg] < below).all())
                 if settled or step == max_steps:
@@ -341,6 +347,7 @@ class FloEnsemble:
         threshold: float,
         max_steps: int = REFINE_MAX_STEPS,
         margin: float = 0.0,
+        whole_net: bool = False,
     ) -> tuple[Any, int, np.ndarray]:
         """The least correction that puts each image on its side: a success (label 1) must reach the quorum,
         so every member is corrected with it; a non-success is rejected once ``members - quorum + 1``
@@ -370,6 +377,7 @@ class FloEnsemble:
                 self.member_threshold(i, threshold),
                 max_steps,
                 margin,
+                whole_net,
             )
             out.append(params)
             probs.append(m.score(params, both))

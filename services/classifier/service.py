@@ -127,6 +127,14 @@ class ClassifierConfig:
             "(0: just under it)"
         },
     )
+    feedback_whole_net: str = field(
+        default="arrange",
+        metadata={
+            "help": "feedback: domains (comma-separated) whose corrections move every layer, not the head "
+            "alone: about 0.1-1 s instead of milliseconds, and an arrangement goal's head alone cannot "
+            "separate its false positive from its examples ('' : the head everywhere)"
+        },
+    )
     score_cache: int = field(
         default=131_072,
         metadata={
@@ -348,7 +356,13 @@ class ClassifierService(Service[ClassifierConfig]):
         if index in goal.feedback and isinstance(metric, FloMetric) and goal.threshold is not None:
             images, labels = goal.feedback[index]
             adapted, _steps, _probs = metric.classifier.refine(
-                adapted, examples, images, labels, goal.threshold, margin=self.config.feedback_margin
+                adapted,
+                examples,
+                images,
+                labels,
+                goal.threshold,
+                margin=self.config.feedback_margin,
+                whole_net=self._whole_net(goal.domain),
             )
         return adapted
 
@@ -396,6 +410,9 @@ class ClassifierService(Service[ClassifierConfig]):
         future.add_done_callback(lambda _done: self._settle(0, nbytes))
         return future
 
+    def _whole_net(self, domain: str) -> bool:
+        return domain in {d.strip() for d in self.config.feedback_whole_net.split(",")}
+
     def _refine_and_keep(self, goal: Goal, metric: FloMetric, request: FeedbackRequest) -> FeedbackReply:
         started = time.perf_counter()
         index, clf = request.subgoal, metric.classifier
@@ -419,6 +436,7 @@ class ClassifierService(Service[ClassifierConfig]):
             labels,
             goal.threshold,
             margin=self.config.feedback_margin,
+            whole_net=self._whole_net(goal.domain),
         )
         after = p_all[-len(request.images) :]
         want = np.concatenate([np.ones(len(examples), bool), labels == 1])

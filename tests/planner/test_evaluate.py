@@ -1,4 +1,4 @@
-"""``flo eval arrange``'s goals: each method's threshold, as the classifier service holds it."""
+"""``flo eval arrange``: each method's threshold as the classifier service holds it, and flo-queried's answers and corrections."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 
 from common.client import AliveWatcher, request
@@ -140,3 +141,25 @@ def test_the_table_counts_labels_and_the_wrong_share_of_each_confirmation() -> N
     assert row["labels"] == pytest.approx(5 / 3)
     assert row["false_by_confirmation"] == [[2, 2], [2, 1], [1, 1]]
     assert "- single, flo-queried: 2/2, 1/2, 1/1" in format_table(summarise(runs, tasks, spec))
+
+
+def test_a_whole_net_correction_rejects_an_arrangement_false_positive_and_keeps_the_examples(
+    dataset: Dataset,
+) -> None:
+    """What ``feedback_whole_net`` buys arrangement goals (``scripts/arrange_feedback_check.py`` measures
+    it on the test tasks): every layer moves, the false positive falls under the threshold and the goal's
+    examples stay above it."""
+    clf = FloClassifier.from_checkpoint(PRETRAINED / "arrange" / FLO_FILE)
+    task, other = dataset.tasks("test")
+    shots, _held_out = _goal_images(dataset, task, seed=0)
+    adapted = clf.adapt(shots)
+    negatives = dataset.images[other.positives]  # the same pair in the other relation
+    p_neg = clf.score(adapted, negatives)
+    fooling = int(np.argmax(p_neg))
+    threshold = float(p_neg[fooling]) * 0.999  # the negative fires
+    image = negatives[fooling : fooling + 1]
+    refined, _steps, probs = clf.refine(adapted, shots, image, np.array([0]), threshold, whole_net=True)
+    assert (probs[:-1] >= threshold).all() and probs[-1] < threshold
+    assert probs == pytest.approx(clf.score(refined, np.concatenate([shots, image])), abs=1e-4)
+    conv = next(k for k in adapted if not k.startswith("head."))
+    assert not torch.equal(refined[conv], adapted[conv])
