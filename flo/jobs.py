@@ -124,7 +124,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         checkpoints=args.checkpoints,
         query_rounds=args.query_rounds,
-        queries=args.queries or ROPE_QUERIES,
+        queries=ROPE_QUERIES if args.queries is None else args.queries,
         feedback_margin=args.feedback_margin,
     )
     if not 1 <= spec.queries <= MAX_CANDIDATES:
@@ -149,7 +149,7 @@ def _eval_nav(args: argparse.Namespace) -> int:
         budget=({"steps": steps} if steps else {}) | (args.budget or {}) or None,
         seed=args.seed,
         checkpoints=args.checkpoints,
-        queries=args.queries or QUERY_DEFAULTS[0],
+        queries=QUERY_DEFAULTS[0] if args.queries is None else args.queries,
         query_every=args.query_every,
         feedback_margin=args.feedback_margin,
     )
