@@ -355,15 +355,7 @@ class ClassifierService(Service[ClassifierConfig]):
             goal.uncorrected[index] = adapted
         if index in goal.feedback and isinstance(metric, FloMetric) and goal.threshold is not None:
             images, labels = goal.feedback[index]
-            adapted, _steps, _probs = metric.classifier.refine(
-                adapted,
-                examples,
-                images,
-                labels,
-                goal.threshold,
-                margin=self.config.feedback_margin,
-                whole_net=self._whole_net(goal.domain),
-            )
+            adapted, _steps, _probs = self._refine(metric, goal, adapted, examples, images, labels)
         return adapted
 
     def _goal_bytes(self) -> int:
@@ -410,8 +402,27 @@ class ClassifierService(Service[ClassifierConfig]):
         future.add_done_callback(lambda _done: self._settle(0, nbytes))
         return future
 
-    def _whole_net(self, domain: str) -> bool:
-        return domain in {d.strip() for d in self.config.feedback_whole_net.split(",")}
+    def _refine(
+        self,
+        metric: FloMetric,
+        goal: Goal,
+        adapted: Any,
+        examples: np.ndarray,
+        images: np.ndarray,
+        labels: np.ndarray,
+    ) -> tuple[Any, int, np.ndarray]:
+        """A goal's adaptation corrected with its labelled images, as this service's settings say."""
+        assert goal.threshold is not None
+        whole_net = goal.domain in {d.strip() for d in self.config.feedback_whole_net.split(",")}
+        return metric.classifier.refine(
+            adapted,
+            examples,
+            images,
+            labels,
+            goal.threshold,
+            margin=self.config.feedback_margin,
+            whole_net=whole_net,
+        )
 
     def _refine_and_keep(self, goal: Goal, metric: FloMetric, request: FeedbackRequest) -> FeedbackReply:
         started = time.perf_counter()
@@ -428,16 +439,7 @@ class ClassifierService(Service[ClassifierConfig]):
         else:
             images = np.ascontiguousarray(request.images)
         examples = goal.examples[index]
-        assert goal.threshold is not None
-        params, steps, p_all = clf.refine(
-            goal.uncorrected[index],
-            examples,
-            images,
-            labels,
-            goal.threshold,
-            margin=self.config.feedback_margin,
-            whole_net=self._whole_net(goal.domain),
-        )
+        params, steps, p_all = self._refine(metric, goal, goal.uncorrected[index], examples, images, labels)
         after = p_all[-len(request.images) :]
         want = np.concatenate([np.ones(len(examples), bool), labels == 1])
         self.check_stop()

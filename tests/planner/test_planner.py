@@ -81,6 +81,12 @@ def _sim_job(
     }
 
 
+def _start_frame(s: zenoh.Session, bus: BusConfig) -> np.ndarray:
+    """What the camera sees of ``EASY``'s start scene."""
+    message = {"domain": "arrange", "actions": np.zeros((1, 1, 4), np.float32), "init": EASY["init"]}
+    return request(s, bus.keys.endpoint("actors", "evaluate"), message, timeout=60)["images"][0, 0]
+
+
 def test_costs_weight_the_last_frame_and_cem_refits_to_the_cheapest() -> None:
     probs = np.array([[0.9, 0.1], [0.1, 0.9]])
     cost = probability_cost(probs)
@@ -145,12 +151,7 @@ def test_a_cascade_moves_from_its_first_subgoal_to_its_second(
     """A compound pixel goal whose first subgoal is the start frame itself (it fires there) and whose second
     is the goal frame: the planner moves on to the second and reports it as the active subgoal."""
     _m, bus, s = mesh
-    start = request(
-        s,
-        bus.keys.endpoint("actors", "evaluate"),
-        {"domain": "arrange", "actions": np.zeros((1, 1, 4), np.float32), "init": EASY["init"]},
-        timeout=60,
-    )["images"][0, 0]
+    start = _start_frame(s, bus)
     other = np.ascontiguousarray(np.flip(start, axis=1))  # anything far from the start
     goal = request(
         s,
@@ -198,12 +199,7 @@ def test_a_firing_waits_for_its_verdict_and_a_rejection_plans_on_against_the_cor
     feedback marking it wrong makes a new goal version that no longer fires on it, and the episode plans on
     instead of stopping. A firing nobody answers is acted on when its wait runs out."""
     _m, bus, s = mesh
-    start = request(
-        s,
-        bus.keys.endpoint("actors", "evaluate"),
-        {"domain": "arrange", "actions": np.zeros((1, 1, 4), np.float32), "init": EASY["init"]},
-        timeout=60,
-    )["images"][0, 0]
+    start = _start_frame(s, bus)
 
     def start_goal(name: str) -> str:  # goals are content-addressed: a name keeps two apart
         message = {"domain": "arrange", "method": "flo", "images": np.stack([start] * 5), "name": name}
