@@ -171,6 +171,7 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         format_table,
         run_arrange_eval,
     )
+    from services.planner.mpc import MAX_CONFIRM
 
     methods = _listed(args.methods, (*METHODS, QUERIED), "methods", shown=METHODS)
     if args.methods == "flo,pixel,ae,oracle" and args.model != "sim":
@@ -189,8 +190,8 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         checkpoints=args.checkpoints,
         confirm=args.confirm,
     )
-    if not 1 <= spec.confirm <= 20:
-        raise SystemExit("flo: --confirm is 1 to 20 firings an episode")
+    if not 1 <= spec.confirm <= MAX_CONFIRM:
+        raise SystemExit(f"flo: --confirm is 1 to {MAX_CONFIRM} firings an episode")
     with domain_mesh(args, "arrange", classifier=_eval_classifier(args)) as (session, keys):
         table = run_arrange_eval(session, keys, spec)
     print(format_table(table))

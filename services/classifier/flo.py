@@ -183,15 +183,18 @@ class FloClassifier:
         image is on its side of ``threshold`` or after ``max_steps``; a step that raised the loss is taken
         back and the step size halved. ``margin`` (logit units): a non-success must fall that far below the
         threshold's logit, not only under it, so that an optimiser's next candidate beside it is rejected
-        too. ``whole_net``: every layer moves, at a full forward and backward pass a step (for a goal whose
-        false positive the conv features do not tell from its examples, which no head can then separate). Only the fully connected head moves, on conv features computed once: a step is a small MLP's
-        (well under a millisecond), where a full inner step costs several. Returns (params, steps taken, P(goal) of ``positives`` then ``images``
-        under the returned params)."""
+        too. By default only the fully connected head moves, on conv features computed once: a step is a
+        small MLP's (well under a millisecond), where a full inner step costs several. ``whole_net``: every
+        layer moves, a full forward and backward pass a step, for goals whose conv features do not tell the
+        false positive from the examples, which no head can then separate (arrangement). Returns (params,
+        steps taken, P(goal) of ``positives`` then ``images`` under the returned params)."""
         labels = np.asarray(labels, dtype=np.int64)
         net = self._own_net()
         x = _fast(net.prepare(to_input(np.concatenate([positives, images]))))
-        with torch.no_grad():
-            features = functional_call(net, adapted, (x,), {"prepared": True, "features_only": True})
+        features = None  # the head's input, fixed while only the head moves
+        if not whole_net:
+            with torch.no_grad():
+                features = functional_call(net, adapted, (x,), {"prepared": True, "features_only": True})
         y = torch.from_numpy(np.concatenate([np.ones(len(positives), np.int64), labels]))
         pos, neg = y == 1, y == 0
         below = float(_sigmoid(_logit(threshold) - margin))  # where a non-success must end

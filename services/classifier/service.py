@@ -131,7 +131,7 @@ class ClassifierConfig:
         default="arrange",
         metadata={
             "help": "feedback: domains (comma-separated) whose corrections move every layer, not the head "
-            "alone: about 0.1-1 s instead of milliseconds, and an arrangement goal's head alone cannot "
+            "alone: about 0.05-1 s instead of milliseconds, and an arrangement goal's head alone cannot "
             "separate its false positive from its examples ('' : the head everywhere)"
         },
     )
@@ -200,6 +200,7 @@ class ClassifierService(Service[ClassifierConfig]):
     def setup(self) -> None:
         import torch
 
+        self.whole_net_domains = {d.strip() for d in self.config.feedback_whole_net.split(",") if d.strip()}
         if not 0.0 <= self.config.feedback_margin <= MAX_FEEDBACK_MARGIN:
             raise ValueError(f"feedback_margin must be in [0, {MAX_FEEDBACK_MARGIN}] logits")
         torch.set_num_threads(max(1, self.config.num_threads))
@@ -413,7 +414,7 @@ class ClassifierService(Service[ClassifierConfig]):
     ) -> tuple[Any, int, np.ndarray]:
         """A goal's adaptation corrected with its labelled images, as this service's settings say."""
         assert goal.threshold is not None
-        whole_net = goal.domain in {d.strip() for d in self.config.feedback_whole_net.split(",")}
+        whole_net = goal.domain in self.whole_net_domains
         return metric.classifier.refine(
             adapted,
             examples,

@@ -141,8 +141,7 @@ def _adapt(
     """The goal's id (None for the oracle). Distance goals get their calibrated threshold."""
     if method == "oracle":
         return None
-    if method == QUERIED:  # a FLO goal like any other; its feedback makes it this episode's own
-        method = "flo"
+    method = _adapted_as(method)
     shots, held_out = zip(*(_goal_images(ds, t, spec.seed) for t in subgoal_tasks), strict=True)
     adapt = keys.endpoint("classifier", "adapt")
     threshold = None
@@ -165,6 +164,12 @@ def _adapt(
     if threshold is not None:
         message["threshold"] = threshold
     return str(request(session, adapt, message, timeout=60)["goal_id"])
+
+
+def _adapted_as(method: str) -> str:
+    """The classifier's method for an evaluation method: a ``flo-queried`` goal is a FLO goal like any
+    other, one episode's own because its feedback changes it."""
+    return "flo" if method == QUERIED else method
 
 
 def _parts(runs: dict[str, Any]) -> list[list[str]]:
@@ -232,7 +237,7 @@ def run_arrange_eval(
                 "task": {"init": episode["init"], "goal": episode["goals"]},
                 "reward": {"method": method}
                 if goal_id is None
-                else {"method": "flo" if method == QUERIED else method, "goal_id": goal_id},
+                else {"method": _adapted_as(method), "goal_id": goal_id},
                 "seed": spec.seed,
                 "name": name,
             }

@@ -14,7 +14,7 @@ region (only the simulator knows it).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -23,6 +23,8 @@ LAST_WEIGHT = 100.0
 PROB_FLOOR = 1e-5
 INIT_STD = 0.6  # the first population spreads over most of the table (actions are clipped to [-1, 1])
 MIN_STD = 0.05
+MAX_CONFIRM = 20
+"""Firings an episode may wait on for a verdict (``MpcSettings.confirm``)."""
 
 
 @dataclass(frozen=True)
@@ -50,16 +52,7 @@ class MpcSettings:
     """How long a firing waits for its verdict; unanswered, it is acted on, and no later firing waits."""
 
     def __post_init__(self) -> None:
-        values = (
-            self.iterations,
-            self.population,
-            self.elites,
-            self.horizon,
-            self.steps,
-            self.stop_on_goal,
-            self.confirm,
-            self.confirm_wait_s,
-        )
+        values = [getattr(self, f.name) for f in fields(self)]
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
             raise ValueError(
                 "MPC's iterations, population, elites, horizon, steps, stop_on_goal, confirm and "
@@ -73,8 +66,8 @@ class MpcSettings:
             raise ValueError("an MPC episode executes 1-100 pushes")
         if self.stop_on_goal not in (0, 1):
             raise ValueError(f"stop_on_goal is 0 or 1, got {self.stop_on_goal}")
-        if not (0 <= self.confirm <= 20 and 1 <= self.confirm_wait_s <= 600):
-            raise ValueError("confirm is 0-20 firings and confirm_wait_s 1-600 seconds")
+        if not (0 <= self.confirm <= MAX_CONFIRM and 1 <= self.confirm_wait_s <= 600):
+            raise ValueError(f"confirm is 0-{MAX_CONFIRM} firings and confirm_wait_s 1-600 seconds")
 
 
 def frame_weights(horizon: int) -> np.ndarray:
