@@ -27,6 +27,7 @@ MAX_EVAL_ROLLOUTS = 256
 MAX_EVAL_STEPS = 64
 MAX_KEEP = 64
 MAX_FEEDBACK = 256  # labelled images a goal keeps per subgoal (the oldest go first)
+FEEDBACK_WHOLE_NET = "arrange"  # domains whose feedback corrects every layer (the classifier's default)
 
 IMAGES = "a uint8 array [N,64,64,3]"
 

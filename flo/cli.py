@@ -29,6 +29,7 @@ from common.bus import (
 from common.client import AliveWatcher, request_all
 from common.entry import configure_logging, install_signal_handlers
 from common.keys import SERVICES, Keys
+from common.messages import FEEDBACK_WHOLE_NET
 from flo import jobs
 from flo.launcher import Mesh, specs_for
 from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, ROPE_QUERIES
@@ -288,6 +289,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="method flo-queried: how far (in logits) below its threshold the classifier pushes a frame "
         "labelled wrong (default %(default)s: just under it; needs the evaluation's own mesh)",
+    )
+    ev.add_argument(
+        "--feedback-whole-net",
+        default=FEEDBACK_WHOLE_NET,
+        metavar="DOMAINS",
+        help="method flo-queried: domains (comma-separated) whose corrections move every layer of the goal's "
+        "net, not the head alone (default %(default)r; '' : the head everywhere; needs the evaluation's own "
+        "mesh)",
     )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")

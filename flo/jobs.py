@@ -20,7 +20,7 @@ import zenoh
 from common.bus import bus_config_from, free_tcp_endpoint, open_session
 from common.client import AliveWatcher
 from common.keys import Keys
-from common.messages import MAX_CANDIDATES
+from common.messages import FEEDBACK_WHOLE_NET, MAX_CANDIDATES
 from flo.launcher import Mesh, ServiceSpec
 from services.learner.results import DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, ROPE_QUERIES
 
@@ -81,14 +81,24 @@ def domain_mesh(
 def _eval_classifier(args: argparse.Namespace) -> Any:
     """The classifier config of `flo eval --checkpoints DIR` (None for the default: the service's own, which
     also lets the evaluation run on a mesh at --connect)."""
+    from common.domains import DOMAINS
     from services.classifier.service import ClassifierConfig
 
+    unknown = [d for d in args.feedback_whole_net.split(",") if d.strip() and d.strip() not in DOMAINS]
+    if unknown:
+        raise SystemExit(
+            f"flo: --feedback-whole-net: unknown domains {unknown}; choose from {', '.join(DOMAINS)}"
+        )
     default = args.checkpoints == DEFAULT_CHECKPOINTS
-    if default and args.feedback_margin == 0.0:
+    if default and args.feedback_margin == 0.0 and args.feedback_whole_net == FEEDBACK_WHOLE_NET:
         return None
     if not default and not Path(args.checkpoints).is_dir():
         raise SystemExit(f"flo: --checkpoints {args.checkpoints}: no such directory")
-    return ClassifierConfig(checkpoint_dir=args.checkpoints, feedback_margin=args.feedback_margin)
+    return ClassifierConfig(
+        checkpoint_dir=args.checkpoints,
+        feedback_margin=args.feedback_margin,
+        feedback_whole_net=args.feedback_whole_net,
+    )
 
 
 def _listed(
@@ -126,6 +136,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         query_rounds=args.query_rounds,
         queries=ROPE_QUERIES if args.queries is None else args.queries,
         feedback_margin=args.feedback_margin,
+        feedback_whole_net=args.feedback_whole_net,
     )
     if not 1 <= spec.queries <= MAX_CANDIDATES:
         raise SystemExit(f"flo: --queries is 1 to {MAX_CANDIDATES}")
@@ -152,6 +163,7 @@ def _eval_nav(args: argparse.Namespace) -> int:
         queries=QUERY_DEFAULTS[0] if args.queries is None else args.queries,
         query_every=args.query_every,
         feedback_margin=args.feedback_margin,
+        feedback_whole_net=args.feedback_whole_net,
     )
     if not (1 <= spec.queries <= MAX_CANDIDATES and spec.query_every >= 1):
         raise SystemExit(f"flo: --queries is 1 to {MAX_CANDIDATES} and --query-every at least 1 env step")

@@ -37,9 +37,11 @@ import numpy as np
 
 from common import codec
 from common.client import ServiceError
+from common.domains import DOMAINS
 from common.files import atomic_path
 from common.keys import RELIABLE
 from common.messages import (
+    FEEDBACK_WHOLE_NET,
     MAX_FEEDBACK,
     MAX_K,
     AdaptReply,
@@ -128,7 +130,7 @@ class ClassifierConfig:
         },
     )
     feedback_whole_net: str = field(
-        default="arrange",
+        default=FEEDBACK_WHOLE_NET,
         metadata={
             "help": "feedback: domains (comma-separated) whose corrections move every layer, not the head "
             "alone: about 0.05-1 s instead of milliseconds, and an arrangement goal's head alone cannot "
@@ -201,6 +203,10 @@ class ClassifierService(Service[ClassifierConfig]):
         import torch
 
         self.whole_net_domains = {d.strip() for d in self.config.feedback_whole_net.split(",") if d.strip()}
+        if unknown := sorted(self.whole_net_domains - set(DOMAINS)):
+            raise ValueError(
+                f"feedback_whole_net: unknown domains {unknown}; choose from {', '.join(DOMAINS)}"
+            )
         if not 0.0 <= self.config.feedback_margin <= MAX_FEEDBACK_MARGIN:
             raise ValueError(f"feedback_margin must be in [0, {MAX_FEEDBACK_MARGIN}] logits")
         torch.set_num_threads(max(1, self.config.num_threads))

@@ -29,6 +29,7 @@ from common.dataset import Dataset, Task
 from common.domains.rope import NEGATIVE_MARGIN, rope_distance
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
+from common.messages import FEEDBACK_WHOLE_NET
 from services.learner.results import DEFAULT_CHECKPOINTS, ROPE_QUERIES, open_results
 from services.learner.video import write_mp4
 
@@ -69,6 +70,8 @@ class RopeEval:
     query_rounds: int = 2
     feedback_margin: float = 0.0
     """The classifier service's ``feedback_margin`` (recorded; a resumed run must use the same)."""
+    feedback_whole_net: str = FEEDBACK_WHOLE_NET
+    """The classifier service's ``feedback_whole_net`` (recorded; a resumed run must use the same)."""
     checkpoints: str = DEFAULT_CHECKPOINTS
     """The classifier service's checkpoint directory (recorded; a resumed run must use the same)."""
 
@@ -108,6 +111,7 @@ def run_rope_eval(
         "budget": spec.budget,
         "checkpoints": spec.checkpoints,
         "feedback_margin": spec.feedback_margin,
+        "feedback_whole_net": spec.feedback_whole_net,
     }
     state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]

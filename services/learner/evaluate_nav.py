@@ -34,7 +34,7 @@ from common.client import ServiceError, request
 from common.dataset import Dataset, Task
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
-from common.messages import score_hits
+from common.messages import FEEDBACK_WHOLE_NET, score_hits
 from common.runtime import UNAVAILABLE
 from services.learner.dqn import DqnSettings
 from services.learner.evaluate import K_SHOT, QUERIED, RUN_TAG, _goal_images
@@ -70,6 +70,8 @@ class NavEval:
     """``flo-queried``: env steps between queries (the last one at least this long before the budget ends)."""
     feedback_margin: float = 0.0
     """The classifier service's ``feedback_margin`` (recorded; a resumed run must use the same)."""
+    feedback_whole_net: str = FEEDBACK_WHOLE_NET
+    """The classifier service's ``feedback_whole_net`` (recorded; a resumed run must use the same)."""
 
     @property
     def results_path(self) -> Path:
@@ -203,6 +205,7 @@ def run_nav_eval(
         "checkpoints": spec.checkpoints,
         "queries": [spec.queries, spec.query_every],
         "feedback_margin": spec.feedback_margin,
+        "feedback_whole_net": spec.feedback_whole_net,
     }
     state = open_results(spec.results_path, settings, say)
     runs: dict[str, Any] = state["runs"]

@@ -8,6 +8,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from common.messages import FEEDBACK_WHOLE_NET
 from services.learner.dqn import DqnSettings
 
 DEFAULT_CHECKPOINTS = "runs/classifier"
@@ -22,6 +23,7 @@ LEGACY = {
     "flo_threshold": "checkpoint",
     "queries": list(QUERY_DEFAULTS),
     "feedback_margin": 0.0,
+    "feedback_whole_net": FEEDBACK_WHOLE_NET,
     "dqn": asdict(DqnSettings(gamma=0.99, snapshots=1)),
 }
 """What a results file written before a setting was recorded ran with."""

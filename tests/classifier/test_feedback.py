@@ -209,3 +209,20 @@ def test_a_margin_pushes_what_was_labelled_wrong_that_far_below_the_threshold(ro
     assert (p_far[:5] >= clf.threshold).all()  # the goal's own examples still fire
     assert (_logit(p_far[5:]) < _logit(clf.threshold) - 2.0).all()
     assert _logit(p_far[5:]).max() < _logit(p_plain[5:]).max()
+
+
+def test_a_whole_net_domain_that_does_not_exist_stops_the_service_at_start(tmp_path: Path) -> None:
+    """A misspelt domain in ``feedback_whole_net`` would otherwise leave that domain's corrections head-only
+    without a word."""
+    import threading
+
+    from services.classifier.service import ClassifierService
+
+    config = ClassifierConfig(
+        checkpoint_dir=str(tmp_path / "none"),
+        goals_dir=str(tmp_path / "goals"),
+        feedback_whole_net="rope,arange",
+    )
+    service = ClassifierService(None, config, threading.Event())  # the check comes before any bus use
+    with pytest.raises(ValueError, match="arange"):
+        service.setup()
