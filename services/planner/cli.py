@@ -124,7 +124,7 @@ def cmd_train_video_model(args: argparse.Namespace) -> int:
         if args.eval_only:
             evaluation = evaluate_checkpoint(out / CHECKPOINT_FILE, clips, out, args.eval_horizon)
         else:
-            model = VideoModelConfig(**_given(args, VideoModelConfig))
+            model = VideoModelConfig(**{**_init_architecture(args), **_given(args, VideoModelConfig)})
             config = VideoTrainConfig(**{**_given(args, VideoTrainConfig), "model": model})
             result = train_video_model(
                 clips, out, config, stop_event=stop, progress=True, command=_command_line()
@@ -147,6 +147,17 @@ def cmd_train_video_model(args: argparse.Namespace) -> int:
     if args.ship:
         print(f"shipped to {_ship(args, out, clips.meta)}")
     return 0
+
+
+def _init_architecture(args: argparse.Namespace) -> dict[str, Any]:
+    """The architecture of ``--init-from``'s model (nothing without it), which the run then defaults to."""
+    if getattr(args, "init_from", None) is None:
+        return {}
+    from services.planner.video_model import load_video_model
+
+    if not Path(args.init_from).is_file():
+        raise ValueError(f"--init-from {args.init_from}: no such file")
+    return dataclasses.asdict(load_video_model(args.init_from)[0].config)
 
 
 def _command_line() -> str | None:
@@ -248,6 +259,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     t.add_argument("--checkpoint-every", type=int, metavar="N", help="iterations between state saves")
     t.add_argument(
         "--eval-horizon", type=int, metavar="N", help="steps evaluated, None for as many as the clips hold"
+    )
+    t.add_argument("--loss", choices=["mse", "l1"], help="per-pixel training loss")
+    t.add_argument(
+        "--init-from",
+        metavar="VIDEO_SAFETENSORS",
+        help="start a fresh run from this trained model (its architecture unless --width/--hidden say otherwise)",
     )
     t.add_argument("--width", type=int, metavar="N", help="model: token features")
     t.add_argument("--hidden", type=int, metavar="N", help="model: recurrent state per token")

@@ -2,7 +2,7 @@
 
 Each iteration draws ``batch`` windows from the training clips, each ``context`` frames followed by
 ``horizon`` pushes, predicts the frames autoregressively (:meth:`VideoModel.rollout_all`) and takes one Adam
-step on the mean squared error of every predicted frame, the context's one-step predictions included.
+step on the mean squared error (or, with ``loss='l1'``, the mean absolute error) of every predicted frame, the context's one-step predictions included.
 Errors are summed over the steps through the whole rollout, so the model learns from its own predictions as
 inputs, as the planner uses it. The rate falls from ``lr`` to ``final_lr`` on a cosine over the run,
 recomputed from the iteration, so a resumed run follows the same schedule.
@@ -50,6 +50,7 @@ STATE_FILE = "state.pt"
 EVAL_FILE = "eval.json"
 TABLE_FILE = "eval.md"
 STRIP_FILE = "strip.png"
+LOSSES = {"mse": F.mse_loss, "l1": F.l1_loss}
 GRAD_CLIP = 1.0  # a long rollout's gradient can spike; clipping its norm keeps Adam's steps sane
 # Fields that may change between a run and its resumption (they do not change what is being learned).
 RESUMABLE_CHANGES = {
@@ -90,11 +91,18 @@ class VideoTrainConfig:
     """Iterations between saves of the resumable state."""
     eval_horizon: int | None = None
     """Steps of the held-out evaluation; None: as many as the clips allow after the context."""
+    loss: str = "mse"
+    """Per-pixel training loss: 'mse', or 'l1', whose optimum under doubt is a pixel's median instead of its
+    mean, so a model unsure whether an object moved draws it at one place, not faded at both."""
+    init_from: str | None = None
+    """A trained ``video.safetensors`` of the same architecture that a fresh run starts from."""
     model: VideoModelConfig = field(default_factory=VideoModelConfig)
 
     def __post_init__(self) -> None:
         if self.context not in (1, 2) or self.horizon < 1 or self.batch < 1:
             raise ValueError("context must be 1 or 2, horizon and batch at least 1")
+        if self.loss not in LOSSES:
+            raise ValueError(f"unknown loss {self.loss!r}; choose from {', '.join(LOSSES)}")
 
     def lr_at(self, iteration: int) -> float:
         """The Adam rate for the step that follows ``iteration`` completed steps."""
@@ -317,6 +325,14 @@ def train_video_model(
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     model = VideoModel(config.model)
+    if config.init_from is not None and not (out / STATE_FILE).exists():
+        trained, _meta = load_video_model(config.init_from)
+        if trained.config != config.model:
+            raise ValueError(
+                f"{config.init_from} is a model of {asdict(trained.config)}, this run's is {asdict(config.model)}"
+            )
+        model.load_state_dict(trained.state_dict())
+        model.requires_grad_(True)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)
     start = 0
@@ -353,7 +369,7 @@ def train_video_model(
             t0 = time.perf_counter()
             frames, actions = sample_windows(train, config.batch, config.context, config.horizon, rng)
             predicted = model.rollout_all(frames[:, : config.context], actions)
-            loss = F.mse_loss(predicted, frames[:, 1:])
+            loss = LOSSES[config.loss](predicted, frames[:, 1:])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), GRAD_CLIP)
@@ -363,11 +379,11 @@ def train_video_model(
             it += 1
             bar.update(1)
             if it % config.log_every == 0 or it == start + 1:
-                writer.add_scalar("train/mse", loss.item(), it)
+                writer.add_scalar(f"train/{config.loss}", loss.item(), it)
                 writer.add_scalar("train/grad_norm", float(grad_norm), it)
                 writer.add_scalar("train/lr", config.lr_at(it - 1), it)
                 writer.add_scalar("train/seconds_per_iteration", time.perf_counter() - t0, it)
-                bar.set_postfix(mse=f"{loss.item():.5f}")
+                bar.set_postfix({config.loss: f"{loss.item():.5f}"})
             if config.eval_every and it % config.eval_every == 0 and it < config.iterations:
                 _log_eval(writer, evaluate(model.eval(), held, config.context, config.eval_horizon), it)
                 model.train()

@@ -116,6 +116,29 @@ def test_training_resumes_where_it_stopped(clips: Clips, tmp_path: Path) -> None
         train_video_model(clips, tmp_path / "parts", replace(config, horizon=3), progress=False)
 
 
+def test_a_run_from_a_trained_model_starts_at_its_weights_and_takes_an_l1_loss(
+    clips: Clips, tmp_path: Path
+) -> None:
+    config = VideoTrainConfig(
+        iterations=20, batch=8, horizon=2, eval_every=0, checkpoint_every=0, model=SMALL
+    )
+    first = train_video_model(clips, tmp_path / "first", config, progress=False)
+    assert first.checkpoint is not None
+    # a rate of ~0 keeps the weights where they started: the run's model is the one it was given
+    frozen = replace(
+        config, iterations=1, lr=1e-12, final_lr=1e-12, loss="l1", init_from=str(first.checkpoint)
+    )
+    again = train_video_model(clips, tmp_path / "again", frozen, progress=False)
+    assert again.evaluation is not None and first.evaluation is not None
+    assert again.evaluation.model_mse == pytest.approx(first.evaluation.model_mse, rel=1e-5)
+    with pytest.raises(ValueError, match="this run's is"):
+        train_video_model(
+            clips, tmp_path / "other", replace(frozen, model=replace(SMALL, hidden=16)), progress=False
+        )
+    with pytest.raises(ValueError, match="unknown loss"):
+        replace(config, loss="huber")
+
+
 def test_clip_cutter_cuts_episodes_across_chunks_and_restarts_after_a_gap() -> None:
     def chunk(steps: list[int], episode: int = 0) -> RolloutChunk:
         builder = ChunkBuilder("a1", "arrange", 16)
