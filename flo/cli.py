@@ -32,7 +32,13 @@ from common.keys import SERVICES, Keys
 from common.messages import FEEDBACK_WHOLE_NET
 from flo import jobs
 from flo.launcher import Mesh, specs_for
-from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, ROPE_QUERIES
+from services.learner.results import (
+    CONFIRM_DEFAULT,
+    DEFAULT_CHECKPOINTS,
+    DEFAULT_VIDEO_MODEL,
+    QUERY_DEFAULTS,
+    ROPE_QUERIES,
+)
 
 log = logging.getLogger("flo")
 
@@ -297,6 +303,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="method flo-queried: domains (comma-separated) whose corrections move every layer of the goal's "
         "net, not the head alone (default %(default)r; '' : the head everywhere; needs the evaluation's own "
         "mesh)",
+    )
+    ev.add_argument(
+        "--video-model",
+        default=DEFAULT_VIDEO_MODEL,
+        metavar="DIR",
+        help="arrange: the planner's video model, DIR/arrange/video.safetensors (default: %(default)s, else the "
+        "shipped one; recorded in the results)",
     )
     ev.add_argument("--seed", type=int, default=0, help="goal-image choice and the jobs' seed (nav: + trial)")
     ev.add_argument("--out", default="runs/eval", help="results directory (resumable)")

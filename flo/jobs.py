@@ -22,7 +22,7 @@ from common.client import AliveWatcher
 from common.keys import Keys
 from common.messages import FEEDBACK_WHOLE_NET, MAX_CANDIDATES
 from flo.launcher import Mesh, ServiceSpec
-from services.learner.results import DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, ROPE_QUERIES
+from services.learner.results import DEFAULT_CHECKPOINTS, DEFAULT_VIDEO_MODEL, QUERY_DEFAULTS, ROPE_QUERIES
 
 DEMO_COUNTS = {
     "train_tasks": 1,
@@ -42,15 +42,16 @@ NAV_QUICK_STEPS = 20_000  # env steps per DQN trial in `flo eval nav --quick` (t
 
 @contextlib.contextmanager
 def domain_mesh(
-    args: argparse.Namespace, domain: str = "rope", classifier: Any = None
+    args: argparse.Namespace, domain: str = "rope", classifier: Any = None, planner: Any = None
 ) -> Iterator[tuple[zenoh.Session, Keys]]:
     """A session on a mesh with a classifier (``classifier``: its config, default the service's), two
-    actors of ``domain`` and a learner: the one at ``--connect``, or one started here as processes."""
+    actors of ``domain`` and a learner (a planner for arrange; ``planner``: its config): the one at
+    ``--connect``, or one started here as processes."""
     from services.actors.service import ActorConfig
 
     bus = bus_config_from(args)
-    if bus.connect and classifier is not None:
-        raise SystemExit("flo: this command starts its own classifier; it cannot use --connect")
+    if bus.connect and (classifier is not None or planner is not None):
+        raise SystemExit("flo: this command starts its own services; it cannot use --connect")
     if bus.connect:
         with open_session(bus) as session:
             yield session, bus.keys
@@ -62,7 +63,7 @@ def domain_mesh(
         ServiceSpec("classifier", classifier),
         ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
         ServiceSpec("actors", ActorConfig(domain=domain, stream=stream)),
-        ServiceSpec(driver),
+        ServiceSpec(driver, planner),
     ]
     print(
         f"starting a mesh on {endpoint}: classifier, 2 {domain} actors, {driver} (one process each)",
@@ -201,10 +202,18 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         seed=args.seed,
         checkpoints=args.checkpoints,
         confirm=args.confirm,
+        video_model=args.video_model,
     )
     if not 1 <= spec.confirm <= MAX_CONFIRM:
         raise SystemExit(f"flo: --confirm is 1 to {MAX_CONFIRM} firings an episode")
-    with domain_mesh(args, "arrange", classifier=_eval_classifier(args)) as (session, keys):
+    planner = None
+    if args.video_model != DEFAULT_VIDEO_MODEL:
+        from services.planner.service import PlannerConfig
+
+        if not (Path(args.video_model) / "arrange" / "video.safetensors").is_file():
+            raise SystemExit(f"flo: --video-model {args.video_model}: no arrange/video.safetensors there")
+        planner = PlannerConfig(model_dir=args.video_model)
+    with domain_mesh(args, "arrange", classifier=_eval_classifier(args), planner=planner) as (session, keys):
         table = run_arrange_eval(session, keys, spec)
     print(format_table(table))
     print(f"results: {spec.results_path} (and .md, .png, .mp4 beside it)")

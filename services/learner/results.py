@@ -12,6 +12,9 @@ from common.messages import FEEDBACK_WHOLE_NET
 from services.learner.dqn import DqnSettings
 
 DEFAULT_CHECKPOINTS = "runs/classifier"
+DEFAULT_VIDEO_MODEL = "runs/planner/video"
+"""The planner service's default ``model_dir`` (a trained ``arrange/video.safetensors``; without one, the
+shipped model)."""
 QUERY_DEFAULTS = (16, 10_000)
 """``flo eval nav --methods flo-queried``: labels per query, env steps between queries."""
 ROPE_QUERIES = 5
@@ -20,6 +23,7 @@ CONFIRM_DEFAULT = 5
 """``flo eval arrange --methods flo-queried``: firings per episode that wait for a verdict."""
 LEGACY = {
     "checkpoints": DEFAULT_CHECKPOINTS,
+    "video_model": DEFAULT_VIDEO_MODEL,
     "flo_threshold": "checkpoint",
     "queries": list(QUERY_DEFAULTS),
     "feedback_margin": 0.0,

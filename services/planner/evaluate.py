@@ -45,7 +45,7 @@ from common.dataset import Dataset, Task
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
 from services.learner.evaluate import QUERIED
-from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, open_results
+from services.learner.results import CONFIRM_DEFAULT, DEFAULT_CHECKPOINTS, DEFAULT_VIDEO_MODEL, open_results
 
 SETTINGS = ("single", "distractors", "sequence")
 METHODS = ("flo", "pixel", "ae", "oracle")
@@ -75,6 +75,8 @@ class ArrangeEval:
     timeout_s: float = 3 * 3600.0
     checkpoints: str = DEFAULT_CHECKPOINTS
     """The classifier service's checkpoint directory (recorded; a resumed run must use the same)."""
+    video_model: str = DEFAULT_VIDEO_MODEL
+    """The planner's ``model_dir`` (recorded, as ``checkpoints`` is)."""
 
     @property
     def results_path(self) -> Path:
@@ -194,6 +196,7 @@ def run_arrange_eval(
         "model": spec.model,
         "flo_threshold": spec.flo_threshold,
         "checkpoints": spec.checkpoints,
+        "video_model": spec.video_model,
         "budget": spec.budget or {},
     }
     state = open_results(spec.results_path, settings, say)
