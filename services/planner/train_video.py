@@ -23,7 +23,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -327,11 +327,17 @@ def train_video_model(
     model = VideoModel(config.model)
     if config.init_from is not None and not (out / STATE_FILE).exists():
         trained, _meta = load_video_model(config.init_from)
-        if trained.config != config.model:
+        # shifts may be added to a model trained without: its new layer starts as one that keeps the frame
+        if replace(
+            trained.config, shifts=config.model.shifts
+        ) != config.model or trained.config.shifts not in (
+            0,
+            config.model.shifts,
+        ):
             raise ValueError(
                 f"{config.init_from} is a model of {asdict(trained.config)}, this run's is {asdict(config.model)}"
             )
-        model.load_state_dict(trained.state_dict())
+        model.load_state_dict(trained.state_dict(), strict=trained.config.shifts == config.model.shifts)
         model.requires_grad_(True)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)

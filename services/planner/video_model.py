@@ -55,6 +55,7 @@ ACTION_DIM = 4
 PUSH_FEATURES = 6  # start, end and vector of a push (push_features)
 CHUNK = 40  # candidates per forward pass at inference: larger batches fall out of cache and run slower
 MASK_BIAS = -3.0  # initial mask logits: a fresh model copies ~90% of the last frame
+SHIFT_KEEP = 6.0  # initial logit of the unshifted frame against its shifted copies' 0: it keeps ~99 %
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,9 @@ class VideoModelConfig:
     """Hidden layer of the action map."""
     decoder: int = 96
     """Hidden layer of the decoder."""
+    shifts: int = 0
+    """Copies of the last frame moved along the push, by 1/shifts, 2/shifts ... of its length on the image,
+    that each pixel may take its colour from (0: none, the model of 2026-12-16). See :class:`VideoModel`."""
     image_size: int = IMAGE_SIZE
 
     @property
@@ -80,6 +84,34 @@ class VideoModelConfig:
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> VideoModelConfig:
         return cls(**doc)
+
+
+# The arrangement camera (``services/actors/envs/arrange.py``), to put a push on the image: a pushed object
+# moves along the push's image, so copies of the frame shifted along it carry the object with its own pixels.
+CAMERA_POS = (0.0, -0.42, 0.6)
+CAMERA_UP = (0.0, 0.6, 0.42)  # the camera's y axis; its x axis is the table's
+CAMERA_FOVY = 46.0
+TOP_Z = 0.03  # m: about the height of the objects' tops, which is what the camera sees of them
+
+
+def push_on_image(actions: Tensor, size: int) -> Tensor:
+    """[B, 4] pushes -> [B, 2]: the image displacement (columns, rows; pixels) from the push's start to its
+    end, at the height of the objects' tops (pinhole projection of the env's camera)."""
+    start = actions[:, :2] * PUSH_REACH
+    end = (start + actions[:, 2:] * PUSH_LENGTH).clamp(-PUSH_REACH, PUSH_REACH)
+    up = torch.tensor(CAMERA_UP, dtype=actions.dtype)
+    up = up / up.norm()
+    right = torch.tensor([1.0, 0.0, 0.0], dtype=actions.dtype)
+    back = torch.linalg.cross(right, up)  # the camera looks along -back
+    focal = (size / 2) / math.tan(math.radians(CAMERA_FOVY) / 2)
+    pos = torch.tensor(CAMERA_POS, dtype=actions.dtype)
+
+    def project(xy: Tensor) -> Tensor:
+        d = torch.cat([xy, xy.new_full((len(xy), 1), TOP_Z)], 1) - pos
+        depth = -(d @ back)
+        return torch.stack([focal * (d @ right) / depth, -focal * (d @ up) / depth], 1)
+
+    return project(end) - project(start)
 
 
 def push_features(actions: Tensor) -> Tensor:
@@ -149,6 +181,21 @@ class VideoModel(nn.Module):
         self.background = nn.Linear(dec, pixels)
         nn.init.constant_(self.mask.bias, MASK_BIAS)
         nn.init.constant_(self.background.bias, MASK_BIAS)
+        if config.shifts:
+            # per pixel, logits over the last frame itself and its shifted copies; a fresh layer keeps the
+            # frame (weights 0, its own logit ahead by SHIFT_KEEP), so a model given shifts starts as it was
+            self.transport = nn.Linear(dec, (config.shifts + 1) * pixels)
+            nn.init.zeros_(self.transport.weight)
+            bias = torch.zeros(config.shifts + 1, pixels)
+            bias[0] = SHIFT_KEEP
+            with torch.no_grad():
+                self.transport.bias.copy_(bias.flatten())
+            g, p = config.grid, config.patch
+            # the image row and column of every pixel of every token, in token layout [N, P]
+            rows = torch.arange(config.image_size).view(g, p, 1, 1).expand(g, p, g, p)
+            cols = torch.arange(config.image_size).view(1, 1, g, p).expand(g, p, g, p)
+            self.register_buffer("pixel_rows", rows.permute(0, 2, 1, 3).reshape(tokens, pixels), False)
+            self.register_buffer("pixel_cols", cols.permute(0, 2, 1, 3).reshape(tokens, pixels), False)
 
     def initial_state(self, batch: int) -> Tensor:
         return self.position.new_zeros(self.config.grid**2, batch, self.config.hidden)
@@ -174,11 +221,43 @@ class VideoModel(nn.Module):
         generated = torch.sigmoid(self.generate(d)).view(n, b, 3, pixels)
         mask = torch.sigmoid(self.mask(d)).view(n, b, 1, pixels)
         keep = torch.sigmoid(self.background(d)).view(n, b, 1, pixels)
-        base = torch.lerp(last.view(n, b, 3, pixels), observed.view(n, b, 3, pixels), keep)
+        moved = last.view(n, b, 3, pixels)
+        if self.config.shifts:
+            moved = self._transport(moved, action, d)
+        base = torch.lerp(moved, observed.view(n, b, 3, pixels), keep)
         if out is None:
             return torch.lerp(base, generated, mask).view(n, b, 3 * pixels), state
         torch.lerp(base, generated, mask, out=out.view(n, b, 3, pixels))
         return out, state
+
+    def _transport(self, last: Tensor, action: Tensor, d: Tensor) -> Tensor:
+        """Each pixel's colour as a softmax mix of ``last`` [N, B, 3, P] and its copies shifted by
+        k / shifts of the push on the image (k = 1 ... shifts): a pushed object keeps its own pixels where the
+        model puts it, instead of being drawn anew, which MSE and L1 alike blur."""
+        n, b, _, pixels = last.shape
+        k, size = self.config.shifts, self.config.image_size
+        fractions = torch.arange(1, k + 1, dtype=torch.float32) / k  # float32 even in a bfloat16 model
+        shift = (fractions.view(1, k, 1) * push_on_image(action.float(), size).view(b, 1, 2)).round().long()
+        # each copy's source pixel for every destination pixel, in token layout [B, K, N, P]: row and
+        # column apart (the shift is one per copy), then an index into the frame in image layout
+        rows, cols = self.pixel_rows, self.pixel_cols
+        assert isinstance(rows, Tensor) and isinstance(cols, Tensor)
+        span = torch.arange(size)
+        src_rows = (span - shift[..., 1, None]).clamp_(0, size - 1).mul_(size)  # [B, K, size]
+        src_cols = (span - shift[..., 0, None]).clamp_(0, size - 1)
+        index = src_rows[:, :, rows] + src_cols[:, :, cols]
+        image = from_tokens(last.reshape(n, b, 3 * pixels), self.config.patch, size).reshape(
+            b, 1, 3, size * size
+        )
+        copies = torch.gather(
+            image.expand(b, k, 3, size * size), 3, index.view(b, k, 1, n * pixels).expand(b, k, 3, n * pixels)
+        )
+        copies = copies.view(b, k, 3, n, pixels).permute(3, 0, 1, 2, 4)  # [N, B, K, 3, P]
+        weights = torch.softmax(self.transport(d).view(n, b, k + 1, 1, pixels), dim=2)
+        out = weights[:, :, 0] * last
+        for i in range(k):  # one copy at a time: no [N, B, K, 3, P] temporary
+            out = out.addcmul(weights[:, :, i + 1], copies[:, :, i])
+        return out
 
     def rollout_tokens(self, context: Tensor, actions: Tensor) -> Tensor:
         """Context tokens [C, N, B, 3 * patch^2] and pushes [B, C - 1 + T, 4] -> tokens [C - 1 + T, N, B, ...]

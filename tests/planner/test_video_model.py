@@ -36,6 +36,7 @@ from services.planner.video_model import (
     from_tokens,
     load_video_model,
     predict_images,
+    push_on_image,
     save_video_model,
     to_tokens,
 )
@@ -85,12 +86,38 @@ def test_trained_on_a_tiny_set_beats_copying_the_last_frame(clips: Clips, tmp_pa
     assert evaluate(model, clips.split(held_out=True)).model_mse == pytest.approx(ev.model_mse)
 
 
-def test_checkpoint_round_trip(tmp_path: Path) -> None:
+def test_a_shifted_copy_carries_an_object_along_the_push_on_the_image() -> None:
+    model = VideoModel(replace(SMALL, shifts=5)).eval()
+    frame = torch.zeros(1, 3, 64, 64)
+    frame[0, :, 30:34, 20:24] = 1.0  # a white square on black
+    push = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # from the table's centre, a full push along +x
+    shift = push_on_image(push, 64)
+    assert shift[0, 0] == pytest.approx(10.65, abs=0.05) and shift[0, 1] == 0  # the camera's x is the table's
+    with torch.no_grad():
+        model.transport.bias.view(6, -1)[5] = 50.0  # every pixel takes the copy moved by the whole push
+        moved = model._transport(
+            to_tokens(frame, 8).view(64, 1, 3, 64), push, torch.zeros(64, 1, SMALL.decoder)
+        )
+    rows, cols = np.nonzero(from_tokens(moved.reshape(64, 1, -1), 8, 64)[0, 0].numpy() > 0.5)
+    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (30, 33, 31, 34)
+    fresh = VideoModel(replace(SMALL, shifts=5)).eval()  # a fresh transport keeps the frame (~99 %)
+    with torch.no_grad():
+        kept = fresh._transport(
+            to_tokens(frame, 8).view(64, 1, 3, 64), push, torch.zeros(64, 1, SMALL.decoder)
+        )
+    assert torch.allclose(from_tokens(kept.reshape(64, 1, -1), 8, 64), frame, atol=0.02)
+
+
+@pytest.mark.parametrize("shifts", [0, 3])
+def test_checkpoint_round_trip(tmp_path: Path, shifts: int) -> None:
     torch.manual_seed(1)
-    model = VideoModel(SMALL).eval()
+    config = replace(SMALL, shifts=shifts)
+    model = VideoModel(config).eval()
+    if shifts:  # a transport that moves something, so that the round trip has it to keep
+        torch.nn.init.normal_(model.transport.weight, std=0.1)
     path = save_video_model(tmp_path / "video.safetensors", model, {"domain": "arrange"})
     loaded, meta = load_video_model(path)
-    assert loaded.config == SMALL and meta["domain"] == "arrange"
+    assert loaded.config == config and meta["domain"] == "arrange"
     frames, actions = torch.rand(2, 1, 3, 64, 64), torch.rand(2, 3, 4) * 2 - 1
     with torch.no_grad():
         assert torch.equal(loaded.rollout(frames, actions), model.rollout(frames, actions))
