@@ -238,26 +238,22 @@ class VideoModel(nn.Module):
         k, size = self.config.shifts, self.config.image_size
         fractions = torch.arange(1, k + 1, dtype=torch.float32) / k  # float32 even in a bfloat16 model
         shift = (fractions.view(1, k, 1) * push_on_image(action.float(), size).view(b, 1, 2)).round().long()
-        # each copy's source pixel for every destination pixel, in token layout [B, K, N, P]: row and
-        # column apart (the shift is one per copy), then an index into the frame in image layout
-        rows, cols = self.pixel_rows, self.pixel_cols
-        assert isinstance(rows, Tensor) and isinstance(cols, Tensor)
-        span = torch.arange(size)
-        src_rows = (span - shift[..., 1, None]).clamp_(0, size - 1).mul_(size)  # [B, K, size]
-        src_cols = (span - shift[..., 0, None]).clamp_(0, size - 1)
-        index = src_rows[:, :, rows] + src_cols[:, :, cols]
-        image = from_tokens(last.reshape(n, b, 3 * pixels), self.config.patch, size).reshape(
-            b, 1, 3, size * size
-        )
-        copies = torch.gather(
-            image.expand(b, k, 3, size * size), 3, index.view(b, k, 1, n * pixels).expand(b, k, 3, n * pixels)
-        )
-        copies = copies.view(b, k, 3, n, pixels).permute(3, 0, 1, 2, 4)  # [N, B, K, 3, P]
-        weights = torch.softmax(self.transport(d).view(n, b, k + 1, 1, pixels), dim=2)
-        out = weights[:, :, 0] * last
-        for i in range(k):  # one copy at a time: no [N, B, K, 3, P] temporary
-            out = out.addcmul(weights[:, :, i + 1], copies[:, :, i])
-        return out
+        # A copy is the frame translated by whole pixels, its border repeated: a slice of one padded frame.
+        # The mix is done in image layout, one copy of one candidate at a time, so that neither the copies nor
+        # a [B, K, 3, H, W] stack of them is ever written out; only the weights and the result change layout.
+        g, p = self.config.grid, self.config.patch
+        image = from_tokens(last.reshape(n, b, 3 * pixels), p, size)
+        margin = int(shift.abs().max()) + 1
+        padded = F.pad(image, (margin,) * 4, mode="replicate")
+        top, left = (margin - shift[..., 1]).tolist(), (margin - shift[..., 0]).tolist()
+        logits = self.transport(d).view(g, g, b, k + 1, p, p)
+        weights = torch.softmax(logits, dim=3).permute(2, 3, 0, 4, 1, 5).reshape(b, k + 1, 1, size, size)
+        out = image * weights[:, 0]
+        for i in range(b):
+            for j in range(k):
+                window = padded[i, :, top[i][j] : top[i][j] + size, left[i][j] : left[i][j] + size]
+                out[i].addcmul_(weights[i, j + 1], window)
+        return to_tokens(out, p).view(n, b, 3, pixels)
 
     def rollout_tokens(self, context: Tensor, actions: Tensor) -> Tensor:
         """Context tokens [C, N, B, 3 * patch^2] and pushes [B, C - 1 + T, 4] -> tokens [C - 1 + T, N, B, ...]
