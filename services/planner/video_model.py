@@ -55,7 +55,10 @@ ACTION_DIM = 4
 PUSH_FEATURES = 6  # start, end and vector of a push (push_features)
 CHUNK = 40  # candidates per forward pass at inference: larger batches fall out of cache and run slower
 MASK_BIAS = -3.0  # initial mask logits: a fresh model copies ~90% of the last frame
-SHIFT_KEEP = 6.0  # initial logit of the unshifted frame against its shifted copies' 0: it keeps ~99 %
+# Initial logit of the unshifted frame against its shifted copies' 0. At 6 (99 % kept) the copies got too
+# little gradient to ever be used (3,000 iterations left their logits within 0.5 of where they started);
+# at 2 the frame keeps 60 % of each pixel at first and the copies are learned.
+SHIFT_KEEP = 2.0
 
 
 @dataclass(frozen=True)
@@ -182,8 +185,8 @@ class VideoModel(nn.Module):
         nn.init.constant_(self.mask.bias, MASK_BIAS)
         nn.init.constant_(self.background.bias, MASK_BIAS)
         if config.shifts:
-            # per pixel, logits over the last frame itself and its shifted copies; a fresh layer keeps the
-            # frame (weights 0, its own logit ahead by SHIFT_KEEP), so a model given shifts starts as it was
+            # per pixel, logits over the last frame itself and its shifted copies; a fresh layer favours the
+            # frame (weights 0, its own logit ahead by SHIFT_KEEP), so a model given shifts starts near it was
             self.transport = nn.Linear(dec, (config.shifts + 1) * pixels)
             nn.init.zeros_(self.transport.weight)
             bias = torch.zeros(config.shifts + 1, pixels)
