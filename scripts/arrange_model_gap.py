@@ -27,9 +27,9 @@ from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.episode import goal_distance, goal_holds
 from services.planner.evaluate import _goal_images
+from services.planner.service import PRETRAINED
 from services.planner.video_data import CONTACT, PUSH_LENGTH, PUSH_REACH
 from services.planner.video_model import load_video_model, predict_images
-from services.planner.service import PRETRAINED
 
 BEHIND = 0.06  # m: a push starts this far behind the object's centre
 
@@ -105,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
             if holds:
-                holding.append([threshold, float(p_true[-1]), *(float(x[-1]) for pair in p_pred for x in pair)])
+                holding.append(
+                    [threshold, float(p_true[-1]), *(float(x[-1]) for pair in p_pred for x in pair)]
+                )
     finally:
         env.close()
     if not holding:
