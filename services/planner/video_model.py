@@ -13,6 +13,9 @@ A frame is cut into 8x8-pixel patches, 64 tokens on an 8x8 grid. One step, per t
   frame (the context's newest, SNA's background source), the other mixes the result with the generated
   pixels.
 
+With ``shifts``, the last frame comes in as a softmax mix, per pixel, of itself and copies of it moved along
+the push's image, so that a pushed object can keep its own pixels at its new place (:meth:`VideoModel._transport`).
+
 Most of a frame does not change after a push, and the masks copy it exactly; that is what beats copying the
 last frame, which is wrong wherever the arm or an object moved. The true frame brings back what the arm
 covered in a predicted frame, which the last frame has lost (without it, objects the arm passed over faded
@@ -55,9 +58,9 @@ ACTION_DIM = 4
 PUSH_FEATURES = 6  # start, end and vector of a push (push_features)
 CHUNK = 40  # candidates per forward pass at inference: larger batches fall out of cache and run slower
 MASK_BIAS = -3.0  # initial mask logits: a fresh model copies ~90% of the last frame
-# Initial logit of the unshifted frame against its shifted copies' 0. At 6 (99 % kept) the copies got too
-# little gradient to ever be used (3,000 iterations left their logits within 0.5 of where they started);
-# at 2 the frame keeps 60 % of each pixel at first and the copies are learned.
+# Initial logit of the unshifted frame against its shifted copies' 0: the frame keeps 60 % of each pixel at
+# first. At 6 (99 %) the copies got too little gradient to move; at 2 a model fine-tuned from one without
+# copies learned to switch them off (docs/design-notes.md, "What hides the goal from the planner").
 SHIFT_KEEP = 2.0
 
 
@@ -193,12 +196,6 @@ class VideoModel(nn.Module):
             bias[0] = SHIFT_KEEP
             with torch.no_grad():
                 self.transport.bias.copy_(bias.flatten())
-            g, p = config.grid, config.patch
-            # the image row and column of every pixel of every token, in token layout [N, P]
-            rows = torch.arange(config.image_size).view(g, p, 1, 1).expand(g, p, g, p)
-            cols = torch.arange(config.image_size).view(1, 1, g, p).expand(g, p, g, p)
-            self.register_buffer("pixel_rows", rows.permute(0, 2, 1, 3).reshape(tokens, pixels), False)
-            self.register_buffer("pixel_cols", cols.permute(0, 2, 1, 3).reshape(tokens, pixels), False)
 
     def initial_state(self, batch: int) -> Tensor:
         return self.position.new_zeros(self.config.grid**2, batch, self.config.hidden)

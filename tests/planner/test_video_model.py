@@ -31,6 +31,9 @@ from services.planner.video_data import (
     collect_over_bus,
 )
 from services.planner.video_model import (
+    CAMERA_FOVY,
+    CAMERA_POS,
+    CAMERA_UP,
     VideoModel,
     VideoModelConfig,
     from_tokens,
@@ -50,9 +53,19 @@ def clips() -> Clips:
     return collect_in_process(CollectConfig(clips=48, clip_steps=4, held_out=0.2, seed=3))
 
 
-def test_push_scale_is_the_envs() -> None:
+def test_push_scale_and_camera_are_the_envs() -> None:
     push_length = inspect.signature(arrange.ArrangeEnv).parameters["push_length"].default
     assert (PUSH_REACH, PUSH_LENGTH) == (arrange.PUSH_REACH, push_length)
+    env = arrange.ArrangeEnv()
+    try:
+        camera = env.model.camera("front")
+        assert np.allclose(camera.pos, CAMERA_POS) and float(camera.fovy[0]) == pytest.approx(CAMERA_FOVY)
+        up = np.asarray(CAMERA_UP) / np.linalg.norm(CAMERA_UP)
+        assert np.allclose(
+            camera.mat0.reshape(3, 3)[:, 1], up, atol=1e-6
+        )  # the camera's y axis, in the world
+    finally:
+        env.close()
 
 
 def test_tokens_round_trip_and_the_uint8_path_matches_the_float_one() -> None:
