@@ -327,17 +327,15 @@ def train_video_model(
     model = VideoModel(config.model)
     if config.init_from is not None and not (out / STATE_FILE).exists():
         trained, _meta = load_video_model(config.init_from)
-        # shifts may be added to a model trained without: its new layer starts as one that keeps the frame
-        if replace(
-            trained.config, shifts=config.model.shifts
-        ) != config.model or trained.config.shifts not in (
-            0,
-            config.model.shifts,
+        # shifts may be added to a model trained without: its new layer starts as one that favours the frame
+        adds_shifts = trained.config.shifts == 0 and config.model.shifts > 0
+        if replace(trained.config, shifts=config.model.shifts) != config.model or not (
+            adds_shifts or trained.config.shifts == config.model.shifts
         ):
             raise ValueError(
                 f"{config.init_from} is a model of {asdict(trained.config)}, this run's is {asdict(config.model)}"
             )
-        model.load_state_dict(trained.state_dict(), strict=trained.config.shifts == config.model.shifts)
+        model.load_state_dict(trained.state_dict(), strict=not adds_shifts)
         model.requires_grad_(True)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)

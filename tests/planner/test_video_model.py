@@ -176,6 +176,14 @@ def test_a_run_from_a_trained_model_starts_at_its_weights_and_takes_an_l1_loss(
         train_video_model(
             clips, tmp_path / "other", replace(frozen, model=replace(SMALL, hidden=16)), progress=False
         )
+    # copies of the frame may be added to a model trained without them; its other weights carry over
+    shifted = train_video_model(
+        clips, tmp_path / "shifted", replace(frozen, model=replace(SMALL, shifts=2)), progress=False
+    )
+    assert shifted.checkpoint is not None
+    with_copies, _ = load_video_model(shifted.checkpoint)
+    without, _ = load_video_model(first.checkpoint)
+    assert torch.allclose(with_copies.encode.weight, without.encode.weight, atol=1e-6)
     with pytest.raises(ValueError, match="unknown loss"):
         replace(config, loss="huber")
 
