@@ -82,14 +82,12 @@ def domain_mesh(
 def _eval_classifier(args: argparse.Namespace) -> Any:
     """The classifier config of `flo eval --checkpoints DIR` (None for the default: the service's own, which
     also lets the evaluation run on a mesh at --connect)."""
-    from common.domains import DOMAINS
-    from services.classifier.service import ClassifierConfig
+    from services.classifier.service import ClassifierConfig, whole_net_domains
 
-    unknown = [d for d in args.feedback_whole_net.split(",") if d.strip() and d.strip() not in DOMAINS]
-    if unknown:
-        raise SystemExit(
-            f"flo: --feedback-whole-net: unknown domains {unknown}; choose from {', '.join(DOMAINS)}"
-        )
+    try:
+        whole_net_domains(args.feedback_whole_net)
+    except ValueError as exc:
+        raise SystemExit(f"flo: --feedback-whole-net: {exc}") from None
     default = args.checkpoints == DEFAULT_CHECKPOINTS
     if default and args.feedback_margin == 0.0 and args.feedback_whole_net == FEEDBACK_WHOLE_NET:
         return None

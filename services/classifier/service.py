@@ -88,6 +88,14 @@ def checkpoint_path(
     return None
 
 
+def whole_net_domains(text: str) -> set[str]:
+    """The domains a ``feedback_whole_net`` value names (comma-separated); ValueError for one that is not."""
+    domains = {d.strip() for d in text.split(",") if d.strip()}
+    if unknown := sorted(domains - set(DOMAINS)):
+        raise ValueError(f"unknown domains {unknown}; choose from {', '.join(DOMAINS)}")
+    return domains
+
+
 def load_flo(
     domain: str, path: str | Path | None = None, checkpoint_dir: str | Path = "runs/classifier"
 ) -> tuple[Path, FloClassifier | FloEnsemble]:
@@ -202,11 +210,7 @@ class ClassifierService(Service[ClassifierConfig]):
     def setup(self) -> None:
         import torch
 
-        self.whole_net_domains = {d.strip() for d in self.config.feedback_whole_net.split(",") if d.strip()}
-        if unknown := sorted(self.whole_net_domains - set(DOMAINS)):
-            raise ValueError(
-                f"feedback_whole_net: unknown domains {unknown}; choose from {', '.join(DOMAINS)}"
-            )
+        self.whole_net_domains = whole_net_domains(self.config.feedback_whole_net)
         if not 0.0 <= self.config.feedback_margin <= MAX_FEEDBACK_MARGIN:
             raise ValueError(f"feedback_margin must be in [0, {MAX_FEEDBACK_MARGIN}] logits")
         torch.set_num_threads(max(1, self.config.num_threads))
