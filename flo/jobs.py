@@ -207,9 +207,10 @@ def _eval_arrange(args: argparse.Namespace) -> int:
     planner = None
     if args.video_model != DEFAULT_VIDEO_MODEL:
         from services.planner.service import PlannerConfig
+        from services.planner.video_model import CHECKPOINT_FILE
 
-        if not (Path(args.video_model) / "arrange" / "video.safetensors").is_file():
-            raise SystemExit(f"flo: --video-model {args.video_model}: no arrange/video.safetensors there")
+        if not (Path(args.video_model) / "arrange" / CHECKPOINT_FILE).is_file():
+            raise SystemExit(f"flo: --video-model {args.video_model}: no arrange/{CHECKPOINT_FILE} there")
         planner = PlannerConfig(model_dir=args.video_model)
     with domain_mesh(args, "arrange", classifier=_eval_classifier(args), planner=planner) as (session, keys):
         table = run_arrange_eval(session, keys, spec)

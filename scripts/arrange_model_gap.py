@@ -8,8 +8,8 @@ positives), closed loop in the simulator, up to ``--pushes``. Each frame is scor
 the threshold ``flo eval arrange --flo-threshold calibrated`` gives it (the median p of the task's 10
 held-out success images). Beside each true frame, each video model's prediction of it: one step from the true
 frame before, and open loop from the start through every push so far, as CEM sees a plan of that many
-pushes. Prints, over the frames where the relation truly holds, how many fire and the median p on the true
-frame and on each prediction: if the goal fires on the true frames and not on the predicted ones, the model
+pushes. Prints, over the tasks whose pushes reached the relation, how many of their final frames fire and
+the median p, on the true frame and on each prediction: if the goal fires on the true frames and not on the predicted ones, the model
 hides the goal from the planner; if neither fires, the classifier does.
 """
 
@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     models = [load_video_model(p)[0] for p in args.video_model]
     env = ArrangeEnv(objects="test")
     rng = np.random.default_rng(0)
-    # per frame that holds: p on the truth, then (one step, open loop) per model; and its threshold
+    # per task whose pushes reached the relation: its threshold, p of the true final frame, then p of each
+    # model's prediction of it (one step, open loop)
     holding: list[list[float]] = []
     try:
         for task in ds.tasks("test")[: args.tasks]:

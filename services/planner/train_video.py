@@ -2,7 +2,8 @@
 
 Each iteration draws ``batch`` windows from the training clips, each ``context`` frames followed by
 ``horizon`` pushes, predicts the frames autoregressively (:meth:`VideoModel.rollout_all`) and takes one Adam
-step on the mean squared error (or, with ``loss='l1'``, the mean absolute error) of every predicted frame, the context's one-step predictions included.
+step on the mean squared error (with ``loss='l1'``, the mean absolute error) of every predicted frame, the
+context's one-step predictions included.
 Errors are summed over the steps through the whole rollout, so the model learns from its own predictions as
 inputs, as the planner uses it. The rate falls from ``lr`` to ``final_lr`` on a cosine over the run,
 recomputed from the iteration, so a resumed run follows the same schedule.
@@ -95,7 +96,8 @@ class VideoTrainConfig:
     """Per-pixel training loss: 'mse', or 'l1', whose optimum under doubt is a pixel's median instead of its
     mean, so a model unsure whether an object moved draws it at one place, not faded at both."""
     init_from: str | None = None
-    """A trained ``video.safetensors`` of the same architecture that a fresh run starts from."""
+    """A trained ``video.safetensors`` that a fresh run starts from: of the same architecture, or of the same
+    without ``shifts`` (the copies' layer then starts fresh)."""
     model: VideoModelConfig = field(default_factory=VideoModelConfig)
 
     def __post_init__(self) -> None:
@@ -328,9 +330,9 @@ def train_video_model(
     if config.init_from is not None and not (out / STATE_FILE).exists():
         trained, _meta = load_video_model(config.init_from)
         # shifts may be added to a model trained without: its new layer starts as one that favours the frame
-        adds_shifts = trained.config.shifts == 0 and config.model.shifts > 0
-        if replace(trained.config, shifts=config.model.shifts) != config.model or not (
-            adds_shifts or trained.config.shifts == config.model.shifts
+        adds_shifts = trained.config.shifts != config.model.shifts
+        if replace(trained.config, shifts=config.model.shifts) != config.model or (
+            adds_shifts and trained.config.shifts != 0
         ):
             raise ValueError(
                 f"{config.init_from} is a model of {asdict(trained.config)}, this run's is {asdict(config.model)}"

@@ -61,9 +61,8 @@ def test_push_scale_and_camera_are_the_envs() -> None:
         camera = env.model.camera("front")
         assert np.allclose(camera.pos, CAMERA_POS) and float(camera.fovy[0]) == pytest.approx(CAMERA_FOVY)
         up = np.asarray(CAMERA_UP) / np.linalg.norm(CAMERA_UP)
-        assert np.allclose(
-            camera.mat0.reshape(3, 3)[:, 1], up, atol=1e-6
-        )  # the camera's y axis, in the world
+        camera_y = camera.mat0.reshape(3, 3)[:, 1]  # the camera's y axis, in the world
+        assert np.allclose(camera_y, up, atol=1e-6)
     finally:
         env.close()
 
@@ -157,7 +156,7 @@ def test_training_resumes_where_it_stopped(clips: Clips, tmp_path: Path) -> None
         train_video_model(clips, tmp_path / "parts", replace(config, horizon=3), progress=False)
 
 
-def test_a_run_from_a_trained_model_starts_at_its_weights_and_takes_an_l1_loss(
+def test_a_run_from_a_trained_model_starts_at_its_weights_and_trains_on_the_loss_it_names(
     clips: Clips, tmp_path: Path
 ) -> None:
     config = VideoTrainConfig(
@@ -184,6 +183,14 @@ def test_a_run_from_a_trained_model_starts_at_its_weights_and_takes_an_l1_loss(
     with_copies, _ = load_video_model(shifted.checkpoint)
     without, _ = load_video_model(first.checkpoint)
     assert torch.allclose(with_copies.encode.weight, without.encode.weight, atol=1e-6)
+    # the same steps from the same weights on the two losses end apart: the loss named is the one taken
+    step = replace(frozen, iterations=2, lr=1e-3, final_lr=1e-3)
+    ends = [
+        train_video_model(clips, tmp_path / loss, replace(step, loss=loss), progress=False).checkpoint
+        for loss in ("mse", "l1")
+    ]
+    weights = [load_video_model(path)[0].encode.weight for path in ends if path is not None]
+    assert len(weights) == 2 and not torch.allclose(weights[0], weights[1], atol=1e-6)
     with pytest.raises(ValueError, match="unknown loss"):
         replace(config, loss="huber")
 
