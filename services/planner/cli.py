@@ -264,16 +264,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     t.add_argument(
         "--init-from",
         metavar="VIDEO_SAFETENSORS",
-        help="start a fresh run from this trained model (its architecture unless --width/--hidden/--shifts say "
-        "otherwise; shifts may be added to a model without)",
+        help="start a fresh run from this trained model (its architecture unless --width/--hidden/--carry say "
+        "otherwise; carrying may be added to a model without)",
     )
     t.add_argument("--width", type=int, metavar="N", help="model: token features")
     t.add_argument("--hidden", type=int, metavar="N", help="model: recurrent state per token")
     t.add_argument(
-        "--shifts",
+        "--carry",
         type=int,
         metavar="N",
-        help="model: copies of the last frame moved along the push (0: none)",
+        help="model: carry pixels along the push, by 1/N, 2/N ... of it (0: nothing carried)",
     )
     add_bus_args(p)
     p.set_defaults(func=cmd_train_video_model, eval_horizon=None)

@@ -97,7 +97,7 @@ class VideoTrainConfig:
     mean, so a model unsure whether an object moved draws it at one place, not faded at both."""
     init_from: str | None = None
     """A trained ``video.safetensors`` that a fresh run starts from: of the same architecture, or of the same
-    without ``shifts`` (the copies' layer then starts fresh)."""
+    without ``carry`` (the carrying layers then start fresh)."""
     model: VideoModelConfig = field(default_factory=VideoModelConfig)
 
     def __post_init__(self) -> None:
@@ -329,15 +329,15 @@ def train_video_model(
     model = VideoModel(config.model)
     if config.init_from is not None and not (out / STATE_FILE).exists():
         trained, _meta = load_video_model(config.init_from)
-        # shifts may be added to a model trained without: its new layer starts as one that favours the frame
-        adds_shifts = trained.config.shifts != config.model.shifts
-        if replace(trained.config, shifts=config.model.shifts) != config.model or (
-            adds_shifts and trained.config.shifts != 0
+        # carrying may be added to a model trained without: its new layers start carrying next to nothing
+        adds_carry = trained.config.carry != config.model.carry
+        if replace(trained.config, carry=config.model.carry) != config.model or (
+            adds_carry and trained.config.carry != 0
         ):
             raise ValueError(
                 f"{config.init_from} is a model of {asdict(trained.config)}, this run's is {asdict(config.model)}"
             )
-        model.load_state_dict(trained.state_dict(), strict=not adds_shifts)
+        model.load_state_dict(trained.state_dict(), strict=not adds_carry)
         model.requires_grad_(True)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)

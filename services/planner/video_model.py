@@ -13,8 +13,9 @@ A frame is cut into 8x8-pixel patches, 64 tokens on an 8x8 grid. One step, per t
   frame (the context's newest, SNA's background source), the other mixes the result with the generated
   pixels.
 
-With ``shifts``, the last frame comes in as a softmax mix, per pixel, of itself and copies of it moved along
-the push's image, so that a pushed object can keep its own pixels at its new place (:meth:`VideoModel._transport`).
+With ``carry``, pixels of the last frame are carried along the push's image before the masks: each pixel says
+how much of it the push carries (an object in the arm's way) and how far, as a share of the push, and is
+moved there whole, so that a pushed object keeps its own pixels at its new place (:meth:`VideoModel._carry`).
 
 Most of a frame does not change after a push, and the masks copy it exactly; that is what beats copying the
 last frame, which is wrong wherever the arm or an object moved. The true frame brings back what the arm
@@ -58,10 +59,26 @@ ACTION_DIM = 4
 PUSH_FEATURES = 6  # start, end and vector of a push (push_features)
 CHUNK = 40  # candidates per forward pass at inference: larger batches fall out of cache and run slower
 MASK_BIAS = -3.0  # initial mask logits: a fresh model copies ~90% of the last frame
-# Initial logit of the unshifted frame against its shifted copies' 0: the frame keeps 60 % of each pixel at
-# first. At 6 (99 %) the copies got too little gradient to move; at 2 a model fine-tuned from one without
-# copies learned to switch them off (docs/design-notes.md, "What hides the goal from the planner").
-SHIFT_KEEP = 2.0
+CARRY_BIAS = 0.0  # initial logit of a pixel in the push's way being carried: half of it, at first
+# Geometry of a pixel against the push, on the image (:func:`push_geometry`): distances across the push's line
+# are in units of CARRY_REACH pixels, about an object's half width plus the pusher's radius at 64 px.
+CARRY_REACH = 4.0
+GEOMETRY_FEATURES = 3
+PIXEL_FEATURES = GEOMETRY_FEATURES + 4  # and the pixel's colour and saturation (max - min of its RGB)
+# The prior on how far a carried pixel goes (:meth:`VideoModel._carry`), in whole pushes: an object ends
+# ``video_data.CONTACT`` (3.5 cm of a 10 cm push) ahead of the pusher's end; the spread is about one step.
+CARRY_CONTACT = 0.35
+CARRY_SPREAD = 0.2
+# Only pixels in the push's way may be carried: from CARRY_FROM to CARRY_TO of the way along it (a pixel
+# the pusher starts on is carried; one past the end is not) and within CARRY_WIDTH across, all learned
+# from these; the edges soften over CARRY_EDGE (along) and a quarter of CARRY_REACH (across). Without
+# the gate, carrying what is outside the push's way blurred every object, and a fresh model learned to
+# carry nothing (docs/design-notes.md).
+CARRY_FROM = -0.3
+CARRY_TO = 1.2
+CARRY_WIDTH = 1.0
+CARRY_EDGE = 0.1
+GEOMETRY_HIDDEN = 16
 
 
 @dataclass(frozen=True)
@@ -78,9 +95,9 @@ class VideoModelConfig:
     """Hidden layer of the action map."""
     decoder: int = 96
     """Hidden layer of the decoder."""
-    shifts: int = 0
-    """Copies of the last frame moved along the push, by 1/shifts, 2/shifts ... of its length on the image,
-    that each pixel may take its colour from (0: none, the model of 2026-12-16). See :class:`VideoModel`."""
+    carry: int = 0
+    """How far a carried pixel may move: 1/carry, 2/carry ... of the push's length on the image (0: nothing
+    is carried, the model of 2026-12-16). See :meth:`VideoModel._carry`."""
     image_size: int = IMAGE_SIZE
 
     @property
@@ -93,16 +110,17 @@ class VideoModelConfig:
 
 
 # The arrangement camera (``services/actors/envs/arrange.py``), to put a push on the image: a pushed object
-# moves along the push's image, so copies of the frame shifted along it carry the object with its own pixels.
+# moves along the push's image, so carried pixels are moved along it.
 CAMERA_POS = (0.0, -0.42, 0.6)
 CAMERA_UP = (0.0, 0.6, 0.42)  # the camera's y axis; its x axis is the table's
 CAMERA_FOVY = 46.0
 TOP_Z = 0.03  # m: about the height of the objects' tops, which is what the camera sees of them
 
 
-def push_on_image(actions: Tensor, size: int) -> Tensor:
-    """[B, 4] pushes -> [B, 2]: the image displacement (columns, rows; pixels) from the push's start to its
-    end, at the height of the objects' tops (pinhole projection of the env's camera)."""
+def push_on_image(actions: Tensor, size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """[B, 4] pushes -> the push's start and end on the image, [B, 2] each (column, row in pixels from the
+    top left corner), at the height of the objects' tops (pinhole projection of the env's camera), and its
+    length on the table [B], in whole pushes (the env clips a push's end to the table)."""
     start = actions[:, :2] * PUSH_REACH
     end = (start + actions[:, 2:] * PUSH_LENGTH).clamp(-PUSH_REACH, PUSH_REACH)
     up = torch.tensor(CAMERA_UP, dtype=actions.dtype)
@@ -115,9 +133,26 @@ def push_on_image(actions: Tensor, size: int) -> Tensor:
     def project(xy: Tensor) -> Tensor:
         d = torch.cat([xy, xy.new_full((len(xy), 1), TOP_Z)], 1) - pos
         depth = -(d @ back)
-        return torch.stack([focal * (d @ right) / depth, -focal * (d @ up) / depth], 1)
+        return size / 2 + torch.stack([focal * (d @ right) / depth, -focal * (d @ up) / depth], 1)
 
-    return project(end) - project(start)
+    return project(start), project(end), (end - start).norm(dim=1) / PUSH_LENGTH
+
+
+def push_geometry(actions: Tensor, size: int) -> tuple[Tensor, Tensor]:
+    """[B, 4] pushes -> each pixel's place against the push on the image, [B, 3, size, size]: how far along
+    it (0 at its start, 1 at its end), how far across its line (in CARRY_REACH pixels) and the push's length
+    on the table (in whole pushes); and the push's vector on the image [B, 2] (columns, rows)."""
+    start, end, table_length = push_on_image(actions, size)
+    vector = end - start
+    length = vector.norm(dim=1, keepdim=True).clamp_min(1e-3)
+    along_unit = vector / length
+    centres = torch.arange(size, dtype=actions.dtype) + 0.5
+    dx = centres.view(1, 1, size) - start[:, 0].view(-1, 1, 1)
+    dy = centres.view(1, size, 1) - start[:, 1].view(-1, 1, 1)
+    ux, uy = along_unit[:, 0].view(-1, 1, 1), along_unit[:, 1].view(-1, 1, 1)
+    along = (dx * ux + dy * uy) / length.view(-1, 1, 1)
+    across = (dy * ux - dx * uy) / CARRY_REACH
+    return torch.stack([along, across, table_length.view(-1, 1, 1).expand_as(along)], 1), vector
 
 
 def push_features(actions: Tensor) -> Tensor:
@@ -137,11 +172,11 @@ def to_tokens(frames: Tensor, patch: int) -> Tensor:
     return x.reshape((h // patch) * (w // patch), b, c * patch * patch)
 
 
-def from_tokens(tokens: Tensor, patch: int, size: int) -> Tensor:
-    """Inverse of :func:`to_tokens`: [N, B, 3 * patch^2] -> [B, 3, size, size]."""
+def from_tokens(tokens: Tensor, patch: int, size: int, channels: int = 3) -> Tensor:
+    """Inverse of :func:`to_tokens`: [N, B, channels * patch^2] -> [B, channels, size, size]."""
     g, b = size // patch, tokens.shape[1]
-    x = tokens.reshape(g, g, b, 3, patch, patch).permute(2, 3, 0, 4, 1, 5)
-    return x.reshape(b, 3, size, size)
+    x = tokens.reshape(g, g, b, channels, patch, patch).permute(2, 3, 0, 4, 1, 5)
+    return x.reshape(b, channels, size, size)
 
 
 class TokenMix(nn.Module):
@@ -187,15 +222,21 @@ class VideoModel(nn.Module):
         self.background = nn.Linear(dec, pixels)
         nn.init.constant_(self.mask.bias, MASK_BIAS)
         nn.init.constant_(self.background.bias, MASK_BIAS)
-        if config.shifts:
-            # per pixel, logits over the last frame itself and its shifted copies; a fresh layer favours the
-            # frame (weights 0, its own logit ahead by SHIFT_KEEP), so a model given shifts starts near it was
-            self.transport = nn.Linear(dec, (config.shifts + 1) * pixels)
-            nn.init.zeros_(self.transport.weight)
-            bias = torch.zeros(config.shifts + 1, pixels)
-            bias[0] = SHIFT_KEEP
+        if config.carry:
+            # the logit of each pixel being carried and the token's logits over how far (k / carry of the
+            # push), from the decoder (what is there), plus a small net on where a pixel is against the push
+            self.carry_decode = nn.Linear(dec, pixels + config.carry)
+            nn.init.zeros_(self.carry_decode.weight)
+            nn.init.zeros_(self.carry_decode.bias)
+            self.carry_geometry = nn.Sequential(
+                nn.Linear(PIXEL_FEATURES, GEOMETRY_HIDDEN), nn.ReLU(), nn.Linear(GEOMETRY_HIDDEN, config.carry + 1)
+            )
+            nn.init.zeros_(self.carry_geometry[2].weight)
             with torch.no_grad():
-                self.transport.bias.copy_(bias.flatten())
+                self.carry_geometry[2].bias.zero_()[0] = CARRY_BIAS
+            self.carry_way = nn.Parameter(torch.tensor([CARRY_FROM, CARRY_TO, CARRY_WIDTH]))
+            self.carry_contact = nn.Parameter(torch.tensor(CARRY_CONTACT))
+            self.carry_spread = nn.Parameter(torch.tensor(CARRY_SPREAD))
 
     def initial_state(self, batch: int) -> Tensor:
         return self.position.new_zeros(self.config.grid**2, batch, self.config.hidden)
@@ -222,38 +263,95 @@ class VideoModel(nn.Module):
         mask = torch.sigmoid(self.mask(d)).view(n, b, 1, pixels)
         keep = torch.sigmoid(self.background(d)).view(n, b, 1, pixels)
         moved = last.view(n, b, 3, pixels)
-        if self.config.shifts:
-            moved = self._transport(moved, action, d)
+        if self.config.carry:
+            moved = self._carry(moved, action, d)
         base = torch.lerp(moved, observed.view(n, b, 3, pixels), keep)
         if out is None:
             return torch.lerp(base, generated, mask).view(n, b, 3 * pixels), state
         torch.lerp(base, generated, mask, out=out.view(n, b, 3, pixels))
         return out, state
 
-    def _transport(self, last: Tensor, action: Tensor, d: Tensor) -> Tensor:
-        """Each pixel's colour as a softmax mix of ``last`` [N, B, 3, P] and its copies shifted by
-        k / shifts of the push on the image (k = 1 ... shifts): a pushed object keeps its own pixels where the
-        model puts it, instead of being drawn anew, which MSE and L1 alike blur."""
+    def _carry(self, last: Tensor, action: Tensor, d: Tensor) -> Tensor:
+        """``last`` [N, B, 3, P] with copies of the pixels the push carries laid over it where they land (the
+        shares from :meth:`carry_shares`); the carried colour covers the frame (alpha compositing). The frame
+        is left as it is where a pixel was carried from: what shows there once the object has gone is for the
+        masks to draw, so that carrying the table over the table costs nothing (with the generated pixels
+        there, a fresh model learned to carry nothing at all). Nothing comes in from outside the frame."""
         n, b, _, pixels = last.shape
-        k, size = self.config.shifts, self.config.image_size
-        fractions = torch.arange(1, k + 1, dtype=torch.float32) / k  # float32 even in a bfloat16 model
-        shift = (fractions.view(1, k, 1) * push_on_image(action.float(), size).view(b, 1, 2)).round().long()
-        # A copy is the frame translated by whole pixels, its border repeated: a slice of one padded frame.
-        # The mix is done in image layout, one copy of one candidate at a time, so that neither the copies nor
-        # a [B, K, 3, H, W] stack of them is ever written out; only the weights and the result change layout.
-        g, p = self.config.grid, self.config.patch
+        k, size, p = self.config.carry, self.config.image_size, self.config.patch
         image = from_tokens(last.reshape(n, b, 3 * pixels), p, size)
+        moving, vector = self.carry_shares(image, action, d)
+        # premultiplied colour and alpha (cover) of the carried pixels, each moved by its step: a step moves
+        # whole pixels, a slice of the frame padded with zeros
+        fractions = torch.arange(1, k + 1, dtype=torch.float32) / k
+        shift = (fractions.view(1, k, 1) * vector.view(b, 1, 2)).round().long()  # [B, k, 2]: columns, rows
         margin = int(shift.abs().max()) + 1
-        padded = F.pad(image, (margin,) * 4, mode="replicate")
+        source = F.pad(torch.cat([image, torch.ones_like(image[:, :1])], 1), (margin,) * 4)
+        moving = F.pad(moving, (margin,) * 4)
         top, left = (margin - shift[..., 1]).tolist(), (margin - shift[..., 0]).tolist()
-        logits = self.transport(d).view(g, g, b, k + 1, p, p)
-        weights = torch.softmax(logits, dim=3).permute(2, 3, 0, 4, 1, 5).reshape(b, k + 1, 1, size, size)
-        out = image * weights[:, 0]
-        for i in range(b):
-            for j in range(k):
-                window = padded[i, :, top[i][j] : top[i][j] + size, left[i][j] : left[i][j] + size]
-                out[i].addcmul_(weights[i, j + 1], window)
+        if torch.is_grad_enabled():  # in training: one gather of every copy, which autograd takes whole
+            padded = size + 2 * margin
+            starts = torch.tensor(top).view(b, k, 1, 1) * padded + torch.tensor(left).view(b, k, 1, 1)
+            grid = torch.arange(size).view(size, 1) * padded + torch.arange(size).view(1, size)
+            index = (starts + grid).view(b, k, 1, size * size)
+            colours = source.flatten(2).unsqueeze(1).expand(b, k, 4, padded * padded)
+            shares = moving.flatten(2).unsqueeze(2).gather(3, index)
+            moved = (shares * colours.gather(3, index.expand(b, k, 4, size * size))).sum(1)
+            moved = moved.view(b, 4, size, size)
+        else:  # planning: one candidate and step at a time, so that no [B, k, 4, H, W] stack is written out
+            moved = image.new_zeros(b, 4, size, size)
+            for i in range(b):
+                for j in range(k):
+                    rows, cols = slice(top[i][j], top[i][j] + size), slice(left[i][j], left[i][j] + size)
+                    moved[i].addcmul_(moving[i, j : j + 1, rows, cols], source[i, :, rows, cols])
+        colour, cover = moved[:, :3], moved[:, 3:]
+        # where carried pixels pile up (cover > 1), their colours are averaged
+        scale = 1.0 / cover.clamp_min(1.0)
+        out = colour * scale + (1.0 - cover * scale) * image
         return to_tokens(out, p).view(n, b, 3, pixels)
+
+    def carry_shares(self, image: Tensor, action: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+        """The share of each pixel of the last frame ``image`` [B, 3, H, W] the push ``action`` [B, 4] carries
+        by each step, 1/k ... k/k of the push (k = ``carry``): [B, k, H, W], and the push on the image [B, 2]
+        (columns, rows). A pixel is carried by a share c (a sigmoid) and, of that, by each step with softmax
+        weights; both are the decoder's ``d`` [N, B, decoder] plus a small net, per pixel, on where the
+        pixel is against the push and what colour it is (objects are saturated, the table and arm grey).
+
+        How far a pixel goes starts from a prior with two learned numbers: an object ahead of the pusher
+        ends ``carry_contact`` (in whole pushes) ahead of the push's end, so a pixel ``along`` of the way is
+        moved by 1 - along + carry_contact of the push, within about ``carry_spread``."""
+        b = action.shape[0]
+        k, size, p, g, pixels = (
+            self.config.carry, self.config.image_size, self.config.patch, self.config.grid, self.config.patch**2
+        )
+        geometry, vector = push_geometry(action.float(), size)  # float32 even in a bfloat16 model
+        # all in image layout [B, C, H, W]: the geometry net as two 1x1 convolutions (matrix products over
+        # whole rows of pixels), and a softmax over channels, many times faster than one over a last
+        # dimension of k
+        first, second = self.carry_geometry[0], self.carry_geometry[2]
+        saturation = image.amax(1, keepdim=True) - image.amin(1, keepdim=True)
+        features = torch.cat([geometry.to(d.dtype), image, saturation], 1).flatten(2)
+        hidden = torch.matmul(first.weight, features).add_(first.bias.view(-1, 1))
+        logits = torch.matmul(second.weight, hidden.relu_()).add_(second.bias.view(-1, 1))
+        logits = logits.view(b, k + 1, size, size)
+        decoded = self.carry_decode(d)
+        along, across = geometry[:, :1].to(d.dtype), geometry[:, 1:2].to(d.dtype)
+        lo, hi, width = self.carry_way.to(d.dtype)
+        in_way = (
+            torch.sigmoid((along - lo) / CARRY_EDGE)
+            * torch.sigmoid((hi - along) / CARRY_EDGE)
+            * torch.sigmoid((width - across.abs()) * 4.0)
+        )
+        carried = in_way * torch.sigmoid(
+            logits[:, :1] + from_tokens(decoded[..., :pixels].contiguous(), p, size, channels=1)
+        )
+        fractions = (torch.arange(1, k + 1, dtype=torch.float32) / k).to(d.dtype).view(1, k, 1, 1)
+        length = geometry[:, 2:].to(d.dtype)  # in whole pushes
+        expected = (1.0 - along + self.carry_contact / length.clamp_min(0.1)).clamp(0.0, 1.0)
+        prior = -((fractions - expected) / (self.carry_spread.abs() + 1e-3)).square()
+        per_token = decoded[..., pixels:].permute(1, 2, 0).reshape(b, k, g, 1, g, 1)
+        steps = (logits[:, 1:].view(b, k, g, p, g, p) + per_token).view(b, k, size, size) + prior
+        return carried * torch.softmax(steps, dim=1), vector
 
     def rollout_tokens(self, context: Tensor, actions: Tensor) -> Tensor:
         """Context tokens [C, N, B, 3 * patch^2] and pushes [B, C - 1 + T, 4] -> tokens [C - 1 + T, N, B, ...]

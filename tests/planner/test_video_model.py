@@ -98,36 +98,46 @@ def test_trained_on_a_tiny_set_beats_copying_the_last_frame(clips: Clips, tmp_pa
     assert evaluate(model, clips.split(held_out=True)).model_mse == pytest.approx(ev.model_mse)
 
 
-def test_a_shifted_copy_carries_an_object_along_the_push_on_the_image() -> None:
-    model = VideoModel(replace(SMALL, shifts=5)).eval()
+def _carry(model: VideoModel, frame: torch.Tensor, push: torch.Tensor) -> np.ndarray:
+    """The model's carry of ``frame`` [1, 3, 64, 64] by ``push`` [1, 4]; a grey image."""
+    with torch.no_grad():
+        moved = model._carry(
+            to_tokens(frame, 8).view(64, 1, 3, 64), push, torch.zeros(64, 1, SMALL.decoder)
+        )
+    return from_tokens(moved.reshape(64, 1, -1), 8, 64)[0, 0].numpy()
+
+
+def test_carried_pixels_move_along_the_push_on_the_image() -> None:
+    push = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # from the table's centre, a full push along +x
+    start, end, length = push_on_image(push, 64)
+    assert start[0, 0] == pytest.approx(32.0, abs=0.01)  # the table's centre is on the image's centre column
+    assert length[0] == pytest.approx(1.0)
+    shift = end - start
+    assert shift[0, 0] == pytest.approx(10.65, abs=0.05) and shift[0, 1] == 0  # the camera's x is the table's
+    model = VideoModel(replace(SMALL, carry=5)).eval()
+    with torch.no_grad():
+        bias = model.carry_geometry[2].bias
+        bias[0], bias[5] = 50.0, 50.0  # every pixel in the push's way carried, by the whole push
+        model.carry_way[2] = 3.0  # a wide way, so that the square is wholly in it
+    behind = torch.tensor([[-0.5, 0.0, 1.0, 0.0]])  # starts 12 cm left of the centre, just behind the square
     frame = torch.zeros(1, 3, 64, 64)
     frame[0, :, 30:34, 20:24] = 1.0  # a white square on black
-    push = torch.tensor([[0.0, 0.0, 1.0, 0.0]])  # from the table's centre, a full push along +x
-    shift = push_on_image(push, 64)
-    assert shift[0, 0] == pytest.approx(10.65, abs=0.05) and shift[0, 1] == 0  # the camera's x is the table's
-    with torch.no_grad():
-        model.transport.bias.view(6, -1)[5] = 50.0  # every pixel takes the copy moved by the whole push
-        moved = model._transport(
-            to_tokens(frame, 8).view(64, 1, 3, 64), push, torch.zeros(64, 1, SMALL.decoder)
-        )
-    rows, cols = np.nonzero(from_tokens(moved.reshape(64, 1, -1), 8, 64)[0, 0].numpy() > 0.5)
-    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (30, 33, 31, 34)
-    fresh = VideoModel(replace(SMALL, shifts=5)).eval()  # a fresh transport favours the frame as it is
-    with torch.no_grad():
-        kept = fresh._transport(
-            to_tokens(frame, 8).view(64, 1, 3, 64), push, torch.zeros(64, 1, SMALL.decoder)
-        )
-    rows, cols = np.nonzero(from_tokens(kept.reshape(64, 1, -1), 8, 64)[0, 0].numpy() > 0.5)
-    assert (rows.min(), rows.max(), cols.min(), cols.max()) == (30, 33, 20, 23)
+    rows, cols = np.nonzero(_carry(model, frame, behind) > 0.5)
+    # a copy 11 px on; the square itself stays, what shows where it was is for the masks to draw
+    assert set(rows) == {30, 31, 32, 33} and set(cols) == {20, 21, 22, 23, 31, 32, 33, 34}
+    # a square out of the push's way stays where it is (the way's edges are soft: to within 1e-4)
+    frame = torch.zeros(1, 3, 64, 64)
+    frame[0, :, 5:9, 20:24] = 1.0
+    assert np.allclose(_carry(model, frame, behind), frame[0, 0].numpy(), atol=1e-4)
 
 
-@pytest.mark.parametrize("shifts", [0, 3])
-def test_checkpoint_round_trip(tmp_path: Path, shifts: int) -> None:
+@pytest.mark.parametrize("carry", [0, 3])
+def test_checkpoint_round_trip(tmp_path: Path, carry: int) -> None:
     torch.manual_seed(1)
-    config = replace(SMALL, shifts=shifts)
+    config = replace(SMALL, carry=carry)
     model = VideoModel(config).eval()
-    if shifts:  # a transport that moves something, so that the round trip has it to keep
-        torch.nn.init.normal_(model.transport.weight, std=0.1)
+    if carry:  # a carry that moves something, so that the round trip has it to keep
+        torch.nn.init.normal_(model.carry_decode.weight, std=0.5)
     path = save_video_model(tmp_path / "video.safetensors", model, {"domain": "arrange"})
     loaded, meta = load_video_model(path)
     assert loaded.config == config and meta["domain"] == "arrange"
@@ -175,14 +185,14 @@ def test_a_run_from_a_trained_model_starts_at_its_weights_and_trains_on_the_loss
         train_video_model(
             clips, tmp_path / "other", replace(frozen, model=replace(SMALL, hidden=16)), progress=False
         )
-    # copies of the frame may be added to a model trained without them; its other weights carry over
-    shifted = train_video_model(
-        clips, tmp_path / "shifted", replace(frozen, model=replace(SMALL, shifts=2)), progress=False
+    # carrying may be added to a model trained without it; its other weights carry over
+    carrying = train_video_model(
+        clips, tmp_path / "carrying", replace(frozen, model=replace(SMALL, carry=2)), progress=False
     )
-    assert shifted.checkpoint is not None
-    with_copies, _ = load_video_model(shifted.checkpoint)
+    assert carrying.checkpoint is not None
+    with_carry, _ = load_video_model(carrying.checkpoint)
     without, _ = load_video_model(first.checkpoint)
-    assert torch.allclose(with_copies.encode.weight, without.encode.weight, atol=1e-6)
+    assert torch.allclose(with_carry.encode.weight, without.encode.weight, atol=1e-6)
     # the same steps from the same weights on the two losses end apart: the loss named is the one taken
     step = replace(frozen, iterations=2, lr=1e-3, final_lr=1e-3)
     ends = [
