@@ -71,13 +71,15 @@ CARRY_CONTACT = 0.35
 CARRY_SPREAD = 0.2
 # Only pixels in the push's way may be carried: from CARRY_FROM to CARRY_TO of the way along it (a pixel
 # the pusher starts on is carried; one past the end is not) and within CARRY_WIDTH across, all learned
-# from these; the edges soften over CARRY_EDGE (along) and a quarter of CARRY_REACH (across). Without
+# from these; the edges are linear ramps over CARRY_EDGE (along) and 1/WAY_ACROSS_RAMP (across), so that
+# nothing at all is carried outside them and planning computes the carry in a window around the way. Without
 # the gate, carrying what is outside the push's way blurred every object, and a fresh model learned to
 # carry nothing (docs/design-notes.md).
 CARRY_FROM = -0.3
 CARRY_TO = 1.2
 CARRY_WIDTH = 1.0
 CARRY_EDGE = 0.1
+WAY_ACROSS_RAMP = 4.0  # the across ramp rises from 0 to 1 over 1/4 of CARRY_REACH
 GEOMETRY_HIDDEN = 16
 
 
@@ -138,17 +140,22 @@ def push_on_image(actions: Tensor, size: int) -> tuple[Tensor, Tensor, Tensor]:
     return project(start), project(end), (end - start).norm(dim=1) / PUSH_LENGTH
 
 
-def push_geometry(actions: Tensor, size: int) -> tuple[Tensor, Tensor]:
-    """[B, 4] pushes -> each pixel's place against the push on the image, [B, 3, size, size]: how far along
-    it (0 at its start, 1 at its end), how far across its line (in CARRY_REACH pixels) and the push's length
-    on the table (in whole pushes); and the push's vector on the image [B, 2] (columns, rows)."""
+def push_geometry(
+    actions: Tensor, size: int, origin: Tensor | None = None, window: int | None = None
+) -> tuple[Tensor, Tensor]:
+    """[B, 4] pushes -> each pixel's place against the push on the image, [B, 3, W, W]: how far along it (0
+    at its start, 1 at its end), how far across its line (in CARRY_REACH pixels) and the push's length on the
+    table (in whole pushes); and the push's vector on the image [B, 2] (columns, rows). The pixels are the
+    whole image (W = size), or a ``window`` of W pixels from ``origin`` [B, 2] (column, row) per push."""
     start, end, table_length = push_on_image(actions, size)
     vector = end - start
     length = vector.norm(dim=1, keepdim=True).clamp_min(1e-3)
     along_unit = vector / length
-    centres = torch.arange(size, dtype=actions.dtype) + 0.5
-    dx = centres.view(1, 1, size) - start[:, 0].view(-1, 1, 1)
-    dy = centres.view(1, size, 1) - start[:, 1].view(-1, 1, 1)
+    w = size if window is None else window
+    offsets = torch.arange(w, dtype=actions.dtype) + 0.5
+    corner = start.new_zeros(len(actions), 2) if origin is None else origin.to(actions.dtype)
+    dx = offsets.view(1, 1, w) + (corner[:, 0] - start[:, 0]).view(-1, 1, 1)
+    dy = offsets.view(1, w, 1) + (corner[:, 1] - start[:, 1]).view(-1, 1, 1)
     ux, uy = along_unit[:, 0].view(-1, 1, 1), along_unit[:, 1].view(-1, 1, 1)
     along = (dx * ux + dy * uy) / length.view(-1, 1, 1)
     across = (dy * ux - dx * uy) / CARRY_REACH
@@ -177,6 +184,14 @@ def from_tokens(tokens: Tensor, patch: int, size: int, channels: int = 3) -> Ten
     g, b = size // patch, tokens.shape[1]
     x = tokens.reshape(g, g, b, channels, patch, patch).permute(2, 3, 0, 4, 1, 5)
     return x.reshape(b, channels, size, size)
+
+
+def _window(images: Tensor, origin: Tensor, w: int) -> Tensor:
+    """[B, C, H, W] -> [B, C, w, w]: each image's window from its ``origin`` [B, 2] (column, row)."""
+    b = images.shape[0]
+    rows = origin[:, 1:] + torch.arange(w)
+    cols = origin[:, :1] + torch.arange(w)
+    return images[torch.arange(b).view(b, 1, 1), :, rows.unsqueeze(2), cols.unsqueeze(1)].permute(0, 3, 1, 2)
 
 
 class TokenMix(nn.Module):
@@ -280,77 +295,109 @@ class VideoModel(nn.Module):
         n, b, _, pixels = last.shape
         k, size, p = self.config.carry, self.config.image_size, self.config.patch
         image = from_tokens(last.reshape(n, b, 3 * pixels), p, size)
-        moving, vector = self.carry_shares(image, action, d)
-        # premultiplied colour and alpha (cover) of the carried pixels, each moved by its step: a step moves
-        # whole pixels, a slice of the frame padded with zeros
+        start, end, _ = push_on_image(action.float(), size)
         fractions = torch.arange(1, k + 1, dtype=torch.float32) / k
-        shift = (fractions.view(1, k, 1) * vector.view(b, 1, 2)).round().long()  # [B, k, 2]: columns, rows
+        shift = (fractions.view(1, k, 1) * (end - start).view(b, 1, 2)).round().long()  # [B, k, 2]: cols, rows
         margin = int(shift.abs().max()) + 1
-        source = F.pad(torch.cat([image, torch.ones_like(image[:, :1])], 1), (margin,) * 4)
-        moving = F.pad(moving, (margin,) * 4)
-        top, left = (margin - shift[..., 1]).tolist(), (margin - shift[..., 0]).tolist()
-        if torch.is_grad_enabled():  # in training: one gather of every copy, which autograd takes whole
+        if torch.is_grad_enabled():  # in training: the whole frame, every copy in one gather
+            moving, _ = self.carry_shares(image, action, d)
             padded = size + 2 * margin
-            starts = torch.tensor(top).view(b, k, 1, 1) * padded + torch.tensor(left).view(b, k, 1, 1)
+            source = F.pad(torch.cat([image, torch.ones_like(image[:, :1])], 1), (margin,) * 4)
+            moving = F.pad(moving, (margin,) * 4)
+            top, left = margin - shift[..., 1], margin - shift[..., 0]
             grid = torch.arange(size).view(size, 1) * padded + torch.arange(size).view(1, size)
-            index = (starts + grid).view(b, k, 1, size * size)
+            index = ((top * padded + left).view(b, k, 1, 1) + grid).view(b, k, 1, size * size)
             colours = source.flatten(2).unsqueeze(1).expand(b, k, 4, padded * padded)
             shares = moving.flatten(2).unsqueeze(2).gather(3, index)
             moved = (shares * colours.gather(3, index.expand(b, k, 4, size * size))).sum(1)
             moved = moved.view(b, 4, size, size)
-        else:  # planning: one candidate and step at a time, so that no [B, k, 4, H, W] stack is written out
-            moved = image.new_zeros(b, 4, size, size)
+        else:
+            # planning: only the window around the push's way (outside it nothing is carried, ~1/5 of the
+            # frame), each copy added where it lands, one candidate and step at a time
+            origin, w = self._way_window(start, end - start)
+            window = _window(image, origin, w)
+            moving, _ = self.carry_shares(window, action, d, origin)
+            source = torch.cat([window, torch.ones_like(window[:, :1])], 1)
+            landed = image.new_zeros(b, 4, size + 2 * margin, size + 2 * margin)
+            corner, steps = (origin + margin).tolist(), shift.tolist()
             for i in range(b):
                 for j in range(k):
-                    rows, cols = slice(top[i][j], top[i][j] + size), slice(left[i][j], left[i][j] + size)
-                    moved[i].addcmul_(moving[i, j : j + 1, rows, cols], source[i, :, rows, cols])
+                    row, col = corner[i][1] + steps[i][j][1], corner[i][0] + steps[i][j][0]
+                    landed[i, :, row : row + w, col : col + w].addcmul_(moving[i, j : j + 1], source[i])
+            moved = landed[:, :, margin : margin + size, margin : margin + size]
         colour, cover = moved[:, :3], moved[:, 3:]
         # where carried pixels pile up (cover > 1), their colours are averaged
         scale = 1.0 / cover.clamp_min(1.0)
         out = colour * scale + (1.0 - cover * scale) * image
-        return to_tokens(out, p).view(n, b, 3, pixels)
+        return to_tokens(out.contiguous(), p).view(n, b, 3, pixels)
 
-    def carry_shares(self, image: Tensor, action: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
-        """The share of each pixel of the last frame ``image`` [B, 3, H, W] the push ``action`` [B, 4] carries
-        by each step, 1/k ... k/k of the push (k = ``carry``): [B, k, H, W], and the push on the image [B, 2]
-        (columns, rows). A pixel is carried by a share c (a sigmoid) and, of that, by each step with softmax
-        weights; both are the decoder's ``d`` [N, B, decoder] plus a small net, per pixel, on where the
-        pixel is against the push and what colour it is (objects are saturated, the table and arm grey).
+    def _way_window(self, start: Tensor, vector: Tensor) -> tuple[Tensor, int]:
+        """The smallest square window, the same size for every push, that holds each push's way (where
+        :meth:`carry_shares` may carry anything): its top left corners [B, 2] (column, row) and its side."""
+        size = self.config.image_size
+        lo, hi, width = self.carry_way.detach().float().tolist()
+        across = (abs(width) + 0.25 / WAY_ACROSS_RAMP) * CARRY_REACH  # pixels, to where the ramp ends
+        normal = torch.stack([-vector[:, 1], vector[:, 0]], 1) / vector.norm(dim=1, keepdim=True).clamp_min(1e-3)
+        ends = [start + a * vector for a in (lo - CARRY_EDGE / 2, hi + CARRY_EDGE / 2)]
+        corners = torch.stack([e + sign * across * normal for e in ends for sign in (-1.0, 1.0)], 1)
+        low = corners.amin(1).floor().long() - 1
+        high = corners.amax(1).ceil().long() + 1
+        w = min(size, int((high - low).max()))
+        return low.clamp(0, size - w), w
+
+    def carry_shares(
+        self, image: Tensor, action: Tensor, d: Tensor, origin: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """The share of each pixel of the last frame ``image`` [B, 3, W, W] the push ``action`` [B, 4] carries
+        by each step, 1/k ... k/k of the push (k = ``carry``): [B, k, W, W], and the push on the image [B, 2]
+        (columns, rows). ``image`` is the whole frame, or a window of it from ``origin`` [B, 2] (column, row).
+
+        A pixel is carried by a share c and, of that, by each step with softmax weights; both come from the
+        decoder's ``d`` [N, B, decoder] (per pixel for c, per token for the steps) plus a small net, per pixel,
+        on where the pixel is against the push and what colour it is (objects are saturated, the table and
+        arm grey). Only pixels in the push's way are carried: c is gated by ramps, 0 to 1, on how far along
+        the push a pixel is (``carry_way`` from and to, learned) and how far across it (its width).
 
         How far a pixel goes starts from a prior with two learned numbers: an object ahead of the pusher
         ends ``carry_contact`` (in whole pushes) ahead of the push's end, so a pixel ``along`` of the way is
         moved by 1 - along + carry_contact of the push, within about ``carry_spread``."""
-        b = action.shape[0]
+        b, w = image.shape[0], image.shape[-1]
         k, size, p, g, pixels = (
             self.config.carry, self.config.image_size, self.config.patch, self.config.grid, self.config.patch**2
         )
-        geometry, vector = push_geometry(action.float(), size)  # float32 even in a bfloat16 model
-        # all in image layout [B, C, H, W]: the geometry net as two 1x1 convolutions (matrix products over
+        geometry, vector = push_geometry(action.float(), size, origin, w)  # float32 even in a bfloat16 model
+        # all in image layout [B, C, W, W]: the per-pixel net as two 1x1 convolutions (matrix products over
         # whole rows of pixels), and a softmax over channels, many times faster than one over a last
         # dimension of k
         first, second = self.carry_geometry[0], self.carry_geometry[2]
         saturation = image.amax(1, keepdim=True) - image.amin(1, keepdim=True)
         features = torch.cat([geometry.to(d.dtype), image, saturation], 1).flatten(2)
         hidden = torch.matmul(first.weight, features).add_(first.bias.view(-1, 1))
-        logits = torch.matmul(second.weight, hidden.relu_()).add_(second.bias.view(-1, 1))
-        logits = logits.view(b, k + 1, size, size)
+        logits = torch.matmul(second.weight, hidden.relu_()).add_(second.bias.view(-1, 1)).view(b, k + 1, w, w)
         decoded = self.carry_decode(d)
+        own = from_tokens(decoded[..., :pixels].contiguous(), p, size, channels=1)
+        per_token = decoded[..., pixels:].permute(1, 2, 0).reshape(b, k, g, g)
+        if origin is None:
+            token_steps = per_token.repeat_interleave(p, 2).repeat_interleave(p, 3)
+        else:
+            own = _window(own, origin, w)
+            rows = (origin[:, 1:] + torch.arange(w)) // p
+            cols = (origin[:, :1] + torch.arange(w)) // p
+            token_steps = per_token[torch.arange(b).view(b, 1, 1), :, rows.unsqueeze(2), cols.unsqueeze(1)]
+            token_steps = token_steps.permute(0, 3, 1, 2)
         along, across = geometry[:, :1].to(d.dtype), geometry[:, 1:2].to(d.dtype)
         lo, hi, width = self.carry_way.to(d.dtype)
         in_way = (
-            torch.sigmoid((along - lo) / CARRY_EDGE)
-            * torch.sigmoid((hi - along) / CARRY_EDGE)
-            * torch.sigmoid((width - across.abs()) * 4.0)
+            ((along - lo) / CARRY_EDGE + 0.5).clamp(0.0, 1.0)
+            * ((hi - along) / CARRY_EDGE + 0.5).clamp(0.0, 1.0)
+            * ((width - across.abs()) * WAY_ACROSS_RAMP + 0.5).clamp(0.0, 1.0)
         )
-        carried = in_way * torch.sigmoid(
-            logits[:, :1] + from_tokens(decoded[..., :pixels].contiguous(), p, size, channels=1)
-        )
+        carried = in_way * torch.sigmoid(logits[:, :1] + own)
         fractions = (torch.arange(1, k + 1, dtype=torch.float32) / k).to(d.dtype).view(1, k, 1, 1)
         length = geometry[:, 2:].to(d.dtype)  # in whole pushes
         expected = (1.0 - along + self.carry_contact / length.clamp_min(0.1)).clamp(0.0, 1.0)
         prior = -((fractions - expected) / (self.carry_spread.abs() + 1e-3)).square()
-        per_token = decoded[..., pixels:].permute(1, 2, 0).reshape(b, k, g, 1, g, 1)
-        steps = (logits[:, 1:].view(b, k, g, p, g, p) + per_token).view(b, k, size, size) + prior
+        steps = logits[:, 1:] + token_steps + prior
         return carried * torch.softmax(steps, dim=1), vector
 
     def rollout_tokens(self, context: Tensor, actions: Tensor) -> Tensor:

@@ -125,10 +125,24 @@ def test_carried_pixels_move_along_the_push_on_the_image() -> None:
     rows, cols = np.nonzero(_carry(model, frame, behind) > 0.5)
     # a copy 11 px on; the square itself stays, what shows where it was is for the masks to draw
     assert set(rows) == {30, 31, 32, 33} and set(cols) == {20, 21, 22, 23, 31, 32, 33, 34}
-    # a square out of the push's way stays where it is (the way's edges are soft: to within 1e-4)
+    # a square out of the push's way stays where it is, untouched
     frame = torch.zeros(1, 3, 64, 64)
     frame[0, :, 5:9, 20:24] = 1.0
-    assert np.allclose(_carry(model, frame, behind), frame[0, 0].numpy(), atol=1e-4)
+    assert np.array_equal(_carry(model, frame, behind), frame[0, 0].numpy())
+
+
+def test_planning_carries_in_a_window_what_training_carries_in_the_whole_frame() -> None:
+    torch.manual_seed(0)
+    model = VideoModel(replace(SMALL, carry=5)).eval()
+    for layer in (model.carry_decode, model.carry_geometry[2]):  # a carry that moves something
+        torch.nn.init.normal_(layer.weight, std=0.3)
+    frames = torch.rand(6, 1, 3, 64, 64)
+    actions = torch.rand(6, 3, 4) * 2 - 1
+    actions[0, 0] = torch.tensor([1.0, 1.0, 1.0, 1.0])  # a push into the table's corner: its way leaves the frame
+    whole = model.rollout(frames, actions)  # gradients on: the whole frame
+    with torch.no_grad():
+        windowed = model.rollout(frames, actions)
+    assert torch.allclose(whole, windowed, atol=1e-5)
 
 
 @pytest.mark.parametrize("carry", [0, 3])
