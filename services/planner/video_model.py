@@ -277,26 +277,22 @@ class VideoModel(nn.Module):
         generated = torch.sigmoid(self.generate(d)).view(n, b, 3, pixels)
         mask = torch.sigmoid(self.mask(d)).view(n, b, 1, pixels)
         keep = torch.sigmoid(self.background(d)).view(n, b, 1, pixels)
-        base = torch.lerp(last.view(n, b, 3, pixels), observed.view(n, b, 3, pixels), keep)
-        if self.config.carry:  # carried pixels are laid over what the masks make of the frame
-            framed = torch.lerp(base, generated, mask)
-            carried = self._carry(last.view(n, b, 3, pixels), framed, action, d)
-            if out is None:
-                return carried.view(n, b, 3 * pixels), state
-            out.copy_(carried.view(n, b, 3 * pixels))
-            return out, state
+        moved = last.view(n, b, 3, pixels)
+        if self.config.carry:
+            moved = self._carry(moved, action, d)
+        base = torch.lerp(moved, observed.view(n, b, 3, pixels), keep)
         if out is None:
             return torch.lerp(base, generated, mask).view(n, b, 3 * pixels), state
         torch.lerp(base, generated, mask, out=out.view(n, b, 3, pixels))
         return out, state
 
-    def _carry(self, last: Tensor, under: Tensor, action: Tensor, d: Tensor) -> Tensor:
-        """``under`` [N, B, 3, P] (the frame the masks made) with copies of the pixels of ``last`` the push
-        carries laid over it where they land (the shares from :meth:`carry_shares`; alpha compositing). The
-        masks draw what shows where a pixel was carried from, and the copies lie on top, so that a mask
-        cannot fade a carried object (under the masks, objects came out faded). Carrying the table over the
-        table costs nothing (with generated pixels put where a pixel left, a fresh model learned to carry
-        nothing at all). Nothing comes in from outside the frame."""
+    def _carry(self, last: Tensor, action: Tensor, d: Tensor) -> Tensor:
+        """``last`` [N, B, 3, P] with copies of the pixels the push carries laid over it where they land (the
+        shares from :meth:`carry_shares`; alpha compositing), before the masks. The frame is left as it is
+        where a pixel was carried from: what shows there once the object has gone is for the masks to draw,
+        so that carrying the table over the table costs nothing. (With generated pixels put where a pixel
+        left, and with the copies laid over the masks' frame instead, a fresh carry learned to carry nothing
+        at all: docs/design-notes.md.) Nothing comes in from outside the frame."""
         n, b, _, pixels = last.shape
         k, size, p = self.config.carry, self.config.image_size, self.config.patch
         image = from_tokens(last.reshape(n, b, 3 * pixels), p, size)
@@ -333,8 +329,7 @@ class VideoModel(nn.Module):
         colour, cover = moved[:, :3], moved[:, 3:]
         # where carried pixels pile up (cover > 1), their colours are averaged
         scale = 1.0 / cover.clamp_min(1.0)
-        below = from_tokens(under.reshape(n, b, 3 * pixels), p, size)
-        out = colour * scale + (1.0 - cover * scale) * below
+        out = colour * scale + (1.0 - cover * scale) * image
         return to_tokens(out.contiguous(), p).view(n, b, 3, pixels)
 
     def _way_window(self, start: Tensor, vector: Tensor) -> tuple[Tensor, int]:

@@ -101,8 +101,7 @@ def test_trained_on_a_tiny_set_beats_copying_the_last_frame(clips: Clips, tmp_pa
 def _carry(model: VideoModel, frame: torch.Tensor, push: torch.Tensor) -> np.ndarray:
     """The model's carry of ``frame`` [1, 3, 64, 64] by ``push`` [1, 4]; a grey image."""
     with torch.no_grad():
-        tokens = to_tokens(frame, 8).view(64, 1, 3, 64)
-        moved = model._carry(tokens, tokens, push, torch.zeros(64, 1, SMALL.decoder))
+        moved = model._carry(to_tokens(frame, 8).view(64, 1, 3, 64), push, torch.zeros(64, 1, SMALL.decoder))
     return from_tokens(moved.reshape(64, 1, -1), 8, 64)[0, 0].numpy()
 
 
