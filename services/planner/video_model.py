@@ -41,7 +41,7 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -244,11 +244,14 @@ class VideoModel(nn.Module):
             nn.init.zeros_(self.carry_decode.weight)
             nn.init.zeros_(self.carry_decode.bias)
             self.carry_geometry = nn.Sequential(
-                nn.Linear(PIXEL_FEATURES, GEOMETRY_HIDDEN), nn.ReLU(), nn.Linear(GEOMETRY_HIDDEN, config.carry + 1)
+                nn.Linear(PIXEL_FEATURES, GEOMETRY_HIDDEN),
+                nn.ReLU(),
+                nn.Linear(GEOMETRY_HIDDEN, config.carry + 1),
             )
-            nn.init.zeros_(self.carry_geometry[2].weight)
+            out_layer = cast(nn.Linear, self.carry_geometry[2])
+            nn.init.zeros_(out_layer.weight)
             with torch.no_grad():
-                self.carry_geometry[2].bias.zero_()[0] = CARRY_BIAS
+                out_layer.bias.zero_()[0] = CARRY_BIAS
             self.carry_way = nn.Parameter(torch.tensor([CARRY_FROM, CARRY_TO, CARRY_WIDTH]))
             self.carry_contact = nn.Parameter(torch.tensor(CARRY_CONTACT))
             self.carry_spread = nn.Parameter(torch.tensor(CARRY_SPREAD))
@@ -298,7 +301,9 @@ class VideoModel(nn.Module):
         image = from_tokens(last.reshape(n, b, 3 * pixels), p, size)
         start, end, _ = push_on_image(action.float(), size)
         fractions = torch.arange(1, k + 1, dtype=torch.float32) / k
-        shift = (fractions.view(1, k, 1) * (end - start).view(b, 1, 2)).round().long()  # [B, k, 2]: cols, rows
+        shift = (
+            (fractions.view(1, k, 1) * (end - start).view(b, 1, 2)).round().long()
+        )  # [B, k, 2]: cols, rows
         margin = int(shift.abs().max()) + 1
         if torch.is_grad_enabled():  # in training: the whole frame, every copy in one gather
             moving, _ = self.carry_shares(image, action, d)
@@ -338,7 +343,9 @@ class VideoModel(nn.Module):
         size = self.config.image_size
         lo, hi, width = self.carry_way.detach().float().tolist()
         across = (abs(width) + 0.25 / WAY_ACROSS_RAMP) * CARRY_REACH  # pixels, to where the ramp ends
-        normal = torch.stack([-vector[:, 1], vector[:, 0]], 1) / vector.norm(dim=1, keepdim=True).clamp_min(1e-3)
+        normal = torch.stack([-vector[:, 1], vector[:, 0]], 1) / vector.norm(dim=1, keepdim=True).clamp_min(
+            1e-3
+        )
         ends = [start + a * vector for a in (lo - CARRY_EDGE / 2, hi + CARRY_EDGE / 2)]
         corners = torch.stack([e + sign * across * normal for e in ends for sign in (-1.0, 1.0)], 1)
         low = corners.amin(1).floor().long() - 1
@@ -364,17 +371,23 @@ class VideoModel(nn.Module):
         moved by 1 - along + carry_contact of the push, within about ``carry_spread``."""
         b, w = image.shape[0], image.shape[-1]
         k, size, p, g, pixels = (
-            self.config.carry, self.config.image_size, self.config.patch, self.config.grid, self.config.patch**2
+            self.config.carry,
+            self.config.image_size,
+            self.config.patch,
+            self.config.grid,
+            self.config.patch**2,
         )
         geometry, vector = push_geometry(action.float(), size, origin, w)  # float32 even in a bfloat16 model
         # all in image layout [B, C, W, W]: the per-pixel net as two 1x1 convolutions (matrix products over
         # whole rows of pixels), and a softmax over channels, many times faster than one over a last
         # dimension of k
-        first, second = self.carry_geometry[0], self.carry_geometry[2]
+        first, second = cast(nn.Linear, self.carry_geometry[0]), cast(nn.Linear, self.carry_geometry[2])
         saturation = image.amax(1, keepdim=True) - image.amin(1, keepdim=True)
         features = torch.cat([geometry.to(d.dtype), image, saturation], 1).flatten(2)
         hidden = torch.matmul(first.weight, features).add_(first.bias.view(-1, 1))
-        logits = torch.matmul(second.weight, hidden.relu_()).add_(second.bias.view(-1, 1)).view(b, k + 1, w, w)
+        logits = (
+            torch.matmul(second.weight, hidden.relu_()).add_(second.bias.view(-1, 1)).view(b, k + 1, w, w)
+        )
         decoded = self.carry_decode(d)
         own = from_tokens(decoded[..., :pixels].contiguous(), p, size, channels=1)
         per_token = decoded[..., pixels:].permute(1, 2, 0).reshape(b, k, g, g)

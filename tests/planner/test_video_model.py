@@ -136,7 +136,9 @@ def test_planning_carries_in_a_window_what_training_carries_in_the_whole_frame()
         torch.nn.init.normal_(layer.weight, std=0.3)
     frames = torch.rand(6, 1, 3, 64, 64)
     actions = torch.rand(6, 3, 4) * 2 - 1
-    actions[0, 0] = torch.tensor([1.0, 1.0, 1.0, 1.0])  # a push into the table's corner: its way leaves the frame
+    actions[0, 0] = torch.tensor(
+        [1.0, 1.0, 1.0, 1.0]
+    )  # a push into the table's corner: its way leaves the frame
     whole = model.rollout(frames, actions)  # gradients on: the whole frame
     with torch.no_grad():
         windowed = model.rollout(frames, actions)
