@@ -8,7 +8,7 @@ part of it (``score_seconds``: the sum of the parts' score requests), the same s
 one part (predicted, then scored) as the baseline of that, once with CEM's candidates predicted and scored in float32 and once in bfloat16
 (the planner's ``candidate_precision``; ``auto``, its default, picks bfloat16 on CPUs with bf16 units), and
 the same CEM with the model alone in this process (no scoring), in both precisions, as the baseline of the
-same run. Goal: a step <= 1 s.
+same run, and what a frame costs with the video model's ``carry`` against without. Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found where the classifier service looks
 (``runs/classifier``, or ``FLO_BENCH_ARRANGE`` naming a checkpoint directory, else the shipped one), else a
@@ -159,6 +159,7 @@ def run() -> None:
             for precision in SCORE_PRECISIONS
         }
     in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
+    carry_cost = _carry_cost()
     frames_scored = settings.iterations * settings.population * settings.horizon
     print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
     for precision, (seconds, scoring) in steps.items():
@@ -182,6 +183,10 @@ def run() -> None:
         f"planner: bfloat16 candidates / float32 step: {fast / exact:.2f}x; model-only CEM in-process "
         f"float32 {model_exact:.3f} s, bfloat16 {model_fast:.3f} s ({model_fast / model_exact:.2f}x)"
     )
+    print(
+        "planner: a frame at batch 200 on one thread, fresh models, bfloat16: without carry "
+        f"{carry_cost[0]:.3f} ms, with carry 5 {carry_cost[1]:.3f} ms ({carry_cost[1] / carry_cost[0]:.2f}x)"
+    )
     if in_process is not None:
         small, large = in_process.by_batch[SCORE_BATCH], in_process.by_batch[LARGE_BATCH]
         print(
@@ -195,6 +200,19 @@ def run() -> None:
 
 
 LARGE_BATCH = 256  # what scoring used before SCORE_BATCH
+
+
+def _carry_cost() -> tuple[float, float]:
+    """Milliseconds a predicted frame costs (``video_model.benchmark``) without ``carry`` and with 5 steps,
+    fresh models of the default size in bfloat16 (the carry's window follows its way's extent, here the
+    initial one)."""
+    from services.planner.video_model import VideoModel, VideoModelConfig, benchmark
+
+    torch.manual_seed(0)
+    return tuple(  # type: ignore[return-value]
+        benchmark(VideoModel(VideoModelConfig(carry=k)).eval().requires_grad_(False).to(torch.bfloat16))
+        for k in (0, 5)
+    )
 
 
 @dataclass
