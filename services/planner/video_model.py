@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, cast
 
@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
-from services.classifier.checkpoint import load_tensors, save_tensors
+from services.classifier.checkpoint import CheckpointError, load_tensors, save_tensors
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
 VIDEO_FORMAT = "flo-video-model"
@@ -108,6 +108,9 @@ class VideoModelConfig:
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> VideoModelConfig:
+        unknown = sorted(set(doc) - {f.name for f in fields(cls)})
+        if unknown:  # e.g. "shifts", the copies that ``carry`` replaced (2026-12-23)
+            raise CheckpointError(f"a video model with settings this code does not have: {unknown}")
         return cls(**doc)
 
 

@@ -161,6 +161,10 @@ def test_checkpoint_round_trip(tmp_path: Path, carry: int) -> None:
     save_tensors(tmp_path / "other.safetensors", {"w": torch.zeros(1)}, {})  # a classifier's kind
     with pytest.raises(CheckpointError):
         load_video_model(tmp_path / "other.safetensors")
+    older = {**meta, "model": {**meta["model"], "shifts": 5}}  # a setting this code no longer has
+    save_tensors(tmp_path / "older.safetensors", dict(model.state_dict()), older, kind="flo-video-model")
+    with pytest.raises(CheckpointError, match="shifts"):
+        load_video_model(tmp_path / "older.safetensors")
 
 
 def test_training_resumes_where_it_stopped(clips: Clips, tmp_path: Path) -> None:
