@@ -65,16 +65,16 @@ CARRY_BIAS = 0.0  # initial logit of a pixel in the push's way being carried: ha
 CARRY_REACH = 4.0
 GEOMETRY_FEATURES = 3
 PIXEL_FEATURES = GEOMETRY_FEATURES + 4  # and the pixel's colour and saturation (max - min of its RGB)
-# The prior on how far a carried pixel goes (:meth:`VideoModel._carry`), in whole pushes: an object ends
+# The prior on how far a carried pixel goes (:meth:`VideoModel.carry_shares`), in whole pushes: an object ends
 # ``video_data.CONTACT`` (3.5 cm of a 10 cm push) ahead of the pusher's end; the spread is about one step.
 CARRY_CONTACT = 0.35
 CARRY_SPREAD = 0.2
 # Only pixels in the push's way may be carried: from CARRY_FROM to CARRY_TO of the way along it (a pixel
-# the pusher starts on is carried; one past the end is not) and within CARRY_WIDTH across, all learned
-# from these; the edges are linear ramps over CARRY_EDGE (along) and 1/WAY_ACROSS_RAMP (across), so that
-# nothing at all is carried outside them and planning computes the carry in a window around the way. Without
-# the gate, carrying what is outside the push's way blurred every object, and a fresh model learned to
-# carry nothing (docs/design-notes.md).
+# the pusher starts on is carried; one past the end is not) and within CARRY_WIDTH (in CARRY_REACH) of its
+# line, all three learned from these. The edges are linear ramps over CARRY_EDGE (along) and
+# 1 / WAY_ACROSS_RAMP (across), so nothing at all is carried outside them, and planning computes the carry
+# in a window around the way. Without the gate, carrying what is outside the push's way blurred every
+# object, and a fresh model learned to carry nothing (docs/design-notes.md).
 CARRY_FROM = -0.3
 CARRY_TO = 1.2
 CARRY_WIDTH = 1.0
