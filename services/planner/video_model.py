@@ -242,7 +242,8 @@ class VideoModel(nn.Module):
         nn.init.constant_(self.background.bias, MASK_BIAS)
         if config.carry:
             # the logit of each pixel being carried and the token's logits over how far (k / carry of the
-            # push), from the decoder (what is there), plus a small net on where a pixel is against the push
+            # push), from the decoder (what is there), plus a small per-pixel net on where the pixel is
+            # against the push and on its colour (named for the geometry alone, which it first had)
             self.carry_decode = nn.Linear(dec, pixels + config.carry)
             nn.init.zeros_(self.carry_decode.weight)
             nn.init.zeros_(self.carry_decode.bias)
