@@ -264,8 +264,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     t.add_argument(
         "--init-from",
         metavar="VIDEO_SAFETENSORS",
-        help="start a fresh run from this trained model (its architecture unless --width/--hidden/--carry say "
-        "otherwise; carrying may be added to a model without)",
+        help="start a fresh run from this trained model (its architecture unless --width/--hidden/--carry/"
+        "--objects say otherwise; carrying or objects may be added to a model without)",
     )
     t.add_argument("--width", type=int, metavar="N", help="model: token features")
     t.add_argument("--hidden", type=int, metavar="N", help="model: recurrent state per token")
@@ -274,6 +274,16 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=int,
         metavar="N",
         help="model: carry pixels along the push, by 1/N, 2/N ... of it (0: nothing carried)",
+    )
+    t.add_argument(
+        "--objects",
+        type=int,
+        metavar="N",
+        help="model: find objects by colour and move them whole by a learned push response of N hidden units "
+        "(0: pixels only); with --init-from a model without and --iterations 0, only the response is learned",
+    )
+    t.add_argument(
+        "--response-iterations", type=int, metavar="N", help="Adam steps of the object layer's push response"
     )
     add_bus_args(p)
     p.set_defaults(func=cmd_train_video_model, eval_horizon=None)

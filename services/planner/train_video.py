@@ -42,6 +42,7 @@ from services.planner.video_model import (
     VideoModel,
     VideoModelConfig,
     load_video_model,
+    predict_images,
     save_video_model,
 )
 
@@ -62,6 +63,9 @@ RESUMABLE_CHANGES = {
     "num_threads",
     "eval_horizon",
 }
+
+
+RESPONSE_ITERATIONS = 5000
 
 
 @dataclass(frozen=True)
@@ -97,7 +101,11 @@ class VideoTrainConfig:
     mean, so a model unsure whether an object moved draws it at one place, not faded at both."""
     init_from: str | None = None
     """A trained ``video.safetensors`` that a fresh run starts from: of the same architecture, or of the same
-    without ``carry`` (the carrying layers then start fresh)."""
+    without ``carry`` (the carrying layers then start fresh) or without ``objects`` (the object layer is then
+    learned, and the pixel model's weights kept)."""
+    response_iterations: int = RESPONSE_ITERATIONS
+    """Adam steps of the object layer's push response (``model.objects``), learned before the pixel model's
+    iterations: seconds."""
     model: VideoModelConfig = field(default_factory=VideoModelConfig)
 
     def __post_init__(self) -> None:
@@ -178,6 +186,44 @@ class TrainResult:
     evaluation: Evaluation | None = None
 
 
+def fit_object_response(
+    model: VideoModel, train: Clips, held: Clips, config: VideoTrainConfig
+) -> dict[str, Any]:
+    """Learn the object layer's push response (:mod:`services.planner.objects`) on the training clips;
+    returns its median error on the held-out clips' reachable objects beside leaving them in place (m)."""
+    from services.planner.objects import response_error, response_examples, train_response
+
+    t0 = time.perf_counter()
+    examples = response_examples(train.images, train.states, train.actions)
+    held_examples = response_examples(held.images, held.states, held.actions)
+    torch.manual_seed(config.seed)
+    train_response(model.object_response, examples, config.response_iterations, seed=config.seed)
+    error, still = response_error(model.object_response, held_examples)
+    log.info(
+        "object response: %d training objects, held-out median error %.4f m (in place: %.4f m), %.0f s",
+        len(examples),
+        error,
+        still,
+        time.perf_counter() - t0,
+    )
+    return {
+        "train_objects": len(examples),
+        "held_out_objects": len(held_examples),
+        "held_out_median_error_m": error,
+        "held_out_median_in_place_m": still,
+    }
+
+
+def predict_frames(model: VideoModel, images: np.ndarray, actions: np.ndarray, context: int) -> torch.Tensor:
+    """The model's frames after each push past the context, float [B, T, 3, H, W], from clips' uint8
+    ``images`` [B, >= context, H, W, 3] and ``actions`` [B, T', 4]; through the object layer where the
+    model has one (it works on uint8 frames, as the planner does)."""
+    if not model.config.objects:
+        with torch.inference_mode():
+            return model.rollout(to_frames(images[:, :context]), torch.from_numpy(actions.astype(np.float32)))
+    return to_frames(predict_images(model, images[:, :context], actions))
+
+
 def to_frames(images: np.ndarray) -> torch.Tensor:
     """uint8 [..., H, W, 3] -> float32 [..., 3, H, W] in [0, 1]."""
     x = torch.from_numpy(np.ascontiguousarray(images)).float().div_(255.0)
@@ -210,9 +256,10 @@ def evaluate(model: VideoModel, clips: Clips, context: int = 1, horizon: int | N
     with torch.inference_mode():
         for i in range(0, len(clips), 64):
             frames = to_frames(clips.images[i : i + 64, : span + 1])
-            actions = torch.from_numpy(clips.actions[i : i + 64, :span].astype(np.float32))
             truth = frames[:, context:]
-            predicted = model.rollout(frames[:, :context], actions)
+            predicted = predict_frames(
+                model, clips.images[i : i + 64], clips.actions[i : i + 64, :span], context
+            )
             model_err.append((predicted - truth).square().mean(dim=(2, 3, 4)))
             copy_err.append((frames[:, context - 1 : context] - truth).square().mean(dim=(2, 3, 4)))
     m, c = torch.cat(model_err).numpy(), torch.cat(copy_err).numpy()
@@ -248,8 +295,7 @@ def write_strip(
     _, first = np.unique(clips.episode[candidates], return_index=True)
     order = candidates[np.sort(first)][:count]
     frames = to_frames(clips.images[order, : span + 1])
-    with torch.inference_mode():
-        predicted = model.rollout(frames[:, :context], torch.from_numpy(clips.actions[order, :span]))
+    predicted = predict_frames(model, clips.images[order], clips.actions[order, :span], context)
     columns = context + horizon
     fig, axes = plt.subplots(
         2 * len(order), columns, figsize=(1.2 * columns, 2.5 * len(order)), squeeze=False
@@ -329,16 +375,24 @@ def train_video_model(
     model = VideoModel(config.model)
     if config.init_from is not None and not (out / STATE_FILE).exists():
         trained, _meta = load_video_model(config.init_from)
-        # carrying may be added to a model trained without: its new layers start carrying next to nothing
+        # carrying or objects may be added to a model trained without: their layers start fresh
         adds_carry = trained.config.carry != config.model.carry
-        if replace(trained.config, carry=config.model.carry) != config.model or (
-            adds_carry and trained.config.carry != 0
+        adds_objects = trained.config.objects != config.model.objects
+        if (
+            replace(trained.config, carry=config.model.carry, objects=config.model.objects) != config.model
+            or (adds_carry and trained.config.carry != 0)
+            or (adds_objects and trained.config.objects != 0)
         ):
             raise ValueError(
                 f"{config.init_from} is a model of {asdict(trained.config)}, this run's is {asdict(config.model)}"
             )
-        model.load_state_dict(trained.state_dict(), strict=not adds_carry)
+        model.load_state_dict(trained.state_dict(), strict=not (adds_carry or adds_objects))
         model.requires_grad_(True)
+    response: dict[str, Any] = {}
+    if config.model.objects and not (out / STATE_FILE).exists():
+        response = fit_object_response(model, train, held, config)
+    if config.model.objects:  # the pixel loss does not reach it: Adam leaves it alone
+        model.object_response.requires_grad_(False)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr)
     rng = np.random.default_rng(config.seed)
     start = 0
@@ -407,6 +461,7 @@ def train_video_model(
             "iteration": it,
             "train": config.to_json(),
             "evaluation": evaluation.to_json(),
+            **({"object_response": response} if response else {}),
             **({"command": command} if command else {}),
         }
         checkpoint = save_video_model(out / CHECKPOINT_FILE, model, meta)

@@ -51,6 +51,7 @@ from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
 from services.classifier.checkpoint import CheckpointError, load_tensors, save_tensors
+from services.planner.objects import PushResponse, predict_objects
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
 VIDEO_FORMAT = "flo-video-model"
@@ -100,6 +101,10 @@ class VideoModelConfig:
     carry: int = 0
     """How far a carried pixel may move: 1/carry, 2/carry ... of the push's length on the image (0: nothing
     is carried, the model of 2026-12-16). See :meth:`VideoModel._carry`."""
+    objects: int = 0
+    """Hidden width of the object layer's push response (:mod:`services.planner.objects`): objects found by
+    colour in the newest context frame are moved whole by it and pasted over the predicted frames (0: none,
+    the pixels alone, as before 2026-12-24)."""
     image_size: int = IMAGE_SIZE
 
     @property
@@ -259,6 +264,8 @@ class VideoModel(nn.Module):
             self.carry_way = nn.Parameter(torch.tensor([CARRY_FROM, CARRY_TO, CARRY_WIDTH]))
             self.carry_contact = nn.Parameter(torch.tensor(CARRY_CONTACT))
             self.carry_spread = nn.Parameter(torch.tensor(CARRY_SPREAD))
+        if config.objects:
+            self.object_response = PushResponse(config.objects)
 
     def initial_state(self, batch: int) -> Tensor:
         return self.position.new_zeros(self.config.grid**2, batch, self.config.hidden)
@@ -486,7 +493,18 @@ def predict_images(model: VideoModel, frames: np.ndarray, actions: np.ndarray) -
             y = model.rollout_tokens(context, acts[i : i + CHUNK])[c - 1 :]
             # rounds (y is in [0, 1]); in float32: bfloat16 would round 255.5 (a value of 1) to 256, which wraps
             out.append(_tokens_to_images(y.float().mul_(255.0).add_(0.5).to(torch.uint8), p))
-    return np.concatenate(out)
+    drawn = np.concatenate(out)
+    if not model.config.objects:
+        return drawn
+    pushes = np.asarray(actions, np.float32)[:, c - 1 :]
+    if shared is not None:  # one context: its objects are found once
+        return predict_objects(model.object_response, frames[0, -1], pushes, drawn)
+    return np.concatenate(
+        [
+            predict_objects(model.object_response, frames[j, -1], pushes[j : j + 1], drawn[j : j + 1])
+            for j in range(len(frames))
+        ]
+    )
 
 
 # Moving colour-interleaved bytes one by one is what costs here: a plain permute between images and tokens

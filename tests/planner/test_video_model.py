@@ -223,6 +223,38 @@ def test_a_run_from_a_trained_model_starts_at_its_weights_and_trains_on_the_loss
         replace(config, loss="huber")
 
 
+def test_objects_added_to_a_trained_model_learn_their_response_and_move_what_it_predicts(
+    clips: Clips, tmp_path: Path
+) -> None:
+    config = VideoTrainConfig(
+        iterations=10, batch=8, horizon=2, eval_every=0, checkpoint_every=0, model=SMALL
+    )
+    first = train_video_model(clips, tmp_path / "pixels", config, progress=False)
+    assert first.checkpoint is not None
+    with_objects = replace(
+        config,
+        iterations=0,
+        response_iterations=200,
+        init_from=str(first.checkpoint),
+        model=replace(SMALL, objects=16),
+    )
+    result = train_video_model(clips, tmp_path / "objects", with_objects, progress=False)
+    assert result.checkpoint is not None
+    model, meta = load_video_model(result.checkpoint)
+    pixels, _ = load_video_model(first.checkpoint)
+    assert meta["object_response"]["train_objects"] > 0 and model.config.objects == 16
+    assert torch.equal(model.encode.weight, pixels.encode.weight)  # the pixel model is the one given
+    # on a clip whose first push moved an object, the two predictions differ there, and round-trip
+    i = int(np.flatnonzero(clips.moved()[:, 0])[0])
+    frames, actions = clips.images[i : i + 1, :1], clips.actions[i : i + 1, :2]
+    moved = predict_images(model, frames, actions)
+    assert moved.shape == (1, 2, 64, 64, 3) and not np.array_equal(
+        moved, predict_images(pixels, frames, actions)
+    )
+    shared = np.broadcast_to(frames, (3, *frames.shape[1:]))  # CEM's candidates share one context
+    assert np.array_equal(predict_images(model, shared, np.repeat(actions, 3, 0))[1], moved[0])
+
+
 def test_clip_cutter_cuts_episodes_across_chunks_and_restarts_after_a_gap() -> None:
     def chunk(steps: list[int], episode: int = 0) -> RolloutChunk:
         builder = ChunkBuilder("a1", "arrange", 16)

@@ -1,0 +1,395 @@
+"""Objects of an arrangement frame, found by their colour and moved by a learned response to the push.
+
+Why. The pixel model (:mod:`services.planner.video_model`) draws the arm well but not a pushed object at its
+new place: it fades where it was, and the goal classifier then fires on 0-1 of 11 predictions of frames where
+the relation holds, against 7 of 11 true frames (``scripts/arrange_model_gap.py``). Moving pixels along the
+push inside that model (its ``carry``) learned to carry mostly table. So this layer takes the objects out of
+the model's hands:
+
+- :func:`find_objects`: the task objects and distractors are the only strongly coloured things on the table
+  (HSV saturation above ``SATURATION``; the table, the arm and the floor are grey, the rim a dull brown), so
+  each object is a connected region of pixels of one catalogue hue. Its place on the table is its centroid
+  put back on the table plane through the env camera (:func:`unproject`), its size from its area there.
+- :class:`PushResponse`: a small net learned from the video dataset, from where an object is against the
+  push (along it and across it, in the push's frame on the table), the push's length and the object's size,
+  to how far it moves along and across the push. Only an object the pusher can reach moves (within
+  ``REACH`` of the push's segment, the env's own test for contact plus a margin); elsewhere the net is not
+  asked, so what no push touches stays exactly where it is.
+- :func:`compose`: each predicted frame is the pixel model's (arm, table), with the objects' old pixels and
+  any faded object colour it drew replaced by the table behind them (inpainted from the last frame), and
+  each object's own pixels pasted at its moved place (far objects first; the arm, where the pixel model
+  draws it, stays on top).
+
+Objects keep their state through a rollout (their table positions), so the next step moves them from where
+the last step left them, not from a redrawn frame. Not modelled: an object turning, and one object pushing
+another (docs/design-notes.md, "Objects moved whole").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from common.domains import IMAGE_SIZE
+
+# The arrangement catalogue's colours (services/actors/envs/arrange.py COLOURS), as hues in degrees.
+OBJECT_HUES = {"red": 1.6, "green": 125.6, "blue": 230.1, "yellow": 52.8, "purple": 283.7, "orange": 28.4}
+SATURATION = (
+    0.55  # HSV saturation of an object's pixels, shaded sides too; the rim's is 0.51, the table's 0.1
+)
+MIN_VALUE = 0.15  # and not nearly black, where hue and saturation are noise
+MIN_AREA = 4  # pixels: smaller regions are edges of something else
+HUE_TOLERANCE = 25.0  # degrees from a catalogue hue
+BLOB_Z = 0.02  # m: the height at which an object's visible centroid is put back on the table
+REACH = 0.08  # m: an object this far from a push's segment cannot be touched (bound + pusher + margin)
+TABLE_LIMIT = 0.25  # m: the rim keeps object centres inside this
+UNIT = 0.1  # m: lengths given to and taken from the net, a whole push
+SIZE_UNIT = 0.05  # m
+RESPONSE_FEATURES = 4  # along, across, push length, object size
+ARM_VALUE = 0.45  # the arm is dark grey: value below this and unsaturated
+ARM_SATURATION = 0.3
+GHOST_SATURATION = 0.4  # a pixel the pixel model changed to something this coloured is a faded object
+GHOST_CHANGE = 40  # summed over RGB (0-255), against the last frame
+
+# The env camera (services/actors/envs/arrange.py): at (0, -0.42, 0.6), its y axis (0, 0.6, 0.42), fovy 46.
+CAMERA_POS = np.array([0.0, -0.42, 0.6])
+_UP = np.array([0.0, 0.6, 0.42]) / np.linalg.norm([0.0, 0.6, 0.42])
+_RIGHT = np.array([1.0, 0.0, 0.0])
+_BACK = np.cross(_RIGHT, _UP)  # the camera looks along -_BACK
+CAMERA_FOVY = 46.0
+
+
+def _focal(size: int) -> float:
+    return (size / 2) / math.tan(math.radians(CAMERA_FOVY) / 2)
+
+
+def project(xy: Tensor, z: float = BLOB_Z, size: int = IMAGE_SIZE) -> Tensor:
+    """Table points [..., 2] at height ``z`` -> image points [..., 2] (column, row from the top left)."""
+    pos = torch.as_tensor(CAMERA_POS, dtype=xy.dtype)
+    d = torch.cat([xy, torch.full_like(xy[..., :1], z)], -1) - pos
+    back, right, up = (torch.as_tensor(v, dtype=xy.dtype) for v in (_BACK, _RIGHT, _UP))
+    depth = -(d @ back)
+    f = _focal(size)
+    return size / 2 + torch.stack([f * (d @ right) / depth, -f * (d @ up) / depth], -1)
+
+
+def unproject(px: np.ndarray, z: float = BLOB_Z, size: int = IMAGE_SIZE) -> np.ndarray:
+    """Image points [..., 2] (column, row) -> the table points [..., 2] they show at height ``z``."""
+    px = np.asarray(px, np.float64)
+    f = _focal(size)
+    ray = (
+        -_BACK[None]
+        + ((px[..., :1] - size / 2) / f) * _RIGHT[None]
+        - ((px[..., 1:] - size / 2) / f) * _UP[None]
+    )
+    t = (z - CAMERA_POS[2]) / ray[..., 2]
+    return (CAMERA_POS[None, :2] + t[..., None] * ray[..., :2]).reshape(*px.shape[:-1], 2)
+
+
+@dataclass(frozen=True)
+class Blob:
+    """One object as a frame shows it."""
+
+    hue: str
+    rows: np.ndarray  # int [n]: its pixels
+    cols: np.ndarray
+    colours: np.ndarray  # uint8 [n, 3]
+    centroid: np.ndarray  # float [2]: column, row
+    xy: np.ndarray  # float [2]: on the table (m)
+    size: float  # m: radius of a disc of its area on the table
+
+    @property
+    def area(self) -> int:
+        return len(self.rows)
+
+
+def _hsv(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """uint8 [..., 3] RGB -> hue (degrees), saturation and value in [0, 1]."""
+    f = image.astype(np.float32) / 255.0
+    mx, mn = f.max(-1), f.min(-1)
+    chroma = mx - mn
+    safe = np.maximum(chroma, 1e-6)
+    r, g, b = f[..., 0], f[..., 1], f[..., 2]
+    hue = np.where(mx == r, ((g - b) / safe) % 6, np.where(mx == g, (b - r) / safe + 2, (r - g) / safe + 4))
+    return hue * 60.0, chroma / np.maximum(mx, 1e-6), mx
+
+
+def object_mask(image: np.ndarray) -> np.ndarray:
+    """bool [H, W]: the pixels of ``image`` (uint8 [H, W, 3]) that belong to an object."""
+    _, sat, value = _hsv(image)
+    return (sat > SATURATION) & (value > MIN_VALUE)
+
+
+def find_objects(image: np.ndarray) -> list[Blob]:
+    """The objects in one uint8 frame [H, W, 3]: connected regions of one catalogue hue, largest first."""
+    hue, sat, value = _hsv(image)
+    mask = (sat > SATURATION) & (value > MIN_VALUE)
+    names = list(OBJECT_HUES)
+    centres = np.array([OBJECT_HUES[n] for n in names])
+    off = np.abs((hue[..., None] - centres + 180.0) % 360.0 - 180.0)
+    nearest = off.argmin(-1)
+    mask &= off.min(-1) < HUE_TOLERANCE
+    size = image.shape[0]
+    blobs = []
+    for k, name in enumerate(names):
+        count, labels = cv2.connectedComponents((mask & (nearest == k)).astype(np.uint8), connectivity=8)
+        for label in range(1, count):
+            rows, cols = np.nonzero(labels == label)
+            if len(rows) < MIN_AREA:
+                continue
+            centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])
+            xy = unproject(centroid, size=size)
+            step = unproject(centroid + np.array([1.0, 0.0]), size=size)
+            metres_per_px = float(np.linalg.norm(step - xy))
+            blobs.append(
+                Blob(
+                    name,
+                    rows,
+                    cols,
+                    image[rows, cols],
+                    centroid,
+                    xy,
+                    math.sqrt(len(rows) / math.pi) * metres_per_px,
+                )
+            )
+    return sorted(blobs, key=lambda b: -b.area)
+
+
+# ---- the learned response to a push ---------------------------------------------------------------------
+
+
+def push_frame(actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """[B, 4] pushes -> start [B, 2] and unit direction [B, 2] on the table, length [B] in m (the env clips
+    a push's end to the table)."""
+    from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
+
+    start = actions[:, :2] * PUSH_REACH
+    end = (start + actions[:, 2:] * PUSH_LENGTH).clamp(-PUSH_REACH, PUSH_REACH)
+    vector = end - start
+    length = vector.norm(dim=-1)
+    return start, vector / length.clamp_min(1e-6).unsqueeze(-1), length
+
+
+def response_features(xy: Tensor, size: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Objects at ``xy`` [B, K, 2] of ``size`` [B, K] against pushes [B, 4] -> the net's input [B, K, 4],
+    whether the pusher can reach each [B, K], and the push's unit vector and its normal [B, 1, 2] each."""
+    start, unit, length = push_frame(actions)
+    normal = torch.stack([-unit[:, 1], unit[:, 0]], -1)
+    rel = xy - start[:, None]
+    along = (rel * unit[:, None]).sum(-1)
+    across = (rel * normal[:, None]).sum(-1)
+    nearest_along = along.clamp(torch.zeros_like(length)[:, None], length[:, None])
+    distance = torch.hypot(along - nearest_along, across)
+    reach = (distance < REACH) & (length[:, None] > 1e-3)
+    features = torch.stack(
+        [along / UNIT, across / UNIT, (length / UNIT)[:, None].expand_as(along), size / SIZE_UNIT], -1
+    )
+    return features, reach, unit[:, None], normal[:, None]
+
+
+class PushResponse(nn.Module):
+    """How far a push moves each object it can reach: (along, across) the push, in ``UNIT``s."""
+
+    def __init__(self, hidden: int = 64) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(RESPONSE_FEATURES, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 2),
+        )
+
+    def displacement(self, xy: Tensor, size: Tensor, actions: Tensor) -> Tensor:
+        """[B, K, 2] table displacement of objects at ``xy`` [B, K, 2] of ``size`` [B, K] by pushes [B, 4];
+        exactly zero for those the push cannot reach."""
+        features, reach, unit, normal = response_features(xy, size, actions)
+        out = self.net(features) * reach.unsqueeze(-1)
+        return (out[..., :1] * unit + out[..., 1:] * normal) * UNIT
+
+    def forward(self, xy: Tensor, size: Tensor, actions: Tensor) -> Tensor:
+        """Where the objects are after the push [B, K, 2]."""
+        return (xy + self.displacement(xy, size, actions)).clamp(-TABLE_LIMIT, TABLE_LIMIT)
+
+    def rollout(self, xy: Tensor, size: Tensor, actions: Tensor) -> Tensor:
+        """Objects at ``xy`` [B, K, 2] and pushes [B, T, 4] -> their places after each push [B, T, K, 2]."""
+        out = []
+        for t in range(actions.shape[1]):
+            xy = self(xy, size, actions[:, t])
+            out.append(xy)
+        return torch.stack(out, 1)
+
+
+# ---- the predicted frame ------------------------------------------------------------------------------
+
+
+def compose(last: np.ndarray, blobs: list[Blob], places: np.ndarray, drawn: np.ndarray) -> np.ndarray:
+    """Frames with the objects moved: ``last`` uint8 [H, W, 3] (the frame the objects were found in),
+    ``places`` [B, T, K, 2] their table positions after each push, ``drawn`` uint8 [B, T, H, W, 3] the pixel
+    model's frames; returns uint8 [B, T, H, W, 3] (see the module docstring)."""
+    b, t, h, w, _ = drawn.shape
+    out = drawn.copy()
+    if not blobs:
+        return out
+    found = np.zeros((h, w), np.uint8)
+    for blob in blobs:
+        found[blob.rows, blob.cols] = 1
+    old = cv2.dilate(found, np.ones((3, 3), np.uint8))  # and their anti-aliased edges
+    table = cv2.inpaint(np.ascontiguousarray(last), old, 3, cv2.INPAINT_TELEA)
+    _, sat, value = _hsv(drawn)
+    arm = (value < ARM_VALUE) & (sat < ARM_SATURATION)
+    changed = np.abs(drawn.astype(np.int16) - last.astype(np.int16)).sum(-1) > GHOST_CHANGE
+    clear = (old.astype(bool) | ((sat > GHOST_SATURATION) & changed)) & ~arm
+    out[clear] = np.broadcast_to(table, out.shape)[clear]
+    frames = out.reshape(b * t, h * w, 3)
+    arm_flat = arm.reshape(b * t, h * w)
+    start = np.stack([blob.centroid for blob in blobs])  # [K, 2]
+    moved = project(torch.as_tensor(places.reshape(-1, 2), dtype=torch.float64), size=h).numpy()
+    shift = np.rint(moved.reshape(b * t, len(blobs), 2) - start[None]).astype(np.int64)
+    index = np.arange(b * t)[:, None]
+    # far objects first: a nearer one (lower on the image) covers it where they overlap
+    for k in np.argsort([float(p[1]) for p in moved.reshape(b * t, len(blobs), 2).mean(0)]):
+        blob = blobs[k]
+        rows = blob.rows[None] + shift[:, k, 1:]
+        cols = blob.cols[None] + shift[:, k, :1]
+        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        pixel = np.where(inside, rows * w + cols, 0)
+        keep = inside & ~arm_flat[index, pixel]
+        frame_of, which = np.nonzero(keep)
+        frames[frame_of, pixel[frame_of, which]] = blob.colours[which]
+    return out
+
+
+def objects_state(blobs: list[Blob]) -> tuple[Tensor, Tensor]:
+    """Table positions [1, K, 2] and sizes [1, K] of ``blobs``, float32."""
+    if not blobs:
+        return torch.zeros(1, 0, 2), torch.zeros(1, 0)
+    xy = torch.as_tensor(np.stack([b.xy for b in blobs]), dtype=torch.float32)[None]
+    return xy, torch.tensor([[b.size for b in blobs]], dtype=torch.float32)
+
+
+def predict_objects(
+    response: PushResponse, last: np.ndarray, actions: np.ndarray, drawn: np.ndarray
+) -> np.ndarray:
+    """The pixel model's frames ``drawn`` uint8 [B, T, H, W, 3] after pushes ``actions`` [B, T, 4] from
+    ``last`` uint8 [H, W, 3], with the objects of ``last`` moved by ``response``."""
+    blobs = find_objects(last)
+    xy, size = objects_state(blobs)
+    b = len(actions)
+    dtype = next(response.parameters()).dtype
+    acts = torch.as_tensor(np.asarray(actions, np.float32)).to(dtype)
+    with torch.inference_mode():
+        places = response.rollout(xy.to(dtype).expand(b, -1, -1), size.to(dtype).expand(b, -1), acts)
+    return compose(last, blobs, places.double().numpy(), drawn)
+
+
+# ---- learning the response from the video dataset -----------------------------------------------------
+
+MATCH_PX = 5.0  # an object of the state is the region whose centroid is nearest its image, within this
+
+
+@dataclass(frozen=True)
+class ResponseExamples:
+    """Objects the pusher could reach, as the frame before a push shows them, and how far the push moved
+    each in truth (the clips' states): ``xy`` [N, 2], ``size`` [N], ``actions`` [N, 4], ``moved`` [N, 2]."""
+
+    xy: np.ndarray
+    size: np.ndarray
+    actions: np.ndarray
+    moved: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+
+def response_examples(images: np.ndarray, states: np.ndarray, actions: np.ndarray) -> ResponseExamples:
+    """From clips (``images`` uint8 [N, T+1, H, W, 3], ``states`` [N, T+1, 14], ``actions`` [N, T, 4]):
+    each object found in a frame, matched to the state's object whose image is nearest, with that object's
+    true displacement by the next push; only those within the push's reach (the others do not move, which
+    the layer knows without learning it)."""
+    from common.domains.arrange import N_SLOTS
+
+    xy, size, acts, moved = [], [], [], []
+    n, steps = actions.shape[:2]
+    for i in range(n):
+        present = 2 + int(states[i, 0, -1])
+        for t in range(steps):
+            blobs = find_objects(images[i, t])
+            if not blobs:
+                continue
+            slots = states[i, t, : 2 * N_SLOTS].reshape(N_SLOTS, 2)[:present]
+            on_image = project(torch.as_tensor(slots, dtype=torch.float64), size=images.shape[2]).numpy()
+            centroids = np.stack([b.centroid for b in blobs])
+            gap = np.linalg.norm(on_image[:, None] - centroids[None], axis=-1)  # [slots, blobs]
+            for slot in range(present):
+                k = int(gap[slot].argmin())
+                if gap[slot, k] > MATCH_PX or int(gap[:, k].argmin()) != slot:
+                    continue
+                xy.append(blobs[k].xy)
+                size.append(blobs[k].size)
+                acts.append(actions[i, t])
+                after = states[i, t + 1, 2 * slot : 2 * slot + 2]
+                moved.append(after - slots[slot])
+    x = ResponseExamples(
+        np.asarray(xy, np.float32).reshape(-1, 2),
+        np.asarray(size, np.float32),
+        np.asarray(acts, np.float32).reshape(-1, 4),
+        np.asarray(moved, np.float32).reshape(-1, 2),
+    )
+    _, reach, _, _ = response_features(
+        torch.from_numpy(x.xy)[:, None], torch.from_numpy(x.size)[:, None], torch.from_numpy(x.actions)
+    )
+    keep = reach[:, 0].numpy()
+    return ResponseExamples(x.xy[keep], x.size[keep], x.actions[keep], x.moved[keep])
+
+
+def response_error(response: PushResponse, examples: ResponseExamples) -> tuple[float, float]:
+    """Median distance (m) between the predicted and the true place of the examples' objects, and the same
+    for leaving them where they were (the baseline)."""
+    with torch.inference_mode():
+        d = response.displacement(
+            torch.from_numpy(examples.xy)[:, None],
+            torch.from_numpy(examples.size)[:, None],
+            torch.from_numpy(examples.actions),
+        )[:, 0].numpy()
+    return float(np.median(np.linalg.norm(d - examples.moved, axis=1))), float(
+        np.median(np.linalg.norm(examples.moved, axis=1))
+    )
+
+
+def train_response(
+    response: PushResponse,
+    examples: ResponseExamples,
+    iterations: int = 3000,
+    batch: int = 256,
+    lr: float = 3e-3,
+    seed: int = 0,
+) -> list[float]:
+    """Fit ``response`` to ``examples`` (Huber loss on the displacement, in cm); returns the loss every
+    100 iterations."""
+    if not len(examples):
+        raise ValueError("no objects within a push's reach in these clips")
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.Adam(response.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iterations, eta_min=lr / 10)
+    xy, size = torch.from_numpy(examples.xy), torch.from_numpy(examples.size)
+    acts, moved = torch.from_numpy(examples.actions), torch.from_numpy(examples.moved)
+    losses = []
+    response.train()
+    for it in range(iterations):
+        i = torch.from_numpy(rng.integers(len(examples), size=batch))
+        d = response.displacement(xy[i, None], size[i, None], acts[i])[:, 0]
+        loss = nn.functional.huber_loss(d * 100, moved[i] * 100, delta=1.0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        schedule.step()
+        if it % 100 == 0:
+            losses.append(loss.item())
+    response.eval()
+    return losses

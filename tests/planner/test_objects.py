@@ -1,0 +1,81 @@
+"""The planner's object layer on real arrangement frames (MuJoCo): objects are found where the simulator has
+them, a push response learned from a tiny real dataset moves pushed objects toward where they went, what
+no push can reach stays exactly in place, and a composed frame moves an object's own pixels whole."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from services.actors.envs.arrange import ArrangeEnv
+from services.planner.objects import (
+    PushResponse,
+    compose,
+    find_objects,
+    project,
+    response_error,
+    response_examples,
+    train_response,
+    unproject,
+)
+from services.planner.video_data import CollectConfig, collect_in_process
+
+
+def test_objects_are_found_where_the_simulator_has_them() -> None:
+    env = ArrangeEnv()
+    try:
+        errors = []
+        for seed in range(6):
+            image, info = env.reset(seed=seed)
+            state = info["state"]
+            blobs = find_objects(image)
+            present = 2 + int(state[-1])
+            assert len(blobs) >= present - 1  # one may hide behind the arm or another object
+            for slot in range(present):
+                xy = state[2 * slot : 2 * slot + 2]
+                errors.append(min(float(np.linalg.norm(b.xy - xy)) for b in blobs))
+    finally:
+        env.close()
+    # the visible centroid of an object seen at 45 degrees is not its centre: about 1 cm
+    assert np.median(errors) < 0.015, errors
+
+
+def test_projection_round_trips() -> None:
+    px = np.array([[3.0, 60.0], [32.0, 32.0], [50.5, 10.25]])
+    assert np.allclose(project(torch.as_tensor(unproject(px))).numpy(), px, atol=1e-9)
+
+
+def test_a_response_learned_on_a_tiny_real_set_moves_pushed_objects_toward_where_they_went() -> None:
+    clips = collect_in_process(CollectConfig(clips=80, clip_steps=4, held_out=0.25, seed=5))
+    train, held = clips.split(held_out=False), clips.split(held_out=True)
+    examples = response_examples(train.images, train.states, train.actions)
+    held_examples = response_examples(held.images, held.states, held.actions)
+    assert len(examples) > 50 and len(held_examples) > 10
+    torch.manual_seed(0)
+    response = PushResponse(32)
+    train_response(response, examples, iterations=400)
+    error, in_place = response_error(response, held_examples)
+    assert error < 0.8 * in_place, (error, in_place)
+
+
+def test_an_object_the_push_cannot_reach_stays_exactly_where_it_is() -> None:
+    torch.manual_seed(0)
+    response = PushResponse(16)
+    torch.nn.init.normal_(response.net[4].weight, std=1.0)  # a net that moves whatever it is asked about
+    xy = torch.tensor([[[0.0, 0.0], [0.2, 0.2]]])  # on the push's way, and 20 cm to its side
+    push = torch.tensor([[-0.2, 0.0, 1.0, 0.0]])  # from (-4.8 cm, 0) along +x by 10 cm
+    moved = response(xy, torch.full((1, 2), 0.03), push)
+    assert torch.equal(moved[0, 1], xy[0, 1])
+    assert not torch.equal(moved[0, 0], xy[0, 0])
+
+
+def test_a_composed_frame_moves_an_objects_own_pixels_whole() -> None:
+    last = np.full((64, 64, 3), 150, np.uint8)
+    last[30:36, 20:26] = (220, 30, 25)  # a red object
+    (blob,) = find_objects(last)
+    target = unproject(blob.centroid + np.array([12.0, -4.0]))  # 12 px right, 4 px up the image
+    places = np.asarray(target, np.float64).reshape(1, 1, 1, 2)
+    out = compose(last, [blob], places, last[None, None].copy())[0, 0]
+    assert (out[26:32, 32:38] == (220, 30, 25)).all()  # the object, where it went
+    assert np.abs(out[30:36, 20:26].astype(int) - 150).max() <= 2  # the table, where it was
+    assert out.shape == last.shape
