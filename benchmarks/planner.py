@@ -8,7 +8,8 @@ part of it (``score_seconds``: the sum of the parts' score requests), the same s
 one part (predicted, then scored) as the baseline of that, once with CEM's candidates predicted and scored in float32 and once in bfloat16
 (the planner's ``candidate_precision``; ``auto``, its default, picks bfloat16 on CPUs with bf16 units), and
 the same CEM with the model alone in this process (no scoring), in both precisions, as the baseline of the
-same run, and what a frame costs with the video model's ``carry`` against without. Goal: a step <= 1 s.
+same run, and what a frame costs with the video model's ``carry`` against without, and with its object
+layer against without (on a real frame). Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found where the classifier service looks
 (``runs/classifier``, or ``FLO_BENCH_ARRANGE`` naming a checkpoint directory, else the shipped one), else a
@@ -160,6 +161,7 @@ def run() -> None:
         }
     in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
     carry_cost = _carry_cost()
+    objects_cost = _objects_cost(frames[0])
     frames_scored = settings.iterations * settings.population * settings.horizon
     print(f"planner: video model {model_kind}, {method} goal, {frames_scored} predicted frames a step")
     for precision, (seconds, scoring) in steps.items():
@@ -187,6 +189,10 @@ def run() -> None:
         "planner: a frame at batch 200 on one thread, fresh models, bfloat16: without carry "
         f"{carry_cost[0]:.3f} ms, with carry 5 {carry_cost[1]:.3f} ms ({carry_cost[1] / carry_cost[0]:.2f}x)"
     )
+    print(
+        "planner: the same from a real arrangement frame: without the object layer "
+        f"{objects_cost[0]:.3f} ms, with it {objects_cost[1]:.3f} ms ({objects_cost[1] / objects_cost[0]:.2f}x)"
+    )
     if in_process is not None:
         small, large = in_process.by_batch[SCORE_BATCH], in_process.by_batch[LARGE_BATCH]
         print(
@@ -213,6 +219,21 @@ def _carry_cost() -> tuple[float, float]:
         benchmark(VideoModel(VideoModelConfig(carry=k)).eval().requires_grad_(False).to(torch.bfloat16))
         for k in (0, 5)
     )
+
+
+def _objects_cost(frame: np.ndarray) -> tuple[float, float]:
+    """Milliseconds a predicted frame costs from the real ``frame`` without the object layer and with it
+    (fresh models of the default size in bfloat16, the layer's response in float32 as the planner runs it)."""
+    from services.planner.video_model import VideoModel, VideoModelConfig, benchmark
+
+    costs = []
+    for objects in (0, 64):
+        torch.manual_seed(0)
+        model = VideoModel(VideoModelConfig(objects=objects)).eval().requires_grad_(False).to(torch.bfloat16)
+        if objects:
+            model.object_response.float()
+        costs.append(benchmark(model, frame=frame))
+    return costs[0], costs[1]
 
 
 @dataclass

@@ -51,10 +51,13 @@ TABLE_LIMIT = 0.25  # m: the rim keeps object centres inside this
 UNIT = 0.1  # m: lengths given to and taken from the net, a whole push
 SIZE_UNIT = 0.05  # m
 RESPONSE_FEATURES = 4  # along, across, push length, object size
-ARM_VALUE = 0.45  # the arm is dark grey: value below this and unsaturated
-ARM_SATURATION = 0.3
-GHOST_SATURATION = 0.4  # a pixel the pixel model changed to something this coloured is a faded object
+ARM_VALUE_U8 = (
+    115  # the arm is dark grey: value (0-255) below this and HSV saturation below ARM_SATURATION_PCT
+)
+ARM_SATURATION_PCT = 30
+GHOST_SATURATION_PCT = 40  # a pixel the pixel model changed to something this saturated is a faded object
 GHOST_CHANGE = 40  # summed over RGB (0-255), against the last frame
+GHOST_MARGIN = 4  # pixels around an object's old place where the pixel model's faded copies are looked for
 
 # The env camera (services/actors/envs/arrange.py): at (0, -0.42, 0.6), its y axis (0, 0.6, 0.42), fovy 46.
 CAMERA_POS = np.array([0.0, -0.42, 0.6])
@@ -231,38 +234,58 @@ class PushResponse(nn.Module):
 def compose(last: np.ndarray, blobs: list[Blob], places: np.ndarray, drawn: np.ndarray) -> np.ndarray:
     """Frames with the objects moved: ``last`` uint8 [H, W, 3] (the frame the objects were found in),
     ``places`` [B, T, K, 2] their table positions after each push, ``drawn`` uint8 [B, T, H, W, 3] the pixel
-    model's frames; returns uint8 [B, T, H, W, 3] (see the module docstring)."""
+    model's frames, which are changed in place and returned (see the module docstring).
+
+    Only pixels near the objects' old places are looked at for what to clear (``GHOST_MARGIN``; the pixel
+    model's faded objects stay near where they were), and only the pixels an object lands on for the arm:
+    about a fifth of a frame, so that the layer costs less than the pixel model does."""
     b, t, h, w, _ = drawn.shape
-    out = drawn.copy()
     if not blobs:
-        return out
+        return drawn
     found = np.zeros((h, w), np.uint8)
     for blob in blobs:
         found[blob.rows, blob.cols] = 1
     old = cv2.dilate(found, np.ones((3, 3), np.uint8))  # and their anti-aliased edges
-    table = cv2.inpaint(np.ascontiguousarray(last), old, 3, cv2.INPAINT_TELEA)
-    _, sat, value = _hsv(drawn)
-    arm = (value < ARM_VALUE) & (sat < ARM_SATURATION)
-    changed = np.abs(drawn.astype(np.int16) - last.astype(np.int16)).sum(-1) > GHOST_CHANGE
-    clear = (old.astype(bool) | ((sat > GHOST_SATURATION) & changed)) & ~arm
-    out[clear] = np.broadcast_to(table, out.shape)[clear]
-    frames = out.reshape(b * t, h * w, 3)
-    arm_flat = arm.reshape(b * t, h * w)
+    table = cv2.inpaint(np.ascontiguousarray(last), old, 3, cv2.INPAINT_TELEA).reshape(h * w, 3)
+    near = np.flatnonzero(cv2.dilate(found, np.ones((2 * GHOST_MARGIN + 1,) * 2, np.uint8)))
+    frames = drawn.reshape(b * t, h * w, 3)
+    pixels = frames[:, near]  # [BT, R, 3]
+    colourful, dark = _colourful(pixels)
+    changed = (
+        np.abs(pixels.astype(np.int16) - last.reshape(h * w, 3)[near].astype(np.int16)).sum(-1) > GHOST_CHANGE
+    )
+    arm = dark & ~colourful[1]
+    clear = (old.reshape(-1)[near].astype(bool) | (colourful[0] & changed)) & ~arm
+    frame_of, which = np.nonzero(clear)
+    frames[frame_of, near[which]] = table[near[which]]
     start = np.stack([blob.centroid for blob in blobs])  # [K, 2]
     moved = project(torch.as_tensor(places.reshape(-1, 2), dtype=torch.float64), size=h).numpy()
-    shift = np.rint(moved.reshape(b * t, len(blobs), 2) - start[None]).astype(np.int64)
+    moved = moved.reshape(b * t, len(blobs), 2)
+    shift = np.rint(moved - start[None]).astype(np.int64)
     index = np.arange(b * t)[:, None]
     # far objects first: a nearer one (lower on the image) covers it where they overlap
-    for k in np.argsort([float(p[1]) for p in moved.reshape(b * t, len(blobs), 2).mean(0)]):
+    for k in np.argsort(moved[:, :, 1].mean(0)):
         blob = blobs[k]
         rows = blob.rows[None] + shift[:, k, 1:]
         cols = blob.cols[None] + shift[:, k, :1]
         inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
         pixel = np.where(inside, rows * w + cols, 0)
-        keep = inside & ~arm_flat[index, pixel]
+        under, dark_under = _colourful(frames[index, pixel])
+        keep = inside & ~(dark_under & ~under[1])  # the arm, where the pixel model draws it, stays on top
         frame_of, which = np.nonzero(keep)
         frames[frame_of, pixel[frame_of, which]] = blob.colours[which]
-    return out
+    return drawn
+
+
+def _colourful(pixels: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """uint8 [..., 3] -> (saturation above GHOST_SATURATION, above ARM_SATURATION), and value below
+    ARM_VALUE: integer tests, as these run on every candidate frame."""
+    mx = pixels.max(-1).astype(np.int16)
+    chroma = mx - pixels.min(-1)
+    return (
+        chroma * 100 > GHOST_SATURATION_PCT * mx,
+        chroma * 100 > ARM_SATURATION_PCT * mx,
+    ), mx < ARM_VALUE_U8
 
 
 def objects_state(blobs: list[Blob]) -> tuple[Tensor, Tensor]:

@@ -561,15 +561,17 @@ def load_video_model(path: str | Path) -> tuple[VideoModel, dict[str, Any]]:
     return model.eval().requires_grad_(False), meta
 
 
-def benchmark(model: VideoModel, batch: int = 200, steps: int = 5, repeats: int = 5) -> float:
+def benchmark(
+    model: VideoModel, batch: int = 200, steps: int = 5, repeats: int = 5, frame: np.ndarray | None = None
+) -> float:
     """Milliseconds per predicted frame (best of ``repeats``) for ``batch`` candidates of ``steps`` pushes
-    from one uint8 context frame, through :func:`predict_images`. CPU time of this process, so that other
-    work on a shared machine does not count; with one torch thread, what one core spends."""
+    from one uint8 context frame (``frame`` [H, W, 3], else noise), through :func:`predict_images`. CPU time
+    of this process, so that other work on a shared machine does not count; with one torch thread, what one
+    core spends. (The object layer finds no objects in noise: time it on a real frame.)"""
     rng = np.random.default_rng(0)
     size = model.config.image_size
-    frames = np.broadcast_to(
-        rng.integers(0, 256, (1, 1, size, size, 3), dtype=np.uint8), (batch, 1, size, size, 3)
-    )
+    one = rng.integers(0, 256, (size, size, 3), dtype=np.uint8) if frame is None else frame
+    frames = np.broadcast_to(one[None, None], (batch, 1, size, size, 3))
     actions = rng.uniform(-1, 1, (batch, steps, ACTION_DIM)).astype(np.float32)
     predict_images(model, frames, actions)  # warm-up: the first calls pick kernels and allocate
     best = float("inf")
