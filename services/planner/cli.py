@@ -283,6 +283,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "(0: pixels only); with --init-from a model without and --iterations 0, only the response is learned",
     )
     t.add_argument(
+        "--arm",
+        type=int,
+        metavar="N",
+        help="model, with --objects: draw the arm from a memory of N cells of the dataset's arms (576: 2 cm cells "
+        "over the pusher's reach); 0: the pixel model draws it",
+    )
+    t.add_argument(
         "--response-iterations", type=int, metavar="N", help="Adam steps of the object layer's push response"
     )
     add_bus_args(p)

@@ -228,17 +228,124 @@ class PushResponse(nn.Module):
         return torch.stack(out, 1)
 
 
+# ---- the arm, as the dataset shows it ------------------------------------------------------------------
+
+ARM_CELL = 0.02  # m: the arm memory keeps one arm per cell of this side over the pusher's reach
+ARM_PIXELS = 480  # at most this many pixels per remembered arm (a whole arm over the table: 150-350)
+FINGER_Z = 0.035  # m: the height of the finger's visible part, to put its place on the image
+FLOOR_SHARE = 0.9  # a pixel dark and grey in this share of the dataset's frames is floor, not arm
+
+
+def arm_mask(image: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """bool [..., H, W]: the arm's pixels of uint8 frames [..., H, W, 3]: dark and grey, and not floor."""
+    mx = image.max(-1).astype(np.int16)
+    grey = (mx - image.min(-1)) * 100 <= ARM_SATURATION_PCT * mx
+    return (mx < ARM_VALUE_U8) & grey & ~floor
+
+
+class ArmMemory(nn.Module):
+    """The arm's look after a push, remembered from the dataset: per cell of the pusher's final place on the
+    table, the pixels (row, column, grey level; -1 where unused) of one frame whose pusher ended there at the
+    table's height (the frame among the nearest few that shows the most of the arm, the least hidden by
+    objects). A predicted frame takes the nearest cell's arm, moved on the image by the difference between
+    where the push ends and where that frame's did. The arm's pose is a function of where its finger is, so
+    this draws it as crisply as the dataset shows it, where a pixel model draws a blur between poses."""
+
+    ends: Tensor
+    rows: Tensor
+    cols: Tensor
+    grey: Tensor
+    tint: Tensor
+    floor: Tensor
+
+    def __init__(self, cells: int, size: int = IMAGE_SIZE) -> None:
+        super().__init__()
+        self.register_buffer("ends", torch.zeros(cells, 2))
+        self.register_buffer("rows", torch.full((cells, ARM_PIXELS), -1.0))
+        self.register_buffer("cols", torch.full((cells, ARM_PIXELS), -1.0))
+        self.register_buffer("grey", torch.zeros(cells, ARM_PIXELS))
+        self.register_buffer("tint", torch.ones(3))
+        self.register_buffer("floor", torch.zeros(size, size))
+
+    def fill(self, images: np.ndarray, states: np.ndarray) -> int:
+        """From frames uint8 [N, H, W, 3] and their states [N, 14] (pusher xyz at 10:13); returns the cells
+        filled (at most as many as the memory holds; the rest stay empty and are never the nearest)."""
+        mx = images.max(-1).astype(np.int16)
+        dark = (mx < ARM_VALUE_U8) & ((mx - images.min(-1)) * 100 <= ARM_SATURATION_PCT * mx)
+        floor = dark.mean(0) > FLOOR_SHARE
+        finger = states[:, 10:13]
+        low = np.flatnonzero(finger[:, 2] < 0.01)  # on the table, not resting on an object
+        from services.planner.video_data import PUSH_REACH
+
+        side = round(2 * PUSH_REACH / ARM_CELL)
+        cell = np.clip(((finger[low, :2] + PUSH_REACH) / ARM_CELL).astype(int), 0, side - 1)
+        key = cell[:, 0] * side + cell[:, 1]
+        chosen = []
+        for k in np.unique(key):
+            members = low[key == k]
+            centre = (np.array([k // side, k % side]) + 0.5) * ARM_CELL - PUSH_REACH
+            nearest = members[np.argsort(np.linalg.norm(finger[members, :2] - centre, axis=1))[:5]]
+            counts = [(arm_mask(images[i], floor)).sum() for i in nearest]
+            chosen.append(int(nearest[int(np.argmax(counts))]))
+        chosen = chosen[: len(self.ends)]
+        pixels: list[np.ndarray] = []
+        for j, i in enumerate(chosen):
+            r, c = np.nonzero(arm_mask(images[i], floor))
+            r, c = r[:ARM_PIXELS], c[:ARM_PIXELS]
+            self.rows[j, : len(r)] = torch.from_numpy(r.astype(np.float32))
+            self.cols[j, : len(c)] = torch.from_numpy(c.astype(np.float32))
+            self.grey[j, : len(r)] = torch.from_numpy(mx[i, r, c].astype(np.float32))
+            self.ends[j] = torch.from_numpy(finger[i, :2].astype(np.float32))
+            pixels.append(images[i, r, c].astype(np.float64))
+        self.ends[len(chosen) :] = 1e3  # empty cells: never the nearest
+        colours = np.concatenate(pixels) if pixels else np.ones((1, 3))
+        self.tint.copy_(torch.from_numpy(colours.mean(0) / max(colours.max(1).mean(), 1e-6)).float())
+        self.floor.copy_(torch.from_numpy(floor.astype(np.float32)))
+        return len(chosen)
+
+    def draw(self, ends: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pushes' ends [F, 2] (table, m) -> each frame's arm pixels: flat pixel index [F, P] (-1: none),
+        RGB uint8 [F, P, 3], and the finger's row on the image [F]."""
+        stored = self.ends.double().numpy()
+        nearest = np.argmin(((ends[:, None] - stored[None]) ** 2).sum(-1), axis=1)
+        at = project(torch.as_tensor(ends, dtype=torch.float64), FINGER_Z, size).numpy()
+        was = project(torch.as_tensor(stored[nearest], dtype=torch.float64), FINGER_Z, size).numpy()
+        shift = np.rint(at - was).astype(np.int64)
+        rows = self.rows.numpy()[nearest].astype(np.int64)
+        cols = self.cols.numpy()[nearest].astype(np.int64)
+        used = rows >= 0
+        rows, cols = rows + shift[:, 1:], cols + shift[:, :1]
+        inside = used & (rows >= 0) & (rows < size) & (cols >= 0) & (cols < size)
+        index = np.where(inside, rows * size + cols, -1)
+        grey = self.grey.numpy()[nearest].astype(np.float32)
+        rgb = np.clip(grey[..., None] * self.tint.numpy()[None, None], 0, 255).round().astype(np.uint8)
+        return index, rgb, at[:, 1]
+
+
 # ---- the predicted frame ------------------------------------------------------------------------------
 
 
-def compose(last: np.ndarray, blobs: list[Blob], places: np.ndarray, drawn: np.ndarray) -> np.ndarray:
+def compose(
+    last: np.ndarray,
+    blobs: list[Blob],
+    places: np.ndarray,
+    drawn: np.ndarray,
+    arm: ArmMemory | None = None,
+    ends: np.ndarray | None = None,
+) -> np.ndarray:
     """Frames with the objects moved: ``last`` uint8 [H, W, 3] (the frame the objects were found in),
     ``places`` [B, T, K, 2] their table positions after each push, ``drawn`` uint8 [B, T, H, W, 3] the pixel
     model's frames, which are changed in place and returned (see the module docstring).
 
     Only pixels near the objects' old places are looked at for what to clear (``GHOST_MARGIN``; the pixel
     model's faded objects stay near where they were), and only the pixels an object lands on for the arm:
-    about a fifth of a frame, so that the layer costs less than the pixel model does."""
+    about a fifth of a frame, so that the layer costs less than the pixel model does.
+
+    With an ``arm`` memory and the pushes' ``ends`` [B, T, 2] (table, m), the pixel model's frame is kept only
+    on the floor: the table is the last frame's, its objects and arm taken out (inpainted), and on it the
+    objects the finger is in front of, then the remembered arm, then the objects in front of the finger."""
+    if arm is not None and ends is not None:
+        return _compose_with_arm(last, blobs, places, drawn, arm, ends)
     b, t, h, w, _ = drawn.shape
     if not blobs:
         return drawn
@@ -277,6 +384,56 @@ def compose(last: np.ndarray, blobs: list[Blob], places: np.ndarray, drawn: np.n
     return drawn
 
 
+def _paste(
+    frames: np.ndarray, blob: Blob, shift: np.ndarray, w: int, h: int, only: np.ndarray | None = None
+) -> None:
+    """``blob``'s pixels into ``frames`` [F, H * W, 3], moved by ``shift`` [F, 2] (columns, rows), in the
+    frames where ``only`` [F] is true (all without it)."""
+    rows = blob.rows[None] + shift[:, 1:]
+    cols = blob.cols[None] + shift[:, :1]
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    if only is not None:
+        inside &= only[:, None]
+    frame_of, which = np.nonzero(inside)
+    frames[frame_of, rows[frame_of, which] * w + cols[frame_of, which]] = blob.colours[which]
+
+
+def _compose_with_arm(
+    last: np.ndarray,
+    blobs: list[Blob],
+    places: np.ndarray,
+    drawn: np.ndarray,
+    arm: ArmMemory,
+    ends: np.ndarray,
+) -> np.ndarray:
+    b, t, h, w, _ = drawn.shape
+    floor = arm.floor.numpy() > 0.5
+    covered = arm_mask(last, floor).astype(np.uint8)
+    for blob in blobs:
+        covered[blob.rows, blob.cols] = 1
+    hidden = cv2.dilate(covered, np.ones((3, 3), np.uint8))  # and their anti-aliased edges
+    table = cv2.inpaint(np.ascontiguousarray(last), hidden, 3, cv2.INPAINT_TELEA).reshape(h * w, 3)
+    frames = drawn.reshape(b * t, h * w, 3)
+    on_table = np.flatnonzero(~floor.reshape(-1))
+    frames[:, on_table] = table[on_table]
+    index, rgb, finger_row = arm.draw(ends.reshape(b * t, 2), h)
+    if blobs:
+        start = np.stack([blob.centroid for blob in blobs])
+        moved = project(torch.as_tensor(places.reshape(-1, 2), dtype=torch.float64), size=h).numpy()
+        moved = moved.reshape(b * t, len(blobs), 2)
+        shift = np.rint(moved - start[None]).astype(np.int64)
+        in_front = moved[:, :, 1] > finger_row[:, None]  # nearer the camera than the finger
+        order = np.argsort(moved[:, :, 1].mean(0))  # far objects first
+        for k in order:
+            _paste(frames, blobs[k], shift[:, k], w, h, ~in_front[:, k])
+    frame_of, which = np.nonzero(index >= 0)
+    frames[frame_of, index[frame_of, which]] = rgb[frame_of, which]
+    if blobs:
+        for k in order:
+            _paste(frames, blobs[k], shift[:, k], w, h, in_front[:, k])
+    return drawn
+
+
 def _colourful(pixels: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
     """uint8 [..., 3] -> (saturation above GHOST_SATURATION, above ARM_SATURATION), and value below
     ARM_VALUE: integer tests, as these run on every candidate frame."""
@@ -297,10 +454,15 @@ def objects_state(blobs: list[Blob]) -> tuple[Tensor, Tensor]:
 
 
 def predict_objects(
-    response: PushResponse, last: np.ndarray, actions: np.ndarray, drawn: np.ndarray
+    response: PushResponse,
+    last: np.ndarray,
+    actions: np.ndarray,
+    drawn: np.ndarray,
+    arm: ArmMemory | None = None,
 ) -> np.ndarray:
     """The pixel model's frames ``drawn`` uint8 [B, T, H, W, 3] after pushes ``actions`` [B, T, 4] from
-    ``last`` uint8 [H, W, 3], with the objects of ``last`` moved by ``response``."""
+    ``last`` uint8 [H, W, 3], with the objects of ``last`` moved by ``response`` (and the arm drawn from the
+    ``arm`` memory, where given)."""
     blobs = find_objects(last)
     xy, size = objects_state(blobs)
     b = len(actions)
@@ -308,7 +470,12 @@ def predict_objects(
     acts = torch.as_tensor(np.asarray(actions, np.float32)).to(dtype)
     with torch.inference_mode():
         places = response.rollout(xy.to(dtype).expand(b, -1, -1), size.to(dtype).expand(b, -1), acts)
-    return compose(last, blobs, places.double().numpy(), drawn)
+    ends = None
+    if arm is not None:
+        flat = torch.as_tensor(np.asarray(actions, np.float64)).reshape(-1, 4)
+        start, unit, length = push_frame(flat)
+        ends = (start + unit * length[:, None]).numpy().reshape(*actions.shape[:2], 2)
+    return compose(last, blobs, places.double().numpy(), drawn, arm, ends)
 
 
 # ---- learning the response from the video dataset -----------------------------------------------------

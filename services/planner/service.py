@@ -100,6 +100,8 @@ class VideoPredictor:
             self.model = self.model.to(torch.bfloat16)
             if self.model.config.objects:  # table positions in float32: bfloat16 steps them by ~1 mm
                 self.model.object_response.float()
+            if self.model.config.arm:
+                self.model.arm_memory.float()
 
     def predict(self, context: np.ndarray, context_actions: np.ndarray, actions: np.ndarray) -> np.ndarray:
         from services.planner.video_model import predict_images

@@ -199,6 +199,12 @@ def fit_object_response(
     torch.manual_seed(config.seed)
     train_response(model.object_response, examples, config.response_iterations, seed=config.seed)
     error, still = response_error(model.object_response, held_examples)
+    arm_cells = 0
+    if model.config.arm:  # every frame after a push, with where its pusher ended
+        arm_cells = model.arm_memory.fill(
+            train.images[:, 1:].reshape(-1, *train.images.shape[2:]),
+            train.states[:, 1:].reshape(-1, train.states.shape[-1]),
+        )
     log.info(
         "object response: %d training objects, held-out median error %.4f m (in place: %.4f m), %.0f s",
         len(examples),
@@ -211,6 +217,7 @@ def fit_object_response(
         "held_out_objects": len(held_examples),
         "held_out_median_error_m": error,
         "held_out_median_in_place_m": still,
+        "arm_cells": arm_cells,
     }
 
 
@@ -377,9 +384,15 @@ def train_video_model(
         trained, _meta = load_video_model(config.init_from)
         # carrying or objects may be added to a model trained without: their layers start fresh
         adds_carry = trained.config.carry != config.model.carry
-        adds_objects = trained.config.objects != config.model.objects
+        adds_objects = (trained.config.objects, trained.config.arm) != (
+            config.model.objects,
+            config.model.arm,
+        )
         if (
-            replace(trained.config, carry=config.model.carry, objects=config.model.objects) != config.model
+            replace(
+                trained.config, carry=config.model.carry, objects=config.model.objects, arm=config.model.arm
+            )
+            != config.model
             or (adds_carry and trained.config.carry != 0)
             or (adds_objects and trained.config.objects != 0)
         ):

@@ -51,7 +51,7 @@ from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
 from services.classifier.checkpoint import CheckpointError, load_tensors, save_tensors
-from services.planner.objects import PushResponse, predict_objects
+from services.planner.objects import ArmMemory, PushResponse, predict_objects
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
 VIDEO_FORMAT = "flo-video-model"
@@ -105,6 +105,10 @@ class VideoModelConfig:
     """Hidden width of the object layer's push response (:mod:`services.planner.objects`): objects found by
     colour in the newest context frame are moved whole by it and pasted over the predicted frames (0: none,
     the pixels alone, as before 2026-12-24)."""
+    arm: int = 0
+    """With ``objects``: cells of the object layer's arm memory (:class:`services.planner.objects.ArmMemory`;
+    576 covers the pusher's reach in 2 cm cells), which then draws the arm and keeps the pixel model's frame
+    only on the floor (0: the pixel model draws the arm)."""
     image_size: int = IMAGE_SIZE
 
     @property
@@ -266,6 +270,10 @@ class VideoModel(nn.Module):
             self.carry_spread = nn.Parameter(torch.tensor(CARRY_SPREAD))
         if config.objects:
             self.object_response = PushResponse(config.objects)
+        if config.arm:
+            if not config.objects:
+                raise ValueError("the arm memory is part of the object layer: give objects too")
+            self.arm_memory = ArmMemory(config.arm, config.image_size)
 
     def initial_state(self, batch: int) -> Tensor:
         return self.position.new_zeros(self.config.grid**2, batch, self.config.hidden)
@@ -497,11 +505,12 @@ def predict_images(model: VideoModel, frames: np.ndarray, actions: np.ndarray) -
     if not model.config.objects:
         return drawn
     pushes = np.asarray(actions, np.float32)[:, c - 1 :]
+    response, arm = model.object_response, (model.arm_memory if model.config.arm else None)
     if shared is not None:  # one context: its objects are found once
-        return predict_objects(model.object_response, frames[0, -1], pushes, drawn)
+        return predict_objects(response, frames[0, -1], pushes, drawn, arm)
     return np.concatenate(
         [
-            predict_objects(model.object_response, frames[j, -1], pushes[j : j + 1], drawn[j : j + 1])
+            predict_objects(response, frames[j, -1], pushes[j : j + 1], drawn[j : j + 1], arm)
             for j in range(len(frames))
         ]
     )
