@@ -145,22 +145,82 @@ def find_objects(image: np.ndarray) -> list[Blob]:
             rows, cols = np.nonzero(labels == label)
             if len(rows) < MIN_AREA:
                 continue
-            centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])
-            xy = unproject(centroid, size=size)
-            step = unproject(centroid + np.array([1.0, 0.0]), size=size)
-            metres_per_px = float(np.linalg.norm(step - xy))
-            blobs.append(
-                Blob(
-                    name,
-                    rows,
-                    cols,
-                    image[rows, cols],
-                    centroid,
-                    xy,
-                    math.sqrt(len(rows) / math.pi) * metres_per_px,
-                )
-            )
+            blobs.append(_blob(name, rows, cols, image[rows, cols], size))
     return sorted(blobs, key=lambda b: -b.area)
+
+
+COMPLETE_SHIFT = 10  # px: how far an object may have moved between an earlier frame and the newest
+COMPLETE_GROWTH = 1.2  # an earlier view completes an object when it shows this much more of it
+COMPLETE_COVER = 0.8  # and holds this share of what the newest frame shows of it
+
+
+def complete_objects(blobs: list[Blob], last: np.ndarray, earlier: list[np.ndarray]) -> list[Blob]:
+    """``blobs`` of ``last`` with the parts the arm hides there filled in from ``earlier`` frames (newest
+    first), where one shows more of the same object: the arm often stands on the object it just pushed, so
+    the newest frame shows it in pieces, and pieces moved whole stay pieces in every predicted frame.
+
+    An earlier region of the same hue is laid over the object at the shift (within ``COMPLETE_SHIFT``) that
+    covers most of what the newest frame shows; it completes the object only if it covers
+    ``COMPLETE_COVER`` of it, and only with pixels that the newest frame shows dark and grey (the arm)."""
+    if not earlier or not blobs:
+        return blobs
+    h, w = last.shape[:2]
+    mx = last.max(-1).astype(np.int16)
+    hidden = (mx < ARM_VALUE_U8) & ((mx - last.min(-1)) * 100 <= ARM_SATURATION_PCT * mx)
+    views = [find_objects(frame) for frame in earlier]
+    span = np.arange(-COMPLETE_SHIFT, COMPLETE_SHIFT + 1)
+    dy, dx = (a.reshape(-1) for a in np.meshgrid(span, span, indexing="ij"))
+    shown_any = np.zeros((h, w), bool)
+    for blob in blobs:
+        shown_any[blob.rows, blob.cols] = True
+    open_table = ~hidden & ~shown_any
+    out = []
+    for blob in blobs:
+        best: Blob | None = None
+        for view in views:
+            for old in view:
+                if old.hue != blob.hue or old.area < COMPLETE_GROWTH * blob.area:
+                    continue
+                mask = np.zeros((h + 2 * COMPLETE_SHIFT, w + 2 * COMPLETE_SHIFT), bool)
+                mask[old.rows + COMPLETE_SHIFT, old.cols + COMPLETE_SHIFT] = True
+                # old shifted by (dy, dx) covers a new pixel (r, c) where mask has (r - dy, c - dx)
+                covered = mask[
+                    blob.rows[None] - dy[:, None] + COMPLETE_SHIFT,
+                    blob.cols[None] - dx[:, None] + COMPLETE_SHIFT,
+                ].mean(1)
+                # of the shifts that cover it, the one that puts the least of the earlier view on what the
+                # newest frame shows as neither this object nor the arm
+                landed_r, landed_c = old.rows[None] + dy[:, None], old.cols[None] + dx[:, None]
+                inside = (landed_r >= 0) & (landed_r < h) & (landed_c >= 0) & (landed_c < w)
+                seen = inside & open_table[landed_r.clip(0, h - 1), landed_c.clip(0, w - 1)]
+                fit = np.where(covered >= COMPLETE_COVER, covered - seen.mean(1), -np.inf)
+                k = int(np.argmax(fit))
+                if not np.isfinite(fit[k]):
+                    continue
+                rows, cols = old.rows + dy[k], old.cols + dx[k]
+                inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+                rows, cols, colours = rows[inside], cols[inside], old.colours[inside]
+                shown = np.zeros((h, w), bool)
+                shown[blob.rows, blob.cols] = True
+                extra = ~shown[rows, cols] & hidden[rows, cols]
+                if not extra.any():
+                    continue
+                all_rows = np.concatenate([blob.rows, rows[extra]])
+                all_cols = np.concatenate([blob.cols, cols[extra]])
+                all_colours = np.concatenate([blob.colours, colours[extra]])
+                if best is None or len(all_rows) > best.area:
+                    best = _blob(blob.hue, all_rows, all_cols, all_colours, h)
+            if best is not None:
+                break
+        out.append(best if best is not None else blob)
+    return out
+
+
+def _blob(hue: str, rows: np.ndarray, cols: np.ndarray, colours: np.ndarray, size: int) -> Blob:
+    centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])
+    xy = unproject(centroid, size=size)
+    metres_per_px = float(np.linalg.norm(unproject(centroid + np.array([1.0, 0.0]), size=size) - xy))
+    return Blob(hue, rows, cols, colours, centroid, xy, math.sqrt(len(rows) / math.pi) * metres_per_px)
 
 
 # ---- the learned response to a push ---------------------------------------------------------------------
@@ -459,11 +519,12 @@ def predict_objects(
     actions: np.ndarray,
     drawn: np.ndarray,
     arm: ArmMemory | None = None,
+    earlier: list[np.ndarray] | None = None,
 ) -> np.ndarray:
     """The pixel model's frames ``drawn`` uint8 [B, T, H, W, 3] after pushes ``actions`` [B, T, 4] from
     ``last`` uint8 [H, W, 3], with the objects of ``last`` moved by ``response`` (and the arm drawn from the
-    ``arm`` memory, where given)."""
-    blobs = find_objects(last)
+    ``arm`` memory, where given); ``earlier`` frames (newest first) complete what the arm hides in ``last``."""
+    blobs = complete_objects(find_objects(last), last, earlier or [])
     xy, size = objects_state(blobs)
     b = len(actions)
     dtype = next(response.parameters()).dtype

@@ -507,10 +507,12 @@ def predict_images(model: VideoModel, frames: np.ndarray, actions: np.ndarray) -
     pushes = np.asarray(actions, np.float32)[:, c - 1 :]
     response, arm = model.object_response, (model.arm_memory if model.config.arm else None)
     if shared is not None:  # one context: its objects are found once
-        return predict_objects(response, frames[0, -1], pushes, drawn, arm)
+        return predict_objects(response, frames[0, -1], pushes, drawn, arm, list(frames[0, -2::-1]))
     return np.concatenate(
         [
-            predict_objects(response, frames[j, -1], pushes[j : j + 1], drawn[j : j + 1], arm)
+            predict_objects(
+                response, frames[j, -1], pushes[j : j + 1], drawn[j : j + 1], arm, list(frames[j, -2::-1])
+            )
             for j in range(len(frames))
         ]
     )

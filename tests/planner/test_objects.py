@@ -5,11 +5,15 @@ no push can reach stays exactly in place, and a composed frame moves an object's
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from services.actors.envs.arrange import ArrangeEnv
 from services.planner.objects import (
+    ArmMemory,
     PushResponse,
+    arm_mask,
+    complete_objects,
     compose,
     find_objects,
     project,
@@ -18,7 +22,13 @@ from services.planner.objects import (
     train_response,
     unproject,
 )
-from services.planner.video_data import CollectConfig, collect_in_process
+from services.planner.video_data import Clips, CollectConfig, collect_in_process
+
+
+@pytest.fixture(scope="module")
+def clips() -> Clips:
+    """A tiny real dataset: 80 clips of 4 pushes, half of them aimed at objects."""
+    return collect_in_process(CollectConfig(clips=80, clip_steps=4, held_out=0.25, seed=5))
 
 
 def test_objects_are_found_where_the_simulator_has_them() -> None:
@@ -45,8 +55,7 @@ def test_projection_round_trips() -> None:
     assert np.allclose(project(torch.as_tensor(unproject(px))).numpy(), px, atol=1e-9)
 
 
-def test_a_response_learned_on_a_tiny_real_set_moves_pushed_objects_toward_where_they_went() -> None:
-    clips = collect_in_process(CollectConfig(clips=80, clip_steps=4, held_out=0.25, seed=5))
+def test_a_response_learned_on_a_tiny_real_set_moves_pushed_objects_toward_where_they_went(clips: Clips) -> None:
     train, held = clips.split(held_out=False), clips.split(held_out=True)
     examples = response_examples(train.images, train.states, train.actions)
     held_examples = response_examples(held.images, held.states, held.actions)
@@ -79,3 +88,49 @@ def test_a_composed_frame_moves_an_objects_own_pixels_whole() -> None:
     assert (out[26:32, 32:38] == (220, 30, 25)).all()  # the object, where it went
     assert np.abs(out[30:36, 20:26].astype(int) - 150).max() <= 2  # the table, where it was
     assert out.shape == last.shape
+
+
+def test_the_arm_memory_draws_the_arm_where_a_push_ends(clips: Clips) -> None:
+    train = clips.split(held_out=False)
+    memory = ArmMemory(576)
+    frames = train.images[:, 1:].reshape(-1, 64, 64, 3)
+    filled = memory.fill(frames, train.states[:, 1:].reshape(-1, train.states.shape[-1]))
+    assert 20 < filled <= 576
+    floor = memory.floor.numpy() > 0.5
+    assert floor[0].mean() > 0.5 and not floor[40].any()  # the top rows show floor, the middle ones table
+    env = ArrangeEnv()
+    try:
+        overlaps = []
+        for seed, push in enumerate([[0.0, 0.0, 1.0, 0.0], [-0.5, 0.3, 0.0, -1.0], [0.4, -0.4, -0.7, 0.7]]):
+            env.reset(seed=100 + seed)
+            image, _, _, _, info = env.step(np.array(push))
+            finger = info["state"][10:12][None].astype(np.float64)
+            index, rgb, _row = memory.draw(finger, 64)
+            drawn = np.zeros(64 * 64, bool)
+            drawn[index[0][index[0] >= 0]] = True
+            truth = arm_mask(image, floor).reshape(-1)
+            overlaps.append((drawn & truth).sum() / max(1, (drawn | truth).sum()))
+            assert rgb.dtype == np.uint8 and (rgb[0][index[0] >= 0].max(-1) < 120).all()  # a dark grey arm
+    finally:
+        env.close()
+    assert np.median(overlaps) > 0.4, overlaps
+
+
+def test_an_object_the_arm_half_hides_is_completed_from_an_earlier_frame() -> None:
+    earlier = np.full((64, 64, 3), 150, np.uint8)
+    earlier[30:36, 20:26] = (220, 30, 25)  # a red object, whole
+    last = np.full((64, 64, 3), 150, np.uint8)
+    last[31:37, 23:29] = (220, 30, 25)  # moved by (3, 1) px
+    last[31:37, 26:29] = (55, 55, 60)  # and its right half under the arm
+    (blob,) = find_objects(last)
+    assert blob.area == 18
+    (whole,) = complete_objects([blob], last, [earlier])
+    assert whole.area == 36 and set(zip(whole.rows, whole.cols, strict=True)) == {
+        (r, c) for r in range(31, 37) for c in range(23, 29)
+    }
+    assert abs(whole.centroid[0] - 26.0) < 1e-6  # its centre, not the visible half's
+    # nothing is added where the newest frame shows table: that part is gone, not hidden
+    table = last.copy()
+    table[31:37, 26:29] = 150
+    (part,) = find_objects(table)
+    assert complete_objects([part], table, [earlier])[0].area == 18

@@ -236,13 +236,14 @@ def test_objects_added_to_a_trained_model_learn_their_response_and_move_what_it_
         iterations=0,
         response_iterations=200,
         init_from=str(first.checkpoint),
-        model=replace(SMALL, objects=16),
+        model=replace(SMALL, objects=16, arm=576),
     )
     result = train_video_model(clips, tmp_path / "objects", with_objects, progress=False)
     assert result.checkpoint is not None
     model, meta = load_video_model(result.checkpoint)
     pixels, _ = load_video_model(first.checkpoint)
     assert meta["object_response"]["train_objects"] > 0 and model.config.objects == 16
+    assert meta["object_response"]["arm_cells"] > 0
     assert torch.equal(model.encode.weight, pixels.encode.weight)  # the pixel model is the one given
     # on a clip whose first push moved an object, the two predictions differ there, and round-trip
     i = int(np.flatnonzero(clips.moved()[:, 0])[0])
