@@ -512,6 +512,14 @@ def ship_video_model(
     _, meta = load_video_model(source)  # refuses anything but a video model
     blob = source.read_bytes()
     dest = Path(dest_dir)
+    # a model grown from the one shipped here (an object layer added to it, say) keeps that one's card: its
+    # own recipe starts from that file, which it replaces
+    base = None
+    init_from = (meta.get("train") or {}).get("init_from")
+    shipped = dest / CHECKPOINT_FILE
+    if init_from and shipped.is_file() and (dest / "card.json").is_file():
+        if Path(init_from).resolve() == shipped.resolve():
+            base = json.loads((dest / "card.json").read_text())
     atomic_write_bytes(dest / CHECKPOINT_FILE, blob)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     card = {
@@ -531,6 +539,7 @@ def ship_video_model(
         "ms_per_frame_batch200_1thread": round(ms_per_frame, 3),
         "commit": commit,
         "date": datetime.date.today().isoformat(),
+        **({"init_from_card": base} if base is not None else {}),
     }
     atomic_write_bytes(dest / "card.json", json.dumps(card, indent=1).encode())
     return dest
