@@ -55,7 +55,9 @@ def test_projection_round_trips() -> None:
     assert np.allclose(project(torch.as_tensor(unproject(px))).numpy(), px, atol=1e-9)
 
 
-def test_a_response_learned_on_a_tiny_real_set_moves_pushed_objects_toward_where_they_went(clips: Clips) -> None:
+def test_a_response_learned_on_a_tiny_real_set_moves_pushed_objects_toward_where_they_went(
+    clips: Clips,
+) -> None:
     train, held = clips.split(held_out=False), clips.split(held_out=True)
     examples = response_examples(train.images, train.states, train.actions)
     held_examples = response_examples(held.images, held.states, held.actions)

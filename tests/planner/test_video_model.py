@@ -5,6 +5,7 @@ real bus from a live actor, through ``flo train-video-model`` too."""
 from __future__ import annotations
 
 import inspect
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,7 +21,14 @@ from flo.launcher import Mesh, ServiceSpec
 from services.actors.envs import arrange
 from services.actors.service import ActorConfig
 from services.classifier.checkpoint import CheckpointError, save_tensors
-from services.planner.train_video import STATE_FILE, VideoTrainConfig, evaluate, train_video_model
+from services.planner.service import VideoPredictor
+from services.planner.train_video import (
+    STATE_FILE,
+    VideoTrainConfig,
+    evaluate,
+    ship_video_model,
+    train_video_model,
+)
 from services.planner.video_data import (
     PUSH_LENGTH,
     PUSH_REACH,
@@ -254,6 +262,22 @@ def test_objects_added_to_a_trained_model_learn_their_response_and_move_what_it_
     )
     shared = np.broadcast_to(frames, (3, *frames.shape[1:]))  # CEM's candidates share one context
     assert np.array_equal(predict_images(model, shared, np.repeat(actions, 3, 0))[1], moved[0])
+    # shipped over the model it grew from, it keeps that one's card
+    shelf = tmp_path / "shelf"
+    ship_video_model(tmp_path / "pixels", shelf, 0.1)
+    grown = replace(with_objects, init_from=str(shelf / "video.safetensors"))
+    ship_video_model(
+        train_video_model(clips, tmp_path / "grown", grown, progress=False).checkpoint.parent, shelf, 0.1
+    )
+    card = json.loads((shelf / "card.json").read_text())
+    assert (
+        card["train"]["model"]["objects"] == 16 and card["init_from_card"]["train"]["model"]["objects"] == 0
+    )
+    # the planner's bfloat16 candidates keep the layer's positions in float32
+    fast = VideoPredictor(result.checkpoint, "bfloat16")
+    assert fast.model.object_response.net[0].weight.dtype == torch.float32
+    assert fast.model.arm_memory.ends.dtype == torch.float32
+    assert fast.predict(frames[0], np.zeros((0, 4), np.float32), actions).shape == (1, 2, 64, 64, 3)
 
 
 def test_clip_cutter_cuts_episodes_across_chunks_and_restarts_after_a_gap() -> None:
