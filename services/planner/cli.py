@@ -290,6 +290,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "over the pusher's reach); 0: the pixel model draws it",
     )
     t.add_argument(
+        "--shove",
+        action="store_true",
+        help="model, with --objects: an object a pushed one would overlap is pushed out of its way",
+    )
+    t.add_argument(
         "--response-iterations", type=int, metavar="N", help="Adam steps of the object layer's push response"
     )
     add_bus_args(p)

@@ -21,8 +21,11 @@ the model's hands:
   draws it, stays on top).
 
 Objects keep their state through a rollout (their table positions), so the next step moves them from where
-the last step left them, not from a redrawn frame. Not modelled: an object turning, and one object pushing
-another (docs/design-notes.md, "Objects moved whole").
+the last step left them, not from a redrawn frame. An object the arm half hides in the newest frame is
+completed from the frame before (:func:`complete_objects`). Optional, not in the shipped model: an
+:class:`ArmMemory` that draws the arm as the dataset shows it, and :func:`separate`, which keeps objects from
+passing through each other. Not modelled: an object turning, and an object dragged by a finger that starts
+on it (docs/design-notes.md, "Objects moved whole").
 """
 
 from __future__ import annotations
@@ -39,9 +42,8 @@ from common.domains import IMAGE_SIZE
 
 # The arrangement catalogue's colours (services/actors/envs/arrange.py COLOURS), as hues in degrees.
 OBJECT_HUES = {"red": 1.6, "green": 125.6, "blue": 230.1, "yellow": 52.8, "purple": 283.7, "orange": 28.4}
-SATURATION = (
-    0.55  # HSV saturation of an object's pixels, shaded sides too; the rim's is 0.51, the table's 0.1
-)
+# HSV saturation of an object's pixels, shaded sides too; the rim's is 0.51, the table's 0.1
+SATURATION = 0.55
 MIN_VALUE = 0.15  # and not nearly black, where hue and saturation are noise
 MIN_AREA = 4  # pixels: smaller regions are edges of something else
 HUE_TOLERANCE = 25.0  # degrees from a catalogue hue
@@ -51,20 +53,20 @@ TABLE_LIMIT = 0.25  # m: the rim keeps object centres inside this
 UNIT = 0.1  # m: lengths given to and taken from the net, a whole push
 SIZE_UNIT = 0.05  # m
 RESPONSE_FEATURES = 4  # along, across, push length, object size
-ARM_VALUE_U8 = (
-    115  # the arm is dark grey: value (0-255) below this and HSV saturation below ARM_SATURATION_PCT
-)
+# the arm is dark grey: value (0-255) below this and HSV saturation (in %) below ARM_SATURATION_PCT
+ARM_VALUE_U8 = 115
 ARM_SATURATION_PCT = 30
 GHOST_SATURATION_PCT = 40  # a pixel the pixel model changed to something this saturated is a faded object
 GHOST_CHANGE = 40  # summed over RGB (0-255), against the last frame
 GHOST_MARGIN = 4  # pixels around an object's old place where the pixel model's faded copies are looked for
 
-# The env camera (services/actors/envs/arrange.py): at (0, -0.42, 0.6), its y axis (0, 0.6, 0.42), fovy 46.
-CAMERA_POS = np.array([0.0, -0.42, 0.6])
-_UP = np.array([0.0, 0.6, 0.42]) / np.linalg.norm([0.0, 0.6, 0.42])
+# The arrangement camera (services/actors/envs/arrange.py; a test checks these against it).
+CAMERA_POS = (0.0, -0.42, 0.6)
+CAMERA_UP = (0.0, 0.6, 0.42)  # the camera's y axis; its x axis is the table's
+CAMERA_FOVY = 46.0
+_UP = np.asarray(CAMERA_UP) / np.linalg.norm(CAMERA_UP)
 _RIGHT = np.array([1.0, 0.0, 0.0])
 _BACK = np.cross(_RIGHT, _UP)  # the camera looks along -_BACK
-CAMERA_FOVY = 46.0
 
 
 def _focal(size: int) -> float:
@@ -91,7 +93,7 @@ def unproject(px: np.ndarray, z: float = BLOB_Z, size: int = IMAGE_SIZE) -> np.n
         - ((px[..., 1:] - size / 2) / f) * _UP[None]
     )
     t = (z - CAMERA_POS[2]) / ray[..., 2]
-    return (CAMERA_POS[None, :2] + t[..., None] * ray[..., :2]).reshape(*px.shape[:-1], 2)
+    return (np.asarray(CAMERA_POS[:2])[None] + t[..., None] * ray[..., :2]).reshape(*px.shape[:-1], 2)
 
 
 @dataclass(frozen=True)
@@ -120,12 +122,6 @@ def _hsv(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     r, g, b = f[..., 0], f[..., 1], f[..., 2]
     hue = np.where(mx == r, ((g - b) / safe) % 6, np.where(mx == g, (b - r) / safe + 2, (r - g) / safe + 4))
     return hue * 60.0, chroma / np.maximum(mx, 1e-6), mx
-
-
-def object_mask(image: np.ndarray) -> np.ndarray:
-    """bool [H, W]: the pixels of ``image`` (uint8 [H, W, 3]) that belong to an object."""
-    _, sat, value = _hsv(image)
-    return (sat > SATURATION) & (value > MIN_VALUE)
 
 
 def find_objects(image: np.ndarray) -> list[Blob]:
@@ -255,11 +251,33 @@ def response_features(xy: Tensor, size: Tensor, actions: Tensor) -> tuple[Tensor
     return features, reach, unit[:, None], normal[:, None]
 
 
+CONTACT_SHARE = 0.9  # two objects touch when their centres are this share of their sizes' sum apart
+
+
+def separate(xy: Tensor, size: Tensor, moved: Tensor) -> Tensor:
+    """Objects at ``xy`` [B, K, 2] of ``size`` [B, K] after a push that moved those marked in ``moved``
+    [B, K]: an object that a moved one overlaps is pushed out of its way, along the line between their
+    centres, by the overlap. Objects do not pass through each other; without this the model slid a pushed
+    object over its neighbour, and CEM planned with pairs drawn on top of each other that the simulator
+    keeps apart (one pass: a pushed neighbour does not push a third). A fixed rule, not learned; off in the
+    shipped model, with which it planned no better (docs/design-notes.md, "Objects moved whole")."""
+    if xy.shape[1] < 2:
+        return xy
+    gap = xy[:, None, :, :] - xy[:, :, None, :]  # [B, pusher k, pushed j, 2]: from k to j
+    distance = gap.norm(dim=-1).clamp_min(1e-6)
+    reach = CONTACT_SHARE * (size[:, :, None] + size[:, None, :])
+    overlap = (reach - distance).clamp_min(0.0) * moved[:, :, None]
+    overlap = overlap * (1 - torch.eye(xy.shape[1], dtype=xy.dtype))  # an object does not push itself
+    shove = (overlap / distance).unsqueeze(-1) * gap
+    return xy + shove.sum(1) * ~moved.unsqueeze(-1)
+
+
 class PushResponse(nn.Module):
     """How far a push moves each object it can reach: (along, across) the push, in ``UNIT``s."""
 
-    def __init__(self, hidden: int = 64) -> None:
+    def __init__(self, hidden: int = 64, shove: bool = False) -> None:
         super().__init__()
+        self.shove = shove
         self.net = nn.Sequential(
             nn.Linear(RESPONSE_FEATURES, hidden),
             nn.ReLU(),
@@ -276,8 +294,13 @@ class PushResponse(nn.Module):
         return (out[..., :1] * unit + out[..., 1:] * normal) * UNIT
 
     def forward(self, xy: Tensor, size: Tensor, actions: Tensor) -> Tensor:
-        """Where the objects are after the push [B, K, 2]."""
-        return (xy + self.displacement(xy, size, actions)).clamp(-TABLE_LIMIT, TABLE_LIMIT)
+        """Where the objects are after the push [B, K, 2]: each moved by the net (then, with ``shove``, any
+        object a moved one would overlap pushed out of its way: :func:`separate`)."""
+        step = self.displacement(xy, size, actions)
+        if not self.shove:
+            return (xy + step).clamp(-TABLE_LIMIT, TABLE_LIMIT)
+        moved = step.norm(dim=-1) > 1e-4
+        return separate(xy + step, size, moved).clamp(-TABLE_LIMIT, TABLE_LIMIT)
 
     def rollout(self, xy: Tensor, size: Tensor, actions: Tensor) -> Tensor:
         """Objects at ``xy`` [B, K, 2] and pushes [B, T, 4] -> their places after each push [B, T, K, 2]."""

@@ -382,24 +382,27 @@ def train_video_model(
     model = VideoModel(config.model)
     if config.init_from is not None and not (out / STATE_FILE).exists():
         trained, _meta = load_video_model(config.init_from)
-        # carrying or objects may be added to a model trained without: their layers start fresh
+        # carrying may be added to a model trained without: its layers start fresh. The object layer may be
+        # added or changed: it is learned again from the clips below (seconds).
         adds_carry = trained.config.carry != config.model.carry
-        adds_objects = (trained.config.objects, trained.config.arm) != (
-            config.model.objects,
-            config.model.arm,
-        )
-        if (
-            replace(
-                trained.config, carry=config.model.carry, objects=config.model.objects, arm=config.model.arm
-            )
-            != config.model
-            or (adds_carry and trained.config.carry != 0)
-            or (adds_objects and trained.config.objects != 0)
+        layer: dict[str, Any] = {
+            "objects": config.model.objects,
+            "arm": config.model.arm,
+            "shove": config.model.shove,
+        }
+        changes_layer = any(getattr(trained.config, k) != v for k, v in layer.items())
+        if replace(trained.config, carry=config.model.carry, **layer) != config.model or (
+            adds_carry and trained.config.carry != 0
         ):
             raise ValueError(
                 f"{config.init_from} is a model of {asdict(trained.config)}, this run's is {asdict(config.model)}"
             )
-        model.load_state_dict(trained.state_dict(), strict=not (adds_carry or adds_objects))
+        weights = trained.state_dict()
+        if changes_layer:
+            weights = {
+                k: v for k, v in weights.items() if not k.startswith(("object_response.", "arm_memory."))
+            }
+        model.load_state_dict(weights, strict=not (adds_carry or changes_layer))
         model.requires_grad_(True)
     response: dict[str, Any] = {}
     if config.model.objects and not (out / STATE_FILE).exists():

@@ -51,7 +51,15 @@ from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
 from services.classifier.checkpoint import CheckpointError, load_tensors, save_tensors
-from services.planner.objects import ArmMemory, PushResponse, predict_objects
+from services.planner.objects import (  # noqa: F401 (the camera, re-exported for tests)
+    CAMERA_FOVY,
+    CAMERA_POS,
+    CAMERA_UP,
+    ArmMemory,
+    PushResponse,
+    predict_objects,
+    project,
+)
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
 VIDEO_FORMAT = "flo-video-model"
@@ -105,6 +113,9 @@ class VideoModelConfig:
     """Hidden width of the object layer's push response (:mod:`services.planner.objects`): objects found by
     colour in the newest context frame are moved whole by it and pasted over the predicted frames (0: none,
     the pixels alone, as before 2026-12-24)."""
+    shove: bool = False
+    """With ``objects``: an object that a pushed one would overlap is pushed out of its way
+    (:func:`services.planner.objects.separate`)."""
     arm: int = 0
     """With ``objects``: cells of the object layer's arm memory (:class:`services.planner.objects.ArmMemory`;
     576 covers the pusher's reach in 2 cm cells), which then draws the arm and keeps the pixel model's frame
@@ -123,11 +134,6 @@ class VideoModelConfig:
         return cls(**doc)
 
 
-# The arrangement camera (``services/actors/envs/arrange.py``), to put a push on the image: a pushed object
-# moves along the push's image, so carried pixels are moved along it.
-CAMERA_POS = (0.0, -0.42, 0.6)
-CAMERA_UP = (0.0, 0.6, 0.42)  # the camera's y axis; its x axis is the table's
-CAMERA_FOVY = 46.0
 TOP_Z = 0.03  # m: about the height of the objects' tops, which is what the camera sees of them
 
 
@@ -137,19 +143,7 @@ def push_on_image(actions: Tensor, size: int) -> tuple[Tensor, Tensor, Tensor]:
     length on the table [B], in whole pushes (the env clips a push's end to the table)."""
     start = actions[:, :2] * PUSH_REACH
     end = (start + actions[:, 2:] * PUSH_LENGTH).clamp(-PUSH_REACH, PUSH_REACH)
-    up = torch.tensor(CAMERA_UP, dtype=actions.dtype)
-    up = up / up.norm()
-    right = torch.tensor([1.0, 0.0, 0.0], dtype=actions.dtype)
-    back = torch.linalg.cross(right, up)  # the camera looks along -back
-    focal = (size / 2) / math.tan(math.radians(CAMERA_FOVY) / 2)
-    pos = torch.tensor(CAMERA_POS, dtype=actions.dtype)
-
-    def project(xy: Tensor) -> Tensor:
-        d = torch.cat([xy, xy.new_full((len(xy), 1), TOP_Z)], 1) - pos
-        depth = -(d @ back)
-        return size / 2 + torch.stack([focal * (d @ right) / depth, -focal * (d @ up) / depth], 1)
-
-    return project(start), project(end), (end - start).norm(dim=1) / PUSH_LENGTH
+    return project(start, TOP_Z, size), project(end, TOP_Z, size), (end - start).norm(dim=1) / PUSH_LENGTH
 
 
 def push_geometry(
@@ -269,7 +263,7 @@ class VideoModel(nn.Module):
             self.carry_contact = nn.Parameter(torch.tensor(CARRY_CONTACT))
             self.carry_spread = nn.Parameter(torch.tensor(CARRY_SPREAD))
         if config.objects:
-            self.object_response = PushResponse(config.objects)
+            self.object_response = PushResponse(config.objects, config.shove)
         if config.arm:
             if not config.objects:
                 raise ValueError("the arm memory is part of the object layer: give objects too")

@@ -19,6 +19,7 @@ from services.planner.objects import (
     project,
     response_error,
     response_examples,
+    separate,
     train_response,
     unproject,
 )
@@ -136,3 +137,12 @@ def test_an_object_the_arm_half_hides_is_completed_from_an_earlier_frame() -> No
     table[31:37, 26:29] = 150
     (part,) = find_objects(table)
     assert complete_objects([part], table, [earlier])[0].area == 18
+
+
+def test_a_pushed_object_shoves_the_one_it_would_overlap_and_no_other() -> None:
+    xy = torch.tensor([[[0.0, 0.0], [0.04, 0.0], [0.0, 0.2]]])  # the first pushed onto the second
+    size = torch.full((1, 3), 0.03)
+    out = separate(xy, size, torch.tensor([[True, False, False]]))
+    assert torch.allclose(out[0, 1], torch.tensor([0.9 * 0.06, 0.0]))  # out along the line, to touching
+    assert torch.equal(out[0, 0], xy[0, 0]) and torch.equal(out[0, 2], xy[0, 2])
+    assert torch.equal(separate(xy, size, torch.zeros(1, 3, dtype=torch.bool)), xy)  # nothing pushed
