@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", type=int, default=6, help="the first N test tasks")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--png", help="write a picture: per task, the start, then the simulator's best candidate, true over predicted"
+        "--png",
+        help="write a picture: per task, the start, then the simulator's best candidate, true over predicted",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -91,7 +92,10 @@ def main(argv: list[str] | None = None) -> None:
             rows.append(
                 np.concatenate(
                     [np.concatenate([start, np.zeros_like(start)], 0)]
-                    + [np.concatenate([true_best[t], predicted_all[best_true, t]], 0) for t in range(len(true_best))],
+                    + [
+                        np.concatenate([true_best[t], predicted_all[best_true, t]], 0)
+                        for t in range(len(true_best))
+                    ],
                     1,
                 )
             )
@@ -108,7 +112,9 @@ def main(argv: list[str] | None = None) -> None:
         import cv2
 
         picture = np.concatenate(rows, 0)
-        cv2.imwrite(args.png, cv2.resize(picture[..., ::-1], None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST))
+        cv2.imwrite(
+            args.png, cv2.resize(picture[..., ::-1], None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+        )
         print(f"wrote {args.png}")
     print(f"\nmedian rank correlation over {len(correlations)} tasks: {np.median(correlations):.2f}")
 
