@@ -145,7 +145,7 @@ def cmd_train_video_model(args: argparse.Namespace) -> int:
     verdict = "beats" if evaluation.beats_copy() else "does NOT beat"
     print(f"the model {verdict} copying the last frame at every step on the held-out clips")
     if args.ship:
-        print(f"shipped to {_ship(args, out, clips.meta)}")
+        print(f"shipped to {_ship(args, out, clips)}")
     return 0
 
 
@@ -169,15 +169,16 @@ def _command_line() -> str | None:
     return " ".join(["flo", *(a for a in sys.argv[1:] if a != "--ship")])
 
 
-def _ship(args: argparse.Namespace, out: Path, data: dict[str, Any]) -> Path:
+def _ship(args: argparse.Namespace, out: Path, clips: Any) -> Path:
     import torch
 
     from services.planner.train_video import ship_video_model
     from services.planner.video_model import CHECKPOINT_FILE, benchmark, load_video_model
 
     torch.set_num_threads(1)
-    ms = benchmark(load_video_model(out / CHECKPOINT_FILE)[0])
-    return ship_video_model(out, PRETRAINED / args.domain, ms, data=data)  # quotes the training command
+    # timed from a real frame: the object layer finds nothing to move in noise
+    ms = benchmark(load_video_model(out / CHECKPOINT_FILE)[0], frame=clips.images[0, 0])
+    return ship_video_model(out, PRETRAINED / args.domain, ms, data=clips.meta)  # quotes the training command
 
 
 class _Defaults(argparse.HelpFormatter):

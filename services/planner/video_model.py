@@ -112,7 +112,7 @@ class VideoModelConfig:
     objects: int = 0
     """Hidden width of the object layer's push response (:mod:`services.planner.objects`): objects found by
     colour in the newest context frame are moved whole by it and pasted over the predicted frames (0: none,
-    the pixels alone, as before 2026-12-24)."""
+    the pixels alone: the model shipped until 2026-12-23)."""
     shove: bool = False
     """With ``objects``: an object that a pushed one would overlap is pushed out of its way
     (:func:`services.planner.objects.separate`)."""
