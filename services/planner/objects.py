@@ -106,7 +106,7 @@ class Blob:
     colours: np.ndarray  # uint8 [n, 3]
     centroid: np.ndarray  # float [2]: column, row
     xy: np.ndarray  # float [2]: on the table (m)
-    size: float  # m: radius of a disc of its area on the table
+    size: float  # m: radius of a disc of its area, at the metres a pixel spans across the image there
 
     @property
     def area(self) -> int:
@@ -297,10 +297,10 @@ class PushResponse(nn.Module):
         """Where the objects are after the push [B, K, 2]: each moved by the net (then, with ``shove``, any
         object a moved one would overlap pushed out of its way: :func:`separate`)."""
         step = self.displacement(xy, size, actions)
-        if not self.shove:
-            return (xy + step).clamp(-TABLE_LIMIT, TABLE_LIMIT)
-        moved = step.norm(dim=-1) > 1e-4
-        return separate(xy + step, size, moved).clamp(-TABLE_LIMIT, TABLE_LIMIT)
+        moved = step.norm(dim=-1, keepdim=True) > 1e-4
+        after = separate(xy + step, size, moved[..., 0]) if self.shove else xy + step
+        # only what moved is kept on the table: an object no push reached stays exactly where it was
+        return torch.where(moved | (after != xy), after.clamp(-TABLE_LIMIT, TABLE_LIMIT), xy)
 
     def rollout(self, xy: Tensor, size: Tensor, actions: Tensor) -> Tensor:
         """Objects at ``xy`` [B, K, 2] and pushes [B, T, 4] -> their places after each push [B, T, K, 2]."""
@@ -352,7 +352,12 @@ class ArmMemory(nn.Module):
 
     def fill(self, images: np.ndarray, states: np.ndarray) -> int:
         """From frames uint8 [N, H, W, 3] and their states [N, 14] (pusher xyz at 10:13); returns the cells
-        filled (at most as many as the memory holds; the rest stay empty and are never the nearest)."""
+        filled (at most as many as the memory holds; the rest stay empty and are never the nearest). What
+        the memory held before is forgotten."""
+        self.rows.fill_(-1.0)
+        self.cols.fill_(-1.0)
+        self.grey.zero_()
+        self.ends.fill_(1e3)
         mx = images.max(-1).astype(np.int16)
         dark = (mx < ARM_VALUE_U8) & ((mx - images.min(-1)) * 100 <= ARM_SATURATION_PCT * mx)
         floor = dark.mean(0) > FLOOR_SHARE
@@ -381,7 +386,7 @@ class ArmMemory(nn.Module):
             self.ends[j] = torch.from_numpy(finger[i, :2].astype(np.float32))
             pixels.append(images[i, r, c].astype(np.float64))
         self.ends[len(chosen) :] = 1e3  # empty cells: never the nearest
-        colours = np.concatenate(pixels) if pixels else np.ones((1, 3))
+        colours = np.concatenate(pixels) if sum(map(len, pixels)) else np.ones((1, 3))  # no arm seen: grey
         self.tint.copy_(torch.from_numpy(colours.mean(0) / max(colours.max(1).mean(), 1e-6)).float())
         self.floor.copy_(torch.from_numpy(floor.astype(np.float32)))
         return len(chosen)
@@ -389,19 +394,21 @@ class ArmMemory(nn.Module):
     def draw(self, ends: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pushes' ends [F, 2] (table, m) -> each frame's arm pixels: flat pixel index [F, P] (-1: none),
         RGB uint8 [F, P, 3], and the finger's row on the image [F]."""
-        stored = self.ends.double().numpy()
+        stored = self.ends.double().numpy()  # float copies: a model cast to bfloat16 may hold these
         nearest = np.argmin(((ends[:, None] - stored[None]) ** 2).sum(-1), axis=1)
         at = project(torch.as_tensor(ends, dtype=torch.float64), FINGER_Z, size).numpy()
         was = project(torch.as_tensor(stored[nearest], dtype=torch.float64), FINGER_Z, size).numpy()
         shift = np.rint(at - was).astype(np.int64)
-        rows = self.rows.numpy()[nearest].astype(np.int64)
-        cols = self.cols.numpy()[nearest].astype(np.int64)
+        rows = self.rows.float().numpy()[nearest].astype(np.int64)
+        cols = self.cols.float().numpy()[nearest].astype(np.int64)
         used = rows >= 0
         rows, cols = rows + shift[:, 1:], cols + shift[:, :1]
         inside = used & (rows >= 0) & (rows < size) & (cols >= 0) & (cols < size)
         index = np.where(inside, rows * size + cols, -1)
-        grey = self.grey.numpy()[nearest].astype(np.float32)
-        rgb = np.clip(grey[..., None] * self.tint.numpy()[None, None], 0, 255).round().astype(np.uint8)
+        grey = self.grey.float().numpy()[nearest].astype(np.float32)
+        rgb = (
+            np.clip(grey[..., None] * self.tint.float().numpy()[None, None], 0, 255).round().astype(np.uint8)
+        )
         return index, rgb, at[:, 1]
 
 

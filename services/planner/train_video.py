@@ -403,6 +403,11 @@ def train_video_model(
                 k: v for k, v in weights.items() if not k.startswith(("object_response.", "arm_memory."))
             }
         model.load_state_dict(weights, strict=not (adds_carry or changes_layer))
+        if config.model.objects and not changes_layer:
+            # the layer is learned again from where a fresh model's starts: the same seed and clips give the
+            # same layer whether or not the model given had one
+            torch.manual_seed(config.seed)
+            model.object_response.load_state_dict(VideoModel(config.model).object_response.state_dict())
         model.requires_grad_(True)
     response: dict[str, Any] = {}
     if config.model.objects and not (out / STATE_FILE).exists():
@@ -420,6 +425,7 @@ def train_video_model(
         opt.load_state_dict(saved["optimizer"])
         rng.bit_generator.state = json.loads(saved["numpy_rng"])
         start = int(saved["iteration"])
+        response = json.loads(saved.get("object_response", "{}"))
         log.info("resuming %s at iteration %d", out, start)
 
     def save(iteration: int) -> None:
@@ -432,6 +438,7 @@ def train_video_model(
                 "numpy_rng": json.dumps(rng.bit_generator.state),
                 "config": json.dumps(config.to_json()),
                 "dataset_version": clips.version,
+                "object_response": json.dumps(response),
             },
         )
 
@@ -539,6 +546,7 @@ def ship_video_model(
         "iteration": meta.get("iteration"),
         "train": meta.get("train"),
         "held_out": meta.get("evaluation"),
+        **({"object_response": meta["object_response"]} if "object_response" in meta else {}),
         "ms_per_frame_batch200_1thread": round(ms_per_frame, 3),
         "commit": commit,
         "date": datetime.date.today().isoformat(),

@@ -253,15 +253,27 @@ def test_objects_added_to_a_trained_model_learn_their_response_and_move_what_it_
     assert meta["object_response"]["train_objects"] > 0 and model.config.objects == 16
     assert meta["object_response"]["arm_cells"] > 0
     assert torch.equal(model.encode.weight, pixels.encode.weight)  # the pixel model is the one given
-    # on a clip whose first push moved an object, the two predictions differ there, and round-trip
+    # on a clip whose first push moved an object, the response moves it: the same model with a response
+    # that moves nothing predicts other frames
     i = int(np.flatnonzero(clips.moved()[:, 0])[0])
     frames, actions = clips.images[i : i + 1, :1], clips.actions[i : i + 1, :2]
     moved = predict_images(model, frames, actions)
+    still, _ = load_video_model(result.checkpoint)
+    torch.nn.init.zeros_(still.object_response.net[4].weight)
+    torch.nn.init.zeros_(still.object_response.net[4].bias)
     assert moved.shape == (1, 2, 64, 64, 3) and not np.array_equal(
-        moved, predict_images(pixels, frames, actions)
+        moved, predict_images(still, frames, actions)
     )
     shared = np.broadcast_to(frames, (3, *frames.shape[1:]))  # CEM's candidates share one context
     assert np.array_equal(predict_images(model, shared, np.repeat(actions, 3, 0))[1], moved[0])
+    # the response is learned afresh from a model that had one: the same seed and clips give the same layer
+    again = train_video_model(
+        clips, tmp_path / "again", replace(with_objects, init_from=str(result.checkpoint)), progress=False
+    )
+    assert again.checkpoint is not None
+    relearned, _ = load_video_model(again.checkpoint)
+    assert torch.equal(relearned.object_response.net[0].weight, model.object_response.net[0].weight)
+    assert torch.equal(relearned.arm_memory.rows, model.arm_memory.rows)  # refilled, not written over
     # shipped over the model it grew from, it keeps that one's card
     shelf = tmp_path / "shelf"
     ship_video_model(tmp_path / "pixels", shelf, 0.1)
@@ -273,10 +285,11 @@ def test_objects_added_to_a_trained_model_learn_their_response_and_move_what_it_
     assert (
         card["train"]["model"]["objects"] == 16 and card["init_from_card"]["train"]["model"]["objects"] == 0
     )
-    # the planner's bfloat16 candidates keep the layer's positions in float32
+    # the planner's bfloat16 candidates keep the layer as it was saved, in float32
     fast = VideoPredictor(result.checkpoint, "bfloat16")
-    assert fast.model.object_response.net[0].weight.dtype == torch.float32
-    assert fast.model.arm_memory.ends.dtype == torch.float32
+    assert torch.equal(fast.model.object_response.net[0].weight, model.object_response.net[0].weight)
+    assert torch.equal(fast.model.arm_memory.ends, model.arm_memory.ends)
+    assert "held_out_median_error_m" in card["object_response"]
     assert fast.predict(frames[0], np.zeros((0, 4), np.float32), actions).shape == (1, 2, 64, 64, 3)
 
 
