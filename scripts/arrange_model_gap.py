@@ -26,7 +26,7 @@ from services.actors.datagen.arrange import _offset_in
 from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.episode import goal_distance, goal_holds
-from services.planner.evaluate import _goal_images
+from services.planner.evaluate import single_setting_goal
 from services.planner.service import PRETRAINED
 from services.planner.video_data import CONTACT, PUSH_LENGTH, PUSH_REACH
 from services.planner.video_model import load_video_model, predict_images
@@ -67,11 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     holding: list[list[float]] = []
     try:
         for task in ds.tasks("test")[: args.tasks]:
-            assert task.init is not None and task.goal is not None
-            shots, others = _goal_images(ds, task, 0)
-            adapted = clf.adapt(shots)
-            threshold = float(np.median(clf.score(adapted, others)))
-            init = {"objects": [dict(o) for o in task.init["objects"][:2]], "pusher": task.init["pusher"]}
+            adapted, threshold, init, _shots = single_setting_goal(ds, clf, task)
+            assert task.goal is not None
             ia = [o["id"] for o in init["objects"]].index(task.goal["a"])
             target = np.asarray(init["objects"][1 - ia]["pos"]) + _offset_in(rng, task.goal["relation"])
             frame, _info = env.reset(options={"init": copy.deepcopy(init), "goal": task.goal})

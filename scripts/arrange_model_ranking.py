@@ -24,7 +24,7 @@ from common.dataset import Dataset
 from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.episode import Scored, plan_pushes
-from services.planner.evaluate import _goal_images
+from services.planner.evaluate import single_setting_goal
 from services.planner.mpc import MpcSettings
 from services.planner.service import PRETRAINED, VideoPredictor, resolve_precision
 
@@ -56,11 +56,8 @@ def main(argv: list[str] | None = None) -> None:
     rows: list[np.ndarray] = []
     try:
         for task in ds.tasks("test")[: args.tasks]:
-            assert task.init is not None and task.goal is not None
-            shots, others = _goal_images(ds, task, 0)
-            adapted = clf.adapt(shots)
-            threshold = float(np.median(clf.score(adapted, others)))
-            init = {"objects": [dict(o) for o in task.init["objects"][:2]], "pusher": task.init["pusher"]}
+            adapted, threshold, init, _shots = single_setting_goal(ds, clf, task)
+            assert task.goal is not None
             start, _info = env.reset(options={"init": copy.deepcopy(init), "goal": task.goal})
             tried: list[np.ndarray] = []
             true_frames: list[np.ndarray] = []

@@ -34,7 +34,7 @@ from common.dataset import Dataset
 from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.episode import Scored, goal_distance, goal_holds, plan_pushes
-from services.planner.evaluate import _goal_images
+from services.planner.evaluate import single_setting_goal
 from services.planner.mpc import MpcSettings, shifted
 from services.planner.service import PRETRAINED, VideoPredictor, resolve_precision
 
@@ -87,11 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     strips: list[np.ndarray] = []
     try:
         for task in ds.tasks("test")[: args.tasks]:
-            assert task.init is not None and task.goal is not None
-            shots, others = _goal_images(ds, task, 0)
-            adapted = clf.adapt(shots)
-            threshold = float(np.median(clf.score(adapted, others)))
-            init = {"objects": [dict(o) for o in task.init["objects"][:2]], "pusher": task.init["pusher"]}
+            adapted, threshold, init, shots = single_setting_goal(ds, clf, task)
+            assert task.goal is not None
             frame, _info = env.reset(options={"init": copy.deepcopy(init), "goal": task.goal})
             frames, history, plan = [frame], np.zeros((0, 4), np.float32), None
             cells = []

@@ -94,6 +94,20 @@ def _goal_images(ds: Dataset, task: Task, seed: int) -> tuple[np.ndarray, np.nda
     return np.ascontiguousarray(ds.images[shots]), np.ascontiguousarray(ds.images[rest])
 
 
+def single_setting_goal(ds: Dataset, clf: Any, task: Task) -> tuple[Any, float, dict[str, Any], np.ndarray]:
+    """A test task of the single setting as the in-process scripts take it (``scripts/arrange_*.py``): its
+    FLO goal (``clf``, a FloClassifier, adapted to the task's 5 goal images of seed 0), the threshold
+    ``--flo-threshold calibrated`` gives it (the median p of 10 other success images), the start scene
+    with its two objects, and the goal images."""
+    if task.init is None or task.goal is None:
+        raise ValueError(f"{task.task_id}: not an arrangement task with a start and a goal")
+    shots, others = _goal_images(ds, task, 0)
+    adapted = clf.adapt(shots)
+    threshold = float(np.median(clf.score(adapted, others)))
+    init = {"objects": [dict(o) for o in task.init["objects"][:2]], "pusher": task.init["pusher"]}
+    return adapted, threshold, init, shots
+
+
 def _partner(tasks: Sequence[Task], task: Task) -> Task:
     """The other test task of the same object pair (its second relation)."""
     same = [t for t in tasks if t.meta.get("unit") == task.meta.get("unit") and t.task_id != task.task_id]
