@@ -229,10 +229,8 @@ def _objects_cost(frame: np.ndarray) -> tuple[float, float]:
     costs = []
     for objects in (0, 64):
         torch.manual_seed(0)
-        model = VideoModel(VideoModelConfig(objects=objects)).eval().requires_grad_(False).to(torch.bfloat16)
-        if objects:
-            model.object_response.float()
-        costs.append(benchmark(model, frame=frame))
+        model = VideoModel(VideoModelConfig(objects=objects)).eval().requires_grad_(False)
+        costs.append(benchmark(model.with_pixel_dtype(torch.bfloat16), frame=frame))
     return costs[0], costs[1]
 
 

@@ -7,6 +7,7 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 
 @contextlib.contextmanager
@@ -40,3 +41,17 @@ def _umask() -> int:
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def write_png(path: str | Path, rgb: Any, scale: int = 2) -> Path:
+    """An RGB uint8 image [H, W, 3] as a PNG at ``path``, each pixel ``scale`` x ``scale`` (64 px frames are
+    small to look at), written atomically."""
+    import cv2
+    import numpy as np
+
+    big = cv2.resize(np.ascontiguousarray(rgb), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    ok, data = cv2.imencode(".png", cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"could not encode an image of shape {np.shape(rgb)} as PNG")
+    atomic_write_bytes(path, data.tobytes())
+    return Path(path)

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from common.dataset import Dataset
+from common.files import write_png
 from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.episode import Scored, plan_pushes
@@ -106,13 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         env.close()
     if args.png:
-        import cv2
-
-        picture = np.concatenate(rows, 0)
-        cv2.imwrite(
-            args.png, cv2.resize(picture[..., ::-1], None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
-        )
-        print(f"wrote {args.png}")
+        print(f"wrote {write_png(args.png, np.concatenate(rows, 0))}")
     print(f"\nmedian rank correlation over {len(correlations)} tasks: {np.median(correlations):.2f}")
 
 

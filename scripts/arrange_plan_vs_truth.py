@@ -26,11 +26,11 @@ from __future__ import annotations
 import argparse
 import copy
 
-import cv2
 import numpy as np
 import torch
 
 from common.dataset import Dataset
+from common.files import write_png
 from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.episode import Scored, goal_distance, goal_holds, plan_pushes
@@ -134,10 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         env.close()
     if args.png:
-        picture = np.concatenate(strips, 0)
-        cv2.imwrite(
-            args.png, cv2.resize(picture, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)[..., ::-1]
-        )
+        write_png(args.png, np.concatenate(strips, 0))
     r = np.array(rows)
     thr, predicted, true = r[:, 0], r[:, 1], r[:, 2]
     promised = predicted >= thr

@@ -37,7 +37,7 @@ def main() -> None:
     torch.set_num_threads(1)
     clips = collect_in_process(CollectConfig(clips=args.clips, clip_steps=args.steps, seed=args.seed), True)
     model, _meta = load_video_model(args.model)
-    models = {"float32": model, "bfloat16": copy.deepcopy(model).to(torch.bfloat16)}
+    models = {"float32": model, "bfloat16": copy.deepcopy(model).with_pixel_dtype(torch.bfloat16)}
     truth = clips.images[:, 1:].astype(np.float32) / 255.0
     predicted, seconds = {}, {}
     for name, m in models.items():

@@ -39,6 +39,7 @@ import torch
 from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
+from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
 # The arrangement catalogue's colours (services/actors/envs/arrange.py COLOURS), as hues in degrees.
 OBJECT_HUES = {"red": 1.6, "green": 125.6, "blue": 230.1, "yellow": 52.8, "purple": 283.7, "orange": 28.4}
@@ -124,6 +125,13 @@ def _hsv(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return hue * 60.0, chroma / np.maximum(mx, 1e-6), mx
 
 
+def dark_grey(pixels: np.ndarray) -> np.ndarray:
+    """bool [...]: which uint8 pixels [..., 3] look like the arm (dark and grey); integer tests, as these run
+    on every candidate frame. The floor looks the same (:func:`arm_mask` tells them apart)."""
+    mx = pixels.max(-1).astype(np.int16)
+    return (mx < ARM_VALUE_U8) & ((mx - pixels.min(-1)) * 100 <= ARM_SATURATION_PCT * mx)
+
+
 def find_objects(image: np.ndarray) -> list[Blob]:
     """The objects in one uint8 frame [H, W, 3]: connected regions of one catalogue hue, largest first."""
     hue, sat, value = _hsv(image)
@@ -161,8 +169,7 @@ def complete_objects(blobs: list[Blob], last: np.ndarray, earlier: list[np.ndarr
     if not earlier or not blobs:
         return blobs
     h, w = last.shape[:2]
-    mx = last.max(-1).astype(np.int16)
-    hidden = (mx < ARM_VALUE_U8) & ((mx - last.min(-1)) * 100 <= ARM_SATURATION_PCT * mx)
+    hidden = dark_grey(last)
     views = [find_objects(frame) for frame in earlier]
     span = np.arange(-COMPLETE_SHIFT, COMPLETE_SHIFT + 1)
     dy, dx = (a.reshape(-1) for a in np.meshgrid(span, span, indexing="ij"))
@@ -173,6 +180,8 @@ def complete_objects(blobs: list[Blob], last: np.ndarray, earlier: list[np.ndarr
     out = []
     for blob in blobs:
         best: Blob | None = None
+        shown = np.zeros((h, w), bool)
+        shown[blob.rows, blob.cols] = True
         for view in views:
             for old in view:
                 if old.hue != blob.hue or old.area < COMPLETE_GROWTH * blob.area:
@@ -196,8 +205,6 @@ def complete_objects(blobs: list[Blob], last: np.ndarray, earlier: list[np.ndarr
                 rows, cols = old.rows + dy[k], old.cols + dx[k]
                 inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
                 rows, cols, colours = rows[inside], cols[inside], old.colours[inside]
-                shown = np.zeros((h, w), bool)
-                shown[blob.rows, blob.cols] = True
                 extra = ~shown[rows, cols] & hidden[rows, cols]
                 if not extra.any():
                     continue
@@ -222,13 +229,16 @@ def _blob(hue: str, rows: np.ndarray, cols: np.ndarray, colours: np.ndarray, siz
 # ---- the learned response to a push ---------------------------------------------------------------------
 
 
-def push_frame(actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """[B, 4] pushes -> start [B, 2] and unit direction [B, 2] on the table, length [B] in m (the env clips
-    a push's end to the table)."""
-    from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
+def push_ends(actions: Tensor) -> tuple[Tensor, Tensor]:
+    """[..., 4] pushes -> where each starts and ends on the table, [..., 2] each in m (the env clips a
+    push's end to the table)."""
+    start = actions[..., :2] * PUSH_REACH
+    return start, (start + actions[..., 2:] * PUSH_LENGTH).clamp(-PUSH_REACH, PUSH_REACH)
 
-    start = actions[:, :2] * PUSH_REACH
-    end = (start + actions[:, 2:] * PUSH_LENGTH).clamp(-PUSH_REACH, PUSH_REACH)
+
+def push_frame(actions: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """[B, 4] pushes -> start [B, 2] and unit direction [B, 2] on the table, length [B] in m."""
+    start, end = push_ends(actions)
     vector = end - start
     length = vector.norm(dim=-1)
     return start, vector / length.clamp_min(1e-6).unsqueeze(-1), length
@@ -321,9 +331,7 @@ FLOOR_SHARE = 0.9  # a pixel dark and grey in this share of the dataset's frames
 
 def arm_mask(image: np.ndarray, floor: np.ndarray) -> np.ndarray:
     """bool [..., H, W]: the arm's pixels of uint8 frames [..., H, W, 3]: dark and grey, and not floor."""
-    mx = image.max(-1).astype(np.int16)
-    grey = (mx - image.min(-1)) * 100 <= ARM_SATURATION_PCT * mx
-    return (mx < ARM_VALUE_U8) & grey & ~floor
+    return dark_grey(image) & ~floor
 
 
 class ArmMemory(nn.Module):
@@ -357,14 +365,10 @@ class ArmMemory(nn.Module):
         self.rows.fill_(-1.0)
         self.cols.fill_(-1.0)
         self.grey.zero_()
-        self.ends.fill_(1e3)
-        mx = images.max(-1).astype(np.int16)
-        dark = (mx < ARM_VALUE_U8) & ((mx - images.min(-1)) * 100 <= ARM_SATURATION_PCT * mx)
-        floor = dark.mean(0) > FLOOR_SHARE
+        self.ends.fill_(1e3)  # empty cells: never the nearest
+        floor = dark_grey(images).mean(0) > FLOOR_SHARE
         finger = states[:, 10:13]
         low = np.flatnonzero(finger[:, 2] < 0.01)  # on the table, not resting on an object
-        from services.planner.video_data import PUSH_REACH
-
         side = round(2 * PUSH_REACH / ARM_CELL)
         cell = np.clip(((finger[low, :2] + PUSH_REACH) / ARM_CELL).astype(int), 0, side - 1)
         key = cell[:, 0] * side + cell[:, 1]
@@ -382,10 +386,9 @@ class ArmMemory(nn.Module):
             r, c = r[:ARM_PIXELS], c[:ARM_PIXELS]
             self.rows[j, : len(r)] = torch.from_numpy(r.astype(np.float32))
             self.cols[j, : len(c)] = torch.from_numpy(c.astype(np.float32))
-            self.grey[j, : len(r)] = torch.from_numpy(mx[i, r, c].astype(np.float32))
+            self.grey[j, : len(r)] = torch.from_numpy(images[i, r, c].max(-1).astype(np.float32))
             self.ends[j] = torch.from_numpy(finger[i, :2].astype(np.float32))
             pixels.append(images[i, r, c].astype(np.float64))
-        self.ends[len(chosen) :] = 1e3  # empty cells: never the nearest
         colours = np.concatenate(pixels) if sum(map(len, pixels)) else np.ones((1, 3))  # no arm seen: grey
         self.tint.copy_(torch.from_numpy(colours.mean(0) / max(colours.max(1).mean(), 1e-6)).float())
         self.floor.copy_(torch.from_numpy(floor.astype(np.float32)))
@@ -447,45 +450,50 @@ def compose(
     near = np.flatnonzero(cv2.dilate(found, np.ones((2 * GHOST_MARGIN + 1,) * 2, np.uint8)))
     frames = drawn.reshape(b * t, h * w, 3)
     pixels = frames[:, near]  # [BT, R, 3]
-    colourful, dark = _colourful(pixels)
+    mx = pixels.max(-1).astype(np.int16)
+    faded = (mx - pixels.min(-1)) * 100 > GHOST_SATURATION_PCT * mx  # an object's colour, faded
     changed = (
         np.abs(pixels.astype(np.int16) - last.reshape(h * w, 3)[near].astype(np.int16)).sum(-1) > GHOST_CHANGE
     )
-    arm = dark & ~colourful[1]
-    clear = (old.reshape(-1)[near].astype(bool) | (colourful[0] & changed)) & ~arm
+    clear = (old.reshape(-1)[near].astype(bool) | (faded & changed)) & ~dark_grey(pixels)
     frame_of, which = np.nonzero(clear)
     frames[frame_of, near[which]] = table[near[which]]
-    start = np.stack([blob.centroid for blob in blobs])  # [K, 2]
-    moved = project(torch.as_tensor(places.reshape(-1, 2), dtype=torch.float64), size=h).numpy()
-    moved = moved.reshape(b * t, len(blobs), 2)
-    shift = np.rint(moved - start[None]).astype(np.int64)
-    index = np.arange(b * t)[:, None]
-    # far objects first: a nearer one (lower on the image) covers it where they overlap
-    for k in np.argsort(moved[:, :, 1].mean(0)):
-        blob = blobs[k]
-        rows = blob.rows[None] + shift[:, k, 1:]
-        cols = blob.cols[None] + shift[:, k, :1]
-        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-        pixel = np.where(inside, rows * w + cols, 0)
-        under, dark_under = _colourful(frames[index, pixel])
-        keep = inside & ~(dark_under & ~under[1])  # the arm, where the pixel model draws it, stays on top
-        frame_of, which = np.nonzero(keep)
-        frames[frame_of, pixel[frame_of, which]] = blob.colours[which]
+    moved, shift = _on_image(blobs, places, h)
+    for k in np.argsort(moved[:, :, 1].mean(0)):  # far objects first: a nearer one covers it
+        _paste(frames, blobs[k], shift[:, k], w, h, under_arm=True)
     return drawn
 
 
+def _on_image(blobs: list[Blob], places: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Objects' table places [B, T, K, 2] -> where they are on the image [B * T, K, 2] (column, row) and
+    their shift from where the frame shows them, in whole pixels."""
+    moved = project(torch.as_tensor(places.reshape(-1, 2), dtype=torch.float64), size=size).numpy()
+    moved = moved.reshape(-1, len(blobs), 2)
+    start = np.stack([blob.centroid for blob in blobs])
+    return moved, np.rint(moved - start[None]).astype(np.int64)
+
+
 def _paste(
-    frames: np.ndarray, blob: Blob, shift: np.ndarray, w: int, h: int, only: np.ndarray | None = None
+    frames: np.ndarray,
+    blob: Blob,
+    shift: np.ndarray,
+    w: int,
+    h: int,
+    only: np.ndarray | None = None,
+    under_arm: bool = False,
 ) -> None:
     """``blob``'s pixels into ``frames`` [F, H * W, 3], moved by ``shift`` [F, 2] (columns, rows), in the
-    frames where ``only`` [F] is true (all without it)."""
+    frames where ``only`` [F] is true (all without it); ``under_arm``: not where a frame shows the arm."""
     rows = blob.rows[None] + shift[:, 1:]
     cols = blob.cols[None] + shift[:, :1]
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
     if only is not None:
         inside &= only[:, None]
+    pixel = np.where(inside, rows * w + cols, 0)
+    if under_arm:
+        inside &= ~dark_grey(frames[np.arange(len(frames))[:, None], pixel])
     frame_of, which = np.nonzero(inside)
-    frames[frame_of, rows[frame_of, which] * w + cols[frame_of, which]] = blob.colours[which]
+    frames[frame_of, pixel[frame_of, which]] = blob.colours[which]
 
 
 def _compose_with_arm(
@@ -508,10 +516,7 @@ def _compose_with_arm(
     frames[:, on_table] = table[on_table]
     index, rgb, finger_row = arm.draw(ends.reshape(b * t, 2), h)
     if blobs:
-        start = np.stack([blob.centroid for blob in blobs])
-        moved = project(torch.as_tensor(places.reshape(-1, 2), dtype=torch.float64), size=h).numpy()
-        moved = moved.reshape(b * t, len(blobs), 2)
-        shift = np.rint(moved - start[None]).astype(np.int64)
+        moved, shift = _on_image(blobs, places, h)
         in_front = moved[:, :, 1] > finger_row[:, None]  # nearer the camera than the finger
         order = np.argsort(moved[:, :, 1].mean(0))  # far objects first
         for k in order:
@@ -522,17 +527,6 @@ def _compose_with_arm(
         for k in order:
             _paste(frames, blobs[k], shift[:, k], w, h, in_front[:, k])
     return drawn
-
-
-def _colourful(pixels: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
-    """uint8 [..., 3] -> (saturation above GHOST_SATURATION, above ARM_SATURATION), and value below
-    ARM_VALUE: integer tests, as these run on every candidate frame."""
-    mx = pixels.max(-1).astype(np.int16)
-    chroma = mx - pixels.min(-1)
-    return (
-        chroma * 100 > GHOST_SATURATION_PCT * mx,
-        chroma * 100 > ARM_SATURATION_PCT * mx,
-    ), mx < ARM_VALUE_U8
 
 
 def objects_state(blobs: list[Blob]) -> tuple[Tensor, Tensor]:
@@ -561,11 +555,7 @@ def predict_objects(
     acts = torch.as_tensor(np.asarray(actions, np.float32)).to(dtype)
     with torch.inference_mode():
         places = response.rollout(xy.to(dtype).expand(b, -1, -1), size.to(dtype).expand(b, -1), acts)
-    ends = None
-    if arm is not None:
-        flat = torch.as_tensor(np.asarray(actions, np.float64)).reshape(-1, 4)
-        start, unit, length = push_frame(flat)
-        ends = (start + unit * length[:, None]).numpy().reshape(*actions.shape[:2], 2)
+    ends = None if arm is None else push_ends(torch.as_tensor(np.asarray(actions, np.float64)))[1].numpy()
     return compose(last, blobs, places.double().numpy(), drawn, arm, ends)
 
 

@@ -97,15 +97,7 @@ class VideoPredictor:
 
         self.model, self.meta = load_video_model(path)
         if precision == "bfloat16":
-            # the object layer stays as it was saved: bfloat16 would step table positions by ~1 mm
-            layer = {
-                name: {k: v.clone() for k, v in getattr(self.model, name).state_dict().items()}
-                for name in ("object_response", "arm_memory")
-                if hasattr(self.model, name)
-            }
-            self.model = self.model.to(torch.bfloat16)
-            for name, weights in layer.items():
-                getattr(self.model, name).float().load_state_dict(weights)
+            self.model = self.model.with_pixel_dtype(torch.bfloat16)
 
     def predict(self, context: np.ndarray, context_actions: np.ndarray, actions: np.ndarray) -> np.ndarray:
         from services.planner.video_model import predict_images

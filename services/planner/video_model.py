@@ -59,6 +59,7 @@ from services.planner.objects import (  # noqa: F401 (the camera, re-exported fo
     PushResponse,
     predict_objects,
     project,
+    push_ends,
 )
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
@@ -141,8 +142,7 @@ def push_on_image(actions: Tensor, size: int) -> tuple[Tensor, Tensor, Tensor]:
     """[B, 4] pushes -> the push's start and end on the image, [B, 2] each (column, row in pixels from the
     top left corner), at the height of the objects' tops (pinhole projection of the env's camera), and its
     length on the table [B], in whole pushes (the env clips a push's end to the table)."""
-    start = actions[:, :2] * PUSH_REACH
-    end = (start + actions[:, 2:] * PUSH_LENGTH).clamp(-PUSH_REACH, PUSH_REACH)
+    start, end = push_ends(actions)
     return project(start, TOP_Z, size), project(end, TOP_Z, size), (end - start).norm(dim=1) / PUSH_LENGTH
 
 
@@ -268,6 +268,20 @@ class VideoModel(nn.Module):
             if not config.objects:
                 raise ValueError("the arm memory is part of the object layer: give objects too")
             self.arm_memory = ArmMemory(config.arm, config.image_size)
+
+    def with_pixel_dtype(self, dtype: torch.dtype) -> VideoModel:
+        """This model, its pixel layers cast to ``dtype`` (bfloat16 for the planner's candidates) and its
+        object layer kept exactly as it is: bfloat16 would step table positions by ~1 mm, and casting back
+        does not restore what the rounding took."""
+        layer = {
+            name: {k: v.clone() for k, v in getattr(self, name).state_dict().items()}
+            for name in ("object_response", "arm_memory")
+            if hasattr(self, name)
+        }
+        self.to(dtype)
+        for name, weights in layer.items():
+            getattr(self, name).float().load_state_dict(weights)
+        return self
 
     def initial_state(self, batch: int) -> Tensor:
         return self.position.new_zeros(self.config.grid**2, batch, self.config.hidden)

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from common import dataset as fmt
 from common.domains import NAMES
-from common.files import atomic_path, atomic_write_bytes
+from common.files import atomic_path, atomic_write_bytes, write_png
 
 log = logging.getLogger(__name__)
 
@@ -286,8 +286,6 @@ def _assemble(out: Path, units: list[Unit], plan_record: dict[str, Any], state_d
 
 def contact_sheet(dataset_dir: str | Path, task_id: str, out_png: str | Path, per_row: int = 10) -> Path:
     """Write a PNG grid: the task's positives on top, its negatives below, 2x enlarged."""
-    import cv2
-
     ds = fmt.Dataset.open(dataset_dir)
     task = next((t for s in fmt.SPLITS for t in ds.tasks(s) if t.task_id == task_id), None)
     if task is None:
@@ -302,7 +300,4 @@ def contact_sheet(dataset_dir: str | Path, task_id: str, out_png: str | Path, pe
         for col, index in enumerate(indices):
             y, x = pad + row * (h + pad), pad + col * (w + pad)
             sheet[y : y + h, x : x + w] = ds.images[int(index)]
-    sheet = cv2.resize(sheet, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
-    out_png = Path(out_png)
-    cv2.imwrite(str(out_png), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
-    return out_png
+    return write_png(out_png, sheet)
