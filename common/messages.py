@@ -316,7 +316,7 @@ class EvaluateReply(Message):
 
 # ---- learner -------------------------------------------------------------------------------------------
 ALGORITHMS = ("cem", "dqn", "mpc")
-MPC_BUDGET = ("iterations", "population", "elites", "horizon")
+MPC_BUDGET = ("iterations", "population", "elites", "horizon", "aimed_percent")
 MODELS = ("learned", "sim")
 BUDGET_KEYS = {
     "cem": ("iterations", "population", "elites", "horizon"),

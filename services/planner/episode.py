@@ -169,12 +169,17 @@ def plan_pushes(
     warm_start: np.ndarray | None = None,
     check: Callable[[], None] = lambda: None,
     parts: int = PIPELINE_PARTS,
+    observation: np.ndarray | None = None,
 ) -> Plan:
     """CEM over push sequences. ``rollout(actions [N, H, 4])`` gives the frames after each push, uint8
     [N, H, 64, 64, 3], and, from the simulator, the true distances to the goal [N, H]; ``score(frames
     [N*H, 64, 64, 3], distances)`` scores them (the oracle scores by the distances). Each population goes
-    through both in ``parts`` (see ``PIPELINE_PARTS``); ``score`` is called from a worker thread."""
-    cem = PushCem(settings, rng, warm_start)
+    through both in ``parts`` (see ``PIPELINE_PARTS``); ``score`` is called from a worker thread.
+    ``observation`` (the newest frame) gives the objects that ``settings.aimed`` candidates aim at."""
+    proposals = None
+    if settings.aimed and observation is not None:
+        proposals = aimed_candidates(observation, settings.aimed, settings.horizon, rng)
+    cem = PushCem(settings, rng, warm_start, proposals)
     h = settings.horizon
     best: Plan | None = None
     with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="plan-score") as scorer:
@@ -190,6 +195,21 @@ def plan_pushes(
                 best = Plan(actions[i].copy(), frames[i].copy(), values.astype(np.float32), float(costs[i]))
     assert best is not None
     return best
+
+
+def aimed_candidates(
+    observation: np.ndarray, count: int, horizon: int, rng: np.random.Generator
+) -> np.ndarray | None:
+    """float32 [count, horizon, 4]: push sequences each aimed, push by push, at an object the frame shows
+    (``video_data.pushes_at_objects``, found by ``objects.find_objects``); None where it shows none."""
+    from services.planner.objects import find_objects
+    from services.planner.video_data import pushes_at_objects
+
+    places = np.array([blob.xy for blob in find_objects(observation)]).reshape(-1, 2)
+    if not len(places):
+        return None
+    aimed = np.ones(horizon, bool)
+    return np.stack([pushes_at_objects(places, aimed, rng) for _ in range(count)])
 
 
 def _rollout_and_score(
@@ -374,7 +394,14 @@ class _Runner:
             active = episode.position
             warm = None if plan is None else shifted(plan)
             chosen = plan_pushes(
-                spec.settings, self.rng, self.rollout, self.score, warm, self.check, self.mesh.pipeline_parts
+                spec.settings,
+                self.rng,
+                self.rollout,
+                self.score,
+                warm,
+                self.check,
+                self.mesh.pipeline_parts,
+                observation=episode.frames[-1],
             )
             plan = chosen.actions
             episode.costs.append(chosen.cost)

@@ -2,9 +2,10 @@
 
 A candidate is ``horizon`` pushes, each ``[start x, start y, push x, push y]`` in [-1, 1] (the arrangement
 env's action). CEM draws a population, a model predicts the frames each candidate leads to, the goal scores
-every predicted frame, and the ``elites`` cheapest refit a diagonal Gaussian per action entry. The planner
-executes the first push of the best candidate, observes, and plans again (receding horizon), warm-starting
-from the rest of the previous plan.
+every predicted frame, and the ``elites`` cheapest refit a diagonal Gaussian per action entry. Part of the
+first population is aimed at the objects the observation shows (``MpcSettings.aimed_percent``), as the rope
+CEM's first grasps are drawn near the rope. The planner executes the first push of the best candidate,
+observes, and plans again (receding horizon), warm-starting from the rest of the previous plan.
 
 The cost is the authors' (docs/design-notes.md, "Planner"): ``-log(p + 1e-5)`` of the goal's probability on
 each predicted frame, the last frame weighted ``LAST_WEIGHT`` times the others, averaged. For the distance
@@ -37,6 +38,11 @@ class MpcSettings:
     elites: int = 10
     horizon: int = 3
     """Pushes per candidate sequence."""
+    aimed_percent: int = 50
+    """Per cent of each replanning step's first population whose pushes are aimed at the objects the
+    observation shows (from behind one, through it; ``PushCem``'s ``proposals``), the rest drawn from the
+    Gaussian as usual. Random pushes over the whole table mostly touch nothing (docs/design-notes.md,
+    "Candidates aimed at the objects")."""
     steps: int = 12
     """Pushes executed per episode at most (per subgoal of a cascade it is shared)."""
     stop_on_goal: int = 1
@@ -51,15 +57,22 @@ class MpcSettings:
     confirm_wait_s: int = 30
     """How long a firing waits for its verdict; unanswered, it is acted on, and no later firing waits."""
 
+    @property
+    def aimed(self) -> int:
+        """Aimed candidates in a first population (the warm start keeps its place)."""
+        return min(self.population * self.aimed_percent // 100, self.population - 1)
+
     def __post_init__(self) -> None:
         values = [getattr(self, f.name) for f in fields(self)]
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
             raise ValueError(
-                "MPC's iterations, population, elites, horizon, steps, stop_on_goal, confirm and "
-                "confirm_wait_s are whole numbers"
+                "MPC's iterations, population, elites, horizon, aimed_percent, steps, stop_on_goal, confirm "
+                "and confirm_wait_s are whole numbers"
             )
         if not (1 <= self.iterations <= 20 and 2 <= self.population <= 2048 and 1 <= self.horizon <= 10):
             raise ValueError("MPC needs 1-20 iterations, a population of 2-2048 and a horizon of 1-10")
+        if not 0 <= self.aimed_percent <= 100:
+            raise ValueError(f"aimed_percent is 0-100, got {self.aimed_percent}")
         if not 1 <= self.elites < self.population:
             raise ValueError("MPC needs at least one elite and fewer elites than its population")
         if not 1 <= self.steps <= 100:
@@ -90,10 +103,16 @@ def distance_cost(distances: np.ndarray) -> np.ndarray:
 
 
 class PushCem:
-    """CEM over push sequences for one replanning step: ``sample``, score, ``refit``; ``best`` at the end."""
+    """CEM over push sequences for one replanning step: ``sample``, score, ``refit``; ``best`` at the end.
+    ``proposals`` [n, horizon, 4] (at most ``settings.aimed`` are used) take places in the first population
+    after the warm start."""
 
     def __init__(
-        self, settings: MpcSettings, rng: np.random.Generator, warm_start: np.ndarray | None = None
+        self,
+        settings: MpcSettings,
+        rng: np.random.Generator,
+        warm_start: np.ndarray | None = None,
+        proposals: np.ndarray | None = None,
     ) -> None:
         self.settings = settings
         self.rng = rng
@@ -101,16 +120,26 @@ class PushCem:
         self.mean = np.zeros(shape)
         self.std = np.full(shape, INIT_STD)
         self.warm_start = None if warm_start is None else np.asarray(warm_start, np.float64).reshape(shape)
+        self.proposals = (
+            None
+            if proposals is None
+            else np.asarray(proposals, np.float64).reshape(-1, *shape)[: settings.aimed]
+        )
         self.best_actions: np.ndarray | None = None
         self.best_cost = np.inf
 
     def sample(self) -> np.ndarray:
-        """The next population, float32 [population, horizon, 4]; the first one holds the warm start."""
+        """The next population, float32 [population, horizon, 4]; the first one holds the warm start and
+        the proposals."""
         n = self.settings.population
         population = self.mean + self.std * self.rng.standard_normal((n, *self.mean.shape))
+        first = 0
         if self.warm_start is not None:
             population[0] = self.warm_start
-            self.warm_start = None
+            self.warm_start, first = None, 1
+        if self.proposals is not None:
+            population[first : first + len(self.proposals)] = self.proposals[: n - first]
+            self.proposals = None
         return np.clip(population, -1.0, 1.0).astype(np.float32)
 
     def refit(self, actions: np.ndarray, costs: np.ndarray) -> None:

@@ -326,6 +326,7 @@ class PlannerService(Service[PlannerConfig]):
                 rollout,
                 score,
                 parts=self.config.pipeline_parts,
+                observation=context[-1],
             )
         except ServiceError as exc:
             raise RequestError(exc.code, f"the classifier could not score: {exc}") from exc

@@ -174,14 +174,21 @@ def aimed_pushes(
     """``steps`` pushes from a start ``state`` [14], planned open loop (see the module docstring): float32
     actions [steps, 4] and whether each was aimed [steps]."""
     n = 2 + round(float(state[-1]))
-    xy = np.asarray(state[: 2 * n], np.float64).reshape(n, 2).copy()
-    actions = np.empty((steps, 4), np.float32)
     aimed = rng.random(steps) < aim_prob
-    for t in range(steps):
-        if not aimed[t]:
+    return pushes_at_objects(np.asarray(state[: 2 * n], np.float64).reshape(n, 2), aimed, rng), aimed
+
+
+def pushes_at_objects(xy: np.ndarray, aimed: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Pushes [len(aimed), 4] from objects at table ``xy`` [n, 2] (m): where ``aimed``, from behind a random
+    object on a random side through it, its estimated place moved on to where the push leaves it; else
+    uniform."""
+    xy = np.array(xy, np.float64).reshape(-1, 2)
+    actions = np.empty((len(aimed), 4), np.float32)
+    for t, aim in enumerate(aimed):
+        if not aim or not len(xy):
             actions[t] = uniform_push(rng)
             continue
-        i = int(rng.integers(n))
+        i = int(rng.integers(len(xy)))
         angle = rng.uniform(0.0, 2 * np.pi)
         direction = np.array([np.cos(angle), np.sin(angle)])
         behind = rng.uniform(*AIM_BEHIND)
@@ -192,7 +199,7 @@ def aimed_pushes(
             xy[i] = end + CONTACT * direction
         actions[t, :2] = start / PUSH_REACH
         actions[t, 2:] = direction * length / PUSH_LENGTH
-    return np.clip(actions, -1.0, 1.0), aimed
+    return np.clip(actions, -1.0, 1.0)
 
 
 # ---- assembling clips ------------------------------------------------------------------------------------

@@ -103,6 +103,35 @@ def test_costs_weight_the_last_frame_and_cem_refits_to_the_cheapest() -> None:
     assert cem.best_cost == pytest.approx(costs.min())
 
 
+def test_aimed_candidates_move_objects_that_random_ones_mostly_miss() -> None:
+    """``MpcSettings.aimed``: candidates aimed at the objects a real frame shows (MuJoCo) take the places
+    after the warm start, and their pushes move an object far more often than CEM's Gaussian ones."""
+    from services.actors.envs.arrange import ArrangeEnv
+    from services.planner.episode import aimed_candidates
+
+    env = ArrangeEnv()
+    try:
+        frame, info = env.reset(seed=4, options={"init": EASY["init"]})
+        rng = np.random.default_rng(0)
+        settings = MpcSettings(population=60, aimed_percent=50, horizon=1)
+        proposals = aimed_candidates(frame, settings.aimed, settings.horizon, rng)
+        assert proposals is not None and proposals.shape == (30, 1, 4)
+        cem = PushCem(settings, rng, warm_start=np.zeros((1, 4)), proposals=proposals)
+        population = cem.sample()
+        np.testing.assert_array_equal(population[1:31], proposals.astype(np.float32))
+
+        def moved(action: np.ndarray) -> bool:
+            env.reset(seed=4, options={"init": EASY["init"]})
+            _, _, _, _, after = env.step(action)
+            return bool(np.abs(after["state"][:4] - info["state"][:4]).max() > 0.005)
+
+        aimed = np.mean([moved(a[0]) for a in population[1:31]])
+        drawn = np.mean([moved(a[0]) for a in population[31:]])
+    finally:
+        env.close()
+    assert aimed >= 0.7 and aimed > drawn + 0.3, (aimed, drawn)
+
+
 def test_a_population_in_overlapping_parts_gives_the_plan_of_one_part() -> None:
     """Each part is scored on a worker thread while the next is rolled out; the plan is the same."""
     import threading
