@@ -132,7 +132,7 @@ def _model_only_steps(predictor: VideoPredictor, frames: np.ndarray, settings: M
     seconds = []
     for i in range(4):
         started = time.perf_counter()
-        plan_pushes(settings, np.random.default_rng(i), rollout, score, parts=1)
+        plan_pushes(settings, np.random.default_rng(i), rollout, score, parts=1, observation=frames[0])
         if i:
             seconds.append(time.perf_counter() - started)
     return seconds

@@ -194,6 +194,7 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         methods=methods,
         settings=settings,
         flo_threshold=args.flo_threshold,
+        calibration_fires=args.calibration_fires,
         model=args.model,
         tasks=4 if args.quick and args.tasks is None else args.tasks,
         budget={**(ARRANGE_QUICK_BUDGET if args.quick else {}), **(args.budget or {})} or None,
@@ -202,6 +203,8 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         confirm=args.confirm,
         video_model=args.video_model,
     )
+    if not 0.0 < spec.calibration_fires < 1.0:
+        raise SystemExit("flo: --calibration-fires is a share of the held-out success images, between 0 and 1")
     if not 1 <= spec.confirm <= MAX_CONFIRM:
         raise SystemExit(f"flo: --confirm is 1 to {MAX_CONFIRM} firings an episode")
     planner = None

@@ -25,6 +25,7 @@ LEGACY = {
     "checkpoints": DEFAULT_CHECKPOINTS,
     "video_model": DEFAULT_VIDEO_MODEL,
     "flo_threshold": "checkpoint",
+    "calibration_fires": 0.5,
     "queries": list(QUERY_DEFAULTS),
     "feedback_margin": 0.0,
     "feedback_whole_net": FEEDBACK_WHOLE_NET,

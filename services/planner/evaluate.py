@@ -19,7 +19,9 @@ planner found that fools the goal; it should fall as the goal is corrected).
 Each method adapts its goal from 5 of the task's success images (5 per subgoal). ``pixel`` and ``ae`` goals
 get a threshold so that their cascade can fire: the median distance, to the goal, of 10 other success
 images of the task (held out from the 5), which calibrates them as FLO's threshold is calibrated on
-validation tasks. ``--flo-threshold calibrated`` gives FLO goals the same rule (the median p of those 10). ``oracle`` plans with the true distance (``--model sim`` only).
+validation tasks. ``--flo-threshold calibrated`` gives FLO goals the same rule (the median p of those 10);
+``--calibration-fires`` sets the share of the 10 that fire (0.5, the median, by default). ``oracle`` plans
+with the true distance (``--model sim`` only).
 
 Success is the ground truth's (``relation_holds`` on the executed states); a failure is the classifier's
 fault when it fired where the relation did not hold or did not fire where it held, else the planner's (with
@@ -69,6 +71,9 @@ class ArrangeEval:
     flo_threshold: str = "checkpoint"
     """``checkpoint``: FLO goals fire at the threshold chosen on validation tasks (the paper's way);
     ``calibrated``: at the median p of the task's 10 held-out success images, the rule pixel and AE get."""
+    calibration_fires: float = 0.5
+    """The share of the task's held-out success images a calibrated threshold fires on (0.5: at their
+    median p, or distance; more fires on more of the relation and on more that is not)."""
     confirm: int = CONFIRM_DEFAULT
     """``flo-queried``: firings per episode the simulator confirms or rejects (the job's ``confirm``)."""
     concurrent: int = 2
@@ -172,7 +177,10 @@ def _adapt(
                 keys.endpoint("classifier", "score"),
                 {"goal_id": single["goal_id"], "images": others},
             )
-            bounds.append(float(np.median(scored["probs" if method == "flo" else "distances"])))
+            if method == "flo":  # fires at p >= threshold
+                bounds.append(float(np.quantile(scored["probs"], 1.0 - spec.calibration_fires)))
+            else:  # fires at distance <= threshold
+                bounds.append(float(np.quantile(scored["distances"], spec.calibration_fires)))
             request(session, keys.endpoint("classifier", "forget"), {"goal_id": single["goal_id"]})
         threshold = float(np.mean(bounds))
     images: Any = list(shots) if len(shots) > 1 else shots[0]
@@ -209,6 +217,7 @@ def run_arrange_eval(
         "seed": spec.seed,
         "model": spec.model,
         "flo_threshold": spec.flo_threshold,
+        "calibration_fires": spec.calibration_fires,
         "checkpoints": spec.checkpoints,
         "video_model": spec.video_model,
         "budget": spec.budget or {},

@@ -34,19 +34,22 @@ def _threshold(session: zenoh.Session, keys, goal_id: str) -> float:
     return float(next(g for g in goals if g["goal_id"] == goal_id)["threshold"])
 
 
-@pytest.mark.parametrize("rule", ["checkpoint", "calibrated"])
+@pytest.mark.parametrize(("rule", "fires"), [("checkpoint", 0.5), ("calibrated", 0.5), ("calibrated", 0.8)])
 def test_flo_goals_fire_at_the_checkpoint_threshold_or_at_the_held_out_positives_median(
-    router, dataset: Dataset, tmp_path: Path, rule: str
+    router, dataset: Dataset, tmp_path: Path, rule: str, fires: float
 ) -> None:
+    """``--flo-threshold calibrated`` fires on ``--calibration-fires`` of the held-out positives (0.5: at
+    their median p)."""
     clf = FloClassifier.from_checkpoint(PRETRAINED / "arrange" / FLO_FILE)
     task = dataset.tasks("test")[0]
     shots, held_out = _goal_images(dataset, task, seed=0)
     assert len(shots) == 5 and len(held_out) == 10
-    expected = (
-        clf.threshold if rule == "checkpoint" else float(np.median(clf.score(clf.adapt(shots), held_out)))
-    )
+    held_out_p = clf.score(clf.adapt(shots), held_out)
+    expected = clf.threshold if rule == "checkpoint" else float(np.quantile(held_out_p, 1.0 - fires))
+    if fires == 0.5:
+        assert rule == "checkpoint" or expected == pytest.approx(float(np.median(held_out_p)))
     config = ClassifierConfig(checkpoint_dir=str(tmp_path / "none"), goals_dir=str(tmp_path / "goals"))
-    spec = ArrangeEval(data=dataset.path, out=tmp_path / "eval", flo_threshold=rule)
+    spec = ArrangeEval(data=dataset.path, out=tmp_path / "eval", flo_threshold=rule, calibration_fires=fires)
     with (
         Mesh([ServiceSpec("classifier", config)], connect=router.listen) as mesh,
         zenoh.open(mesh.client_bus.to_zenoh()) as s,
