@@ -204,7 +204,9 @@ def _eval_arrange(args: argparse.Namespace) -> int:
         video_model=args.video_model,
     )
     if not 0.0 < spec.calibration_fires < 1.0:
-        raise SystemExit("flo: --calibration-fires is a share of the held-out success images, between 0 and 1")
+        raise SystemExit(
+            "flo: --calibration-fires is a share of the held-out success images, between 0 and 1"
+        )
     if not 1 <= spec.confirm <= MAX_CONFIRM:
         raise SystemExit(f"flo: --confirm is 1 to {MAX_CONFIRM} firings an episode")
     planner = None
