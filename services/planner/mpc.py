@@ -43,8 +43,9 @@ class MpcSettings:
     observation shows (from behind one, through it; ``PushCem``'s ``proposals``), the rest drawn from the
     Gaussian as usual. Random pushes over the whole table mostly touch nothing (docs/design-notes.md,
     "Candidates aimed at the objects")."""
-    steps: int = 12
-    """Pushes executed per episode at most (per subgoal of a cascade it is shared)."""
+    steps: int = 24
+    """Pushes executed per episode at most (per subgoal of a cascade it is shared). 24, where it was 12: a
+    cascade of two relations needs about twice what one does (docs/design-notes.md, "24 pushes")."""
     stop_on_goal: int = 1
     """1: the episode ends once its last subgoal fires. 0: it plans on until ``steps`` pushes are spent
     (the goal still active, so the planner keeps pushing its probability up); the final frame is what is
