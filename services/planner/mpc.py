@@ -139,7 +139,7 @@ class PushCem:
             population[0] = self.warm_start
             self.warm_start, first = None, 1
         if self.proposals is not None:
-            population[first : first + len(self.proposals)] = self.proposals[: n - first]
+            population[first : first + len(self.proposals)] = self.proposals  # aimed < population
             self.proposals = None
         return np.clip(population, -1.0, 1.0).astype(np.float32)
 
