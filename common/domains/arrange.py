@@ -74,3 +74,16 @@ def relation_distance(relation: str, pos_a: Any, pos_b: Any) -> float:
         dist = float(np.hypot(d[0], d[1]))
         best = min(best, abs(dist - MIN_DIST), abs(dist - MAX_DIST))
     return best
+
+
+def colour_of(object_id: str) -> str:
+    """The colour part of a catalogue id ``<colour>_<shape>``."""
+    colour, _, shape = object_id.partition("_")
+    if not shape:
+        raise ValueError(f"object id {object_id!r} is not <colour>_<shape>")
+    return colour
+
+
+def one_colour(goal: dict[str, Any]) -> bool:
+    """Whether a goal's two objects share a colour, so that only their shapes tell them apart."""
+    return colour_of(goal["a"]) == colour_of(goal["b"])

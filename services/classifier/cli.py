@@ -91,7 +91,7 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
     try:
         result = meta_train(data, out, config, stop_event=stop, progress=True)
-    except CheckpointError as exc:  # a state or --init-from checkpoint this run cannot use
+    except (CheckpointError, ValueError) as exc:  # a state, checkpoint or setting this run cannot use
         print(f"flo meta-train: {exc}", file=sys.stderr)
         return 2
     if not result.completed:
@@ -186,6 +186,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=float,
         metavar="F",
         help="share of each query's negatives drawn from look-alike concepts' positives (nav: same colour or shape)",
+    )
+    mt.add_argument(
+        "--same-colour-task-fraction",
+        type=float,
+        metavar="F",
+        help="arrangement: share of each meta-batch's tasks whose two objects share a colour",
     )
     mt.add_argument(
         "--feature-pretrain",

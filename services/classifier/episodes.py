@@ -5,8 +5,10 @@ authors subsample a task's failures), drawn from ``Dataset.negatives(task)``; wi
 ``own_negatives_fraction``, that share of them comes from the task's own ``negatives`` (rope: its start and
 the shapes on the way to its goal), which are otherwise a few among its thousands of failures; with a
 ``similar_negatives_fraction``, that share comes from the positives of look-alike concepts
-(``Dataset.similar_negatives``; navigation: kinds of the target's colour or shape). Evaluation queries hold
-every remaining positive and an equal number of negatives, drawn from all its failures.
+(``Dataset.similar_negatives``; navigation: kinds of the target's colour or shape). With a
+``focus_fraction``, that share of each meta-batch's tasks comes from the ``focus`` tasks (arrangement: pairs
+of one colour), which are otherwise drawn only as often as they occur. Evaluation queries hold every
+remaining positive and an equal number of negatives, drawn from all its failures.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ class EpisodeSampler:
         k_shot: int,
         own_negatives_fraction: float = 0.0,
         similar_negatives_fraction: float = 0.0,
+        focus: Sequence[str] = (),
+        focus_fraction: float = 0.0,
     ) -> None:
         usable = [t for t in tasks if len(t.positives) > k_shot]
         if not usable:
@@ -57,6 +61,16 @@ class EpisodeSampler:
                 f"similar_negatives_fraction must be in [0, 1 - own_negatives_fraction], got "
                 f"{similar_negatives_fraction} beside {own_negatives_fraction}"
             )
+        if not 0.0 <= focus_fraction <= 1.0:
+            raise ValueError(f"focus_fraction must be in [0, 1], got {focus_fraction}")
+        chosen = set(focus)
+        self._focus = np.array([i for i, t in enumerate(usable) if t.task_id in chosen], np.int64)
+        self._unfocused = np.setdiff1d(np.arange(len(usable)), self._focus)
+        if focus_fraction and not len(self._focus):
+            raise ValueError("focus_fraction is set but no usable task is in focus")
+        if focus_fraction < 1.0 and focus_fraction and not len(self._unfocused):
+            raise ValueError("focus_fraction is below 1 but every usable task is in focus")
+        self.focus_fraction = focus_fraction
         self.ds = ds
         self.tasks = usable
         self.skipped = len(tasks) - len(usable)
@@ -126,8 +140,15 @@ class EpisodeSampler:
     def meta_batch(
         self, size: int, query_positives: int, query_negatives: int, rng: np.random.Generator
     ) -> list[Episode]:
-        """``size`` episodes of distinct tasks (with replacement only if there are fewer tasks)."""
-        picks = rng.choice(len(self.tasks), size, replace=len(self.tasks) < size)
+        """``size`` episodes of distinct tasks (with replacement only if there are fewer tasks); with a
+        ``focus_fraction`` f, floor(f size) of them, or one more with probability of the rest, are focus tasks
+        and the others are not."""
+        if self.focus_fraction == 0.0:  # the random stream sampling had before the focus existed
+            picks = rng.choice(len(self.tasks), size, replace=len(self.tasks) < size)
+        else:
+            n_focus = self._share_count(self.focus_fraction, len(self._focus), size, rng)
+            parts = [(self._focus, n_focus), (self._unfocused, size - n_focus)]
+            picks = np.concatenate([rng.choice(pool, n, replace=len(pool) < n) for pool, n in parts if n])
         return [self.train_episode(self.tasks[int(i)], query_positives, query_negatives, rng) for i in picks]
 
     def eval_episode(self, task: Task, rng: np.random.Generator) -> Episode:

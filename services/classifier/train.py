@@ -26,6 +26,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from common.dataset import Dataset
+from common.domains.arrange import one_colour
 from services.classifier.baselines import FloMetric
 from services.classifier.checkpoint import CheckpointError, load_state, save_state, save_tensors
 from services.classifier.episodes import EpisodeSampler, gather
@@ -84,6 +85,10 @@ class MetaTrainConfig:
     """Share of each query's negatives drawn from the positives of look-alike concepts (navigation: kinds of
     the target's colour or shape, ``Dataset.similar_negatives``); 0 for domains that define none. See
     docs/design-notes.md, "Shape, not only colour"."""
+    same_colour_task_fraction: float = 0.0
+    """Arrangement: share of each meta-batch's tasks whose two objects share a colour, so that only their
+    shapes tell them apart (13 % of the training tasks, drawn that often at 0). See docs/design-notes.md,
+    "Pairs of one colour"."""
     feature_pretrain_iterations: int = 0
     """Adam steps that first train the conv layers on ``feature_pretrain_target``
     (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
@@ -168,6 +173,7 @@ class MetaTrainConfig:
         doc = dict(doc)
         doc.setdefault("own_negatives_fraction", 0.0)  # saved before the field existed: none were drawn
         doc.setdefault("similar_negatives_fraction", 0.0)
+        doc.setdefault("same_colour_task_fraction", 0.0)
         doc.setdefault("feature_pretrain_iterations", 0)
         doc.setdefault("feature_pretrain_target", "concept")
         if doc.get("net") is not None:
@@ -272,6 +278,24 @@ def _init_from(
     log.info("initialised from %s (iteration %s)", path, clf.meta.get("iteration"))
 
 
+def same_colour_tasks(ds: Dataset) -> list[str]:
+    """Ids of the training tasks whose two objects share a colour (``same_colour_task_fraction``)."""
+    if ds.domain != "arrange":
+        raise ValueError(f"same_colour_task_fraction is for arrangement data; {ds.path} is {ds.domain}")
+    tasks = ds.tasks("train")
+    unpaired = [t.task_id for t in tasks if not (t.goal and "a" in t.goal and "b" in t.goal)]
+    if unpaired:
+        raise ValueError(
+            f"same_colour_task_fraction needs each training goal's objects a and b; {unpaired[0]} has none"
+        )
+    found = [t.task_id for t in tasks if one_colour(t.goal)]
+    if not found:
+        raise ValueError(
+            f"same_colour_task_fraction is set but no training task of {ds.path} has a pair of one colour"
+        )
+    return found
+
+
 def meta_train(
     dataset_dir: str | Path,
     out_dir: str | Path,
@@ -285,7 +309,13 @@ def meta_train(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     train = EpisodeSampler(
-        ds, ds.tasks("train"), config.k_shot, config.own_negatives_fraction, config.similar_negatives_fraction
+        ds,
+        ds.tasks("train"),
+        config.k_shot,
+        config.own_negatives_fraction,
+        config.similar_negatives_fraction,
+        focus=same_colour_tasks(ds) if config.same_colour_task_fraction else (),
+        focus_fraction=config.same_colour_task_fraction,
     )
     val = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
     if train.skipped or val.skipped:

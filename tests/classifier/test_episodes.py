@@ -112,3 +112,29 @@ def test_a_share_of_negatives_comes_from_look_alike_concepts(tmp_path: Path) -> 
         assert np.isin(negatives[1:3], similar).all()
     with pytest.raises(ValueError, match="similar_negatives_fraction"):
         EpisodeSampler(nav, train, 2, own_negatives_fraction=0.7, similar_negatives_fraction=0.4)
+
+
+def test_a_share_of_each_meta_batch_comes_from_the_focus_tasks(ds: Dataset) -> None:
+    train = ds.tasks("train")
+    focus = [t.task_id for t in train[:5]]
+    sampler = EpisodeSampler(ds, train, 5, focus=focus, focus_fraction=0.5)
+    rng = np.random.default_rng(0)
+    shares = []
+    for _ in range(100):
+        batch = sampler.meta_batch(8, 5, 5, rng)
+        ids = [ep.task_id for ep in batch]
+        assert len(set(ids)) == 8  # distinct tasks, as without a focus
+        shares.append(sum(i in focus for i in ids))
+    assert set(shares) == {4}
+    sampler = EpisodeSampler(ds, train, 5, focus=focus, focus_fraction=0.3)
+    shares = [sum(ep.task_id in focus for ep in sampler.meta_batch(5, 5, 5, rng)) for _ in range(300)]
+    assert set(shares) == {1, 2} and 1.35 < np.mean(shares) < 1.65  # 1.5 on average
+    # Without the fraction the draw is the one before the focus existed.
+    plain = EpisodeSampler(ds, train, 5, focus=focus).meta_batch(8, 5, 5, np.random.default_rng(4))
+    rng = np.random.default_rng(4)
+    picks = rng.choice(len(train), 8, replace=False)
+    assert [ep.task_id for ep in plain] == [train[int(i)].task_id for i in picks]
+    with pytest.raises(ValueError, match="no usable task is in focus"):
+        EpisodeSampler(ds, train, 5, focus=["nope"], focus_fraction=0.5)
+    with pytest.raises(ValueError, match="focus_fraction"):
+        EpisodeSampler(ds, train, 5, focus=focus, focus_fraction=1.5)

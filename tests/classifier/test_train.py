@@ -361,3 +361,15 @@ def test_position_pretraining_places_each_colour_and_shape(tmp_path: Path) -> No
     assert all(torch.equal(v, net.head.state_dict()[k]) for k, v in head.items())
     with pytest.raises(ValueError, match="pretraining target"):
         pretrain_features(net, ds, 1, seed=0, brightness=(1.0, 1.0), translate=0, target="colour")
+
+
+def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path) -> None:
+    from common.domains.arrange import one_colour
+    from services.classifier.train import same_colour_tasks
+
+    assert one_colour({"a": "blue_cylinder", "b": "blue_prism"})
+    assert not one_colour({"a": "blue_cylinder", "b": "green_cube"})
+    with pytest.raises(ValueError, match="not <colour>_<shape>"):
+        one_colour({"a": "cylinder", "b": "blue_prism"})
+    with pytest.raises(ValueError, match="objects a and b"):  # the squares' goals are places, not pairs
+        same_colour_tasks(Dataset.open(squares))
