@@ -5,14 +5,16 @@
 For each task of the split: the FLO goal adapted from its 5 goal images (seed 0) at the threshold
 ``--flo-threshold calibrated`` gives it (the median p of 10 other success images), scored on ``--poses``
 fresh placements of its pair in three kinds, drawn as the datagen draws its images (random yaw, arm pose;
-distractors with ``--distractors``):
+with ``--distractor-prob P``, 1-3 distractors from the split's other objects in that share of them):
 
 - *goal*: a in the relation to b (the share that fires is the goal's recall);
 - *swapped*: b in the relation to a, that is a in the opposite one. Only the objects' identities tell this
   from the goal, so where a and b share a colour only their shapes do;
 - *other*: a in one of the six remaining relations.
 
-The tasks are then grouped by whether their two objects share a colour.
+The tasks are then grouped by whether their two objects share a colour. With distractors, the false
+firings (swapped and other) of the pairs of two colours are split by whether a distractor has the colour of
+a or of b.
 """
 
 from __future__ import annotations
@@ -22,8 +24,8 @@ import argparse
 import numpy as np
 
 from common.dataset import Dataset
-from common.domains.arrange import RELATIONS, relation_holds, state_pair
-from services.actors.datagen.arrange import DISTRACTOR_PROB, _offset_in, _scene
+from common.domains.arrange import RELATIONS, colour_of, one_colour, relation_holds, state_pair
+from services.actors.datagen.arrange import _offset_in, _scene
 from services.actors.envs.arrange import TEST_OBJECTS, TRAIN_OBJECTS, ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.evaluate import _goal_images
@@ -35,10 +37,6 @@ def opposite(relation: str) -> str:
     return RELATIONS[(RELATIONS.index(relation) + len(RELATIONS) // 2) % len(RELATIONS)]
 
 
-def colour(object_id: str) -> str:
-    return object_id.split("_", 1)[0]
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="data/arrange-big", help="dataset whose tasks are used")
@@ -46,7 +44,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", type=int, help="the split's first N tasks only")
     parser.add_argument("--checkpoint", help="FLO checkpoint (default: the one the classifier service uses)")
     parser.add_argument("--poses", type=int, default=40, help="placements of each kind per task")
-    parser.add_argument("--distractors", action="store_true", help="1-3 distractors one time in three")
+    parser.add_argument(
+        "--distractor-prob", type=float, default=0.0, help="share of images with 1-3 distractors"
+    )
     parser.add_argument("--seed", type=int, default=0, help="the placements' draw")
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data)
@@ -58,6 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     rng = np.random.default_rng(args.seed)
     objects = TEST_OBJECTS if args.split == "test" else TRAIN_OBJECTS
     groups: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    false_firings = {True: [0, 0], False: [0, 0]}  # two-colour pairs: alike distractor -> [images, fired]
     tasks = ds.tasks(args.split)[: args.tasks]
     for task in tasks:
         goal = task.goal
@@ -65,21 +66,29 @@ def main(argv: list[str] | None = None) -> None:
         shots, others = _goal_images(ds, task, 0)
         adapted = clf.adapt(shots)
         threshold = float(np.median(clf.score(adapted, others)))
-        pool = [o for o in objects if o not in (a, b)] if args.distractors else []
+        pool = [o for o in objects if o not in (a, b)]
+        same = one_colour(goal)
         rest = [r for r in RELATIONS if r not in (relation, opposite(relation))]
         rates = []
         for kind in KINDS:
-            frames, wrong = [], 0
+            frames, alike, wrong = [], [], 0
             for _ in range(args.poses):
                 place = {"goal": relation, "swapped": opposite(relation)}.get(kind)
                 offset = _offset_in(rng, place or rest[int(rng.integers(len(rest)))])
-                env.set_scene(_scene(rng, a, b, offset, pool, DISTRACTOR_PROB))
+                placed = _scene(rng, a, b, offset, pool, args.distractor_prob)
+                env.set_scene(placed)
                 frames.append(env.render())
                 wrong += relation_holds(relation, *state_pair(env.state())) != (kind == "goal")
+                colours = {colour_of(o["id"]) for o in placed["objects"][2:]}
+                alike.append(bool(colours & {colour_of(a), colour_of(b)}))
             if wrong:
                 raise RuntimeError(f"{task.task_id}: {wrong} {kind} placements labelled against their kind")
-            rates.append(float(np.mean(clf.score(adapted, np.stack(frames)) >= threshold)))
-        same = colour(a) == colour(b)
+            fired = clf.score(adapted, np.stack(frames)) >= threshold
+            rates.append(float(np.mean(fired)))
+            if kind != "goal" and not same:
+                for flag, hit in zip(alike, fired, strict=True):
+                    false_firings[flag][0] += 1
+                    false_firings[flag][1] += int(hit)
         groups[same].append(np.array(rates))
         print(
             f"{task.task_id} {a} {relation} {b}{' (one colour)' if same else ''}: threshold {threshold:.2f}, "
@@ -93,6 +102,12 @@ def main(argv: list[str] | None = None) -> None:
             print(
                 f"{'one colour' if same else 'two colours'} ({len(rows)} tasks): fires on "
                 + ", ".join(f"{k} {r:.0%}" for k, r in zip(KINDS, mean, strict=True))
+            )
+    if args.distractor_prob:
+        for flag, (n, hits) in false_firings.items():
+            print(
+                f"two colours, {'a' if flag else 'no'} distractor of a's or b's colour: fired on {hits} of "
+                f"{n} placements where the relation does not hold ({hits / max(n, 1):.1%})"
             )
 
 

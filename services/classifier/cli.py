@@ -194,6 +194,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="arrangement: share of each meta-batch's tasks whose two objects share a colour",
     )
     mt.add_argument(
+        "--permute-colours",
+        action="store_true",
+        help="augment: one random RGB channel order per task and meta-iteration",
+    )
+    mt.add_argument(
         "--feature-pretrain",
         dest="feature_pretrain_iterations",
         type=int,

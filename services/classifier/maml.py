@@ -132,6 +132,12 @@ def meta_loss(
     return losses.mean(), accs.mean()
 
 
+def permute_channels(x: Tensor, gen: torch.Generator) -> Tensor:
+    """``x`` float [T, N, C, H, W] with each task's N images in one random channel order, its own."""
+    orders = torch.stack([torch.randperm(x.shape[2], generator=gen) for _ in range(x.shape[0])])
+    return x[torch.arange(x.shape[0])[:, None], :, orders].transpose(1, 2)
+
+
 def augment(
     x: Tensor,
     gen: torch.Generator,

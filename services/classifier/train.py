@@ -32,7 +32,7 @@ from services.classifier.checkpoint import CheckpointError, load_state, save_sta
 from services.classifier.episodes import EpisodeSampler, gather
 from services.classifier.evaluate import EpisodeScores, pooled_auc, score_episodes, task_aucs
 from services.classifier.flo import INNER_LR_PREFIX, FloClassifier
-from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss
+from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss, permute_channels
 from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
 from services.classifier.pretrain import pretrain_features
 from services.classifier.reward import choose_threshold
@@ -128,6 +128,10 @@ class MetaTrainConfig:
     """Range of the per-image brightness factor (augmentation); equal ends disable it."""
     translate: int = 8
     """Maximum random translation in pixels (augmentation); 0 disables it."""
+    permute_colours: bool = False
+    """Augmentation: each task of a meta-batch sees its support and query images with one random order of
+    the RGB channels, the same for all its images, so that a task's objects keep their colours within it
+    but a shape meets colours it never has in the data (docs/design-notes.md, "Pairs of one colour")."""
     net: NetConfig | None = None
     """Architecture; None = Appendix A's net for the dataset's domain."""
     vgg_path: str | None = None
@@ -174,6 +178,7 @@ class MetaTrainConfig:
         doc.setdefault("own_negatives_fraction", 0.0)  # saved before the field existed: none were drawn
         doc.setdefault("similar_negatives_fraction", 0.0)
         doc.setdefault("same_colour_task_fraction", 0.0)
+        doc.setdefault("permute_colours", False)
         doc.setdefault("feature_pretrain_iterations", 0)
         doc.setdefault("feature_pretrain_target", "concept")
         if doc.get("net") is not None:
@@ -395,6 +400,8 @@ def meta_train(
                 gather(ds.images, np.concatenate([support, query], axis=1)).reshape(-1, *ds.images.shape[1:])
             )
             x = augment(x, gen, config.brightness, config.translate).reshape(t, k + q, *x.shape[1:])
+            if config.permute_colours:
+                x = permute_channels(x, gen)
             batch = MetaBatch(x[:, :k], x[:, k:], torch.from_numpy(np.stack([e.labels for e in eps])))
             loss, acc = meta_loss(
                 net,

@@ -9,7 +9,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.classifier.flo import fast_adapt
-from services.classifier.maml import InnerConfig, MetaBatch, augment, inner_adapt, meta_loss, query_loss
+from services.classifier.maml import (
+    InnerConfig,
+    MetaBatch,
+    augment,
+    inner_adapt,
+    meta_loss,
+    permute_channels,
+    query_loss,
+)
 from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
 
 
@@ -194,3 +202,21 @@ def test_augment_scales_brightness_and_shifts_content_within_range() -> None:
     assert len(offsets) > 10  # really random, not a fixed shift
     same = augment(x, torch.Generator().manual_seed(0), brightness=(1.0, 1.0), translate=0)
     torch.testing.assert_close(same, x)
+
+
+def test_permute_channels_gives_each_task_one_channel_order_for_all_its_images() -> None:
+    x = torch.rand(40, 6, 3, 4, 4)  # 40 tasks of 6 images
+    y = permute_channels(x, torch.Generator().manual_seed(0))
+    orders = set()
+    for t in range(len(x)):
+        # the order that maps task t's first image maps every image of it
+        order = next(o for o in _orders() if torch.equal(y[t, 0], x[t, 0, list(o)]))
+        assert torch.equal(y[t], x[t][:, list(order)])
+        orders.add(order)
+    assert len(orders) == 6  # all six orders of RGB occur among 40 tasks
+
+
+def _orders() -> list[tuple[int, ...]]:
+    from itertools import permutations
+
+    return list(permutations(range(3)))

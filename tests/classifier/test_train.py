@@ -363,7 +363,7 @@ def test_position_pretraining_places_each_colour_and_shape(tmp_path: Path) -> No
         pretrain_features(net, ds, 1, seed=0, brightness=(1.0, 1.0), translate=0, target="colour")
 
 
-def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path) -> None:
+def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path, tmp_path: Path) -> None:
     from common.domains.arrange import one_colour
     from services.classifier.train import same_colour_tasks
 
@@ -373,3 +373,7 @@ def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path
         one_colour({"a": "cylinder", "b": "blue_prism"})
     with pytest.raises(ValueError, match="objects a and b"):  # the squares' goals are places, not pairs
         same_colour_tasks(Dataset.open(squares))
+    with pytest.raises(ValueError, match="objects a and b"):
+        meta_train(squares, tmp_path / "a", replace(TINY, same_colour_task_fraction=0.5), progress=False)
+    cfg = replace(TINY, iterations=3, val_every=0, permute_colours=True)
+    assert meta_train(squares, tmp_path / "b", cfg, progress=False).completed
