@@ -10,7 +10,9 @@ with ``--distractor-prob P``, 1-3 distractors from the split's other objects in 
 - *goal*: a in the relation to b (the share that fires is the goal's recall);
 - *swapped*: b in the relation to a, that is a in the opposite one. Only the objects' identities tell this
   from the goal, so where a and b share a colour only their shapes do;
-- *other*: a in one of the six remaining relations.
+- *other*: a in one of the six remaining relations;
+- *look-alike*: an object of the split's of a's (or b's) colour and another shape in the relation in its
+  place, a and b not in it (``scripts/arrange_lookalike_negatives.py``); only tasks whose objects have one.
 
 The tasks are then grouped by whether their two objects share a colour. With distractors, the false
 firings (swapped and other) of the pairs of two colours are split by whether a distractor has the colour of
@@ -20,6 +22,8 @@ a or of b.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -30,7 +34,10 @@ from services.actors.envs.arrange import TEST_OBJECTS, TRAIN_OBJECTS, ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.evaluate import _goal_images
 
-KINDS = ("goal", "swapped", "other")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from arrange_lookalike_negatives import look_alikes, lookalike_scene
+
+KINDS = ("goal", "swapped", "other", "look-alike")
 
 
 def opposite(relation: str) -> str:
@@ -71,11 +78,21 @@ def main(argv: list[str] | None = None) -> None:
         rest = [r for r in RELATIONS if r not in (relation, opposite(relation))]
         rates = []
         for kind in KINDS:
+            if kind == "look-alike" and not (look_alikes(a, (b,), objects) or look_alikes(b, (a,), objects)):
+                rates.append(float("nan"))
+                continue
             frames, alike, wrong = [], [], 0
-            for _ in range(args.poses):
-                place = {"goal": relation, "swapped": opposite(relation)}.get(kind)
-                offset = _offset_in(rng, place or rest[int(rng.integers(len(rest)))])
-                placed = _scene(rng, a, b, offset, pool, args.distractor_prob)
+            for i in range(args.poses):
+                if kind == "look-alike":
+                    placed = lookalike_scene(rng, goal, "ab"[i % 2], objects) or lookalike_scene(
+                        rng, goal, "ba"[i % 2], objects
+                    )
+                    if placed is None:
+                        raise RuntimeError(f"{task.task_id}: no place for a look-alike")
+                else:
+                    place = {"goal": relation, "swapped": opposite(relation)}.get(kind)
+                    offset = _offset_in(rng, place or rest[int(rng.integers(len(rest)))])
+                    placed = _scene(rng, a, b, offset, pool, args.distractor_prob)
                 env.set_scene(placed)
                 frames.append(env.render())
                 wrong += relation_holds(relation, *state_pair(env.state())) != (kind == "goal")
@@ -85,23 +102,29 @@ def main(argv: list[str] | None = None) -> None:
                 raise RuntimeError(f"{task.task_id}: {wrong} {kind} placements labelled against their kind")
             fired = clf.score(adapted, np.stack(frames)) >= threshold
             rates.append(float(np.mean(fired)))
-            if kind != "goal" and not same:
+            if kind in ("swapped", "other") and not same:
                 for flag, hit in zip(alike, fired, strict=True):
                     false_firings[flag][0] += 1
                     false_firings[flag][1] += int(hit)
         groups[same].append(np.array(rates))
         print(
             f"{task.task_id} {a} {relation} {b}{' (one colour)' if same else ''}: threshold {threshold:.2f}, "
-            + ", ".join(f"{k} {r:.0%}" for k, r in zip(KINDS, rates, strict=True)),
+            + ", ".join(f"{k} {r:.0%}" for k, r in zip(KINDS, rates, strict=True) if r == r),
             flush=True,
         )
     env.close()
     for same, rows in groups.items():
         if rows:
-            mean = np.mean(rows, axis=0)
+            table = np.stack(rows)
             print(
                 f"{'one colour' if same else 'two colours'} ({len(rows)} tasks): fires on "
-                + ", ".join(f"{k} {r:.0%}" for k, r in zip(KINDS, mean, strict=True))
+                + ", ".join(
+                    f"{k} {np.nanmean(col):.0%} ({int(np.isfinite(col).sum())} tasks)"
+                    if np.isnan(col).any()
+                    else f"{k} {np.mean(col):.0%}"
+                    for k, col in zip(KINDS, table.T, strict=True)
+                    if np.isfinite(col).any()
+                )
             )
     if args.distractor_prob:
         for flag, (n, hits) in false_firings.items():

@@ -1,0 +1,129 @@
+"""Look-alike negatives for the arrangement classifier: another object of a's (or b's) colour in the relation.
+
+An arrangement goal fires when *an* object of a's colour stands in the relation to one of b's: a distractor
+of a's colour in a's place fools it, and so does a pair of one colour swapped
+(``scripts/arrange_swap_check.py``; docs/design-notes.md, "Pairs of one colour"). The datagen's negatives
+rarely show that, since its distractors stand anywhere. For each training task of ``--data`` this renders
+``--per-task`` images in which a look-alike (a training object of the same colour and another shape) stands
+in the task's relation to b, half the time in place of a and half in place of b, while the true a and b stand
+where the relation between them does not hold; with random yaws and arm pose, as the datagen draws. They
+become the task's own negatives in a new dataset version (``common.dataset.extend_negatives``; val and test
+tasks untouched), and meta-training draws them among its negatives as often as they are there.
+
+    python scripts/arrange_lookalike_negatives.py --data data/arrange-big --out data/arrange-lookalike
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common.dataset import Dataset, extend_negatives
+from common.domains.arrange import colour_of, relation_holds, state_pair
+from services.actors.datagen.arrange import _offset_in
+from services.actors.envs.arrange import (
+    OBJECT_REACH,
+    TRAIN_OBJECTS,
+    ArrangeEnv,
+    object_shape,
+    sample_free_xy,
+    sample_pusher,
+)
+
+
+def look_alikes(object_id: str, exclude: tuple[str, ...], pool: tuple[str, ...] = TRAIN_OBJECTS) -> list[str]:
+    """Objects of ``pool`` of ``object_id``'s colour and another shape, other than ``exclude``."""
+    return [o for o in pool if colour_of(o) == colour_of(object_id) and o not in (object_id, *exclude)]
+
+
+def lookalike_scene(
+    rng: np.random.Generator, goal: dict[str, Any], stand_in_for: str, pool: tuple[str, ...] = TRAIN_OBJECTS
+) -> dict[str, Any] | None:
+    """A scene where a look-alike from ``pool`` of ``goal[stand_in_for]`` ("a" or "b") is in the relation
+    to the other object (or it to the look-alike), and a and b themselves are not; None if ``pool`` has no
+    look-alike or no place was found."""
+    a, b, relation = goal["a"], goal["b"], goal["relation"]
+    candidates = look_alikes(goal[stand_in_for], (a, b), pool)
+    if not candidates:
+        return None
+    double = candidates[int(rng.integers(len(candidates)))]
+    kept = b if stand_in_for == "a" else a  # the one the look-alike is placed against
+    for _ in range(50):
+        offset = _offset_in(rng, relation)  # a - b, with the look-alike as a or as b
+        r_double, r_kept = object_shape(double).radius, object_shape(kept).radius
+        if np.linalg.norm(offset) < r_double + r_kept + 0.005:
+            continue
+        sign = 1.0 if stand_in_for == "a" else -1.0  # the look-alike's place relative to the kept object
+        lo = np.maximum(-OBJECT_REACH, -OBJECT_REACH - sign * offset)
+        hi = np.minimum(OBJECT_REACH, OBJECT_REACH - sign * offset)
+        p_kept = rng.uniform(lo, hi)
+        p_double = p_kept + sign * offset
+        placed = [(p_kept, r_kept), (p_double, r_double)]
+        replaced = goal[stand_in_for]
+        p_replaced = sample_free_xy(rng, object_shape(replaced).radius, placed)
+        if p_replaced is None:
+            continue
+        pa, pb = (p_replaced, p_kept) if stand_in_for == "a" else (p_kept, p_replaced)
+        if relation_holds(relation, pa, pb):
+            continue
+        placed.append((p_replaced, object_shape(replaced).radius))
+        objects = [
+            {"id": o, "pos": [float(p[0]), float(p[1])], "yaw": float(rng.uniform(0, np.pi))}
+            for o, p in ((a, pa), (b, pb), (double, p_double))
+        ]
+        return {"objects": objects, "pusher": sample_pusher(rng, placed)}
+    return None
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default="data/arrange-big")
+    parser.add_argument("--out", type=Path, required=True, help="the new dataset version's directory")
+    parser.add_argument("--per-task", type=int, default=15, help="look-alike negatives per training task")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tag", default="lookalike", help="appended to the dataset id")
+    args = parser.parse_args(argv)
+    ds = Dataset.open(args.data)
+    if ds.domain != "arrange":
+        raise SystemExit(f"{args.data} is a {ds.domain} dataset, not arrange")
+    env = ArrangeEnv(distractor_prob=0.0)
+    rng = np.random.default_rng(args.seed)
+    added: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for task in tqdm(ds.tasks("train"), desc="look-alike negatives"):
+        frames, states = [], []
+        for i in range(args.per_task):
+            scene = lookalike_scene(rng, task.goal, "a" if i % 2 == 0 else "b")
+            if scene is None:
+                scene = lookalike_scene(rng, task.goal, "b" if i % 2 == 0 else "a")
+            if scene is None:
+                continue
+            env.set_scene(scene)
+            state = env.state()
+            if relation_holds(task.goal["relation"], *state_pair(state)):
+                raise RuntimeError(f"{task.task_id}: a look-alike scene where the relation holds")
+            frames.append(env.render())
+            states.append(state)
+        if frames:
+            added[task.task_id] = (np.stack(frames), np.stack(states).astype(np.float32))
+    env.close()
+    record = {
+        "per_task": args.per_task,
+        "seed": args.seed,
+        "script": "scripts/arrange_lookalike_negatives.py",
+    }
+    out = extend_negatives(ds, args.out, added, tag=args.tag, record=record)
+    print(
+        f"{sum(len(a[0]) for a in added.values())} negatives added to {len(added)} of "
+        f"{len(ds.tasks('train'))} training tasks in {out.path} ({out.version})"
+    )
+
+
+if __name__ == "__main__":
+    main()
