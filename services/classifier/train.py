@@ -87,8 +87,8 @@ class MetaTrainConfig:
     docs/design-notes.md, "Shape, not only colour"."""
     same_colour_task_fraction: float = 0.0
     """Arrangement: share of each meta-batch's tasks whose two objects share a colour, so that only their
-    shapes tell them apart (13 % of the training tasks, drawn that often at 0). See docs/design-notes.md,
-    "Pairs of one colour"."""
+    shapes tell them apart (112 of data/arrange-big's 880 training tasks, drawn that often at 0). See
+    docs/design-notes.md, "Pairs of one colour, and look-alikes"."""
     feature_pretrain_iterations: int = 0
     """Adam steps that first train the conv layers on ``feature_pretrain_target``
     (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
@@ -131,7 +131,8 @@ class MetaTrainConfig:
     permute_colours: bool = False
     """Augmentation: each task of a meta-batch sees its support and query images with one random order of
     the RGB channels, the same for all its images, so that a task's objects keep their colours within it
-    but a shape meets colours it never has in the data (docs/design-notes.md, "Pairs of one colour")."""
+    but a shape meets colours it never has in the data (docs/design-notes.md, "Pairs of one colour, and
+    look-alikes")."""
     net: NetConfig | None = None
     """Architecture; None = Appendix A's net for the dataset's domain."""
     vgg_path: str | None = None
