@@ -284,8 +284,11 @@ def _init_from(
     log.info("initialised from %s (iteration %s)", path, clf.meta.get("iteration"))
 
 
-def same_colour_tasks(ds: Dataset) -> list[str]:
-    """Ids of the training tasks whose two objects share a colour (``same_colour_task_fraction``)."""
+def same_colour_tasks(ds: Dataset, fraction: float = 1.0) -> list[str]:
+    """Ids of the training tasks whose two objects share a colour, to be ``fraction`` of each meta-batch
+    (``same_colour_task_fraction``)."""
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"same_colour_task_fraction must be in (0, 1], got {fraction}")
     if ds.domain != "arrange":
         raise ValueError(f"same_colour_task_fraction is for arrangement data; {ds.path} is {ds.domain}")
     tasks = ds.tasks("train")
@@ -320,7 +323,9 @@ def meta_train(
         config.k_shot,
         config.own_negatives_fraction,
         config.similar_negatives_fraction,
-        focus=same_colour_tasks(ds) if config.same_colour_task_fraction else (),
+        focus=same_colour_tasks(ds, config.same_colour_task_fraction)
+        if config.same_colour_task_fraction
+        else (),
         focus_fraction=config.same_colour_task_fraction,
     )
     val = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)

@@ -375,5 +375,7 @@ def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path
         same_colour_tasks(Dataset.open(squares))
     with pytest.raises(ValueError, match="objects a and b"):
         meta_train(squares, tmp_path / "a", replace(TINY, same_colour_task_fraction=0.5), progress=False)
+    with pytest.raises(ValueError, match=r"same_colour_task_fraction must be in \(0, 1\], got 1.5"):
+        meta_train(squares, tmp_path / "a", replace(TINY, same_colour_task_fraction=1.5), progress=False)
     cfg = replace(TINY, iterations=3, val_every=0, permute_colours=True)
     assert meta_train(squares, tmp_path / "b", cfg, progress=False).completed
