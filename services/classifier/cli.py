@@ -207,9 +207,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     mt.add_argument(
         "--feature-pretrain-target",
-        choices=["concept", "position"],  # pretrain.TARGETS (that module imports torch)
+        choices=["concept", "position", "shape"],  # pretrain.TARGETS (that module imports torch)
         help="what --feature-pretrain teaches: each positive's concept (default) or, for arrangement, where "
-        "the object of each colour and shape stands",
+        "the object of each colour and shape stands (position) or of each shape, in any colour (shape)",
     )
     mt.add_argument(
         "--lr-drop-at",

@@ -28,14 +28,14 @@ from tqdm import tqdm
 
 from common.dataset import Dataset
 from services.classifier.episodes import gather
-from services.classifier.maml import augment
+from services.classifier.maml import augment, permute_channels
 from services.classifier.model import GoalNet, to_input
 
 log = logging.getLogger(__name__)
 
 BATCH = 64
 LR = 1e-3
-TARGETS = ("concept", "position")
+TARGETS = ("concept", "position", "shape")
 POSITION_SCALE = 0.2
 """Table positions (metres, within about +-0.3) are divided by this for the regression."""
 
@@ -60,15 +60,17 @@ def concept_labels(ds: Dataset) -> tuple[np.ndarray, np.ndarray, list[str]]:
     return np.asarray(images, np.int64), np.asarray(labels, np.int64), list(names)
 
 
-def position_labels(ds: Dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
-    """Arrangement: the training images without distractors, and per image the table position of the object
+def position_labels(
+    ds: Dataset, split: str = "train"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Arrangement: the ``split``'s images without distractors, and per image the table position of the object
     of each colour and of each shape (``[N, A, 2]``) with a mask of those that are one object's alone.
 
     A task's images all show its unit's pair (``meta["a"]``, ``meta["b"]``: ``<colour>_<shape>``) at
     ``states[:, 0:2]`` and ``[2:4]``. Distractors are left out: the state does not say what they are, so an
     attribute they share would have no single position."""
     seen: dict[int, tuple[str, str]] = {}
-    for task in ds.tasks("train"):
+    for task in ds.tasks(split):
         if "a" not in task.meta or "b" not in task.meta:
             raise ValueError(
                 f"position pretraining needs meta a and b (arrangement tasks); {task.task_id} has none"
@@ -110,10 +112,14 @@ def pretrain_features(
     target: str = "concept",
 ) -> float:
     """Train ``net``'s conv layers for ``iterations`` Adam steps to name each training positive's concept
-    (``target="concept"``) or to place each object's colour and shape (``"position"``); returns the accuracy
-    (position: the mean error in metres) over the last 50 batches. The head is left as it was."""
-    if target == "position":
-        return _pretrain_positions(net, ds, iterations, seed, brightness, progress)
+    (``target="concept"``), to place each object's colour and shape (``"position"``), or to place each shape
+    with every image's RGB channels in a random order (``"shape"``: detectors of shapes whatever their colour;
+    docs/design-notes.md, "What the features say of shapes"); returns the accuracy (position, shape: the mean
+    error in metres) over the last 50 batches. The head is left as it was."""
+    if target in ("position", "shape"):
+        return _pretrain_positions(
+            net, ds, iterations, seed, brightness, progress, shapes_only=target == "shape"
+        )
     if target != "concept":
         raise ValueError(f"unknown pretraining target {target!r}; expected one of {TARGETS}")
     images, labels, names = concept_labels(ds)
@@ -151,10 +157,14 @@ def _pretrain_positions(
     seed: int,
     brightness: tuple[float, float],
     progress: bool,
+    shapes_only: bool = False,
 ) -> float:
     images, targets, mask, attributes = position_labels(ds)
     if len(images) == 0:
         raise ValueError(f"position pretraining found no training image without distractors in {ds.path}")
+    if shapes_only:
+        columns = [k for k, name in enumerate(attributes) if name.startswith("shape:")]
+        targets, mask, attributes = targets[:, columns], mask[:, columns], [attributes[k] for k in columns]
 
     def place(out: torch.Tensor, pick: np.ndarray) -> tuple[torch.Tensor, float]:
         out = out.view(len(pick), len(attributes), 2)
@@ -175,7 +185,8 @@ def _pretrain_positions(
         0,
         "err_m",
         progress,
-        "positions",
+        "shapes" if shapes_only else "positions",
+        permute=shapes_only,
     )
     log.info(
         "pretrained %s conv features on %d attributes' positions: error %.3f m",
@@ -199,10 +210,11 @@ def _fit_probe(
     metric: str,
     progress: bool,
     what: str,
+    permute: bool = False,
 ) -> float:
     """Adam on ``net``'s conv layers and a throwaway linear layer of ``outputs`` on what they hand the head;
-    ``objective(probe outputs, picked rows of images)`` gives the loss and a metric. Returns the metric's mean
-    over the last 50 batches."""
+    ``objective(probe outputs, picked rows of images)`` gives the loss and a metric (``permute``: each image's
+    RGB channels in a random order). Returns the metric's mean over the last 50 batches."""
     probe = torch.nn.Linear(feature_width(net), outputs)
     opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
     rng = np.random.default_rng(seed)
@@ -212,6 +224,8 @@ def _fit_probe(
     for _ in bar:
         pick = rng.choice(len(images), BATCH, replace=len(images) < BATCH)
         x = augment(to_input(gather(ds.images, images[pick])), gen, brightness, translate)
+        if permute:
+            x = permute_channels(x[:, None], gen)[:, 0]
         loss, value = objective(probe(net(x, features_only=True)), pick)
         opt.zero_grad(set_to_none=True)
         loss.backward()

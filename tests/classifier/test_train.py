@@ -361,6 +361,15 @@ def test_position_pretraining_places_each_colour_and_shape(tmp_path: Path) -> No
     assert all(torch.equal(v, net.head.state_dict()[k]) for k, v in head.items())
     with pytest.raises(ValueError, match="pretraining target"):
         pretrain_features(net, ds, 1, seed=0, brightness=(1.0, 1.0), translate=0, target="colour")
+    # "shape": only the shapes' columns, every image's channels in a random order
+    shapes = np.array([name.startswith("shape:") for name in attributes])
+    rows = targets[:, shapes][mask[:, shapes]]
+    spread = float(np.linalg.norm(rows - rows.mean(0), axis=-1).mean()) * POSITION_SCALE
+    net = build(NetConfig(arch="arrange", filters=8, fc=(16,)), seed=0)
+    error = pretrain_features(
+        net, ds, 150, seed=0, brightness=(1.0, 1.0), translate=0, progress=False, target="shape"
+    )
+    assert error < spread
 
 
 def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path, tmp_path: Path) -> None:
