@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.dataset import Dataset
 from services.classifier.episodes import gather
+from services.classifier.flo import FloClassifier
 from services.classifier.model import NetConfig, build, to_input
 from services.classifier.pretrain import POSITION_SCALE, position_labels, pretrain_features
 from services.classifier.service import load_flo
@@ -61,12 +62,12 @@ def main(argv: list[str] | None = None) -> None:
         pretrain_features(
             net, ds, args.pretrain, args.seed + 1, (0.5, 1.5), 0, progress=True, target=args.pretrain_target
         )
-        path = f"a fresh net after {args.pretrain} steps of {args.pretrain_target} pretraining"
+        source = f"a fresh net after {args.pretrain} steps of {args.pretrain_target} pretraining"
     else:
         path, clf = load_flo("arrange", args.checkpoint)
-        net = getattr(clf, "net", None)
-        if net is None:
+        if not isinstance(clf, FloClassifier):
             raise SystemExit(f"{path}: an ensemble; give one net's checkpoint")
+        net, source = clf.net, str(path)
     net.eval()
     rng = np.random.default_rng(args.seed)
     train_idx, train_y, train_mask, train_attrs = position_labels(ds, "train")
@@ -77,8 +78,8 @@ def main(argv: list[str] | None = None) -> None:
     test_idx, test_y, test_mask, test_attrs = position_labels(ds, "test")
     xt = features(net, ds, test_idx)
     design_t = np.hstack([(xt - mean) / std, np.ones((len(xt), 1))])
-    print(f"checkpoint {path}; probe fit on {len(x)} training images, tested on {len(xt)} test images")
-    pair_of = {}  # test image -> its pair
+    print(f"checkpoint {source}; probe fit on {len(x)} training images, tested on {len(xt)} test images")
+    pair_of: dict[int, tuple[str, str]] = {}  # test image -> its pair
     for task in ds.tasks("test"):
         for i in (*task.positives, *task.negatives):
             pair_of.setdefault(int(i), (task.meta["a"], task.meta["b"]))
