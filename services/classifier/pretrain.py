@@ -14,6 +14,10 @@ instead learn to say *where* each object is (``target="position"``): a throwaway
 the conv layers hand the head, the table position of the object of each colour and of each shape in the
 image, so that detectors bind what an object looks like to where it stands. Colour and shape are separate
 outputs so that they carry over to the held-out objects, which combine seen colours and shapes anew.
+They did not: the detectors learned were of colour-and-shape conjunctions, which place no held-out
+combination. ``target="shape"`` regresses only the shapes, with every image's channels in a random order,
+so that a shape's detector cannot lean on its colour (docs/design-notes.md, "What the features say of
+shapes").
 """
 
 from __future__ import annotations
