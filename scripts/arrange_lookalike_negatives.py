@@ -2,7 +2,8 @@
 
 An arrangement goal fires when *an* object of a's colour stands in the relation to one of b's: a distractor
 of a's colour in a's place fools it, and so does a pair of one colour swapped
-(``scripts/arrange_swap_check.py``; docs/design-notes.md, "Pairs of one colour"). The datagen's negatives
+(``scripts/arrange_swap_check.py``; docs/design-notes.md, "Pairs of one colour, and look-alikes"). The
+datagen's negatives
 rarely show that, since its distractors stand anywhere. For each training task of ``--data`` this renders
 ``--per-task`` images in which a look-alike (a training object of the same colour and another shape) stands
 in the task's relation to b, half the time in place of a and half in place of b, while the true a and b stand
@@ -44,36 +45,44 @@ def look_alikes(object_id: str, exclude: tuple[str, ...], pool: tuple[str, ...] 
 
 
 def lookalike_scene(
-    rng: np.random.Generator, goal: dict[str, Any], stand_in_for: str, pool: tuple[str, ...] = TRAIN_OBJECTS
+    rng: np.random.Generator, goal: dict[str, Any], prefer: str, pool: tuple[str, ...] = TRAIN_OBJECTS
 ) -> dict[str, Any] | None:
-    """A scene where a look-alike from ``pool`` of ``goal[stand_in_for]`` ("a" or "b") is in the relation
-    to the other object (or it to the look-alike), and a and b themselves are not; None if ``pool`` has no
-    look-alike or no place was found."""
+    """A scene where a look-alike from ``pool`` of ``goal[prefer]`` ("a" or "b"), else of the other object,
+    is in the relation in its place, and a and b themselves are not; None if neither way works."""
+    other = "b" if prefer == "a" else "a"
+    return _scene_with_double(rng, goal, prefer, pool) or _scene_with_double(rng, goal, other, pool)
+
+
+def _scene_with_double(
+    rng: np.random.Generator, goal: dict[str, Any], stand_in_for: str, pool: tuple[str, ...]
+) -> dict[str, Any] | None:
+    """A look-alike of ``goal[stand_in_for]`` in the relation to the other object (or it to the look-alike);
+    None if ``pool`` has no look-alike or no place was found in 50 tries."""
     a, b, relation = goal["a"], goal["b"], goal["relation"]
     candidates = look_alikes(goal[stand_in_for], (a, b), pool)
     if not candidates:
         return None
     double = candidates[int(rng.integers(len(candidates)))]
     kept = b if stand_in_for == "a" else a  # the one the look-alike is placed against
+    replaced = goal[stand_in_for]
+    r_double, r_kept, r_replaced = (object_shape(o).radius for o in (double, kept, replaced))
+    sign = 1.0 if stand_in_for == "a" else -1.0  # the look-alike's place relative to the kept object
     for _ in range(50):
         offset = _offset_in(rng, relation)  # a - b, with the look-alike as a or as b
-        r_double, r_kept = object_shape(double).radius, object_shape(kept).radius
         if np.linalg.norm(offset) < r_double + r_kept + 0.005:
             continue
-        sign = 1.0 if stand_in_for == "a" else -1.0  # the look-alike's place relative to the kept object
         lo = np.maximum(-OBJECT_REACH, -OBJECT_REACH - sign * offset)
         hi = np.minimum(OBJECT_REACH, OBJECT_REACH - sign * offset)
         p_kept = rng.uniform(lo, hi)
         p_double = p_kept + sign * offset
         placed = [(p_kept, r_kept), (p_double, r_double)]
-        replaced = goal[stand_in_for]
-        p_replaced = sample_free_xy(rng, object_shape(replaced).radius, placed)
+        p_replaced = sample_free_xy(rng, r_replaced, placed)
         if p_replaced is None:
             continue
         pa, pb = (p_replaced, p_kept) if stand_in_for == "a" else (p_kept, p_replaced)
         if relation_holds(relation, pa, pb):
             continue
-        placed.append((p_replaced, object_shape(replaced).radius))
+        placed.append((p_replaced, r_replaced))
         objects = [
             {"id": o, "pos": [float(p[0]), float(p[1])], "yaw": float(rng.uniform(0, np.pi))}
             for o, p in ((a, pa), (b, pb), (double, p_double))
@@ -99,9 +108,7 @@ def main(argv: list[str] | None = None) -> None:
     for task in tqdm(ds.tasks("train"), desc="look-alike negatives"):
         frames, states = [], []
         for i in range(args.per_task):
-            scene = lookalike_scene(rng, task.goal, "a" if i % 2 == 0 else "b")
-            if scene is None:
-                scene = lookalike_scene(rng, task.goal, "b" if i % 2 == 0 else "a")
+            scene = lookalike_scene(rng, task.goal, "ab"[i % 2])
             if scene is None:
                 continue
             env.set_scene(scene)

@@ -84,9 +84,7 @@ def main(argv: list[str] | None = None) -> None:
             frames, alike, wrong = [], [], 0
             for i in range(args.poses):
                 if kind == "look-alike":
-                    placed = lookalike_scene(rng, goal, "ab"[i % 2], objects) or lookalike_scene(
-                        rng, goal, "ba"[i % 2], objects
-                    )
+                    placed = lookalike_scene(rng, goal, "ab"[i % 2], objects)
                     if placed is None:
                         raise RuntimeError(f"{task.task_id}: no place for a look-alike")
                 else:
