@@ -212,6 +212,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "the object of each colour and shape stands (position) or of each shape, in any colour (shape)",
     )
     mt.add_argument(
+        "--feature-aux-weight",
+        type=float,
+        metavar="W",
+        help="keep --feature-pretrain-target's loss, times W, beside the query loss through meta-training",
+    )
+    mt.add_argument(
         "--lr-drop-at",
         dest="lr_drops",
         type=int,

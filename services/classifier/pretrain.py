@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -105,68 +106,49 @@ def _colour_shape(name: str) -> tuple[str, str]:
     return f"colour:{colour}", f"shape:{shape}"
 
 
-def pretrain_features(
-    net: GoalNet,
-    ds: Dataset,
-    iterations: int,
-    seed: int,
-    brightness: tuple[float, float],
-    translate: int,
-    progress: bool = True,
-    target: str = "concept",
-) -> float:
-    """Train ``net``'s conv layers for ``iterations`` Adam steps to name each training positive's concept
-    (``target="concept"``), to place each object's colour and shape (``"position"``), or to place each shape
-    with every image's RGB channels in a random order (``"shape"``: detectors of shapes whatever their colour;
-    docs/design-notes.md, "What the features say of shapes"); returns the accuracy (position, shape: the mean
-    error in metres) over the last 50 batches. The head is left as it was."""
-    if target in ("position", "shape"):
-        return _pretrain_positions(
-            net, ds, iterations, seed, brightness, progress, shapes_only=target == "shape"
-        )
-    if target != "concept":
+@dataclass(frozen=True)
+class ProbeTarget:
+    """What a throwaway linear layer on the conv features learns to read, and from which images."""
+
+    name: str
+    """One of ``TARGETS``."""
+    images: np.ndarray
+    """Dataset rows the objective is defined on."""
+    outputs: int
+    """Width of the linear layer's output."""
+    objective: Callable[[torch.Tensor, np.ndarray], tuple[torch.Tensor, float]]
+    """(its outputs, the picked positions in ``images``) -> (loss, metric)."""
+    metric: str
+    """What the metric is: 'acc', or 'err_m' (mean error in metres)."""
+    translate: int
+    """Augmentation's translation in pixels."""
+    permute: bool
+    """Each image's RGB channels in a random order."""
+
+
+def probe_target(ds: Dataset, target: str, translate: int) -> ProbeTarget:
+    """``target``'s objective on ``ds``: name each training positive's concept (``"concept"``), place each
+    object's colour and shape (``"position"``), or place each shape with every image's RGB channels in a
+    random order (``"shape"``: detectors of shapes whatever their colour; docs/design-notes.md, "What the
+    features say of shapes")."""
+    if target == "concept":
+        images, labels, names = concept_labels(ds)
+        if len(names) < 2:
+            raise ValueError(
+                f"feature pretraining needs at least 2 training concepts, {ds.path} has {len(names)}"
+            )
+
+        def name_concepts(logits: torch.Tensor, pick: np.ndarray) -> tuple[torch.Tensor, float]:
+            y = torch.as_tensor(labels[pick])
+            return F.cross_entropy(logits, y), float((logits.argmax(1) == y).float().mean())
+
+        return ProbeTarget(target, images, len(names), name_concepts, "acc", translate, False)
+    if target not in ("position", "shape"):
         raise ValueError(f"unknown pretraining target {target!r}; expected one of {TARGETS}")
-    images, labels, names = concept_labels(ds)
-    if len(names) < 2:
-        raise ValueError(
-            f"feature pretraining needs at least 2 training concepts, {ds.path} has {len(names)}"
-        )
-
-    def name_concepts(logits: torch.Tensor, pick: np.ndarray) -> tuple[torch.Tensor, float]:
-        y = torch.as_tensor(labels[pick])
-        return F.cross_entropy(logits, y), float((logits.argmax(1) == y).float().mean())
-
-    accuracy = _fit_probe(
-        net,
-        ds,
-        images,
-        len(names),
-        name_concepts,
-        iterations,
-        seed,
-        brightness,
-        translate,
-        "acc",
-        progress,
-        "concepts",
-    )
-    log.info("pretrained %s conv features on %d concepts: accuracy %.3f", ds.domain, len(names), accuracy)
-    return accuracy
-
-
-def _pretrain_positions(
-    net: GoalNet,
-    ds: Dataset,
-    iterations: int,
-    seed: int,
-    brightness: tuple[float, float],
-    progress: bool,
-    shapes_only: bool = False,
-) -> float:
     images, targets, mask, attributes = position_labels(ds)
     if len(images) == 0:
         raise ValueError(f"position pretraining found no training image without distractors in {ds.path}")
-    if shapes_only:
+    if target == "shape":
         columns = [k for k, name in enumerate(attributes) if name.startswith("shape:")]
         targets, mask, attributes = targets[:, columns], mask[:, columns], [attributes[k] for k in columns]
 
@@ -177,64 +159,64 @@ def _pretrain_positions(
         return ((out - y) ** 2).sum(-1)[m].mean(), error
 
     # no translation: a shifted image would move every object away from its label
-    error = _fit_probe(
-        net,
-        ds,
-        images,
-        2 * len(attributes),
-        place,
-        iterations,
-        seed,
-        brightness,
-        0,
-        "err_m",
-        progress,
-        "shapes" if shapes_only else "positions",
-        permute=shapes_only,
-    )
-    log.info(
-        "pretrained %s conv features on %d attributes' positions: error %.3f m",
-        ds.domain,
-        len(attributes),
-        error,
-    )
-    return error
+    return ProbeTarget(target, images, 2 * len(attributes), place, "err_m", 0, target == "shape")
 
 
-def _fit_probe(
+def new_probe(net: GoalNet, target: ProbeTarget) -> torch.nn.Linear:
+    """The throwaway linear layer ``target`` trains on what ``net``'s conv layers hand its head."""
+    return torch.nn.Linear(feature_width(net), target.outputs)
+
+
+def probe_loss(
     net: GoalNet,
     ds: Dataset,
-    images: np.ndarray,
-    outputs: int,
-    objective: Callable[[torch.Tensor, np.ndarray], tuple[torch.Tensor, float]],
+    target: ProbeTarget,
+    probe: torch.nn.Linear,
+    rng: np.random.Generator,
+    gen: torch.Generator,
+    brightness: tuple[float, float],
+) -> tuple[torch.Tensor, float]:
+    """``target``'s loss and metric on a batch of ``BATCH`` of its images, augmented."""
+    pick = rng.choice(len(target.images), BATCH, replace=len(target.images) < BATCH)
+    x = augment(to_input(gather(ds.images, target.images[pick])), gen, brightness, target.translate)
+    if target.permute:
+        x = permute_channels(x[:, None], gen)[:, 0]
+    return target.objective(probe(net(x, features_only=True)), pick)
+
+
+def pretrain_features(
+    net: GoalNet,
+    ds: Dataset,
     iterations: int,
     seed: int,
     brightness: tuple[float, float],
     translate: int,
-    metric: str,
-    progress: bool,
-    what: str,
-    permute: bool = False,
+    progress: bool = True,
+    target: str = "concept",
+    probe: torch.nn.Linear | None = None,
 ) -> float:
-    """Adam on ``net``'s conv layers and a throwaway linear layer of ``outputs`` on what they hand the head;
-    ``objective(probe outputs, picked rows of images)`` gives the loss and a metric (``permute``: each image's
-    RGB channels in a random order). Returns the metric's mean over the last 50 batches."""
-    probe = torch.nn.Linear(feature_width(net), outputs)
+    """Train ``net``'s conv layers for ``iterations`` Adam steps, with a linear layer on what they hand the
+    head (``probe``, else a fresh one), on ``target`` (``probe_target``). Returns the metric (concept: the
+    accuracy; position, shape: the mean error in metres) over the last 50 batches. The head is left as it
+    was."""
+    objective = probe_target(ds, target, translate)
+    probe = probe if probe is not None else new_probe(net, objective)
     opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     recent: list[float] = []
-    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} {what}", disable=not progress)
+    bar = tqdm(range(iterations), desc=f"pretrain {ds.domain} {target}", disable=not progress)
     for _ in bar:
-        pick = rng.choice(len(images), BATCH, replace=len(images) < BATCH)
-        x = augment(to_input(gather(ds.images, images[pick])), gen, brightness, translate)
-        if permute:
-            x = permute_channels(x[:, None], gen)[:, 0]
-        loss, value = objective(probe(net(x, features_only=True)), pick)
+        loss, value = probe_loss(net, ds, objective, probe, rng, gen, brightness)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         recent = [*recent[-49:], value]
-        bar.set_postfix({"loss": f"{loss.item():.3f}", metric: f"{np.mean(recent):.3f}"}, refresh=False)
+        bar.set_postfix(
+            {"loss": f"{loss.item():.3f}", objective.metric: f"{np.mean(recent):.3f}"}, refresh=False
+        )
     net.zero_grad(set_to_none=True)
-    return float(np.mean(recent)) if recent else float("nan")
+    probe.zero_grad(set_to_none=True)
+    metric = float(np.mean(recent)) if recent else float("nan")
+    log.info("pretrained %s conv features on %s: %s %.3f", ds.domain, target, objective.metric, metric)
+    return metric

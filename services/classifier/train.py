@@ -34,7 +34,7 @@ from services.classifier.evaluate import EpisodeScores, pooled_auc, score_episod
 from services.classifier.flo import INNER_LR_PREFIX, FloClassifier
 from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss, permute_channels
 from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
-from services.classifier.pretrain import pretrain_features
+from services.classifier.pretrain import new_probe, pretrain_features, probe_loss, probe_target
 from services.classifier.reward import choose_threshold
 
 log = logging.getLogger(__name__)
@@ -94,7 +94,13 @@ class MetaTrainConfig:
     (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
     feature_pretrain_target: str = "concept"
     """What that pretraining teaches: 'concept' (name each positive's concept) or 'position' (arrangement:
-    where the object of each colour and of each shape stands)."""
+    where the object of each colour and of each shape stands) or 'shape' (arrangement: where each shape
+    stands, with the images' RGB channels in a random order)."""
+    feature_aux_weight: float = 0.0
+    """Weight of ``feature_pretrain_target``'s loss, on a batch of its own images, added to every
+    meta-iteration's query loss, so that meta-training keeps what pretraining taught the conv layers; its
+    linear layer is pretraining's (a fresh one without pretraining), trained on and saved in the state. 0 =
+    none. See docs/design-notes.md, "Keeping the shapes through meta-training"."""
     inner_lr: float = 0.2
     """Inner step size on the loss reduced by ``inner_reduction`` (see ``InnerConfig.lr``)."""
     inner_reduction: str = "mean"
@@ -182,6 +188,7 @@ class MetaTrainConfig:
         doc.setdefault("permute_colours", False)
         doc.setdefault("feature_pretrain_iterations", 0)
         doc.setdefault("feature_pretrain_target", "concept")
+        doc.setdefault("feature_aux_weight", 0.0)
         if doc.get("net") is not None:
             doc["net"] = NetConfig.from_json(doc["net"])
         for name in ("brightness", "lr_drops"):
@@ -337,9 +344,26 @@ def meta_train(
     lrs: dict[str, torch.Tensor] | None = None
     if config.learn_inner_lr:
         lrs = {k: torch.full_like(p, config.inner_lr, requires_grad=True) for k, p in net.named_parameters()}
-    opt = torch.optim.Adam([*net.parameters(), *(lrs or {}).values()], lr=config.meta_lr)
+    if config.feature_aux_weight < 0:
+        raise ValueError(f"feature_aux_weight must be >= 0, got {config.feature_aux_weight}")
+    aux = (
+        probe_target(ds, config.feature_pretrain_target, config.translate)
+        if config.feature_aux_weight
+        else None
+    )
+    probe: torch.nn.Linear | None = None
+    if aux is not None:
+        with torch.random.fork_rng():
+            torch.manual_seed(config.seed + 2)
+            probe = new_probe(net, aux)
+    opt = torch.optim.Adam(
+        [*net.parameters(), *(lrs or {}).values(), *(probe.parameters() if probe else ())], lr=config.meta_lr
+    )
     rng = np.random.default_rng(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
+    # the auxiliary batches have their own streams, so that meta-training draws what it would without them
+    aux_rng = np.random.default_rng(config.seed + 2)
+    aux_gen = torch.Generator().manual_seed(config.seed + 2)
     start = 0
     state_path = out / STATE_FILE
     if state_path.exists():
@@ -351,6 +375,10 @@ def meta_train(
         opt.load_state_dict(saved["optimizer"])
         rng.bit_generator.state = json.loads(saved["numpy_rng"])
         gen.set_state(saved["torch_rng"])
+        if probe is not None:
+            probe.load_state_dict(saved["aux_probe"])
+            aux_rng.bit_generator.state = json.loads(saved["aux_numpy_rng"])
+            aux_gen.set_state(saved["aux_torch_rng"])
         start = int(saved["iteration"])
         log.info("resuming %s at iteration %d", out, start)
     else:
@@ -367,6 +395,7 @@ def meta_train(
                 config.translate,
                 progress,
                 config.feature_pretrain_target,
+                probe,
             )
 
     def save(iteration: int) -> None:
@@ -382,6 +411,15 @@ def meta_train(
                 "dataset_version": ds.version,
                 "net": json.dumps(asdict(net_cfg)),
                 **({"inner_lrs": {k: v.detach() for k, v in lrs.items()}} if lrs is not None else {}),
+                **(
+                    {
+                        "aux_probe": probe.state_dict(),
+                        "aux_numpy_rng": json.dumps(aux_rng.bit_generator.state),
+                        "aux_torch_rng": aux_gen.get_state(),
+                    }
+                    if probe is not None
+                    else {}
+                ),
             },
         )
 
@@ -419,8 +457,13 @@ def meta_train(
                 config.use_vmap,
                 lrs,
             )
+            aux_loss, aux_metric = (
+                probe_loss(net, ds, aux, probe, aux_rng, aux_gen, config.brightness)
+                if aux is not None and probe is not None
+                else (None, 0.0)
+            )
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            (loss if aux_loss is None else loss + config.feature_aux_weight * aux_loss).backward()
             for group in opt.param_groups:
                 group["lr"] = config.lr_at(it)
             opt.step()
@@ -430,6 +473,8 @@ def meta_train(
                 writer.add_scalar("train/query_loss", loss.item(), it)
                 writer.add_scalar("train/query_accuracy", acc.item(), it)
                 writer.add_scalar("train/seconds_per_iteration", time.perf_counter() - t0, it)
+                if aux is not None:
+                    writer.add_scalar(f"train/feature_aux_{aux.metric}", aux_metric, it)
                 bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc.item():.2f}")
             if config.val_every and it % config.val_every == 0:
                 _record_val(net, ds, val, config, it, writer, result, bar, started, lrs)

@@ -135,6 +135,30 @@ def test_interrupted_run_resumes_to_the_same_weights(squares: Path, tmp_path: Pa
         torch.testing.assert_close(b["params"][k], v, rtol=0, atol=1e-6)
 
 
+def test_feature_aux_loss_trains_its_probe_and_resumes_exactly(squares: Path, tmp_path: Path) -> None:
+    """Pretraining's target, kept beside the query loss: its linear layer goes on learning and is saved in
+    the state, with its own random streams, so that an interrupted run resumes to the same weights."""
+    cfg = replace(
+        TINY,
+        iterations=8,
+        val_every=0,
+        checkpoint_every=4,
+        feature_pretrain_iterations=5,
+        feature_aux_weight=1.0,
+    )
+    straight = meta_train(squares, tmp_path / "a", cfg, progress=False)
+    assert straight.completed
+    meta_train(squares, tmp_path / "b", replace(cfg, iterations=3), progress=False)
+    early = load_state(tmp_path / "b" / STATE_FILE)["aux_probe"]
+    assert meta_train(squares, tmp_path / "b", cfg, progress=False).iteration == 8
+    a, b = load_state(tmp_path / "a" / STATE_FILE), load_state(tmp_path / "b" / STATE_FILE)
+    assert not torch.equal(early["weight"], b["aux_probe"]["weight"])
+    for k, v in [*a["params"].items(), *a["aux_probe"].items()]:
+        torch.testing.assert_close({**b["params"], **b["aux_probe"]}[k], v, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="feature_aux_weight must be >= 0"):
+        meta_train(squares, tmp_path / "c", replace(cfg, feature_aux_weight=-1.0), progress=False)
+
+
 def test_stop_event_saves_state_and_changed_settings_are_refused(squares: Path, tmp_path: Path) -> None:
     stop = threading.Event()
     stop.set()
