@@ -207,9 +207,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     mt.add_argument(
         "--feature-pretrain-target",
-        choices=["concept", "position", "shape"],  # pretrain.TARGETS (that module imports torch)
+        choices=["concept", "position", "shape", "shape+colour"],  # pretrain.TARGETS (it imports torch)
         help="what --feature-pretrain teaches: each positive's concept (default) or, for arrangement, where "
-        "the object of each colour and shape stands (position) or of each shape, in any colour (shape)",
+        "the object of each colour and shape stands (position), of each shape in any colour (shape), or "
+        "both of those (shape+colour: shapes with the channels permuted, colours without)",
     )
     mt.add_argument(
         "--feature-aux-weight",

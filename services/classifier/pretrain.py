@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 BATCH = 64
 LR = 1e-3
-TARGETS = ("concept", "position", "shape")
+TARGETS = ("concept", "position", "shape", "shape+colour")
 POSITION_SCALE = 0.2
 """Table positions (metres, within about +-0.3) are divided by this for the regression."""
 
@@ -122,15 +122,17 @@ class ProbeTarget:
     """What the metric is: 'acc', or 'err_m' (mean error in metres)."""
     translate: int
     """Augmentation's translation in pixels."""
-    permute: bool
-    """Each image's RGB channels in a random order."""
+    permuted: np.ndarray
+    """bool [outputs]: the outputs read from a copy of each image with its RGB channels in a random order
+    (the others from the image as it is)."""
 
 
 def probe_target(ds: Dataset, target: str, translate: int) -> ProbeTarget:
     """``target``'s objective on ``ds``: name each training positive's concept (``"concept"``), place each
-    object's colour and shape (``"position"``), or place each shape with every image's RGB channels in a
-    random order (``"shape"``: detectors of shapes whatever their colour; docs/design-notes.md, "What the
-    features say of shapes")."""
+    object's colour and shape (``"position"``), place each shape with every image's RGB channels in a random
+    order (``"shape"``: detectors of shapes whatever their colour; docs/design-notes.md, "What the features
+    say of shapes"), or both of the last: shapes from the permuted copy, colours from the image as it is
+    (``"shape+colour"``)."""
     if target == "concept":
         images, labels, names = concept_labels(ds)
         if len(names) < 2:
@@ -142,8 +144,10 @@ def probe_target(ds: Dataset, target: str, translate: int) -> ProbeTarget:
             y = torch.as_tensor(labels[pick])
             return F.cross_entropy(logits, y), float((logits.argmax(1) == y).float().mean())
 
-        return ProbeTarget(target, images, len(names), name_concepts, "acc", translate, False)
-    if target not in ("position", "shape"):
+        return ProbeTarget(
+            target, images, len(names), name_concepts, "acc", translate, np.zeros(len(names), bool)
+        )
+    if target not in ("position", "shape", "shape+colour"):
         raise ValueError(f"unknown pretraining target {target!r}; expected one of {TARGETS}")
     images, targets, mask, attributes = position_labels(ds)
     if len(images) == 0:
@@ -158,8 +162,10 @@ def probe_target(ds: Dataset, target: str, translate: int) -> ProbeTarget:
         error = float((out.detach() - y).norm(dim=-1)[m].mean()) * POSITION_SCALE
         return ((out - y) ** 2).sum(-1)[m].mean(), error
 
+    shape_columns = np.repeat([name.startswith("shape:") for name in attributes], 2)  # x, y per attribute
+    permuted = shape_columns if target != "position" else np.zeros_like(shape_columns)
     # no translation: a shifted image would move every object away from its label
-    return ProbeTarget(target, images, 2 * len(attributes), place, "err_m", 0, target == "shape")
+    return ProbeTarget(target, images, 2 * len(attributes), place, "err_m", 0, permuted)
 
 
 def new_probe(net: GoalNet, target: ProbeTarget) -> torch.nn.Linear:
@@ -179,9 +185,13 @@ def probe_loss(
     """``target``'s loss and metric on a batch of ``BATCH`` of its images, augmented."""
     pick = rng.choice(len(target.images), BATCH, replace=len(target.images) < BATCH)
     x = augment(to_input(gather(ds.images, target.images[pick])), gen, brightness, target.translate)
-    if target.permute:
-        x = permute_channels(x[:, None], gen)[:, 0]
-    return target.objective(probe(net(x, features_only=True)), pick)
+    permuted = torch.as_tensor(target.permuted)
+    out = None if permuted.all() else probe(net(x, features_only=True))
+    if permuted.any():
+        shuffled = probe(net(permute_channels(x[:, None], gen)[:, 0], features_only=True))
+        out = shuffled if out is None else torch.where(permuted, shuffled, out)
+    assert out is not None
+    return target.objective(out, pick)
 
 
 def pretrain_features(

@@ -394,6 +394,18 @@ def test_position_pretraining_places_each_colour_and_shape(tmp_path: Path) -> No
         net, ds, 150, seed=0, brightness=(1.0, 1.0), translate=0, progress=False, target="shape"
     )
     assert error < spread
+    # "shape+colour": shapes from the permuted copy, colours from the image as it is
+    from services.classifier.pretrain import probe_target
+
+    both = probe_target(ds, "shape+colour", translate=0)
+    assert both.outputs == 2 * len(attributes) and both.permuted.tolist() == np.repeat(shapes, 2).tolist()
+    assert not probe_target(ds, "position", translate=0).permuted.any()
+    net = build(NetConfig(arch="arrange", filters=8, fc=(16,)), seed=0)
+    spread = float(np.linalg.norm(targets - targets[mask].mean(0), axis=-1)[mask].mean()) * POSITION_SCALE
+    error = pretrain_features(
+        net, ds, 150, seed=0, brightness=(1.0, 1.0), translate=0, progress=False, target="shape+colour"
+    )
+    assert error < spread
 
 
 def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path, tmp_path: Path) -> None:
