@@ -251,15 +251,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--flo-threshold",
         choices=["checkpoint", "calibrated"],
         default="checkpoint",
-        help="arrange: FLO fires at the checkpoint's threshold (default) or, as pixel and AE do, at the median "
-        "score of 10 held-out success images of the task",
+        help="arrange: FLO fires at the checkpoint's threshold (default) or, as pixel and AE do, at a score "
+        "that --calibration-fires of 10 held-out success images of the task reach",
     )
     ev.add_argument(
         "--calibration-fires",
         type=float,
-        default=0.5,
+        default=0.3,
         help="arrange: the share of the 10 held-out success images a calibrated threshold (pixel, AE, and FLO "
-        "with --flo-threshold calibrated) fires on (default %(default)s: their median score)",
+        "with --flo-threshold calibrated) fires on (default %(default)s; 0.5 is their median score)",
     )
     ev.add_argument("--trials", type=int, help="nav: DQN runs per task and method (default 5)")
     ev.add_argument("--steps", type=int, help="nav: env steps per DQN run (default 50,000)")

@@ -3,8 +3,8 @@
     python scripts/arrange_calibration.py [--data data/arrange-big] [--checkpoint PATH] [--fires 0.5]
 
 For each test task: the FLO goal adapted from its 5 goal images (seed 0), the p of its 10 held-out success
-images, the threshold they give (the p that ``--fires`` of them reach; 0.5 is their median, the default
-rule), and the threshold of the other task of its pair. A compound goal of the sequence setting fires at
+images, the threshold they give (the p that ``--fires`` of them reach; 0.5 is their median, the rule
+until ``flo eval``'s default became 0.3), and the threshold of the other task of its pair. A compound goal of the sequence setting fires at
 the mean of its two subgoals' thresholds, so where the two differ, one subgoal fires at a threshold that
 is not its own.
 """

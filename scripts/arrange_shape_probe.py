@@ -54,7 +54,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--pretrain", type=int, default=0, help="probe a fresh net pretrained this many steps"
     )
-    parser.add_argument("--pretrain-target", default="position", choices=["position", "shape", "shape+colour"])
+    parser.add_argument(
+        "--pretrain-target", default="position", choices=["position", "shape", "shape+colour"]
+    )
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data)
     if args.pretrain:

@@ -3,7 +3,8 @@
     python scripts/arrange_swap_check.py [--split test] [--checkpoint PATH] [--poses 40]
 
 For each task of the split: the FLO goal adapted from its 5 goal images (seed 0) at the threshold
-``--flo-threshold calibrated`` gives it (the median p of 10 other success images), scored on ``--poses``
+``--flo-threshold calibrated --calibration-fires F`` gives it (``--fires F``; 0.5 by default, the median p of
+10 other success images, at which the design notes' figures were measured), scored on ``--poses``
 fresh placements of its pair in three kinds, drawn as the datagen draws its images (random yaw, arm pose;
 with ``--distractor-prob P``, 1-3 distractors from the split's other objects in that share of them):
 
@@ -12,7 +13,10 @@ with ``--distractor-prob P``, 1-3 distractors from the split's other objects in 
   from the goal, so where a and b share a colour only their shapes do;
 - *other*: a in one of the six remaining relations;
 - *look-alike*: an object of the split's of a's (or b's) colour and another shape in the relation in its
-  place, a and b not in it (``scripts/arrange_lookalike_negatives.py``); only tasks whose objects have one.
+  place, a and b not in it (``scripts/arrange_lookalike_negatives.py``); only tasks whose objects have one;
+- *edge*: a just outside the relation, 24-32 deg off its direction or 1-5 cm beyond its distance band
+  (``scripts/arrange_edge_negatives.py``), where the datagen leaves no image; drawn from a stream of its own,
+  so the other kinds' placements are what they were before it.
 
 The tasks are then grouped by whether their two objects share a colour. With distractors, the false
 firings (swapped and other) of the pairs of two colours are split by whether a distractor has the colour of
@@ -35,9 +39,12 @@ from services.classifier.service import load_flo
 from services.planner.evaluate import _goal_images
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from arrange_edge_negatives import edge_offset
 from arrange_lookalike_negatives import look_alikes, lookalike_scene
 
-KINDS = ("goal", "swapped", "other", "look-alike")
+KINDS = ("goal", "swapped", "other", "look-alike", "edge")
+EDGE_ANGLE = (24.0, 32.0)
+EDGE_FAR = (0.01, 0.05)
 
 
 def opposite(relation: str) -> str:
@@ -55,6 +62,12 @@ def main(argv: list[str] | None = None) -> None:
         "--distractor-prob", type=float, default=0.0, help="share of images with 1-3 distractors"
     )
     parser.add_argument("--seed", type=int, default=0, help="the placements' draw")
+    parser.add_argument(
+        "--fires",
+        type=float,
+        default=0.5,
+        help="share of the 10 held-out success images the threshold fires on",
+    )
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data)
     if ds.domain != "arrange":
@@ -63,6 +76,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"checkpoint {path}, {args.split} tasks of {ds.path}, {args.poses} placements of each kind")
     env = ArrangeEnv(distractor_prob=0.0)
     rng = np.random.default_rng(args.seed)
+    edge_rng = np.random.default_rng([args.seed, 1])
     objects = TEST_OBJECTS if args.split == "test" else TRAIN_OBJECTS
     groups: dict[bool, list[np.ndarray]] = {True: [], False: []}
     false_firings = {True: [0, 0], False: [0, 0]}  # two-colour pairs: alike distractor -> [images, fired]
@@ -72,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
         a, b, relation = goal["a"], goal["b"], goal["relation"]
         shots, others = _goal_images(ds, task, 0)
         adapted = clf.adapt(shots)
-        threshold = float(np.median(clf.score(adapted, others)))
+        threshold = float(np.quantile(clf.score(adapted, others), 1.0 - args.fires))
         pool = [o for o in objects if o not in (a, b)]
         same = one_colour(goal)
         rest = [r for r in RELATIONS if r not in (relation, opposite(relation))]
@@ -87,6 +101,9 @@ def main(argv: list[str] | None = None) -> None:
                     placed = lookalike_scene(rng, goal, "ab"[i % 2], objects)
                     if placed is None:
                         raise RuntimeError(f"{task.task_id}: no place for a look-alike")
+                elif kind == "edge":
+                    offset = edge_offset(edge_rng, relation, EDGE_ANGLE, EDGE_FAR, sideways=i % 3 != 2)
+                    placed = _scene(edge_rng, a, b, offset, pool, args.distractor_prob)
                 else:
                     place = {"goal": relation, "swapped": opposite(relation)}.get(kind)
                     offset = _offset_in(rng, place or rest[int(rng.integers(len(rest)))])
