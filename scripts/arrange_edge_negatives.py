@@ -22,21 +22,24 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.dataset import Dataset, extend_negatives
-from common.domains.arrange import HALF_SECTOR, MAX_DIST, RELATION_ANGLE, relation_holds, state_pair
+from common.dataset import Dataset, Task
+from common.domains.arrange import HALF_SECTOR, MAX_DIST, RELATION_ANGLE
 from services.actors.datagen.arrange import (
     DISTRACTOR_PROB,
     SAMPLE_DIST,
     SAMPLE_HALF_ANGLE,
     _scene,
 )
-from services.actors.envs.arrange import TRAIN_OBJECTS, ArrangeEnv
+from services.actors.envs.arrange import TRAIN_OBJECTS
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from arrange_lookalike_negatives import render_negatives, write_negatives
 
 
 def edge_offset(
@@ -84,23 +87,14 @@ def main(argv: list[str] | None = None) -> None:
     ds = Dataset.open(args.data)
     if ds.domain != "arrange":
         raise SystemExit(f"{args.data} is a {ds.domain} dataset, not arrange")
-    env = ArrangeEnv(distractor_prob=0.0)
     rng = np.random.default_rng(args.seed)
-    added: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for task in tqdm(ds.tasks("train"), desc="edge negatives"):
+
+    def edge_scene(task: Task, i: int) -> dict[str, Any]:
         a, b, relation = task.goal["a"], task.goal["b"], task.goal["relation"]
-        pool = [o for o in TRAIN_OBJECTS if o not in (a, b)]
-        frames, states = [], []
-        for i in range(args.per_task):
-            offset = edge_offset(rng, relation, args.angle, args.far, sideways=i % 3 != 2)
-            env.set_scene(_scene(rng, a, b, offset, pool, DISTRACTOR_PROB))
-            state = env.state()
-            if relation_holds(relation, *state_pair(state)):
-                raise RuntimeError(f"{task.task_id}: an edge scene where the relation holds")
-            frames.append(env.render())
-            states.append(state)
-        added[task.task_id] = (np.stack(frames), np.stack(states).astype(np.float32))
-    env.close()
+        offset = edge_offset(rng, relation, args.angle, args.far, sideways=i % 3 != 2)
+        return _scene(rng, a, b, offset, [o for o in TRAIN_OBJECTS if o not in (a, b)], DISTRACTOR_PROB)
+
+    added = render_negatives(ds, args.per_task, edge_scene, "edge")
     record = {
         "per_task": args.per_task,
         "angle_deg": list(args.angle),
@@ -108,11 +102,7 @@ def main(argv: list[str] | None = None) -> None:
         "seed": args.seed,
         "script": "scripts/arrange_edge_negatives.py",
     }
-    out = extend_negatives(ds, args.out, added, tag=args.tag, record=record)
-    print(
-        f"{sum(len(x[0]) for x in added.values())} negatives added to {len(added)} training tasks "
-        f"in {out.path} ({out.version})"
-    )
+    write_negatives(ds, args.out, added, args.tag, record)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.dataset import Dataset, extend_negatives
+from common.dataset import Dataset, Task, extend_negatives
 from common.domains.arrange import colour_of, relation_holds, state_pair
 from services.actors.datagen.arrange import _offset_in
 from services.actors.envs.arrange import (
@@ -91,6 +92,47 @@ def _scene_with_double(
     return None
 
 
+def render_negatives(
+    ds: Dataset,
+    per_task: int,
+    scene_for: Callable[[Task, int], dict[str, Any] | None],
+    what: str,
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``per_task`` negatives of each training task of ``ds``: ``scene_for(task, i)`` (None: skip it) rendered,
+    each checked not to hold the task's relation, as ``extend_negatives`` takes them."""
+    env = ArrangeEnv(distractor_prob=0.0)
+    added: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    try:
+        for task in tqdm(ds.tasks("train"), desc=f"{what} negatives"):
+            frames, states = [], []
+            for i in range(per_task):
+                scene = scene_for(task, i)
+                if scene is None:
+                    continue
+                env.set_scene(scene)
+                state = env.state()
+                if relation_holds(task.goal["relation"], *state_pair(state)):
+                    raise RuntimeError(f"{task.task_id}: a {what} scene where the relation holds")
+                frames.append(env.render())
+                states.append(state)
+            if frames:
+                added[task.task_id] = (np.stack(frames), np.stack(states).astype(np.float32))
+    finally:
+        env.close()
+    return added
+
+
+def write_negatives(
+    ds: Dataset, out: Path, added: dict[str, tuple[np.ndarray, np.ndarray]], tag: str, record: dict[str, Any]
+) -> None:
+    """``added`` as a new version of ``ds`` at ``out``, and what was added."""
+    extended = extend_negatives(ds, out, added, tag=tag, record=record)
+    print(
+        f"{sum(len(a[0]) for a in added.values())} negatives added to {len(added)} of "
+        f"{len(ds.tasks('train'))} training tasks in {extended.path} ({extended.version})"
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="data/arrange-big")
@@ -102,34 +144,16 @@ def main(argv: list[str] | None = None) -> None:
     ds = Dataset.open(args.data)
     if ds.domain != "arrange":
         raise SystemExit(f"{args.data} is a {ds.domain} dataset, not arrange")
-    env = ArrangeEnv(distractor_prob=0.0)
     rng = np.random.default_rng(args.seed)
-    added: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for task in tqdm(ds.tasks("train"), desc="look-alike negatives"):
-        frames, states = [], []
-        for i in range(args.per_task):
-            scene = lookalike_scene(rng, task.goal, "ab"[i % 2])
-            if scene is None:
-                continue
-            env.set_scene(scene)
-            state = env.state()
-            if relation_holds(task.goal["relation"], *state_pair(state)):
-                raise RuntimeError(f"{task.task_id}: a look-alike scene where the relation holds")
-            frames.append(env.render())
-            states.append(state)
-        if frames:
-            added[task.task_id] = (np.stack(frames), np.stack(states).astype(np.float32))
-    env.close()
+    added = render_negatives(
+        ds, args.per_task, lambda task, i: lookalike_scene(rng, task.goal, "ab"[i % 2]), "look-alike"
+    )
     record = {
         "per_task": args.per_task,
         "seed": args.seed,
         "script": "scripts/arrange_lookalike_negatives.py",
     }
-    out = extend_negatives(ds, args.out, added, tag=args.tag, record=record)
-    print(
-        f"{sum(len(a[0]) for a in added.values())} negatives added to {len(added)} of "
-        f"{len(ds.tasks('train'))} training tasks in {out.path} ({out.version})"
-    )
+    write_negatives(ds, args.out, added, args.tag, record)
 
 
 if __name__ == "__main__":
