@@ -94,8 +94,9 @@ class MetaTrainConfig:
     (``services.classifier.pretrain``), in a fresh run only, after ``init_from``; 0 = none."""
     feature_pretrain_target: str = "concept"
     """What that pretraining teaches: 'concept' (name each positive's concept) or 'position' (arrangement:
-    where the object of each colour and of each shape stands) or 'shape' (arrangement: where each shape
-    stands, with the images' RGB channels in a random order)."""
+    where the object of each colour and of each shape stands), 'shape' (arrangement: where each shape
+    stands, with the images' RGB channels in a random order) or 'shape+colour' (both: the shapes from the
+    permuted images, the colours from the images as they are)."""
     feature_aux_weight: float = 0.0
     """Weight of ``feature_pretrain_target``'s loss, on a batch of its own images, added to every
     meta-iteration's query loss, so that meta-training keeps what pretraining taught the conv layers; its
