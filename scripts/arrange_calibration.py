@@ -4,9 +4,9 @@
 
 For each test task: the FLO goal adapted from its 5 goal images (seed 0), the p of its 10 held-out success
 images, the threshold they give (the p that ``--fires`` of them reach; 0.5 is their median, the rule
-until ``flo eval``'s default became 0.3), and the threshold of the other task of its pair. A compound goal of the sequence setting fires at
-the mean of its two subgoals' thresholds, so where the two differ, one subgoal fires at a threshold that
-is not its own.
+until ``flo eval``'s default became 0.3), and the threshold of the other task of its pair. A compound goal
+of the sequence setting fires at the mean of its two subgoals' thresholds, so where the two differ, one
+subgoal fires at a threshold that is not its own.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from common.dataset import Dataset
 from services.classifier.service import load_flo
-from services.planner.evaluate import _goal_images, _partner
+from services.planner.evaluate import _goal_images, _partner, calibrated_threshold
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> None:
     for task in tests:
         shots, others = _goal_images(ds, task, 0)
         p = np.sort(clf.score(clf.adapt(shots), others))
-        thresholds[task.task_id] = float(np.quantile(p, 1.0 - args.fires))
+        thresholds[task.task_id] = calibrated_threshold(p, args.fires)
         print(f"{task.task_id} {task.goal}: held-out p {[round(float(x), 2) for x in p]}")
     alike = 0
     for task in tests:

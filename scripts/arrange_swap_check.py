@@ -36,7 +36,7 @@ from common.domains.arrange import RELATIONS, colour_of, one_colour, relation_ho
 from services.actors.datagen.arrange import _offset_in, _scene
 from services.actors.envs.arrange import TEST_OBJECTS, TRAIN_OBJECTS, ArrangeEnv
 from services.classifier.service import load_flo
-from services.planner.evaluate import _goal_images
+from services.planner.evaluate import _goal_images, calibrated_threshold
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from arrange_edge_negatives import edge_offset
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
         a, b, relation = goal["a"], goal["b"], goal["relation"]
         shots, others = _goal_images(ds, task, 0)
         adapted = clf.adapt(shots)
-        threshold = float(np.quantile(clf.score(adapted, others), 1.0 - args.fires))
+        threshold = calibrated_threshold(clf.score(adapted, others), args.fires)
         pool = [o for o in objects if o not in (a, b)]
         same = one_colour(goal)
         rest = [r for r in RELATIONS if r not in (relation, opposite(relation))]

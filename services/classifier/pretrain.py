@@ -110,8 +110,6 @@ def _colour_shape(name: str) -> tuple[str, str]:
 class ProbeTarget:
     """What a throwaway linear layer on the conv features learns to read, and from which images."""
 
-    name: str
-    """One of ``TARGETS``."""
     images: np.ndarray
     """Dataset rows the objective is defined on."""
     outputs: int
@@ -144,9 +142,7 @@ def probe_target(ds: Dataset, target: str, translate: int) -> ProbeTarget:
             y = torch.as_tensor(labels[pick])
             return F.cross_entropy(logits, y), float((logits.argmax(1) == y).float().mean())
 
-        return ProbeTarget(
-            target, images, len(names), name_concepts, "acc", translate, np.zeros(len(names), bool)
-        )
+        return ProbeTarget(images, len(names), name_concepts, "acc", translate, np.zeros(len(names), bool))
     if target not in ("position", "shape", "shape+colour"):
         raise ValueError(f"unknown pretraining target {target!r}; expected one of {TARGETS}")
     images, targets, mask, attributes = position_labels(ds)
@@ -165,7 +161,7 @@ def probe_target(ds: Dataset, target: str, translate: int) -> ProbeTarget:
     shape_columns = np.repeat([name.startswith("shape:") for name in attributes], 2)  # x, y per attribute
     permuted = shape_columns if target != "position" else np.zeros_like(shape_columns)
     # no translation: a shifted image would move every object away from its label
-    return ProbeTarget(target, images, 2 * len(attributes), place, "err_m", 0, permuted)
+    return ProbeTarget(images, 2 * len(attributes), place, "err_m", 0, permuted)
 
 
 def new_probe(net: GoalNet, target: ProbeTarget) -> torch.nn.Linear:
@@ -186,12 +182,12 @@ def probe_loss(
     pick = rng.choice(len(target.images), BATCH, replace=len(target.images) < BATCH)
     x = augment(to_input(gather(ds.images, target.images[pick])), gen, brightness, target.translate)
     permuted = torch.as_tensor(target.permuted)
-    out = None if permuted.all() else probe(net(x, features_only=True))
-    if permuted.any():
-        shuffled = probe(net(permute_channels(x[:, None], gen)[:, 0], features_only=True))
-        out = shuffled if out is None else torch.where(permuted, shuffled, out)
-    assert out is not None
-    return target.objective(out, pick)
+    if not permuted.any():
+        return target.objective(probe(net(x, features_only=True)), pick)
+    shuffled = probe(net(permute_channels(x[:, None], gen)[:, 0], features_only=True))
+    if permuted.all():
+        return target.objective(shuffled, pick)
+    return target.objective(torch.where(permuted, shuffled, probe(net(x, features_only=True))), pick)
 
 
 def pretrain_features(

@@ -19,10 +19,10 @@ planner found that fools the goal; it should fall as the goal is corrected).
 Each method adapts its goal from 5 of the task's success images (5 per subgoal). ``pixel`` and ``ae`` goals
 get a threshold so that their cascade can fire: the median distance, to the goal, of 10 other success
 images of the task (held out from the 5), which calibrates them as FLO's threshold is calibrated on
-validation tasks. ``--flo-threshold calibrated`` gives FLO goals the same rule (a quantile of p on those 10);
+validation tasks. ``--flo-threshold calibrated`` gives FLO goals the same rule (``calibrated_threshold``);
 ``--calibration-fires`` sets the share of the 10 that fire (0.3 by default: 74 of 100 single-setting
-episodes over five seeds, against 67 at the median; docs/design-notes.md, "A stricter calibrated threshold"). ``oracle`` plans
-with the true distance (``--model sim`` only).
+episodes over five seeds, against 67 at the median; docs/design-notes.md, "A stricter calibrated
+threshold"). ``oracle`` plans with the true distance (``--model sim`` only).
 
 Success is the ground truth's (``relation_holds`` on the executed states); a failure is the classifier's
 fault when it fired where the relation did not hold or did not fire where it held, else the planner's (with
@@ -103,17 +103,24 @@ def _goal_images(ds: Dataset, task: Task, seed: int) -> tuple[np.ndarray, np.nda
     return np.ascontiguousarray(ds.images[shots]), np.ascontiguousarray(ds.images[rest])
 
 
-def single_setting_goal(ds: Dataset, clf: Any, task: Task) -> tuple[Any, float, dict[str, Any], np.ndarray]:
+def calibrated_threshold(probs: np.ndarray, fires: float) -> float:
+    """The p that ``fires`` of a goal's held-out success images reach (``--calibration-fires``)."""
+    return float(np.quantile(probs, 1.0 - fires))
+
+
+def single_setting_goal(
+    ds: Dataset, clf: Any, task: Task, fires: float = 0.5
+) -> tuple[Any, float, dict[str, Any], np.ndarray]:
     """A test task of the single setting as the in-process scripts take it (``scripts/arrange_*.py``): its
     FLO goal (``clf``, a FloClassifier, adapted to the task's 5 goal images of seed 0), the threshold
-    ``--flo-threshold calibrated --calibration-fires 0.5`` gives it (the median p of 10 other success
-    images; the scripts' figures were measured so), the start scene
-    with its two objects, and the goal images."""
+    ``--flo-threshold calibrated --calibration-fires FIRES`` gives it (0.5 by default, the median p of 10
+    other success images, at which the scripts' figures were measured), the start scene with its two
+    objects, and the goal images."""
     if task.init is None or task.goal is None:
         raise ValueError(f"{task.task_id}: not an arrangement task with a start and a goal")
     shots, others = _goal_images(ds, task, 0)
     adapted = clf.adapt(shots)
-    threshold = float(np.median(clf.score(adapted, others)))
+    threshold = calibrated_threshold(clf.score(adapted, others), fires)
     init = {"objects": [dict(o) for o in task.init["objects"][:2]], "pusher": task.init["pusher"]}
     return adapted, threshold, init, shots
 
@@ -183,7 +190,7 @@ def _adapt(
                 {"goal_id": single["goal_id"], "images": others},
             )
             if method == "flo":  # fires at p >= threshold
-                bounds.append(float(np.quantile(scored["probs"], 1.0 - spec.calibration_fires)))
+                bounds.append(calibrated_threshold(scored["probs"], spec.calibration_fires))
             else:  # fires at distance <= threshold
                 bounds.append(float(np.quantile(scored["distances"], spec.calibration_fires)))
             request(session, keys.endpoint("classifier", "forget"), {"goal_id": single["goal_id"]})
