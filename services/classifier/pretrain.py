@@ -206,7 +206,11 @@ def pretrain_features(
     accuracy; position, shape: the mean error in metres) over the last 50 batches. The head is left as it
     was."""
     objective = probe_target(ds, target, translate)
-    probe = probe if probe is not None else new_probe(net, objective)
+    if probe is None:
+        # seeded here: torch's global generator starts from a random seed in every process
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            probe = new_probe(net, objective)
     opt = torch.optim.Adam([*net.convs.parameters(), *probe.parameters()], lr=LR)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)

@@ -338,6 +338,13 @@ def test_feature_pretraining_names_concepts_and_leaves_the_head(squares: Path, t
     assert accuracy > 3.0 / len(names)  # chance is 1 / 24
     assert all(torch.equal(v, net.head.state_dict()[k]) for k, v in head.items())
     assert not all(torch.equal(v, net.convs.state_dict()[k]) for k, v in convs.items())
+    # the same seed pretrains to the same conv layers, whatever torch's global generator holds
+    twins = [build(TINY.net, seed=0) for _ in range(2)]
+    for twin, global_seed in zip(twins, (1, 2), strict=True):
+        torch.manual_seed(global_seed)
+        pretrain_features(twin, ds, 3, seed=0, brightness=(1.0, 1.0), translate=0, progress=False)
+    for k, v in twins[0].convs.state_dict().items():
+        assert torch.equal(v, twins[1].convs.state_dict()[k]), k
     cfg = replace(TINY, iterations=4, val_every=0, feature_pretrain_iterations=20)
     assert meta_train(squares, tmp_path, cfg, progress=False).completed
 
