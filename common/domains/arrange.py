@@ -87,3 +87,8 @@ def colour_of(object_id: str) -> str:
 def one_colour(goal: dict[str, Any]) -> bool:
     """Whether a goal's two objects share a colour, so that only their shapes tell them apart."""
     return colour_of(goal["a"]) == colour_of(goal["b"])
+
+
+def looks_alike(x: str, y: str) -> bool:
+    """Whether two catalogue objects share a colour or a shape."""
+    return colour_of(x) == colour_of(y) or x.partition("_")[2] == y.partition("_")[2]

@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 
 from common.client import ServiceError, request
-from common.domains.arrange import relation_distance, relation_holds
+from common.domains.arrange import looks_alike, relation_distance, relation_holds
 from common.keys import Keys
 from common.messages import MAX_EVAL_ROLLOUTS, MAX_SCORE_IMAGES, EvaluateReply, EvaluateRequest
 from services.planner.mpc import MpcSettings, PushCem, distance_cost, probability_cost, shifted
@@ -257,6 +257,21 @@ def goal_distance(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any])
     return relation_distance(goal["relation"], a, b)
 
 
+def lookalike_holds(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any]) -> bool:
+    """The goal's relation holds between two scene objects other than its own pair, each the goal's object or
+    one of its colour or shape (a swapped one-colour pair counts): what a goal that reads objects by their
+    colour or shape alone can take for its pair."""
+    ids = [o["id"] for o in init["objects"]]
+    like_a = [i for i in ids if i == goal["a"] or looks_alike(i, goal["a"])]
+    like_b = [i for i in ids if i == goal["b"] or looks_alike(i, goal["b"])]
+    return any(
+        relation_holds(goal["relation"], object_xy(init, state, x), object_xy(init, state, y))
+        for x in like_a
+        for y in like_b
+        if x != y and (x, y) != (goal["a"], goal["b"])
+    )
+
+
 def reached_in_order(holds: Sequence[Sequence[bool]]) -> bool:
     """Success by the ground truth: each goal held at some observation, in order (at or after the one where
     the goal before it held), and the last one holds at the end. A single goal: it holds at the end. Two
@@ -327,6 +342,13 @@ class Episode:
         )
         # a miss: the active subgoal truly held in an observation, and the classifier did not say so
         missed = any((not f) and h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True))
+        # of those false firings, one where another pair that looks like the goal's stood in its relation
+        lookalike = any(
+            f and not h[a] and c and lookalike_holds(spec.init, state, spec.goals[a])
+            for f, h, a, c, state in zip(
+                self.fired, self.holds, self.active, acted_on, self.states, strict=True
+            )
+        )
         fault = None if success else ("classifier" if false_positive or missed else "planner")
         distances = [goal_distance(spec.init, self.states[-1], g) for g in spec.goals]
         return {
@@ -335,6 +357,7 @@ class Episode:
             "fault": fault,
             "false_positive": false_positive,
             "missed": missed,
+            "lookalike": lookalike,
             "classifier_done": self.done,
             "steps": len(self.actions),
             "final_distances": distances,

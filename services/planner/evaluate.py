@@ -314,6 +314,7 @@ def run_arrange_eval(
                     k: result[k]
                     for k in ("success", "fault", "false_positive", "missed", "steps", "final_distances")
                 }
+                record["lookalike"] = bool(result.get("lookalike", False))
                 confirmations = result.get("confirmations", [])
                 # the start's firing as the goal first scored it (a verdict may have taken it back)
                 start_fires = bool(result["fired"][0]) or any(c["step"] == 0 for c in confirmations)
@@ -426,6 +427,10 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) ->
                 "classifier_faults": sum(r["fault"] == "classifier" for r in done),
                 "planner_faults": sum(r["fault"] == "planner" for r in done),
                 "start_fires": sum(r["start_fires"] for r in done),
+                # results written before look-alikes were judged have no such field
+                "lookalikes": sum(r["lookalike"] for r in done)
+                if all("lookalike" in r for r in done)
+                else None,
                 "labels": float(np.mean([len(r["confirmations"]) for r in done]))
                 if done and method == QUERIED
                 else None,
@@ -455,9 +460,9 @@ def format_table(table: dict[str, Any]) -> str:
     lines = [
         f"Object arrangement, visual MPC (model: {table['model']}); success by the ground-truth relation",
         "",
-        "| setting | method | success | done | classifier faults | planner faults | start fires | s / replan "
-        "| labels / episode |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| setting | method | success | done | classifier faults | of them on a look-alike | planner faults "
+        "| start fires | s / replan | labels / episode |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     exploited = []
     for setting, rows in table["settings"].items():
@@ -465,9 +470,10 @@ def format_table(table: dict[str, Any]) -> str:
             success = "-" if r["success"] is None else f"{100 * r['success']:.0f} %"
             seconds = "-" if r["plan_seconds"] is None else f"{r['plan_seconds']:.2f}"
             labels = "-" if r.get("labels") is None else f"{r['labels']:.1f}"
+            lookalikes = "-" if r.get("lookalikes") is None else str(r["lookalikes"])
             lines.append(
                 f"| {setting} | {method} | {success} | {r['done']}/{r['tasks']} | {r['classifier_faults']} | "
-                f"{r['planner_faults']} | {r['start_fires']} | {seconds} | {labels} |"
+                f"{lookalikes} | {r['planner_faults']} | {r['start_fires']} | {seconds} | {labels} |"
             )
             if r.get("false_by_confirmation"):
                 shares = ", ".join(f"{bad}/{asked}" for asked, bad in r["false_by_confirmation"])

@@ -144,6 +144,11 @@ def test_the_table_counts_labels_and_the_wrong_share_of_each_confirmation() -> N
     assert row["labels"] == pytest.approx(5 / 3)
     assert row["false_by_confirmation"] == [[2, 2], [2, 1], [1, 1]]
     assert "- single, flo-queried: 2/2, 1/2, 1/1" in format_table(summarise(runs, tasks, spec))
+    assert row["lookalikes"] is None  # written before look-alikes were judged: not counted as none
+    for i, name in enumerate(runs):
+        runs[name] |= {"success": False, "fault": "classifier", "lookalike": i < 2}
+    assert summarise(runs, tasks, spec)["settings"]["single"]["flo-queried"]["lookalikes"] == 2
+    assert "| single | flo-queried | 0 % | 3/3 | 3 | 2 | 0 |" in format_table(summarise(runs, tasks, spec))
 
 
 def test_a_whole_net_correction_rejects_an_arrangement_false_positive_and_keeps_the_examples(

@@ -373,3 +373,26 @@ def test_a_sequence_succeeds_when_its_goals_held_in_order_and_the_last_holds_at_
     assert not reached_in_order([[False, True], [True, False], [False, False]])
     assert not reached_in_order([[False, True], [False, False], [False, True]])  # the first never held
     assert not reached_in_order([[False, False], [False, True], [True, False], [False, False]])
+
+
+def test_a_lookalike_is_another_pair_of_the_goals_colours_or_shapes_in_its_relation() -> None:
+    from services.planner.episode import lookalike_holds
+
+    goal = {"relation": "left", "a": "blue_cylinder", "b": "yellow_cube"}
+    ids = ["blue_cylinder", "yellow_cube", "blue_prism", "red_disc"]
+    init = {"objects": [{"id": i} for i in ids]}
+
+    def state(*xy: tuple[float, float]) -> np.ndarray:
+        return np.array([c for p in xy for c in p], np.float64)
+
+    far = (0.0, 0.3)
+    # a far from b; the blue prism (a's colour) stands left of b
+    assert lookalike_holds(init, state(far, (0.0, 0.0), (-0.15, 0.0), (0.3, 0.3)), goal)
+    # the red disc (neither colour nor shape of a or b) left of b is no look-alike
+    assert not lookalike_holds(init, state(far, (0.0, 0.0), (0.3, -0.3), (-0.15, 0.0)), goal)
+    # the goal's own pair in its relation is the goal, not a look-alike
+    assert not lookalike_holds(init, state((-0.15, 0.0), (0.0, 0.0), (0.3, -0.3), (-0.3, 0.3)), goal)
+    # a pair of one colour swapped: b left of a
+    same = {"relation": "left", "a": "blue_cylinder", "b": "blue_prism"}
+    pair = {"objects": [{"id": "blue_cylinder"}, {"id": "blue_prism"}]}
+    assert lookalike_holds(pair, state((0.0, 0.0), (-0.15, 0.0)), same)
