@@ -12,6 +12,11 @@ become the task's own negatives in a new dataset version (``common.dataset.exten
 tasks untouched), and meta-training draws them among its negatives as often as they are there.
 
     python scripts/arrange_lookalike_negatives.py --data data/arrange-big --out data/arrange-lookalike
+
+``--kind midpoint`` renders the other confusion of one point per colour instead (``midpoint_scene``): a (or b)
+and a look-alike of it either side of a place in the relation, neither of them in it.
+
+    python scripts/arrange_lookalike_negatives.py --kind midpoint --out data/arrange-midpoint
 """
 
 from __future__ import annotations
@@ -92,6 +97,53 @@ def _scene_with_double(
     return None
 
 
+def midpoint_scene(
+    rng: np.random.Generator,
+    goal: dict[str, Any],
+    stand_in_for: str,
+    pool: tuple[str, ...] = TRAIN_OBJECTS,
+    half_gap: tuple[float, float] = (0.06, 0.14),
+) -> dict[str, Any] | None:
+    """``goal[stand_in_for]`` and a look-alike of it from ``pool`` placed either side of a point that stands in
+    the relation to the other object, ``half_gap`` from it, neither of them in the relation: where a feature
+    point averaging over both objects of a colour stands in it. None if ``pool`` has no look-alike or no place
+    was found in 500 tries."""
+    a, b, relation = goal["a"], goal["b"], goal["relation"]
+    candidates = look_alikes(goal[stand_in_for], (a, b), pool)
+    if not candidates:
+        return None
+    double = candidates[int(rng.integers(len(candidates)))]
+    kept = b if stand_in_for == "a" else a
+    radii = [object_shape(o).radius for o in (goal[stand_in_for], double, kept)]
+    sign = 1.0 if stand_in_for == "a" else -1.0
+    for _ in range(500):
+        p_kept = rng.uniform(-OBJECT_REACH, OBJECT_REACH, size=2)
+        middle = p_kept + sign * _offset_in(rng, relation)
+        angle, half = rng.uniform(0, 2 * np.pi), rng.uniform(*half_gap)
+        step = half * np.array([np.cos(angle), np.sin(angle)])
+        p_moved, p_double = middle + step, middle - step
+        points = [p_moved, p_double, p_kept]
+        if any(np.abs(p).max() > OBJECT_REACH for p in points):
+            continue
+        apart = all(
+            np.linalg.norm(points[i] - points[j]) >= radii[i] + radii[j] + 0.005
+            for i in range(3)
+            for j in range(i + 1, 3)
+        )
+        if not apart:
+            continue
+        pairs = [(p, p_kept) if stand_in_for == "a" else (p_kept, p) for p in (p_moved, p_double)]
+        if any(relation_holds(relation, pa, pb) for pa, pb in pairs):
+            continue
+        pa, pb = pairs[0]
+        objects = [
+            {"id": o, "pos": [float(p[0]), float(p[1])], "yaw": float(rng.uniform(0, np.pi))}
+            for o, p in ((a, pa), (b, pb), (double, p_double))
+        ]
+        return {"objects": objects, "pusher": sample_pusher(rng, list(zip(points, radii, strict=True)))}
+    return None
+
+
 def render_negatives(
     ds: Dataset,
     per_task: int,
@@ -138,22 +190,37 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", default="data/arrange-big")
     parser.add_argument("--out", type=Path, required=True, help="the new dataset version's directory")
     parser.add_argument("--per-task", type=int, default=15, help="look-alike negatives per training task")
+    parser.add_argument(
+        "--kind",
+        choices=("lookalike", "midpoint"),
+        default="lookalike",
+        help="a look-alike in the relation in place of a or b, or a and a look-alike either side of it",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tag", default="lookalike", help="appended to the dataset id")
+    parser.add_argument("--tag", help="appended to the dataset id (default: the kind)")
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data)
     if ds.domain != "arrange":
         raise SystemExit(f"{args.data} is a {ds.domain} dataset, not arrange")
     rng = np.random.default_rng(args.seed)
-    added = render_negatives(
-        ds, args.per_task, lambda task, i: lookalike_scene(rng, task.goal, "ab"[i % 2]), "look-alike"
-    )
+    if args.kind == "lookalike":
+        added = render_negatives(
+            ds, args.per_task, lambda task, i: lookalike_scene(rng, task.goal, "ab"[i % 2]), "look-alike"
+        )
+    else:
+
+        def straddling(task: Task, i: int) -> dict[str, Any] | None:
+            prefer, other = "ab"[i % 2], "ab"[1 - i % 2]
+            return midpoint_scene(rng, task.goal, prefer) or midpoint_scene(rng, task.goal, other)
+
+        added = render_negatives(ds, args.per_task, straddling, "midpoint")
     record = {
+        "kind": args.kind,
         "per_task": args.per_task,
         "seed": args.seed,
         "script": "scripts/arrange_lookalike_negatives.py",
     }
-    write_negatives(ds, args.out, added, args.tag, record)
+    write_negatives(ds, args.out, added, args.tag or args.kind, record)
 
 
 if __name__ == "__main__":

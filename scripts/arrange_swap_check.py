@@ -16,7 +16,10 @@ with ``--distractor-prob P``, 1-3 distractors from the split's other objects in 
   place, a and b not in it (``scripts/arrange_lookalike_negatives.py``); only tasks whose objects have one;
 - *edge*: a just outside the relation, 24-32 deg off its direction or 1-5 cm beyond its distance band
   (``scripts/arrange_edge_negatives.py``), where the datagen leaves no image; drawn from a stream of its own,
-  so the other kinds' placements are what they were before it.
+  so the other kinds' placements are what they were before it;
+- *midpoint*: a (or b) and a look-alike of it either side of a place in the relation, 6-14 cm from it,
+  neither in the relation (``midpoint_scene``): where one feature point per colour, averaged over the two,
+  stands in it; only tasks whose objects have a look-alike; a stream of its own too.
 
 The tasks are then grouped by whether their two objects share a colour. With distractors, the false
 firings (swapped and other) of the pairs of two colours are split by whether a distractor has the colour of
@@ -40,9 +43,9 @@ from services.planner.evaluate import _goal_images, calibrated_threshold
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from arrange_edge_negatives import edge_offset
-from arrange_lookalike_negatives import look_alikes, lookalike_scene
+from arrange_lookalike_negatives import look_alikes, lookalike_scene, midpoint_scene
 
-KINDS = ("goal", "swapped", "other", "look-alike", "edge")
+KINDS = ("goal", "swapped", "other", "look-alike", "edge", "midpoint")
 EDGE_ANGLE = (24.0, 32.0)
 EDGE_FAR = (0.01, 0.05)
 
@@ -77,6 +80,7 @@ def main(argv: list[str] | None = None) -> None:
     env = ArrangeEnv(distractor_prob=0.0)
     rng = np.random.default_rng(args.seed)
     edge_rng = np.random.default_rng([args.seed, 1])
+    midpoint_rng = np.random.default_rng([args.seed, 2])
     objects = TEST_OBJECTS if args.split == "test" else TRAIN_OBJECTS
     groups: dict[bool, list[np.ndarray]] = {True: [], False: []}
     false_firings = {True: [0, 0], False: [0, 0]}  # two-colour pairs: alike distractor -> [images, fired]
@@ -92,7 +96,8 @@ def main(argv: list[str] | None = None) -> None:
         rest = [r for r in RELATIONS if r not in (relation, opposite(relation))]
         rates = []
         for kind in KINDS:
-            if kind == "look-alike" and not (look_alikes(a, (b,), objects) or look_alikes(b, (a,), objects)):
+            has_double = look_alikes(a, (b,), objects) or look_alikes(b, (a,), objects)
+            if kind in ("look-alike", "midpoint") and not has_double:
                 rates.append(float("nan"))
                 continue
             frames, alike, wrong = [], [], 0
@@ -101,6 +106,12 @@ def main(argv: list[str] | None = None) -> None:
                     placed = lookalike_scene(rng, goal, "ab"[i % 2], objects)
                     if placed is None:
                         raise RuntimeError(f"{task.task_id}: no place for a look-alike")
+                elif kind == "midpoint":
+                    side = "ab"[i % 2] if look_alikes(goal["ab"[i % 2]], (a, b), objects) else None
+                    side = side or next(o for o in "ab" if look_alikes(goal[o], (a, b), objects))
+                    placed = midpoint_scene(midpoint_rng, goal, side, objects)
+                    if placed is None:
+                        raise RuntimeError(f"{task.task_id}: no place for a midpoint pair")
                 elif kind == "edge":
                     offset = edge_offset(edge_rng, relation, EDGE_ANGLE, EDGE_FAR, sideways=i % 3 != 2)
                     placed = _scene(edge_rng, a, b, offset, pool, args.distractor_prob)
