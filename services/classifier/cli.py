@@ -80,12 +80,19 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
         print(f"flo meta-train: {data} is a {domain} dataset, not {args.domain}", file=sys.stderr)
         return 2
     net = None  # the paper's net for the domain, as meta_train builds it
+    paper = NetConfig.for_domain(domain)
     if args.filters is not None:
         if args.filters < 1:
             print("flo meta-train: --filters must be at least 1", file=sys.stderr)
             return 2
-        paper = NetConfig.for_domain(domain)
         net = None if args.filters == paper.filters else replace(paper, filters=args.filters)
+    if args.peaks:
+        if paper.arch != "arrange" or args.peaks < 0:
+            print(
+                "flo meta-train: --peaks is a positive count, for arrange's soft-argmax net", file=sys.stderr
+            )
+            return 2
+        net = replace(net or paper, peaks=args.peaks)
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -232,6 +239,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=int,
         default=None,
         help="filters per conv layer instead of the paper's (16 rope and navigation, 32 arrangement)",
+    )
+    mt.add_argument(
+        "--peaks",
+        type=int,
+        default=0,
+        metavar="N",
+        help="arrange: read each channel's N strongest peaks (a point and an activation each) instead of one "
+        "soft-argmax point, so that two objects of one colour are two points (default: one point)",
     )
     mt.add_argument(
         "--vgg",

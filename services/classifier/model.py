@@ -56,6 +56,10 @@ class NetConfig:
     presence: bool = False
     """'arrange' only: next to each channel's soft-argmax point, its peak activation, so the head can tell
     which detectors saw something (a point alone is the same whether or not its object is in view)."""
+    peaks: int = 0
+    """'arrange' only: 0 reads one soft-argmax point per channel. N > 0 reads each channel's N strongest
+    peaks instead (``soft_argmax_peaks``): a point and an activation each, so two objects of one colour
+    give two points where one expected position lands between them."""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> NetConfig:
@@ -136,6 +140,41 @@ def spatial_soft_argmax(x: Tensor) -> Tensor:
     return torch.cat([ex, ey], dim=1)
 
 
+PEAK_WINDOW_CELLS = 1.0
+"""Width (sigma, in cells of the last feature map) of the window a peak's point is the soft-argmax in."""
+PEAK_SUPPRESS_CELLS = 1
+"""A further peak lies more than this many cells (in x or y) from every stronger one."""
+
+
+def soft_argmax_peaks(x: Tensor, peaks: int) -> Tensor:
+    """[N,C,H,W] -> [N,3*peaks*C]: per channel its ``peaks`` strongest cells (each further one more than
+    PEAK_SUPPRESS_CELLS from the ones before), and for each the softmax-weighted mean (x, y) in [-1, 1]
+    inside a Gaussian window around it (PEAK_WINDOW_CELLS), then its activation; features ordered
+    [x of every point, y of every point, activations], channel-major within each.
+
+    The cells are picked without a gradient; the points and activations carry one, so a point keeps the
+    sub-cell precision of the plain soft-argmax."""
+    n, c, h, w = x.shape
+    ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype, device=x.device)
+    xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype, device=x.device)
+    row = torch.arange(h, device=x.device).repeat_interleave(w)  # [H*W] cell row and column
+    col = torch.arange(w, device=x.device).repeat(h)
+    flat = x.reshape(n, c, h * w)
+    free = torch.ones_like(flat, dtype=torch.bool)
+    px, py, act = [], [], []
+    for _ in range(peaks):
+        cell = flat.detach().masked_fill(~free, float("-inf")).argmax(dim=-1)  # [N,C]
+        r, q = row[cell], col[cell]
+        dr, dq = row - r[..., None], col - q[..., None]  # [N,C,H*W] cells from the peak
+        window = -(dr.to(x.dtype) ** 2 + dq.to(x.dtype) ** 2) / (2 * PEAK_WINDOW_CELLS**2)
+        weights = torch.softmax(flat + window, dim=-1)
+        px.append((weights * xs[col]).sum(dim=-1))
+        py.append((weights * ys[row]).sum(dim=-1))
+        act.append(flat.gather(-1, cell[..., None])[..., 0])
+        free = free & ((dr.abs() > PEAK_SUPPRESS_CELLS) | (dq.abs() > PEAK_SUPPRESS_CELLS))
+    return torch.cat(px + py + act, dim=1)
+
+
 class GoalNet(nn.Module):
     """uint8-derived float images [N,3,H,W] -> logits [N,2] (column 1 = goal)."""
 
@@ -148,8 +187,12 @@ class GoalNet(nn.Module):
         self.config = config
         if len(config.strides) != 3 or not all(st in (1, 2) for st in config.strides):
             raise ValueError(f"strides must be three of 1 or 2, got {config.strides}")
-        if config.presence and config.arch != "arrange":
-            raise ValueError("presence features need the soft-argmax ('arrange') arch")
+        if (config.presence or config.peaks) and config.arch != "arrange":
+            raise ValueError("presence and peak features need the soft-argmax ('arrange') arch")
+        if config.peaks < 0 or (config.peaks and config.presence):
+            raise ValueError(
+                "peaks is 0 or more, and peaks already carry their activations: not with presence"
+            )
         f = config.filters
         a, b, c = config.strides
         self.convs = nn.Sequential(ConvLN(3, f, a), ConvLN(f, f, b), ConvLN(f, f, c))
@@ -158,6 +201,8 @@ class GoalNet(nn.Module):
             side = (side + stride - 1) // stride
         if config.arch == "sim":
             width = f * side * side
+        elif config.peaks:
+            width = 3 * config.peaks * f
         else:
             width = (3 if config.presence else 2) * f
         layers: list[nn.Module] = []
@@ -187,6 +232,8 @@ class GoalNet(nn.Module):
         h = self.convs(x)
         if self.config.arch == "sim":
             features = h.flatten(1)
+        elif self.config.peaks:
+            features = soft_argmax_peaks(h, self.config.peaks)
         else:
             features = spatial_soft_argmax(h)
             if self.config.presence:

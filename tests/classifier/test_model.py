@@ -15,6 +15,7 @@ from services.classifier.model import (
     NetConfig,
     build,
     load_vgg_conv1,
+    soft_argmax_peaks,
     params_of,
     spatial_soft_argmax,
     standardize_images,
@@ -45,6 +46,31 @@ def test_spatial_soft_argmax_finds_a_peak() -> None:
     x[0, 1, 2, 4] = 50.0  # centre
     out = spatial_soft_argmax(x)
     torch.testing.assert_close(out, torch.tensor([[1.0, 0.0, -1.0, 0.0]]), atol=1e-4, rtol=0)
+
+
+def test_soft_argmax_peaks_places_two_objects_of_one_channel_where_one_point_lands_between() -> None:
+    x = torch.full((1, 1, 8, 8), 0.0)
+    x[0, 0, 1, 1] = 6.0  # the stronger blob, top left
+    x[0, 0, 6, 6] = 5.0  # the weaker one, bottom right
+    mean = spatial_soft_argmax(x)[0]
+    assert mean.abs().max() < 0.6  # one expected position lands between the two
+    out = soft_argmax_peaks(x, 2)[0]
+    (x1, x2, y1, y2, a1, a2) = out.tolist()
+    cell = 2 / 7  # grid spacing in [-1, 1]
+    assert x1 == pytest.approx(-1 + cell, abs=0.1) and y1 == pytest.approx(-1 + cell, abs=0.1)
+    assert x2 == pytest.approx(-1 + 6 * cell, abs=0.1) and y2 == pytest.approx(-1 + 6 * cell, abs=0.1)
+    assert (a1, a2) == (6.0, 5.0)
+    # a blob spread over two cells gives a point between them: sub-cell precision is kept
+    x = torch.zeros((1, 1, 8, 8))
+    x[0, 0, 3, 3] = x[0, 0, 3, 4] = 6.0
+    (px,) = soft_argmax_peaks(x, 1)[0, :1].tolist()
+    assert px == pytest.approx(-1 + 3.5 * cell, abs=0.05)
+    # the second peak is not a neighbour of the first
+    (_, qx, _, qy, _, _) = soft_argmax_peaks(x, 2)[0].tolist()
+    assert abs(qx - px) > 1.5 * cell or abs(qy - (-1 + 3 * cell)) > 1.5 * cell
+    x.requires_grad_(True)
+    soft_argmax_peaks(x, 2).sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
 
 
 def test_to_input_rejects_channels_first() -> None:
@@ -113,6 +139,12 @@ def test_arrangement_net_options_change_the_features_the_head_sees() -> None:
         build(NetConfig("arrange", 4, (8,), 32, strides=(2, 3, 1)))
     with pytest.raises(ValueError, match="presence"):
         build(NetConfig("sim", 4, (8,), 32, presence=True))
+    peaked = build(NetConfig("arrange", 4, (8,), 32, peaks=2), seed=0)
+    first_fc = peaked.head[0]
+    assert isinstance(first_fc, torch.nn.Linear) and first_fc.in_features == 2 * 3 * 4  # 2 peaks: x, y, peak
+    assert peaked(images).shape == (2, 2)
+    with pytest.raises(ValueError, match="peaks"):
+        build(NetConfig("arrange", 4, (8,), 32, peaks=2, presence=True))
 
 
 def test_net_config_from_an_older_checkpoint_keeps_what_it_was_trained_with() -> None:
