@@ -245,7 +245,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=int,
         default=0,
         metavar="N",
-        help="arrange: read each channel's N strongest peaks (a point and an activation each) instead of one "
+        help="arrange: read each channel's N strongest peaks (a point and a mass each) instead of one "
         "soft-argmax point, so that two objects of one colour are two points (default: one point)",
     )
     mt.add_argument(

@@ -58,8 +58,8 @@ class NetConfig:
     which detectors saw something (a point alone is the same whether or not its object is in view)."""
     peaks: int = 0
     """'arrange' only: 0 reads one soft-argmax point per channel. N > 0 reads each channel's N strongest
-    peaks instead (``soft_argmax_peaks``): a point and an activation each, so two objects of one colour
-    give two points where one expected position lands between them."""
+    peaks instead (``soft_argmax_peaks``): a point and a mass each, so two objects of one colour give two
+    points where one expected position lands between them."""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> NetConfig:
@@ -149,19 +149,22 @@ PEAK_SUPPRESS_CELLS = 1
 def soft_argmax_peaks(x: Tensor, peaks: int) -> Tensor:
     """[N,C,H,W] -> [N,3*peaks*C]: per channel its ``peaks`` strongest cells (each further one more than
     PEAK_SUPPRESS_CELLS from the ones before), and for each the softmax-weighted mean (x, y) in [-1, 1]
-    inside a Gaussian window around it (PEAK_WINDOW_CELLS), then its activation; features ordered
-    [x of every point, y of every point, activations], channel-major within each.
+    inside a Gaussian window around it (PEAK_WINDOW_CELLS), then its mass: the share of the channel's
+    softmax inside that window, in [0, 1] (two like objects about half each, a lone one near 1 and 0);
+    features ordered [x of every point, y of every point, masses], channel-major within each.
 
-    The cells are picked without a gradient; the points and activations carry one, so a point keeps the
-    sub-cell precision of the plain soft-argmax."""
+    The cells are picked without a gradient; the points and masses carry one, so a point keeps the
+    sub-cell precision of the plain soft-argmax. With raw activations in place of the masses (unbounded),
+    meta-training stayed at chance for 590 iterations."""
     n, c, h, w = x.shape
     ys = torch.linspace(-1.0, 1.0, h, dtype=x.dtype, device=x.device)
     xs = torch.linspace(-1.0, 1.0, w, dtype=x.dtype, device=x.device)
     row = torch.arange(h, device=x.device).repeat_interleave(w)  # [H*W] cell row and column
     col = torch.arange(w, device=x.device).repeat(h)
     flat = x.reshape(n, c, h * w)
+    spread = torch.softmax(flat, dim=-1)
     free = torch.ones_like(flat, dtype=torch.bool)
-    px, py, act = [], [], []
+    px, py, mass = [], [], []
     for _ in range(peaks):
         cell = flat.detach().masked_fill(~free, float("-inf")).argmax(dim=-1)  # [N,C]
         r, q = row[cell], col[cell]
@@ -170,9 +173,9 @@ def soft_argmax_peaks(x: Tensor, peaks: int) -> Tensor:
         weights = torch.softmax(flat + window, dim=-1)
         px.append((weights * xs[col]).sum(dim=-1))
         py.append((weights * ys[row]).sum(dim=-1))
-        act.append(flat.gather(-1, cell[..., None])[..., 0])
+        mass.append((spread * window.exp()).sum(dim=-1))
         free = free & ((dr.abs() > PEAK_SUPPRESS_CELLS) | (dq.abs() > PEAK_SUPPRESS_CELLS))
-    return torch.cat(px + py + act, dim=1)
+    return torch.cat(px + py + mass, dim=1)
 
 
 class GoalNet(nn.Module):
@@ -190,9 +193,7 @@ class GoalNet(nn.Module):
         if (config.presence or config.peaks) and config.arch != "arrange":
             raise ValueError("presence and peak features need the soft-argmax ('arrange') arch")
         if config.peaks < 0 or (config.peaks and config.presence):
-            raise ValueError(
-                "peaks is 0 or more, and peaks already carry their activations: not with presence"
-            )
+            raise ValueError("peaks is 0 or more, and peaks carry their own masses: not with presence")
         f = config.filters
         a, b, c = config.strides
         self.convs = nn.Sequential(ConvLN(3, f, a), ConvLN(f, f, b), ConvLN(f, f, c))

@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 
 from common.client import ServiceError, request
-from common.domains.arrange import looks_alike, relation_distance, relation_holds
+from common.domains.arrange import colour_of, looks_alike, relation_distance, relation_holds
 from common.keys import Keys
 from common.messages import MAX_EVAL_ROLLOUTS, MAX_SCORE_IMAGES, EvaluateReply, EvaluateRequest
 from services.planner.mpc import MpcSettings, PushCem, distance_cost, probability_cost, shifted
@@ -272,6 +272,21 @@ def lookalike_holds(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any
     )
 
 
+def midpoint_holds(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any]) -> bool:
+    """The goal's relation holds between the mean place of the scene's objects of a's colour and that of b's,
+    and some object other than a and b is of one of those colours: where a goal that reads one point per
+    colour sees its pair. Never for a pair of one colour, whose two means are one."""
+    ids = [o["id"] for o in init["objects"]]
+    ca, cb = colour_of(goal["a"]), colour_of(goal["b"])
+    if ca == cb or all(colour_of(i) not in (ca, cb) for i in ids if i not in (goal["a"], goal["b"])):
+        return False
+
+    def mean_of(colour: str) -> np.ndarray:
+        return np.mean([object_xy(init, state, i) for i in ids if colour_of(i) == colour], axis=0)
+
+    return relation_holds(goal["relation"], mean_of(ca), mean_of(cb))
+
+
 def reached_in_order(holds: Sequence[Sequence[bool]]) -> bool:
     """Success by the ground truth: each goal held at some observation, in order (at or after the one where
     the goal before it held), and the last one holds at the end. A single goal: it holds at the end. Two
@@ -343,12 +358,16 @@ class Episode:
         # a miss: the active subgoal truly held in an observation, and the classifier did not say so
         missed = any((not f) and h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True))
         # of those false firings, one where another pair that looks like the goal's stood in its relation
-        lookalike = any(
-            f and not h[a] and c and lookalike_holds(spec.init, state, spec.goals[a])
+        false_firings = [
+            (state, spec.goals[a])
             for f, h, a, c, state in zip(
                 self.fired, self.holds, self.active, acted_on, self.states, strict=True
             )
-        )
+            if f and not h[a] and c
+        ]
+        lookalike = any(lookalike_holds(spec.init, state, goal) for state, goal in false_firings)
+        # or one where the mean places of the goal's two colours stood in it
+        midpoint = any(midpoint_holds(spec.init, state, goal) for state, goal in false_firings)
         fault = None if success else ("classifier" if false_positive or missed else "planner")
         distances = [goal_distance(spec.init, self.states[-1], g) for g in spec.goals]
         return {
@@ -358,6 +377,8 @@ class Episode:
             "false_positive": false_positive,
             "missed": missed,
             "lookalike": lookalike,
+            "midpoint": midpoint,
+            "final_state": np.asarray(self.states[-1], np.float64).tolist(),
             "classifier_done": self.done,
             "steps": len(self.actions),
             "final_distances": distances,

@@ -314,7 +314,7 @@ def run_arrange_eval(
                     k: result[k]
                     for k in ("success", "fault", "false_positive", "missed", "steps", "final_distances")
                 }
-                record["lookalike"] = bool(result.get("lookalike", False))
+                record |= {k: result[k] for k in ("lookalike", "midpoint", "final_state")}
                 confirmations = result.get("confirmations", [])
                 # the start's firing as the goal first scored it (a verdict may have taken it back)
                 start_fires = bool(result["fired"][0]) or any(c["step"] == 0 for c in confirmations)
@@ -427,10 +427,11 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) ->
                 "classifier_faults": sum(r["fault"] == "classifier" for r in done),
                 "planner_faults": sum(r["fault"] == "planner" for r in done),
                 "start_fires": sum(r["start_fires"] for r in done),
-                # results written before look-alikes were judged have no such field
+                # results written before look-alikes and midpoints were judged have no such fields
                 "lookalikes": sum(r["lookalike"] for r in done)
                 if all("lookalike" in r for r in done)
                 else None,
+                "midpoints": sum(r["midpoint"] for r in done) if all("midpoint" in r for r in done) else None,
                 "labels": float(np.mean([len(r["confirmations"]) for r in done]))
                 if done and method == QUERIED
                 else None,
@@ -460,7 +461,7 @@ def format_table(table: dict[str, Any]) -> str:
     lines = [
         f"Object arrangement, visual MPC (model: {table['model']}); success by the ground-truth relation",
         "",
-        "| setting | method | success | done | classifier faults | of them on a look-alike | planner faults "
+        "| setting | method | success | done | classifier faults | of them on a look-alike / midpoint | planner faults "
         "| start fires | s / replan | labels / episode |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -471,6 +472,8 @@ def format_table(table: dict[str, Any]) -> str:
             seconds = "-" if r["plan_seconds"] is None else f"{r['plan_seconds']:.2f}"
             labels = "-" if r.get("labels") is None else f"{r['labels']:.1f}"
             lookalikes = "-" if r.get("lookalikes") is None else str(r["lookalikes"])
+            if r.get("midpoints") is not None:
+                lookalikes += f" / {r['midpoints']}"
             lines.append(
                 f"| {setting} | {method} | {success} | {r['done']}/{r['tasks']} | {r['classifier_faults']} | "
                 f"{lookalikes} | {r['planner_faults']} | {r['start_fires']} | {seconds} | {labels} |"

@@ -59,7 +59,7 @@ def test_soft_argmax_peaks_places_two_objects_of_one_channel_where_one_point_lan
     cell = 2 / 7  # grid spacing in [-1, 1]
     assert x1 == pytest.approx(-1 + cell, abs=0.1) and y1 == pytest.approx(-1 + cell, abs=0.1)
     assert x2 == pytest.approx(-1 + 6 * cell, abs=0.1) and y2 == pytest.approx(-1 + 6 * cell, abs=0.1)
-    assert (a1, a2) == (6.0, 5.0)
+    assert 0.5 < a1 < 1 and 0 < a2 < a1  # the share of the channel's softmax at each
     # a blob spread over two cells gives a point between them: sub-cell precision is kept
     x = torch.zeros((1, 1, 8, 8))
     x[0, 0, 3, 3] = x[0, 0, 3, 4] = 6.0
@@ -141,7 +141,7 @@ def test_arrangement_net_options_change_the_features_the_head_sees() -> None:
         build(NetConfig("sim", 4, (8,), 32, presence=True))
     peaked = build(NetConfig("arrange", 4, (8,), 32, peaks=2), seed=0)
     first_fc = peaked.head[0]
-    assert isinstance(first_fc, torch.nn.Linear) and first_fc.in_features == 2 * 3 * 4  # 2 peaks: x, y, peak
+    assert isinstance(first_fc, torch.nn.Linear) and first_fc.in_features == 2 * 3 * 4  # 2 peaks: x, y, mass
     assert peaked(images).shape == (2, 2)
     with pytest.raises(ValueError, match="peaks"):
         build(NetConfig("arrange", 4, (8,), 32, peaks=2, presence=True))

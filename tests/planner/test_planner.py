@@ -396,3 +396,20 @@ def test_a_lookalike_is_another_pair_of_the_goals_colours_or_shapes_in_its_relat
     same = {"relation": "left", "a": "blue_cylinder", "b": "blue_prism"}
     pair = {"objects": [{"id": "blue_cylinder"}, {"id": "blue_prism"}]}
     assert lookalike_holds(pair, state((0.0, 0.0), (-0.15, 0.0)), same)
+
+
+def test_a_colour_midpoint_is_where_the_mean_places_of_the_goals_two_colours_stand_in_its_relation() -> None:
+    from services.planner.episode import goal_holds, midpoint_holds
+
+    goal = {"relation": "left", "a": "blue_cylinder", "b": "yellow_cube"}
+    init = {"objects": [{"id": i} for i in ("blue_cylinder", "yellow_cube", "blue_prism")]}
+    straddling = np.array([-0.15, 0.12, 0.0, 0.0, -0.15, -0.12])  # cylinder and prism either side of "left"
+    assert midpoint_holds(init, straddling, goal) and not goal_holds(init, straddling, goal)
+    apart = np.array([-0.15, 0.12, 0.0, 0.0, 0.2, 0.2])
+    assert not midpoint_holds(init, apart, goal)
+    # nothing else of a's or b's colour: the means are the pair itself
+    other = {"objects": [{"id": i} for i in ("blue_cylinder", "yellow_cube", "red_disc")]}
+    assert not midpoint_holds(other, straddling, goal)
+    # a pair of one colour has one mean for both
+    same = {"relation": "left", "a": "blue_cylinder", "b": "blue_prism"}
+    assert not midpoint_holds(init, straddling, same)
