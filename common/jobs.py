@@ -87,12 +87,11 @@ class JobBook(Generic[J]):
         return JobsReply(jobs=[j.status(with_result=False).to_wire() for j in ordered])
 
     def record(self, job: J) -> None:
-        """Write the ended job's status as JSON (actions as lists, no images) and drop its active request."""
+        """Write the ended job's status as JSON (arrays such as actions and states as lists, no images) and drop
+        its active request."""
         status = job.status().to_wire()
         if status.get("result"):
             result = {k: v for k, v in status["result"].items() if k not in IMAGE_RESULTS}
-            if result.get("actions") is not None:
-                result["actions"] = np.asarray(result["actions"]).tolist()
-            status["result"] = result
+            status["result"] = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in result.items()}
         atomic_write_bytes(self.runs_dir / f"{job.job_id}.json", json.dumps(status, indent=1).encode())
         (self.runs_dir / "active" / f"{job.job_id}.job").unlink(missing_ok=True)

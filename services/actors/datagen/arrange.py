@@ -250,7 +250,12 @@ def _scene(
     return {"objects": objects, "pusher": sample_pusher(rng, placed)}
 
 
-def _init_scene(rng: np.random.Generator, goal: dict[str, Any], distractor_pool: list[str]) -> dict[str, Any]:
+def _init_scene(
+    rng: np.random.Generator,
+    goal: dict[str, Any],
+    distractor_pool: list[str],
+    distractor_prob: float = DISTRACTOR_PROB,
+) -> dict[str, Any]:
     """A starting scene for a planner: the relation does not hold; the pair a few pushes from holding it.
 
     a starts at least 90 degrees round from the goal direction, 0.10-0.18 m from b, with both objects at
@@ -260,7 +265,7 @@ def _init_scene(rng: np.random.Generator, goal: dict[str, Any], distractor_pool:
         turn = rng.uniform(math.pi / 2, 3 * math.pi / 2)
         t, d = RELATION_ANGLE[goal["relation"]] + turn, rng.uniform(0.10, 0.18)
         offset = np.array([d * math.cos(t), d * math.sin(t)])
-        scene = _scene(rng, goal["a"], goal["b"], offset, distractor_pool, DISTRACTOR_PROB)
+        scene = _scene(rng, goal["a"], goal["b"], offset, distractor_pool, distractor_prob)
         pa, pb = (np.array(o["pos"]) for o in scene["objects"][:2])
         inside = max(np.abs(pa).max(), np.abs(pb).max()) <= OBJECT_REACH - 0.05
         if inside and not relation_holds(goal["relation"], pa, pb):
