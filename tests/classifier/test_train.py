@@ -291,10 +291,11 @@ def test_meta_train_flags_default_to_the_config_and_each_sets_its_field() -> Non
         until_auc=0.9,
         own_negatives_fraction=0.25,
     )
-    # Every other meta-train flag is named after a field, so none is silently left out of the config.
+    # Every other meta-train flag is named after a field, so none is silently left out of the config (--filters
+    # and --peaks set the net).
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     flags = {a.dest for a in sub.choices["meta-train"]._actions if a.option_strings}
-    assert flags - {f.name for f in fields(MetaTrainConfig)} == {"help", "data", "runs", "filters"}
+    assert flags - {f.name for f in fields(MetaTrainConfig)} == {"help", "data", "runs", "filters", "peaks"}
     assert "(default: 50000)" in sub.choices["meta-train"].format_help()
 
 
