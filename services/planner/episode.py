@@ -351,13 +351,6 @@ class Episode:
         # hold; with the last subgoal planned on to the end, that is its firing in the final frame
         last = len(spec.goals) - 1
         acted_on = [a < last or i == len(self.fired) - 1 for i, a in enumerate(self.active)]
-        false_positive = any(
-            f and not h[a] and c
-            for f, h, a, c in zip(self.fired, self.holds, self.active, acted_on, strict=True)
-        )
-        # a miss: the active subgoal truly held in an observation, and the classifier did not say so
-        missed = any((not f) and h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True))
-        # of those false firings, one where another pair that looks like the goal's stood in its relation
         false_firings = [
             (state, spec.goals[a])
             for f, h, a, c, state in zip(
@@ -365,6 +358,10 @@ class Episode:
             )
             if f and not h[a] and c
         ]
+        false_positive = bool(false_firings)
+        # a miss: the active subgoal truly held in an observation, and the classifier did not say so
+        missed = any((not f) and h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True))
+        # of the false firings, one where another pair that looks like the goal's stood in its relation
         lookalike = any(lookalike_holds(spec.init, state, goal) for state, goal in false_firings)
         # or one where the mean places of the goal's two colours stood in it
         midpoint = any(midpoint_holds(spec.init, state, goal) for state, goal in false_firings)
