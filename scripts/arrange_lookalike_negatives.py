@@ -144,6 +144,15 @@ def midpoint_scene(
     return None
 
 
+def straddling_scene(
+    rng: np.random.Generator, goal: dict[str, Any], prefer: str, pool: tuple[str, ...] = TRAIN_OBJECTS
+) -> dict[str, Any] | None:
+    """A midpoint scene (``midpoint_scene``) about ``goal[prefer]`` ("a" or "b"), else about the other object;
+    None if neither way works."""
+    other = "b" if prefer == "a" else "a"
+    return midpoint_scene(rng, goal, prefer, pool) or midpoint_scene(rng, goal, other, pool)
+
+
 def render_negatives(
     ds: Dataset,
     per_task: int,
@@ -208,12 +217,9 @@ def main(argv: list[str] | None = None) -> None:
             ds, args.per_task, lambda task, i: lookalike_scene(rng, task.goal, "ab"[i % 2]), "look-alike"
         )
     else:
-
-        def straddling(task: Task, i: int) -> dict[str, Any] | None:
-            prefer, other = "ab"[i % 2], "ab"[1 - i % 2]
-            return midpoint_scene(rng, task.goal, prefer) or midpoint_scene(rng, task.goal, other)
-
-        added = render_negatives(ds, args.per_task, straddling, "midpoint")
+        added = render_negatives(
+            ds, args.per_task, lambda task, i: straddling_scene(rng, task.goal, "ab"[i % 2]), "midpoint"
+        )
     record = {
         "kind": args.kind,
         "per_task": args.per_task,

@@ -18,7 +18,6 @@ the goal fired on, the share the relation rejected.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -140,11 +139,10 @@ def main(argv: list[str] | None = None) -> None:
     }
     if not added:
         raise SystemExit("no false positives: nothing to add")
-    extended = extend_negatives(ds, args.out, added, tag=args.tag, record=record)
+    extended = extend_negatives(ds, args.out, added, tag=args.tag, record=record)  # the manifest keeps record
     print(
         f"{wrong_total} negatives added to {len(added)} training tasks in {extended.path} ({extended.version})"
     )
-    (args.out / "mining.json").write_text(json.dumps(record, indent=1))
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ with ``--distractor-prob P``, 1-3 distractors from the split's other objects in 
   (``scripts/arrange_edge_negatives.py``), where the datagen leaves no image; drawn from a stream of its own,
   so the other kinds' placements are what they were before it;
 - *midpoint*: a (or b) and a look-alike of it either side of a place in the relation, 6-14 cm from it,
-  neither in the relation (``midpoint_scene``): where one feature point per colour, averaged over the two,
+  neither in the relation (``straddling_scene``): where one feature point per colour, averaged over the two,
   stands in it; only tasks whose objects have a look-alike; a stream of its own too.
 
 The tasks are then grouped by whether their two objects share a colour. With distractors, the false
@@ -43,7 +43,7 @@ from services.planner.evaluate import _goal_images, calibrated_threshold
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from arrange_edge_negatives import edge_offset
-from arrange_lookalike_negatives import look_alikes, lookalike_scene, midpoint_scene
+from arrange_lookalike_negatives import look_alikes, lookalike_scene, straddling_scene
 
 KINDS = ("goal", "swapped", "other", "look-alike", "edge", "midpoint")
 EDGE_ANGLE = (24.0, 32.0)
@@ -107,9 +107,7 @@ def main(argv: list[str] | None = None) -> None:
                     if placed is None:
                         raise RuntimeError(f"{task.task_id}: no place for a look-alike")
                 elif kind == "midpoint":
-                    side = "ab"[i % 2] if look_alikes(goal["ab"[i % 2]], (a, b), objects) else None
-                    side = side or next(o for o in "ab" if look_alikes(goal[o], (a, b), objects))
-                    placed = midpoint_scene(midpoint_rng, goal, side, objects)
+                    placed = straddling_scene(midpoint_rng, goal, "ab"[i % 2], objects)
                     if placed is None:
                         raise RuntimeError(f"{task.task_id}: no place for a midpoint pair")
                 elif kind == "edge":
