@@ -93,6 +93,14 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
             )
             return 2
         net = replace(net or paper, peaks=args.peaks)
+    if args.pairs:
+        if paper.arch != "arrange" or args.pairs < 0 or args.peaks:
+            print(
+                "flo meta-train: --pairs is a positive width, for arrange's net, and not with --peaks",
+                file=sys.stderr,
+            )
+            return 2
+        net = replace(net or paper, pairs=args.pairs)
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -249,6 +257,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "soft-argmax point, so that two objects of one colour are two points (default: one point)",
     )
     mt.add_argument(
+        "--pairs",
+        type=int,
+        default=0,
+        metavar="N",
+        help="arrange: a relation head of width N over every pair of cells of the last feature map, in "
+        "place of the soft-argmax, so that each object is its own cells (default: soft-argmax)",
+    )
+    mt.add_argument(
         "--vgg",
         dest="vgg_path",
         metavar="PATH",
@@ -262,7 +278,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     mt.add_argument(
         "--init-from",
         metavar="CHECKPOINT",
-        help="start from this FLO checkpoint's parameters (same network) instead of a random init",
+        help="start from this FLO checkpoint's parameters (same network; a net with another head gives "
+        "its conv layers only) instead of a random init",
     )
     mt.add_argument(
         "--until-auc",

@@ -9,6 +9,8 @@ treats their parameters as a plain ``dict[str, Tensor]`` and runs them with
 - ``arch="arrange"``: 3 conv layers of 32 filters with layer norm and ReLU, a spatial soft-argmax
   (expected x, y per channel, no temperature), one fully connected layer of 50 units with ReLU and a
   linear 2-way output.
+- ``arch="arrange"`` with ``pairs=N``: the same convs, then a relation head (``PairHead``) over every pair of
+  cells of the last feature map, in place of the soft-argmax.
 
 "Layer norm" after a conv is TF's ``layer_norm`` over (C, H, W) with per-channel scale and shift, which is
 ``F.group_norm`` with one group. Inputs are standardised per image and channel first (not in the paper;
@@ -60,6 +62,11 @@ class NetConfig:
     """'arrange' only: 0 reads one soft-argmax point per channel. N > 0 reads each channel's N strongest
     peaks instead (``soft_argmax_peaks``): a point and a mass each, so two objects of one colour give two
     points where one expected position lands between them."""
+    pairs: int = 0
+    """'arrange' only: 0 reads soft-argmax points. N > 0 reads every ordered pair of cells of the last
+    feature map through a two-layer net of width N, averaged over the pairs (``PairHead``, a relation
+    network): a pair fires on its own two cells, so a second object of a colour adds pairs instead of
+    moving the colour's one point to the midpoint."""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> NetConfig:
@@ -178,6 +185,35 @@ def soft_argmax_peaks(x: Tensor, peaks: int) -> Tensor:
     return torch.cat(px + py + mass, dim=1)
 
 
+class PairHead(nn.Module):
+    """[N,C,S,S] -> [N,width]: a relation network over the S*S cells of a feature map.
+
+    Each cell is its C features and its place: the cell's centre moved by up to half a cell, as its
+    features say (the sub-cell precision a soft-argmax has and a grid of cells would lose). Every ordered
+    pair (i, j) goes through relu(mix(relu(first(cell i) + second(cell j)))) and the pairs are averaged;
+    the first layer is split into its two halves so that it is computed per cell, not per pair."""
+
+    centres: Tensor
+
+    def __init__(self, channels: int, width: int, side: int) -> None:
+        super().__init__()
+        self.offset = nn.Linear(channels, 2)
+        self.first = nn.Linear(channels + 2, width)
+        self.second = nn.Linear(channels + 2, width, bias=False)
+        self.mix = nn.Linear(width, width)
+        centres = torch.linspace(-1.0, 1.0, side)
+        ys, xs = torch.meshgrid(centres, centres, indexing="ij")
+        self.register_buffer("centres", torch.stack([xs.flatten(), ys.flatten()], dim=-1), persistent=False)
+        self.half_cell = 1.0 / max(side - 1, 1)
+
+    def forward(self, h: Tensor) -> Tensor:
+        cells = h.flatten(2).transpose(1, 2)  # [N, S*S, C]
+        place = self.centres.to(h.dtype) + self.half_cell * torch.tanh(self.offset(cells))
+        cells = torch.cat([cells, place], dim=-1)
+        pair = F.relu(self.first(cells)[:, :, None, :] + self.second(cells)[:, None, :, :])  # [N, P, P, W]
+        return F.relu(self.mix(pair)).mean(dim=(1, 2))
+
+
 class GoalNet(nn.Module):
     """uint8-derived float images [N,3,H,W] -> logits [N,2] (column 1 = goal)."""
 
@@ -194,14 +230,21 @@ class GoalNet(nn.Module):
             raise ValueError("presence and peak features need the soft-argmax ('arrange') arch")
         if config.peaks < 0 or (config.peaks and config.presence):
             raise ValueError("peaks is 0 or more, and peaks carry their own masses: not with presence")
+        if config.pairs < 0 or (
+            config.pairs and (config.arch != "arrange" or config.presence or config.peaks)
+        ):
+            raise ValueError("pairs is 0 or more, for the 'arrange' arch, and not with presence or peaks")
         f = config.filters
         a, b, c = config.strides
         self.convs = nn.Sequential(ConvLN(3, f, a), ConvLN(f, f, b), ConvLN(f, f, c))
         side = config.image_size
         for stride in config.strides:
             side = (side + stride - 1) // stride
+        self.pairs = PairHead(f, config.pairs, side) if config.pairs else None
         if config.arch == "sim":
             width = f * side * side
+        elif config.pairs:
+            width = config.pairs
         elif config.peaks:
             width = 3 * config.peaks * f
         else:
@@ -233,6 +276,8 @@ class GoalNet(nn.Module):
         h = self.convs(x)
         if self.config.arch == "sim":
             features = h.flatten(1)
+        elif self.pairs is not None:
+            features = self.pairs(h)
         elif self.config.peaks:
             features = soft_argmax_peaks(h, self.config.peaks)
         else:

@@ -268,6 +268,10 @@ def _copy_into(targets: dict[str, torch.Tensor], values: dict[str, torch.Tensor]
             t.copy_(values[k])
 
 
+HEAD_FIELDS = ("fc", "fc_norm", "presence", "peaks", "pairs")
+"""NetConfig fields that shape only what follows the conv layers."""
+
+
 def _init_from(
     path: str | Path,
     net: GoalNet,
@@ -275,18 +279,29 @@ def _init_from(
     inner: InnerConfig,
     lrs: dict[str, torch.Tensor] | None,
 ) -> None:
-    """Start from a checkpoint's parameters (and step sizes, when both it and this run have them)."""
+    """Start from a checkpoint's parameters (and step sizes, when both it and this run have them). A
+    checkpoint whose net differs from this run's in its head alone (``HEAD_FIELDS``) gives its conv
+    layers, and the head starts from its random init."""
     clf = FloClassifier.from_checkpoint(path)
-    if clf.net.config != net_cfg:
+    theirs, ours = asdict(clf.net.config), asdict(net_cfg)
+    head_differs = [k for k in HEAD_FIELDS if theirs[k] != ours[k]]
+    for k in head_differs:
+        theirs[k] = ours[k]
+    if theirs != ours:
         raise CheckpointError(
-            f"{path} holds network {json.dumps(asdict(clf.net.config))}, this run builds "
-            f"{json.dumps(asdict(net_cfg))}"
+            f"{path} holds network {json.dumps(asdict(clf.net.config))}, this run builds {json.dumps(ours)}"
         )
+    values = clf.params
+    targets: dict[str, torch.Tensor] = dict(net.named_parameters())
+    if head_differs:
+        targets = {k: t for k, t in targets.items() if k.startswith("convs.")}
+        log.warning("%s has another head (%s): its conv layers only", path, ", ".join(head_differs))
+        lrs = None if lrs is None else {k: t for k, t in lrs.items() if k in targets}
     if clf.lrs is not None and lrs is None:
         log.warning("%s has learned step sizes; this run adapts with the scalar inner rate instead", path)
     if clf.inner != inner:
         log.warning("%s was meta-trained with inner loop %s, this run uses %s", path, clf.inner, inner)
-    _copy_into(dict(net.named_parameters()), clf.params)
+    _copy_into(targets, values)
     if lrs is not None and clf.lrs is not None:
         _copy_into(lrs, clf.lrs)
     log.info("initialised from %s (iteration %s)", path, clf.meta.get("iteration"))

@@ -13,6 +13,7 @@ from safetensors.numpy import save_file
 
 from services.classifier.model import (
     NetConfig,
+    PairHead,
     build,
     load_vgg_conv1,
     params_of,
@@ -71,6 +72,44 @@ def test_soft_argmax_peaks_places_two_objects_of_one_channel_where_one_point_lan
     x.requires_grad_(True)
     soft_argmax_peaks(x, 2).sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
+
+
+def test_pair_head_reads_each_object_where_one_soft_argmax_point_lands_between() -> None:
+    """Channel 0 sees object a, channel 1 object b. Weights set by hand: a pair fires by how far its
+    b cell lies right of its a cell, less 0.25, and only where both are seen (a left of b)."""
+    head = PairHead(channels=2, width=1, side=8)
+    with torch.no_grad():
+        for layer in (head.offset, head.first, head.second, head.mix):
+            for t in layer.parameters():
+                t.zero_()
+        head.first.weight[0] = torch.tensor([10.0, 0.0, -1.0, 0.0])  # a seen, its x
+        head.first.bias[0] = -20.25
+        head.second.weight[0] = torch.tensor([0.0, 10.0, 1.0, 0.0])  # b seen, its x
+        head.mix.weight[0, 0] = 1.0
+    cell = 2 / 7
+    one_left = torch.zeros((1, 2, 8, 8))
+    one_left[0, 0, 3, 0] = 1.0  # a at x = -1
+    one_left[0, 1, 3, 4] = 1.0  # b at x = -1 + 4 cells
+    two = one_left.clone()
+    two[0, 0, 3, 7] = 1.0  # a look-alike at x = +1, right of b
+    one_right = two.clone()
+    one_right[0, 0, 3, 0] = 0.0
+    # the one soft-argmax point of a's channel lands between its two objects, on b's left by less than 0.25
+    a_x = spatial_soft_argmax(two * 50)[0, 0].item()
+    assert a_x == pytest.approx(0.0, abs=1e-3) and -1 + 4 * cell - a_x < 0.25
+    pairs = 64 * 64
+    expect = (4 * cell - 0.25) / pairs  # the one pair in the relation
+    assert head(one_left).item() == pytest.approx(expect, rel=1e-4)
+    assert head(two).item() == pytest.approx(expect, rel=1e-4)  # the look-alike adds no pair
+    assert head(one_right).item() == 0.0
+    # a cell's place moves from its centre by at most half a cell, as its features say
+    with torch.no_grad():
+        head.offset.bias.fill_(30.0)
+    assert head(one_left).item() == pytest.approx(expect, rel=1e-4)  # a and b move alike
+    with torch.no_grad():
+        head.offset.weight[0, 0] = -60.0  # a's cells move left, b's right
+    moved = (4 * cell + cell - 0.25) / pairs
+    assert head(one_left).item() == pytest.approx(moved, rel=1e-4)
 
 
 def test_to_input_rejects_channels_first() -> None:
@@ -145,6 +184,16 @@ def test_arrangement_net_options_change_the_features_the_head_sees() -> None:
     assert peaked(images).shape == (2, 2)
     with pytest.raises(ValueError, match="peaks"):
         build(NetConfig("arrange", 4, (8,), 32, peaks=2, presence=True))
+    paired = build(NetConfig("arrange", 4, (8,), 32, pairs=6), seed=0)
+    first_fc = paired.head[0]
+    assert isinstance(first_fc, torch.nn.Linear) and first_fc.in_features == 6
+    logits = paired(images)
+    assert logits.shape == (2, 2)
+    logits.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in paired.convs.parameters())
+    for bad in (NetConfig("sim", 4, (8,), 32, pairs=6), NetConfig("arrange", 4, (8,), 32, pairs=6, peaks=2)):
+        with pytest.raises(ValueError, match="pairs"):
+            build(bad)
 
 
 def test_net_config_from_an_older_checkpoint_keeps_what_it_was_trained_with() -> None:

@@ -253,6 +253,17 @@ def test_init_from_starts_at_a_checkpoints_parameters(squares: Path, tmp_path: P
     other = replace(cfg, net=NetConfig("sim", 4, (32, 32), 32))
     with pytest.raises(CheckpointError, match="network"):
         meta_train(squares, tmp_path / "c", other, progress=False)
+    # a net with another head takes the checkpoint's conv layers, and its own head's init
+    points = replace(cfg, net=NetConfig("arrange", 8, (16,), 32), init_from=None, iterations=2)
+    points_ckpt = meta_train(squares, tmp_path / "points", points, progress=False).checkpoint
+    assert points_ckpt is not None
+    paired = replace(points, net=replace(points.net, pairs=4), init_from=str(points_ckpt))
+    meta_train(squares, tmp_path / "paired", paired, progress=False)
+    taken = FloClassifier.from_checkpoint(points_ckpt).params
+    state = load_state(tmp_path / "paired" / STATE_FILE)
+    convs = [k for k in state["params"] if k.startswith("convs.")]
+    assert convs and all(torch.equal(state["params"][k], taken[k]) for k in convs)
+    assert any(k.startswith("pairs.") for k in state["params"])
     # a resumed run does not read its init checkpoint again, so it may be gone
     first.checkpoint.unlink()
     assert meta_train(squares, tmp_path / "b", replace(cfg, iterations=8), progress=False).iteration == 8
@@ -292,10 +303,17 @@ def test_meta_train_flags_default_to_the_config_and_each_sets_its_field() -> Non
         own_negatives_fraction=0.25,
     )
     # Every other meta-train flag is named after a field, so none is silently left out of the config (--filters
-    # and --peaks set the net).
+    # --peaks and --pairs set the net).
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     flags = {a.dest for a in sub.choices["meta-train"]._actions if a.option_strings}
-    assert flags - {f.name for f in fields(MetaTrainConfig)} == {"help", "data", "runs", "filters", "peaks"}
+    assert flags - {f.name for f in fields(MetaTrainConfig)} == {
+        "help",
+        "data",
+        "runs",
+        "filters",
+        "peaks",
+        "pairs",
+    }
     assert "(default: 50000)" in sub.choices["meta-train"].format_help()
 
 
