@@ -100,7 +100,7 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
-        net = replace(net or paper, pairs=args.pairs)
+        net = replace(net or paper, pairs=args.pairs, pairs_pool=args.pairs_pool)
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -263,6 +263,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         metavar="N",
         help="arrange: a relation head of width N over every pair of cells of the last feature map, in "
         "place of the soft-argmax, so that each object is its own cells (default: soft-argmax)",
+    )
+    mt.add_argument(
+        "--pairs-pool",
+        choices=("mean", "max"),
+        default="mean",
+        help="how --pairs pools its pairs: their mean, or each unit's strongest pair (default: mean)",
     )
     mt.add_argument(
         "--vgg",

@@ -67,6 +67,8 @@ class NetConfig:
     feature map through a two-layer net of width N, averaged over the pairs (``PairHead``, a relation
     network): a pair fires on its own two cells, so a second object of a colour adds pairs instead of
     moving the colour's one point to the midpoint."""
+    pairs_pool: str = "mean"
+    """How ``PairHead`` pools its pairs: 'mean' or 'max' (each unit its strongest pair)."""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> NetConfig:
@@ -185,6 +187,9 @@ def soft_argmax_peaks(x: Tensor, peaks: int) -> Tensor:
     return torch.cat(px + py + mass, dim=1)
 
 
+PAIR_POOLS = ("mean", "max")
+
+
 class PairHead(nn.Module):
     """[N,C,S,S] -> [N,width]: a relation network over the S*S cells of a feature map.
 
@@ -195,8 +200,9 @@ class PairHead(nn.Module):
 
     centres: Tensor
 
-    def __init__(self, channels: int, width: int, side: int) -> None:
+    def __init__(self, channels: int, width: int, side: int, pool: str = "mean") -> None:
         super().__init__()
+        self.pool = pool
         self.offset = nn.Linear(channels, 2)
         self.first = nn.Linear(channels + 2, width)
         self.second = nn.Linear(channels + 2, width, bias=False)
@@ -211,7 +217,8 @@ class PairHead(nn.Module):
         place = self.centres.to(h.dtype) + self.half_cell * torch.tanh(self.offset(cells))
         cells = torch.cat([cells, place], dim=-1)
         pair = F.relu(self.first(cells)[:, :, None, :] + self.second(cells)[:, None, :, :])  # [N, P, P, W]
-        return F.relu(self.mix(pair)).mean(dim=(1, 2))
+        pair = F.relu(self.mix(pair)).flatten(1, 2)
+        return pair.amax(dim=1) if self.pool == "max" else pair.mean(dim=1)
 
 
 class GoalNet(nn.Module):
@@ -240,7 +247,9 @@ class GoalNet(nn.Module):
         side = config.image_size
         for stride in config.strides:
             side = (side + stride - 1) // stride
-        self.pairs = PairHead(f, config.pairs, side) if config.pairs else None
+        if config.pairs_pool not in PAIR_POOLS:
+            raise ValueError(f"unknown pairs_pool {config.pairs_pool!r}; expected one of {PAIR_POOLS}")
+        self.pairs = PairHead(f, config.pairs, side, config.pairs_pool) if config.pairs else None
         if config.arch == "sim":
             width = f * side * side
         elif config.pairs:

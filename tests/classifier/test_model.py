@@ -74,10 +74,11 @@ def test_soft_argmax_peaks_places_two_objects_of_one_channel_where_one_point_lan
     assert x.grad is not None and x.grad.abs().sum() > 0
 
 
-def test_pair_head_reads_each_object_where_one_soft_argmax_point_lands_between() -> None:
+@pytest.mark.parametrize("pool", ["mean", "max"])
+def test_pair_head_reads_each_object_where_one_soft_argmax_point_lands_between(pool: str) -> None:
     """Channel 0 sees object a, channel 1 object b. Weights set by hand: a pair fires by how far its
     b cell lies right of its a cell, less 0.25, and only where both are seen (a left of b)."""
-    head = PairHead(channels=2, width=1, side=8)
+    head = PairHead(channels=2, width=1, side=8, pool=pool)
     with torch.no_grad():
         for layer in (head.offset, head.first, head.second, head.mix):
             for t in layer.parameters():
@@ -97,7 +98,7 @@ def test_pair_head_reads_each_object_where_one_soft_argmax_point_lands_between()
     # the one soft-argmax point of a's channel lands between its two objects, on b's left by less than 0.25
     a_x = spatial_soft_argmax(two * 50)[0, 0].item()
     assert a_x == pytest.approx(0.0, abs=1e-3) and -1 + 4 * cell - a_x < 0.25
-    pairs = 64 * 64
+    pairs = 64 * 64 if pool == "mean" else 1
     expect = (4 * cell - 0.25) / pairs  # the one pair in the relation
     assert head(one_left).item() == pytest.approx(expect, rel=1e-4)
     assert head(two).item() == pytest.approx(expect, rel=1e-4)  # the look-alike adds no pair
@@ -194,6 +195,8 @@ def test_arrangement_net_options_change_the_features_the_head_sees() -> None:
     for bad in (NetConfig("sim", 4, (8,), 32, pairs=6), NetConfig("arrange", 4, (8,), 32, pairs=6, peaks=2)):
         with pytest.raises(ValueError, match="pairs"):
             build(bad)
+    with pytest.raises(ValueError, match="pairs_pool"):
+        build(NetConfig("arrange", 4, (8,), 32, pairs=6, pairs_pool="sum"))
 
 
 def test_net_config_from_an_older_checkpoint_keeps_what_it_was_trained_with() -> None:
