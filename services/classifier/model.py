@@ -9,8 +9,8 @@ treats their parameters as a plain ``dict[str, Tensor]`` and runs them with
 - ``arch="arrange"``: 3 conv layers of 32 filters with layer norm and ReLU, a spatial soft-argmax
   (expected x, y per channel, no temperature), one fully connected layer of 50 units with ReLU and a
   linear 2-way output.
-- ``arch="arrange"`` with ``pairs=N``: the same convs, then a relation head (``PairHead``) over every pair of
-  cells of the last feature map, in place of the soft-argmax.
+- ``arch="arrange"`` with ``pairs=N``: beside the soft-argmax points, a relation head (``PairHead``) over
+  every pair of cells of the last feature map.
 
 "Layer norm" after a conv is TF's ``layer_norm`` over (C, H, W) with per-channel scale and shift, which is
 ``F.group_norm`` with one group. Inputs are standardised per image and channel first (not in the paper;
@@ -63,10 +63,9 @@ class NetConfig:
     peaks instead (``soft_argmax_peaks``): a point and a mass each, so two objects of one colour give two
     points where one expected position lands between them."""
     pairs: int = 0
-    """'arrange' only: 0 reads soft-argmax points. N > 0 reads every ordered pair of cells of the last
-    feature map through a two-layer net of width N, averaged over the pairs (``PairHead``, a relation
-    network): a pair fires on its own two cells, so a second object of a colour adds pairs instead of
-    moving the colour's one point to the midpoint."""
+    """'arrange' only: N > 0 adds, beside the soft-argmax points, a relation head of width N over every
+    ordered pair of cells of the last feature map (``PairHead``): a pair fires on its own two cells, so a
+    second object of a colour adds pairs where the colour's one point moves to the midpoint."""
     pairs_pool: str = "mean"
     """How ``PairHead`` pools its pairs: 'mean' or 'max' (each unit its strongest pair)."""
 
@@ -195,7 +194,7 @@ class PairHead(nn.Module):
 
     Each cell is its C features and its place: the cell's centre moved by up to half a cell, as its
     features say (the sub-cell precision a soft-argmax has and a grid of cells would lose). Every ordered
-    pair (i, j) goes through relu(mix(relu(first(cell i) + second(cell j)))) and the pairs are averaged;
+    pair (i, j) goes through relu(mix(relu(first(cell i) + second(cell j)))) and the pairs are pooled (mean or max);
     the first layer is split into its two halves so that it is computed per cell, not per pair."""
 
     centres: Tensor
@@ -252,12 +251,10 @@ class GoalNet(nn.Module):
         self.pairs = PairHead(f, config.pairs, side, config.pairs_pool) if config.pairs else None
         if config.arch == "sim":
             width = f * side * side
-        elif config.pairs:
-            width = config.pairs
         elif config.peaks:
             width = 3 * config.peaks * f
         else:
-            width = (3 if config.presence else 2) * f
+            width = (3 if config.presence else 2) * f + config.pairs
         layers: list[nn.Module] = []
         for hidden in config.fc:
             layers.append(nn.Linear(width, hidden))
@@ -285,14 +282,14 @@ class GoalNet(nn.Module):
         h = self.convs(x)
         if self.config.arch == "sim":
             features = h.flatten(1)
-        elif self.pairs is not None:
-            features = self.pairs(h)
         elif self.config.peaks:
             features = soft_argmax_peaks(h, self.config.peaks)
         else:
             features = spatial_soft_argmax(h)
             if self.config.presence:
                 features = torch.cat([features, h.amax(dim=(-2, -1))], dim=1)
+            if self.pairs is not None:
+                features = torch.cat([features, self.pairs(h)], dim=1)
         return features if features_only else self.head(features)
 
 

@@ -272,6 +272,11 @@ HEAD_FIELDS = ("fc", "fc_norm", "presence", "peaks", "pairs", "pairs_pool")
 """NetConfig fields that shape only what follows the conv layers."""
 
 
+def _widen(t: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """A [out, in] tensor to [out, wider in], each row's new columns its old columns' mean."""
+    return torch.cat([t, t.mean(dim=1, keepdim=True).expand(shape[0], shape[1] - t.shape[1])], dim=1)
+
+
 def _init_from(
     path: str | Path,
     net: GoalNet,
@@ -279,9 +284,12 @@ def _init_from(
     inner: InnerConfig,
     lrs: dict[str, torch.Tensor] | None,
 ) -> None:
-    """Start from a checkpoint's parameters (and step sizes, when both it and this run have them). A
-    checkpoint whose net differs from this run's in its head alone (``HEAD_FIELDS``) gives its conv
-    layers, and the head starts from its random init."""
+    """Start from a checkpoint's parameters (and step sizes, when both it and this run have them).
+
+    A checkpoint whose net differs from this run's in its head alone (``HEAD_FIELDS``) gives what fits:
+    every tensor of the same name and shape, and a first head layer that this run widened (with pairs)
+    takes the checkpoint's columns and zeros in the new ones, so the net starts as the checkpoint's and
+    the new features enter as meta-training gives them weight. The rest starts from its random init."""
     clf = FloClassifier.from_checkpoint(path)
     theirs, ours = asdict(clf.net.config), asdict(net_cfg)
     head_differs = [k for k in HEAD_FIELDS if theirs[k] != ours[k]]
@@ -291,12 +299,33 @@ def _init_from(
         raise CheckpointError(
             f"{path} holds network {json.dumps(asdict(clf.net.config))}, this run builds {json.dumps(ours)}"
         )
-    values = clf.params
+    values = dict(clf.params)
     targets: dict[str, torch.Tensor] = dict(net.named_parameters())
     if head_differs:
-        targets = {k: t for k, t in targets.items() if k.startswith("convs.")}
-        log.warning("%s has another head (%s): its conv layers only", path, ", ".join(head_differs))
-        lrs = None if lrs is None else {k: t for k, t in lrs.items() if k in targets}
+        fitting = {}
+        for k, t in targets.items():
+            v = values.get(k)
+            if v is not None and v.shape == t.shape:
+                fitting[k] = v
+            elif v is not None and v.dim() == 2 and v.shape[0] == t.shape[0] and v.shape[1] < t.shape[1]:
+                fitting[k] = torch.cat([v, v.new_zeros(t.shape[0], t.shape[1] - v.shape[1])], dim=1)
+        log.warning(
+            "%s has another head (%s): %d of %d tensors taken, the rest at their init",
+            path,
+            ", ".join(head_differs),
+            len(fitting),
+            len(targets),
+        )
+        targets, values = {k: targets[k] for k in fitting}, fitting
+        if lrs is not None and clf.lrs is not None:
+            # a widened layer's new columns adapt at the mean rate its old ones learned
+            grown = {}
+            for k in targets:
+                rate = clf.lrs.get(k)
+                if rate is not None:
+                    grown[k] = rate if rate.shape == lrs[k].shape else _widen(rate, lrs[k].shape)
+            lrs = {k: lrs[k] for k in grown}
+            clf.lrs = grown
     if clf.lrs is not None and lrs is None:
         log.warning("%s has learned step sizes; this run adapts with the scalar inner rate instead", path)
     if clf.inner != inner:

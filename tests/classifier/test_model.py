@@ -187,7 +187,7 @@ def test_arrangement_net_options_change_the_features_the_head_sees() -> None:
         build(NetConfig("arrange", 4, (8,), 32, peaks=2, presence=True))
     paired = build(NetConfig("arrange", 4, (8,), 32, pairs=6), seed=0)
     first_fc = paired.head[0]
-    assert isinstance(first_fc, torch.nn.Linear) and first_fc.in_features == 6
+    assert isinstance(first_fc, torch.nn.Linear) and first_fc.in_features == 2 * 4 + 6  # points, then pairs
     logits = paired(images)
     assert logits.shape == (2, 2)
     logits.sum().backward()

@@ -24,7 +24,7 @@ from services.classifier.checkpoint import CheckpointError, load_state, save_sta
 from services.classifier.cli import config_from_args, register
 from services.classifier.evaluate import eval_classifier, format_table
 from services.classifier.flo import FloClassifier
-from services.classifier.model import NetConfig
+from services.classifier.model import NetConfig, build
 from services.classifier.train import (
     CHECKPOINT_FILE,
     RESUMABLE_CHANGES,
@@ -253,17 +253,29 @@ def test_init_from_starts_at_a_checkpoints_parameters(squares: Path, tmp_path: P
     other = replace(cfg, net=NetConfig("sim", 4, (32, 32), 32))
     with pytest.raises(CheckpointError, match="network"):
         meta_train(squares, tmp_path / "c", other, progress=False)
-    # a net with another head takes the checkpoint's conv layers, and its own head's init
+    # a net with pairs beside its points starts as the checkpoint's net without them
     points = replace(cfg, net=NetConfig("arrange", 8, (16,), 32), init_from=None, iterations=2)
     points_ckpt = meta_train(squares, tmp_path / "points", points, progress=False).checkpoint
     assert points_ckpt is not None
     paired = replace(points, net=replace(points.net, pairs=4), init_from=str(points_ckpt))
     meta_train(squares, tmp_path / "paired", paired, progress=False)
-    taken = FloClassifier.from_checkpoint(points_ckpt).params
+    source = FloClassifier.from_checkpoint(points_ckpt)
     state = load_state(tmp_path / "paired" / STATE_FILE)
-    convs = [k for k in state["params"] if k.startswith("convs.")]
-    assert convs and all(torch.equal(state["params"][k], taken[k]) for k in convs)
+    assert source.lrs is not None
+    for k, v in source.params.items():
+        if k == "head.0.weight":  # widened by the 4 pair features, which enter at zero weight
+            assert torch.equal(state["params"][k][:, :16], v) and not state["params"][k][:, 16:].any()
+            rates = state["inner_lrs"][k]
+            assert torch.equal(rates[:, :16], source.lrs[k])
+            torch.testing.assert_close(rates[:, 16:], source.lrs[k].mean(dim=1, keepdim=True).expand(-1, 4))
+        else:
+            assert torch.equal(state["params"][k], v), k
     assert any(k.startswith("pairs.") for k in state["params"])
+    grown, plain = build(paired.net), build(points.net)
+    grown.load_state_dict(state["params"])
+    plain.load_state_dict(source.params)
+    images = torch.rand(3, 3, 32, 32) * 255
+    torch.testing.assert_close(grown(images), plain(images))
     # a resumed run does not read its init checkpoint again, so it may be gone
     first.checkpoint.unlink()
     assert meta_train(squares, tmp_path / "b", replace(cfg, iterations=8), progress=False).iteration == 8
