@@ -29,10 +29,12 @@ a or of b.
 from __future__ import annotations
 
 import argparse
+import types
 import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from common.dataset import Dataset
 from common.domains.arrange import RELATIONS, colour_of, one_colour, relation_holds, state_pair
@@ -54,6 +56,22 @@ def opposite(relation: str) -> str:
     return RELATIONS[(RELATIONS.index(relation) + len(RELATIONS) // 2) % len(RELATIONS)]
 
 
+def _zero_pairs(clf: object) -> None:
+    """Make a FLO net's pair features zeros. Their head columns then get no inner-loop gradient either, so
+    the goal is the net's points alone (the pair head's weights stay in the graph, at zero gradient, for the
+    inner loop's autograd)."""
+    pairs = getattr(getattr(clf, "net", None), "pairs", None)
+    if pairs is None:
+        raise SystemExit("--without-pairs: the checkpoint's net has no pair head")
+    width = pairs.mix.out_features
+
+    def zeros(self: torch.nn.Module, h: torch.Tensor) -> torch.Tensor:
+        unused = sum(p.square().sum() for p in self.parameters())  # a gradient of zeros, not a broadcast
+        return h.new_zeros(h.shape[0], width) + 0 * unused
+
+    pairs.forward = types.MethodType(zeros, pairs)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="data/arrange-big", help="dataset whose tasks are used")
@@ -71,11 +89,18 @@ def main(argv: list[str] | None = None) -> None:
         default=0.5,
         help="share of the 10 held-out success images the threshold fires on",
     )
+    parser.add_argument(
+        "--without-pairs",
+        action="store_true",
+        help="the net's pair features (--pairs) read as zeros: what the relation head adds, by ablation",
+    )
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data)
     if ds.domain != "arrange":
         raise SystemExit(f"{args.data} is a {ds.domain} dataset, not arrange")
     path, clf = load_flo("arrange", args.checkpoint)
+    if args.without_pairs:
+        _zero_pairs(clf)
     print(f"checkpoint {path}, {args.split} tasks of {ds.path}, {args.poses} placements of each kind")
     env = ArrangeEnv(distractor_prob=0.0)
     rng = np.random.default_rng(args.seed)
