@@ -29,8 +29,8 @@ a or of b.
 from __future__ import annotations
 
 import argparse
-import types
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
