@@ -101,6 +101,9 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
             )
             return 2
         net = replace(net or paper, pairs=args.pairs, pairs_pool=args.pairs_pool)
+    elif args.pairs_pool != "mean":
+        print("flo meta-train: --pairs-pool is for a net with --pairs", file=sys.stderr)
+        return 2
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -261,8 +264,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=int,
         default=0,
         metavar="N",
-        help="arrange: a relation head of width N over every pair of cells of the last feature map, in "
-        "place of the soft-argmax, so that each object is its own cells (default: soft-argmax)",
+        help="arrange: beside the soft-argmax points, a relation head of width N over every pair of cells "
+        "of the last feature map, so that each object is its own cells (default: points only)",
     )
     mt.add_argument(
         "--pairs-pool",
@@ -284,8 +287,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     mt.add_argument(
         "--init-from",
         metavar="CHECKPOINT",
-        help="start from this FLO checkpoint's parameters (same network; a net with another head gives "
-        "its conv layers only) instead of a random init",
+        help="start from this FLO checkpoint's parameters instead of a random init (same convs; a head "
+        "that differs takes what fits, and one widened by --pairs starts as the checkpoint's)",
     )
     mt.add_argument(
         "--until-auc",

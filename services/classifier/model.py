@@ -194,8 +194,8 @@ class PairHead(nn.Module):
 
     Each cell is its C features and its place: the cell's centre moved by up to half a cell, as its
     features say (the sub-cell precision a soft-argmax has and a grid of cells would lose). Every ordered
-    pair (i, j) goes through relu(mix(relu(first(cell i) + second(cell j)))) and the pairs are pooled (mean or max);
-    the first layer is split into its two halves so that it is computed per cell, not per pair."""
+    pair (i, j) goes through relu(mix(relu(first(cell i) + second(cell j)))), and the pairs are pooled
+    (mean or max). The first layer is split in two so that it is computed per cell, not per pair."""
 
     centres: Tensor
 

@@ -299,7 +299,7 @@ def _init_from(
         raise CheckpointError(
             f"{path} holds network {json.dumps(asdict(clf.net.config))}, this run builds {json.dumps(ours)}"
         )
-    values = dict(clf.params)
+    values, rates = dict(clf.params), clf.lrs
     targets: dict[str, torch.Tensor] = dict(net.named_parameters())
     if head_differs:
         fitting = {}
@@ -317,22 +317,21 @@ def _init_from(
             len(targets),
         )
         targets, values = {k: targets[k] for k in fitting}, fitting
-        if lrs is not None and clf.lrs is not None:
+        if lrs is not None and rates is not None:
             # a widened layer's new columns adapt at the mean rate its old ones learned
-            grown = {}
-            for k in targets:
-                rate = clf.lrs.get(k)
-                if rate is not None:
-                    grown[k] = rate if rate.shape == lrs[k].shape else _widen(rate, lrs[k].shape)
-            lrs = {k: lrs[k] for k in grown}
-            clf.lrs = grown
-    if clf.lrs is not None and lrs is None:
+            rates = {
+                k: r if r.shape == lrs[k].shape else _widen(r, lrs[k].shape)
+                for k, r in rates.items()
+                if k in targets
+            }
+            lrs = {k: lrs[k] for k in rates}
+    if rates is not None and lrs is None:
         log.warning("%s has learned step sizes; this run adapts with the scalar inner rate instead", path)
     if clf.inner != inner:
         log.warning("%s was meta-trained with inner loop %s, this run uses %s", path, clf.inner, inner)
     _copy_into(targets, values)
-    if lrs is not None and clf.lrs is not None:
-        _copy_into(lrs, clf.lrs)
+    if lrs is not None and rates is not None:
+        _copy_into(lrs, rates)
     log.info("initialised from %s (iteration %s)", path, clf.meta.get("iteration"))
 
 
