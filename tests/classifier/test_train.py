@@ -463,3 +463,20 @@ def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path
         meta_train(squares, tmp_path / "a", replace(TINY, same_colour_task_fraction=1.5), progress=False)
     cfg = replace(TINY, iterations=3, val_every=0, permute_colours=True)
     assert meta_train(squares, tmp_path / "b", cfg, progress=False).completed
+
+
+@pytest.mark.parametrize(
+    ("extra", "said"),
+    [
+        (["--pairs-pool", "max"], "--pairs-pool is for a net with --pairs"),
+        (["--pairs", "4", "--peaks", "2"], "not with --peaks"),
+    ],
+)
+def test_meta_train_refuses_pair_flags_that_do_not_fit(
+    squares: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], said: str
+) -> None:
+    argv = ["meta-train", "arrange", "--data", str(squares), "--runs", str(tmp_path), "--iterations", "1"]
+    args = _parser().parse_args([*argv, *extra])
+    assert args.func(args) == 2
+    assert said in capsys.readouterr().err
+    assert not (tmp_path / "arrange").exists()
