@@ -2,6 +2,10 @@
 relation distances (m) of the episodes whose goal fired where the relation did not hold, and how many of
 them ended within ``--near`` of it (near misses, where the goal's edge lies beyond the relation's).
 
+With ``--lookalikes``, also how near a look-alike pair of the scene (each object the goal's own or one of its
+colour or shape, not the goal's pair itself) came to the relation at those ends, against the same at the
+episodes' starts: a scene of several objects holds such pairs by chance, so the start is the baseline.
+
     python scripts/arrange_fault_distances.py runs/eval/arr-learned-NAME/arrange-learned-seed0.json [...]
 """
 
@@ -10,29 +14,81 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.domains.arrange import looks_alike, relation_distance
+
+
+def _lookalike_distance(init: dict[str, Any], xy: dict[str, np.ndarray], goal: dict[str, str]) -> float:
+    """Nearest approach to the goal's relation of a look-alike pair of the scene (inf if it has none)."""
+    ids = [o["id"] for o in init["objects"]]
+    like_a = [i for i in ids if i == goal["a"] or looks_alike(i, goal["a"])]
+    like_b = [i for i in ids if i == goal["b"] or looks_alike(i, goal["b"])]
+    return min(
+        (
+            relation_distance(goal["relation"], xy[x], xy[y])
+            for x in like_a
+            for y in like_b
+            if x != y and (x, y) != (goal["a"], goal["b"])
+        ),
+        default=float("inf"),
+    )
+
+
+def _lookalikes(
+    path: str, data: str, runs: dict[str, Any], setting: str, keys: list[str], near: float
+) -> str:
+    from common.dataset import Dataset
+    from services.planner.episode import object_xy
+    from services.planner.evaluate import scene
+
+    doc = json.loads(Path(path).read_text())
+    ds = Dataset.open(data)
+    if ds.version != doc["dataset"]:
+        raise SystemExit(f"{path} ran on dataset {doc['dataset']}, {data} is {ds.version}")
+    tasks = ds.tasks("test")
+    by_id = {t.task_id: t for t in tasks}
+    at_end = at_start = 0
+    for key in keys:
+        task = by_id[key.split("/")[0]]
+        init = scene(ds, tasks, task, setting, int(doc["seed"]))["init"]
+        ids = [o["id"] for o in init["objects"]]
+        start = {o["id"]: np.asarray(o["pos"][:2]) for o in init["objects"]}
+        end = {i: object_xy(init, np.asarray(runs[key]["final_state"]), i) for i in ids}
+        at_end += _lookalike_distance(init, end, task.goal) < near
+        at_start += _lookalike_distance(init, start, task.goal) < near
+    return f"a look-alike pair within {near} m of the relation: {at_end} at their ends, {at_start} at their starts"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("results", nargs="+", help="results JSON files of flo eval arrange")
     parser.add_argument("--near", type=float, default=0.03, help="a near miss ends within this many m")
+    parser.add_argument("--lookalikes", action="store_true", help="also look-alike pairs near the relation")
+    parser.add_argument("--data", default="data/arrange-big", help="the dataset the evaluations ran on")
     args = parser.parse_args(argv)
     for path in args.results:
         runs = json.loads(Path(path).read_text())["runs"]
         settings = sorted({key.split("/")[1] for key in runs})
         for setting in settings:
-            ends = sorted(
-                run["final_distances"][-1]
-                for key, run in runs.items()
+            keys = [
+                key
+                for key, run in sorted(runs.items())
                 if key.split("/")[1] == setting
                 and run.get("fault") == "classifier"
                 and run.get("false_positive")
-            )
+            ]
+            ends = sorted(runs[key]["final_distances"][-1] for key in keys)
             near = sum(d < args.near for d in ends)
             shown = ", ".join(f"{d:.3f}" for d in ends)
-            print(
+            line = (
                 f"{path} {setting}: {len(ends)} false firings acted on, {near} within {args.near} m [{shown}]"
             )
+            if args.lookalikes:
+                line += "; " + _lookalikes(path, args.data, runs, setting, keys, args.near)
+            print(line)
 
 
 if __name__ == "__main__":
