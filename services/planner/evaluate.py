@@ -244,6 +244,7 @@ def run_arrange_eval(
         if f"{t.task_id}/{s}/{m}" not in runs
     ]
     shown: dict[str, list[dict[str, Any]]] = {}  # setting -> episodes kept for the figure and the MP4
+    faults: dict[str, list[dict[str, Any]]] = {}  # setting -> the false firings of this run's episodes
     running: dict[str, tuple[Task, str, str, str | None, dict[str, Any]]] = {}
     # flo-queried job -> its labels by (step, subgoal) of the firing: the label and what the correction did
     answered: dict[str, dict[tuple[int, int], dict[str, Any]]] = {}
@@ -323,6 +324,16 @@ def run_arrange_eval(
                     record |= {"confirm": spec.confirm, "confirmations": confirmations}
                     record["feedback"] = [labels[k] for k in sorted(labels)]
                 record["seconds"] = result["seconds"]
+                fired_at = first_false_firing(result)
+                if fired_at is not None and "frames" in result and fired_at < len(result["frames"]):
+                    subgoal = episode["subgoal_tasks"][result["active"][fired_at]]
+                    faults.setdefault(setting, []).append(
+                        {
+                            "name": name,
+                            "goal": _goal_images(ds, subgoal, spec.seed)[0][0],
+                            "frame": np.asarray(result["frames"][fired_at]),
+                        }
+                    )
                 kept = shown.setdefault(setting, [])
                 if "frames" in result and len(kept) < VIDEO_EPISODES * len(spec.methods):
                     kept.append(
@@ -351,6 +362,8 @@ def run_arrange_eval(
     table = summarise(runs, tasks, spec)
     stem = spec.out / f"arrange-{spec.model}-seed{spec.seed}"
     atomic_write_bytes(stem.with_suffix(".md"), format_table(table).encode())
+    if faults:
+        fault_figure(faults, stem.parent / f"{stem.name}-false-firings.png")
     if shown:
         _figure(shown, stem.with_suffix(".png"))
         from services.learner.video import write_mp4
@@ -485,6 +498,47 @@ def format_table(table: dict[str, Any]) -> str:
         lines += ["", "Firings a person was asked about, by confirmation (1st, 2nd, ...): wrong / asked", ""]
         lines += exploited
     return "\n".join(lines) + "\n"
+
+
+def first_false_firing(result: dict[str, Any]) -> int | None:
+    """The first observation of an episode where the goal fired for its active subgoal and the subgoal did
+    not hold, or None."""
+    for i, (fired, holds, active) in enumerate(
+        zip(result["fired"], result["holds"], result["active"], strict=True)
+    ):
+        if fired and not holds[active]:
+            return i
+    return None
+
+
+FALSE_FIRINGS_PER_ROW = 4
+
+
+def fault_figure(faults: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    """Every false firing of the run, a setting after another: a goal image of the subgoal, then the frame
+    the goal first fired on where its relation did not hold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(setting, chunk) for setting, items in faults.items() for chunk in _chunks(items)]
+    cols = 2 * FALSE_FIRINGS_PER_ROW
+    fig, axes = plt.subplots(len(rows), cols, figsize=(cols * 1.1, len(rows) * 1.3), squeeze=False)
+    for row, (_, chunk) in zip(axes, rows, strict=True):
+        for ax in row:
+            ax.axis("off")
+        for k, fault in enumerate(chunk):
+            row[2 * k].imshow(fault["goal"])
+            row[2 * k].set_title(fault["name"].rsplit("/", 1)[0], fontsize=4, loc="left")
+            row[2 * k + 1].imshow(fault["frame"])
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _chunks(items: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
+    return [items[i : i + FALSE_FIRINGS_PER_ROW] for i in range(0, len(items), FALSE_FIRINGS_PER_ROW)]
 
 
 def _figure(shown: dict[str, list[dict[str, Any]]], path: Path, frames_shown: int = 6) -> None:
