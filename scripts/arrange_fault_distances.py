@@ -18,36 +18,25 @@ from typing import Any
 
 import numpy as np
 
-from common.domains.arrange import looks_alike, relation_distance
+from common.domains.arrange import relation_distance
 
 
 def _lookalike_distance(init: dict[str, Any], xy: dict[str, np.ndarray], goal: dict[str, str]) -> float:
     """Nearest approach to the goal's relation of a look-alike pair of the scene (inf if it has none)."""
-    ids = [o["id"] for o in init["objects"]]
-    like_a = [i for i in ids if i == goal["a"] or looks_alike(i, goal["a"])]
-    like_b = [i for i in ids if i == goal["b"] or looks_alike(i, goal["b"])]
-    return min(
-        (
-            relation_distance(goal["relation"], xy[x], xy[y])
-            for x in like_a
-            for y in like_b
-            if x != y and (x, y) != (goal["a"], goal["b"])
-        ),
-        default=float("inf"),
-    )
+    from services.planner.episode import lookalike_pairs
+
+    pairs = lookalike_pairs(init, goal)
+    return min((relation_distance(goal["relation"], xy[x], xy[y]) for x, y in pairs), default=float("inf"))
 
 
-def _lookalikes(
-    path: str, data: str, runs: dict[str, Any], setting: str, keys: list[str], near: float
-) -> str:
+def _lookalikes(doc: dict[str, Any], data: str, setting: str, keys: list[str], near: float) -> str:
     from common.dataset import Dataset
     from services.planner.episode import object_xy
     from services.planner.evaluate import scene
 
-    doc = json.loads(Path(path).read_text())
     ds = Dataset.open(data)
     if ds.version != doc["dataset"]:
-        raise SystemExit(f"{path} ran on dataset {doc['dataset']}, {data} is {ds.version}")
+        raise SystemExit(f"the results ran on dataset {doc['dataset']}, {data} is {ds.version}")
     tasks = ds.tasks("test")
     by_id = {t.task_id: t for t in tasks}
     at_end = at_start = 0
@@ -56,7 +45,7 @@ def _lookalikes(
         init = scene(ds, tasks, task, setting, int(doc["seed"]))["init"]
         ids = [o["id"] for o in init["objects"]]
         start = {o["id"]: np.asarray(o["pos"][:2]) for o in init["objects"]}
-        end = {i: object_xy(init, np.asarray(runs[key]["final_state"]), i) for i in ids}
+        end = {i: object_xy(init, np.asarray(doc["runs"][key]["final_state"]), i) for i in ids}
         at_end += _lookalike_distance(init, end, task.goal) < near
         at_start += _lookalike_distance(init, start, task.goal) < near
     return f"a look-alike pair within {near} m of the relation: {at_end} at their ends, {at_start} at their starts"
@@ -70,7 +59,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", default="data/arrange-big", help="the dataset the evaluations ran on")
     args = parser.parse_args(argv)
     for path in args.results:
-        runs = json.loads(Path(path).read_text())["runs"]
+        doc = json.loads(Path(path).read_text())
+        runs = doc["runs"]
         settings = sorted({key.split("/")[1] for key in runs})
         for setting in settings:
             keys = [
@@ -87,7 +77,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"{path} {setting}: {len(ends)} false firings acted on, {near} within {args.near} m [{shown}]"
             )
             if args.lookalikes:
-                line += "; " + _lookalikes(path, args.data, runs, setting, keys, args.near)
+                line += "; " + _lookalikes(doc, args.data, setting, keys, args.near)
             print(line)
 
 

@@ -257,18 +257,21 @@ def goal_distance(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any])
     return relation_distance(goal["relation"], a, b)
 
 
-def lookalike_holds(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any]) -> bool:
-    """The goal's relation holds between two scene objects other than its own pair, each the goal's object or
-    one of its colour or shape (a swapped one-colour pair counts): what a goal that reads objects by their
-    colour or shape alone can take for its pair."""
+def lookalike_pairs(init: dict[str, Any], goal: dict[str, Any]) -> list[tuple[str, str]]:
+    """The scene's ordered pairs other than the goal's own, each object the goal's or one of its colour or
+    shape (a swapped one-colour pair counts): what a goal that reads objects by their colour or shape alone
+    can take for its pair."""
     ids = [o["id"] for o in init["objects"]]
     like_a = [i for i in ids if i == goal["a"] or looks_alike(i, goal["a"])]
     like_b = [i for i in ids if i == goal["b"] or looks_alike(i, goal["b"])]
+    return [(x, y) for x in like_a for y in like_b if x != y and (x, y) != (goal["a"], goal["b"])]
+
+
+def lookalike_holds(init: dict[str, Any], state: np.ndarray, goal: dict[str, Any]) -> bool:
+    """The goal's relation holds between one of its look-alike pairs (``lookalike_pairs``)."""
     return any(
         relation_holds(goal["relation"], object_xy(init, state, x), object_xy(init, state, y))
-        for x in like_a
-        for y in like_b
-        if x != y and (x, y) != (goal["a"], goal["b"])
+        for x, y in lookalike_pairs(init, goal)
     )
 
 
