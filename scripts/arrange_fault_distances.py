@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from common.dataset import Dataset
 from common.domains.arrange import relation_distance
 
 
@@ -29,14 +30,12 @@ def _lookalike_distance(init: dict[str, Any], xy: dict[str, np.ndarray], goal: d
     return min((relation_distance(goal["relation"], xy[x], xy[y]) for x, y in pairs), default=float("inf"))
 
 
-def _lookalikes(doc: dict[str, Any], data: str, setting: str, keys: list[str], near: float) -> str:
-    from common.dataset import Dataset
+def _lookalikes(doc: dict[str, Any], ds: Dataset, setting: str, keys: list[str], near: float) -> str:
     from services.planner.episode import object_xy
     from services.planner.evaluate import scene
 
-    ds = Dataset.open(data)
     if ds.version != doc["dataset"]:
-        raise SystemExit(f"the results ran on dataset {doc['dataset']}, {data} is {ds.version}")
+        raise SystemExit(f"the results ran on dataset {doc['dataset']}, {ds.path} is {ds.version}")
     tasks = ds.tasks("test")
     by_id = {t.task_id: t for t in tasks}
     at_end = at_start = 0
@@ -58,6 +57,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lookalikes", action="store_true", help="also look-alike pairs near the relation")
     parser.add_argument("--data", default="data/arrange-big", help="the dataset the evaluations ran on")
     args = parser.parse_args(argv)
+    ds = Dataset.open(args.data) if args.lookalikes else None
     for path in args.results:
         doc = json.loads(Path(path).read_text())
         runs = doc["runs"]
@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> None:
             line = (
                 f"{path} {setting}: {len(ends)} false firings acted on, {near} within {args.near} m [{shown}]"
             )
-            if args.lookalikes:
-                line += "; " + _lookalikes(doc, args.data, setting, keys, args.near)
+            if ds is not None:
+                line += "; " + _lookalikes(doc, ds, setting, keys, args.near)
             print(line)
 
 

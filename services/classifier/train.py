@@ -272,9 +272,9 @@ HEAD_FIELDS = ("fc", "fc_norm", "presence", "peaks", "pairs", "pairs_pool")
 """NetConfig fields that shape only what follows the conv layers."""
 
 
-def _widen(t: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-    """A [out, in] tensor to [out, wider in], each row's new columns its old columns' mean."""
-    return torch.cat([t, t.mean(dim=1, keepdim=True).expand(shape[0], shape[1] - t.shape[1])], dim=1)
+def _widen(t: torch.Tensor, width: int, fill: torch.Tensor) -> torch.Tensor:
+    """A [out, in] tensor to [out, width], each row's new columns ``fill`` ([out, 1])."""
+    return torch.cat([t, fill.expand(t.shape[0], width - t.shape[1])], dim=1)
 
 
 def _init_from(
@@ -308,7 +308,7 @@ def _init_from(
             if v is not None and v.shape == t.shape:
                 fitting[k] = v
             elif v is not None and v.dim() == 2 and v.shape[0] == t.shape[0] and v.shape[1] < t.shape[1]:
-                fitting[k] = torch.cat([v, v.new_zeros(t.shape[0], t.shape[1] - v.shape[1])], dim=1)
+                fitting[k] = _widen(v, t.shape[1], v.new_zeros(t.shape[0], 1))
         log.warning(
             "%s has another head (%s): %d of %d tensors taken, the rest at their init",
             path,
@@ -320,7 +320,7 @@ def _init_from(
         if lrs is not None and rates is not None:
             # a widened layer's new columns adapt at the mean rate its old ones learned
             rates = {
-                k: r if r.shape == lrs[k].shape else _widen(r, lrs[k].shape)
+                k: r if r.shape == lrs[k].shape else _widen(r, lrs[k].shape[1], r.mean(dim=1, keepdim=True))
                 for k, r in rates.items()
                 if k in targets
             }

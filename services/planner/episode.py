@@ -354,13 +354,12 @@ class Episode:
         # hold; with the last subgoal planned on to the end, that is its firing in the final frame
         last = len(spec.goals) - 1
         acted_on = [a < last or i == len(self.fired) - 1 for i, a in enumerate(self.active)]
-        false_firings = [
-            (state, spec.goals[a])
-            for f, h, a, c, state in zip(
-                self.fired, self.holds, self.active, acted_on, self.states, strict=True
-            )
+        false_steps = [
+            i
+            for i, (f, h, a, c) in enumerate(zip(self.fired, self.holds, self.active, acted_on, strict=True))
             if f and not h[a] and c
         ]
+        false_firings = [(self.states[i], spec.goals[self.active[i]]) for i in false_steps]
         false_positive = bool(false_firings)
         # a miss: the active subgoal truly held in an observation, and the classifier did not say so
         missed = any((not f) and h[a] for f, h, a in zip(self.fired, self.holds, self.active, strict=True))
@@ -375,6 +374,7 @@ class Episode:
             "goals_hold": final,
             "fault": fault,
             "false_positive": false_positive,
+            "false_firings": false_steps,
             "missed": missed,
             "lookalike": lookalike,
             "midpoint": midpoint,

@@ -324,8 +324,8 @@ def run_arrange_eval(
                     record |= {"confirm": spec.confirm, "confirmations": confirmations}
                     record["feedback"] = [labels[k] for k in sorted(labels)]
                 record["seconds"] = result["seconds"]
-                fired_at = first_false_firing(result)
-                if fired_at is not None and "frames" in result and fired_at < len(result["frames"]):
+                if result["false_firings"] and "frames" in result:
+                    fired_at = result["false_firings"][0]
                     subgoal = episode["subgoal_tasks"][result["active"][fired_at]]
                     faults.setdefault(setting, []).append(
                         {
@@ -500,32 +500,21 @@ def format_table(table: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def first_false_firing(result: dict[str, Any]) -> int | None:
-    """The first observation of an episode where the goal fired for its active subgoal and the subgoal did
-    not hold, or None."""
-    for i, (fired, holds, active) in enumerate(
-        zip(result["fired"], result["holds"], result["active"], strict=True)
-    ):
-        if fired and not holds[active]:
-            return i
-    return None
-
-
 FALSE_FIRINGS_PER_ROW = 4
 
 
 def fault_figure(faults: dict[str, list[dict[str, Any]]], path: Path) -> None:
     """Every false firing of the run, a setting after another: a goal image of the subgoal, then the frame
-    the goal first fired on where its relation did not hold."""
+    of the episode's first false firing (the result's ``false_firings``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [(setting, chunk) for setting, items in faults.items() for chunk in _chunks(items)]
-    cols = 2 * FALSE_FIRINGS_PER_ROW
-    fig, axes = plt.subplots(len(rows), cols, figsize=(cols * 1.1, len(rows) * 1.3), squeeze=False)
-    for row, (_, chunk) in zip(axes, rows, strict=True):
+    n = FALSE_FIRINGS_PER_ROW
+    rows = [items[i : i + n] for items in faults.values() for i in range(0, len(items), n)]
+    fig, axes = plt.subplots(len(rows), 2 * n, figsize=(2 * n * 1.1, len(rows) * 1.3), squeeze=False)
+    for row, chunk in zip(axes, rows, strict=True):
         for ax in row:
             ax.axis("off")
         for k, fault in enumerate(chunk):
@@ -535,10 +524,6 @@ def fault_figure(faults: dict[str, list[dict[str, Any]]], path: Path) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=100, bbox_inches="tight")
     plt.close(fig)
-
-
-def _chunks(items: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
-    return [items[i : i + FALSE_FIRINGS_PER_ROW] for i in range(0, len(items), FALSE_FIRINGS_PER_ROW)]
 
 
 def _figure(shown: dict[str, list[dict[str, Any]]], path: Path, frames_shown: int = 6) -> None:

@@ -16,7 +16,7 @@ from flo.launcher import Mesh, ServiceSpec
 from services.actors.datagen.runner import generate
 from services.classifier.flo import FloClassifier
 from services.classifier.service import FLO_FILE, PRETRAINED, ClassifierConfig
-from services.planner.evaluate import ArrangeEval, _adapt, _goal_images, fault_figure, first_false_firing
+from services.planner.evaluate import ArrangeEval, _adapt, _goal_images, fault_figure
 
 # one held-out pair, two relations; 16 success images a task: the 5 shots and the 10 that calibrate
 COUNTS = {"train_tasks": 1, "val_tasks": 1, "test_tasks": 2, "test_pairs": 1, "relations_per_pair": 2}
@@ -173,18 +173,15 @@ def test_a_whole_net_correction_rejects_an_arrangement_false_positive_and_keeps_
     assert not torch.equal(refined[conv], adapted[conv])
 
 
-def test_the_first_false_firing_is_where_the_active_subgoal_fired_and_did_not_hold(tmp_path: Path) -> None:
-    # a sequence: subgoal 0 fires truly at 1 and hands over; subgoal 1 fires falsely at 3, truly at 4
-    result = {
-        "fired": [False, True, False, True, True],
-        "holds": [[False, False], [True, False], [False, False], [False, False], [False, True]],
-        "active": [0, 0, 1, 1, 1],
-    }
-    assert first_false_firing(result) == 3
-    assert first_false_firing({**result, "fired": [False, True, False, False, True]}) is None
+def test_the_false_firings_figure_draws_every_one(tmp_path: Path) -> None:
     frame = np.zeros((64, 64, 3), np.uint8)
     faults = {
-        "distractors": [{"name": f"t{i}/distractors/flo", "goal": frame, "frame": frame} for i in range(5)]
+        "single": [{"name": "t0/single/flo", "goal": frame, "frame": frame}],
+        "distractors": [{"name": f"t{i}/distractors/flo", "goal": frame, "frame": frame} for i in range(5)],
     }
-    fault_figure(faults, tmp_path / "false-firings.png")
-    assert (tmp_path / "false-firings.png").stat().st_size > 0
+    fault_figure(faults, tmp_path / "all.png")
+    fault_figure({"single": faults["single"]}, tmp_path / "one.png")
+    from PIL import Image
+
+    rows = Image.open(tmp_path / "all.png").height / Image.open(tmp_path / "one.png").height
+    assert 2.5 < rows < 3.5  # one row for single, two for the five of distractors

@@ -413,3 +413,28 @@ def test_a_colour_midpoint_is_where_the_mean_places_of_the_goals_two_colours_sta
     # a pair of one colour has one mean for both
     same = {"relation": "left", "a": "blue_cylinder", "b": "blue_prism"}
     assert not midpoint_holds(init, straddling, same)
+
+
+def test_an_episode_lists_the_false_firings_it_acted_on() -> None:
+    from common.domains.arrange import STATE_DIM
+    from services.planner.episode import Episode, EpisodeSpec
+
+    goals = [
+        {"relation": "left", "a": "red_disc", "b": "green_bar"},
+        {"relation": "right", "a": "red_disc", "b": "green_bar"},
+    ]
+    init = {"objects": [{"id": "red_disc"}, {"id": "green_bar"}]}
+    spec = EpisodeSpec(init=init, goals=goals, goal_id="g", settings=MpcSettings(), model="sim")
+    episode = Episode(
+        frames=[np.zeros((64, 64, 3), np.uint8)] * 5,
+        states=[np.zeros(STATE_DIM)] * 5,
+        active=[0, 0, 1, 1, 1],
+        # subgoal 0 fires falsely and hands over at 1; subgoal 1 (the last, planned on) fires falsely at 3,
+        # which is not acted on, and truly in the final frame
+        fired=[False, True, False, True, True],
+        holds=[[False, False], [False, False], [False, False], [False, False], [False, True]],
+    )
+    result = episode.outcome(spec)
+    assert result["false_firings"] == [1] and result["false_positive"] and result["fault"] == "classifier"
+    episode.fired[1] = False
+    assert episode.outcome(spec)["false_firings"] == []
