@@ -202,19 +202,33 @@ def extend_negatives(
     tag: str,
     record: dict[str, Any] | None = None,
 ) -> Dataset:
-    """A new version of ``ds`` at ``out`` whose *training* tasks named in ``added`` have more negatives.
+    """A new version of ``ds`` at ``out`` whose *training* tasks named in ``added`` have more negatives
+    (:func:`extend_examples` without positives)."""
+    return extend_examples(ds, out, added, {}, tag, record)
 
-    ``added`` maps a train task id to ``(images uint8 [n, H, W, 3], states float32 [n, D])``, appended after
-    ``ds``'s images and listed among that task's own ``negatives``. Val and test tasks are never touched: a
-    task of another split is an error. The new ``dataset_id`` is ``ds``'s with ``-<tag>`` added; the manifest
-    keeps its ``parent`` and ``record`` (what made the additions, counts per task)."""
+
+def extend_examples(
+    ds: Dataset,
+    out: str | Path,
+    negatives: dict[str, tuple[np.ndarray, np.ndarray]],
+    positives: dict[str, tuple[np.ndarray, np.ndarray]],
+    tag: str,
+    record: dict[str, Any] | None = None,
+) -> Dataset:
+    """A new version of ``ds`` at ``out`` whose *training* tasks named in ``negatives`` or ``positives`` have
+    more of them.
+
+    Each maps a train task id to ``(images uint8 [n, H, W, 3], states float32 [n, D])``, appended after
+    ``ds``'s images and listed among that task's own ``negatives`` or ``positives``. Val and test tasks are
+    never touched: a task of another split is an error. The new ``dataset_id`` is ``ds``'s with ``-<tag>``
+    added; the manifest keeps its ``parent`` and ``record`` (what made the additions, counts per task)."""
     tasks = {t["task_id"]: t for t in ds.manifest["tasks"]}
-    for task_id, (images, states) in added.items():
+    for task_id, (images, states) in [*negatives.items(), *positives.items()]:
         if task_id not in tasks:
             raise DatasetError(f"no task {task_id!r} in {ds.path}")
         if tasks[task_id]["split"] != "train":
             raise DatasetError(
-                f"{task_id} is a {tasks[task_id]['split']} task: only training tasks get negatives"
+                f"{task_id} is a {tasks[task_id]['split']} task: only training tasks get examples added"
             )
         if images.dtype != np.uint8 or images.shape[1:] != ds.images.shape[1:] or len(states) != len(images):
             raise DatasetError(
@@ -224,36 +238,37 @@ def extend_negatives(
             raise DatasetError(f"{task_id}: states must be [n, {ds.states.shape[1]}]")
     out = Path(out)
     if out.resolve() == ds.path.resolve():
-        raise DatasetError("extend_negatives writes a new dataset; give it another directory")
+        raise DatasetError("extending a dataset writes a new one; give it another directory")
     out.mkdir(parents=True, exist_ok=True)
     n_old = len(ds.images)
-    n_new = n_old + sum(len(images) for images, _ in added.values())
     manifest = json.loads(json.dumps(ds.manifest))
     offset = n_old
-    order: list[str] = []  # the order the new images are written in: the manifest's, like their indices
+    parts: list[tuple[np.ndarray, np.ndarray]] = []  # in the order written: the manifest's, like the indices
     for task in manifest["tasks"]:
-        if task["task_id"] in added:
-            count = len(added[task["task_id"]][0])
-            task["negatives"] = task["negatives"] + list(range(offset, offset + count))
-            offset += count
-            order.append(task["task_id"])
+        for key, added in (("negatives", negatives), ("positives", positives)):
+            if task["task_id"] in added:
+                images, states = added[task["task_id"]]
+                task[key] = task[key] + list(range(offset, offset + len(images)))
+                offset += len(images)
+                parts.append((images, np.asarray(states, ds.states.dtype)))
+    n_new = offset
     manifest["num_images"] = n_new
     manifest["dataset_id"] = f"{ds.version}-{tag}"
     manifest["parent"] = ds.version
-    manifest["added_negatives"] = (record or {}) | {
-        "tasks": {task_id: len(images) for task_id, (images, _) in added.items()}
-    }
-    for name, old, parts in (
-        (IMAGES, ds.images, [added[t][0] for t in order]),
-        (STATES, ds.states, [np.asarray(added[t][1], ds.states.dtype) for t in order]),
-    ):
+    counts = {task_id: len(images) for task_id, (images, _) in negatives.items()}
+    manifest["added_negatives"] = (record or {}) | {"tasks": counts}
+    if positives:
+        manifest["added_positives"] = {
+            "tasks": {task_id: len(images) for task_id, (images, _) in positives.items()}
+        }
+    for name, old, column in ((IMAGES, ds.images, 0), (STATES, ds.states, 1)):
         tmp = out / f".{name}.tmp.npy"
         array = np.lib.format.open_memmap(tmp, mode="w+", dtype=old.dtype, shape=(n_new, *old.shape[1:]))
         for start in range(0, n_old, 4096):  # in blocks: the old images are memory-mapped
             stop = min(start + 4096, n_old)
             array[start:stop] = old[start:stop]
         if parts:
-            array[n_old:] = np.concatenate(parts)
+            array[n_old:] = np.concatenate([part[column] for part in parts])
         array.flush()
         del array
         tmp.replace(out / name)

@@ -5,7 +5,7 @@
 For each task of the split: the FLO goal adapted from its 5 goal images (seed 0) at the threshold
 ``--flo-threshold calibrated --calibration-fires F`` gives it (``--fires F``; 0.5 by default, the median p of
 10 other success images, at which the design notes' figures were measured), scored on ``--poses``
-fresh placements of its pair in three kinds, drawn as the datagen draws its images (random yaw, arm pose;
+fresh placements of its pair in these kinds, drawn as the datagen draws its images (random yaw, arm pose;
 with ``--distractor-prob P``, 1-3 distractors from the split's other objects in that share of them):
 
 - *goal*: a in the relation to b (the share that fires is the goal's recall);
@@ -19,7 +19,10 @@ with ``--distractor-prob P``, 1-3 distractors from the split's other objects in 
   so the other kinds' placements are what they were before it;
 - *midpoint*: a (or b) and a look-alike of it either side of a place in the relation, 6-14 cm from it,
   neither in the relation (``straddling_scene``): where one feature point per colour, averaged over the two,
-  stands in it; only tasks whose objects have a look-alike; a stream of its own too.
+  stands in it; only tasks whose objects have a look-alike; a stream of its own too;
+- *pushed* and *pushed-not*: scenes as a planner's pushes leave them, 1-3 distractors shoved into the pair or
+  it into them, the finger down against the last object pushed (``scripts/arrange_pushed_examples.py``),
+  where the relation holds (recall) or does not; a stream of their own.
 
 The tasks are then grouped by whether their two objects share a colour. With distractors, the false
 firings (swapped and other) of the pairs of two colours are split by whether a distractor has the colour of
@@ -46,8 +49,9 @@ from services.planner.evaluate import _goal_images, calibrated_threshold
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from arrange_edge_negatives import edge_offset
 from arrange_lookalike_negatives import look_alikes, lookalike_scene, straddling_scene
+from arrange_pushed_examples import pushed_scene
 
-KINDS = ("goal", "swapped", "other", "look-alike", "edge", "midpoint")
+KINDS = ("goal", "swapped", "other", "look-alike", "edge", "midpoint", "pushed", "pushed-not")
 EDGE_ANGLE = (24.0, 32.0)
 EDGE_FAR = (0.01, 0.05)
 
@@ -106,6 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     rng = np.random.default_rng(args.seed)
     edge_rng = np.random.default_rng([args.seed, 1])
     midpoint_rng = np.random.default_rng([args.seed, 2])
+    pushed_rng = np.random.default_rng([args.seed, 3])
     objects = TEST_OBJECTS if args.split == "test" else TRAIN_OBJECTS
     groups: dict[bool, list[np.ndarray]] = {True: [], False: []}
     false_firings = {True: [0, 0], False: [0, 0]}  # two-colour pairs: alike distractor -> [images, fired]
@@ -135,6 +140,14 @@ def main(argv: list[str] | None = None) -> None:
                     placed = straddling_scene(midpoint_rng, goal, "ab"[i % 2], objects)
                     if placed is None:
                         raise RuntimeError(f"{task.task_id}: no place for a midpoint pair")
+                elif kind in ("pushed", "pushed-not"):
+                    made = pushed_scene(env, pushed_rng, goal, pool, holds=kind == "pushed")
+                    if made is None:
+                        raise RuntimeError(f"{task.task_id}: no {kind} scene in 20 tries")
+                    frames.append(made[0])
+                    wrong += relation_holds(relation, *state_pair(made[1])) != (kind == "pushed")
+                    alike.append(False)
+                    continue
                 elif kind == "edge":
                     offset = edge_offset(edge_rng, relation, EDGE_ANGLE, EDGE_FAR, sideways=i % 3 != 2)
                     placed = _scene(edge_rng, a, b, offset, pool, args.distractor_prob)
