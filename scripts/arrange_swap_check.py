@@ -98,6 +98,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="the net's pair features (--pairs) read as zeros: what the relation head adds, by ablation",
     )
+    parser.add_argument(
+        "--and-checkpoint",
+        help="a second FLO net: a placement fires only where both goals fire, each at its own calibrated "
+        "threshold (an AND of two nets, each calibrated per goal)",
+    )
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data)
     if ds.domain != "arrange":
@@ -105,6 +110,9 @@ def main(argv: list[str] | None = None) -> None:
     path, clf = load_flo("arrange", args.checkpoint)
     if args.without_pairs:
         _zero_pairs(clf)
+    second = load_flo("arrange", args.and_checkpoint)[1] if args.and_checkpoint else None
+    if second is not None:
+        print(f"AND {args.and_checkpoint}, each calibrated on its own")
     print(f"checkpoint {path}, {args.split} tasks of {ds.path}, {args.poses} placements of each kind")
     env = ArrangeEnv(distractor_prob=0.0)
     rng = np.random.default_rng(args.seed)
@@ -121,6 +129,9 @@ def main(argv: list[str] | None = None) -> None:
         shots, others = _goal_images(ds, task, 0)
         adapted = clf.adapt(shots)
         threshold = calibrated_threshold(clf.score(adapted, others), args.fires)
+        if second is not None:
+            adapted_2 = second.adapt(shots)
+            threshold_2 = calibrated_threshold(second.score(adapted_2, others), args.fires)
         pool = [o for o in objects if o not in (a, b)]
         same = one_colour(goal)
         rest = [r for r in RELATIONS if r not in (relation, opposite(relation))]
@@ -163,6 +174,8 @@ def main(argv: list[str] | None = None) -> None:
             if wrong:
                 raise RuntimeError(f"{task.task_id}: {wrong} {kind} placements labelled against their kind")
             fired = clf.score(adapted, np.stack(frames)) >= threshold
+            if second is not None:
+                fired &= second.score(adapted_2, np.stack(frames)) >= threshold_2
             rates.append(float(np.mean(fired)))
             if kind in ("swapped", "other") and not same:
                 for flag, hit in zip(alike, fired, strict=True):

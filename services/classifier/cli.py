@@ -149,7 +149,7 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
 
     _data, out = _dirs(args)
     try:
-        ensemble = FloEnsemble.from_members(args.members, quorum=args.quorum)
+        ensemble = FloEnsemble.from_members(args.members, quorum=args.quorum, offsets=args.offsets)
     except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"flo ensemble: {exc}", file=sys.stderr)
         return 2
@@ -166,7 +166,8 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     thresholds = ", ".join(f"{m.threshold:.3f}" for m in ensemble.members)
     n = len(ensemble.members)
     where = "all do" if ensemble.quorum == n else f"{ensemble.quorum} of them do"
-    print(f"{path}: {n} members (their thresholds {thresholds}); fires where {where}")
+    scale = "their thresholds" if ensemble.offsets == "validation" else "each goal's median on its examples"
+    print(f"{path}: {n} members (their thresholds {thresholds}); fires where {where}, from {scale}")
     return 0
 
 
@@ -318,6 +319,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=int,
         metavar="K",
         help="a goal fires where at least K members fire (default: all of them)",
+    )
+    en.add_argument(
+        "--offsets",
+        choices=("validation", "goal"),
+        default="validation",
+        help="where each member's vote is taken from: its validation threshold, or per goal its median logit "
+        "on the goal's examples (members on one footing for every goal; use with a calibrated threshold)",
     )
     en.set_defaults(func=cmd_ensemble)
 

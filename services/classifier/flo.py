@@ -265,12 +265,20 @@ class FloEnsemble:
     Each member's probability is moved in logit space so that its own threshold lands on 0.5, and the
     ensemble's P(goal) is the ``quorum``-th largest of those: at the threshold 0.5 that fires exactly where
     ``quorum`` members fire (all of them: the AND, and the reward is the least convinced member's). The same
-    interface as :class:`FloClassifier`, so ``FloMetric``, the service and the scripts take either."""
+    interface as :class:`FloClassifier`, so ``FloMetric``, the service and the scripts take either.
+
+    With ``offsets="goal"`` each member's logit is moved per goal instead: by its median logit on the goal's
+    own examples, where that member puts this goal's success. Members whose scales differ from goal to goal
+    (a net that knows shapes and one that knows edges) then vote on one footing for every goal, as if each were
+    calibrated on its own; a validation threshold is one number for all goals. The ensemble's threshold is
+    then set per goal as a single net's is (``--flo-threshold calibrated``)."""
 
     members: list[FloClassifier]
     meta: dict[str, Any] = field(default_factory=dict)
     threshold: float = 0.5
     quorum: int | None = None
+    offsets: str | None = None
+    """"validation" (each member's own threshold, the default) or "goal" (see the class)."""
 
     def __post_init__(self) -> None:
         if len(self.members) < 2:
@@ -279,16 +287,23 @@ class FloEnsemble:
             self.quorum = int(self.meta.get("quorum", len(self.members)))
         if not 1 <= self.quorum <= len(self.members):
             raise ValueError(f"quorum {self.quorum} is not between 1 and the {len(self.members)} members")
-        self.meta = {**self.meta, "quorum": self.quorum}
+        if self.offsets is None:
+            self.offsets = str(self.meta.get("offsets", "validation"))
+        if self.offsets not in OFFSETS:
+            raise ValueError(f"offsets {self.offsets!r} is not one of {OFFSETS}")
+        self.meta = {**self.meta, "quorum": self.quorum, "offsets": self.offsets}
         self._offsets = [float(_logit(m.threshold)) for m in self.members]
 
     @classmethod
-    def from_members(cls, paths: list[str | Path], quorum: int | None = None) -> FloEnsemble:
+    def from_members(
+        cls, paths: list[str | Path], quorum: int | None = None, offsets: str = "validation"
+    ) -> FloEnsemble:
         members = [FloClassifier.from_checkpoint(p) for p in paths]
         domains = {m.meta.get("domain") for m in members}
         if len(domains) > 1:
             raise ValueError(f"the members were trained on different domains: {sorted(map(str, domains))}")
-        return cls(members, meta=_ensemble_meta(members, [str(p) for p in paths]), quorum=quorum)
+        meta = _ensemble_meta(members, [str(p) for p in paths])
+        return cls(members, meta=meta, quorum=quorum, offsets=offsets)
 
     @classmethod
     def from_tensors(cls, path: str | Path, tensors: dict[str, Tensor], meta: dict[str, Any]) -> FloEnsemble:
@@ -311,6 +326,7 @@ class FloEnsemble:
         meta = {
             **_ensemble_meta(self.members, sources or self.meta.get("sources", [])),
             "quorum": self.quorum,
+            "offsets": self.offsets,
         }
         return save_tensors(path, tensors, meta, kind=ENSEMBLE_FORMAT)
 
@@ -319,27 +335,46 @@ class FloEnsemble:
         """The first member's inner steps at test time (each member adapts with its own)."""
         return self.members[0].test_steps
 
-    def adapt(self, images: np.ndarray, steps: int | None = None) -> Any:
-        """One adaptation per member (a list of their parameters)."""
-        return [m.adapt(images, steps) for m in self.members]
+    def adapt(self, images: np.ndarray, steps: int | None = None) -> MemberGoals:
+        """One adaptation per member (a list of their parameters), with the offsets its votes take."""
+        adapted = [m.adapt(images, steps) for m in self.members]
+        if self.offsets == "goal":
+            offsets = [
+                float(np.median(_logit(m.score(a, images))))
+                for m, a in zip(self.members, adapted, strict=True)
+            ]
+        else:
+            offsets = list(self._offsets)
+        return MemberGoals(adapted, offsets)
 
-    def _shifted(self, member_probs: list[np.ndarray]) -> np.ndarray:
-        """Each member's logit with its own threshold moved to 0 (members x images)."""
-        return np.stack([_logit(p) - off for p, off in zip(member_probs, self._offsets, strict=True)])
+    def _shifted(self, member_probs: list[np.ndarray], offsets: list[float]) -> np.ndarray:
+        """Each member's logit with its offset moved to 0 (members x images)."""
+        return np.stack([_logit(p) - off for p, off in zip(member_probs, offsets, strict=True)])
 
-    def combine(self, member_probs: list[np.ndarray]) -> np.ndarray:
-        """The ensemble's P(goal) from each member's (see the class)."""
+    def combine(self, member_probs: list[np.ndarray], offsets: list[float] | None = None) -> np.ndarray:
+        """The ensemble's P(goal) from each member's (see the class); ``offsets``: a goal's
+        (``MemberGoals.offsets``), by default the members' validation thresholds."""
         assert self.quorum is not None
-        shifted = self._shifted(member_probs)
+        shifted = self._shifted(member_probs, self._offsets if offsets is None else offsets)
         voted = np.sort(shifted, axis=0)[len(self.members) - self.quorum]
         return _sigmoid(voted).astype(np.float32)
 
     def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
-        return self.combine([m.score(a, images) for m, a in zip(self.members, adapted, strict=True)])
+        probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
+        return self.combine(probs, self._offsets_of(adapted))
 
-    def member_threshold(self, i: int, threshold: float) -> float:
+    def _offsets_of(self, adapted: Any) -> list[float]:
+        offsets = getattr(adapted, "offsets", None)
+        if offsets is None:
+            if self.offsets == "goal":
+                raise ValueError("an ensemble with per-goal offsets scores only what its adapt returned")
+            return self._offsets
+        return list(offsets)
+
+    def member_threshold(self, i: int, threshold: float, offsets: list[float] | None = None) -> float:
         """Member ``i``'s own threshold that ``threshold`` on the ensemble's probability stands for."""
-        return float(_sigmoid(_logit(threshold) + self._offsets[i]))
+        offset = (self._offsets if offsets is None else offsets)[i]
+        return float(_sigmoid(_logit(threshold) + offset))
 
     def refine(
         self,
@@ -359,10 +394,11 @@ class FloEnsemble:
         labels; a member given none stays as it was. Returns the steps of the slowest and the ensemble's P(goal) of
         ``positives`` then ``images``."""
         labels = np.asarray(labels, dtype=np.int64)
+        offsets = self._offsets_of(adapted)
         member_probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
         assert self.quorum is not None
         # rank of each member among the members, by how little it likes each image (0: least)
-        rank = np.argsort(np.argsort(self._shifted(member_probs), axis=0), axis=0)
+        rank = np.argsort(np.argsort(self._shifted(member_probs, offsets), axis=0), axis=0)
         rejecters = len(self.members) - self.quorum + 1
         both = np.concatenate([positives, images])
         out, probs, steps = [], [], 0
@@ -377,7 +413,7 @@ class FloEnsemble:
                 positives,
                 images[mine],
                 labels[mine],
-                self.member_threshold(i, threshold),
+                self.member_threshold(i, threshold, offsets),
                 max_steps,
                 margin,
                 whole_net,
@@ -385,10 +421,22 @@ class FloEnsemble:
             out.append(params)
             probs.append(m.score(params, both))
             steps = max(steps, taken)
-        return out, steps, self.combine(probs)
+        return MemberGoals(out, offsets), steps, self.combine(probs, offsets)
 
     def reward(self, probs: np.ndarray) -> np.ndarray:
         return thresholded_reward(probs, self.threshold)
+
+
+OFFSETS = ("validation", "goal")
+
+
+class MemberGoals(list):  # type: ignore[type-arg]
+    """An ensemble's adapted goal: each member's parameters, and the logit offset each member's vote is
+    taken from for this goal (``FloEnsemble.offsets``)."""
+
+    def __init__(self, adapted: list[Any], offsets: list[float]) -> None:
+        super().__init__(adapted)
+        self.offsets = offsets
 
 
 def _ensemble_meta(members: list[FloClassifier], sources: list[str]) -> dict[str, Any]:

@@ -112,6 +112,32 @@ def test_an_ensemble_checkpoint_round_trips_and_a_single_net_loads_as_before(
         load_classifier(other)
 
 
+def test_goal_offsets_put_every_member_on_its_own_footing_for_each_goal(
+    rope_net: FloClassifier, rope_task: tuple[np.ndarray, np.ndarray], tmp_path: Path
+) -> None:
+    # The same net at two validation thresholds: with validation offsets the stricter one decides; with goal
+    # offsets both are moved to their median on the goal's examples, so the two votes are one net's.
+    goal_images, images = rope_task
+    adapted = rope_net.adapt(goal_images)
+    p = rope_net.score(adapted, images)
+    median = float(np.median(rope_net.score(adapted, goal_images)))
+    strict = dataclasses.replace(rope_net, threshold=float(np.quantile(p, 0.9)))
+    ensemble = FloEnsemble([rope_net, strict], offsets="goal")
+    goal = ensemble.adapt(goal_images)
+    assert goal.offsets == pytest.approx([np.log(median / (1 - median))] * 2, abs=1e-4)
+    combined = ensemble.score(goal, images)
+    np.testing.assert_array_equal(combined >= 0.5, p >= median)
+    loaded = load_classifier(ensemble.save(tmp_path / "goal.safetensors"))
+    assert isinstance(loaded, FloEnsemble) and loaded.offsets == "goal"
+    with pytest.raises(ValueError, match="scores only what its adapt returned"):
+        ensemble.score(list(goal), images)  # parameters without their offsets
+    with pytest.raises(ValueError, match="offsets 'median'"):
+        FloEnsemble([rope_net, strict], offsets="median")
+    # refining a goal keeps its offsets
+    refined, _steps, _probs = ensemble.refine(goal, goal_images, images[:2], np.array([0, 0]), 0.5)
+    assert refined.offsets == goal.offsets
+
+
 def test_an_ensemble_needs_two_members_of_one_domain(rope_net: FloClassifier) -> None:
     with pytest.raises(ValueError, match="at least two"):
         FloEnsemble([rope_net])
