@@ -207,4 +207,9 @@ def test_flo_ensemble_refuses_members_of_another_domain_or_an_ensemble(tmp_path:
     assert main(["ensemble", "nav", "--runs", str(tmp_path), "--members", str(one), str(one)]) == 2
     assert "rope nets, not nav" in capsys.readouterr().err
     assert main(["ensemble", "rope", "--runs", str(tmp_path), "--members", str(one), str(one)]) == 0
-    assert isinstance(load_classifier(tmp_path / "rope" / FLO_FILE), FloEnsemble)
+    made = load_classifier(tmp_path / "rope" / FLO_FILE)
+    assert isinstance(made, FloEnsemble) and made.offsets == "validation"
+    args = ["ensemble", "rope", "--runs", str(tmp_path), "--members", str(one), str(one), "--offsets", "goal"]
+    assert main(args) == 0 and "each goal's median" in capsys.readouterr().out
+    made = load_classifier(tmp_path / "rope" / FLO_FILE)
+    assert isinstance(made, FloEnsemble) and made.offsets == "goal"
