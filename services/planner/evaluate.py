@@ -315,7 +315,10 @@ def run_arrange_eval(
                     k: result[k]
                     for k in ("success", "fault", "false_positive", "missed", "steps", "final_distances")
                 }
-                record |= {k: result[k] for k in ("lookalike", "midpoint", "final_state")}
+                record |= {k: result[k] for k in ("lookalike", "midpoint", "final_state", "false_firings")}
+                # the pushes executed, so that an episode can be replayed on the simulator (MuJoCo is
+                # deterministic): scripts/arrange_false_firing_ablation.py
+                record["actions"] = np.asarray(result["actions"], np.float64).round(6).tolist()
                 confirmations = result.get("confirmations", [])
                 # the start's firing as the goal first scored it (a verdict may have taken it back)
                 start_fires = bool(result["fired"][0]) or any(c["step"] == 0 for c in confirmations)

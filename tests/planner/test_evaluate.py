@@ -185,3 +185,37 @@ def test_the_false_firings_figure_draws_every_one(tmp_path: Path) -> None:
 
     rows = Image.open(tmp_path / "all.png").height / Image.open(tmp_path / "one.png").height
     assert 2.5 < rows < 3.5  # one row for single, two for the five of distractors
+
+
+def test_an_episode_replays_from_its_actions_and_its_scene_can_be_taken_apart(
+    dataset: Dataset, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``scripts/arrange_false_firing_ablation.py``: the pushes an evaluation records bring the simulator back
+    to the episode's state, and taking an object off or the arm away leaves the scene as it was."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "scripts"))
+    import arrange_false_firing_ablation as ablation
+
+    from services.actors.envs.arrange import ArrangeEnv
+    from services.planner.evaluate import scene
+
+    tests = dataset.tasks("test")
+    task = tests[0]
+    assert task.goal is not None
+    episode = scene(dataset, tests, task, "distractors", 0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (4, 4))
+    env = ArrangeEnv(distractor_prob=0.0)
+    try:
+        env.reset(options={"init": episode["init"], "goal": task.goal})
+        for action in actions:
+            *_rest, info = env.step(action.astype(np.float32))
+        pushed = info["state"]
+        replayed = ablation.replay(env, episode, task.goal, actions)
+        np.testing.assert_allclose(replayed, pushed, atol=1e-6)
+        frame = env.render()
+        distractor = episode["init"]["objects"][2]["id"]
+        assert not np.array_equal(ablation.without(env, [distractor]), frame)
+        assert not np.array_equal(ablation.arm_away(env), frame)
+        np.testing.assert_array_equal(env.render(), frame)  # put back as it was
+        np.testing.assert_allclose(env.state(), pushed, atol=1e-9)
+    finally:
+        env.close()
