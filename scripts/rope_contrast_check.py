@@ -43,7 +43,7 @@ def shifted_logits(clf, adapted, images: np.ndarray) -> np.ndarray:
     """The goal's score of each image in logit space, its threshold at 0 (an ensemble: the AND's)."""
     if isinstance(clf, FloEnsemble):
         members = [m.score(a, images) for m, a in zip(clf.members, adapted, strict=True)]
-        return clf._shifted(members).min(axis=0)
+        return clf._shifted(members, clf._offsets_of(adapted)).min(axis=0)
     return _logit(clf.score(adapted, images)) - _logit(clf.threshold)
 
 

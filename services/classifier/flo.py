@@ -335,7 +335,7 @@ class FloEnsemble:
         """The first member's inner steps at test time (each member adapts with its own)."""
         return self.members[0].test_steps
 
-    def adapt(self, images: np.ndarray, steps: int | None = None) -> MemberGoals:
+    def adapt(self, images: np.ndarray, steps: int | None = None) -> Any:
         """One adaptation per member (a list of their parameters), with the offsets its votes take."""
         adapted = [m.adapt(images, steps) for m in self.members]
         if self.offsets == "goal":
