@@ -3,9 +3,10 @@
     python scripts/arrange_false_firing_ablation.py RESULTS.json [--checkpoint PATH] [--fires 0.3]
 
 For every episode of ``RESULTS.json`` (``flo eval arrange``) that acted on a false firing, this replays its
-pushes on the simulator from its start scene (MuJoCo is deterministic; the replayed final state is checked
-against the one recorded) up to the observation of its first false firing. It adapts the goal as the
-evaluation did (the task's 5 goal images of the run's seed, the threshold ``--flo-threshold calibrated
+pushes on the simulator from its start scene up to the observation of its first false firing. MuJoCo is
+deterministic, but the pushes are recorded rounded and contacts amplify that: the replayed final state is
+checked against the one recorded, and an episode that drifts more than 1 cm is skipped and counted. It adapts
+the goal as the evaluation did (the task's 5 goal images of the run's seed, the threshold ``--flo-threshold calibrated
 --calibration-fires F`` gives), scores that frame, and scores it again with one change at a time:
 
 - each distractor taken off the table (moved under it, where unused slots wait);
@@ -26,7 +27,6 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-import mujoco
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -36,6 +36,9 @@ from common.domains.arrange import colour_of
 from services.actors.envs.arrange import PARKED_Z, PUSH_REACH, Z_HIGH, ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.evaluate import _goal_images, calibrated_threshold, scene
+
+
+REPLAY_TOLERANCE = 0.01  # m, on any object's position
 
 
 def replay(env: ArrangeEnv, episode: dict[str, Any], goal: dict[str, Any], actions: np.ndarray) -> np.ndarray:
@@ -48,16 +51,22 @@ def replay(env: ArrangeEnv, episode: dict[str, Any], goal: dict[str, Any], actio
     return state
 
 
+def _forward(env: ArrangeEnv) -> None:
+    import mujoco  # after services.actors.envs, which picks MuJoCo's headless GL backend
+
+    mujoco.mj_forward(env.model, env.data)
+
+
 def without(env: ArrangeEnv, object_ids: list[str]) -> np.ndarray:
     """The frame with ``object_ids`` moved under the table; the scene is put back after."""
     saved = env.data.qpos.copy()
     for object_id in object_ids:
         adr = env._slot_qpos[env._slot_of[object_id]]
         env.data.qpos[adr + 2] = PARKED_Z
-    mujoco.mj_forward(env.model, env.data)
+    _forward(env)
     frame = env.render()
     env.data.qpos[:] = saved
-    mujoco.mj_forward(env.model, env.data)
+    _forward(env)
     return frame
 
 
@@ -65,11 +74,11 @@ def arm_away(env: ArrangeEnv) -> np.ndarray:
     """The frame with the finger raised over the table's front right corner; the scene is put back after."""
     saved = env.data.qpos.copy()
     env.data.qpos[env._pusher_qpos] = [PUSH_REACH, -PUSH_REACH, Z_HIGH]
-    mujoco.mj_forward(env.model, env.data)
+    _forward(env)
     env._pose_arm()
     frame = env.render()
     env.data.qpos[:] = saved
-    mujoco.mj_forward(env.model, env.data)
+    _forward(env)
     env._pose_arm()
     return frame
 
@@ -106,8 +115,12 @@ def main(argv: list[str] | None = None) -> None:
             episode = scene(ds, tests, task, setting, seed)
             actions = np.asarray(record["actions"], np.float64)
             final = replay(env, episode, task.goal, actions)
-            if not np.allclose(final[:10], np.asarray(record["final_state"])[:10], atol=1e-3):
-                raise SystemExit(f"{name}: the replay does not end where the episode did")
+            # Contacts amplify the rounding of the recorded pushes: a few mm after a dozen of them.
+            drift = float(np.abs(final[:10] - np.asarray(record["final_state"])[:10]).max())
+            if drift > REPLAY_TOLERANCE:
+                print(f"{name}: skipped, the replay ends {drift:.3f} m from where the episode did", flush=True)
+                stops["skipped: the replay drifted"] += 1
+                continue
             fired_at = int(record["false_firings"][0])
             replay(env, episode, task.goal, actions[:fired_at])
             shots, others = _goal_images(ds, task, seed)
@@ -123,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
             parts = [
                 f"{name} ({task.goal['a']} {task.goal['relation']} {task.goal['b']}): threshold {threshold:.2f}"
             ]
-            parts.append(f"p {p[0]:.2f}")
+            parts.append(f"replay off by {drift * 1000:.0f} mm, p {p[0]:.2f}")
             for d, q in zip(distractors, p[1 : 1 + len(distractors)], strict=True):
                 parts.append(f"without {d} {q:.2f}")
             if distractors:
