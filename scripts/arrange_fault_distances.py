@@ -6,6 +6,10 @@ With ``--lookalikes``, also how near a look-alike pair of the scene (each object
 colour or shape, not the goal's pair itself) came to the relation at those ends, against the same at the
 episodes' starts: a scene of several objects holds such pairs by chance, so the start is the baseline.
 
+With ``--angles``, also how far the pair's direction (a from b) was from the relation's at those ends, in 30
+degree bins, for the goals of one colour and of two apart, summed over every results file given: a goal
+that reads its pair errs near the relation's edge; one that reads other objects errs in any direction.
+
     python scripts/arrange_fault_distances.py runs/eval/arr-learned-NAME/arrange-learned-seed0.json [...]
 """
 
@@ -19,7 +23,17 @@ from typing import Any
 import numpy as np
 
 from common.dataset import Dataset
-from common.domains.arrange import relation_distance
+from common.domains.arrange import RELATION_ANGLE, one_colour, relation_distance, state_pair
+
+ANGLE_BINS = (0, 30, 60, 90, 120, 150)
+
+
+def angle_off(relation: str, state: np.ndarray) -> float:
+    """Degrees (0-180) between the direction of a from b in ``state`` and ``relation``'s."""
+    pa, pb = state_pair(np.asarray(state))
+    d = pa - pb
+    off = (np.arctan2(d[1], d[0]) - RELATION_ANGLE[relation] + np.pi) % (2 * np.pi) - np.pi
+    return float(np.degrees(abs(off)))
 
 
 def _lookalike_distance(init: dict[str, Any], xy: dict[str, np.ndarray], goal: dict[str, str]) -> float:
@@ -55,9 +69,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("results", nargs="+", help="results JSON files of flo eval arrange")
     parser.add_argument("--near", type=float, default=0.03, help="a near miss ends within this many m")
     parser.add_argument("--lookalikes", action="store_true", help="also look-alike pairs near the relation")
+    parser.add_argument("--angles", action="store_true", help="also the ends' directions off the relation")
     parser.add_argument("--data", default="data/arrange-big", help="the dataset the evaluations ran on")
     args = parser.parse_args(argv)
-    ds = Dataset.open(args.data) if args.lookalikes else None
+    ds = Dataset.open(args.data) if args.lookalikes or args.angles else None
+    angles: dict[tuple[str, bool], list[int]] = {}
     for path in args.results:
         doc = json.loads(Path(path).read_text())
         runs = doc["runs"]
@@ -76,9 +92,21 @@ def main(argv: list[str] | None = None) -> None:
             line = (
                 f"{path} {setting}: {len(ends)} false firings acted on, {near} within {args.near} m [{shown}]"
             )
-            if ds is not None:
+            if ds is not None and args.lookalikes:
                 line += "; " + _lookalikes(doc, ds, setting, keys, args.near)
             print(line)
+            if ds is not None and args.angles:
+                goals = {t.task_id: t.goal for t in ds.tasks("test")}
+                for key in (k for k in keys if "final_state" in runs[k]):  # older files lack it
+                    goal = goals[key.split("/")[0]]
+                    off = angle_off(goal["relation"], np.asarray(runs[key]["final_state"]))
+                    counts = angles.setdefault((setting, one_colour(goal)), [0] * len(ANGLE_BINS))
+                    counts[min(int(off // 30), len(ANGLE_BINS) - 1)] += 1
+    for (setting, same), counts in sorted(angles.items()):
+        bins = ", ".join(f"{lo}-{lo + 30}: {n}" for lo, n in zip(ANGLE_BINS, counts, strict=True))
+        print(
+            f"{setting}, {'one colour' if same else 'two colours'}: false firings by degrees off the relation: {bins}"
+        )
 
 
 if __name__ == "__main__":
