@@ -9,7 +9,8 @@ checked against the one recorded, and an episode that drifts more than 1 cm is s
 the goal as the evaluation did (the task's 5 goal images of the run's seed, the threshold ``--flo-threshold calibrated
 --calibration-fires F`` gives), scores that frame, and scores it again with one change at a time:
 
-- each distractor taken off the table (moved under it, where unused slots wait);
+- each distractor taken off the table (moved under it, where unused slots wait; its centre's distance to the
+  nearer of a and b is shown);
 - every distractor taken off;
 - the arm lifted away to a corner of the table (the objects as they are).
 
@@ -118,7 +119,9 @@ def main(argv: list[str] | None = None) -> None:
             # Contacts amplify the rounding of the recorded pushes: a few mm after a dozen of them.
             drift = float(np.abs(final[:10] - np.asarray(record["final_state"])[:10]).max())
             if drift > REPLAY_TOLERANCE:
-                print(f"{name}: skipped, the replay ends {drift:.3f} m from where the episode did", flush=True)
+                print(
+                    f"{name}: skipped, the replay ends {drift:.3f} m from where the episode did", flush=True
+                )
                 stops["skipped: the replay drifted"] += 1
                 continue
             fired_at = int(record["false_firings"][0])
@@ -137,8 +140,10 @@ def main(argv: list[str] | None = None) -> None:
                 f"{name} ({task.goal['a']} {task.goal['relation']} {task.goal['b']}): threshold {threshold:.2f}"
             ]
             parts.append(f"replay off by {drift * 1000:.0f} mm, p {p[0]:.2f}")
+            pair = [env.object_xy(task.goal["a"]), env.object_xy(task.goal["b"])]
             for d, q in zip(distractors, p[1 : 1 + len(distractors)], strict=True):
-                parts.append(f"without {d} {q:.2f}")
+                gap = min(float(np.linalg.norm(env.object_xy(d) - xy)) for xy in pair)
+                parts.append(f"without {d} ({gap * 100:.0f} cm from the pair) {q:.2f}")
             if distractors:
                 parts.append(f"without all {p[-2]:.2f}")
             parts.append(f"arm away {p[-1]:.2f}")
