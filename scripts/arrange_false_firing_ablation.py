@@ -38,7 +38,6 @@ from services.actors.envs.arrange import PARKED_Z, PUSH_REACH, Z_HIGH, ArrangeEn
 from services.classifier.service import load_flo
 from services.planner.evaluate import _goal_images, calibrated_threshold, scene
 
-
 REPLAY_TOLERANCE = 0.01  # m, on any object's position
 
 
