@@ -104,6 +104,14 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
     elif args.pairs_pool != "mean":
         print("flo meta-train: --pairs-pool is for a net with --pairs", file=sys.stderr)
         return 2
+    if args.window:
+        if paper.arch != "arrange" or args.window < 0 or args.peaks:
+            print(
+                "flo meta-train: --window is a positive width, for arrange's net, and not with --peaks",
+                file=sys.stderr,
+            )
+            return 2
+        net = replace(net or paper, window=args.window)
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -273,6 +281,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         choices=("mean", "max"),
         default="mean",
         help="how --pairs pools its pairs: their mean, or each unit's strongest pair (default: mean)",
+    )
+    mt.add_argument(
+        "--window",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="arrange: take each channel's soft-argmax point within a Gaussian window of SIGMA cells around "
+        "its strongest cell, so that a far object does not pull it (default: over the whole map)",
     )
     mt.add_argument(
         "--vgg",

@@ -68,6 +68,10 @@ class NetConfig:
     second object of a colour adds pairs where the colour's one point moves to the midpoint."""
     pairs_pool: str = "mean"
     """How ``PairHead`` pools its pairs: 'mean' or 'max' (each unit its strongest pair)."""
+    window: float = 0.0
+    """'arrange' only: > 0 takes each channel's soft-argmax inside a Gaussian window of this width (sigma, in
+    cells of the last feature map) around its strongest cell (``windowed_soft_argmax``), so that an object far
+    from the one a channel sees best does not pull its point; 0: over the whole map."""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> NetConfig:
@@ -154,10 +158,16 @@ PEAK_SUPPRESS_CELLS = 1
 """A further peak lies more than this many cells (in x or y) from every stronger one."""
 
 
-def soft_argmax_peaks(x: Tensor, peaks: int) -> Tensor:
+def windowed_soft_argmax(x: Tensor, sigma: float) -> Tensor:
+    """[N,C,H,W] -> [N,2C] as ``spatial_soft_argmax``, each channel's mean position taken inside a Gaussian
+    window of width ``sigma`` cells around its strongest cell."""
+    return soft_argmax_peaks(x, 1, sigma)[:, : 2 * x.shape[1]]
+
+
+def soft_argmax_peaks(x: Tensor, peaks: int, sigma: float = PEAK_WINDOW_CELLS) -> Tensor:
     """[N,C,H,W] -> [N,3*peaks*C]: per channel its ``peaks`` strongest cells (each further one more than
     PEAK_SUPPRESS_CELLS from the ones before), and for each the softmax-weighted mean (x, y) in [-1, 1]
-    inside a Gaussian window around it (PEAK_WINDOW_CELLS), then its mass: the share of the channel's
+    inside a Gaussian window around it (``sigma`` cells, PEAK_WINDOW_CELLS by default), then its mass: the share of the channel's
     softmax inside that window, in [0, 1] (two like objects about half each, a lone one near 1 and 0);
     features ordered [x of every point, y of every point, masses], channel-major within each.
 
@@ -177,7 +187,7 @@ def soft_argmax_peaks(x: Tensor, peaks: int) -> Tensor:
         cell = flat.detach().masked_fill(~free, float("-inf")).argmax(dim=-1)  # [N,C]
         r, q = row[cell], col[cell]
         dr, dq = row - r[..., None], col - q[..., None]  # [N,C,H*W] cells from the peak
-        window = -(dr.to(x.dtype) ** 2 + dq.to(x.dtype) ** 2) / (2 * PEAK_WINDOW_CELLS**2)
+        window = -(dr.to(x.dtype) ** 2 + dq.to(x.dtype) ** 2) / (2 * sigma**2)
         weights = torch.softmax(flat + window, dim=-1)
         px.append((weights * xs[col]).sum(dim=-1))
         py.append((weights * ys[row]).sum(dim=-1))
@@ -234,6 +244,8 @@ class GoalNet(nn.Module):
             raise ValueError(f"strides must be three of 1 or 2, got {config.strides}")
         if (config.presence or config.peaks) and config.arch != "arrange":
             raise ValueError("presence and peak features need the soft-argmax ('arrange') arch")
+        if config.window < 0 or (config.window and (config.arch != "arrange" or config.peaks)):
+            raise ValueError("window is 0 or more, for the 'arrange' arch, and not with peaks (they have theirs)")
         if config.peaks < 0 or (config.peaks and config.presence):
             raise ValueError("peaks is 0 or more, and peaks carry their own masses: not with presence")
         if config.pairs < 0 or (
@@ -285,7 +297,10 @@ class GoalNet(nn.Module):
         elif self.config.peaks:
             features = soft_argmax_peaks(h, self.config.peaks)
         else:
-            features = spatial_soft_argmax(h)
+            if self.config.window > 0:
+                features = windowed_soft_argmax(h, self.config.window)
+            else:
+                features = spatial_soft_argmax(h)
             if self.config.presence:
                 features = torch.cat([features, h.amax(dim=(-2, -1))], dim=1)
             if self.pairs is not None:

@@ -268,7 +268,7 @@ def _copy_into(targets: dict[str, torch.Tensor], values: dict[str, torch.Tensor]
             t.copy_(values[k])
 
 
-HEAD_FIELDS = ("fc", "fc_norm", "presence", "peaks", "pairs", "pairs_pool")
+HEAD_FIELDS = ("fc", "fc_norm", "presence", "peaks", "pairs", "pairs_pool", "window")
 """NetConfig fields that shape only what follows the conv layers."""
 
 
