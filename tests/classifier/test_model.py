@@ -21,6 +21,7 @@ from services.classifier.model import (
     spatial_soft_argmax,
     standardize_images,
     to_input,
+    windowed_soft_argmax,
 )
 
 
@@ -72,6 +73,35 @@ def test_soft_argmax_peaks_places_two_objects_of_one_channel_where_one_point_lan
     x.requires_grad_(True)
     soft_argmax_peaks(x, 2).sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
+
+
+def test_a_windowed_point_is_not_pulled_by_a_far_object_its_channel_sees_a_little() -> None:
+    x = torch.zeros((1, 1, 8, 8))
+    x[0, 0, 1, 1] = 6.0  # the channel's object, top left
+    cell = 2 / 7
+    alone = windowed_soft_argmax(x, 1.0)[0].tolist()
+    assert alone == pytest.approx([-1 + cell, -1 + cell], abs=0.05)  # at its object
+    # (the whole-map mean is pulled toward the centre by the background alone: a net trained on it reads
+    # points a little off these, which is why the window is meta-trained, not only switched on)
+    before = spatial_soft_argmax(x)[0].tolist()
+    x[0, 0, 6, 5] = 4.0  # a far object that lights it a little
+    pulled = spatial_soft_argmax(x)[0].tolist()
+    kept = windowed_soft_argmax(x, 1.0)[0].tolist()
+    assert abs(pulled[0] - before[0]) > 0.2 * cell  # the whole-map mean moves toward it
+    assert kept == pytest.approx(alone, abs=0.02)
+    net = build(NetConfig("arrange", 4, (8,), 32, window=1.0), seed=0)
+    images = to_input(np.random.default_rng(1).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8))
+    plain = dataclasses.replace(net.config, window=0.0)
+    assert (
+        net.head[0].in_features == build(plain, seed=0).head[0].in_features
+    )  # the same features, read locally
+    assert net(images).shape == (2, 2)
+    for bad in (
+        NetConfig("sim", 4, (8,), 32, window=1.0),
+        NetConfig("arrange", 4, (8,), 32, window=1.0, peaks=1),
+    ):
+        with pytest.raises(ValueError, match="window"):
+            build(bad)
 
 
 @pytest.mark.parametrize("pool", ["mean", "max"])

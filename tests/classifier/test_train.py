@@ -470,9 +470,11 @@ def test_same_colour_tasks_are_the_arrangement_pairs_of_one_colour(squares: Path
     [
         (["--pairs-pool", "max"], "--pairs-pool is for a net with --pairs"),
         (["--pairs", "4", "--peaks", "2"], "not with --peaks"),
+        (["--window", "1", "--peaks", "2"], "--window is a positive width"),
+        (["--window", "-1"], "--window is a positive width"),
     ],
 )
-def test_meta_train_refuses_pair_flags_that_do_not_fit(
+def test_meta_train_refuses_readout_flags_that_do_not_fit(
     squares: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], said: str
 ) -> None:
     argv = ["meta-train", "arrange", "--data", str(squares), "--runs", str(tmp_path), "--iterations", "1"]
