@@ -245,7 +245,9 @@ class GoalNet(nn.Module):
         if (config.presence or config.peaks) and config.arch != "arrange":
             raise ValueError("presence and peak features need the soft-argmax ('arrange') arch")
         if config.window < 0 or (config.window and (config.arch != "arrange" or config.peaks)):
-            raise ValueError("window is 0 or more, for the 'arrange' arch, and not with peaks (they have theirs)")
+            raise ValueError(
+                "window is 0 or more, for the 'arrange' arch, and not with peaks (they have theirs)"
+            )
         if config.peaks < 0 or (config.peaks and config.presence):
             raise ValueError("peaks is 0 or more, and peaks carry their own masses: not with presence")
         if config.pairs < 0 or (
