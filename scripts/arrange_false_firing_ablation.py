@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.dataset import Dataset
 from common.domains.arrange import colour_of
-from services.actors.envs.arrange import PARKED_Z, PUSH_REACH, Z_HIGH, ArrangeEnv
+from services.actors.envs.arrange import PUSH_REACH, Z_HIGH, ArrangeEnv
 from services.classifier.service import load_flo
 from services.planner.evaluate import _goal_images, calibrated_threshold, scene
 
@@ -51,36 +51,14 @@ def replay(env: ArrangeEnv, episode: dict[str, Any], goal: dict[str, Any], actio
     return state
 
 
-def _forward(env: ArrangeEnv) -> None:
-    import mujoco  # after services.actors.envs, which picks MuJoCo's headless GL backend
-
-    mujoco.mj_forward(env.model, env.data)
-
-
 def without(env: ArrangeEnv, object_ids: list[str]) -> np.ndarray:
-    """The frame with ``object_ids`` moved under the table; the scene is put back after."""
-    saved = env.data.qpos.copy()
-    for object_id in object_ids:
-        adr = env._slot_qpos[env._slot_of[object_id]]
-        env.data.qpos[adr + 2] = PARKED_Z
-    _forward(env)
-    frame = env.render()
-    env.data.qpos[:] = saved
-    _forward(env)
-    return frame
+    """The frame with ``object_ids`` taken off the table; the scene stays as it was."""
+    return env.counterfactual_frame(hidden=object_ids)
 
 
 def arm_away(env: ArrangeEnv) -> np.ndarray:
-    """The frame with the finger raised over the table's front right corner; the scene is put back after."""
-    saved = env.data.qpos.copy()
-    env.data.qpos[env._pusher_qpos] = [PUSH_REACH, -PUSH_REACH, Z_HIGH]
-    _forward(env)
-    env._pose_arm()
-    frame = env.render()
-    env.data.qpos[:] = saved
-    _forward(env)
-    env._pose_arm()
-    return frame
+    """The frame with the finger raised over the table's front right corner; the scene stays as it was."""
+    return env.counterfactual_frame(pusher=[PUSH_REACH, -PUSH_REACH, Z_HIGH])
 
 
 def main(argv: list[str] | None = None) -> None:

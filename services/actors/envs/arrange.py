@@ -19,6 +19,7 @@ objects never recompiles the model or rebuilds the renderer.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -472,6 +473,25 @@ class ArrangeEnv(gymnasium.Env):
             info["success"] = relation_holds(self.goal["relation"], pa, pb)
             info["goal_distance"] = relation_distance(self.goal["relation"], pa, pb)
         return info
+
+    def counterfactual_frame(
+        self, hidden: Sequence[str] = (), pusher: Sequence[float] | None = None
+    ) -> np.ndarray:
+        """The frame with the objects ``hidden`` moved under the table (where unused slots wait) and, if
+        given, the finger at ``pusher`` (x, y, z); the scene is left as it was. For taking a frame apart."""
+        saved = self.data.qpos.copy()
+        for object_id in hidden:
+            self.data.qpos[self._slot_qpos[self._slot_of[object_id]] + 2] = PARKED_Z
+        if pusher is not None:
+            self.data.qpos[self._pusher_qpos] = pusher
+        mujoco.mj_forward(self.model, self.data)
+        self._pose_arm()
+        try:
+            return self.render()
+        finally:
+            self.data.qpos[:] = saved
+            mujoco.mj_forward(self.model, self.data)
+            self._pose_arm()
 
     def render(self) -> np.ndarray:
         if not self.render_frames:
