@@ -41,6 +41,11 @@ from services.actors.envs.arrange import TRAIN_OBJECTS
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from arrange_lookalike_negatives import render_negatives, write_negatives
 
+EDGE_ANGLE = (24.0, 32.0)
+"""Degrees off a relation's direction that an edge placement lies at, beyond the sector's 22.5."""
+EDGE_FAR = (0.01, 0.05)
+"""Metres beyond MAX_DIST that an edge placement lies at."""
+
 
 def edge_offset(
     rng: np.random.Generator,
@@ -67,13 +72,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, required=True, help="the new dataset version's directory")
     parser.add_argument("--per-task", type=int, default=15, help="edge negatives per training task")
     parser.add_argument(
-        "--angle", type=float, nargs=2, default=(24.0, 32.0), metavar=("LO", "HI"), help="degrees off"
+        "--angle", type=float, nargs=2, default=EDGE_ANGLE, metavar=("LO", "HI"), help="degrees off"
     )
     parser.add_argument(
         "--far",
         type=float,
         nargs=2,
-        default=(0.01, 0.05),
+        default=EDGE_FAR,
         metavar=("LO", "HI"),
         help="metres beyond the band",
     )

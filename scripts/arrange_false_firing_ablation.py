@@ -3,7 +3,7 @@
     python scripts/arrange_false_firing_ablation.py RESULTS.json [--checkpoint PATH] [--fires 0.3]
 
 For every episode of ``RESULTS.json`` (``flo eval arrange``) that acted on a false firing, this replays its
-pushes on the simulator from its start scene up to the observation of its first false firing. MuJoCo is
+pushes on the simulator from its start scene to its end, where (with one goal) its false firing is. MuJoCo is
 deterministic, but the pushes are recorded rounded and contacts amplify that: the replayed final state is
 checked against the one recorded, and an episode that drifts more than 1 cm is skipped and counted. It adapts
 the goal as the evaluation did (the task's 5 goal images of the run's seed, the threshold ``--flo-threshold calibrated
@@ -92,6 +92,11 @@ def main(argv: list[str] | None = None) -> None:
             assert task.goal is not None
             episode = scene(ds, tests, task, setting, seed)
             actions = np.asarray(record["actions"], np.float64)
+            # With one goal, the only false firing an episode acts on is at its end (``Episode.outcome``).
+            if list(record["false_firings"]) != [len(actions)]:
+                raise SystemExit(
+                    f"{name}: a false firing before the end, which a one-goal episode cannot act on"
+                )
             final = replay(env, episode, task.goal, actions)
             # Contacts amplify the rounding of the recorded pushes: a few mm after a dozen of them.
             drift = float(np.abs(final[:10] - np.asarray(record["final_state"])[:10]).max())
@@ -101,8 +106,6 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 stops["skipped: the replay drifted"] += 1
                 continue
-            fired_at = int(record["false_firings"][0])
-            replay(env, episode, task.goal, actions[:fired_at])
             shots, others = _goal_images(ds, task, seed)
             adapted = clf.adapt(shots)
             threshold = calibrated_threshold(clf.score(adapted, others), fires)

@@ -74,6 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data) if args.lookalikes or args.angles else None
     angles: dict[tuple[str, bool], list[int]] = {}
+    goals = {t.task_id: t.goal for t in ds.tasks("test")} if ds is not None else {}
     for path in args.results:
         doc = json.loads(Path(path).read_text())
         runs = doc["runs"]
@@ -96,7 +97,6 @@ def main(argv: list[str] | None = None) -> None:
                 line += "; " + _lookalikes(doc, ds, setting, keys, args.near)
             print(line)
             if ds is not None and args.angles:
-                goals = {t.task_id: t.goal for t in ds.tasks("test")}
                 for key in (k for k in keys if "final_state" in runs[k]):  # older files lack it
                     goal = goals[key.split("/")[0]]
                     off = angle_off(goal["relation"], np.asarray(runs[key]["final_state"]))

@@ -43,10 +43,8 @@ from services.actors.envs.arrange import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from arrange_edge_negatives import edge_offset
+from arrange_edge_negatives import EDGE_ANGLE, EDGE_FAR, edge_offset
 
-EDGE_ANGLE = (24.0, 32.0)
-EDGE_FAR = (0.01, 0.05)
 OVERSHOOT = (0.0, 0.02)  # how far (m) a push carries its object past first touching the other one
 
 

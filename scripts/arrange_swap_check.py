@@ -47,13 +47,11 @@ from services.classifier.service import load_flo
 from services.planner.evaluate import _goal_images, calibrated_threshold
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from arrange_edge_negatives import edge_offset
+from arrange_edge_negatives import EDGE_ANGLE, EDGE_FAR, edge_offset
 from arrange_lookalike_negatives import look_alikes, lookalike_scene, straddling_scene
 from arrange_pushed_examples import pushed_scene
 
 KINDS = ("goal", "swapped", "other", "look-alike", "edge", "midpoint", "pushed", "pushed-not")
-EDGE_ANGLE = (24.0, 32.0)
-EDGE_FAR = (0.01, 0.05)
 
 
 def opposite(relation: str) -> str:

@@ -70,47 +70,36 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
     from services.classifier.model import NetConfig
     from services.classifier.train import MetaTrainConfig, meta_train
 
+    def refuse(message: str) -> int:
+        print(f"flo meta-train: {message}", file=sys.stderr)
+        return 2
+
     data, out = _dirs(args)
     try:
         domain = Dataset.open(data).domain
     except ValueError as exc:  # DatasetError
-        print(f"flo meta-train: {exc}", file=sys.stderr)
-        return 2
+        return refuse(str(exc))
     if domain != args.domain:
-        print(f"flo meta-train: {data} is a {domain} dataset, not {args.domain}", file=sys.stderr)
-        return 2
+        return refuse(f"{data} is a {domain} dataset, not {args.domain}")
     net = None  # the paper's net for the domain, as meta_train builds it
     paper = NetConfig.for_domain(domain)
     if args.filters is not None:
         if args.filters < 1:
-            print("flo meta-train: --filters must be at least 1", file=sys.stderr)
-            return 2
+            return refuse("--filters must be at least 1")
         net = None if args.filters == paper.filters else replace(paper, filters=args.filters)
     if args.peaks:
         if paper.arch != "arrange" or args.peaks < 0:
-            print(
-                "flo meta-train: --peaks is a positive count, for arrange's soft-argmax net", file=sys.stderr
-            )
-            return 2
+            return refuse("--peaks is a positive count, for arrange's soft-argmax net")
         net = replace(net or paper, peaks=args.peaks)
     if args.pairs:
         if paper.arch != "arrange" or args.pairs < 0 or args.peaks:
-            print(
-                "flo meta-train: --pairs is a positive width, for arrange's net, and not with --peaks",
-                file=sys.stderr,
-            )
-            return 2
+            return refuse("--pairs is a positive width, for arrange's net, and not with --peaks")
         net = replace(net or paper, pairs=args.pairs, pairs_pool=args.pairs_pool)
     elif args.pairs_pool != "mean":
-        print("flo meta-train: --pairs-pool is for a net with --pairs", file=sys.stderr)
-        return 2
+        return refuse("--pairs-pool is for a net with --pairs")
     if args.window:
         if paper.arch != "arrange" or args.window < 0 or args.peaks:
-            print(
-                "flo meta-train: --window is a positive width, for arrange's net, and not with --peaks",
-                file=sys.stderr,
-            )
-            return 2
+            return refuse("--window is a positive width, for arrange's net, and not with --peaks")
         net = replace(net or paper, window=args.window)
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
@@ -118,8 +107,7 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
     try:
         result = meta_train(data, out, config, stop_event=stop, progress=True)
     except (CheckpointError, ValueError) as exc:  # a state, checkpoint or setting this run cannot use
-        print(f"flo meta-train: {exc}", file=sys.stderr)
-        return 2
+        return refuse(str(exc))
     if not result.completed:
         print(f"stopped at iteration {result.iteration}; rerun the same command to resume", file=sys.stderr)
         return 1

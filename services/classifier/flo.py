@@ -351,11 +351,10 @@ class FloEnsemble:
         """Each member's logit with its offset moved to 0 (members x images)."""
         return np.stack([_logit(p) - off for p, off in zip(member_probs, offsets, strict=True)])
 
-    def combine(self, member_probs: list[np.ndarray], offsets: list[float] | None = None) -> np.ndarray:
-        """The ensemble's P(goal) from each member's (see the class); ``offsets``: a goal's
-        (``MemberGoals.offsets``), by default the members' validation thresholds."""
+    def combine(self, member_probs: list[np.ndarray], offsets: list[float]) -> np.ndarray:
+        """The ensemble's P(goal) from each member's, at a goal's ``offsets`` (see the class)."""
         assert self.quorum is not None
-        shifted = self._shifted(member_probs, self._offsets if offsets is None else offsets)
+        shifted = self._shifted(member_probs, offsets)
         voted = np.sort(shifted, axis=0)[len(self.members) - self.quorum]
         return _sigmoid(voted).astype(np.float32)
 
@@ -371,10 +370,10 @@ class FloEnsemble:
             return self._offsets
         return list(offsets)
 
-    def member_threshold(self, i: int, threshold: float, offsets: list[float] | None = None) -> float:
-        """Member ``i``'s own threshold that ``threshold`` on the ensemble's probability stands for."""
-        offset = (self._offsets if offsets is None else offsets)[i]
-        return float(_sigmoid(_logit(threshold) + offset))
+    def member_threshold(self, i: int, threshold: float, offsets: list[float]) -> float:
+        """Member ``i``'s own threshold that ``threshold`` on the ensemble's probability stands for, at a
+        goal's ``offsets``."""
+        return float(_sigmoid(_logit(threshold) + offsets[i]))
 
     def refine(
         self,

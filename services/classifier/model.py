@@ -167,8 +167,8 @@ def windowed_soft_argmax(x: Tensor, sigma: float) -> Tensor:
 def soft_argmax_peaks(x: Tensor, peaks: int, sigma: float = PEAK_WINDOW_CELLS) -> Tensor:
     """[N,C,H,W] -> [N,3*peaks*C]: per channel its ``peaks`` strongest cells (each further one more than
     PEAK_SUPPRESS_CELLS from the ones before), and for each the softmax-weighted mean (x, y) in [-1, 1]
-    inside a Gaussian window around it (``sigma`` cells, PEAK_WINDOW_CELLS by default), then its mass: the share of the channel's
-    softmax inside that window, in [0, 1] (two like objects about half each, a lone one near 1 and 0);
+    inside a Gaussian window of ``sigma`` cells around it (PEAK_WINDOW_CELLS by default), then its mass: the
+    share of the channel's softmax inside that window, in [0, 1] (two like objects about half each, a lone one near 1 and 0);
     features ordered [x of every point, y of every point, masses], channel-major within each.
 
     The cells are picked without a gradient; the points and masses carry one, so a point keeps the
@@ -299,10 +299,8 @@ class GoalNet(nn.Module):
         elif self.config.peaks:
             features = soft_argmax_peaks(h, self.config.peaks)
         else:
-            if self.config.window > 0:
-                features = windowed_soft_argmax(h, self.config.window)
-            else:
-                features = spatial_soft_argmax(h)
+            window = self.config.window
+            features = windowed_soft_argmax(h, window) if window > 0 else spatial_soft_argmax(h)
             if self.config.presence:
                 features = torch.cat([features, h.amax(dim=(-2, -1))], dim=1)
             if self.pairs is not None:
