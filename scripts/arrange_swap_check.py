@@ -44,6 +44,7 @@ from common.domains.arrange import RELATIONS, colour_of, one_colour, relation_ho
 from services.actors.datagen.arrange import _offset_in, _scene
 from services.actors.envs.arrange import TEST_OBJECTS, TRAIN_OBJECTS, ArrangeEnv
 from services.classifier.service import load_flo
+from services.classifier.views import VIEWS
 from services.planner.evaluate import _goal_images, calibrated_threshold
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -101,6 +102,11 @@ def main(argv: list[str] | None = None) -> None:
         help="a second FLO net: a placement fires only where both goals fire, each at its own calibrated "
         "threshold (an AND of two nets, each calibrated per goal)",
     )
+    parser.add_argument(
+        "--views",
+        choices=VIEWS,
+        help="score each frame on the goal's own pair alone (services/classifier/views.py)",
+    )
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data)
     if ds.domain != "arrange":
@@ -109,6 +115,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.without_pairs:
         _zero_pairs(clf)
     second = load_flo("arrange", args.and_checkpoint)[1] if args.and_checkpoint else None
+    if args.views:
+        clf.views = args.views
+        if second is not None:
+            second.views = args.views
+        print(f"views: {args.views}")
     if second is not None:
         print(f"AND {args.and_checkpoint}, each calibrated on its own")
     print(f"checkpoint {path}, {args.split} tasks of {ds.path}, {args.poses} placements of each kind")

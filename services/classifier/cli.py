@@ -167,6 +167,29 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_views(args: argparse.Namespace) -> int:
+    from services.classifier.checkpoint import FORMAT, load_tensors, save_tensors
+    from services.classifier.flo import ENSEMBLE_FORMAT, load_classifier
+
+    _data, out = _dirs(args)
+    views = None if args.views == "none" else args.views
+    if views is not None and args.domain != "arrange":
+        print(f"flo views: views find arrangement objects by colour; {args.domain} has none", file=sys.stderr)
+        return 2
+    try:
+        tensors, meta = load_tensors(args.source, kind=(FORMAT, ENSEMBLE_FORMAT))
+        if meta.get("domain") != args.domain:
+            raise ValueError(f"{args.source} is a {meta.get('domain')} checkpoint, not {args.domain}")
+        path = save_tensors(out / "flo.safetensors", tensors, {**meta, "views": views}, kind=meta["format"])
+        load_classifier(path)  # what the service will load
+    except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
+        print(f"flo views: {exc}", file=sys.stderr)
+        return 2
+    how = "whole frames" if views is None else "the goal's own pair alone (services/classifier/views.py)"
+    print(f"{path}: {args.source}, its goals scoring {how}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("domain", choices=NAMES)
@@ -332,6 +355,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "on the goal's examples (members on one footing for every goal; use with a calibrated threshold)",
     )
     en.set_defaults(func=cmd_ensemble)
+
+    vw = sub.add_parser(
+        "views",
+        help="a FLO checkpoint whose arrangement goals score each frame on their own pair alone, other "
+        "objects painted out",
+    )
+    common(vw)
+    vw.add_argument("--from", dest="source", required=True, metavar="CHECKPOINT", help="a FLO checkpoint")
+    vw.add_argument(
+        "--views",
+        choices=("pairs", "none"),
+        default="pairs",
+        help="pairs: objects of colours the goal's examples do not all show are painted out, and each pair "
+        "of the rest is a view (the goal's highest over them); none: whole frames",
+    )
+    vw.set_defaults(func=cmd_views)
 
     ev = sub.add_parser("eval-classifier", help="few-shot ROC AUC / accuracy / FPR on held-out test tasks")
     common(ev)

@@ -27,6 +27,7 @@ from services.classifier.checkpoint import load_tensors
 from services.classifier.maml import InnerConfig
 from services.classifier.model import GoalNet, NetConfig, Params, to_input
 from services.classifier.reward import thresholded_reward
+from services.classifier.views import GoalParams, best_views, colours_of, expand, goal_colours, highest
 
 INNER_LR_PREFIX = "inner_lr/"
 """Checkpoint tensors named ``inner_lr/<parameter>`` are that parameter's meta-learned inner step sizes."""
@@ -105,6 +106,8 @@ class FloClassifier:
     """The checkpoint's metadata (dataset version, training config, ...)."""
     lrs: Params | None = None
     """Meta-learned per-element inner step sizes (``MetaTrainConfig.learn_inner_lr``); None: ``inner.lr``."""
+    views: str | None = None
+    """"pairs": a frame is scored on each pair of its objects alone (:mod:`services.classifier.views`)."""
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> FloClassifier:
@@ -141,6 +144,7 @@ class FloClassifier:
             lrs=lrs or None,
             threshold=float(meta["threshold"]),
             meta=meta,
+            views=meta.get("views"),
         )
 
     def _own_net(self) -> GoalNet:
@@ -157,7 +161,7 @@ class FloClassifier:
         """Adapted parameters for the goal shown by ``images`` (uint8 [K,64,64,3])."""
         if len(images) == 0:
             raise ValueError("adapt needs at least one goal image")
-        return fast_adapt(
+        adapted = fast_adapt(
             self._own_net(),
             self.params,
             images,
@@ -165,6 +169,11 @@ class FloClassifier:
             self.inner,
             self.lrs,
         )
+        if self.views is None:
+            return adapted
+        goal = GoalParams(adapted)
+        goal.colours = goal_colours(images)
+        return goal
 
     def refine(
         self,
@@ -186,10 +195,12 @@ class FloClassifier:
         too. By default only the fully connected head moves, on conv features computed once: a step is a
         small MLP's (well under a millisecond), where a full inner step costs several. ``whole_net``: every
         layer moves, a full forward and backward pass a step, for goals whose conv features do not tell the
-        false positive from the examples, which no head can then separate (arrangement). Returns (params,
+        false positive from the examples, which no head can then separate (arrangement). With ``views``, each
+        labelled image is corrected on the view of it the goal likes best, which made it fire. Returns (params,
         steps taken, P(goal) of ``positives`` then ``images`` under the returned params)."""
         labels = np.asarray(labels, dtype=np.int64)
         net = self._own_net()
+        images = best_views(lambda f: goal_probs(net, adapted, f), images, self.views, colours_of(adapted))
         x = _fast(net.prepare(to_input(np.concatenate([positives, images]))))
         features = None  # the head's input, fixed while only the head moves
         if not whole_net:
@@ -229,13 +240,14 @@ class FloClassifier:
                 cur = [
                     p.detach() - scale * lr * g for p, g, lr in zip(leaves, grads, step_sizes, strict=True)
                 ]
-        refined = dict(adapted)
+        refined = copy.copy(adapted)  # a GoalParams keeps its colours
         refined.update({k: p.detach() for k, p in zip(names, cur, strict=True)})
         return refined, step, p_goal.numpy().astype(np.float32)
 
     def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:
         """P(goal) under ``adapted`` for uint8 images [N,64,64,3] (float32 [N])."""
-        return goal_probs(self._own_net(), adapted, images)
+        frames, owner = expand(images, self.views, colours_of(adapted))
+        return highest(goal_probs(self._own_net(), adapted, frames), owner, len(images))
 
     def reward(self, probs: np.ndarray) -> np.ndarray:
         """Sec. 4.2: 0 below the threshold, the probability above it."""
@@ -279,6 +291,8 @@ class FloEnsemble:
     quorum: int | None = None
     offsets: str | None = None
     """"validation" (each member's own threshold, the default) or "goal" (see the class)."""
+    views: str | None = None
+    """As :attr:`FloClassifier.views`: the ensemble's P(goal) is the highest over a frame's views."""
 
     def __post_init__(self) -> None:
         if len(self.members) < 2:
@@ -291,7 +305,11 @@ class FloEnsemble:
             self.offsets = str(self.meta.get("offsets", "validation"))
         if self.offsets not in OFFSETS:
             raise ValueError(f"offsets {self.offsets!r} is not one of {OFFSETS}")
-        self.meta = {**self.meta, "quorum": self.quorum, "offsets": self.offsets}
+        if self.views is None:
+            self.views = self.meta.get("views")
+        if any(m.views is not None for m in self.members):
+            raise ValueError("an ensemble's members take whole frames: views are the ensemble's setting")
+        self.meta = {**self.meta, "quorum": self.quorum, "offsets": self.offsets, "views": self.views}
         self._offsets = [float(_logit(m.threshold)) for m in self.members]
 
     @classmethod
@@ -327,6 +345,7 @@ class FloEnsemble:
             **_ensemble_meta(self.members, sources or self.meta.get("sources", [])),
             "quorum": self.quorum,
             "offsets": self.offsets,
+            "views": self.views,
         }
         return save_tensors(path, tensors, meta, kind=ENSEMBLE_FORMAT)
 
@@ -345,7 +364,7 @@ class FloEnsemble:
             ]
         else:
             offsets = list(self._offsets)
-        return MemberGoals(adapted, offsets)
+        return MemberGoals(adapted, offsets, goal_colours(images) if self.views else None)
 
     def _shifted(self, member_probs: list[np.ndarray], offsets: list[float]) -> np.ndarray:
         """Each member's logit with its offset moved to 0 (members x images)."""
@@ -359,8 +378,9 @@ class FloEnsemble:
         return _sigmoid(voted).astype(np.float32)
 
     def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
-        probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
-        return self.combine(probs, self._offsets_of(adapted))
+        frames, owner = expand(images, self.views, colours_of(adapted))
+        probs = [m.score(a, frames) for m, a in zip(self.members, adapted, strict=True)]
+        return highest(self.combine(probs, self._offsets_of(adapted)), owner, len(images))
 
     def _offsets_of(self, adapted: Any) -> list[float]:
         offsets = getattr(adapted, "offsets", None)
@@ -394,6 +414,14 @@ class FloEnsemble:
         ``positives`` then ``images``."""
         labels = np.asarray(labels, dtype=np.int64)
         offsets = self._offsets_of(adapted)
+        images = best_views(
+            lambda f: self.combine(
+                [m.score(a, f) for m, a in zip(self.members, adapted, strict=True)], offsets
+            ),
+            images,
+            self.views,
+            colours_of(adapted),
+        )
         member_probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
         assert self.quorum is not None
         # rank of each member among the members, by how little it likes each image (0: least)
@@ -420,7 +448,7 @@ class FloEnsemble:
             out.append(params)
             probs.append(m.score(params, both))
             steps = max(steps, taken)
-        return MemberGoals(out, offsets), steps, self.combine(probs, offsets)
+        return MemberGoals(out, offsets, colours_of(adapted)), steps, self.combine(probs, offsets)
 
     def reward(self, probs: np.ndarray) -> np.ndarray:
         return thresholded_reward(probs, self.threshold)
@@ -433,9 +461,12 @@ class MemberGoals(list):  # type: ignore[type-arg]
     """An ensemble's adapted goal: each member's parameters, and the logit offset each member's vote is
     taken from for this goal (``FloEnsemble.offsets``)."""
 
-    def __init__(self, adapted: list[Any], offsets: list[float]) -> None:
+    def __init__(
+        self, adapted: list[Any], offsets: list[float], colours: frozenset[str] | None = None
+    ) -> None:
         super().__init__(adapted)
         self.offsets = offsets
+        self.colours = colours  # the ensemble's views keep these (``FloEnsemble.views``)
 
 
 def _ensemble_meta(members: list[FloClassifier], sources: list[str]) -> dict[str, Any]:

@@ -7,8 +7,8 @@ push inside that model (its ``carry``) learned to carry mostly table. So this la
 the model's hands:
 
 - :func:`find_objects`: the task objects and distractors are the only strongly coloured things on the table
-  (HSV saturation above ``SATURATION``; the table, the arm and the floor are grey, the rim a dull brown), so
-  each object is a connected region of pixels of one catalogue hue. Its place on the table is its centroid
+  (:mod:`common.domains.arrange_pixels`), so each object is a connected region of pixels of one catalogue
+  hue. Its place on the table is its centroid
   put back on the table plane through the env camera (:func:`unproject`), its size from its area there.
 - :class:`PushResponse`: a small net learned from the video dataset, from where an object is against the
   push (along it and across it, in the push's frame on the table), the push's length and the object's size,
@@ -39,15 +39,10 @@ import torch
 from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
+from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
-# The arrangement catalogue's colours (services/actors/envs/arrange.py COLOURS), as hues in degrees.
-OBJECT_HUES = {"red": 1.6, "green": 125.6, "blue": 230.1, "yellow": 52.8, "purple": 283.7, "orange": 28.4}
-# HSV saturation of an object's pixels, shaded sides too; the rim's is 0.51, the table's 0.1
-SATURATION = 0.55
-MIN_VALUE = 0.15  # and not nearly black, where hue and saturation are noise
 MIN_AREA = 4  # pixels: smaller regions are edges of something else
-HUE_TOLERANCE = 25.0  # degrees from a catalogue hue
 BLOB_Z = 0.02  # m: the height at which an object's visible centroid is put back on the table
 REACH = 0.08  # m: an object this far from a push's segment cannot be touched (bound + pusher + margin)
 TABLE_LIMIT = 0.25  # m: the rim keeps object centres inside this
@@ -114,17 +109,6 @@ class Blob:
         return len(self.rows)
 
 
-def _hsv(image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """uint8 [..., 3] RGB -> hue (degrees), saturation and value in [0, 1]."""
-    f = image.astype(np.float32) / 255.0
-    mx, mn = f.max(-1), f.min(-1)
-    chroma = mx - mn
-    safe = np.maximum(chroma, 1e-6)
-    r, g, b = f[..., 0], f[..., 1], f[..., 2]
-    hue = np.where(mx == r, ((g - b) / safe) % 6, np.where(mx == g, (b - r) / safe + 2, (r - g) / safe + 4))
-    return hue * 60.0, chroma / np.maximum(mx, 1e-6), mx
-
-
 def dark_grey(pixels: np.ndarray) -> np.ndarray:
     """bool [...]: which uint8 pixels [..., 3] look like the arm (dark and grey); integer tests, as these run
     on every candidate frame. The floor looks the same (:func:`arm_mask` tells them apart)."""
@@ -134,17 +118,11 @@ def dark_grey(pixels: np.ndarray) -> np.ndarray:
 
 def find_objects(image: np.ndarray) -> list[Blob]:
     """The objects in one uint8 frame [H, W, 3]: connected regions of one catalogue hue, largest first."""
-    hue, sat, value = _hsv(image)
-    mask = (sat > SATURATION) & (value > MIN_VALUE)
-    names = list(OBJECT_HUES)
-    centres = np.array([OBJECT_HUES[n] for n in names])
-    off = np.abs((hue[..., None] - centres + 180.0) % 360.0 - 180.0)
-    nearest = off.argmin(-1)
-    mask &= off.min(-1) < HUE_TOLERANCE
+    index = colour_index(hsv(image))
     size = image.shape[0]
     blobs = []
-    for k, name in enumerate(names):
-        count, labels = cv2.connectedComponents((mask & (nearest == k)).astype(np.uint8), connectivity=8)
+    for k, name in enumerate(HUE_NAMES):
+        count, labels = cv2.connectedComponents((index == k).astype(np.uint8), connectivity=8)
         for label in range(1, count):
             rows, cols = np.nonzero(labels == label)
             if len(rows) < MIN_AREA:

@@ -1,0 +1,190 @@
+"""An arrangement goal scored on its own pair of objects alone: ``views = "pairs"``.
+
+Why. An arrangement goal reads its pair through soft-argmax points, expected positions over the whole
+image, and any other object on the table pulls them: with distractors, 12 of 14 false firings the planner
+acted on stopped when one distractor was taken off the table, two in three of them of neither of the goal's
+colours and 8-27 cm from the pair (docs/design-notes.md, "Pushed examples, and an AND calibrated per goal").
+Without distractors the same goal errs only at its relation's edge. So a goal scores a frame as the frames
+without distractors that it holds:
+
+- its colours are the catalogue hues of the objects that every one of its example frames shows
+  (:func:`goal_colours`): its pair's, and a distractor's only if it is in all of them;
+- every object of another hue is painted out (the table filled in from around it);
+- if more than two objects of its hues remain (a look-alike of a or b), one view per pair of them, the
+  others painted out too; the goal's probability is the highest over the views.
+
+A frame whose objects are all of the goal's hues and at most two is scored as it is, so a goal without
+distractors scores exactly as before. Objects are found by colour (:mod:`common.domains.arrange_pixels`):
+pieces of one hue that the arm splits are one object, and an object's dark shaded sides, which the colour
+test leaves out, are painted out with it. Every step but the object count is batched, as the planner's
+candidates are ~2,000 frames a step.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
+
+VIEWS = ("pairs",)
+JOIN = 3  # px: pieces of one hue this close (a square of this side) are one object, which the arm split
+# HSV in OpenCV's 0-255
+SHADED_SATURATION = 77  # an object's dark sides are saturated (0.3); the table (0.1) and the arm are not
+SHADED_VALUE = 77  # and dark, which the rim beside an object (saturation 0.5) is not
+SHADED_REACH = 5  # px: a square of this side around an object's colour holds its shaded sides
+TABLE_VALUE = 115  # the table is brighter than this (0.45); the arm and the floor are not, and do not fill it
+
+
+GAP = 6  # rows of nothing between frames stacked into one image: no dilation or object reaches across
+
+
+def _tall(masks: np.ndarray) -> np.ndarray:
+    """bool [N, H, W] -> uint8 [N * (H + GAP), W]: the frames stacked, so that one OpenCV call does them all."""
+    n, h, w = masks.shape
+    tall = np.zeros((n, h + GAP, w), np.uint8)
+    tall[:, :h] = masks
+    return tall.reshape(-1, w)
+
+
+def _frames(tall: np.ndarray, n: int, h: int) -> np.ndarray:
+    return tall.reshape(n, h + GAP, -1)[:, :h]
+
+
+def _grow(masks: np.ndarray, side: int) -> np.ndarray:
+    """bool [N, H, W] grown by a square of ``side`` pixels."""
+    n, h, _ = masks.shape
+    return _frames(cv2.dilate(_tall(masks), np.ones((side, side), np.uint8)), n, h) > 0
+
+
+def _table_rows(images: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """float32 [N, H, 3]: each row's mean colour over its ``table`` pixels (bool [N, H, W]); a row with none
+    takes the frame's mean. The table's shading runs along the camera's rows, so a painted-out object gets its
+    row's table colour."""
+    n, h, w, _ = images.shape
+    flat, mask = images.reshape(-1, w, 3), table.reshape(-1, w).astype(np.uint8)
+    shown = cv2.bitwise_and(flat, flat, mask=mask)
+    sums = cv2.reduce(shown, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).reshape(n, h, 3).astype(np.float32)
+    counts = cv2.reduce(mask, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).reshape(n, h, 1).astype(np.float32)
+    frame = sums.sum(1, keepdims=True) / np.maximum(counts.sum(1, keepdims=True), 1)
+    return np.where(counts > 0, sums / np.maximum(counts, 1), frame)
+
+
+def goal_colours(examples: np.ndarray) -> frozenset[str]:
+    """The hues of the objects that every one of a goal's example frames (uint8 [K, H, W, 3]) shows."""
+    index = colour_index(hsv(np.asarray(examples)))
+    shown = [{HUE_NAMES[k] for k in np.unique(frame) if k >= 0} for frame in index]
+    return frozenset.intersection(*map(frozenset, shown))
+
+
+def _goal_objects(index: np.ndarray, hues: list[int]) -> np.ndarray:
+    """int32 [N, H, W]: which of the goal's objects each pixel shows (an id unique in the batch), -1 for none.
+    Pieces of one hue within ``JOIN`` are one object, which the arm often splits in two."""
+    n, h, _ = index.shape
+    ids = np.full(index.shape, -1, np.int32)
+    base = 0
+    for k in hues:
+        mask = index == k
+        count, labels = cv2.connectedComponents(cv2.dilate(_tall(mask), np.ones((JOIN, JOIN), np.uint8)))
+        ids[mask] = base + _frames(labels, n, h)[mask]
+        base += count
+    return ids
+
+
+def goal_views(images: np.ndarray, colours: frozenset[str]) -> tuple[np.ndarray, np.ndarray]:
+    """The frames a goal of ``colours`` scores for ``images`` (uint8 [N, H, W, 3]; see the module) and the
+    index of the image each comes from."""
+    images = np.asarray(images)
+    hsv_images = hsv(images)
+    sat, value = hsv_images[..., 1], hsv_images[..., 2]
+    index = colour_index(hsv_images)
+    hues = [HUE_NAMES.index(c) for c in sorted(colours) if c in HUE_NAMES]
+    goal = np.isin(index, hues)
+    other = (index >= 0) & ~goal
+    ids = _goal_objects(index, hues)
+    frame_of, pixel = np.nonzero((ids >= 0).reshape(len(images), -1))
+    frame_of, object_id = np.unique(
+        np.stack([frame_of, ids.reshape(len(images), -1)[frame_of, pixel]]), axis=1
+    )
+    per_frame = np.split(object_id, np.searchsorted(frame_of, np.arange(1, len(images))))
+    crowded = np.array([len(o) > 2 for o in per_frame])
+    as_is = ~other.any((1, 2)) & ~crowded
+    if as_is.all():
+        return images, np.arange(len(images))
+    owner: list[int] = []  # per view: its image
+    keep: list[tuple[int, int]] = []  # and the two of the goal's objects it keeps (-1: all of them)
+    for n, objects in enumerate(per_frame):
+        pairs = list(itertools.combinations(objects.tolist(), 2)) if crowded[n] else [(-1, -1)]
+        owner += [n] * len(pairs)
+        keep += pairs
+    owner_a, keep_a = np.asarray(owner), np.asarray(keep, np.int32)
+    own_ids = ids[owner_a]
+    away = other[owner_a] | (
+        (own_ids >= 0)
+        & (keep_a[:, :1, None] >= 0)
+        & (own_ids != keep_a[:, :1, None])
+        & (own_ids != keep_a[:, 1:, None])
+    )
+    shaded = ((sat > SHADED_SATURATION) & (value < SHADED_VALUE))[owner_a]
+    erase = _grow(away, 3) | (_grow(away, SHADED_REACH) & shaded)  # an object's edges and dark sides too
+    erase &= ~goal[owner_a] | away  # a kept object's own pixels stay
+    needed = np.unique(owner_a[erase.any((1, 2))])
+    table = ~_grow(((index >= 0) | (sat > SHADED_SATURATION))[needed], 3) & (value[needed] > TABLE_VALUE)
+    rows = np.zeros((len(images), images.shape[1], 3), np.float32)
+    rows[needed] = _table_rows(images[needed], table)
+    views = images[owner_a]  # a copy
+    v, r, c = np.nonzero(erase)
+    views[v, r, c] = np.rint(rows[owner_a[v], r]).astype(np.uint8)
+    return views, owner_a
+
+
+class GoalParams(dict):  # type: ignore[type-arg]
+    """A single net's adapted parameters, with the colours its views keep (``copy.copy`` keeps them)."""
+
+    colours: frozenset[str] | None = None
+
+
+def colours_of(adapted: object) -> frozenset[str] | None:
+    return getattr(adapted, "colours", None)
+
+
+def expand(
+    images: np.ndarray, views: str | None, colours: frozenset[str] | None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The frames to score for ``images`` and, with views, the image each belongs to."""
+    if views is None:
+        return images, None
+    if views not in VIEWS:
+        raise ValueError(f"views {views!r}: expected one of {VIEWS} or none")
+    if colours is None:
+        raise ValueError("a goal scored on views needs its colours: score only what adapt returned")
+    return goal_views(images, colours)
+
+
+def best_views(
+    score: Callable[[np.ndarray], np.ndarray],
+    images: np.ndarray,
+    views: str | None,
+    colours: frozenset[str] | None,
+) -> np.ndarray:
+    """Each image's view that ``score`` (P(goal) of frames) likes best: what feedback on an image corrects,
+    as that view is what made the goal fire on it (or not)."""
+    frames, owner = expand(images, views, colours)
+    if owner is None:
+        return images
+    probs = score(frames)
+    order = np.lexsort((-probs, owner))  # by image, the best view first
+    first = np.searchsorted(owner[order], np.arange(len(images)))
+    return frames[order[first]]
+
+
+def highest(probs: np.ndarray, owner: np.ndarray | None, count: int) -> np.ndarray:
+    """Each image's highest probability over its views (``probs`` itself without views)."""
+    if owner is None:
+        return probs
+    out = np.full(count, -np.inf, probs.dtype)
+    np.maximum.at(out, owner, probs)
+    return out

@@ -1,0 +1,136 @@
+"""An arrangement goal's views (``views = "pairs"``, services/classifier/views.py) on real MuJoCo frames: a
+frame of the pair alone is scored as it is; objects of other colours are painted out about as the simulator
+shows the table without them; a look-alike of one of the pair makes one view per pair; and a FLO goal
+with views keeps its colours through feedback and through its checkpoint."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
+from flo import cli
+from services.actors.envs.arrange import ArrangeEnv
+from services.classifier.flo import FloClassifier, load_classifier
+from services.classifier.service import FLO_FILE, PRETRAINED
+from services.classifier.views import goal_colours, goal_views
+
+ARRANGE = PRETRAINED / "arrange" / FLO_FILE
+PAIR = [
+    {"id": "red_disc", "pos": [-0.06, 0.02], "yaw": 0.3},
+    {"id": "green_bar", "pos": [0.08, 0.02], "yaw": 1.0},
+]
+OTHERS = [
+    {"id": "blue_prism", "pos": [0.0, 0.15], "yaw": 0.5},
+    {"id": "orange_cylinder", "pos": [0.12, -0.13], "yaw": 0.0},
+]
+LOOK_ALIKE = {"id": "red_cube", "pos": [-0.12, -0.12], "yaw": 0.2}
+ARM_AWAY = [0.2, -0.2, 0.2]
+
+
+@pytest.fixture(scope="module")
+def env() -> Iterator[ArrangeEnv]:
+    env = ArrangeEnv()
+    yield env
+    env.close()
+
+
+def frame(env: ArrangeEnv, objects: list[dict[str, Any]], hidden: tuple[str, ...] = ()) -> np.ndarray:
+    env.set_scene({"objects": objects, "pusher": ARM_AWAY})
+    return env.counterfactual_frame(hidden=hidden) if hidden else env.render()
+
+
+def hues_shown(image: np.ndarray) -> set[str]:
+    index = colour_index(hsv(image))
+    return {HUE_NAMES[k] for k in np.unique(index) if k >= 0 and (index == k).sum() >= 4}
+
+
+def test_a_frame_of_the_pair_alone_is_scored_as_it_is(env: ArrangeEnv) -> None:
+    alone = frame(env, PAIR)
+    views, owner = goal_views(alone[None], frozenset({"red", "green"}))
+    assert owner.tolist() == [0]
+    assert np.array_equal(views[0], alone)
+
+
+def test_other_colours_are_painted_out_about_as_the_simulator_shows_the_table_without_them(
+    env: ArrangeEnv,
+) -> None:
+    crowded = frame(env, PAIR + OTHERS)
+    without = frame(env, PAIR + OTHERS, hidden=("blue_prism", "orange_cylinder"))
+    views, owner = goal_views(crowded[None], frozenset({"red", "green"}))
+    assert owner.tolist() == [0]
+    assert hues_shown(crowded) == {"red", "green", "blue", "orange"}
+    assert hues_shown(views[0]) == {"red", "green"}
+    off = np.abs(views[0].astype(int) - without.astype(int)).max(-1)
+    changed = np.any(views[0] != crowded, -1)
+    assert changed.sum() > 40  # two objects' worth of pixels
+    # the painted pixels take the table's colour to within a few levels, and the pair is untouched
+    assert np.median(off[changed]) < 12, np.median(off[changed])
+    pair = colour_index(hsv(crowded)) >= 0
+    pair &= np.isin(colour_index(hsv(crowded)), [HUE_NAMES.index("red"), HUE_NAMES.index("green")])
+    assert np.array_equal(views[0][pair], crowded[pair])
+
+
+def test_a_look_alike_of_one_of_the_pair_makes_a_view_of_each_pair(env: ArrangeEnv) -> None:
+    crowded = frame(env, [*PAIR, LOOK_ALIKE, OTHERS[0]])
+    views, owner = goal_views(crowded[None], frozenset({"red", "green"}))
+    assert owner.tolist() == [0, 0, 0]  # red_disc + green_bar, red_disc + red_cube, red_cube + green_bar
+    red = [(colour_index(hsv(v)) == HUE_NAMES.index("red")).sum() for v in views]
+    green = [(colour_index(hsv(v)) == HUE_NAMES.index("green")).sum() for v in views]
+    assert sorted(g > 0 for g in green) == [False, True, True]
+    assert all(r > 0 for r in red) and all("blue" not in hues_shown(v) for v in views)
+
+
+def test_a_goals_colours_are_those_every_example_shows(env: ArrangeEnv) -> None:
+    examples = np.stack([frame(env, PAIR), frame(env, PAIR + OTHERS[:1]), frame(env, PAIR + OTHERS[1:])])
+    assert goal_colours(examples) == frozenset({"red", "green"})
+
+
+def test_a_flo_goal_with_views_keeps_its_colours_through_feedback_and_its_checkpoint(
+    env: ArrangeEnv, tmp_path: Any
+) -> None:
+    clf = FloClassifier.from_checkpoint(ARRANGE)
+    examples = np.stack([frame(env, PAIR), frame(env, PAIR + OTHERS[:1])])
+    alone, crowded = frame(env, PAIR), frame(env, PAIR + OTHERS)
+    plain = clf.adapt(examples)
+    clf.views = "pairs"
+    goal = clf.adapt(examples)
+    assert goal.colours == frozenset({"red", "green"})
+    # without distractors the same probability; with them, the painted-out frame's
+    assert clf.score(goal, alone[None])[0] == pytest.approx(FloClassifier.score(clf, goal, alone[None])[0])
+    views, _ = goal_views(crowded[None], goal.colours)
+    clf.views = None
+    expected = clf.score(plain, views)[0]
+    clf.views = "pairs"
+    assert clf.score(goal, crowded[None])[0] == pytest.approx(expected, abs=1e-6)
+    refined, _steps, _probs = clf.refine(goal, examples, crowded[None], np.array([0]), threshold=0.5)
+    assert refined.colours == goal.colours
+    assert clf.score(refined, crowded[None])[0] < 0.5
+
+    assert cli.main(["views", "arrange", "--from", str(ARRANGE), "--runs", str(tmp_path)]) == 0
+    assert load_classifier(tmp_path / "arrange" / FLO_FILE).views == "pairs"
+    assert (
+        cli.main(
+            [
+                "views",
+                "arrange",
+                "--from",
+                str(tmp_path / "arrange" / FLO_FILE),
+                "--runs",
+                str(tmp_path / "off"),
+                "--views",
+                "none",
+            ]
+        )
+        == 0
+    )
+    assert load_classifier(tmp_path / "off" / "arrange" / FLO_FILE).views is None
+    rope = PRETRAINED / "rope" / FLO_FILE
+    assert cli.main(["views", "rope", "--from", str(rope), "--runs", str(tmp_path / "rope")]) == 2
+    assert (
+        cli.main(["views", "nav", "--from", str(ARRANGE), "--runs", str(tmp_path / "nav"), "--views", "none"])
+        == 2
+    )
