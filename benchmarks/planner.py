@@ -19,6 +19,7 @@ else the shipped one, else a freshly initialised one of the same size (the same 
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import tempfile
@@ -160,6 +161,7 @@ def run() -> None:
             for precision in SCORE_PRECISIONS
         }
     in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
+    views = _views_cost(settings.iterations * settings.population * settings.horizon)
     carry_cost = _carry_cost()
     objects_cost = _objects_cost(frames[0])
     frames_scored = settings.iterations * settings.population * settings.horizon
@@ -203,6 +205,13 @@ def run() -> None:
             f"planner: the same under bfloat16 autocast: {in_process.bf16_s:.3f} s "
             f"({small / in_process.bf16_s:.2f}x faster), probabilities within {in_process.bf16_gap:.4f} of float32's"
         )
+    if views is not None:
+        for label, (plain, viewed, per_frame) in views.items():
+            print(
+                f"planner: the step's frames {label}, scored in-process on one thread on the goal's own pair "
+                f"(views, {per_frame:.2f} a frame): {viewed:.3f} s against {plain:.3f} s on whole frames "
+                f"({viewed / plain:.2f}x)"
+            )
 
 
 LARGE_BATCH = 256  # what scoring used before SCORE_BATCH
@@ -232,6 +241,54 @@ def _objects_cost(frame: np.ndarray) -> tuple[float, float]:
         model = VideoModel(VideoModelConfig(objects=objects)).eval().requires_grad_(False)
         costs.append(benchmark(model.with_pixel_dtype(torch.bfloat16), frame=frame))
     return costs[0], costs[1]
+
+
+def _views_cost(n: int) -> dict[str, tuple[float, float, float]] | None:
+    """Seconds (best of 3) to score ``n`` frames of a red disc and a green bar with the shipped arrangement FLO
+    goal on whole frames and on the goal's own pair (``views``), and the views a frame makes: the pair alone
+    (a goal without distractors, where views only look), and the pair with 1-3 other held-out objects. None
+    without that checkpoint."""
+    import services.classifier.flo as flo
+    from services.actors.datagen.arrange import _offset_in, _scene
+    from services.actors.envs.arrange import TEST_OBJECTS, ArrangeEnv
+    from services.classifier.service import FLO_FILE
+    from services.classifier.service import PRETRAINED as CLASSIFIERS
+    from services.classifier.views import goal_views
+
+    path = CLASSIFIERS / "arrange" / FLO_FILE
+    if not path.is_file():
+        return None
+    a, b = "red_disc", "green_bar"
+    pool = [o for o in TEST_OBJECTS if o not in (a, b)]
+    rng = np.random.default_rng(0)
+    env = ArrangeEnv(objects="test")
+    drawn: dict[str, list[np.ndarray]] = {"of the pair alone": [], "with 1-3 distractors": []}
+    try:
+        for label, share in zip(drawn, (0.0, 1.0), strict=True):
+            for _ in range(8):
+                env.set_scene(_scene(rng, a, b, _offset_in(rng, "left"), pool, share))
+                drawn[label].append(env.render())
+    finally:
+        env.close()
+    clf = flo.FloClassifier.from_checkpoint(path)
+    examples = np.stack(drawn["of the pair alone"][:5])
+    out = {}
+    for label, shown in drawn.items():
+        images = np.ascontiguousarray(np.resize(np.stack(shown), (n, *examples.shape[1:])))
+        times = []
+        for views in (None, "pairs"):
+            clf.views = views
+            goal = clf.adapt(examples)
+            clf.score(goal, images[: flo.SCORE_BATCH])
+            best = math.inf
+            for _ in range(3):
+                started = time.perf_counter()
+                clf.score(goal, images)
+                best = min(best, time.perf_counter() - started)
+            times.append(best)
+        per_frame = len(goal_views(np.stack(shown), goal.colours)[0]) / len(shown)
+        out[label] = (times[0], times[1], per_frame)
+    return out
 
 
 @dataclass

@@ -365,10 +365,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     vw.add_argument("--from", dest="source", required=True, metavar="CHECKPOINT", help="a FLO checkpoint")
     vw.add_argument(
         "--views",
-        choices=("pairs", "none"),
+        choices=("pairs", "colours", "none"),
         default="pairs",
         help="pairs: objects of colours the goal's examples do not all show are painted out, and each pair "
-        "of the rest is a view (the goal's highest over them); none: whole frames",
+        "of the rest is a view (the goal's highest over them); colours: the same without the pairs, one view "
+        "a frame; none: whole frames",
     )
     vw.set_defaults(func=cmd_views)
 

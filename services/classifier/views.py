@@ -30,7 +30,9 @@ import numpy as np
 
 from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
 
-VIEWS = ("pairs",)
+VIEWS = ("pairs", "colours")
+"""pairs: other colours painted out, and a view per pair of the goal's objects where more than two remain;
+colours: other colours painted out only, one view a frame."""
 JOIN = 3  # px: pieces of one hue this close (a square of this side) are one object, which the arm split
 # HSV in OpenCV's 0-255
 SHADED_SATURATION = 77  # an object's dark sides are saturated (0.3); the table (0.1) and the arm are not
@@ -94,9 +96,12 @@ def _goal_objects(index: np.ndarray, hues: list[int]) -> np.ndarray:
     return ids
 
 
-def goal_views(images: np.ndarray, colours: frozenset[str]) -> tuple[np.ndarray, np.ndarray]:
+def goal_views(
+    images: np.ndarray, colours: frozenset[str], pairs: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """The frames a goal of ``colours`` scores for ``images`` (uint8 [N, H, W, 3]; see the module) and the
-    index of the image each comes from."""
+    index of the image each comes from. Without ``pairs``, a frame's objects of the goal's colours all stay:
+    one view a frame."""
     images = np.asarray(images)
     hsv_images = hsv(images)
     sat, value = hsv_images[..., 1], hsv_images[..., 2]
@@ -104,11 +109,13 @@ def goal_views(images: np.ndarray, colours: frozenset[str]) -> tuple[np.ndarray,
     hues = [HUE_NAMES.index(c) for c in sorted(colours) if c in HUE_NAMES]
     goal = np.isin(index, hues)
     other = (index >= 0) & ~goal
-    ids = _goal_objects(index, hues)
+    if not pairs:
+        ids = np.full(index.shape, -1, np.int32)
+    else:
+        ids = _goal_objects(index, hues)
     frame_of, pixel = np.nonzero((ids >= 0).reshape(len(images), -1))
-    frame_of, object_id = np.unique(
-        np.stack([frame_of, ids.reshape(len(images), -1)[frame_of, pixel]]), axis=1
-    )
+    keys = np.unique(frame_of.astype(np.int64) << 32 | ids.reshape(len(images), -1)[frame_of, pixel])
+    frame_of, object_id = keys >> 32, (keys & 0xFFFFFFFF).astype(np.int32)
     per_frame = np.split(object_id, np.searchsorted(frame_of, np.arange(1, len(images))))
     crowded = np.array([len(o) > 2 for o in per_frame])
     as_is = ~other.any((1, 2)) & ~crowded
@@ -121,23 +128,23 @@ def goal_views(images: np.ndarray, colours: frozenset[str]) -> tuple[np.ndarray,
         owner += [n] * len(pairs)
         keep += pairs
     owner_a, keep_a = np.asarray(owner), np.asarray(keep, np.int32)
-    own_ids = ids[owner_a]
-    away = other[owner_a] | (
-        (own_ids >= 0)
-        & (keep_a[:, :1, None] >= 0)
-        & (own_ids != keep_a[:, :1, None])
-        & (own_ids != keep_a[:, 1:, None])
-    )
-    shaded = ((sat > SHADED_SATURATION) & (value < SHADED_VALUE))[owner_a]
+    views = images[owner_a]  # a copy, changed below where a view paints something out
+    todo = np.flatnonzero(~as_is[owner_a])
+    source = owner_a[todo]
+    away = other[source]
+    pairs = np.flatnonzero(keep_a[todo, 0] >= 0)  # views of a crowded frame: its other goal objects too
+    if len(pairs):
+        own, kept = ids[source[pairs]], keep_a[todo[pairs]]
+        away[pairs] |= (own >= 0) & (own != kept[:, :1, None]) & (own != kept[:, 1:, None])
+    shaded = ((sat > SHADED_SATURATION) & (value < SHADED_VALUE))[source]
     erase = _grow(away, 3) | (_grow(away, SHADED_REACH) & shaded)  # an object's edges and dark sides too
-    erase &= ~goal[owner_a] | away  # a kept object's own pixels stay
-    needed = np.unique(owner_a[erase.any((1, 2))])
+    erase &= ~goal[source] | away  # a kept object's own pixels stay
+    needed = np.unique(source)
     table = ~_grow(((index >= 0) | (sat > SHADED_SATURATION))[needed], 3) & (value[needed] > TABLE_VALUE)
     rows = np.zeros((len(images), images.shape[1], 3), np.float32)
     rows[needed] = _table_rows(images[needed], table)
-    views = images[owner_a]  # a copy
     v, r, c = np.nonzero(erase)
-    views[v, r, c] = np.rint(rows[owner_a[v], r]).astype(np.uint8)
+    views[todo[v], r, c] = np.rint(rows[source[v], r]).astype(np.uint8)
     return views, owner_a
 
 
@@ -161,7 +168,7 @@ def expand(
         raise ValueError(f"views {views!r}: expected one of {VIEWS} or none")
     if colours is None:
         raise ValueError("a goal scored on views needs its colours: score only what adapt returned")
-    return goal_views(images, colours)
+    return goal_views(images, colours, pairs=views == "pairs")
 
 
 def best_views(

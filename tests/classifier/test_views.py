@@ -84,6 +84,15 @@ def test_a_look_alike_of_one_of_the_pair_makes_a_view_of_each_pair(env: ArrangeE
     assert all(r > 0 for r in red) and all("blue" not in hues_shown(v) for v in views)
 
 
+def test_without_pairs_a_look_alike_stays_in_the_one_view(env: ArrangeEnv) -> None:
+    crowded = frame(env, [*PAIR, LOOK_ALIKE, OTHERS[0]])
+    views, owner = goal_views(crowded[None], frozenset({"red", "green"}), pairs=False)
+    assert owner.tolist() == [0]
+    assert hues_shown(views[0]) == {"red", "green"}
+    red = HUE_NAMES.index("red")
+    assert (colour_index(hsv(views[0])) == red).sum() == (colour_index(hsv(crowded)) == red).sum()
+
+
 def test_a_goals_colours_are_those_every_example_shows(env: ArrangeEnv) -> None:
     examples = np.stack([frame(env, PAIR), frame(env, PAIR + OTHERS[:1]), frame(env, PAIR + OTHERS[1:])])
     assert goal_colours(examples) == frozenset({"red", "green"})
