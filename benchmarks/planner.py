@@ -253,7 +253,7 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float]] | None:
     from services.actors.envs.arrange import TEST_OBJECTS, ArrangeEnv
     from services.classifier.service import FLO_FILE
     from services.classifier.service import PRETRAINED as CLASSIFIERS
-    from services.classifier.views import goal_views
+    from services.classifier.views import colours_of, goal_views
 
     path = CLASSIFIERS / "arrange" / FLO_FILE
     if not path.is_file():
@@ -286,7 +286,7 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float]] | None:
                 clf.score(goal, images)
                 best = min(best, time.perf_counter() - started)
             times.append(best)
-        per_frame = len(goal_views(np.stack(shown), goal.colours)[0]) / len(shown)
+        per_frame = len(goal_views(np.stack(shown), colours_of(goal) or frozenset())[0]) / len(shown)
         out[label] = (times[0], times[1], per_frame)
     return out
 

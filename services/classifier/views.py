@@ -124,18 +124,18 @@ def goal_views(
     owner: list[int] = []  # per view: its image
     keep: list[tuple[int, int]] = []  # and the two of the goal's objects it keeps (-1: all of them)
     for n, objects in enumerate(per_frame):
-        pairs = list(itertools.combinations(objects.tolist(), 2)) if crowded[n] else [(-1, -1)]
-        owner += [n] * len(pairs)
-        keep += pairs
+        kept = list(itertools.combinations(objects.tolist(), 2)) if crowded[n] else [(-1, -1)]
+        owner += [n] * len(kept)
+        keep += kept
     owner_a, keep_a = np.asarray(owner), np.asarray(keep, np.int32)
     views = images[owner_a]  # a copy, changed below where a view paints something out
     todo = np.flatnonzero(~as_is[owner_a])
     source = owner_a[todo]
     away = other[source]
-    pairs = np.flatnonzero(keep_a[todo, 0] >= 0)  # views of a crowded frame: its other goal objects too
-    if len(pairs):
-        own, kept = ids[source[pairs]], keep_a[todo[pairs]]
-        away[pairs] |= (own >= 0) & (own != kept[:, :1, None]) & (own != kept[:, 1:, None])
+    split = np.flatnonzero(keep_a[todo, 0] >= 0)  # views of a crowded frame: its other goal objects too
+    if len(split):
+        own, two = ids[source[split]], keep_a[todo[split]]
+        away[split] |= (own >= 0) & (own != two[:, :1, None]) & (own != two[:, 1:, None])
     shaded = ((sat > SHADED_SATURATION) & (value < SHADED_VALUE))[source]
     erase = _grow(away, 3) | (_grow(away, SHADED_REACH) & shaded)  # an object's edges and dark sides too
     erase &= ~goal[source] | away  # a kept object's own pixels stay
