@@ -196,11 +196,15 @@ class FloClassifier:
         small MLP's (well under a millisecond), where a full inner step costs several. ``whole_net``: every
         layer moves, a full forward and backward pass a step, for goals whose conv features do not tell the
         false positive from the examples, which no head can then separate (arrangement). With ``views``, each
-        labelled image is corrected on the view of it the goal likes best, which made it fire. Returns (params,
+        image (the positives too) is taken as the goal scores it: its view the goal likes best. Returns (params,
         steps taken, P(goal) of ``positives`` then ``images`` under the returned params)."""
         labels = np.asarray(labels, dtype=np.int64)
         net = self._own_net()
-        images = best_views(lambda f: goal_probs(net, adapted, f), images, self.views, colours_of(adapted))
+        # with views, each frame as the goal scores it: the view of it that it likes best
+        positives, images = (
+            best_views(lambda f: goal_probs(net, adapted, f), x, self.views, colours_of(adapted))
+            for x in (positives, images)
+        )
         x = _fast(net.prepare(to_input(np.concatenate([positives, images]))))
         features = None  # the head's input, fixed while only the head moves
         if not whole_net:
@@ -414,13 +418,16 @@ class FloEnsemble:
         ``positives`` then ``images``."""
         labels = np.asarray(labels, dtype=np.int64)
         offsets = self._offsets_of(adapted)
-        images = best_views(
-            lambda f: self.combine(
-                [m.score(a, f) for m, a in zip(self.members, adapted, strict=True)], offsets
-            ),
-            images,
-            self.views,
-            colours_of(adapted),
+        positives, images = (
+            best_views(
+                lambda f: self.combine(
+                    [m.score(a, f) for m, a in zip(self.members, adapted, strict=True)], offsets
+                ),
+                x,
+                self.views,
+                colours_of(adapted),
+            )
+            for x in (positives, images)
         )
         member_probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
         assert self.quorum is not None

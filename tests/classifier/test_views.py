@@ -102,6 +102,7 @@ def test_a_flo_goal_with_views_keeps_its_colours_through_feedback_and_its_checkp
     env: ArrangeEnv, tmp_path: Any
 ) -> None:
     clf = FloClassifier.from_checkpoint(ARRANGE)
+    clf.views = None
     examples = np.stack([frame(env, PAIR), frame(env, PAIR + OTHERS[:1])])
     alone, crowded = frame(env, PAIR), frame(env, PAIR + OTHERS)
     plain = clf.adapt(examples)
@@ -115,9 +116,13 @@ def test_a_flo_goal_with_views_keeps_its_colours_through_feedback_and_its_checkp
     expected = clf.score(plain, views)[0]
     clf.views = "pairs"
     assert clf.score(goal, crowded[None])[0] == pytest.approx(expected, abs=1e-6)
-    refined, _steps, _probs = clf.refine(goal, examples, crowded[None], np.array([0]), threshold=0.5)
+    # a frame of the pair the other way round, with distractors, marked wrong
+    swapped = [{**PAIR[0], "pos": PAIR[1]["pos"]}, {**PAIR[1], "pos": PAIR[0]["pos"]}]
+    wrong = frame(env, swapped + OTHERS)
+    refined, _steps, probs = clf.refine(goal, examples, wrong[None], np.array([0]), threshold=0.5)
     assert refined.colours == goal.colours
-    assert clf.score(refined, crowded[None])[0] < 0.5
+    assert clf.score(refined, wrong[None])[0] < 0.5
+    assert probs == pytest.approx(clf.score(refined, np.concatenate([examples, wrong[None]])), abs=1e-4)
 
     assert cli.main(["views", "arrange", "--from", str(ARRANGE), "--runs", str(tmp_path)]) == 0
     assert load_classifier(tmp_path / "arrange" / FLO_FILE).views == "pairs"
