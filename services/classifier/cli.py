@@ -365,11 +365,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     vw.add_argument("--from", dest="source", required=True, metavar="CHECKPOINT", help="a FLO checkpoint")
     vw.add_argument(
         "--views",
-        choices=("pairs", "colours", "none"),
-        default="pairs",
-        help="pairs: objects of colours the goal's examples do not all show are painted out, and each pair "
-        "of the rest is a view (the goal's highest over them); colours: the same without the pairs, one view "
-        "a frame; none: whole frames",
+        choices=("colours", "pairs", "none"),
+        default="colours",
+        help="colours (default; the shipped arrangement goal's): objects of colours that the goal's examples "
+        "do not all show are painted out; pairs: the same, and where more than two objects of its colours "
+        "remain, each pair of them is a view (the goal's highest over them); none: whole frames",
     )
     vw.set_defaults(func=cmd_views)
 

@@ -1,17 +1,19 @@
-"""An arrangement goal scored on its own pair of objects alone: ``views = "pairs"``.
+"""An arrangement goal scored on its own objects alone: ``views = "colours"`` (shipped) or ``"pairs"``.
 
 Why. An arrangement goal reads its pair through soft-argmax points, expected positions over the whole
 image, and any other object on the table pulls them: with distractors, 12 of 14 false firings the planner
 acted on stopped when one distractor was taken off the table, two in three of them of neither of the goal's
 colours and 8-27 cm from the pair (docs/design-notes.md, "Pushed examples, and an AND calibrated per goal").
-Without distractors the same goal errs only at its relation's edge. So a goal scores a frame as the frames
-without distractors that it holds:
+Without distractors the same goal errs only at its relation's edge. So a goal scores a frame as the frame
+without the objects it is not about:
 
 - its colours are the catalogue hues of the objects that every one of its example frames shows
   (:func:`goal_colours`): its pair's, and a distractor's only if it is in all of them;
-- every object of another hue is painted out (the table filled in from around it);
-- if more than two objects of its hues remain (a look-alike of a or b), one view per pair of them, the
-  others painted out too; the goal's probability is the highest over the views.
+- every object of another hue is painted out (the table filled in from around it): ``colours``;
+- ``pairs`` also splits a frame where more than two objects of its hues remain (a look-alike of a or b) into
+  one view per pair of them, the others painted out too; the goal's probability is the highest over the
+  views. That trades firing on look-alikes straddling the relation's place for firing on a look-alike in it
+  (docs/design-notes.md, "The goal's own pair alone: views").
 
 A frame whose objects are all of the goal's hues and at most two is scored as it is, so a goal without
 distractors scores exactly as before. Objects are found by colour (:mod:`common.domains.arrange_pixels`):
