@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         for a, alike, b in CASES:
             hue = a.split("_")[0]
-            views = []
+            views: list[tuple[np.ndarray, np.ndarray]] = []
             while len(views) < 5:
                 env.set_scene(_scene(rng, a, b, _offset_in(rng, "left"), [], 0.0))
                 image = env.render()
