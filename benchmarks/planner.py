@@ -9,11 +9,12 @@ one part (predicted, then scored) as the baseline of that, once with CEM's candi
 (the planner's ``candidate_precision``; ``auto``, its default, picks bfloat16 on CPUs with bf16 units), and
 the same CEM with the model alone in this process (no scoring), in both precisions, as the baseline of the
 same run, and what a frame costs with the video model's ``carry`` against without, and with its object
-layer against without (on a real frame). Goal: a step <= 1 s.
+layer against without (on a real frame); the step again from a start with two distractors, and the
+step's frames scored in-process with the arrangement goal's views against whole frames. Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found where the classifier service looks
 (``runs/classifier``, or ``FLO_BENCH_ARRANGE`` naming a checkpoint directory, else the shipped one), else a
-pixel goal; the video model is the trained one when ``runs/planner/video/arrange/video.safetensors`` exists,
+pixel goal, adapted from 5 frames of one test pair in its relation (``_frames``); the video model is the trained one when ``runs/planner/video/arrange/video.safetensors`` exists,
 else the shipped one, else a freshly initialised one of the same size (the same arithmetic, so the same time).
 """
 
@@ -59,12 +60,28 @@ def _video_model(scratch: Path) -> tuple[Path, str]:
     return scratch / "video", "untrained (same size)"
 
 
-def _frames() -> np.ndarray:
+def _frames() -> tuple[np.ndarray, np.ndarray]:
+    """A test task's frames as the evaluation's single setting has them: the start (a red disc right of a
+    green bar) then 5 goal images (the disc left of the bar), placed as the datagen places them; and the same
+    start with two more held-out objects, as the distractor setting has it. A goal's content matters to its
+    cost: its views paint out what is not its own."""
+    from services.actors.datagen.arrange import _offset_in, _scene
     from services.actors.envs.arrange import ArrangeEnv
 
+    rng = np.random.default_rng(0)
     env = ArrangeEnv(objects="test")
     try:
-        return np.stack([env.reset(seed=i)[0] for i in range(6)])
+        frames = []
+        for relation in ["right"] + ["left"] * 5:
+            env.set_scene(_scene(rng, "red_disc", "green_bar", _offset_in(rng, relation), [], 0.0))
+            frames.append(env.render())
+        start = _scene(rng, "red_disc", "green_bar", _offset_in(rng, "right"), [], 0.0)
+        start["objects"] += [
+            {"id": "blue_prism", "pos": [0.0, 0.15], "yaw": 0.5},
+            {"id": "yellow_cube", "pos": [-0.12, -0.15], "yaw": 0.0},
+        ]
+        env.set_scene(start)
+        return np.stack(frames), env.render()[None]
     finally:
         env.close()
 
@@ -77,9 +94,11 @@ def _steps(
     scratch: Path,
     precision: str,
     parts: int = PIPELINE_PARTS,
+    start: np.ndarray | None = None,
 ) -> tuple[list[float], list[float]]:
     """Seconds of ``STEPS`` replanning steps over the bus (after a warm-up) and the classifier's part of
-    each, with the planner's candidates scored at ``precision``, each population in ``parts``."""
+    each, with the planner's candidates scored at ``precision``, each population in ``parts``, from
+    ``frames[0]`` (or ``start``) toward the goal of ``frames[1:]``."""
     run = f"{precision}-{parts}"
     classifier = ClassifierConfig(
         checkpoint_dir=checkpoints, goals_dir=str(scratch / f"goals-{run}"), num_threads=1
@@ -111,7 +130,7 @@ def _steps(
             reply = request(
                 s,
                 keys.endpoint("planner", "plan"),
-                {"images": frames[:1], "goal_id": goal["goal_id"], "seed": i},
+                {"images": frames[:1] if start is None else start, "goal_id": goal["goal_id"], "seed": i},
                 timeout=120,
             )
             if i:
@@ -142,7 +161,7 @@ def _model_only_steps(predictor: VideoPredictor, frames: np.ndarray, settings: M
 def run() -> None:
     checkpoints = os.environ.get("FLO_BENCH_ARRANGE", "runs/classifier")
     method = "flo" if checkpoint_path(checkpoints, "arrange", "flo") is not None else "pixel"
-    frames = _frames()
+    frames, crowded = _frames()
     service_precision = resolve_precision("auto")
     with tempfile.TemporaryDirectory(prefix="flo-bench-planner-") as scratch_dir:
         scratch = Path(scratch_dir)
@@ -152,6 +171,9 @@ def run() -> None:
             for precision in SCORE_PRECISIONS
         }
         sequential = _steps(checkpoints, method, frames, model_dir, scratch, service_precision, parts=1)
+        with_distractors = _steps(
+            checkpoints, method, frames, model_dir, scratch, service_precision, start=crowded
+        )
         torch.set_num_threads(1)
         settings = MpcSettings()
         model_only = {
@@ -174,6 +196,12 @@ def run() -> None:
             f"(p90 {np.percentile(seconds, 90):.3f}), classifier {share:.3f} s ({100 * share / step:.0f} %); "
             f"step / 1 s goal: {step:.2f}x"
         )
+    crowded_step = float(np.median(with_distractors[0]))
+    print(
+        f"planner: {service_precision}, from a start with two distractors: step p50 {crowded_step:.3f} s, "
+        f"classifier {np.median(with_distractors[1]):.3f} s; / the start without them: "
+        f"{crowded_step / float(np.median(steps[service_precision][0])):.2f}x"
+    )
     one_part = float(np.median(sequential[0]))
     parted = float(np.median(steps[service_precision][0]))
     print(
@@ -198,7 +226,8 @@ def run() -> None:
     if in_process is not None:
         small, large = in_process.by_batch[SCORE_BATCH], in_process.by_batch[LARGE_BATCH]
         print(
-            f"planner: the step's frames scored in-process on one thread (shipped arrangement FLO): "
+            f"planner: the step's frames scored in-process on one thread (shipped arrangement FLO, its views "
+            "included): "
             f"{SCORE_BATCH} a pass {small:.3f} s, {LARGE_BATCH} a pass {large:.3f} s ({small / large:.2f}x)"
         )
         print(
@@ -206,11 +235,11 @@ def run() -> None:
             f"({small / in_process.bf16_s:.2f}x faster), probabilities within {in_process.bf16_gap:.4f} of float32's"
         )
     if views is not None:
-        for label, (plain, viewed, per_frame) in views.items():
+        for label, (whole, colours, pairs, per_frame) in views.items():
             print(
-                f"planner: the step's frames {label}, scored in-process on one thread on the goal's own pair "
-                f"(views, {per_frame:.2f} a frame): {viewed:.3f} s against {plain:.3f} s on whole frames "
-                f"({viewed / plain:.2f}x)"
+                f"planner: the step's frames {label}, scored in-process on one thread: whole frames {whole:.3f} s, "
+                f"views colours (shipped) {colours:.3f} s ({colours / whole:.2f}x), pairs ({per_frame:.2f} views "
+                f"a frame) {pairs:.3f} s ({pairs / whole:.2f}x)"
             )
 
 
@@ -243,9 +272,10 @@ def _objects_cost(frame: np.ndarray) -> tuple[float, float]:
     return costs[0], costs[1]
 
 
-def _views_cost(n: int) -> dict[str, tuple[float, float, float]] | None:
+def _views_cost(n: int) -> dict[str, tuple[float, float, float, float]] | None:
     """Seconds (best of 3) to score ``n`` frames of a red disc and a green bar with the shipped arrangement FLO
-    goal on whole frames and on the goal's own pair (``views``), and the views a frame makes: the pair alone
+    net on whole frames, with views ``colours`` (shipped) and with ``pairs``, and the views a frame makes with
+    pairs: the pair alone
     (a goal without distractors, where views only look), and the pair with 1-3 other held-out objects. None
     without that checkpoint."""
     import services.classifier.flo as flo
@@ -275,8 +305,8 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float]] | None:
     out = {}
     for label, shown in drawn.items():
         images = np.ascontiguousarray(np.resize(np.stack(shown), (n, *examples.shape[1:])))
-        times = []
-        for views in (None, "pairs"):
+        times = {}
+        for views in (None, "colours", "pairs"):
             clf.views = views
             goal = clf.adapt(examples)
             clf.score(goal, images[: flo.SCORE_BATCH])
@@ -285,9 +315,9 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float]] | None:
                 started = time.perf_counter()
                 clf.score(goal, images)
                 best = min(best, time.perf_counter() - started)
-            times.append(best)
+            times[views] = best
         per_frame = len(goal_views(np.stack(shown), colours_of(goal) or frozenset())[0]) / len(shown)
-        out[label] = (times[0], times[1], per_frame)
+        out[label] = (times[None], times["colours"], times["pairs"], per_frame)
     return out
 
 
