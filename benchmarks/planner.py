@@ -316,7 +316,7 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float, float]] | None:
                 clf.score(goal, images)
                 best = min(best, time.perf_counter() - started)
             times[views] = best
-        per_frame = len(goal_views(np.stack(shown), colours_of(goal) or frozenset())[0]) / len(shown)
+        per_frame = len(goal_views(np.stack(shown), colours_of(goal) or frozenset(), "pairs")[0]) / len(shown)
         out[label] = (times[None], times["colours"], times["pairs"], per_frame)
     return out
 

@@ -27,7 +27,7 @@ from services.classifier.checkpoint import load_tensors
 from services.classifier.maml import InnerConfig
 from services.classifier.model import GoalNet, NetConfig, Params, to_input
 from services.classifier.reward import thresholded_reward
-from services.classifier.views import GoalParams, best_views, colours_of, expand, goal_colours, highest
+from services.classifier.views import GoalParams, best_views, colours_of, goal_colours, score_views
 
 INNER_LR_PREFIX = "inner_lr/"
 """Checkpoint tensors named ``inner_lr/<parameter>`` are that parameter's meta-learned inner step sizes."""
@@ -250,8 +250,8 @@ class FloClassifier:
 
     def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:
         """P(goal) under ``adapted`` for uint8 images [N,64,64,3] (float32 [N])."""
-        frames, owner = expand(images, self.views, colours_of(adapted))
-        return highest(goal_probs(self._own_net(), adapted, frames), owner, len(images))
+        net = self._own_net()
+        return score_views(lambda f: goal_probs(net, adapted, f), images, self.views, colours_of(adapted))
 
     def reward(self, probs: np.ndarray) -> np.ndarray:
         """Sec. 4.2: 0 below the threshold, the probability above it."""
@@ -382,9 +382,15 @@ class FloEnsemble:
         return _sigmoid(voted).astype(np.float32)
 
     def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
-        frames, owner = expand(images, self.views, colours_of(adapted))
-        probs = [m.score(a, frames) for m, a in zip(self.members, adapted, strict=True)]
-        return highest(self.combine(probs, self._offsets_of(adapted)), owner, len(images))
+        offsets = self._offsets_of(adapted)
+        return score_views(
+            lambda f: self.combine(
+                [m.score(a, f) for m, a in zip(self.members, adapted, strict=True)], offsets
+            ),
+            images,
+            self.views,
+            colours_of(adapted),
+        )
 
     def _offsets_of(self, adapted: Any) -> list[float]:
         offsets = getattr(adapted, "offsets", None)

@@ -32,9 +32,10 @@ import numpy as np
 
 from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
 
-VIEWS = ("pairs", "colours")
-"""pairs: other colours painted out, and a view per pair of the goal's objects where more than two remain;
-colours: other colours painted out only, one view a frame."""
+VIEWS = ("colours", "pairs", "strict")
+"""colours: other colours painted out, one view a frame; pairs: the same, and a frame where more than two of
+the goal's objects remain is a view per pair of them instead; strict: such a frame is both, and fires only where
+its colours view and one of its pair views fire."""
 JOIN = 3  # px: pieces of one hue this close (a square of this side) are one object, which the arm split
 # HSV in OpenCV's 0-255
 SHADED_SATURATION = 77  # an object's dark sides are saturated (0.3); the table (0.1) and the arm are not
@@ -99,11 +100,11 @@ def _goal_objects(index: np.ndarray, hues: list[int]) -> np.ndarray:
 
 
 def goal_views(
-    images: np.ndarray, colours: frozenset[str], pairs: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
-    """The frames a goal of ``colours`` scores for ``images`` (uint8 [N, H, W, 3]; see the module) and the
-    index of the image each comes from. Without ``pairs``, a frame's objects of the goal's colours all stay:
-    one view a frame."""
+    images: np.ndarray, colours: frozenset[str], views: str = "pairs"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frames a goal of ``colours`` scores for ``images`` (uint8 [N, H, W, 3]; see the module and
+    ``VIEWS``), the index of the image each comes from, and which of them are views of a pair of a crowded
+    frame."""
     images = np.asarray(images)
     hsv_images = hsv(images)
     sat, value = hsv_images[..., 1], hsv_images[..., 2]
@@ -111,7 +112,7 @@ def goal_views(
     hues = [HUE_NAMES.index(c) for c in sorted(colours) if c in HUE_NAMES]
     goal = np.isin(index, hues)
     other = (index >= 0) & ~goal
-    if not pairs:
+    if views == "colours":
         ids = np.full(index.shape, -1, np.int32)
     else:
         ids = _goal_objects(index, hues)
@@ -122,15 +123,17 @@ def goal_views(
     crowded = np.array([len(o) > 2 for o in per_frame])
     as_is = ~other.any((1, 2)) & ~crowded
     if as_is.all():
-        return images, np.arange(len(images))
+        return images, np.arange(len(images)), np.zeros(len(images), bool)
     owner: list[int] = []  # per view: its image
     keep: list[tuple[int, int]] = []  # and the two of the goal's objects it keeps (-1: all of them)
     for n, objects in enumerate(per_frame):
-        kept = list(itertools.combinations(objects.tolist(), 2)) if crowded[n] else [(-1, -1)]
+        kept = list(itertools.combinations(objects.tolist(), 2)) if crowded[n] else []
+        if not kept or views == "strict":
+            kept.insert(0, (-1, -1))
         owner += [n] * len(kept)
         keep += kept
     owner_a, keep_a = np.asarray(owner), np.asarray(keep, np.int32)
-    views = images[owner_a]  # a copy, changed below where a view paints something out
+    frames = images[owner_a]  # a copy, changed below where a view paints something out
     todo = np.flatnonzero(~as_is[owner_a])
     source = owner_a[todo]
     away = other[source]
@@ -146,8 +149,8 @@ def goal_views(
     rows = np.zeros((len(images), images.shape[1], 3), np.float32)
     rows[needed] = _table_rows(images[needed], table)
     v, r, c = np.nonzero(erase)
-    views[todo[v], r, c] = np.rint(rows[source[v], r]).astype(np.uint8)
-    return views, owner_a
+    frames[todo[v], r, c] = np.rint(rows[source[v], r]).astype(np.uint8)
+    return frames, owner_a, keep_a[:, 0] >= 0
 
 
 class GoalParams(dict):  # type: ignore[type-arg]
@@ -160,17 +163,45 @@ def colours_of(adapted: object) -> frozenset[str] | None:
     return getattr(adapted, "colours", None)
 
 
-def expand(
-    images: np.ndarray, views: str | None, colours: frozenset[str] | None
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """The frames to score for ``images`` and, with views, the image each belongs to."""
-    if views is None:
-        return images, None
+def _views_of(
+    images: np.ndarray, views: str, colours: frozenset[str] | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if views not in VIEWS:
         raise ValueError(f"views {views!r}: expected one of {VIEWS} or none")
     if colours is None:
         raise ValueError("a goal scored on views needs its colours: score only what adapt returned")
-    return goal_views(images, colours, pairs=views == "pairs")
+    return goal_views(images, colours, views)
+
+
+def _combine(probs: np.ndarray, owner: np.ndarray, pair: np.ndarray, count: int) -> np.ndarray:
+    """Each image's P(goal) from its views': the highest, and under ``strict`` (a frame with both kinds) no
+    more than its colours view's."""
+    out = np.full(count, -np.inf, probs.dtype)
+    np.maximum.at(out, owner, probs)
+    whole = ~pair
+    if pair.any() and whole.any():
+        capped = np.full(count, np.inf, probs.dtype)
+        np.minimum.at(capped, owner[whole], probs[whole])
+        both = np.isin(np.arange(count), owner[pair]) & np.isin(np.arange(count), owner[whole])
+        best_pair = np.full(count, -np.inf, probs.dtype)
+        np.maximum.at(best_pair, owner[pair], probs[pair])
+        out[both] = np.minimum(capped[both], best_pair[both])
+    return out
+
+
+def score_views(
+    score: Callable[[np.ndarray], np.ndarray],
+    images: np.ndarray,
+    views: str | None,
+    colours: frozenset[str] | None,
+) -> np.ndarray:
+    """P(goal) of ``images`` from ``score`` (P(goal) of frames) on their views (on them as they are without)."""
+    if views is None:
+        return score(images)
+    frames, owner, pair = _views_of(images, views, colours)
+    if len(frames) == len(images) and not pair.any() and np.array_equal(owner, np.arange(len(images))):
+        return score(frames)
+    return _combine(score(frames), owner, pair, len(images))
 
 
 def best_views(
@@ -180,20 +211,14 @@ def best_views(
     colours: frozenset[str] | None,
 ) -> np.ndarray:
     """Each image's view that ``score`` (P(goal) of frames) likes best: what feedback on an image corrects,
-    as that view is what made the goal fire on it (or not)."""
-    frames, owner = expand(images, views, colours)
-    if owner is None:
+    as that view is what made the goal fire on it (or not). Under ``strict``, a crowded frame's colours view
+    where it is the lower of the two it fires on."""
+    if views is None:
         return images
+    frames, owner, pair = _views_of(images, views, colours)
     probs = score(frames)
-    order = np.lexsort((-probs, owner))  # by image, the best view first
-    first = np.searchsorted(owner[order], np.arange(len(images)))
-    return frames[order[first]]
-
-
-def highest(probs: np.ndarray, owner: np.ndarray | None, count: int) -> np.ndarray:
-    """Each image's highest probability over its views (``probs`` itself without views)."""
-    if owner is None:
-        return probs
-    out = np.full(count, -np.inf, probs.dtype)
-    np.maximum.at(out, owner, probs)
-    return out
+    combined = _combine(probs, owner, pair, len(images))
+    # the view whose probability is the image's: the first of its views at that value
+    match = np.flatnonzero(probs == combined[owner])
+    first = match[np.unique(owner[match], return_index=True)[1]]
+    return frames[first]

@@ -16,7 +16,7 @@ from flo import cli
 from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.flo import FloClassifier, load_classifier
 from services.classifier.service import FLO_FILE, PRETRAINED
-from services.classifier.views import goal_colours, goal_views
+from services.classifier.views import best_views, goal_colours, goal_views, score_views
 
 ARRANGE = PRETRAINED / "arrange" / FLO_FILE
 PAIR = [
@@ -50,7 +50,7 @@ def hues_shown(image: np.ndarray) -> set[str]:
 
 def test_a_frame_of_the_pair_alone_is_scored_as_it_is(env: ArrangeEnv) -> None:
     alone = frame(env, PAIR)
-    views, owner = goal_views(alone[None], frozenset({"red", "green"}))
+    views, owner, _pair = goal_views(alone[None], frozenset({"red", "green"}))
     assert owner.tolist() == [0]
     assert np.array_equal(views[0], alone)
 
@@ -60,7 +60,7 @@ def test_other_colours_are_painted_out_about_as_the_simulator_shows_the_table_wi
 ) -> None:
     crowded = frame(env, PAIR + OTHERS)
     without = frame(env, PAIR + OTHERS, hidden=("blue_prism", "orange_cylinder"))
-    views, owner = goal_views(crowded[None], frozenset({"red", "green"}))
+    views, owner, _pair = goal_views(crowded[None], frozenset({"red", "green"}))
     assert owner.tolist() == [0]
     assert hues_shown(crowded) == {"red", "green", "blue", "orange"}
     assert hues_shown(views[0]) == {"red", "green"}
@@ -76,8 +76,9 @@ def test_other_colours_are_painted_out_about_as_the_simulator_shows_the_table_wi
 
 def test_a_look_alike_of_one_of_the_pair_makes_a_view_of_each_pair(env: ArrangeEnv) -> None:
     crowded = frame(env, [*PAIR, LOOK_ALIKE, OTHERS[0]])
-    views, owner = goal_views(crowded[None], frozenset({"red", "green"}))
+    views, owner, pair = goal_views(crowded[None], frozenset({"red", "green"}))
     assert owner.tolist() == [0, 0, 0]  # red_disc + green_bar, red_disc + red_cube, red_cube + green_bar
+    assert pair.all()
     red = [(colour_index(hsv(v)) == HUE_NAMES.index("red")).sum() for v in views]
     green = [(colour_index(hsv(v)) == HUE_NAMES.index("green")).sum() for v in views]
     assert sorted(g > 0 for g in green) == [False, True, True]
@@ -86,11 +87,33 @@ def test_a_look_alike_of_one_of_the_pair_makes_a_view_of_each_pair(env: ArrangeE
 
 def test_without_pairs_a_look_alike_stays_in_the_one_view(env: ArrangeEnv) -> None:
     crowded = frame(env, [*PAIR, LOOK_ALIKE, OTHERS[0]])
-    views, owner = goal_views(crowded[None], frozenset({"red", "green"}), pairs=False)
-    assert owner.tolist() == [0]
+    views, owner, pair = goal_views(crowded[None], frozenset({"red", "green"}), "colours")
+    assert owner.tolist() == [0] and not pair.any()
     assert hues_shown(views[0]) == {"red", "green"}
     red = HUE_NAMES.index("red")
     assert (colour_index(hsv(views[0])) == red).sum() == (colour_index(hsv(crowded)) == red).sum()
+
+
+def test_strict_fires_on_a_crowded_frame_only_where_both_kinds_of_view_do(env: ArrangeEnv) -> None:
+    crowded = frame(env, [*PAIR, LOOK_ALIKE])
+    views, owner, pair = goal_views(crowded[None], frozenset({"red", "green"}), "strict")
+    assert owner.tolist() == [0, 0, 0, 0] and pair.tolist() == [False, True, True, True]
+    colours_view = goal_views(crowded[None], frozenset({"red", "green"}), "colours")[0][0]
+    assert np.array_equal(views[0], colours_view)
+    for probs, expected in (([0.9, 0.2, 0.7, 0.1], 0.7), ([0.3, 0.2, 0.8, 0.1], 0.3)):
+        scored = score_views(
+            lambda f, p=probs: np.array(p, np.float32), crowded[None], "strict", frozenset({"red", "green"})
+        )
+        assert scored[0] == pytest.approx(expected)
+    assert np.array_equal(
+        best_views(
+            lambda f: np.array([0.3, 0.2, 0.8, 0.1], np.float32),
+            crowded[None],
+            "strict",
+            frozenset({"red", "green"}),
+        )[0],
+        colours_view,
+    )
 
 
 def test_a_goals_colours_are_those_every_example_shows(env: ArrangeEnv) -> None:
@@ -111,7 +134,7 @@ def test_a_flo_goal_with_views_keeps_its_colours_through_feedback_and_its_checkp
     assert goal.colours == frozenset({"red", "green"})
     # without distractors the same probability; with them, the painted-out frame's
     assert clf.score(goal, alone[None])[0] == pytest.approx(FloClassifier.score(clf, goal, alone[None])[0])
-    views, _ = goal_views(crowded[None], goal.colours)
+    views, _, _ = goal_views(crowded[None], goal.colours)
     clf.views = None
     expected = clf.score(plain, views)[0]
     clf.views = "pairs"
