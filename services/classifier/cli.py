@@ -185,7 +185,7 @@ def cmd_views(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"flo views: {exc}", file=sys.stderr)
         return 2
-    how = "whole frames" if views is None else "the goal's own pair alone (services/classifier/views.py)"
+    how = "whole frames" if views is None else f"views '{views}' (services/classifier/views.py)"
     print(f"{path}: {args.source}, its goals scoring {how}")
     return 0
 

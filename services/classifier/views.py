@@ -1,4 +1,4 @@
-"""An arrangement goal scored on its own objects alone: ``views = "colours"`` (shipped) or ``"pairs"``.
+"""An arrangement goal scored on its own objects alone: ``views = "colours"``, ``"pairs"`` or ``"strict"``.
 
 Why. An arrangement goal reads its pair through soft-argmax points, expected positions over the whole
 image, and any other object on the table pulls them: with distractors, 12 of 14 false firings the planner
@@ -13,7 +13,9 @@ without the objects it is not about:
 - ``pairs`` also splits a frame where more than two objects of its hues remain (a look-alike of a or b) into
   one view per pair of them, the others painted out too; the goal's probability is the highest over the
   views. That trades firing on look-alikes straddling the relation's place for firing on a look-alike in it
-  (docs/design-notes.md, "The goal's own pair alone: views").
+  (docs/design-notes.md, "The goal's own pair alone: views");
+- ``strict`` scores such a frame both ways and takes the lower: it fires only where its colours view fires
+  and one of its pair views does, so that neither kind of look-alike fools it alone.
 
 A frame whose objects are all of the goal's hues and at most two is scored as it is, so a goal without
 distractors scores exactly as before. Objects are found by colour (:mod:`common.domains.arrange_pixels`):
