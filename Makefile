@@ -68,9 +68,9 @@ NAV_ENSEMBLE := flo ensemble nav --runs runs/nav-ens3 --members runs/nav-pt-near
 # "Where objects stand"); --own-negatives-fraction 0 keeps the random stream of the measured run (its own negatives
 # are all of its negatives, so the fraction changes nothing else)
 ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --feature-pretrain 2000 --feature-pretrain-target position --iterations 3000 --lr-drop-at 2200 --val-every 500 --checkpoint-every 500 --own-negatives-fraction 0 --threads 1
-# and its goals scoring each frame with the objects of other colours painted out (docs/design-notes.md, "The goal's
-# own pair alone: views")
-ARRANGE_VIEWS := flo views arrange --from runs/big64/arrange/flo.safetensors --runs runs/big64-views --views colours
+# and its goals scoring each frame with the objects of other colours painted out, look-alikes both with and without
+# each other (docs/design-notes.md, "The goal's own pair alone: views")
+ARRANGE_VIEWS := flo views arrange --from runs/big64/arrange/flo.safetensors --runs runs/big64-views --views strict
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/flo train-ae rope
 	for seed in 0 1 2; do $(BIN)/$(ROPE_FLO) --seed $$seed --runs runs/rope-ens-s$$seed || exit 1; done

@@ -365,11 +365,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     vw.add_argument("--from", dest="source", required=True, metavar="CHECKPOINT", help="a FLO checkpoint")
     vw.add_argument(
         "--views",
-        choices=("colours", "pairs", "strict", "none"),
-        default="colours",
-        help="colours (default; the shipped arrangement goal's): objects of colours that the goal's examples "
-        "do not all show are painted out; pairs: the same, and where more than two objects of its colours "
-        "remain, each pair of them is a view (the goal's highest over them); strict: such a frame fires only where "
+        choices=("strict", "colours", "pairs", "none"),
+        default="strict",
+        help="colours: objects of colours that the goal's examples do not all show are painted out; pairs: the "
+        "same, and where more than two objects of its colours remain, each pair of them is a view (the goal's "
+        "highest over them); strict (default; the shipped arrangement goal's): such a frame fires only where "
         "both its colours view and one of its pair views fire; none: whole frames",
     )
     vw.set_defaults(func=cmd_views)

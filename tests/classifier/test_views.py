@@ -147,7 +147,7 @@ def test_a_flo_goal_with_views_keeps_its_colours_through_feedback_and_its_checkp
     assert clf.score(refined, wrong[None])[0] < 0.5
     assert probs == pytest.approx(clf.score(refined, np.concatenate([examples, wrong[None]])), abs=1e-4)
 
-    assert load_classifier(ARRANGE).views == "colours"  # as shipped
+    assert load_classifier(ARRANGE).views == "strict"  # as shipped
     args = ["views", "arrange", "--from", str(ARRANGE), "--runs", str(tmp_path), "--views", "pairs"]
     assert cli.main(args) == 0
     assert load_classifier(tmp_path / "arrange" / FLO_FILE).views == "pairs"
