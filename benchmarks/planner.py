@@ -235,11 +235,11 @@ def run() -> None:
             f"({small / in_process.bf16_s:.2f}x faster), probabilities within {in_process.bf16_gap:.4f} of float32's"
         )
     if views is not None:
-        for label, (whole, colours, pairs, per_frame) in views.items():
+        for label, (whole, colours, pairs, strict, per_frame) in views.items():
             print(
-                f"planner: the step's frames {label}, scored in-process on one thread: whole frames {whole:.3f} s, "
-                f"views colours (shipped) {colours:.3f} s ({colours / whole:.2f}x), pairs ({per_frame:.2f} views "
-                f"a frame) {pairs:.3f} s ({pairs / whole:.2f}x)"
+                f"planner: the step's frames {label}, scored in-process on one thread: whole frames {whole:.3f} s; "
+                f"views colours {colours:.3f} s ({colours / whole:.2f}x), pairs ({per_frame:.2f} views a frame) "
+                f"{pairs:.3f} s ({pairs / whole:.2f}x), strict (shipped) {strict:.3f} s ({strict / whole:.2f}x)"
             )
 
 
@@ -272,9 +272,9 @@ def _objects_cost(frame: np.ndarray) -> tuple[float, float]:
     return costs[0], costs[1]
 
 
-def _views_cost(n: int) -> dict[str, tuple[float, float, float, float]] | None:
+def _views_cost(n: int) -> dict[str, tuple[float, float, float, float, float]] | None:
     """Seconds (best of 3) to score ``n`` frames of a red disc and a green bar with the shipped arrangement FLO
-    net on whole frames, with views ``colours`` (shipped) and with ``pairs``, and the views a frame makes with
+    net on whole frames, with views ``colours``, ``pairs`` and ``strict`` (shipped), and the views a frame makes with
     pairs: the pair alone
     (a goal without distractors, where views only look), and the pair with 1-3 other held-out objects. None
     without that checkpoint."""
@@ -306,7 +306,7 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float, float]] | None:
     for label, shown in drawn.items():
         images = np.ascontiguousarray(np.resize(np.stack(shown), (n, *examples.shape[1:])))
         times = {}
-        for views in (None, "colours", "pairs"):
+        for views in (None, "colours", "pairs", "strict"):
             clf.views = views
             goal = clf.adapt(examples)
             clf.score(goal, images[: flo.SCORE_BATCH])
@@ -317,7 +317,7 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float, float]] | None:
                 best = min(best, time.perf_counter() - started)
             times[views] = best
         per_frame = len(goal_views(np.stack(shown), colours_of(goal) or frozenset(), "pairs")[0]) / len(shown)
-        out[label] = (times[None], times["colours"], times["pairs"], per_frame)
+        out[label] = (times[None], times["colours"], times["pairs"], times["strict"], per_frame)
     return out
 
 

@@ -38,6 +38,9 @@ VIEWS = ("colours", "pairs", "strict")
 """colours: other colours painted out, one view a frame; pairs: the same, and a frame where more than two of
 the goal's objects remain is a view per pair of them instead; strict: such a frame is both, and fires only where
 its colours view and one of its pair views fire."""
+CHUNK = 2048  # images given views at once (their masks take about 30 bytes a pixel)
+MIN_AREA = 4  # pixels of one hue, joined: fewer are an edge of something else (as the planner's find_objects)
+MAX_OBJECTS = 5  # the most objects of a goal's colours a frame is split among (an arrangement has 5 at most)
 JOIN = 3  # px: pieces of one hue this close (a square of this side) are one object, which the arm split
 # HSV in OpenCV's 0-255
 SHADED_SATURATION = 77  # an object's dark sides are saturated (0.3); the table (0.1) and the arm are not
@@ -89,14 +92,17 @@ def goal_colours(examples: np.ndarray) -> frozenset[str]:
 
 def _goal_objects(index: np.ndarray, hues: list[int]) -> np.ndarray:
     """int32 [N, H, W]: which of the goal's objects each pixel shows (an id unique in the batch), -1 for none.
-    Pieces of one hue within ``JOIN`` are one object, which the arm often splits in two."""
+    Pieces of one hue within ``JOIN`` are one object, which the arm often splits in two; fewer than
+    ``MIN_AREA`` pixels are none."""
     n, h, _ = index.shape
     ids = np.full(index.shape, -1, np.int32)
     base = 0
     for k in hues:
         mask = index == k
         count, labels = cv2.connectedComponents(cv2.dilate(_tall(mask), np.ones((JOIN, JOIN), np.uint8)))
-        ids[mask] = base + _frames(labels, n, h)[mask]
+        own = _frames(labels, n, h)[mask]
+        area = np.bincount(own, minlength=count)
+        ids[mask] = np.where(area[own] >= MIN_AREA, base + own, -1)  # smaller: an edge of something else
         base += count
     return ids
 
@@ -122,7 +128,8 @@ def goal_views(
     keys = np.unique(frame_of.astype(np.int64) << 32 | ids.reshape(len(images), -1)[frame_of, pixel])
     frame_of, object_id = keys >> 32, (keys & 0xFFFFFFFF).astype(np.int32)
     per_frame = np.split(object_id, np.searchsorted(frame_of, np.arange(1, len(images))))
-    crowded = np.array([len(o) > 2 for o in per_frame])
+    # more than MAX_OBJECTS is no arrangement scene (noise, say): its frame is not split, only painted
+    crowded = np.array([2 < len(o) <= MAX_OBJECTS for o in per_frame])
     as_is = ~other.any((1, 2)) & ~crowded
     if as_is.all():
         return images, np.arange(len(images)), np.zeros(len(images), bool)
@@ -197,13 +204,16 @@ def score_views(
     views: str | None,
     colours: frozenset[str] | None,
 ) -> np.ndarray:
-    """P(goal) of ``images`` from ``score`` (P(goal) of frames) on their views (on them as they are without)."""
+    """P(goal) of ``images`` from ``score`` (P(goal) of frames) on their views (on them as they are without),
+    ``CHUNK`` images at a time."""
     if views is None:
         return score(images)
-    frames, owner, pair = _views_of(images, views, colours)
-    if len(frames) == len(images) and not pair.any() and np.array_equal(owner, np.arange(len(images))):
-        return score(frames)
-    return _combine(score(frames), owner, pair, len(images))
+    out = []
+    for start in range(0, len(images), CHUNK):
+        part = images[start : start + CHUNK]
+        frames, owner, pair = _views_of(part, views, colours)
+        out.append(_combine(score(frames), owner, pair, len(part)))
+    return np.concatenate(out) if out else score(images)
 
 
 def best_views(
@@ -217,10 +227,13 @@ def best_views(
     where it is the lower of the two it fires on."""
     if views is None:
         return images
-    frames, owner, pair = _views_of(images, views, colours)
-    probs = score(frames)
-    combined = _combine(probs, owner, pair, len(images))
-    # the view whose probability is the image's: the first of its views at that value
-    match = np.flatnonzero(probs == combined[owner])
-    first = match[np.unique(owner[match], return_index=True)[1]]
-    return frames[first]
+    out = []
+    for start in range(0, len(images), CHUNK):
+        part = images[start : start + CHUNK]
+        frames, owner, pair = _views_of(part, views, colours)
+        probs = score(frames)
+        combined = _combine(probs, owner, pair, len(part))
+        # the view whose probability is the image's: the first of its views at that value
+        match = np.flatnonzero(probs == combined[owner])
+        out.append(frames[match[np.unique(owner[match], return_index=True)[1]]])
+    return np.concatenate(out) if out else images

@@ -116,6 +116,14 @@ def test_strict_fires_on_a_crowded_frame_only_where_both_kinds_of_view_do(env: A
     )
 
 
+def test_noise_is_painted_but_never_split_into_more_views_than_a_scene_could_make() -> None:
+    noise = np.random.default_rng(0).integers(0, 256, (8, 64, 64, 3), dtype=np.uint8)
+    colours = goal_colours(noise[:5])
+    views, owner, _pair = goal_views(noise, colours, "strict")
+    assert len(views) <= len(noise) * 11  # a colours view and the 10 pairs of 5 objects, at most
+    assert sorted(set(owner.tolist())) == list(range(len(noise)))
+
+
 def test_a_goals_colours_are_those_every_example_shows(env: ArrangeEnv) -> None:
     examples = np.stack([frame(env, PAIR), frame(env, PAIR + OTHERS[:1]), frame(env, PAIR + OTHERS[1:])])
     assert goal_colours(examples) == frozenset({"red", "green"})
