@@ -20,6 +20,7 @@ HUE_NAMES = tuple(OBJECT_HUES)
 SATURATION = 0.55
 MIN_VALUE = 0.15  # and not nearly black, where hue and saturation are noise
 HUE_TOLERANCE = 25.0  # degrees from a catalogue hue
+MIN_AREA = 4  # pixels of one hue: a smaller region is an edge of something else, not an object
 
 
 def _hue_table() -> np.ndarray:

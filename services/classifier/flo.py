@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,7 +108,8 @@ class FloClassifier:
     lrs: Params | None = None
     """Meta-learned per-element inner step sizes (``MetaTrainConfig.learn_inner_lr``); None: ``inner.lr``."""
     views: str | None = None
-    """"pairs": a frame is scored on each pair of its objects alone (:mod:`services.classifier.views`)."""
+    """An arrangement goal's views ("colours", "pairs" or "strict"): a frame is scored with the objects that are
+    not the goal's painted out (:mod:`services.classifier.views`); None: whole frames."""
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> FloClassifier:
@@ -296,7 +298,7 @@ class FloEnsemble:
     offsets: str | None = None
     """"validation" (each member's own threshold, the default) or "goal" (see the class)."""
     views: str | None = None
-    """As :attr:`FloClassifier.views`: the ensemble's P(goal) is the highest over a frame's views."""
+    """As :attr:`FloClassifier.views`, applied to the ensemble's P(goal); its members take whole frames."""
 
     def __post_init__(self) -> None:
         if len(self.members) < 2:
@@ -382,14 +384,14 @@ class FloEnsemble:
         return _sigmoid(voted).astype(np.float32)
 
     def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
-        offsets = self._offsets_of(adapted)
         return score_views(
-            lambda f: self.combine(
-                [m.score(a, f) for m, a in zip(self.members, adapted, strict=True)], offsets
-            ),
-            images,
-            self.views,
-            colours_of(adapted),
+            self._frame_probs(adapted, self._offsets_of(adapted)), images, self.views, colours_of(adapted)
+        )
+
+    def _frame_probs(self, adapted: Any, offsets: list[float]) -> Callable[[np.ndarray], np.ndarray]:
+        """The ensemble's P(goal) of frames as they are, for a goal's views."""
+        return lambda frames: self.combine(
+            [m.score(a, frames) for m, a in zip(self.members, adapted, strict=True)], offsets
         )
 
     def _offsets_of(self, adapted: Any) -> list[float]:
@@ -424,16 +426,9 @@ class FloEnsemble:
         ``positives`` then ``images``."""
         labels = np.asarray(labels, dtype=np.int64)
         offsets = self._offsets_of(adapted)
+        frame_probs = self._frame_probs(adapted, offsets)
         positives, images = (
-            best_views(
-                lambda f: self.combine(
-                    [m.score(a, f) for m, a in zip(self.members, adapted, strict=True)], offsets
-                ),
-                x,
-                self.views,
-                colours_of(adapted),
-            )
-            for x in (positives, images)
+            best_views(frame_probs, x, self.views, colours_of(adapted)) for x in (positives, images)
         )
         member_probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
         assert self.quorum is not None

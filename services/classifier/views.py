@@ -27,19 +27,18 @@ candidates are ~2,000 frames a step.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import cv2
 import numpy as np
 
-from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
+from common.domains.arrange_pixels import HUE_NAMES, MIN_AREA, colour_index, hsv
 
 VIEWS = ("colours", "pairs", "strict")
 """colours: other colours painted out, one view a frame; pairs: the same, and a frame where more than two of
 the goal's objects remain is a view per pair of them instead; strict: such a frame is both, and fires only where
 its colours view and one of its pair views fire."""
-CHUNK = 2048  # images given views at once (their masks take about 30 bytes a pixel)
-MIN_AREA = 4  # pixels of one hue, joined: fewer are an edge of something else (as the planner's find_objects)
+CHUNK = 2048  # images given views at once: a view's masks are several arrays of its size
 MAX_OBJECTS = 5  # the most objects of a goal's colours a frame is split among (an arrangement has 5 at most)
 JOIN = 3  # px: pieces of one hue this close (a square of this side) are one object, which the arm split
 # HSV in OpenCV's 0-255
@@ -183,19 +182,25 @@ def _views_of(
 
 
 def _combine(probs: np.ndarray, owner: np.ndarray, pair: np.ndarray, count: int) -> np.ndarray:
-    """Each image's P(goal) from its views': the highest, and under ``strict`` (a frame with both kinds) no
-    more than its colours view's."""
-    out = np.full(count, -np.inf, probs.dtype)
-    np.maximum.at(out, owner, probs)
-    whole = ~pair
-    if pair.any() and whole.any():
-        capped = np.full(count, np.inf, probs.dtype)
-        np.minimum.at(capped, owner[whole], probs[whole])
-        both = np.isin(np.arange(count), owner[pair]) & np.isin(np.arange(count), owner[whole])
-        best_pair = np.full(count, -np.inf, probs.dtype)
-        np.maximum.at(best_pair, owner[pair], probs[pair])
-        out[both] = np.minimum(capped[both], best_pair[both])
-    return out
+    """Each image's P(goal) from its views': its one view's, or the best of its pair views, or under
+    ``strict`` (a frame with both) the lower of its colours view's and that best."""
+    whole = np.full(count, np.nan, probs.dtype)
+    whole[owner[~pair]] = probs[~pair]
+    best_pair = np.full(count, np.nan, probs.dtype)
+    np.fmax.at(best_pair, owner[pair], probs[pair])
+    return np.fmin(whole, best_pair)  # fmin and fmax pass over the NaN of a kind a frame lacks
+
+
+def _scored(
+    score: Callable[[np.ndarray], np.ndarray], images: np.ndarray, views: str, colours: frozenset[str] | None
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per ``CHUNK`` images: their views, the image each comes from, each view's P(goal) from ``score`` and
+    each image's (:func:`_combine`)."""
+    for start in range(0, len(images), CHUNK):
+        part = images[start : start + CHUNK]
+        frames, owner, pair = _views_of(part, views, colours)
+        probs = score(frames)
+        yield frames, owner, probs, _combine(probs, owner, pair, len(part))
 
 
 def score_views(
@@ -204,16 +209,10 @@ def score_views(
     views: str | None,
     colours: frozenset[str] | None,
 ) -> np.ndarray:
-    """P(goal) of ``images`` from ``score`` (P(goal) of frames) on their views (on them as they are without),
-    ``CHUNK`` images at a time."""
-    if views is None:
+    """P(goal) of ``images`` from ``score`` (P(goal) of frames) on their views (on them as they are without)."""
+    if views is None or not len(images):
         return score(images)
-    out = []
-    for start in range(0, len(images), CHUNK):
-        part = images[start : start + CHUNK]
-        frames, owner, pair = _views_of(part, views, colours)
-        out.append(_combine(score(frames), owner, pair, len(part)))
-    return np.concatenate(out) if out else score(images)
+    return np.concatenate([combined for *_, combined in _scored(score, images, views, colours)])
 
 
 def best_views(
@@ -225,15 +224,11 @@ def best_views(
     """Each image's view that ``score`` (P(goal) of frames) likes best: what feedback on an image corrects,
     as that view is what made the goal fire on it (or not). Under ``strict``, a crowded frame's colours view
     where it is the lower of the two it fires on."""
-    if views is None:
+    if views is None or not len(images):
         return images
     out = []
-    for start in range(0, len(images), CHUNK):
-        part = images[start : start + CHUNK]
-        frames, owner, pair = _views_of(part, views, colours)
-        probs = score(frames)
-        combined = _combine(probs, owner, pair, len(part))
+    for frames, owner, probs, combined in _scored(score, images, views, colours):
         # the view whose probability is the image's: the first of its views at that value
         match = np.flatnonzero(probs == combined[owner])
         out.append(frames[match[np.unique(owner[match], return_index=True)[1]]])
-    return np.concatenate(out) if out else images
+    return np.concatenate(out)

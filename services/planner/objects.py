@@ -39,10 +39,9 @@ import torch
 from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
-from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
+from common.domains.arrange_pixels import HUE_NAMES, MIN_AREA, colour_index, hsv
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
-MIN_AREA = 4  # pixels: smaller regions are edges of something else
 BLOB_Z = 0.02  # m: the height at which an object's visible centroid is put back on the table
 REACH = 0.08  # m: an object this far from a push's segment cannot be touched (bound + pusher + margin)
 TABLE_LIMIT = 0.25  # m: the rim keeps object centres inside this
