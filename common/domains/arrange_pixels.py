@@ -32,6 +32,7 @@ def _hue_table() -> np.ndarray:
 
 
 HUE_TABLE = _hue_table()
+_HUE_LUT = np.concatenate([HUE_TABLE, np.full(256 - len(HUE_TABLE), -1, np.int8)])  # cv2.LUT: 256 entries
 
 
 def hsv(images: np.ndarray) -> np.ndarray:
@@ -46,4 +47,6 @@ def colour_index(hsv_images: np.ndarray) -> np.ndarray:
     where none."""
     hue, sat, value = hsv_images[..., 0], hsv_images[..., 1], hsv_images[..., 2]
     shown = (sat > round(SATURATION * 255)) & (value > round(MIN_VALUE * 255))
-    return np.where(shown, HUE_TABLE[hue], np.int8(-1))
+    index = cv2.LUT(np.ascontiguousarray(hue).reshape(-1, hue.shape[-1]), _HUE_LUT).reshape(hue.shape)
+    index[~shown] = -1
+    return index

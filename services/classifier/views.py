@@ -89,21 +89,45 @@ def goal_colours(examples: np.ndarray) -> frozenset[str]:
     return frozenset.intersection(*map(frozenset, shown))
 
 
-def _goal_objects(index: np.ndarray, hues: list[int]) -> np.ndarray:
-    """int32 [N, H, W]: which of the goal's objects each pixel shows (an id unique in the batch), -1 for none.
-    Pieces of one hue within ``JOIN`` are one object, which the arm often splits in two; fewer than
-    ``MIN_AREA`` pixels are none."""
+def _goal_objects(index: np.ndarray, hues: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Which of the goal's objects each pixel of the frames that may be crowded shows: those frames' indices,
+    and int32 [n, H, W] object ids (unique in the batch; -1 for none). Pieces of one hue within ``JOIN`` are
+    one object, which the arm often splits in two; fewer than ``MIN_AREA`` pixels are none. A planner's
+    frames mostly hold two objects, so the ids (an int per pixel) are made only where a frame holds more."""
     n, h, _ = index.shape
-    ids = np.full(index.shape, -1, np.int32)
-    base = 0
+    found = []  # per hue: its mask, its components' labels (tall) and own areas
+    objects = np.zeros(n, np.int64)
     for k in hues:
         mask = index == k
-        count, labels = cv2.connectedComponents(cv2.dilate(_tall(mask), np.ones((JOIN, JOIN), np.uint8)))
-        own = _frames(labels, n, h)[mask]
+        tall = _tall(mask)
+        count, labels = cv2.connectedComponents(cv2.dilate(tall, np.ones((JOIN, JOIN), np.uint8)))
+        pixels = np.flatnonzero(tall.view(bool))  # the hue's own pixels (as bool: 10x faster than uint8)
+        own = labels.astype(np.int32, copy=False).reshape(-1)[pixels]
         area = np.bincount(own, minlength=count)
-        ids[mask] = np.where(area[own] >= MIN_AREA, base + own, -1)  # smaller: an edge of something else
-        base += count
-    return ids
+        frame_of = np.zeros(count, np.int64)
+        frame_of[own] = pixels // tall[: h + GAP].size
+        real = np.flatnonzero(area >= MIN_AREA)  # smaller: an edge of something else
+        objects += np.bincount(frame_of[real[real > 0]], minlength=n)
+        found.append((mask, labels, area))
+    frames = np.flatnonzero(objects > 2)
+    ids = np.full((len(frames), *index.shape[1:]), -1, np.int32)
+    base = 0
+    for mask, labels, area in found:
+        own = _frames(labels, n, h)[frames].astype(np.int32, copy=False)
+        keep = mask[frames] & (area[own] >= MIN_AREA)
+        ids[keep] = base + own[keep]
+        base += len(area)
+    return frames, ids
+
+
+def _goal_masks(images: np.ndarray, hues: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """HSV of ``images``, their colour index, and which pixels show one of the goal's hues (``hues``)."""
+    hsv_images = hsv(images)
+    index = colour_index(hsv_images)
+    table = np.zeros(256, np.uint8)  # over the index's bytes: -1 (none) is 255
+    table[hues] = 1
+    goal = cv2.LUT(index.view(np.uint8).reshape(-1, index.shape[-1]), table).reshape(index.shape) > 0
+    return hsv_images, index, goal
 
 
 def goal_views(
@@ -113,29 +137,30 @@ def goal_views(
     ``VIEWS``), the index of the image each comes from, and which of them are views of a pair of a crowded
     frame."""
     images = np.asarray(images)
-    hsv_images = hsv(images)
-    sat, value = hsv_images[..., 1], hsv_images[..., 2]
-    index = colour_index(hsv_images)
     hues = [HUE_NAMES.index(c) for c in sorted(colours) if c in HUE_NAMES]
-    goal = np.isin(index, hues)
+    hsv_images, index, goal = _goal_masks(images, hues)
     other = (index >= 0) & ~goal
+    # fewer than MIN_AREA pixels of other hues in all is no object, only a fringe between two (a predicted
+    # frame's blur): nothing to paint out
+    painted = other.sum((1, 2)) >= MIN_AREA
     if views == "colours":
-        ids = np.full(index.shape, -1, np.int32)
+        crowded_frames, ids = np.zeros(0, np.int64), np.zeros((0, *index.shape[1:]), np.int32)
     else:
-        ids = _goal_objects(index, hues)
-    frame_of, pixel = np.nonzero((ids >= 0).reshape(len(images), -1))
-    keys = np.unique(frame_of.astype(np.int64) << 32 | ids.reshape(len(images), -1)[frame_of, pixel])
-    frame_of, object_id = keys >> 32, (keys & 0xFFFFFFFF).astype(np.int32)
-    per_frame = np.split(object_id, np.searchsorted(frame_of, np.arange(1, len(images))))
-    # more than MAX_OBJECTS is no arrangement scene (noise, say): its frame is not split, only painted
-    crowded = np.array([2 < len(o) <= MAX_OBJECTS for o in per_frame])
-    as_is = ~other.any((1, 2)) & ~crowded
+        crowded_frames, ids = _goal_objects(index, hues)
+    per_frame: dict[int, np.ndarray] = {}
+    for n, own in zip(crowded_frames.tolist(), ids, strict=True):
+        objects = np.unique(own[own >= 0])
+        if len(objects) <= MAX_OBJECTS:  # more is no arrangement scene (noise, say): only painted
+            per_frame[n] = objects
+    crowded = np.zeros(len(images), bool)
+    crowded[list(per_frame)] = True
+    as_is = ~painted & ~crowded
     if as_is.all():
         return images, np.arange(len(images)), np.zeros(len(images), bool)
     owner: list[int] = []  # per view: its image
     keep: list[tuple[int, int]] = []  # and the two of the goal's objects it keeps (-1: all of them)
-    for n, objects in enumerate(per_frame):
-        kept = list(itertools.combinations(objects.tolist(), 2)) if crowded[n] else []
+    for n in range(len(images)):
+        kept = list(itertools.combinations(per_frame[n].tolist(), 2)) if n in per_frame else []
         if not kept or views == "strict":
             kept.insert(0, (-1, -1))
         owner += [n] * len(kept)
@@ -144,11 +169,14 @@ def goal_views(
     frames = images[owner_a]  # a copy, changed below where a view paints something out
     todo = np.flatnonzero(~as_is[owner_a])
     source = owner_a[todo]
-    away = other[source]
+    away = other[source] & painted[source, None, None]
     split = np.flatnonzero(keep_a[todo, 0] >= 0)  # views of a crowded frame: its other goal objects too
     if len(split):
-        own, two = ids[source[split]], keep_a[todo[split]]
+        row_of = np.full(len(images), -1)
+        row_of[crowded_frames] = np.arange(len(crowded_frames))
+        own, two = ids[row_of[source[split]]], keep_a[todo[split]]
         away[split] |= (own >= 0) & (own != two[:, :1, None]) & (own != two[:, 1:, None])
+    sat, value = hsv_images[..., 1], hsv_images[..., 2]
     shaded = ((sat > SHADED_SATURATION) & (value < SHADED_VALUE))[source]
     erase = _grow(away, 3) | (_grow(away, SHADED_REACH) & shaded)  # an object's edges and dark sides too
     erase &= ~goal[source] | away  # a kept object's own pixels stay

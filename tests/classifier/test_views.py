@@ -124,6 +124,18 @@ def test_noise_is_painted_but_never_split_into_more_views_than_a_scene_could_mak
     assert sorted(set(owner.tolist())) == list(range(len(noise)))
 
 
+def test_frames_scored_together_are_split_as_each_alone(env: ArrangeEnv) -> None:
+    # views find objects in all frames at once (stacked); a frame's views must not depend on its neighbours
+    noise = np.random.default_rng(1).integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)
+    scenes = [frame(env, PAIR), frame(env, [*PAIR, LOOK_ALIKE]), frame(env, [*PAIR, *OTHERS, LOOK_ALIKE])]
+    batch = np.concatenate([np.stack(scenes), noise])
+    for colours in (frozenset({"red", "green"}), frozenset({"green"})):
+        together = goal_views(batch, colours, "strict")
+        alone = [goal_views(image[None], colours, "strict") for image in batch]
+        assert np.bincount(together[1]).tolist() == [len(views) for views, _, _ in alone]
+        assert np.array_equal(together[0], np.concatenate([views for views, _, _ in alone]))
+
+
 def test_a_goals_colours_are_those_every_example_shows(env: ArrangeEnv) -> None:
     examples = np.stack([frame(env, PAIR), frame(env, PAIR + OTHERS[:1]), frame(env, PAIR + OTHERS[1:])])
     assert goal_colours(examples) == frozenset({"red", "green"})
