@@ -1,4 +1,4 @@
-"""Which pixels of an arrangement frame show an object, and of which catalogue colour.
+"""Which pixels of an arrangement frame show an object, of which catalogue colour, and where on the table.
 
 The task objects and distractors are the only strongly coloured things on the table (HSV saturation above
 ``SATURATION``; the table, the arm and the floor are grey, the rim a dull brown), each of one catalogue hue
@@ -10,8 +10,12 @@ views test every frame a planner's candidates predict.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
+
+from common.domains import IMAGE_SIZE
 
 # The arrangement catalogue's colours, as hues in degrees.
 OBJECT_HUES = {"red": 1.6, "green": 125.6, "blue": 230.1, "yellow": 52.8, "purple": 283.7, "orange": 28.4}
@@ -50,3 +54,39 @@ def colour_index(hsv_images: np.ndarray) -> np.ndarray:
     index = cv2.LUT(np.ascontiguousarray(hue).reshape(-1, hue.shape[-1]), _HUE_LUT).reshape(hue.shape)
     index[~shown] = -1
     return index
+
+
+# The arrangement camera (services/actors/envs/arrange.py; a test checks these against it).
+BLOB_Z = 0.02  # m: the height at which an object's visible centroid is put back on the table
+CAMERA_POS = (0.0, -0.42, 0.6)
+CAMERA_UP = (0.0, 0.6, 0.42)  # the camera's y axis; its x axis is the table's
+CAMERA_FOVY = 46.0
+_UP = np.asarray(CAMERA_UP) / np.linalg.norm(CAMERA_UP)
+_RIGHT = np.array([1.0, 0.0, 0.0])
+_BACK = np.cross(_RIGHT, _UP)  # the camera looks along -_BACK
+
+
+def _focal(size: int) -> float:
+    return (size / 2) / math.tan(math.radians(CAMERA_FOVY) / 2)
+
+
+def unproject(px: np.ndarray, z: float = BLOB_Z, size: int = IMAGE_SIZE) -> np.ndarray:
+    """Image points [..., 2] (column, row) -> the table points [..., 2] they show at height ``z``."""
+    px = np.asarray(px, np.float64)
+    f = _focal(size)
+    ray = (
+        -_BACK[None]
+        + ((px[..., :1] - size / 2) / f) * _RIGHT[None]
+        - ((px[..., 1:] - size / 2) / f) * _UP[None]
+    )
+    t = (z - CAMERA_POS[2]) / ray[..., 2]
+    return (np.asarray(CAMERA_POS[:2])[None] + t[..., None] * ray[..., :2]).reshape(*px.shape[:-1], 2)
+
+
+def metres_per_px(rows: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:
+    """The metres a pixel spans across the image at image ``rows`` (float, from the top), on the table: what
+    turns an object's area in pixels into its size wherever it stands."""
+    rows = np.asarray(rows, np.float64)[..., None]
+    left = unproject(np.concatenate([np.full_like(rows, size / 2), rows], -1), size=size)
+    right = unproject(np.concatenate([np.full_like(rows, size / 2 + 1), rows], -1), size=size)
+    return np.linalg.norm(right - left, axis=-1)

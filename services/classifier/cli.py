@@ -180,12 +180,16 @@ def cmd_views(args: argparse.Namespace) -> int:
         tensors, meta = load_tensors(args.source, kind=(FORMAT, ENSEMBLE_FORMAT))
         if meta.get("domain") != args.domain:
             raise ValueError(f"{args.source} is a {meta.get('domain')} checkpoint, not {args.domain}")
-        path = save_tensors(out / "flo.safetensors", tensors, {**meta, "views": views}, kind=meta["format"])
+        shapes = views is not None and args.shapes
+        settings = {"views": views, "shapes": shapes}
+        path = save_tensors(out / "flo.safetensors", tensors, {**meta, **settings}, kind=meta["format"])
         load_classifier(path)  # what the service will load
     except (OSError, ValueError) as exc:  # CheckpointError is a ValueError
         print(f"flo views: {exc}", file=sys.stderr)
         return 2
     how = "whole frames" if views is None else f"views '{views}' (services/classifier/views.py)"
+    if shapes:
+        how += ", a one-colour pair's two objects told apart by outline"
     print(f"{path}: {args.source}, its goals scoring {how}")
     return 0
 
@@ -371,6 +375,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "same, and where more than two objects of its colours remain, each pair of them is a view (the goal's "
         "highest over them); strict (default; the shipped arrangement goal's): such a frame fires only where "
         "both its colours view and one of its pair views fire; none: whole frames",
+    )
+    vw.add_argument(
+        "--shapes",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="with views: a goal whose pair is of one colour tells its two objects apart by outline, as its "
+        "examples show them, and scores each frame with the second painted in another colour (default: on)",
     )
     vw.set_defaults(func=cmd_views)
 

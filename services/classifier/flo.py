@@ -28,7 +28,17 @@ from services.classifier.checkpoint import load_tensors
 from services.classifier.maml import InnerConfig
 from services.classifier.model import GoalNet, NetConfig, Params, to_input
 from services.classifier.reward import thresholded_reward
-from services.classifier.views import GoalParams, best_views, colours_of, goal_colours, score_views
+from services.classifier.views import (
+    GoalParams,
+    GoalShapes,
+    best_views,
+    colours_of,
+    goal_colours,
+    goal_shapes,
+    paint_examples,
+    score_views,
+    shapes_of,
+)
 
 INNER_LR_PREFIX = "inner_lr/"
 """Checkpoint tensors named ``inner_lr/<parameter>`` are that parameter's meta-learned inner step sizes."""
@@ -110,6 +120,9 @@ class FloClassifier:
     views: str | None = None
     """An arrangement goal's views ("colours", "pairs" or "strict"): a frame is scored with the objects that are
     not the goal's painted out (:mod:`services.classifier.views`); None: whole frames."""
+    shapes: bool = False
+    """With views: a goal whose pair is of one colour tells its two objects apart by outline and scores the
+    second painted in another colour (:func:`services.classifier.views.goal_shapes`)."""
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> FloClassifier:
@@ -147,6 +160,7 @@ class FloClassifier:
             threshold=float(meta["threshold"]),
             meta=meta,
             views=meta.get("views"),
+            shapes=bool(meta.get("shapes", False)),
         )
 
     def _own_net(self) -> GoalNet:
@@ -163,10 +177,12 @@ class FloClassifier:
         """Adapted parameters for the goal shown by ``images`` (uint8 [K,64,64,3])."""
         if len(images) == 0:
             raise ValueError("adapt needs at least one goal image")
+        colours = goal_colours(images) if self.views else None
+        shapes = goal_shapes(images, colours) if colours is not None and self.shapes else None
         adapted = fast_adapt(
             self._own_net(),
             self.params,
-            images,
+            paint_examples(images, shapes),
             self.test_steps if steps is None else steps,
             self.inner,
             self.lrs,
@@ -174,7 +190,7 @@ class FloClassifier:
         if self.views is None:
             return adapted
         goal = GoalParams(adapted)
-        goal.colours = goal_colours(images)
+        goal.colours, goal.shapes = colours, shapes
         return goal
 
     def refine(
@@ -204,7 +220,9 @@ class FloClassifier:
         net = self._own_net()
         # with views, each frame as the goal scores it: the view of it that it likes best
         positives, images = (
-            best_views(lambda f: goal_probs(net, adapted, f), x, self.views, colours_of(adapted))
+            best_views(
+                lambda f: goal_probs(net, adapted, f), x, self.views, colours_of(adapted), shapes_of(adapted)
+            )
             for x in (positives, images)
         )
         x = _fast(net.prepare(to_input(np.concatenate([positives, images]))))
@@ -246,14 +264,16 @@ class FloClassifier:
                 cur = [
                     p.detach() - scale * lr * g for p, g, lr in zip(leaves, grads, step_sizes, strict=True)
                 ]
-        refined = copy.copy(adapted)  # a GoalParams keeps its colours
+        refined = copy.copy(adapted)  # a GoalParams keeps its colours and shapes
         refined.update({k: p.detach() for k, p in zip(names, cur, strict=True)})
         return refined, step, p_goal.numpy().astype(np.float32)
 
     def score(self, adapted: Params, images: np.ndarray) -> np.ndarray:
         """P(goal) under ``adapted`` for uint8 images [N,64,64,3] (float32 [N])."""
         net = self._own_net()
-        return score_views(lambda f: goal_probs(net, adapted, f), images, self.views, colours_of(adapted))
+        return score_views(
+            lambda f: goal_probs(net, adapted, f), images, self.views, colours_of(adapted), shapes_of(adapted)
+        )
 
     def reward(self, probs: np.ndarray) -> np.ndarray:
         """Sec. 4.2: 0 below the threshold, the probability above it."""
@@ -299,6 +319,8 @@ class FloEnsemble:
     """"validation" (each member's own threshold, the default) or "goal" (see the class)."""
     views: str | None = None
     """As :attr:`FloClassifier.views`, applied to the ensemble's P(goal); its members take whole frames."""
+    shapes: bool | None = None
+    """As :attr:`FloClassifier.shapes` (None: the checkpoint's, else off)."""
 
     def __post_init__(self) -> None:
         if len(self.members) < 2:
@@ -313,9 +335,17 @@ class FloEnsemble:
             raise ValueError(f"offsets {self.offsets!r} is not one of {OFFSETS}")
         if self.views is None:
             self.views = self.meta.get("views")
+        if self.shapes is None:
+            self.shapes = bool(self.meta.get("shapes", False))
         if any(m.views is not None for m in self.members):
             raise ValueError("an ensemble's members take whole frames: views are the ensemble's setting")
-        self.meta = {**self.meta, "quorum": self.quorum, "offsets": self.offsets, "views": self.views}
+        self.meta = {
+            **self.meta,
+            "quorum": self.quorum,
+            "offsets": self.offsets,
+            "views": self.views,
+            "shapes": self.shapes,
+        }
         self._offsets = [float(_logit(m.threshold)) for m in self.members]
 
     @classmethod
@@ -352,6 +382,7 @@ class FloEnsemble:
             "quorum": self.quorum,
             "offsets": self.offsets,
             "views": self.views,
+            "shapes": self.shapes,
         }
         return save_tensors(path, tensors, meta, kind=ENSEMBLE_FORMAT)
 
@@ -362,6 +393,9 @@ class FloEnsemble:
 
     def adapt(self, images: np.ndarray, steps: int | None = None) -> Any:
         """One adaptation per member (a list of their parameters), with the offsets its votes take."""
+        colours = goal_colours(images) if self.views else None
+        shapes = goal_shapes(images, colours) if colours is not None and self.shapes else None
+        images = paint_examples(images, shapes)  # the members take whole frames, as the views make them
         adapted = [m.adapt(images, steps) for m in self.members]
         if self.offsets == "goal":
             offsets = [
@@ -370,7 +404,7 @@ class FloEnsemble:
             ]
         else:
             offsets = list(self._offsets)
-        return MemberGoals(adapted, offsets, goal_colours(images) if self.views else None)
+        return MemberGoals(adapted, offsets, colours, shapes)
 
     def _shifted(self, member_probs: list[np.ndarray], offsets: list[float]) -> np.ndarray:
         """Each member's logit with its offset moved to 0 (members x images)."""
@@ -385,7 +419,11 @@ class FloEnsemble:
 
     def score(self, adapted: Any, images: np.ndarray) -> np.ndarray:
         return score_views(
-            self._frame_probs(adapted, self._offsets_of(adapted)), images, self.views, colours_of(adapted)
+            self._frame_probs(adapted, self._offsets_of(adapted)),
+            images,
+            self.views,
+            colours_of(adapted),
+            shapes_of(adapted),
         )
 
     def _frame_probs(self, adapted: Any, offsets: list[float]) -> Callable[[np.ndarray], np.ndarray]:
@@ -428,7 +466,8 @@ class FloEnsemble:
         offsets = self._offsets_of(adapted)
         frame_probs = self._frame_probs(adapted, offsets)
         positives, images = (
-            best_views(frame_probs, x, self.views, colours_of(adapted)) for x in (positives, images)
+            best_views(frame_probs, x, self.views, colours_of(adapted), shapes_of(adapted))
+            for x in (positives, images)
         )
         member_probs = [m.score(a, images) for m, a in zip(self.members, adapted, strict=True)]
         assert self.quorum is not None
@@ -456,7 +495,11 @@ class FloEnsemble:
             out.append(params)
             probs.append(m.score(params, both))
             steps = max(steps, taken)
-        return MemberGoals(out, offsets, colours_of(adapted)), steps, self.combine(probs, offsets)
+        return (
+            MemberGoals(out, offsets, colours_of(adapted), shapes_of(adapted)),
+            steps,
+            self.combine(probs, offsets),
+        )
 
     def reward(self, probs: np.ndarray) -> np.ndarray:
         return thresholded_reward(probs, self.threshold)
@@ -470,11 +513,16 @@ class MemberGoals(list):  # type: ignore[type-arg]
     taken from for this goal (``FloEnsemble.offsets``)."""
 
     def __init__(
-        self, adapted: list[Any], offsets: list[float], colours: frozenset[str] | None = None
+        self,
+        adapted: list[Any],
+        offsets: list[float],
+        colours: frozenset[str] | None = None,
+        shapes: GoalShapes | None = None,
     ) -> None:
         super().__init__(adapted)
         self.offsets = offsets
         self.colours = colours  # the ensemble's views keep these (``FloEnsemble.views``)
+        self.shapes = shapes
 
 
 def _ensemble_meta(members: list[FloClassifier], sources: list[str]) -> dict[str, Any]:

@@ -27,12 +27,22 @@ candidates are ~2,000 frames a step.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from common.domains.arrange_pixels import HUE_NAMES, MIN_AREA, colour_index, hsv
+from common.domains.arrange_pixels import (
+    HUE_NAMES,
+    HUE_TABLE,
+    MIN_AREA,
+    OBJECT_HUES,
+    colour_index,
+    hsv,
+    metres_per_px,
+)
 
 VIEWS = ("colours", "pairs", "strict")
 """colours: other colours painted out, one view a frame; pairs: the same, and a frame where more than two of
@@ -189,14 +199,246 @@ def goal_views(
     return frames, owner_a, keep_a[:, 0] >= 0
 
 
+# ---- a one-colour pair's two objects, told apart by outline -------------------------------------------------
+# A goal whose pair is of one colour (a blue prism right of a blue cylinder) reads two objects that its colour
+# channels cannot tell apart, so it fires on its pair swapped as often as in place. Its views paint the second
+# of the pair in another catalogue colour, told from the first by outline as in its examples: a two-colour
+# pair, which the net reads well.
+SHAPE_SCALE = np.array([0.3, 0.3, 0.3])  # a prior on each outline number's spread within one object
+PRIOR_WEIGHT = 2.0  # examples' worth of that prior, beside a goal's own
+AMBIGUOUS = (
+    2.0  # nats: a choice of the second less likely than this over the next scores both, the lower kept
+)
+TINTED_SATURATION = 40  # a pixel of an object's hue this saturated (0.16, its edge) is repainted with it
+
+
+@dataclass(frozen=True)
+class GoalShapes:
+    """A one-colour goal's two objects as its examples show them: their hue, each example's outline numbers
+    of the first and of the second (float [K, 3]: size on the table in cm, elongation, height over width),
+    each object's numbers as a normal distribution (mean and spread, [2, 3]: first, second), and the hue the
+    second is painted (:func:`goal_shapes`)."""
+
+    hue: int
+    first: np.ndarray
+    second: np.ndarray
+    mean: np.ndarray
+    spread: np.ndarray
+    paint: int
+
+
+def _fit(numbers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and spread of one object's outline numbers [..., K, 3] over K examples, the spread drawn toward
+    ``SHAPE_SCALE``: 5 examples say little about a spread (a bar's height over width varies with its yaw, a
+    cube's hardly)."""
+    mean = numbers.mean(-2)
+    squares = ((numbers - mean[..., None, :]) ** 2).sum(-2)
+    k = numbers.shape[-2]
+    return mean, np.sqrt((squares + PRIOR_WEIGHT * SHAPE_SCALE**2) / (k - 1 + PRIOR_WEIGHT))
+
+
+def _unlikeness(numbers: np.ndarray, mean: np.ndarray, spread: np.ndarray) -> np.ndarray:
+    """Negative log-likelihood (nats, up to a constant) of outline numbers [..., 3] under one object's."""
+    return (((numbers - mean) / spread) ** 2 / 2 + np.log(spread)).sum(-1)
+
+
+def _outlines(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The objects of bool masks [N, H, W] (at least ``MIN_AREA`` pixels): each one's frame, its outline
+    numbers (float [M, 3]: size on the table in cm, elongation, height over width) and its label in the
+    returned int32 labels [N, H, W]. Pieces within ``JOIN`` are one object (the arm splits one in two), except
+    in a frame where that leaves fewer than two: there two objects nearly touch (one in front of the other),
+    and only touching pieces are one."""
+    joined = _outlines_at(mask, JOIN)
+    few = np.flatnonzero(np.bincount(joined[0], minlength=len(mask)) < 2)
+    if not len(few):
+        return joined
+    frame_of, numbers, label, labels = joined
+    apart_frame, apart_numbers, apart_label, apart_labels = _outlines_at(mask[few], 1)
+    offset = int(labels.max()) + 1
+    keep = ~np.isin(frame_of, few)
+    labels[few] = np.where(apart_labels > 0, apart_labels + offset, 0)
+    return (
+        np.concatenate([frame_of[keep], few[apart_frame]]),
+        np.concatenate([numbers[keep], apart_numbers]),
+        np.concatenate([label[keep], apart_label + offset]).astype(np.int32),
+        labels,
+    )
+
+
+def _outlines_at(mask: np.ndarray, join: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_outlines` with pieces within ``join`` pixels one object."""
+    n, h, w = mask.shape
+    tall = _tall(mask)
+    count, labels = cv2.connectedComponents(cv2.dilate(tall, np.ones((join, join), np.uint8)))
+    pixels = np.flatnonzero(tall.view(bool))
+    own = labels.astype(np.int32, copy=False).reshape(-1)[pixels]
+    rows, cols = ((pixels // w) % (h + GAP)).astype(np.float64), (pixels % w).astype(np.float64)
+
+    def total(weights: np.ndarray | None = None) -> np.ndarray:
+        return np.bincount(own, weights, minlength=count).astype(np.float64)
+
+    area = total()
+    frame_of = np.zeros(count, np.int64)
+    frame_of[own] = pixels // (w * (h + GAP))
+    real = np.flatnonzero(area >= MIN_AREA)
+    real = real[real > 0]
+    a = area[real]
+    mean_r, mean_c = total(rows)[real] / a, total(cols)[real] / a
+    var_r = total(rows**2)[real] / a - mean_r**2 + 1 / 12  # a pixel's own extent: a lone row is not a line
+    var_c = total(cols**2)[real] / a - mean_c**2 + 1 / 12
+    cov = total(rows * cols)[real] / a - mean_r * mean_c
+    spread = np.sqrt(((var_r - var_c) / 2) ** 2 + cov**2)  # the covariance's eigenvalues: mid +- spread
+    mid = (var_r + var_c) / 2
+    elongation = np.sqrt((mid + spread) / np.maximum(mid - spread, 1e-3))
+    cm = metres_per_px(mean_r + 0.5) * 100  # per pixel, across the image where the object stands
+    size = np.sqrt(a / math.pi) * cm
+    numbers = np.stack([size, elongation, np.sqrt(var_r / var_c)], 1)
+    return frame_of[real], numbers, real.astype(np.int32), _frames(labels, n, h)
+
+
+MIN_SHOWN = 3  # examples that must show the two apart (the arm hides or splits one in the others)
+
+
+def goal_shapes(examples: np.ndarray, colours: frozenset[str]) -> GoalShapes | None:
+    """A goal of one colour whose examples (uint8 [K, H, W, 3]) show two objects of it, at least
+    ``MIN_SHOWN`` of them exactly two: the two told apart, the first and the second in each of those chosen so
+    that each is most alike across them (the most likely under one normal distribution each). None for any
+    other goal."""
+    if len(colours) != 1 or next(iter(colours)) not in HUE_NAMES:
+        return None
+    hue = HUE_NAMES.index(next(iter(colours)))
+    frame_of, numbers, _, _ = _outlines(colour_index(hsv(np.asarray(examples))) == hue)
+    two = np.flatnonzero(np.bincount(frame_of, minlength=len(examples)) == 2)
+    if len(two) < MIN_SHOWN:
+        return None
+    shown = np.isin(frame_of, two)
+    pairs = numbers[shown][np.argsort(frame_of[shown], kind="stable")].reshape(len(two), 2, -1)
+    # which of each example's two is the first: the way (of 2^(K-1)) under which the two fit best
+    flips = np.array(list(itertools.product((False, True), repeat=len(two) - 1)), bool)
+    flips = np.concatenate([np.zeros((len(flips), 1), bool), flips], 1)
+    ways = np.where(flips[:, :, None, None], pairs[None, :, ::-1], pairs[None])  # [W, K, 2, 3]
+    mean, spread = _fit(ways.transpose(0, 2, 1, 3))  # [W, 2, 3]
+    fits = _unlikeness(ways, mean[:, None], spread[:, None]).sum((1, 2))
+    best = int(np.argmin(fits))
+    # the second is painted the catalogue colour farthest in hue from the pair's, which nothing can mistake
+    degrees = np.array([OBJECT_HUES[c] for c in HUE_NAMES])
+    away = np.abs((degrees - degrees[hue] + 180.0) % 360.0 - 180.0)
+    chosen = ways[best]
+    return GoalShapes(
+        hue, chosen[:, 0].copy(), chosen[:, 1].copy(), mean[best], spread[best], int(np.argmax(away))
+    )
+
+
+def _painted_labels(
+    frame_of: np.ndarray, numbers: np.ndarray, label: np.ndarray, count: int, shapes: GoalShapes
+) -> list[list[int]]:
+    """Per frame, the labels of the objects to paint, one made frame each (none where fewer than two of the
+    hue show): the likeliest second with the others' likeliest first, and the next where it is less than
+    ``AMBIGUOUS`` less likely."""
+    first = _unlikeness(numbers, shapes.mean[0], shapes.spread[0])
+    second = _unlikeness(numbers, shapes.mean[1], shapes.spread[1])
+    order = np.argsort(frame_of, kind="stable")
+    starts = np.searchsorted(frame_of[order], np.arange(count + 1))
+    out: list[list[int]] = []
+    for n in range(count):
+        objects = order[starts[n] : starts[n + 1]]
+        if len(objects) < 2:
+            out.append([])
+            continue
+        # painting object i: its cost as the second, and the best of the others as the first
+        others = np.array([np.delete(first[objects], i).min() for i in range(len(objects))])
+        cost = second[objects] + others
+        ranked = np.argsort(cost, kind="stable")
+        chosen = ranked[:2] if cost[ranked[1]] - cost[ranked[0]] < AMBIGUOUS else ranked[:1]
+        out.append([int(label[objects[i]]) for i in chosen])
+    return out
+
+
+def _second_painted(frames: np.ndarray, shapes: GoalShapes) -> tuple[np.ndarray, np.ndarray]:
+    """``frames`` (views) as a goal of ``shapes`` scores them: where two or more objects of its hue show,
+    the one most like its second (the others most like its first) painted in the second's colour; where that
+    choice is closer than ``AMBIGUOUS`` to the next, both are made. Returns the frames and the index of the
+    frame each comes from."""
+    hsv_frames = hsv(frames)
+    index = colour_index(hsv_frames)
+    frame_of, numbers, label, labels = _outlines(index == shapes.hue)
+    source: list[int] = []
+    painted: list[int] = []  # per made frame: the label painted (-1: none)
+    for n, choices in enumerate(_painted_labels(frame_of, numbers, label, len(frames), shapes)):
+        for choice in choices or [-1]:
+            source.append(n)
+            painted.append(choice)
+    source_a = np.asarray(source)
+    return _paint(
+        frames, hsv_frames, index, labels, source_a, np.asarray(painted, np.int32), shapes
+    ), source_a
+
+
+def _paint(
+    frames: np.ndarray,
+    hsv_frames: np.ndarray,
+    index: np.ndarray,
+    labels: np.ndarray,
+    source: np.ndarray,
+    painted: np.ndarray,
+    shapes: GoalShapes,
+) -> np.ndarray:
+    """Frames made from ``frames[source]``, each with the object of its ``painted`` label (-1: none) in
+    ``labels`` (``_outlines``') painted in the second's colour: its pixels, and its dark sides and edge,
+    which are of its hue though less saturated, up to the other objects of the hue."""
+    out = frames[source]
+    todo = np.flatnonzero(painted >= 0)
+    if not len(todo):
+        return out
+    at = source[todo]
+    of_hue = index[at] == shapes.hue
+    own = (labels[at] == painted[todo, None, None]) & of_hue  # labels are of the grown masks
+    others = _grow((labels[at] > 0) & of_hue & ~own, 3)
+    tinted = (HUE_TABLE[hsv_frames[at][..., 0]] == shapes.hue) & (hsv_frames[at][..., 1] > TINTED_SATURATION)
+    repaint = own | (_grow(own, SHADED_REACH) & tinted & ~others)
+    v, r, c = np.nonzero(repaint)
+    pixels = hsv_frames[at[v], r, c]
+    pixels[:, 0] = round(OBJECT_HUES[HUE_NAMES[shapes.paint]] / 2) % 180
+    out[todo[v], r, c] = cv2.cvtColor(pixels[:, None], cv2.COLOR_HSV2RGB)[:, 0]
+    return out
+
+
+def paint_examples(examples: np.ndarray, shapes: GoalShapes | None) -> np.ndarray:
+    """A goal's examples as it adapts to them: with ``shapes``, each one's second painted: in one that shows
+    exactly two, the object that :func:`goal_shapes` took for it; in another, the one its frames would have
+    (the likeliest; none where fewer than two show)."""
+    if shapes is None:
+        return examples
+    examples = np.asarray(examples)
+    hsv_frames = hsv(examples)
+    index = colour_index(hsv_frames)
+    frame_of, numbers, label, labels = _outlines(index == shapes.hue)
+    painted = np.full(len(examples), -1, np.int32)
+    as_frames = _painted_labels(frame_of, numbers, label, len(examples), shapes)
+    for k in range(len(examples)):
+        objects = np.flatnonzero(frame_of == k)
+        if len(objects) == 2:  # goal_shapes measured this one: its second's numbers are among shapes.second
+            off = np.abs(numbers[objects, None] - shapes.second[None]).sum(-1).min(1)
+            painted[k] = label[objects[np.argmin(off)]]
+        elif as_frames[k]:
+            painted[k] = as_frames[k][0]
+    return _paint(examples, hsv_frames, index, labels, np.arange(len(examples)), painted, shapes)
+
+
 class GoalParams(dict):  # type: ignore[type-arg]
-    """A single net's adapted parameters, with the colours its views keep (``copy.copy`` keeps them)."""
+    """A single net's adapted parameters, with the colours its views keep and, for a one-colour pair, its
+    two objects' outlines (``copy.copy`` keeps both)."""
 
     colours: frozenset[str] | None = None
+    shapes: GoalShapes | None = None
 
 
 def colours_of(adapted: object) -> frozenset[str] | None:
     return getattr(adapted, "colours", None)
+
+
+def shapes_of(adapted: object) -> GoalShapes | None:
+    return getattr(adapted, "shapes", None)
 
 
 def _views_of(
@@ -220,14 +462,26 @@ def _combine(probs: np.ndarray, owner: np.ndarray, pair: np.ndarray, count: int)
 
 
 def _scored(
-    score: Callable[[np.ndarray], np.ndarray], images: np.ndarray, views: str, colours: frozenset[str] | None
+    score: Callable[[np.ndarray], np.ndarray],
+    images: np.ndarray,
+    views: str,
+    colours: frozenset[str] | None,
+    shapes: GoalShapes | None,
 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Per ``CHUNK`` images: their views, the image each comes from, each view's P(goal) from ``score`` and
-    each image's (:func:`_combine`)."""
+    each image's (:func:`_combine`). With ``shapes``, a view whose two objects of the goal's colour could be
+    told apart either way is scored both ways and takes the lower (the frame returned is that one)."""
     for start in range(0, len(images), CHUNK):
         part = images[start : start + CHUNK]
         frames, owner, pair = _views_of(part, views, colours)
-        probs = score(frames)
+        if shapes is None:
+            probs = score(frames)
+        else:
+            painted, view = _second_painted(frames, shapes)
+            painted_probs = score(painted)
+            lowest = np.lexsort((painted_probs, view))  # by view, then by P(goal)
+            kept = lowest[np.unique(view[lowest], return_index=True)[1]]
+            frames, probs = painted[kept], painted_probs[kept]
         yield frames, owner, probs, _combine(probs, owner, pair, len(part))
 
 
@@ -236,11 +490,12 @@ def score_views(
     images: np.ndarray,
     views: str | None,
     colours: frozenset[str] | None,
+    shapes: GoalShapes | None = None,
 ) -> np.ndarray:
     """P(goal) of ``images`` from ``score`` (P(goal) of frames) on their views (on them as they are without)."""
     if views is None or not len(images):
         return score(images)
-    return np.concatenate([combined for *_, combined in _scored(score, images, views, colours)])
+    return np.concatenate([combined for *_, combined in _scored(score, images, views, colours, shapes)])
 
 
 def best_views(
@@ -248,6 +503,7 @@ def best_views(
     images: np.ndarray,
     views: str | None,
     colours: frozenset[str] | None,
+    shapes: GoalShapes | None = None,
 ) -> np.ndarray:
     """Each image's view that ``score`` (P(goal) of frames) likes best: what feedback on an image corrects,
     as that view is what made the goal fire on it (or not). Under ``strict``, a crowded frame's colours view
@@ -255,7 +511,7 @@ def best_views(
     if views is None or not len(images):
         return images
     out = []
-    for frames, owner, probs, combined in _scored(score, images, views, colours):
+    for frames, owner, probs, combined in _scored(score, images, views, colours, shapes):
         # the view whose probability is the image's: the first of its views at that value
         match = np.flatnonzero(probs == combined[owner])
         out.append(frames[match[np.unique(owner[match], return_index=True)[1]]])

@@ -39,10 +39,21 @@ import torch
 from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
-from common.domains.arrange_pixels import HUE_NAMES, MIN_AREA, colour_index, hsv
+from common.domains.arrange_pixels import (
+    _BACK,
+    _RIGHT,
+    _UP,
+    BLOB_Z,
+    CAMERA_POS,
+    HUE_NAMES,
+    MIN_AREA,
+    _focal,
+    colour_index,
+    hsv,
+    unproject,
+)
 from services.planner.video_data import PUSH_LENGTH, PUSH_REACH
 
-BLOB_Z = 0.02  # m: the height at which an object's visible centroid is put back on the table
 REACH = 0.08  # m: an object this far from a push's segment cannot be touched (bound + pusher + margin)
 TABLE_LIMIT = 0.25  # m: the rim keeps object centres inside this
 UNIT = 0.1  # m: lengths given to and taken from the net, a whole push
@@ -55,18 +66,6 @@ GHOST_SATURATION_PCT = 40  # a pixel the pixel model changed to something this s
 GHOST_CHANGE = 40  # summed over RGB (0-255), against the last frame
 GHOST_MARGIN = 4  # pixels around an object's old place where the pixel model's faded copies are looked for
 
-# The arrangement camera (services/actors/envs/arrange.py; a test checks these against it).
-CAMERA_POS = (0.0, -0.42, 0.6)
-CAMERA_UP = (0.0, 0.6, 0.42)  # the camera's y axis; its x axis is the table's
-CAMERA_FOVY = 46.0
-_UP = np.asarray(CAMERA_UP) / np.linalg.norm(CAMERA_UP)
-_RIGHT = np.array([1.0, 0.0, 0.0])
-_BACK = np.cross(_RIGHT, _UP)  # the camera looks along -_BACK
-
-
-def _focal(size: int) -> float:
-    return (size / 2) / math.tan(math.radians(CAMERA_FOVY) / 2)
-
 
 def project(xy: Tensor, z: float = BLOB_Z, size: int = IMAGE_SIZE) -> Tensor:
     """Table points [..., 2] at height ``z`` -> image points [..., 2] (column, row from the top left)."""
@@ -76,19 +75,6 @@ def project(xy: Tensor, z: float = BLOB_Z, size: int = IMAGE_SIZE) -> Tensor:
     depth = -(d @ back)
     f = _focal(size)
     return size / 2 + torch.stack([f * (d @ right) / depth, -f * (d @ up) / depth], -1)
-
-
-def unproject(px: np.ndarray, z: float = BLOB_Z, size: int = IMAGE_SIZE) -> np.ndarray:
-    """Image points [..., 2] (column, row) -> the table points [..., 2] they show at height ``z``."""
-    px = np.asarray(px, np.float64)
-    f = _focal(size)
-    ray = (
-        -_BACK[None]
-        + ((px[..., :1] - size / 2) / f) * _RIGHT[None]
-        - ((px[..., 1:] - size / 2) / f) * _UP[None]
-    )
-    t = (z - CAMERA_POS[2]) / ray[..., 2]
-    return (np.asarray(CAMERA_POS[:2])[None] + t[..., None] * ray[..., :2]).reshape(*px.shape[:-1], 2)
 
 
 @dataclass(frozen=True)

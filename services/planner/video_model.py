@@ -50,11 +50,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from common.domains import IMAGE_SIZE
+from common.domains.arrange_pixels import CAMERA_FOVY, CAMERA_POS, CAMERA_UP  # noqa: F401 (re-exported for tests)
 from services.classifier.checkpoint import CheckpointError, load_tensors, save_tensors
-from services.planner.objects import (  # noqa: F401 (the camera, re-exported for tests)
-    CAMERA_FOVY,
-    CAMERA_POS,
-    CAMERA_UP,
+from services.planner.objects import (
     ArmMemory,
     PushResponse,
     predict_objects,

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from common.domains.arrange_pixels import HUE_NAMES, colour_index, hsv
+from common.domains.arrange_pixels import HUE_NAMES, HUE_TABLE, colour_index, hsv
 from flo import cli
 from services.actors.envs.arrange import ArrangeEnv
 from services.classifier.flo import FloClassifier, load_classifier
@@ -193,3 +193,92 @@ def test_a_flo_goal_with_views_keeps_its_colours_through_feedback_and_its_checkp
         cli.main(["views", "nav", "--from", str(ARRANGE), "--runs", str(tmp_path / "nav"), "--views", "none"])
         == 2
     )
+
+
+ONE_COLOUR = ("blue_prism", "blue_cylinder")
+
+
+def one_colour_frames(env: ArrangeEnv, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of a blue prism left of a blue cylinder as the datagen places them, and the prism's place."""
+    from services.actors.datagen.arrange import _offset_in, _scene
+
+    rng = np.random.default_rng(seed)
+    frames, places = [], []
+    while len(frames) < count:
+        env.set_scene(_scene(rng, *ONE_COLOUR, _offset_in(rng, "left"), [], 0.0))
+        frames.append(env.render())
+        places.append(env.state()[:2].copy())
+    return np.stack(frames), np.stack(places)
+
+
+def painted_at(frames: np.ndarray, hue: str) -> list[np.ndarray | None]:
+    from services.planner.objects import find_objects
+
+    found = [[b for b in find_objects(f) if b.hue == hue] for f in frames]
+    return [blobs[0].xy if len(blobs) == 1 else None for blobs in found]
+
+
+def test_a_one_colour_pair_is_told_apart_by_outline_and_its_second_painted(env: ArrangeEnv) -> None:
+    from services.classifier.views import _second_painted, goal_shapes, paint_examples
+
+    examples, prisms = one_colour_frames(env, 5, seed=0)
+    assert goal_shapes(np.stack([frame(env, PAIR)] * 5), frozenset({"red", "green"})) is None  # two colours
+    shapes = goal_shapes(examples, goal_colours(examples))
+    assert shapes is not None and HUE_NAMES[shapes.paint] == "yellow"  # the farthest hue from blue
+    # the examples: in each, one object painted, and the same one (prism or cylinder) in all
+    painted = painted_at(paint_examples(examples, shapes), "yellow")
+    is_prism = [p is not None and np.linalg.norm(p - prism) < 0.03 for p, prism in zip(painted, prisms)]
+    assert all(p is not None for p in painted) and len(set(is_prism)) == 1
+    # fresh frames: where the outlines are clear (one way scored), the same object is painted
+    frames, prisms = one_colour_frames(env, 30, seed=1)
+    out, source = _second_painted(frames, shapes)
+    once = np.bincount(source, minlength=len(frames)) == 1
+    assert once.sum() >= 20
+    decided = [
+        (np.linalg.norm(place - prism) < 0.03) == is_prism[0]
+        for image, at, prism in zip(out, source, prisms[source])
+        if once[at] and (place := painted_at(image[None], "yellow")[0]) is not None
+    ]
+    assert len(decided) >= 20 and sum(decided) >= 0.9 * len(decided)  # the arm over one fools it at times
+    # only pixels of the pair's hue change (the painted object's, its dark sides and edge), only in hue, and
+    # the other object keeps its colour
+    before = hsv(frames[source])
+    changed = (out != frames[source]).any(-1)
+    assert (HUE_TABLE[before[..., 0]] == HUE_NAMES.index("blue"))[changed].all()
+    assert np.abs(hsv(out)[..., 2].astype(int) - before[..., 2])[changed].max() <= 2
+    kept_blue = ((colour_index(before) == HUE_NAMES.index("blue")) & ~changed).sum((1, 2))
+    assert (kept_blue[changed.any((1, 2))] >= 4).all()
+
+
+def test_a_one_colour_goal_with_shapes_keeps_them_and_scores_the_lower_where_outlines_are_unclear(
+    env: ArrangeEnv, tmp_path: Any
+) -> None:
+    examples, _ = one_colour_frames(env, 5, seed=0)
+    frames, _ = one_colour_frames(env, 12, seed=2)
+    args = ["views", "arrange", "--from", str(ARRANGE), "--runs", str(tmp_path)]
+    assert cli.main(args) == 0
+    clf = load_classifier(tmp_path / "arrange" / FLO_FILE)
+    assert clf.views == "strict" and clf.shapes
+    goal = clf.adapt(examples)
+    assert goal.shapes is not None
+    from services.classifier.views import _second_painted, paint_examples
+
+    # scored: each frame's lowest over the ways it is painted
+    painted, source = _second_painted(frames, goal.shapes)
+    clf.views = None
+    each = clf.score(goal, painted)
+    lowest = np.full(len(frames), np.inf, np.float32)
+    np.minimum.at(lowest, source, each)
+    clf.views = "strict"
+    assert clf.score(goal, frames) == pytest.approx(lowest, abs=1e-6)
+    # adapted on its examples painted, as its frames are
+    clf.views, clf.shapes = None, False
+    assert clf.score(goal, paint_examples(examples, goal.shapes)) == pytest.approx(
+        clf.score(clf.adapt(paint_examples(examples, goal.shapes)), paint_examples(examples, goal.shapes)),
+        abs=1e-5,
+    )
+    clf.views, clf.shapes = "strict", True
+    refined, _steps, _probs = clf.refine(goal, examples, frames[:1], np.array([0]), threshold=0.5)
+    assert refined.shapes is goal.shapes
+    assert cli.main([*args[:-1], str(tmp_path / "no"), "--no-shapes"]) == 0
+    assert not load_classifier(tmp_path / "no" / "arrange" / FLO_FILE).shapes
