@@ -137,12 +137,11 @@ def views_choice(frames: int, seed: int) -> None:
                     counts["goal without shapes"] += frames
                     continue
                 paint = HUE_NAMES[shapes.paint]
-                marked = {
-                    painted_is_a(f, paint, xy) for f, xy in zip(paint_examples(examples, shapes), places)
-                }
-                if len(marked - {None}) != 1:  # the arm hid one in an example, or the examples disagree
+                painted, kept = paint_examples(examples, shapes)
+                marked = [painted_is_a(f, paint, places[k]) for f, k in zip(painted, kept, strict=True)]
+                if len(set(marked)) != 1:  # the examples disagree, or one's painted object is split
                     unlike += 1
-                paints_a = max(marked - {None}, key=lambda m: sum(x is m for x in marked), default=True)
+                paints_a = marked.count(True) >= marked.count(False)
                 drawn = [draw(a, b, str(rng.choice(RELATIONS))) for _ in range(frames)]
                 out, source = _second_painted(np.stack([f for f, _ in drawn]), shapes)
                 ways = np.bincount(source, minlength=frames)

@@ -182,7 +182,7 @@ class FloClassifier:
         adapted = fast_adapt(
             self._own_net(),
             self.params,
-            paint_examples(images, shapes),
+            paint_examples(images, shapes)[0],
             self.test_steps if steps is None else steps,
             self.inner,
             self.lrs,
@@ -395,7 +395,7 @@ class FloEnsemble:
         """One adaptation per member (a list of their parameters), with the offsets its votes take."""
         colours = goal_colours(images) if self.views else None
         shapes = goal_shapes(images, colours) if colours is not None and self.shapes else None
-        images = paint_examples(images, shapes)  # the members take whole frames, as the views make them
+        images = paint_examples(images, shapes)[0]  # the members take whole frames, as the views make them
         adapted = [m.adapt(images, steps) for m in self.members]
         if self.offsets == "goal":
             offsets = [

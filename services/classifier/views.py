@@ -30,6 +30,7 @@ import itertools
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -62,9 +63,10 @@ GAP = 6  # rows of nothing between frames stacked into one image: no dilation or
 
 
 def _tall(masks: np.ndarray) -> np.ndarray:
-    """bool [N, H, W] -> uint8 [N * (H + GAP), W]: the frames stacked, so that one OpenCV call does them all."""
+    """bool [N, H, W] -> uint8 [N * (H + GAP), W] (other arrays keep their type): the frames stacked, so that
+    one OpenCV call does them all."""
     n, h, w = masks.shape
-    tall = np.zeros((n, h + GAP, w), np.uint8)
+    tall = np.zeros((n, h + GAP, w), np.uint8 if masks.dtype == bool else masks.dtype)
     tall[:, :h] = masks
     return tall.reshape(-1, w)
 
@@ -210,6 +212,9 @@ AMBIGUOUS = (
     2.0  # nats: a choice of the second less likely than this over the next scores both, the lower kept
 )
 TINTED_SATURATION = 40  # a pixel of an object's hue this saturated (0.16, its edge) is repainted with it
+ARM_SATURATION = 77  # the arm is grey (saturation under 0.3) and darker than the table (TABLE_VALUE)
+HIDDEN_CONTACT = 2  # arm pixels beside an object that make it maybe part hidden
+HIDDEN_SPREAD = 4.0  # a maybe part-hidden object's outline numbers count as this much less certain
 
 
 @dataclass(frozen=True)
@@ -242,31 +247,43 @@ def _unlikeness(numbers: np.ndarray, mean: np.ndarray, spread: np.ndarray) -> np
     return (((numbers - mean) / spread) ** 2 / 2 + np.log(spread)).sum(-1)
 
 
-def _outlines(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The objects of bool masks [N, H, W] (at least ``MIN_AREA`` pixels): each one's frame, its outline
-    numbers (float [M, 3]: size on the table in cm, elongation, height over width) and its label in the
-    returned int32 labels [N, H, W]. Pieces within ``JOIN`` are one object (the arm splits one in two), except
-    in a frame where that leaves fewer than two: there two objects nearly touch (one in front of the other),
-    and only touching pieces are one."""
-    joined = _outlines_at(mask, JOIN)
-    few = np.flatnonzero(np.bincount(joined[0], minlength=len(mask)) < 2)
-    if not len(few):
-        return joined
-    frame_of, numbers, label, labels = joined
-    apart_frame, apart_numbers, apart_label, apart_labels = _outlines_at(mask[few], 1)
-    offset = int(labels.max()) + 1
-    keep = ~np.isin(frame_of, few)
-    labels[few] = np.where(apart_labels > 0, apart_labels + offset, 0)
-    return (
-        np.concatenate([frame_of[keep], few[apart_frame]]),
-        np.concatenate([numbers[keep], apart_numbers]),
-        np.concatenate([label[keep], apart_label + offset]).astype(np.int32),
-        labels,
-    )
+class _Objects(NamedTuple):
+    """The objects of one hue in a batch of frames (:func:`_outlines`)."""
+
+    frame: np.ndarray  # int [M]: each one's frame
+    numbers: (
+        np.ndarray
+    )  # float [M, 3]: its outline numbers (size on the table in cm, elongation, height / width)
+    label: np.ndarray  # int32 [M]: its label in ``labels``
+    labels: np.ndarray  # int32 [N, H, W]: which object each pixel (or its near neighbour) shows, 0 for none
+    hidden: np.ndarray  # bool [M]: the arm touches it, so part of it may be under the arm
+
+
+def _outlines(mask: np.ndarray, arm: np.ndarray) -> _Objects:
+    """The objects of bool masks [N, H, W] (at least ``MIN_AREA`` pixels), and which of them the arm (bool
+    [N, H, W]) touches. Pieces within ``JOIN`` are one object (the arm splits one in two), except in a frame
+    where that leaves fewer than two: there two objects nearly touch (one in front of the other), and only
+    touching pieces are one."""
+    frame_of, numbers, label, labels = _outlines_at(mask, JOIN)
+    few = np.flatnonzero(np.bincount(frame_of, minlength=len(mask)) < 2)
+    if len(few):
+        apart_frame, apart_numbers, apart_label, apart_labels = _outlines_at(mask[few], 1)
+        offset = int(labels.max()) + 1
+        keep = ~np.isin(frame_of, few)
+        labels[few] = np.where(apart_labels > 0, apart_labels + offset, 0)
+        frame_of = np.concatenate([frame_of[keep], few[apart_frame]])
+        numbers = np.concatenate([numbers[keep], apart_numbers])
+        label = np.concatenate([label[keep], apart_label + offset]).astype(np.int32)
+    # arm pixels beside each object (a label image grown by a pixel: float32 holds labels exactly)
+    n, h, _ = mask.shape
+    near = _frames(cv2.dilate(_tall(labels.astype(np.float32)), np.ones((3, 3), np.uint8)), n, h)
+    touching = np.bincount(near[arm].astype(np.int64), minlength=int(labels.max()) + 1)
+    return _Objects(frame_of, numbers, label, labels, touching[label] >= HIDDEN_CONTACT)
 
 
 def _outlines_at(mask: np.ndarray, join: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_outlines` with pieces within ``join`` pixels one object."""
+    """Each object's frame, outline numbers and label, and the labels, with pieces within ``join`` pixels
+    one object."""
     n, h, w = mask.shape
     tall = _tall(mask)
     count, labels = cv2.connectedComponents(cv2.dilate(tall, np.ones((join, join), np.uint8)))
@@ -296,23 +313,30 @@ def _outlines_at(mask: np.ndarray, join: int) -> tuple[np.ndarray, np.ndarray, n
     return frame_of[real], numbers, real.astype(np.int32), _frames(labels, n, h)
 
 
-MIN_SHOWN = 3  # examples that must show the two apart (the arm hides or splits one in the others)
+MIN_SHOWN = 2  # examples that must show the two apart, untouched by the arm (which hides or splits one)
+
+
+def _hue_and_arm(hsv_frames: np.ndarray, hue: int) -> tuple[np.ndarray, np.ndarray]:
+    """Which pixels of HSV frames show objects of ``hue``, and which the arm."""
+    arm = (hsv_frames[..., 1] < ARM_SATURATION) & (hsv_frames[..., 2] < TABLE_VALUE)
+    return colour_index(hsv_frames) == hue, arm
 
 
 def goal_shapes(examples: np.ndarray, colours: frozenset[str]) -> GoalShapes | None:
     """A goal of one colour whose examples (uint8 [K, H, W, 3]) show two objects of it, at least
-    ``MIN_SHOWN`` of them exactly two: the two told apart, the first and the second in each of those chosen so
+    ``MIN_SHOWN`` of them exactly two and neither touched by the arm: the two told apart, the first and the second in each of those chosen so
     that each is most alike across them (the most likely under one normal distribution each). None for any
     other goal."""
     if len(colours) != 1 or next(iter(colours)) not in HUE_NAMES:
         return None
     hue = HUE_NAMES.index(next(iter(colours)))
-    frame_of, numbers, _, _ = _outlines(colour_index(hsv(np.asarray(examples))) == hue)
-    two = np.flatnonzero(np.bincount(frame_of, minlength=len(examples)) == 2)
+    found = _outlines(*_hue_and_arm(hsv(np.asarray(examples)), hue))
+    hidden_in = np.bincount(found.frame, found.hidden, minlength=len(examples))
+    two = np.flatnonzero((np.bincount(found.frame, minlength=len(examples)) == 2) & (hidden_in == 0))
     if len(two) < MIN_SHOWN:
         return None
-    shown = np.isin(frame_of, two)
-    pairs = numbers[shown][np.argsort(frame_of[shown], kind="stable")].reshape(len(two), 2, -1)
+    shown = np.isin(found.frame, two)
+    pairs = found.numbers[shown][np.argsort(found.frame[shown], kind="stable")].reshape(len(two), 2, -1)
     # which of each example's two is the first: the way (of 2^(K-1)) under which the two fit best
     flips = np.array(list(itertools.product((False, True), repeat=len(two) - 1)), bool)
     flips = np.concatenate([np.zeros((len(flips), 1), bool), flips], 1)
@@ -329,16 +353,15 @@ def goal_shapes(examples: np.ndarray, colours: frozenset[str]) -> GoalShapes | N
     )
 
 
-def _painted_labels(
-    frame_of: np.ndarray, numbers: np.ndarray, label: np.ndarray, count: int, shapes: GoalShapes
-) -> list[list[int]]:
+def _painted_labels(found: _Objects, count: int, shapes: GoalShapes) -> list[list[int]]:
     """Per frame, the labels of the objects to paint, one made frame each (none where fewer than two of the
     hue show): the likeliest second with the others' likeliest first, and the next where it is less than
-    ``AMBIGUOUS`` less likely."""
-    first = _unlikeness(numbers, shapes.mean[0], shapes.spread[0])
-    second = _unlikeness(numbers, shapes.mean[1], shapes.spread[1])
-    order = np.argsort(frame_of, kind="stable")
-    starts = np.searchsorted(frame_of[order], np.arange(count + 1))
+    ``AMBIGUOUS`` less likely. An object the arm touches says less of which it is."""
+    spread = np.where(found.hidden[:, None, None], HIDDEN_SPREAD, 1.0) * shapes.spread  # [M, 2, 3]
+    first = _unlikeness(found.numbers, shapes.mean[0], spread[:, 0])
+    second = _unlikeness(found.numbers, shapes.mean[1], spread[:, 1])
+    order = np.argsort(found.frame, kind="stable")
+    starts = np.searchsorted(found.frame[order], np.arange(count + 1))
     out: list[list[int]] = []
     for n in range(count):
         objects = order[starts[n] : starts[n + 1]]
@@ -350,7 +373,7 @@ def _painted_labels(
         cost = second[objects] + others
         ranked = np.argsort(cost, kind="stable")
         chosen = ranked[:2] if cost[ranked[1]] - cost[ranked[0]] < AMBIGUOUS else ranked[:1]
-        out.append([int(label[objects[i]]) for i in chosen])
+        out.append([int(found.label[objects[i]]) for i in chosen])
     return out
 
 
@@ -360,24 +383,24 @@ def _second_painted(frames: np.ndarray, shapes: GoalShapes) -> tuple[np.ndarray,
     choice is closer than ``AMBIGUOUS`` to the next, both are made. Returns the frames and the index of the
     frame each comes from."""
     hsv_frames = hsv(frames)
-    index = colour_index(hsv_frames)
-    frame_of, numbers, label, labels = _outlines(index == shapes.hue)
+    mask, arm = _hue_and_arm(hsv_frames, shapes.hue)
+    found = _outlines(mask, arm)
     source: list[int] = []
     painted: list[int] = []  # per made frame: the label painted (-1: none)
-    for n, choices in enumerate(_painted_labels(frame_of, numbers, label, len(frames), shapes)):
+    for n, choices in enumerate(_painted_labels(found, len(frames), shapes)):
         for choice in choices or [-1]:
             source.append(n)
             painted.append(choice)
     source_a = np.asarray(source)
     return _paint(
-        frames, hsv_frames, index, labels, source_a, np.asarray(painted, np.int32), shapes
+        frames, hsv_frames, mask, found.labels, source_a, np.asarray(painted, np.int32), shapes
     ), source_a
 
 
 def _paint(
     frames: np.ndarray,
     hsv_frames: np.ndarray,
-    index: np.ndarray,
+    of_hue: np.ndarray,
     labels: np.ndarray,
     source: np.ndarray,
     painted: np.ndarray,
@@ -391,9 +414,8 @@ def _paint(
     if not len(todo):
         return out
     at = source[todo]
-    of_hue = index[at] == shapes.hue
-    own = (labels[at] == painted[todo, None, None]) & of_hue  # labels are of the grown masks
-    others = _grow((labels[at] > 0) & of_hue & ~own, 3)
+    own = (labels[at] == painted[todo, None, None]) & of_hue[at]  # labels are of the grown masks
+    others = _grow((labels[at] > 0) & of_hue[at] & ~own, 3)
     tinted = (HUE_TABLE[hsv_frames[at][..., 0]] == shapes.hue) & (hsv_frames[at][..., 1] > TINTED_SATURATION)
     repaint = own | (_grow(own, SHADED_REACH) & tinted & ~others)
     v, r, c = np.nonzero(repaint)
@@ -403,26 +425,28 @@ def _paint(
     return out
 
 
-def paint_examples(examples: np.ndarray, shapes: GoalShapes | None) -> np.ndarray:
-    """A goal's examples as it adapts to them: with ``shapes``, each one's second painted: in one that shows
-    exactly two, the object that :func:`goal_shapes` took for it; in another, the one its frames would have
-    (the likeliest; none where fewer than two show)."""
+def paint_examples(examples: np.ndarray, shapes: GoalShapes | None) -> tuple[np.ndarray, np.ndarray]:
+    """A goal's examples as it adapts to them: with ``shapes``, each one's second painted: in one that
+    :func:`goal_shapes` measured, the object it took for it; in another (the arm touches one of the pair, or
+    splits one), the one its frames would have where that is clear. The others are left out: the goal would
+    learn its pair either way round from them. Returns the examples kept, painted, and which they are."""
     if shapes is None:
-        return examples
+        return examples, np.arange(len(examples))
     examples = np.asarray(examples)
     hsv_frames = hsv(examples)
-    index = colour_index(hsv_frames)
-    frame_of, numbers, label, labels = _outlines(index == shapes.hue)
+    mask, arm = _hue_and_arm(hsv_frames, shapes.hue)
+    found = _outlines(mask, arm)
     painted = np.full(len(examples), -1, np.int32)
-    as_frames = _painted_labels(frame_of, numbers, label, len(examples), shapes)
+    as_frames = _painted_labels(found, len(examples), shapes)
     for k in range(len(examples)):
-        objects = np.flatnonzero(frame_of == k)
-        if len(objects) == 2:  # goal_shapes measured this one: its second's numbers are among shapes.second
-            off = np.abs(numbers[objects, None] - shapes.second[None]).sum(-1).min(1)
-            painted[k] = label[objects[np.argmin(off)]]
-        elif as_frames[k]:
+        objects = np.flatnonzero(found.frame == k)
+        if len(objects) == 2 and not found.hidden[objects].any():  # measured: its second is in shapes
+            off = np.abs(found.numbers[objects, None] - shapes.second[None]).sum(-1).min(1)
+            painted[k] = found.label[objects[np.argmin(off)]]
+        elif len(as_frames[k]) == 1:
             painted[k] = as_frames[k][0]
-    return _paint(examples, hsv_frames, index, labels, np.arange(len(examples)), painted, shapes)
+    kept = np.flatnonzero(painted >= 0)
+    return _paint(examples, hsv_frames, mask, found.labels, kept, painted[kept], shapes), kept
 
 
 class GoalParams(dict):  # type: ignore[type-arg]

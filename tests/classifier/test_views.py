@@ -226,8 +226,10 @@ def test_a_one_colour_pair_is_told_apart_by_outline_and_its_second_painted(env: 
     shapes = goal_shapes(examples, goal_colours(examples))
     assert shapes is not None and HUE_NAMES[shapes.paint] == "yellow"  # the farthest hue from blue
     # the examples: in each, one object painted, and the same one (prism or cylinder) in all
-    painted = painted_at(paint_examples(examples, shapes), "yellow")
-    is_prism = [p is not None and np.linalg.norm(p - prism) < 0.03 for p, prism in zip(painted, prisms)]
+    shown, kept = paint_examples(examples, shapes)
+    assert len(kept) >= 3
+    painted = painted_at(shown, "yellow")
+    is_prism = [p is not None and np.linalg.norm(p - prism) < 0.03 for p, prism in zip(painted, prisms[kept])]
     assert all(p is not None for p in painted) and len(set(is_prism)) == 1
     # fresh frames: where the outlines are clear (one way scored), the same object is painted
     frames, prisms = one_colour_frames(env, 30, seed=1)
@@ -273,10 +275,8 @@ def test_a_one_colour_goal_with_shapes_keeps_them_and_scores_the_lower_where_out
     assert clf.score(goal, frames) == pytest.approx(lowest, abs=1e-6)
     # adapted on its examples painted, as its frames are
     clf.views, clf.shapes = None, False
-    assert clf.score(goal, paint_examples(examples, goal.shapes)) == pytest.approx(
-        clf.score(clf.adapt(paint_examples(examples, goal.shapes)), paint_examples(examples, goal.shapes)),
-        abs=1e-5,
-    )
+    shown, _kept = paint_examples(examples, goal.shapes)
+    assert clf.score(goal, shown) == pytest.approx(clf.score(clf.adapt(shown), shown), abs=1e-5)
     clf.views, clf.shapes = "strict", True
     refined, _steps, _probs = clf.refine(goal, examples, frames[:1], np.array([0]), threshold=0.5)
     assert refined.shapes is goal.shapes
