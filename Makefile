@@ -69,7 +69,8 @@ NAV_ENSEMBLE := flo ensemble nav --runs runs/nav-ens3 --members runs/nav-pt-near
 # are all of its negatives, so the fraction changes nothing else)
 ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 --filters 64 --learn-inner-lr --feature-pretrain 2000 --feature-pretrain-target position --iterations 3000 --lr-drop-at 2200 --val-every 500 --checkpoint-every 500 --own-negatives-fraction 0 --threads 1
 # and its goals scoring each frame with the objects of other colours painted out, look-alikes both with and without
-# each other (docs/design-notes.md, "The goal's own pair alone: views")
+# each other, a one-colour pair's two objects told apart by outline (docs/design-notes.md, "The goal's own pair
+# alone: views", "A one-colour pair told apart by outline")
 ARRANGE_VIEWS := flo views arrange --from runs/big64/arrange/flo.safetensors --runs runs/big64-views --views strict
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/flo train-ae rope

@@ -10,7 +10,8 @@ one part (predicted, then scored) as the baseline of that, once with CEM's candi
 the same CEM with the model alone in this process (no scoring), in both precisions, as the baseline of the
 same run, and what a frame costs with the video model's ``carry`` against without, and with its object
 layer against without (on a real frame); the step again from a start with two distractors, and the
-step's frames scored in-process with the arrangement goal's views against whole frames. Goal: a step <= 1 s.
+step's frames scored in-process with the arrangement goal's views against whole frames, and a one-colour
+pair's with its two objects told apart by outline (``shapes``). Goal: a step <= 1 s.
 
 The goal is a FLO goal when an arrangement checkpoint is found where the classifier service looks
 (``runs/classifier``, or ``FLO_BENCH_ARRANGE`` naming a checkpoint directory, else the shipped one), else a
@@ -184,6 +185,7 @@ def run() -> None:
         }
     in_process = _scoring(frames, settings.iterations * settings.population * settings.horizon)
     views = _views_cost(settings.iterations * settings.population * settings.horizon)
+    shapes = _shapes_cost(settings.iterations * settings.population * settings.horizon)
     carry_cost = _carry_cost()
     objects_cost = _objects_cost(frames[0])
     frames_scored = settings.iterations * settings.population * settings.horizon
@@ -241,6 +243,13 @@ def run() -> None:
                 f"views colours {colours:.3f} s ({colours / whole:.2f}x), pairs ({per_frame:.2f} views a frame) "
                 f"{pairs:.3f} s ({pairs / whole:.2f}x), strict (shipped) {strict:.3f} s ({strict / whole:.2f}x)"
             )
+    if shapes is not None:
+        whole, strict, told, per_frame = shapes
+        print(
+            "planner: the step's frames of a one-colour pair, scored in-process on one thread: whole frames "
+            f"{whole:.3f} s; strict {strict:.3f} s ({strict / whole:.2f}x), strict with its two objects told "
+            f"apart by outline ({per_frame:.2f} frames scored a frame) {told:.3f} s ({told / whole:.2f}x)"
+        )
 
 
 LARGE_BATCH = 256  # what scoring used before SCORE_BATCH
@@ -319,6 +328,49 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float, float, float]] |
         per_frame = len(goal_views(np.stack(shown), colours_of(goal) or frozenset(), "pairs")[0]) / len(shown)
         out[label] = (times[None], times["colours"], times["pairs"], times["strict"], per_frame)
     return out
+
+
+def _shapes_cost(n: int) -> tuple[float, float, float, float] | None:
+    """Seconds (best of 3) to score ``n`` frames of a one-colour pair (a blue prism left of a blue cylinder)
+    with the shipped arrangement FLO net on whole frames, with views ``strict``, and with ``strict`` and the
+    pair told apart by outline (``shapes``), and the frames scored per frame with shapes (both ways where the
+    outlines are unclear). None without that checkpoint."""
+    import services.classifier.flo as flo
+    from services.actors.datagen.arrange import _offset_in, _scene
+    from services.actors.envs.arrange import ArrangeEnv
+    from services.classifier.service import FLO_FILE
+    from services.classifier.service import PRETRAINED as CLASSIFIERS
+    from services.classifier.views import _second_painted, shapes_of
+
+    path = CLASSIFIERS / "arrange" / FLO_FILE
+    if not path.is_file():
+        return None
+    rng = np.random.default_rng(0)
+    env = ArrangeEnv(objects="test")
+    try:
+        shown = []
+        for _ in range(13):
+            env.set_scene(_scene(rng, "blue_prism", "blue_cylinder", _offset_in(rng, "left"), [], 0.0))
+            shown.append(env.render())
+    finally:
+        env.close()
+    clf = flo.FloClassifier.from_checkpoint(path)
+    examples = np.stack(shown[:5])
+    images = np.ascontiguousarray(np.resize(np.stack(shown[5:]), (n, *examples.shape[1:])))
+    times = []
+    for views, shapes in ((None, False), ("strict", False), ("strict", True)):
+        clf.views, clf.shapes = views, shapes
+        goal = clf.adapt(examples)
+        clf.score(goal, images[: flo.SCORE_BATCH])
+        best = math.inf
+        for _ in range(3):
+            started = time.perf_counter()
+            clf.score(goal, images)
+            best = min(best, time.perf_counter() - started)
+        times.append(best)
+    told = shapes_of(goal)
+    per_frame = len(_second_painted(np.stack(shown[5:]), told)[0]) / len(shown[5:]) if told else 1.0
+    return times[0], times[1], times[2], per_frame
 
 
 @dataclass
