@@ -28,6 +28,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -281,6 +282,17 @@ def _objects_cost(frame: np.ndarray) -> tuple[float, float]:
     return costs[0], costs[1]
 
 
+def _scoring_seconds(clf: Any, goal: Any, images: np.ndarray) -> float:
+    """The fastest of 3 runs of ``clf.score(goal, images)``, after a warm-up on one batch."""
+    clf.score(goal, images[:SCORE_BATCH])
+    best = math.inf
+    for _ in range(3):
+        started = time.perf_counter()
+        clf.score(goal, images)
+        best = min(best, time.perf_counter() - started)
+    return best
+
+
 def _views_cost(n: int) -> dict[str, tuple[float, float, float, float, float]] | None:
     """Seconds (best of 3) to score ``n`` frames of a red disc and a green bar with the shipped arrangement FLO
     net on whole frames, with views ``colours``, ``pairs`` and ``strict`` (shipped), and the views a frame makes with
@@ -318,13 +330,7 @@ def _views_cost(n: int) -> dict[str, tuple[float, float, float, float, float]] |
         for views in (None, "colours", "pairs", "strict"):
             clf.views = views
             goal = clf.adapt(examples)
-            clf.score(goal, images[: flo.SCORE_BATCH])
-            best = math.inf
-            for _ in range(3):
-                started = time.perf_counter()
-                clf.score(goal, images)
-                best = min(best, time.perf_counter() - started)
-            times[views] = best
+            times[views] = _scoring_seconds(clf, goal, images)
         per_frame = len(goal_views(np.stack(shown), colours_of(goal) or frozenset(), "pairs")[0]) / len(shown)
         out[label] = (times[None], times["colours"], times["pairs"], times["strict"], per_frame)
     return out
@@ -361,13 +367,7 @@ def _shapes_cost(n: int) -> tuple[float, float, float, float] | None:
     for views, shapes in ((None, False), ("strict", False), ("strict", True)):
         clf.views, clf.shapes = views, shapes
         goal = clf.adapt(examples)
-        clf.score(goal, images[: flo.SCORE_BATCH])
-        best = math.inf
-        for _ in range(3):
-            started = time.perf_counter()
-            clf.score(goal, images)
-            best = min(best, time.perf_counter() - started)
-        times.append(best)
+        times.append(_scoring_seconds(clf, goal, images))
     told = shapes_of(goal)
     per_frame = len(_second_painted(np.stack(shown[5:]), told)[0]) / len(shown[5:]) if told else 1.0
     return times[0], times[1], times[2], per_frame

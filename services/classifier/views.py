@@ -208,13 +208,12 @@ def goal_views(
 # pair, which the net reads well.
 SHAPE_SCALE = np.array([0.3, 0.3, 0.3])  # a prior on each outline number's spread within one object
 PRIOR_WEIGHT = 2.0  # examples' worth of that prior, beside a goal's own
-AMBIGUOUS = (
-    2.0  # nats: a choice of the second less likely than this over the next scores both, the lower kept
-)
+AMBIGUOUS = 2.0  # nats: a second likelier than the next by less than this: both are scored, the lower kept
 TINTED_SATURATION = 40  # a pixel of an object's hue this saturated (0.16, its edge) is repainted with it
 ARM_SATURATION = 77  # the arm is grey (saturation under 0.3) and darker than the table (TABLE_VALUE)
 HIDDEN_CONTACT = 2  # arm pixels beside an object that make it maybe part hidden
 HIDDEN_SPREAD = 4.0  # a maybe part-hidden object's outline numbers count as this much less certain
+MIN_SHOWN = 2  # examples that must show the two apart, untouched by the arm (which hides or splits one)
 
 
 @dataclass(frozen=True)
@@ -313,9 +312,6 @@ def _outlines_at(mask: np.ndarray, join: int) -> tuple[np.ndarray, np.ndarray, n
     return frame_of[real], numbers, real.astype(np.int32), _frames(labels, n, h)
 
 
-MIN_SHOWN = 2  # examples that must show the two apart, untouched by the arm (which hides or splits one)
-
-
 def _hue_and_arm(hsv_frames: np.ndarray, hue: int) -> tuple[np.ndarray, np.ndarray]:
     """Which pixels of HSV frames show objects of ``hue``, and which the arm."""
     arm = (hsv_frames[..., 1] < ARM_SATURATION) & (hsv_frames[..., 2] < TABLE_VALUE)
@@ -324,9 +320,9 @@ def _hue_and_arm(hsv_frames: np.ndarray, hue: int) -> tuple[np.ndarray, np.ndarr
 
 def goal_shapes(examples: np.ndarray, colours: frozenset[str]) -> GoalShapes | None:
     """A goal of one colour whose examples (uint8 [K, H, W, 3]) show two objects of it, at least
-    ``MIN_SHOWN`` of them exactly two and neither touched by the arm: the two told apart, the first and the second in each of those chosen so
-    that each is most alike across them (the most likely under one normal distribution each). None for any
-    other goal."""
+    ``MIN_SHOWN`` of them exactly two that the arm does not touch: the two told apart, the first and the second
+    in each of those chosen so that each is most alike across them (the most likely under one normal
+    distribution each). None for any other goal."""
     if len(colours) != 1 or next(iter(colours)) not in HUE_NAMES:
         return None
     hue = HUE_NAMES.index(next(iter(colours)))
