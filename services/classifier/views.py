@@ -101,34 +101,53 @@ def goal_colours(examples: np.ndarray) -> frozenset[str]:
     return frozenset.intersection(*map(frozenset, shown))
 
 
+class _Pieces(NamedTuple):
+    """The connected regions of bool masks [N, H, W] stacked tall (:func:`_pieces`)."""
+
+    labels: np.ndarray  # int32 [N * (H + GAP), W]: each pixel's region (of the grown masks), 0 for none
+    pixels: np.ndarray  # int [P]: the masks' own pixels, flat in ``labels``
+    own: np.ndarray  # int32 [P]: and their regions
+    area: np.ndarray  # int [R]: each region's own pixels
+    frame: np.ndarray  # int [R]: each region's frame
+    real: np.ndarray  # int [M]: the regions that are objects: at least MIN_AREA pixels (smaller: an edge)
+
+
+def _pieces(mask: np.ndarray, join: int) -> _Pieces:
+    """The regions of ``mask``, pieces within ``join`` pixels (a square of that side) one region."""
+    _, h, w = mask.shape
+    tall = _tall(mask)
+    count, labels = cv2.connectedComponents(cv2.dilate(tall, np.ones((join, join), np.uint8)))
+    labels = labels.astype(np.int32, copy=False)
+    pixels = np.flatnonzero(tall.view(bool))  # as bool: 10x faster than uint8
+    own = labels.reshape(-1)[pixels]
+    area = np.bincount(own, minlength=count)
+    frame_of = np.zeros(count, np.int64)
+    frame_of[own] = pixels // (w * (h + GAP))
+    real = np.flatnonzero(area >= MIN_AREA)
+    return _Pieces(labels, pixels, own, area, frame_of, real[real > 0])
+
+
 def _goal_objects(index: np.ndarray, hues: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """Which of the goal's objects each pixel of the frames that may be crowded shows: those frames' indices,
     and int32 [n, H, W] object ids (unique in the batch; -1 for none). Pieces of one hue within ``JOIN`` are
     one object, which the arm often splits in two; fewer than ``MIN_AREA`` pixels are none. A planner's
     frames mostly hold two objects, so the ids (an int per pixel) are made only where a frame holds more."""
     n, h, _ = index.shape
-    found = []  # per hue: its mask, its components' labels (tall) and own areas
+    found = []  # per hue: its mask and its regions
     objects = np.zeros(n, np.int64)
     for k in hues:
         mask = index == k
-        tall = _tall(mask)
-        count, labels = cv2.connectedComponents(cv2.dilate(tall, np.ones((JOIN, JOIN), np.uint8)))
-        pixels = np.flatnonzero(tall.view(bool))  # the hue's own pixels (as bool: 10x faster than uint8)
-        own = labels.astype(np.int32, copy=False).reshape(-1)[pixels]
-        area = np.bincount(own, minlength=count)
-        frame_of = np.zeros(count, np.int64)
-        frame_of[own] = pixels // tall[: h + GAP].size
-        real = np.flatnonzero(area >= MIN_AREA)  # smaller: an edge of something else
-        objects += np.bincount(frame_of[real[real > 0]], minlength=n)
-        found.append((mask, labels, area))
+        pieces = _pieces(mask, JOIN)
+        objects += np.bincount(pieces.frame[pieces.real], minlength=n)
+        found.append((mask, pieces))
     frames = np.flatnonzero(objects > 2)
     ids = np.full((len(frames), *index.shape[1:]), -1, np.int32)
     base = 0
-    for mask, labels, area in found:
-        own = _frames(labels, n, h)[frames].astype(np.int32, copy=False)
-        keep = mask[frames] & (area[own] >= MIN_AREA)
+    for mask, pieces in found:
+        own = _frames(pieces.labels, n, h)[frames]
+        keep = mask[frames] & (pieces.area[own] >= MIN_AREA)
         ids[keep] = base + own[keep]
-        base += len(area)
+        base += len(pieces.area)
     return frames, ids
 
 
@@ -250,9 +269,7 @@ class _Objects(NamedTuple):
     """The objects of one hue in a batch of frames (:func:`_outlines`)."""
 
     frame: np.ndarray  # int [M]: each one's frame
-    numbers: (
-        np.ndarray
-    )  # float [M, 3]: its outline numbers (size on the table in cm, elongation, height / width)
+    numbers: np.ndarray  # float [M, 3]: size on the table in cm, elongation, height over width
     label: np.ndarray  # int32 [M]: its label in ``labels``
     labels: np.ndarray  # int32 [N, H, W]: which object each pixel (or its near neighbour) shows, 0 for none
     hidden: np.ndarray  # bool [M]: the arm touches it, so part of it may be under the arm
@@ -284,32 +301,26 @@ def _outlines_at(mask: np.ndarray, join: int) -> tuple[np.ndarray, np.ndarray, n
     """Each object's frame, outline numbers and label, and the labels, with pieces within ``join`` pixels
     one object."""
     n, h, w = mask.shape
-    tall = _tall(mask)
-    count, labels = cv2.connectedComponents(cv2.dilate(tall, np.ones((join, join), np.uint8)))
-    pixels = np.flatnonzero(tall.view(bool))
-    own = labels.astype(np.int32, copy=False).reshape(-1)[pixels]
-    rows, cols = ((pixels // w) % (h + GAP)).astype(np.float64), (pixels % w).astype(np.float64)
+    pieces = _pieces(mask, join)
+    rows = ((pieces.pixels // w) % (h + GAP)).astype(np.float64)
+    cols = (pieces.pixels % w).astype(np.float64)
+    real, a = pieces.real, pieces.area[pieces.real].astype(np.float64)
 
-    def total(weights: np.ndarray | None = None) -> np.ndarray:
-        return np.bincount(own, weights, minlength=count).astype(np.float64)
+    def mean(values: np.ndarray) -> np.ndarray:
+        """Each object's mean of ``values`` over its own pixels."""
+        return np.bincount(pieces.own, values, minlength=len(pieces.area))[real] / a
 
-    area = total()
-    frame_of = np.zeros(count, np.int64)
-    frame_of[own] = pixels // (w * (h + GAP))
-    real = np.flatnonzero(area >= MIN_AREA)
-    real = real[real > 0]
-    a = area[real]
-    mean_r, mean_c = total(rows)[real] / a, total(cols)[real] / a
-    var_r = total(rows**2)[real] / a - mean_r**2 + 1 / 12  # a pixel's own extent: a lone row is not a line
-    var_c = total(cols**2)[real] / a - mean_c**2 + 1 / 12
-    cov = total(rows * cols)[real] / a - mean_r * mean_c
+    mean_r, mean_c = mean(rows), mean(cols)
+    var_r = mean(rows**2) - mean_r**2 + 1 / 12  # a pixel's own extent: a lone row is not a line
+    var_c = mean(cols**2) - mean_c**2 + 1 / 12
+    cov = mean(rows * cols) - mean_r * mean_c
     spread = np.sqrt(((var_r - var_c) / 2) ** 2 + cov**2)  # the covariance's eigenvalues: mid +- spread
     mid = (var_r + var_c) / 2
     elongation = np.sqrt((mid + spread) / np.maximum(mid - spread, 1e-3))
     cm = metres_per_px(mean_r + 0.5) * 100  # per pixel, across the image where the object stands
     size = np.sqrt(a / math.pi) * cm
     numbers = np.stack([size, elongation, np.sqrt(var_r / var_c)], 1)
-    return frame_of[real], numbers, real.astype(np.int32), _frames(labels, n, h)
+    return pieces.frame[real], numbers, real.astype(np.int32), _frames(pieces.labels, n, h)
 
 
 def _hue_and_arm(hsv_frames: np.ndarray, hue: int) -> tuple[np.ndarray, np.ndarray]:
@@ -412,7 +423,8 @@ def _paint(
     at = source[todo]
     own = (labels[at] == painted[todo, None, None]) & of_hue[at]  # labels are of the grown masks
     others = _grow((labels[at] > 0) & of_hue[at] & ~own, 3)
-    tinted = (HUE_TABLE[hsv_frames[at][..., 0]] == shapes.hue) & (hsv_frames[at][..., 1] > TINTED_SATURATION)
+    shown = hsv_frames[at]
+    tinted = (HUE_TABLE[shown[..., 0]] == shapes.hue) & (shown[..., 1] > TINTED_SATURATION)
     repaint = own | (_grow(own, SHADED_REACH) & tinted & ~others)
     v, r, c = np.nonzero(repaint)
     pixels = hsv_frames[at[v], r, c]
