@@ -101,6 +101,10 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
         if paper.arch != "arrange" or args.window < 0 or args.peaks:
             return refuse("--window is a positive width, for arrange's net, and not with --peaks")
         net = replace(net or paper, window=args.window)
+    if args.centre:
+        if args.centre < 0:
+            return refuse("--centre is a zoom above 0")
+        net = replace(net or paper, centre=args.centre)
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -274,6 +278,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         type=int,
         default=None,
         help="filters per conv layer instead of the paper's (16 rope and navigation, 32 arrangement)",
+    )
+    mt.add_argument(
+        "--centre",
+        type=float,
+        default=0.0,
+        metavar="ZOOM",
+        help="the net sees each image as its object's silhouette, centred on its centre of mass and magnified "
+        "ZOOM times: for goals that are a shape anywhere in any colour (rope; default: the image as it is)",
     )
     mt.add_argument(
         "--peaks",

@@ -72,6 +72,10 @@ class NetConfig:
     """'arrange' only: > 0 takes each channel's soft-argmax inside a Gaussian window of this width (sigma, in
     cells of the last feature map) around its strongest cell (``windowed_soft_argmax``), so that an object far
     from the one a channel sees best does not pull its point; 0: over the whole map."""
+    centre: float = 0.0
+    """> 0: the net sees each image as its object's silhouette (``centre_silhouette``), moved so that its
+    centre of mass lies at the image's centre and magnified this many times about it: a goal that is a
+    shape anywhere in any colour (rope) then reads the shape alone. 0: the image as it is."""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> NetConfig:
@@ -114,6 +118,34 @@ def standardize_images(x: Tensor) -> Tensor:
     if torch.is_grad_enabled():
         return (centred / (var.sqrt() + STD_EPS)).view_as(x)
     return centred.div_(var.sqrt_().add_(STD_EPS)).view_as(x)
+
+
+def centre_silhouette(x: Tensor, zoom: float) -> Tensor:
+    """float [N,3,H,W] in [0, 1] -> [N,3,H,W]: how far each pixel's colour lies from the background's, the
+    same in every channel, translated so that its centre of mass lies at the image's centre (to a fraction of
+    a pixel, bilinearly) and magnified ``zoom`` times about it.
+
+    The background is the mean colour of the outermost ring of pixels, which on the rope table is always bare
+    table. Colour and place then say nothing, so the few-shot goal is spent on the shape alone: a rope of
+    0.55 m lies within 19 px of its centre of mass, so a zoom of 1.5 keeps it in view and gives each feature
+    cell a finer part of it. A pure function of the input with no parameters, so MAML's vmap runs it as is.
+    """
+    ring = torch.cat([x[..., 0, :], x[..., -1, :], x[..., 1:-1, 0], x[..., 1:-1, -1]], dim=-1)
+    background = ring.mean(dim=-1)[..., None, None]
+    mass = (x - background).square().sum(dim=-3, keepdim=True).sqrt()  # [N,1,H,W]
+    h, w = x.shape[-2:]
+    # pixel centres in affine_grid's [-1, 1] coordinates (align_corners=False)
+    ys = torch.linspace(-1.0 + 1.0 / h, 1.0 - 1.0 / h, h, dtype=x.dtype, device=x.device)
+    xs = torch.linspace(-1.0 + 1.0 / w, 1.0 - 1.0 / w, w, dtype=x.dtype, device=x.device)
+    total = mass.sum(dim=(-2, -1)).clamp_min(1e-6)  # [N,1]
+    cx = (mass.sum(dim=-2) * xs).sum(dim=-1) / total
+    cy = (mass.sum(dim=-1) * ys).sum(dim=-1) / total
+    # grid_sample's grid by hand: affine_grid has no vmap batching rule
+    grid_x = (xs / zoom)[None, None, :] + cx[..., None]  # [N,1,W]
+    grid_y = (ys / zoom)[None, :, None] + cy[..., None]  # [N,H,1]
+    grid = torch.stack(torch.broadcast_tensors(grid_x, grid_y), dim=-1)  # [N,H,W,2] of (x, y)
+    moved = F.grid_sample(mass, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return moved.expand(-1, x.shape[-3], -1, -1)
 
 
 def to_input(images: np.ndarray | Tensor) -> Tensor:
@@ -248,6 +280,8 @@ class GoalNet(nn.Module):
             raise ValueError(
                 "window is 0 or more, for the 'arrange' arch, and not with peaks (they have theirs)"
             )
+        if config.centre < 0:
+            raise ValueError(f"centre is a zoom above 0, or 0 for the image as it is; got {config.centre}")
         if config.peaks < 0 or (config.peaks and config.presence):
             raise ValueError("peaks is 0 or more, and peaks carry their own masses: not with presence")
         if config.pairs < 0 or (
@@ -287,6 +321,8 @@ class GoalNet(nn.Module):
 
     def prepare(self, x: Tensor) -> Tensor:
         """The input transform ``forward`` applies; done once up front by callers that reuse an input."""
+        if self.config.centre > 0:
+            x = centre_silhouette(x, self.config.centre)
         return standardize_images(x) if self.config.standardize == "channel" else x
 
     def forward(self, x: Tensor, prepared: bool = False, features_only: bool = False) -> Tensor:

@@ -117,8 +117,11 @@ def test_first_order_is_the_query_gradient_at_adapted_params_and_differs_from_se
     assert (fo - so).norm() > 1e-3 * so.norm()
 
 
-def test_vmap_and_loop_agree_on_a_real_goal_net() -> None:
-    net = build(NetConfig("arrange", 4, (8,), 16), seed=0)
+@pytest.mark.parametrize(
+    "config", [NetConfig("arrange", 4, (8,), 16), NetConfig("sim", 4, (8,), 16, centre=1.5)]
+)
+def test_vmap_and_loop_agree_on_a_real_goal_net(config: NetConfig) -> None:
+    net = build(config, seed=0)
     params = params_of(net)
     g = torch.Generator().manual_seed(0)
     batch = MetaBatch(

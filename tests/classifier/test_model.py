@@ -15,6 +15,7 @@ from services.classifier.model import (
     NetConfig,
     PairHead,
     build,
+    centre_silhouette,
     load_vgg_conv1,
     params_of,
     soft_argmax_peaks,
@@ -235,3 +236,35 @@ def test_net_config_from_an_older_checkpoint_keeps_what_it_was_trained_with() ->
     assert cfg == NetConfig("arrange", 32, (50,), 64, standardize="none")
     new = NetConfig("arrange", 8, (16,), 32, strides=(2, 2, 1), presence=True)
     assert NetConfig.from_json(json.loads(json.dumps(dataclasses.asdict(new)))) == new
+
+
+def test_a_centred_silhouette_is_the_shape_alone_whatever_its_place_and_colour() -> None:
+    from common.domains.rope import perturb_shape, random_translation, straight_rope
+    from services.actors.envs.rope import RopeEnv
+
+    rng = np.random.default_rng(0)
+    shape = perturb_shape(straight_rope(np.zeros(2), 0.4), rng, 0.3)
+    mirrored = shape * np.array([-1.0, 1.0])
+    env = RopeEnv()
+    try:
+        images = []
+        for pearls, colour in [(shape, 0), (shape, 3), (mirrored, 2)]:  # anywhere the table keeps pearls
+            env.set_colour(colour)
+            env.set_pearls(random_translation(pearls, rng))
+            images.append(env.render_image())
+    finally:
+        env.close()
+    views = standardize_images(centre_silhouette(to_input(np.stack(images)), 1.5))
+    assert torch.equal(views[:, 0], views[:, 2])  # one channel, repeated
+    # its centre of mass is the image's centre
+    mass = views[:, 0] - views[:, 0].amin(dim=(-2, -1), keepdim=True)
+    coords = torch.arange(64, dtype=torch.float32) + 0.5
+    rows = (mass.sum(dim=-1) * coords).sum(dim=-1) / mass.sum(dim=(-2, -1))
+    cols = (mass.sum(dim=-2) * coords).sum(dim=-1) / mass.sum(dim=(-2, -1))
+    torch.testing.assert_close(rows, torch.full((3,), 32.0), atol=0.3, rtol=0)
+    torch.testing.assert_close(cols, torch.full((3,), 32.0), atol=0.3, rtol=0)
+    moved = float((views[0] - views[1]).abs().mean())
+    other = float((views[0] - views[2]).abs().mean())
+    assert moved < 0.5 * other
+    with pytest.raises(ValueError, match="centre"):
+        build(NetConfig("sim", 4, (8,), 16, centre=-1.0))
