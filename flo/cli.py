@@ -357,6 +357,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-tasks", type=int, default=30, help="test tasks of each round's FLO rope table (0: none)"
     )
     mine.add_argument(
+        "--probe-tasks",
+        type=int,
+        default=0,
+        help="training tasks, never mined, on which every round's checkpoint runs CEM too: its exploitation "
+        "on the same tasks each round (default 0: none)",
+    )
+    mine.add_argument(
         "--cem",
         default="",
         help="the mining jobs' CEM budget, e.g. iterations=3,population=64 (default: the learner's, as in flo eval rope)",

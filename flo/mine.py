@@ -18,7 +18,9 @@ goal is not. Here the simulator's ground truth answers the active queries that a
    unless ``eval_tasks`` is 0, ``flo eval rope --methods flo`` on the first ``eval_tasks`` test tasks.
 
 After the last round a final mining pass (no additions) measures the last checkpoint's exploitation, so
-every checkpoint's rate is measured on tasks it was not retrained on. Each round lives in
+every checkpoint's rate is measured on tasks it was not retrained on. The mining tasks are new each round,
+so their rates differ by task as well as by checkpoint; with ``probe_tasks`` every checkpoint also runs CEM
+on the same training tasks, kept out of every round's mining, which compares the checkpoints alone. Each round lives in
 ``<out>/round-<r>/``; every step's output is kept, so rerunning the same command resumes where it stopped.
 ``<out>/rounds.json`` and ``rounds.md`` hold the table.
 """
@@ -66,6 +68,8 @@ class MineSpec:
     """Meta-training iterations per round."""
     meta_lr: float = 3e-4
     eval_tasks: int = 30
+    probe_tasks: int = 0
+    """Training tasks, the same for every checkpoint and never mined, whose exploitation is measured too."""
     budget: dict[str, int] | None = None
     """CEM budget of the mining jobs (None: the learner's defaults, those of ``flo eval rope``)."""
     seed: int = 0
@@ -86,9 +90,19 @@ def _pick_tasks(ds: Dataset, spec: MineSpec, r: int) -> list[Task]:
     tasks = ds.tasks("train")
     order = np.random.default_rng([spec.seed, 7]).permutation(len(tasks))
     picks = order[(r - 1) * spec.tasks : r * spec.tasks]
-    if len(picks) < spec.tasks:
-        raise ValueError(f"{len(tasks)} training tasks are too few for round {r} of {spec.tasks}")
+    if r * spec.tasks + spec.probe_tasks > len(tasks):
+        raise ValueError(
+            f"{len(tasks)} training tasks are too few for round {r} of {spec.tasks} "
+            f"beside {spec.probe_tasks} probe tasks"
+        )
     return [tasks[int(i)] for i in picks]
+
+
+def _probe_tasks(ds: Dataset, spec: MineSpec) -> list[Task]:
+    """The probe tasks: the end of the same shuffle, which no round's mining reaches (``_pick_tasks``)."""
+    tasks = ds.tasks("train")
+    order = np.random.default_rng([spec.seed, 7]).permutation(len(tasks))
+    return [tasks[int(i)] for i in order[len(tasks) - spec.probe_tasks :]]
 
 
 def mine(
@@ -279,6 +293,13 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
             f"{mined['summary']['done']} jobs; {mined['added_images']} negatives added"
         )
         _write_json(rounds_path, table)
+        if spec.probe_tasks and "probe" not in row:
+            say(f"round {r}: {spec.probe_tasks} probe tasks with {checkpoint}")
+            with _classifier_mesh(args, checkpoint) as (session, keys):
+                probe = mine(session, keys, ds, _probe_tasks(ds, spec), spec, say)
+            row["probe"] = _summary(probe)
+            _write_json(rounds_path, table)
+            say(f"round {r}: exploitation on the probe tasks {row['probe']['exploitation_rate']:.0%}")
         if final:
             break
         if mined["added_images"]:
@@ -332,9 +353,9 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
 
 def format_rounds(table: dict[str, Any]) -> str:
     lines = [
-        "| round | mined with | exploitation (mining jobs) | candidates accepted & false | negatives added | "
-        "held-out AUC after | test starts firing after | FLO final/start after (eval rope) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| round | mined with | exploitation (mining jobs) | exploitation (probe tasks) | candidates accepted & false "
+        "| negatives added | held-out AUC after | test starts firing after | FLO final/start after (eval rope) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
     def pct(v: Any) -> str:
@@ -342,14 +363,17 @@ def format_rounds(table: dict[str, Any]) -> str:
 
     for r, row in sorted(table["rounds"].items(), key=lambda kv: int(kv[0])):
         m = row.get("mining", {})
+        probe = row.get("probe")
         ev = row.get("eval") or {}
-        lines.append(
+        head = (
             f"| {r} | {row.get('mined_with', '')} | {pct(m.get('exploitation_rate'))} of {m.get('done', 0)} | "
-            f"{pct(m.get('candidate_false_positive_rate'))} | {row.get('added_images', '—')} | "
-            f"{row['test_auc']:.3f} | {pct(row.get('test_start_fires'))} | "
+            + ("—" if probe is None else f"{pct(probe['exploitation_rate'])} of {probe['done']}")
+            + f" | {pct(m.get('candidate_false_positive_rate'))} | {row.get('added_images', '—')} | "
+        )
+        lines.append(
+            head + f"{row['test_auc']:.3f} | {pct(row.get('test_start_fires'))} | "
             if "test_auc" in row
-            else f"| {r} | {row.get('mined_with', '')} | {pct(m.get('exploitation_rate'))} of {m.get('done', 0)} | "
-            f"{pct(m.get('candidate_false_positive_rate'))} | {row.get('added_images', '—')} | — | — | "
+            else head + "— | — | "
         )
         lines[-1] += "—" if not ev else f"{ev['final_over_start_median']:.2f} ({ev['done']}/{ev['tasks']}) |"
         if not ev:
@@ -377,6 +401,7 @@ def cmd_mine(args: argparse.Namespace) -> int:
         iterations=args.iterations,
         meta_lr=args.meta_lr,
         eval_tasks=args.eval_tasks,
+        probe_tasks=args.probe_tasks,
         seed=args.seed,
         threads=args.threads,
     )

@@ -11,7 +11,7 @@ import pytest
 from common.client import request
 from common.dataset import Dataset, DatasetError, extend_negatives
 from common.domains.rope import NEGATIVE_MARGIN, rope_distance, state_pearls
-from flo.mine import MineSpec, _additions, _summary, mine
+from flo.mine import MineSpec, _additions, _pick_tasks, _probe_tasks, _summary, mine
 from services.actors.datagen.runner import generate
 from services.classifier.episodes import EpisodeSampler
 from tests.learner.test_cem import TINY
@@ -132,3 +132,14 @@ def test_a_running_job_picks_up_a_goal_corrected_by_feedback(mesh, tiny: Dataset
         time.sleep(0.1)
     assert status["state"] == "done" and status["progress"]["iteration"] == 12
     assert status["progress"]["goal_version"] == 2  # the same job, scored with the new version
+
+
+def test_probe_tasks_are_training_tasks_no_round_mines(tiny: Dataset, tmp_path: Path) -> None:
+    spec = MineSpec(data=tiny.path, checkpoint=Path("unused"), out=tmp_path, tasks=1, probe_tasks=1)
+    (probe,) = _probe_tasks(tiny, spec)
+    (mined,) = _pick_tasks(tiny, spec, 1)
+    assert probe.task_id != mined.task_id
+    assert {probe.task_id, mined.task_id} <= {t.task_id for t in tiny.tasks("train")}
+    assert _probe_tasks(tiny, spec) == [probe]  # the same tasks every round
+    with pytest.raises(ValueError, match="beside 1 probe tasks"):
+        _pick_tasks(tiny, spec, 2)  # round 2 would reach the probe task
