@@ -45,13 +45,11 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks $(BENCH)
 
 # The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
-# rope: three nets of one recipe (seeds 0, 1, 2), each continued on data whose tasks also hold their goal shape
-# turned, mirrored and bent a little too far as negatives, in one ensemble, as for nav (docs/design-notes.md,
-# "An ensemble for rope", "Turned, mirrored and near-miss goal shapes")
-ROPE_FLO := flo meta-train rope --until-auc 0.95 --threads 1 --iterations 10000
+# rope: one net that sees each image as the rope's silhouette, centred on its centre of mass and magnified twice
+# (--centre 2.0), trained on data whose tasks also hold their goal shape turned, mirrored and bent a little too
+# far as negatives (docs/design-notes.md, "The rope's shape alone", "Turned, mirrored and near-miss goal shapes")
 ROPE_TWIST_DATA := flo datagen rope --workers 1 --count twist_negatives=10 --count near_negatives=10 --out data/rope-twist
-ROPE_TWIST := flo meta-train rope --data data/rope-twist --iterations 2000 --meta-lr 3e-4 --threads 1
-ROPE_ENSEMBLE := flo ensemble rope --runs runs/rope-tw3 --members runs/rope-tw-s0/rope/flo.safetensors runs/rope-tw-s1/rope/flo.safetensors runs/rope-tw-s2/rope/flo.safetensors
+ROPE_FLO := flo meta-train rope --data data/rope-twist --centre 2.0 --iterations 3000 --val-every 500 --checkpoint-every 500 --threads 1 --seed 0 --runs runs/rope-c20-s0
 # nav: 300 training tasks, close-up views of each room's distractors as its own negatives, conv layers first
 # pretrained to name the target's kind, 30 % of each query's negatives from kinds of the target's colour or shape
 # (docs/design-notes.md, "Shape, not only colour"). The autoencoder trains on the default data/nav.
@@ -74,16 +72,10 @@ ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 
 ARRANGE_VIEWS := flo views arrange --from runs/big64/arrange/flo.safetensors --runs runs/big64-views --views strict
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/flo train-ae rope
-	for seed in 0 1 2; do $(BIN)/$(ROPE_FLO) --seed $$seed --runs runs/rope-ens-s$$seed || exit 1; done
-	$(BIN)/$(ROPE_TWIST_DATA)
-	for seed in 0 1 2; do $(BIN)/$(ROPE_TWIST) --seed $$seed --init-from runs/rope-ens-s$$seed/rope/flo.safetensors \
-		--runs runs/rope-tw-s$$seed || exit 1; done
-	$(BIN)/$(ROPE_ENSEMBLE) && cp runs/classifier/rope/ae.safetensors runs/rope-tw3/rope/
-	$(BIN)/python scripts/ship_classifier.py rope --runs runs/rope-tw3 --data data/rope-twist --datagen "$(ROPE_TWIST_DATA)" \
-		--ae-command "flo train-ae rope" --command "for seed in 0 1 2: $(ROPE_FLO) --seed SEED --runs runs/rope-ens-sSEED, \
-		then $(ROPE_TWIST) --seed SEED --init-from runs/rope-ens-sSEED/rope/flo.safetensors --runs runs/rope-tw-sSEED; \
-		then $(ROPE_ENSEMBLE)"
-	cp runs/rope-tw3/rope/flo.safetensors runs/classifier/rope/  # what the service here uses
+	$(BIN)/$(ROPE_TWIST_DATA) && $(BIN)/$(ROPE_FLO) && cp runs/classifier/rope/ae.safetensors runs/rope-c20-s0/rope/
+	$(BIN)/python scripts/ship_classifier.py rope --runs runs/rope-c20-s0 --data data/rope-twist --datagen "$(ROPE_TWIST_DATA)" \
+		--ae-command "flo train-ae rope" --command "$(ROPE_FLO)"
+	cp runs/rope-c20-s0/rope/flo.safetensors runs/classifier/rope/  # what the service here uses
 	$(BIN)/$(NAV_DATA) && $(BIN)/$(NAV_NEAR) && $(BIN)/$(NAV_FLO) && $(BIN)/$(NAV_FLO_5) && $(BIN)/$(NAV_FLO_6)
 	$(BIN)/$(NAV_ENSEMBLE)
 	$(BIN)/flo datagen nav && $(BIN)/flo train-ae nav
