@@ -128,7 +128,9 @@ def centre_silhouette(x: Tensor, zoom: float) -> Tensor:
     The background is the mean colour of the outermost ring of pixels, which on the rope table is always bare
     table. Colour and place then say nothing, so the few-shot goal is spent on the shape alone: a rope of
     0.55 m lies within 19 px of its centre of mass, so a zoom of 1.5 keeps it in view and gives each feature
-    cell a finer part of it. A pure function of the input with no parameters, so MAML's vmap runs it as is.
+    cell a finer part of it; the shipped rope net uses 2.0, which loses the ends of long shapes and still
+    guides CEM better (docs/design-notes.md, "The rope's shape alone"). A pure function of the input with no
+    parameters, so MAML's vmap runs it as is.
     """
     ring = torch.cat([x[..., 0, :], x[..., -1, :], x[..., 1:-1, 0], x[..., 1:-1, -1]], dim=-1)
     background = ring.mean(dim=-1)[..., None, None]
