@@ -20,8 +20,8 @@ goal is not. Here the simulator's ground truth answers the active queries that a
 After the last round a final mining pass (no additions) measures the last checkpoint's exploitation, so
 every checkpoint's rate is measured on tasks it was not retrained on. The mining tasks are new each round,
 so their rates differ by task as well as by checkpoint; with ``probe_tasks`` every checkpoint also runs CEM
-on the same training tasks, kept out of every round's mining, which compares the checkpoints alone. Each round lives in
-``<out>/round-<r>/``; every step's output is kept, so rerunning the same command resumes where it stopped.
+on the same training tasks, kept out of every round's mining, which compares the checkpoints alone. Each
+round lives in ``<out>/round-<r>/``; every step's output is kept, so rerunning the same command resumes where it stopped.
 ``<out>/rounds.json`` and ``rounds.md`` hold the table.
 """
 
@@ -85,24 +85,26 @@ def _goal_images(ds: Dataset, task: Task, seed: int) -> np.ndarray:
     return np.ascontiguousarray(ds.images[np.sort(rng.choice(task.positives, K_SHOT, replace=False))])
 
 
+def _shuffled_train(ds: Dataset, spec: MineSpec) -> list[Task]:
+    tasks = ds.tasks("train")
+    return [tasks[int(i)] for i in np.random.default_rng([spec.seed, 7]).permutation(len(tasks))]
+
+
 def _pick_tasks(ds: Dataset, spec: MineSpec, r: int) -> list[Task]:
     """Round ``r``'s training tasks: a fixed shuffle of them, cut into consecutive rounds."""
-    tasks = ds.tasks("train")
-    order = np.random.default_rng([spec.seed, 7]).permutation(len(tasks))
-    picks = order[(r - 1) * spec.tasks : r * spec.tasks]
+    tasks = _shuffled_train(ds, spec)
     if r * spec.tasks + spec.probe_tasks > len(tasks):
         raise ValueError(
             f"{len(tasks)} training tasks are too few for round {r} of {spec.tasks} "
             f"beside {spec.probe_tasks} probe tasks"
         )
-    return [tasks[int(i)] for i in picks]
+    return tasks[(r - 1) * spec.tasks : r * spec.tasks]
 
 
 def _probe_tasks(ds: Dataset, spec: MineSpec) -> list[Task]:
     """The probe tasks: the end of the same shuffle, which no round's mining reaches (``_pick_tasks``)."""
-    tasks = ds.tasks("train")
-    order = np.random.default_rng([spec.seed, 7]).permutation(len(tasks))
-    return [tasks[int(i)] for i in order[len(tasks) - spec.probe_tasks :]]
+    tasks = _shuffled_train(ds, spec)
+    return tasks[len(tasks) - spec.probe_tasks :]
 
 
 def mine(
