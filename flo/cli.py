@@ -364,6 +364,12 @@ def build_parser() -> argparse.ArgumentParser:
         "on the same tasks each round (default 0: none)",
     )
     mine.add_argument(
+        "--same-tasks",
+        action="store_true",
+        help="mine the same training tasks every round (their negatives accumulate): each round's pass "
+        "measures the last round's checkpoint on the goals it was corrected on",
+    )
+    mine.add_argument(
         "--cem",
         default="",
         help="the mining jobs' CEM budget, e.g. iterations=3,population=64 (default: the learner's, as in flo eval rope)",

@@ -4,7 +4,8 @@ The paper's open problem (§6): an optimiser finds states the few-shot classifie
 goal is not. Here the simulator's ground truth answers the active queries that a person answers in VICE-RAQ:
 
 1. **Mine.** On a mesh whose classifier holds the current checkpoint, CEM jobs with a FLO goal run on
-   ``tasks`` *training* tasks not mined before (``keep``: each iteration's best candidates come back). A
+   ``tasks`` *training* tasks not mined before, or with ``same_tasks`` on the same ones every round
+   (``keep``: each iteration's best candidates come back). A
    candidate the goal accepts (P >= its threshold) while its true shape lies ``NEGATIVE_MARGIN`` or more
    from the goal is a false positive. The **exploitation rate** is the share of jobs whose executed outcome
    (the best-scored candidate) is one.
@@ -20,7 +21,10 @@ goal is not. Here the simulator's ground truth answers the active queries that a
 After the last round a final mining pass (no additions) measures the last checkpoint's exploitation, so
 every checkpoint's rate is measured on tasks it was not retrained on. The mining tasks are new each round,
 so their rates differ by task as well as by checkpoint; with ``probe_tasks`` every checkpoint also runs CEM
-on the same training tasks, kept out of every round's mining, which compares the checkpoints alone. Each
+on the same training tasks, kept out of every round's mining, which compares the checkpoints alone. With
+``same_tasks`` the goals mined are the same every round (VICE-RAQ's loop on a fixed set of goals): each
+round's pass is then the "after" of the round before on exactly the goals it was corrected on, while the
+probe tasks say whether that carries over to goals never corrected. Each
 round lives in ``<out>/round-<r>/``; every step's output is kept, so rerunning the same command resumes where it stopped.
 ``<out>/rounds.json`` and ``rounds.md`` hold the table.
 """
@@ -57,7 +61,9 @@ class MineSpec:
     out: Path
     rounds: int = 2
     tasks: int = 24
-    """Training tasks mined per round (new ones each round)."""
+    """Training tasks mined per round (new ones each round unless ``same_tasks``)."""
+    same_tasks: bool = False
+    """Mine the same training tasks every round, their negatives accumulating."""
     keep: int = 10
     """Candidates kept per CEM iteration."""
     per_task: int = 8
@@ -91,14 +97,16 @@ def _shuffled_train(ds: Dataset, spec: MineSpec) -> list[Task]:
 
 
 def _pick_tasks(ds: Dataset, spec: MineSpec, r: int) -> list[Task]:
-    """Round ``r``'s training tasks: a fixed shuffle of them, cut into consecutive rounds."""
+    """Round ``r``'s training tasks: a fixed shuffle of them, cut into consecutive rounds (with
+    ``same_tasks``, its first ``tasks`` every round)."""
     tasks = _shuffled_train(ds, spec)
-    if r * spec.tasks + spec.probe_tasks > len(tasks):
+    start = 0 if spec.same_tasks else (r - 1) * spec.tasks
+    if start + spec.tasks + spec.probe_tasks > len(tasks):
         raise ValueError(
             f"{len(tasks)} training tasks are too few for round {r} of {spec.tasks} "
             f"beside {spec.probe_tasks} probe tasks"
         )
-    return tasks[(r - 1) * spec.tasks : r * spec.tasks]
+    return tasks[start : start + spec.tasks]
 
 
 def _probe_tasks(ds: Dataset, spec: MineSpec) -> list[Task]:
@@ -404,6 +412,7 @@ def cmd_mine(args: argparse.Namespace) -> int:
         meta_lr=args.meta_lr,
         eval_tasks=args.eval_tasks,
         probe_tasks=args.probe_tasks,
+        same_tasks=args.same_tasks,
         seed=args.seed,
         threads=args.threads,
     )

@@ -143,3 +143,12 @@ def test_probe_tasks_are_training_tasks_no_round_mines(tiny: Dataset, tmp_path: 
     assert _probe_tasks(tiny, spec) == [probe]  # the same tasks every round
     with pytest.raises(ValueError, match="beside 1 probe tasks"):
         _pick_tasks(tiny, spec, 2)  # round 2 would reach the probe task
+
+
+def test_same_tasks_mines_one_set_every_round_apart_from_the_probe(tiny: Dataset, tmp_path: Path) -> None:
+    spec = MineSpec(
+        data=tiny.path, checkpoint=Path("unused"), out=tmp_path, tasks=1, probe_tasks=1, same_tasks=True
+    )
+    first = _pick_tasks(tiny, spec, 1)
+    assert _pick_tasks(tiny, spec, 2) == first == _pick_tasks(tiny, spec, 5)
+    assert first != _probe_tasks(tiny, spec)
