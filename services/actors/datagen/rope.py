@@ -16,14 +16,19 @@ within ``NEGATIVE_MARGIN`` of the goal are left out (positives lie up to about 0
 that close is redrawn. Without them the start, the same rope in the same orientation, was the one failure
 meta-training never showed: a classifier at test AUC 0.95 fired on the start of 77 % of the test tasks.
 
-Two more kinds of a task's own negatives, none by default (``--count twist_negatives=N near_negatives=N``),
+Three more kinds of a task's own negatives, none by default (``--count twist_negatives=N`` and the like),
 are the shapes an optimiser reaches that are not the goal (issue 10): ``twist_negatives`` are the goal
 shape turned by at least ``TWIST_MIN_ANGLE`` or mirrored, and ``near_negatives`` the goal shape bent
 ``NEAR_BEND_SIGMA`` per bend (several times a positive's bend), each kept only when it lies at least
 ``NEGATIVE_MARGIN`` from the goal (and a near miss at most ``NEAR_MAX_DISTANCE``), and drawn as a positive
 would be. The rope distance is not rotation-invariant, so a turned goal is a failure; CEM against a FLO
-reward ends on such shapes. They are drawn after every other image of the task, so a dataset without them
-holds the same tasks, images and states as before they existed.
+reward ends on such shapes. A third kind, ``edge_negatives``, is the goal shape drawn as a positive would be
+but pushed past an edge of the view, so that ``EDGE_OUT`` of its pearls lie out of it: CEM against a
+classifier that sees the rope's silhouette alone drags ropes to the edge, where the part still in view can
+pass for the goal while the whole is another shape. By the true shape such an image can be the goal, yet
+it does not show that it is, and no positive is cut by the view's edge; so it is a negative. They are drawn
+after every other image of the task, so a dataset without them holds the same tasks, images and states as
+before they existed.
 
 Beside its own, a task's negatives are the positives of the other tasks of its split and its split's pool
 (images after random primitives from random straight ropes), both added by the manifest's negatives rule
@@ -57,6 +62,7 @@ BEND_SIGMA = 0.07  # radians of noise per bend for a positive's "small perturbat
 TWIST_MIN_ANGLE = np.deg2rad(20.0)  # a turn of the goal shape smaller than this may lie within the margin
 NEAR_BEND_SIGMA = 0.2  # radians per bend: a near miss is bent about three times as much as a positive
 NEAR_MAX_DISTANCE = 3 * NEGATIVE_MARGIN  # metres: farther than this a bent goal is no longer a near miss
+EDGE_OUT = (2, 6)  # pearls of 12 out of view in an edge negative: fewer barely shows; more leaves a stub
 MAX_DRAWS_PER_NEGATIVE = 50  # draws that may fall within the margin before a kind of negative gives up
 POOL_EPISODE = 10  # pool images per start rope (its first image is the straight rope itself)
 POOL_UNIT = 50  # pool images per unit
@@ -191,6 +197,30 @@ def near_renderings(
     )
 
 
+def cut_by_edge(pearls: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``pearls`` (inside the view) pushed across a random edge of it until 2 to 5 (``EDGE_OUT``) pearl
+    centres lie beyond it, the next one still inside."""
+    xy = np.asarray(pearls, dtype=np.float64)[:, :2].copy()
+    axis, sign = int(rng.integers(2)), float(rng.choice([-1.0, 1.0]))
+    out = int(rng.integers(*EDGE_OUT))
+    along = np.sort(sign * xy[:, axis])[::-1]  # distance toward the chosen edge, farthest first
+    # shifted by d, the out-th farthest pearl lies beyond the edge and the (out+1)-th within it
+    d = rng.uniform(TABLE_HALF - along[out - 1], TABLE_HALF - along[out])
+    xy[:, axis] += sign * d
+    return xy
+
+
+def edge_renderings(
+    env: RopeEnv, goal: np.ndarray, count: int, rng: np.random.Generator
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The goal shape cut by the view's edge, as negatives (see the module)."""
+    out = []
+    for _ in range(count):
+        pearls = cut_by_edge(random_translation(perturb_shape(goal, rng, BEND_SIGMA), rng), rng)
+        out.append(render_pearls(env, pearls, rng))
+    return out
+
+
 class RopeGenerator(DomainGenerator):
     domain = "rope"
     version = "2"  # 2: each task's own negatives are its start and path shapes; meta["start_image"]
@@ -207,8 +237,10 @@ class RopeGenerator(DomainGenerator):
         "test_pool_negatives": 100,
         "twist_negatives": 0,
         "near_negatives": 0,
+        "edge_negatives": 0,
     }
-    unversioned = frozenset({"twist_negatives", "near_negatives"})  # added later; left out of the id when 0
+    # added later; left out of the id when 0
+    unversioned = frozenset({"twist_negatives", "near_negatives", "edge_negatives"})
     state_dim = STATE_DIM  # pearl (x, y), pearl 0 first, metres
 
     def plan(self, counts: dict[str, int], seed: int) -> list[Unit]:
@@ -227,6 +259,7 @@ class RopeGenerator(DomainGenerator):
                             "path_negatives": counts["path_negatives"],
                             "twist_negatives": counts.get("twist_negatives", 0),
                             "near_negatives": counts.get("near_negatives", 0),
+                            "edge_negatives": counts.get("edge_negatives", 0),
                         },
                     )
                 )
@@ -263,6 +296,7 @@ class RopeGenerator(DomainGenerator):
         renderings = path_renderings(env, path, goal, max(n_neg - 1, 0), rng)
         renderings += twist_renderings(env, goal, int(unit.params.get("twist_negatives", 0)), rng)
         renderings += near_renderings(env, goal, int(unit.params.get("near_negatives", 0)), rng)
+        renderings += edge_renderings(env, goal, int(unit.params.get("edge_negatives", 0)), rng)
         images, states = zip(*positives, start_image, *renderings, strict=True)
         task: dict[str, Any] = {
             "name": f"rope shape {unit.unit_id}",
