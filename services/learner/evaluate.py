@@ -167,6 +167,7 @@ def run_rope_eval(
                     k: result[k] for k in ("start_distance", "final_distance", "final_over_start", "seconds")
                 }
                 record |= {k: result[k] for k in ("queries", "rounds") if k in result}
+                record["final_cut_by_view"] = cut_by_view(np.asarray(result["final_image"]))
                 images[task.task_id][method] = np.asarray(result["final_image"])
                 if len(episodes.setdefault(method, [])) < VIDEO_TASKS:
                     episodes[method].append(_replay(session, keys, task, result["actions"], spec.seed))
@@ -190,6 +191,17 @@ def run_rope_eval(
     for method, clips in episodes.items():
         write_mp4(spec.out / f"rope-seed{spec.seed}-{method}.mp4", clips, fps=2)
     return table
+
+
+ROPE_CONTRAST = 60  # summed RGB levels from the table's colour: a rope pixel (ropes differ by 150 or more)
+
+
+def cut_by_view(image: np.ndarray) -> bool:
+    """Whether a rope frame's outermost ring of pixels shows rope: part of the rope lies beyond the view,
+    which is where CEM against a silhouette classifier ends when it is fooled (design notes)."""
+    ring = np.concatenate([image[0], image[-1], image[1:-1, 0], image[1:-1, -1]]).astype(np.int32)
+    table = np.median(ring, axis=0)
+    return bool((np.abs(ring - table).sum(axis=1) > ROPE_CONTRAST).any())
 
 
 def _replay(session: zenoh.Session, keys: Keys, task: Task, actions: Any, seed: int) -> np.ndarray:
@@ -299,6 +311,7 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], methods: Sequence[str
         finals = np.array([r["final_distance"] for r in done])
         ratios = np.array([r["final_over_start"] for r in done])
         fires = [r["start_fires"] for r in done if not np.isnan(r["start_fires"])]
+        cut = [r["final_cut_by_view"] for r in done if "final_cut_by_view" in r]
         rows[method] = {
             "tasks": len(tasks),
             "done": len(done),
@@ -308,6 +321,7 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], methods: Sequence[str
             "final_q75": float(np.percentile(finals, 75)) if len(finals) else None,
             "final_over_start_median": float(np.median(ratios)) if len(ratios) else None,
             "start_fires": float(np.mean(fires)) if fires else None,
+            "final_cut_by_view": float(np.mean(cut)) if cut else None,
             "paper": PAPER.get(method),
             **_by_round([r["rounds"] for r in done if "rounds" in r]),
         }
@@ -334,15 +348,16 @@ def format_table(table: dict[str, Any]) -> str:
     lines = [
         f"Start distance, median over tasks: {table['start_median']:.3f} m",
         "",
-        "| method | final distance, median (25th, 75th) [m] | final / start, median | start fires | runs done | paper (its units) |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| method | final distance, median (25th, 75th) [m] | final / start, median | start fires "
+        "| finals cut by the view | runs done | paper (its units) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, r in table["methods"].items():
         paper = r["paper"]
         lines.append(
             f"| {method} | {cell(r['final_median'])} ({cell(r['final_q25'])}, {cell(r['final_q75'])}) | "
             f"{cell(r['final_over_start_median'], '{:.2f}')} | {cell(r['start_fires'], '{:.0%}')} | "
-            f"{r['done']}/{r['tasks']} | {'' if paper is None else f'{paper[0]} ({paper[1]}, {paper[2]})'} |"
+            f"{cell(r.get('final_cut_by_view'), '{:.0%}')} | {r['done']}/{r['tasks']} | {'' if paper is None else f'{paper[0]} ({paper[1]}, {paper[2]})'} |"
         )
     for method, r in table["methods"].items():
         if r.get("exploited_by_round"):
