@@ -1,23 +1,29 @@
-"""Two checks behind the design notes' "The rope's shape alone".
+"""Checks behind the design notes' "The rope's shape alone" and "Ropes cut by the view".
 
 ``view``: of a dataset's test images (its test tasks' positives and its test pool), the share whose
 silhouette loses more than 2 % of its mass out of the view at each zoom of ``centre_silhouette``.
 ``fooled``: per round of a ``flo mine`` directory, how far from the goal the mining jobs' outcomes lie where
 they fooled the goal (median and quartiles of the final distance, in metres).
+``same``: for a ``flo mine --same-tasks`` directory, from each round to the next (the same goals, mined
+with the checkpoint before and after its correction), how many tasks' outcomes fooled the goal in both, only
+before, only after or in neither, and the share fooled by far (``FAR``: at least twice the margin).
 
     python scripts/rope_centre_figures.py view [--data data/rope] [--zooms 1.5 2.0]
     python scripts/rope_centre_figures.py fooled runs/mine/rope-c15 [runs/mine/rope-c20 ...]
+    python scripts/rope_centre_figures.py same runs/mine/rope-c20-same
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
 import numpy as np
 
 LOST = 0.02  # share of the silhouette's mass
+FAR = 0.04  # metres: twice NEGATIVE_MARGIN, well beyond where a goal's positives lie
 
 
 def view_loss(data: Path, zooms: list[float]) -> None:
@@ -48,6 +54,30 @@ def fooled_distances(dirs: list[Path]) -> None:
             print(f"{mined.parent}: {len(jobs)} fooled, final distance {q50:.3f} ({q25:.3f}, {q75:.3f}) m")
 
 
+def _rounds(d: Path) -> list[tuple[str, dict]]:
+    paths = sorted(d.glob("round-*/mined.json"), key=lambda p: int(p.parent.name.split("-")[1]))
+    return [(p.parent.name, json.loads(p.read_text())["jobs"]) for p in paths]
+
+
+def same_tasks(d: Path) -> None:
+    rounds = _rounds(d)
+    for name, jobs in rounds:
+        done = [j for j in jobs.values() if j["state"] == "done"]
+        far = np.mean([j["exploited"] and j["final_distance"] >= FAR for j in done])
+        print(f"{name}: fooled {np.mean([j['exploited'] for j in done]):.0%}, by {FAR} m or more {far:.0%}")
+    for (a, before), (b, after) in itertools.pairwise(rounds):
+        both = [t for t in before if t in after and after[t]["state"] == before[t]["state"] == "done"]
+        if len(both) < len(before):
+            print(f"{a} and {b} share {len(both)} of {len(before)} tasks: not a --same-tasks run?")
+            continue
+        pairs = [(before[t]["exploited"], after[t]["exploited"]) for t in both]
+        print(
+            f"{a} -> {b}: fooled in both {pairs.count((True, True))}, only before "
+            f"{pairs.count((True, False))}, only after {pairs.count((False, True))}, "
+            f"neither {pairs.count((False, False))}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="check", required=True)
@@ -56,11 +86,15 @@ def main() -> None:
     view.add_argument("--zooms", type=float, nargs="+", default=[1.5, 2.0])
     fooled = sub.add_parser("fooled", help="how far the outcomes that fooled a goal lie, per mining round")
     fooled.add_argument("dirs", type=Path, nargs="+")
+    same = sub.add_parser("same", help="round-to-round outcomes of a flo mine --same-tasks directory")
+    same.add_argument("dir", type=Path)
     args = parser.parse_args()
     if args.check == "view":
         view_loss(args.data, args.zooms)
-    else:
+    elif args.check == "fooled":
         fooled_distances(args.dirs)
+    else:
+        same_tasks(args.dir)
 
 
 if __name__ == "__main__":
