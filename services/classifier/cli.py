@@ -104,7 +104,9 @@ def cmd_meta_train(args: argparse.Namespace) -> int:
     if args.centre:
         if args.centre < 0:
             return refuse("--centre is a zoom above 0")
-        net = replace(net or paper, centre=args.centre)
+        net = replace(net or paper, centre=args.centre, view_mask=args.view_mask)
+    elif args.view_mask:
+        return refuse("--view-mask is a channel of the centred silhouette: give --centre too")
     config = config_from_args(MetaTrainConfig, args, net=net)
     stop = threading.Event()
     install_signal_handlers(stop)  # Ctrl-C saves a resumable state; rerun the same command to continue
@@ -286,6 +288,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         metavar="ZOOM",
         help="the net sees each image as its object's silhouette, centred on its centre of mass and magnified "
         "ZOOM times: for goals that are a shape anywhere in any colour (rope; default: the image as it is)",
+    )
+    mt.add_argument(
+        "--view-mask",
+        action="store_true",
+        help="with --centre: the third channel shows where the camera's view was, so the net can tell a rope "
+        "cut by the view's edge from a shorter one",
     )
     mt.add_argument(
         "--peaks",

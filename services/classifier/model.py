@@ -76,6 +76,10 @@ class NetConfig:
     """> 0: the net sees each image as its object's silhouette (``centre_silhouette``), moved so that its
     centre of mass lies at the image's centre and magnified this many times about it: a goal that is a
     shape anywhere in any colour (rope) then reads the shape alone. 0: the image as it is."""
+    view_mask: bool = False
+    """With ``centre``: the third channel shows where the camera's view was (1 inside it, 0 beyond), moved and
+    magnified as the silhouette is, so a rope cut by the view's edge touches the mask's edge: the silhouette
+    alone shows such a rope as a shorter one, which CEM finds passes for a goal."""
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> NetConfig:
@@ -120,20 +124,23 @@ def standardize_images(x: Tensor) -> Tensor:
     return centred.div_(var.sqrt_().add_(STD_EPS)).view_as(x)
 
 
-def centre_silhouette(x: Tensor, zoom: float) -> Tensor:
+def centre_silhouette(x: Tensor, zoom: float, view_mask: bool = False) -> Tensor:
     """float [N,3,H,W] in [0, 1] -> [N,3,H,W]: how far each pixel's colour lies from the background's, the
     same in every channel, translated so that its centre of mass lies at the image's centre (to a fraction of
-    a pixel, bilinearly) and magnified ``zoom`` times about it.
+    a pixel, bilinearly) and magnified ``zoom`` times about it. With ``view_mask`` the third channel is
+    instead the original view moved and magnified the same way (1 inside it, 0 beyond).
 
-    The background is the mean colour of the outermost ring of pixels, which on the rope table is always bare
-    table. Colour and place then say nothing, so the few-shot goal is spent on the shape alone: a rope of
+    The background is the median colour of the outermost ring of pixels, which on the rope table is mostly
+    bare table. Colour and place then say nothing, so the few-shot goal is spent on the shape alone: a rope of
     0.55 m lies within 19 px of its centre of mass, so a zoom of 1.5 keeps it in view and gives each feature
     cell a finer part of it; the shipped rope net uses 2.0, which loses the ends of long shapes and still
     guides CEM better (docs/design-notes.md, "The rope's shape alone"). A pure function of the input with no
     parameters, so MAML's vmap runs it as is.
     """
     ring = torch.cat([x[..., 0, :], x[..., -1, :], x[..., 1:-1, 0], x[..., 1:-1, -1]], dim=-1)
-    background = ring.mean(dim=-1)[..., None, None]
+    # The median: where a rope crosses the view's edge its pixels are part of the ring, and a mean would
+    # tint the whole table, whose mass then drags the centre of mass toward the image's centre.
+    background = ring.median(dim=-1).values[..., None, None]
     mass = (x - background).square().sum(dim=-3, keepdim=True).sqrt()  # [N,1,H,W]
     h, w = x.shape[-2:]
     # pixel centres in affine_grid's [-1, 1] coordinates (align_corners=False)
@@ -147,7 +154,12 @@ def centre_silhouette(x: Tensor, zoom: float) -> Tensor:
     grid_y = (ys / zoom)[None, :, None] + cy[..., None]  # [N,H,1]
     grid = torch.stack(torch.broadcast_tensors(grid_x, grid_y), dim=-1)  # [N,H,W,2] of (x, y)
     moved = F.grid_sample(mass, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    return moved.expand(-1, x.shape[-3], -1, -1)
+    if not view_mask:
+        return moved.expand(-1, x.shape[-3], -1, -1)
+    inside = F.grid_sample(
+        torch.ones_like(mass), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+    return torch.cat([moved.expand(-1, x.shape[-3] - 1, -1, -1), inside], dim=-3)
 
 
 def to_input(images: np.ndarray | Tensor) -> Tensor:
@@ -284,6 +296,8 @@ class GoalNet(nn.Module):
             )
         if config.centre < 0:
             raise ValueError(f"centre is a zoom above 0, or 0 for the image as it is; got {config.centre}")
+        if config.view_mask and not config.centre:
+            raise ValueError("view_mask is a channel of the centred silhouette: it needs centre > 0")
         if config.peaks < 0 or (config.peaks and config.presence):
             raise ValueError("peaks is 0 or more, and peaks carry their own masses: not with presence")
         if config.pairs < 0 or (
@@ -324,7 +338,7 @@ class GoalNet(nn.Module):
     def prepare(self, x: Tensor) -> Tensor:
         """The input transform ``forward`` applies; done once up front by callers that reuse an input."""
         if self.config.centre > 0:
-            x = centre_silhouette(x, self.config.centre)
+            x = centre_silhouette(x, self.config.centre, self.config.view_mask)
         return standardize_images(x) if self.config.standardize == "channel" else x
 
     def forward(self, x: Tensor, prepared: bool = False, features_only: bool = False) -> Tensor:

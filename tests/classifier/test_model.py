@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from safetensors.numpy import save_file
 
 from services.classifier.model import (
@@ -268,3 +269,23 @@ def test_a_centred_silhouette_is_the_shape_alone_whatever_its_place_and_colour()
     assert moved < 0.5 * other
     with pytest.raises(ValueError, match="centre"):
         build(NetConfig("sim", 4, (8,), 16, centre=-1.0))
+
+
+def test_the_view_mask_shows_a_rope_cut_by_the_view_touching_its_edge() -> None:
+    from common.domains.rope import random_straight_rope
+    from services.actors.datagen.rope import _env, cut_by_edge, render_pearls
+
+    env, rng = _env(), np.random.default_rng(1)
+    pearls = random_straight_rope(rng)
+    images = [render_pearls(env, p, rng)[0] for p in (pearls, cut_by_edge(pearls, rng))]
+    views = centre_silhouette(to_input(np.stack(images)), 1.5, view_mask=True)
+    plain = centre_silhouette(to_input(np.stack(images)), 1.5)
+    torch.testing.assert_close(views[:, :2], plain[:, :2])  # the silhouette as before, in two channels
+    rope, inside = views[:, 0] > 0.2, views[:, 2]
+    # next to the rope's pixels (one pixel either way), how much of the view is missing
+    near = F.max_pool2d(rope[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
+    beyond = [float((1 - inside[i])[near[i]].max()) for i in range(2)]
+    assert beyond[0] < 0.05  # a rope in view is nowhere near the mask's edge
+    assert beyond[1] > 0.5  # a cut one touches it
+    with pytest.raises(ValueError, match="view_mask"):
+        build(NetConfig("sim", 4, (8,), 16, view_mask=True))

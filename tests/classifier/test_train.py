@@ -315,7 +315,7 @@ def test_meta_train_flags_default_to_the_config_and_each_sets_its_field() -> Non
         own_negatives_fraction=0.25,
     )
     # Every other meta-train flag is named after a field, so none is silently left out of the config (--filters,
-    # --peaks, --pairs, --pairs-pool, --window and --centre set the net).
+    # --peaks, --pairs, --pairs-pool, --window, --centre and --view-mask set the net).
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     flags = {a.dest for a in sub.choices["meta-train"]._actions if a.option_strings}
     assert flags - {f.name for f in fields(MetaTrainConfig)} == {
@@ -328,6 +328,7 @@ def test_meta_train_flags_default_to_the_config_and_each_sets_its_field() -> Non
         "pairs_pool",
         "window",
         "centre",
+        "view_mask",
     }
     assert "(default: 50000)" in sub.choices["meta-train"].format_help()
 
