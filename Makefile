@@ -46,10 +46,11 @@ bench: $(STAMP)
 
 # The shipped goal classifiers, remade from scratch with their recorded recipes (hours on 2 cores; not in CI).
 # rope: one net that sees each image as the rope's silhouette, centred on its centre of mass and magnified twice
-# (--centre 2.0), trained on data whose tasks also hold their goal shape turned, mirrored and bent a little too
-# far as negatives (docs/design-notes.md, "The rope's shape alone", "Turned, mirrored and near-miss goal shapes")
-ROPE_TWIST_DATA := flo datagen rope --workers 1 --count twist_negatives=10 --count near_negatives=10 --out data/rope-twist
-ROPE_FLO := flo meta-train rope --data data/rope-twist --centre 2.0 --iterations 3000 --val-every 500 --checkpoint-every 500 --threads 1 --seed 0 --runs runs/rope-c20-s0
+# (--centre 2.0), beside where the camera's view was (--view-mask), trained on data whose tasks also hold their
+# goal shape turned, mirrored, bent a little too far and cut by the view's edge as negatives (docs/design-notes.md,
+# "The rope's shape alone", "Ropes cut by the view", "Turned, mirrored and near-miss goal shapes")
+ROPE_EDGE_DATA := flo datagen rope --workers 1 --count twist_negatives=10 --count near_negatives=10 --count edge_negatives=10 --out data/rope-twist-edge
+ROPE_FLO := flo meta-train rope --data data/rope-twist-edge --centre 2.0 --view-mask --iterations 3000 --val-every 500 --checkpoint-every 500 --threads 1 --seed 0 --runs runs/rope-c20em-s0
 # nav: 300 training tasks, close-up views of each room's distractors as its own negatives, conv layers first
 # pretrained to name the target's kind, 30 % of each query's negatives from kinds of the target's colour or shape
 # (docs/design-notes.md, "Shape, not only colour"). The autoencoder trains on the default data/nav.
@@ -72,10 +73,10 @@ ARRANGE_FLO := flo meta-train arrange --data data/arrange-big --runs runs/big64 
 ARRANGE_VIEWS := flo views arrange --from runs/big64/arrange/flo.safetensors --runs runs/big64-views --views strict
 models: $(STAMP)
 	$(BIN)/flo datagen rope && $(BIN)/flo train-ae rope
-	$(BIN)/$(ROPE_TWIST_DATA) && $(BIN)/$(ROPE_FLO) && cp runs/classifier/rope/ae.safetensors runs/rope-c20-s0/rope/
-	$(BIN)/python scripts/ship_classifier.py rope --runs runs/rope-c20-s0 --data data/rope-twist --datagen "$(ROPE_TWIST_DATA)" \
+	$(BIN)/$(ROPE_EDGE_DATA) && $(BIN)/$(ROPE_FLO) && cp runs/classifier/rope/ae.safetensors runs/rope-c20em-s0/rope/
+	$(BIN)/python scripts/ship_classifier.py rope --runs runs/rope-c20em-s0 --data data/rope-twist-edge --datagen "$(ROPE_EDGE_DATA)" \
 		--ae-command "flo train-ae rope" --command "$(ROPE_FLO)"
-	cp runs/rope-c20-s0/rope/flo.safetensors runs/classifier/rope/  # what the service here uses
+	cp runs/rope-c20em-s0/rope/flo.safetensors runs/classifier/rope/  # what the service here uses
 	$(BIN)/$(NAV_DATA) && $(BIN)/$(NAV_NEAR) && $(BIN)/$(NAV_FLO) && $(BIN)/$(NAV_FLO_5) && $(BIN)/$(NAV_FLO_6)
 	$(BIN)/$(NAV_ENSEMBLE)
 	$(BIN)/flo datagen nav && $(BIN)/flo train-ae nav

@@ -7,10 +7,16 @@ they fooled the goal (median and quartiles of the final distance, in metres).
 ``same``: for a ``flo mine --same-tasks`` directory, from each round to the next (the same goals, mined
 with the checkpoint before and after its correction), how many tasks' outcomes fooled the goal in both, only
 before, only after or in neither, and the share fooled by far (``FAR``: at least twice the margin).
+``edges``: for each checkpoint, on the test tasks of a dataset made with ``--count edge_negatives=N``, the
+share of the goal's held-out positives and of its edge negatives (its own shape cut by the view's edge, the
+last N of its own negatives) that fire, their median probabilities, and the share of edge negatives scored
+at least the median positive's probability (what CEM, which ranks, would take over a match), each goal
+adapted from 5 of its positives.
 
     python scripts/rope_centre_figures.py view [--data data/rope] [--zooms 1.5 2.0]
     python scripts/rope_centre_figures.py fooled runs/mine/rope-c15 [runs/mine/rope-c20 ...]
     python scripts/rope_centre_figures.py same runs/mine/rope-c20-same
+    python scripts/rope_centre_figures.py edges CHECKPOINT [...] [--data data/rope-twist-edge]
 """
 
 from __future__ import annotations
@@ -78,6 +84,35 @@ def same_tasks(d: Path) -> None:
         )
 
 
+def edge_firing(data: Path, checkpoints: list[Path]) -> None:
+    import zlib
+
+    from common.dataset import Dataset
+    from services.classifier.flo import load_classifier
+
+    ds = Dataset.open(data)
+    n_edge = int(ds.manifest["counts"].get("edge_negatives", 0))
+    if not n_edge:
+        raise SystemExit(f"{data} has no edge negatives: make it with --count edge_negatives=N")
+    for checkpoint in checkpoints:
+        clf = load_classifier(checkpoint)
+        positives, edges = [], []
+        for task in ds.tasks("test"):
+            rng = np.random.default_rng([0, zlib.crc32(task.task_id.encode())])
+            shown = np.sort(rng.choice(task.positives, 5, replace=False))
+            goal = clf.adapt(np.asarray(ds.images[shown]))
+            held_out = [i for i in task.positives if i not in shown]
+            positives.append(clf.score(goal, np.asarray(ds.images[held_out])))
+            edges.append(clf.score(goal, np.asarray(ds.images[task.negatives[-n_edge:]])))
+        pos, edge = np.concatenate(positives), np.concatenate(edges)
+        print(
+            f"{checkpoint}: fire (P >= threshold {clf.threshold:.2f}) on held-out positives "
+            f"{np.mean(pos >= clf.threshold):.1%}, on edge negatives {np.mean(edge >= clf.threshold):.1%}; "
+            f"median P {np.median(pos):.3f} and {np.median(edge):.3f}; edge negatives above the median "
+            f"positive {np.mean(edge >= np.median(pos)):.1%}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="check", required=True)
@@ -88,13 +123,18 @@ def main() -> None:
     fooled.add_argument("dirs", type=Path, nargs="+")
     same = sub.add_parser("same", help="round-to-round outcomes of a flo mine --same-tasks directory")
     same.add_argument("dir", type=Path)
+    edges = sub.add_parser("edges", help="how often goals fire on their own shape cut by the view's edge")
+    edges.add_argument("checkpoints", type=Path, nargs="+")
+    edges.add_argument("--data", type=Path, default=Path("data/rope-twist-edge"))
     args = parser.parse_args()
     if args.check == "view":
         view_loss(args.data, args.zooms)
     elif args.check == "fooled":
         fooled_distances(args.dirs)
-    else:
+    elif args.check == "same":
         same_tasks(args.dir)
+    else:
+        edge_firing(args.data, args.checkpoints)
 
 
 if __name__ == "__main__":
