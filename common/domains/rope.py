@@ -29,7 +29,7 @@ STATE_DIM = 2 * NUM_PEARLS
 def state_pearls(states: np.ndarray) -> np.ndarray:
     """Pearl xy [..., NUM_PEARLS, 2] (float64) of states [..., STATE_DIM]."""
     s = np.asarray(states, dtype=np.float64)
-    return s.reshape(*s.shape[:-1], -1, 2)
+    return s.reshape(*s.shape[:-1], s.shape[-1] // 2, 2)  # not -1: no states at all is a valid [0, 24]
 
 
 def rope_distance(pearls_a: np.ndarray, pearls_b: np.ndarray) -> float:

@@ -292,6 +292,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     mt.add_argument(
         "--view-mask",
         action="store_true",
+        default=False,
         help="with --centre: the third channel shows where the camera's view was, so the net can tell a rope "
         "cut by the view's edge from a shorter one",
     )
