@@ -320,6 +320,7 @@ def summarise(runs: dict[str, Any], tasks: Sequence[Task], methods: Sequence[str
             "final_q25": float(np.percentile(finals, 25)) if len(finals) else None,
             "final_q75": float(np.percentile(finals, 75)) if len(finals) else None,
             "final_over_start_median": float(np.median(ratios)) if len(ratios) else None,
+            "final_over_start_worst": float(np.max(ratios)) if len(ratios) else None,
             "start_fires": float(np.mean(fires)) if fires else None,
             "final_cut_by_view": float(np.mean(cut)) if cut else None,
             "paper": PAPER.get(method),
@@ -348,15 +349,16 @@ def format_table(table: dict[str, Any]) -> str:
     lines = [
         f"Start distance, median over tasks: {table['start_median']:.3f} m",
         "",
-        "| method | final distance, median (25th, 75th) [m] | final / start, median | start fires "
+        "| method | final distance, median (25th, 75th) [m] | final / start, median | worst | start fires "
         "| finals cut by the view | runs done | paper (its units) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for method, r in table["methods"].items():
         paper = r["paper"]
         lines.append(
             f"| {method} | {cell(r['final_median'])} ({cell(r['final_q25'])}, {cell(r['final_q75'])}) | "
-            f"{cell(r['final_over_start_median'], '{:.2f}')} | {cell(r['start_fires'], '{:.0%}')} | "
+            f"{cell(r['final_over_start_median'], '{:.2f}')} | {cell(r.get('final_over_start_worst'), '{:.2f}')} | "
+            f"{cell(r['start_fires'], '{:.0%}')} | "
             f"{cell(r.get('final_cut_by_view'), '{:.0%}')} | {r['done']}/{r['tasks']} | {'' if paper is None else f'{paper[0]} ({paper[1]}, {paper[2]})'} |"
         )
     for method, r in table["methods"].items():
