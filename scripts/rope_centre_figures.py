@@ -12,11 +12,15 @@ share of the goal's held-out positives and of its edge negatives (its own shape 
 last N of its own negatives) that fire, their median probabilities, and the share of edge negatives scored
 at least the median positive's probability (what CEM, which ranks, would take over a match), each goal
 adapted from 5 of its positives.
+``cut``: for each ``flo eval rope`` output directory, of the tasks whose final frame the view cuts and of
+the others, how many there are, their median final/start, and how many ended at ``FAILED`` of the start's
+distance or farther.
 
     python scripts/rope_centre_figures.py view [--data data/rope] [--zooms 1.5 2.0]
     python scripts/rope_centre_figures.py fooled runs/mine/rope-c15 [runs/mine/rope-c20 ...]
     python scripts/rope_centre_figures.py same runs/mine/rope-c20-same
     python scripts/rope_centre_figures.py edges CHECKPOINT [...] [--data data/rope-twist-edge]
+    python scripts/rope_centre_figures.py cut runs/eval/rope-c20em-s0 [...]
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import numpy as np
 
 LOST = 0.02  # share of the silhouette's mass
 FAR = 0.04  # metres: twice NEGATIVE_MARGIN, well beyond where a goal's positives lie
+FAILED = 0.9  # final/start: CEM ended about as far from the goal as it started, or farther
 
 
 def view_loss(data: Path, zooms: list[float]) -> None:
@@ -113,6 +118,21 @@ def edge_firing(data: Path, checkpoints: list[Path]) -> None:
         )
 
 
+def cut_finals(dirs: list[Path]) -> None:
+    for d in dirs:
+        for path in sorted(d.glob("rope-seed*.json")):
+            runs = [r for r in json.loads(path.read_text())["runs"].values() if r["state"] == "done"]
+            parts = []
+            for name, cut in (("cut by the view", True), ("in view", False)):
+                ratios = [r["final_over_start"] for r in runs if r.get("final_cut_by_view") == cut]
+                if ratios:
+                    parts.append(
+                        f"{name} {len(ratios)}: final/start median {np.median(ratios):.2f}, "
+                        f"{sum(x >= FAILED for x in ratios)} at {FAILED} or more"
+                    )
+            print(f"{path}: " + ("; ".join(parts) or "no run records whether its final is cut (older run)"))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="check", required=True)
@@ -126,6 +146,8 @@ def main() -> None:
     edges = sub.add_parser("edges", help="how often goals fire on their own shape cut by the view's edge")
     edges.add_argument("checkpoints", type=Path, nargs="+")
     edges.add_argument("--data", type=Path, default=Path("data/rope-twist-edge"))
+    cut = sub.add_parser("cut", help="how the tasks whose final frame the view cuts ended, per flo eval rope")
+    cut.add_argument("dirs", type=Path, nargs="+")
     args = parser.parse_args()
     if args.check == "view":
         view_loss(args.data, args.zooms)
@@ -133,8 +155,10 @@ def main() -> None:
         fooled_distances(args.dirs)
     elif args.check == "same":
         same_tasks(args.dir)
-    else:
+    elif args.check == "edges":
         edge_firing(args.data, args.checkpoints)
+    else:
+        cut_finals(args.dirs)
 
 
 if __name__ == "__main__":
