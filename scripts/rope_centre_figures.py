@@ -12,9 +12,9 @@ share of the goal's held-out positives and of its edge negatives (its own shape 
 last N of its own negatives) that fire, their median probabilities, and the share of edge negatives scored
 at least the median positive's probability (what CEM, which ranks, would take over a match), each goal
 adapted from 5 of its positives.
-``cut``: for each ``flo eval rope`` output directory, of the tasks whose final frame the view cuts and of
-the others, how many there are, their median final/start, and how many ended at ``FAILED`` of the start's
-distance or farther.
+``cut``: for each ``flo eval rope`` output directory, of all its tasks, of those whose final frame the view
+cuts and of the others, how many there are, their median and worst final/start, and how many ended at
+``FAILED`` of the start's distance or farther.
 
     python scripts/rope_centre_figures.py view [--data data/rope] [--zooms 1.5 2.0]
     python scripts/rope_centre_figures.py fooled runs/mine/rope-c15 [runs/mine/rope-c20 ...]
@@ -122,15 +122,27 @@ def cut_finals(dirs: list[Path]) -> None:
     for d in dirs:
         for path in sorted(d.glob("rope-seed*.json")):
             runs = [r for r in json.loads(path.read_text())["runs"].values() if r["state"] == "done"]
+            groups = [("all", runs)]
+            if all("final_cut_by_view" in r for r in runs):
+                groups += [
+                    (name, [r for r in runs if r["final_cut_by_view"] == cut])
+                    for name, cut in (("cut by the view", True), ("in view", False))
+                ]
             parts = []
-            for name, cut in (("cut by the view", True), ("in view", False)):
-                ratios = [r["final_over_start"] for r in runs if r.get("final_cut_by_view") == cut]
-                if ratios:
-                    parts.append(
-                        f"{name} {len(ratios)}: final/start median {np.median(ratios):.2f}, "
+            for name, group in groups:
+                ratios = [r["final_over_start"] for r in group]
+                parts.append(
+                    f"{name} {len(ratios)}"
+                    + (
+                        f": final/start median {np.median(ratios):.3f}, worst {max(ratios):.2f}, "
                         f"{sum(x >= FAILED for x in ratios)} at {FAILED} or more"
+                        if ratios
+                        else ""
                     )
-            print(f"{path}: " + ("; ".join(parts) or "no run records whether its final is cut (older run)"))
+                )
+            if len(groups) == 1:
+                parts.append("whether the view cuts its finals is not recorded (an older run)")
+            print(f"{path}: " + "; ".join(parts))
 
 
 def main() -> None:
