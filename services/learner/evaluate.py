@@ -193,7 +193,7 @@ def run_rope_eval(
     return table
 
 
-ROPE_CONTRAST = 60  # summed RGB levels from the table's colour: a rope pixel (ropes differ by 150 or more)
+ROPE_CONTRAST = 60  # a ring pixel this far from the table's colour, in summed RGB levels, is rope
 
 
 def cut_by_view(image: np.ndarray) -> bool:
