@@ -54,20 +54,21 @@ def view_loss(data: Path, zooms: list[float]) -> None:
         )
 
 
-def fooled_distances(dirs: list[Path]) -> None:
-    for d in dirs:
-        for mined in sorted(d.glob("round-*/mined.json"), key=lambda p: int(p.parent.name.split("-")[1])):
-            jobs = [j for j in json.loads(mined.read_text())["jobs"].values() if j.get("exploited")]
-            if not jobs:
-                print(f"{mined.parent}: no job fooled its goal")
-                continue
-            q25, q50, q75 = np.percentile([j["final_distance"] for j in jobs], [25, 50, 75])
-            print(f"{mined.parent}: {len(jobs)} fooled, final distance {q50:.3f} ({q25:.3f}, {q75:.3f}) m")
-
-
 def _rounds(d: Path) -> list[tuple[str, dict]]:
+    """A ``flo mine`` directory's rounds in order: (round directory name, its jobs)."""
     paths = sorted(d.glob("round-*/mined.json"), key=lambda p: int(p.parent.name.split("-")[1]))
     return [(p.parent.name, json.loads(p.read_text())["jobs"]) for p in paths]
+
+
+def fooled_distances(dirs: list[Path]) -> None:
+    for d in dirs:
+        for name, all_jobs in _rounds(d):
+            jobs = [j for j in all_jobs.values() if j.get("exploited")]
+            if not jobs:
+                print(f"{d / name}: no job fooled its goal")
+                continue
+            q25, q50, q75 = np.percentile([j["final_distance"] for j in jobs], [25, 50, 75])
+            print(f"{d / name}: {len(jobs)} fooled, final distance {q50:.3f} ({q25:.3f}, {q75:.3f}) m")
 
 
 def same_tasks(d: Path) -> None:
