@@ -5,9 +5,8 @@ goal is not. Here the simulator's ground truth answers the active queries that a
 
 1. **Mine.** On a mesh whose classifier holds the current checkpoint, CEM jobs with a FLO goal run on
    ``tasks`` *training* tasks not mined before, or with ``same_tasks`` on the same ones every round
-   (``keep``: each iteration's best candidates come back). A
-   candidate the goal accepts (P >= its threshold) while its true shape lies ``NEGATIVE_MARGIN`` or more
-   from the goal is a false positive. The **exploitation rate** is the share of jobs whose executed outcome
+   (``keep``: each iteration's best candidates come back). A candidate the goal accepts (P >= its threshold)
+   while its true shape lies ``NEGATIVE_MARGIN`` or more from the goal is a false positive. The **exploitation rate** is the share of jobs whose executed outcome
    (the best-scored candidate) is one.
 2. **Add.** Up to ``per_task`` false positives a task (highest scored first, near-copies skipped), each as
    the frame CEM reached and ``renderings`` more of its shape drawn like a positive (anywhere, any
@@ -24,8 +23,8 @@ so their rates differ by task as well as by checkpoint; with ``probe_tasks`` eve
 on the same training tasks, kept out of every round's mining, which compares the checkpoints alone. With
 ``same_tasks`` the goals mined are the same every round (VICE-RAQ's loop on a fixed set of goals): each
 round's pass is then the "after" of the round before on exactly the goals it was corrected on, while the
-probe tasks say whether that carries over to goals never corrected. Each
-round lives in ``<out>/round-<r>/``; every step's output is kept, so rerunning the same command resumes where it stopped.
+probe tasks say whether that carries over to goals never corrected. Each round lives in
+``<out>/round-<r>/``; every step's output is kept, so rerunning the same command resumes where it stopped.
 ``<out>/rounds.json`` and ``rounds.md`` hold the table.
 """
 
@@ -34,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-import zlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -47,8 +45,8 @@ from common.dataset import Dataset, Task, extend_negatives
 from common.domains.rope import NEGATIVE_MARGIN, rope_distance, state_pearls
 from common.files import atomic_write_bytes
 from common.keys import Keys
+from services.learner.evaluate import goal_positives
 
-K_SHOT = 5
 NEAR_COPY = 0.005  # metres: a mined shape this close to one already taken adds nothing
 
 
@@ -86,11 +84,6 @@ class MineSpec:
         return self.out / f"round-{r}"
 
 
-def _goal_images(ds: Dataset, task: Task, seed: int) -> np.ndarray:
-    rng = np.random.default_rng([seed, zlib.crc32(task.task_id.encode())])
-    return np.ascontiguousarray(ds.images[np.sort(rng.choice(task.positives, K_SHOT, replace=False))])
-
-
 def _shuffled_train(ds: Dataset, spec: MineSpec) -> list[Task]:
     tasks = ds.tasks("train")
     return [tasks[int(i)] for i in np.random.default_rng([spec.seed, 7]).permutation(len(tasks))]
@@ -126,10 +119,11 @@ def mine(
     while todo or running:
         while todo and len(running) < spec.concurrent:
             task = todo.pop(0)
+            images = np.ascontiguousarray(ds.images[goal_positives(task, spec.seed)])
             goal = request(
                 session,
                 keys.endpoint("classifier", "adapt"),
-                {"domain": "rope", "method": "flo", "images": _goal_images(ds, task, spec.seed)},
+                {"domain": "rope", "method": "flo", "images": images},
                 timeout=60,
             )
             job: dict[str, Any] = {

@@ -91,10 +91,9 @@ def same_tasks(d: Path) -> None:
 
 
 def edge_firing(data: Path, checkpoints: list[Path]) -> None:
-    import zlib
-
     from common.dataset import Dataset
     from services.classifier.flo import load_classifier
+    from services.learner.evaluate import goal_positives
 
     ds = Dataset.open(data)
     n_edge = int(ds.manifest["counts"].get("edge_negatives", 0))
@@ -104,8 +103,7 @@ def edge_firing(data: Path, checkpoints: list[Path]) -> None:
         clf = load_classifier(checkpoint)
         positives, edges = [], []
         for task in ds.tasks("test"):
-            rng = np.random.default_rng([0, zlib.crc32(task.task_id.encode())])
-            shown = np.sort(rng.choice(task.positives, 5, replace=False))
+            shown = goal_positives(task, 0)
             goal = clf.adapt(np.asarray(ds.images[shown]))
             held_out = [i for i in task.positives if i not in shown]
             positives.append(clf.score(goal, np.asarray(ds.images[held_out])))

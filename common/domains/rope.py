@@ -32,6 +32,18 @@ def state_pearls(states: np.ndarray) -> np.ndarray:
     return s.reshape(*s.shape[:-1], s.shape[-1] // 2, 2)  # not -1: no states at all is a valid [0, 24]
 
 
+ROPE_CONTRAST = 60  # a ring pixel this far from the table's colour, in summed RGB levels, is rope
+
+
+def cut_by_view(image: np.ndarray) -> bool:
+    """Whether a uint8 [H, W, 3] rope frame's outermost ring of pixels shows rope: part of the rope lies
+    beyond the view (the table is the view), which is where CEM against a silhouette classifier ends when it
+    is fooled (design notes, "Ropes cut by the view")."""
+    ring = np.concatenate([image[0], image[-1], image[1:-1, 0], image[1:-1, -1]]).astype(np.int32)
+    table = np.median(ring, axis=0)
+    return bool((np.abs(ring - table).sum(axis=1) > ROPE_CONTRAST).any())
+
+
 def rope_distance(pearls_a: np.ndarray, pearls_b: np.ndarray) -> float:
     """The paper's rope metric, in metres: translate both ropes to a common centre of mass, then the mean
     distance between corresponding pearls, taking the better of the two end orderings (a rope has no head).

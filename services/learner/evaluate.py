@@ -26,7 +26,7 @@ import zenoh
 
 from common.client import ServiceError, request
 from common.dataset import Dataset, Task
-from common.domains.rope import NEGATIVE_MARGIN, rope_distance
+from common.domains.rope import NEGATIVE_MARGIN, cut_by_view, rope_distance
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
 from common.messages import FEEDBACK_WHOLE_NET
@@ -80,10 +80,15 @@ class RopeEval:
         return self.out / f"rope-seed{self.seed}.json"
 
 
-def _goal_images(ds: Dataset, task: Task, seed: int) -> np.ndarray:
+def goal_positives(task: Task, seed: int) -> np.ndarray:
+    """The ``K_SHOT`` positives (dataset indices, sorted) that show a task's goal at evaluation ``seed``: the
+    same for every method, and for ``flo mine``'s jobs."""
     rng = np.random.default_rng([seed, zlib.crc32(task.task_id.encode())])
-    picks = rng.choice(task.positives, K_SHOT, replace=False)
-    return np.ascontiguousarray(ds.images[np.sort(picks)])
+    return np.sort(rng.choice(task.positives, K_SHOT, replace=False))
+
+
+def _goal_images(ds: Dataset, task: Task, seed: int) -> np.ndarray:
+    return np.ascontiguousarray(ds.images[goal_positives(task, seed)])
 
 
 def _start_image(session: zenoh.Session, keys: Keys, task: Task) -> np.ndarray:
@@ -191,17 +196,6 @@ def run_rope_eval(
     for method, clips in episodes.items():
         write_mp4(spec.out / f"rope-seed{spec.seed}-{method}.mp4", clips, fps=2)
     return table
-
-
-ROPE_CONTRAST = 60  # a ring pixel this far from the table's colour, in summed RGB levels, is rope
-
-
-def cut_by_view(image: np.ndarray) -> bool:
-    """Whether a rope frame's outermost ring of pixels shows rope: part of the rope lies beyond the view,
-    which is where CEM against a silhouette classifier ends when it is fooled (design notes)."""
-    ring = np.concatenate([image[0], image[-1], image[1:-1, 0], image[1:-1, -1]]).astype(np.int32)
-    table = np.median(ring, axis=0)
-    return bool((np.abs(ring - table).sum(axis=1) > ROPE_CONTRAST).any())
 
 
 def _replay(session: zenoh.Session, keys: Keys, task: Task, actions: Any, seed: int) -> np.ndarray:
@@ -358,8 +352,8 @@ def format_table(table: dict[str, Any]) -> str:
         lines.append(
             f"| {method} | {cell(r['final_median'])} ({cell(r['final_q25'])}, {cell(r['final_q75'])}) | "
             f"{cell(r['final_over_start_median'], '{:.2f}')} | {cell(r.get('final_over_start_worst'), '{:.2f}')} | "
-            f"{cell(r['start_fires'], '{:.0%}')} | "
-            f"{cell(r.get('final_cut_by_view'), '{:.0%}')} | {r['done']}/{r['tasks']} | {'' if paper is None else f'{paper[0]} ({paper[1]}, {paper[2]})'} |"
+            f"{cell(r['start_fires'], '{:.0%}')} | {cell(r.get('final_cut_by_view'), '{:.0%}')} | "
+            f"{r['done']}/{r['tasks']} | {'' if paper is None else f'{paper[0]} ({paper[1]}, {paper[2]})'} |"
         )
     for method, r in table["methods"].items():
         if r.get("exploited_by_round"):

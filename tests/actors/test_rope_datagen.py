@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 from common.dataset import Dataset
-from common.domains.rope import NUM_PEARLS, PEARL_SPACING, PLACE_HALF, TABLE_HALF, bend, rope_distance
+from common.domains.rope import (
+    NUM_PEARLS,
+    PEARL_SPACING,
+    PLACE_HALF,
+    TABLE_HALF,
+    bend,
+    cut_by_view,
+    rope_distance,
+)
 from services.actors.datagen import runner
 from services.actors.datagen.rope import (
     EDGE_OUT,
@@ -173,14 +181,11 @@ def test_edge_negatives_are_the_goal_shape_cut_by_the_view_and_change_nothing_el
     np.testing.assert_array_equal(more.images[:before], task_result.images)
     assert more.tasks[0]["negatives"][-8:] == list(range(before, before + 8))
     goal = np.asarray(more.tasks[0]["goal"]["pearls"])
-    background = more.images[0][0, 0].astype(int)
     for image, pearls in zip(more.images[before:], pearls_of(more.states[before:]), strict=True):
         out = int((np.abs(pearls) > TABLE_HALF).any(axis=1).sum())
         assert EDGE_OUT[0] <= out < EDGE_OUT[1]
         assert rope_distance(pearls, goal) < NEGATIVE_MARGIN  # the goal's own shape, only cut off
-        rope = np.abs(image.astype(int) - background).sum(axis=2) > 60
-        border = np.concatenate([rope[0], rope[-1], rope[:, 0], rope[:, -1]])
-        assert border.any()  # the view cuts the rope
+        assert cut_by_view(image)
 
 
 def test_counts_added_later_keep_the_id_of_a_dataset_made_without_them() -> None:

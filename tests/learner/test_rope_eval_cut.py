@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from common.dataset import Task
-from common.domains.rope import random_straight_rope
+from common.domains.rope import cut_by_view, random_straight_rope
 from services.actors.datagen.rope import _env, cut_by_edge, render_pearls
-from services.learner.evaluate import cut_by_view, format_table, summarise
+from services.learner.evaluate import format_table, summarise
 
 
 def test_a_rope_is_cut_by_the_view_only_where_it_leaves_it() -> None:
