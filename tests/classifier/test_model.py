@@ -255,6 +255,11 @@ def test_a_centred_silhouette_is_the_shape_alone_whatever_its_place_and_colour()
             images.append(env.render_image())
     finally:
         env.close()
+    # the table is one flat colour, so the ring's median background is its mean wherever the rope stays in view
+    # (checkpoints trained with a mean background score such frames as before)
+    for image in images:
+        ring = np.concatenate([image[0], image[-1], image[1:-1, 0], image[1:-1, -1]])
+        assert (ring == ring[0]).all()
     views = standardize_images(centre_silhouette(to_input(np.stack(images)), 1.5))
     assert torch.equal(views[:, 0], views[:, 2])  # one channel, repeated
     # its centre of mass is the image's centre
