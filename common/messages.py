@@ -320,7 +320,7 @@ MPC_BUDGET = ("iterations", "population", "elites", "horizon", "aimed_percent")
 MODELS = ("learned", "sim")
 BUDGET_KEYS = {
     "cem": ("iterations", "population", "elites", "horizon"),
-    "mpc": (*MPC_BUDGET, "steps", "stop_on_goal", "confirm", "confirm_wait_s"),
+    "mpc": (*MPC_BUDGET, "steps", "stop_on_goal", "settle", "confirm", "confirm_wait_s"),
     "dqn": (
         "steps",
         "learning_starts",

@@ -7,8 +7,9 @@ actors' ``evaluate`` (execute pushes; the ``sim`` model) and the classifier's ``
 An episode (``run_episode``): observe the start scene, score it against the active subgoal (a start that
 already fires moves the cascade on), then until ``steps`` pushes are spent: plan (CEM over pushes, cost
 from the goal's scores on the frames the model predicts), execute the plan's first push, observe, score the
-observation. A subgoal that fires hands over to the next; the last one ends the episode when it fires
-(``stop_on_goal``, the default) or stays active to the end, the planner raising its probability further;
+observation. A subgoal that fires hands over to the next; the last one ends the episode when it fires and still
+fires after ``settle`` more pushes (``stop_on_goal``, the default) or stays active to the end, the planner
+raising its probability further;
 the final frame is what counts. A scene is not something an actor can hand back, so "execute" replays
 every push so far from the start scene: MuJoCo is deterministic, and a push costs about a millisecond.
 
@@ -339,6 +340,8 @@ class Episode:
     """The active subgoal after the last observation."""
     done: bool = False
     """The last subgoal fired in the last observation."""
+    firing_run: int = 0
+    """Observations in a row, up to the last, in which the last subgoal fired (``MpcSettings.settle``)."""
     confirmations: list[dict[str, Any]] = field(default_factory=list)
     """Firings that waited for a verdict (``MpcSettings.confirm``): ``{step, subgoal, verdict, holds}``,
     the verdict ``confirmed``, ``rejected`` or ``unanswered``; ``holds`` is the ground truth, for the
@@ -406,7 +409,7 @@ def run_episode(
     progress: Callable[[Episode], None],
 ) -> Episode:
     """Plan, execute, observe until the steps are spent (or, with ``stop_on_goal``, the last subgoal
-    fired). ``check`` raises :class:`Cancelled` to stop between requests; ``progress`` is called after each
+    fired in ``settle`` + 1 observations in a row). ``check`` raises :class:`Cancelled` to stop between requests; ``progress`` is called after each
     observation."""
     return _Runner(spec, mesh, predictor, check, progress).run()
 
@@ -433,8 +436,10 @@ class _Runner:
         spec, episode = self.spec, self.episode
         plan: np.ndarray | None = None
         self.observe()
-        stop_on_goal = bool(spec.settings.stop_on_goal)
-        while len(episode.actions) < spec.settings.steps and not (episode.done and stop_on_goal):
+        stop_on_goal, settle = bool(spec.settings.stop_on_goal), spec.settings.settle
+        while len(episode.actions) < spec.settings.steps and not (
+            stop_on_goal and episode.firing_run > settle
+        ):
             self.check()
             started, self.scored_s = time.monotonic(), 0.0
             active = episode.position
@@ -487,6 +492,7 @@ class _Runner:
             self.confirm_left -= 1
             fired = episode.fired[-1] = self.confirm(frame, version)
         episode.done = fired and active == len(spec.goals) - 1
+        episode.firing_run = episode.firing_run + 1 if episode.done else 0
         if fired and not episode.done:
             episode.position += 1
         self.progress(episode)

@@ -26,6 +26,7 @@ INIT_STD = 0.6  # the first population spreads over most of the table (actions a
 MIN_STD = 0.05
 MAX_CONFIRM = 20
 """Firings an episode may wait on for a verdict (``MpcSettings.confirm``)."""
+MAX_SETTLE = 5
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,12 @@ class MpcSettings:
     """1: the episode ends once its last subgoal fires. 0: it plans on until ``steps`` pushes are spent
     (the goal still active, so the planner keeps pushing its probability up); the final frame is what is
     judged either way. Earlier subgoals of a cascade hand over when they fire in both."""
+    settle: int = 1
+    """With ``stop_on_goal``: pushes planned on once the last subgoal fires, before a frame that still fires
+    ends the episode (a push whose frame no longer fires starts the count again). A goal first fires where
+    the planner enters it, at its edge, which is where a goal is least sure (docs/design-notes.md, "Settling
+    into the goal"); one more push at the goal's probability takes it further in. 0: stop on the first
+    firing."""
     confirm: int = 0
     """Firings per episode that wait for a person's verdict before the episode acts on them (0: none). The
     job shows the frame in its progress (``awaiting``); a label sent to ``flo/classifier/feedback`` makes a
@@ -67,8 +74,8 @@ class MpcSettings:
         values = [getattr(self, f.name) for f in fields(self)]
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
             raise ValueError(
-                "MPC's iterations, population, elites, horizon, aimed_percent, steps, stop_on_goal, confirm "
-                "and confirm_wait_s are whole numbers"
+                "MPC's iterations, population, elites, horizon, aimed_percent, steps, stop_on_goal, settle, "
+                "confirm and confirm_wait_s are whole numbers"
             )
         if not (1 <= self.iterations <= 20 and 2 <= self.population <= 2048 and 1 <= self.horizon <= 10):
             raise ValueError("MPC needs 1-20 iterations, a population of 2-2048 and a horizon of 1-10")
@@ -80,6 +87,8 @@ class MpcSettings:
             raise ValueError("an MPC episode executes 1-100 pushes")
         if self.stop_on_goal not in (0, 1):
             raise ValueError(f"stop_on_goal is 0 or 1, got {self.stop_on_goal}")
+        if not 0 <= self.settle <= MAX_SETTLE:
+            raise ValueError(f"settle is 0-{MAX_SETTLE} pushes, got {self.settle}")
         if not (0 <= self.confirm <= MAX_CONFIRM and 1 <= self.confirm_wait_s <= 600):
             raise ValueError(f"confirm is 0-{MAX_CONFIRM} firings and confirm_wait_s 1-600 seconds")
 

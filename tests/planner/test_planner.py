@@ -170,6 +170,9 @@ def test_mpc_with_the_simulator_solves_an_easy_task(mesh: tuple[Mesh, BusConfig,
     result = status["result"]
     assert result["success"] and result["goals_hold"] == [True], result["final_distances"]
     assert result["fault"] is None and 1 <= result["steps"] <= SIM_BUDGET["steps"]
+    # settle (1 by default): the push after the first firing is planned too, and a second firing ends it
+    fired = result["fired"]
+    assert fired == [False] * (len(fired) - 2) + [True, True], fired
     assert result["frames"].shape == (result["steps"] + 1, 64, 64, 3)
     assert status["progress"]["step"] == result["steps"]
 
@@ -203,11 +206,14 @@ def test_a_cascade_moves_from_its_first_subgoal_to_its_second(
     budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 3}
     reward = {"method": "pixel", "goal_id": single["goal_id"]}
     # a single goal has no cascade to advance: its firing at the start ends the episode there with
-    # stop_on_goal (the default); without, the planner plans on, and only the final frame's firing counts.
-    # This goal fires on the exact start frame alone, and every push moves the arm, so nothing fires after it.
-    stopped = _run(s, bus, _sim_job(EASY, reward, budget | {"stop_on_goal": 1}))["result"]
+    # stop_on_goal (the default) and settle 0; without, the planner plans on, and only the final frame's
+    # firing counts. This goal fires on the exact start frame alone, and every push moves the arm, so nothing
+    # fires after it: with settle 1 (the default) the push after the firing ends its run, and planning goes on.
+    stopped = _run(s, bus, _sim_job(EASY, reward, budget | {"stop_on_goal": 1, "settle": 0}))["result"]
     assert stopped["steps"] == 0 and stopped["classifier_done"]
     assert stopped["false_positive"] and stopped["fault"] == "classifier"
+    settling = _run(s, bus, _sim_job(EASY, reward, budget | {"stop_on_goal": 1}))["result"]
+    assert settling["steps"] == 3 and settling["fired"] == [True, False, False, False]
     planned_on = _run(s, bus, _sim_job(EASY, reward, budget | {"stop_on_goal": 0}))["result"]
     assert planned_on["steps"] == 3 and planned_on["fired"] == [True, False, False, False]
     assert not planned_on["classifier_done"] and not planned_on["false_positive"]
@@ -266,7 +272,9 @@ def test_a_firing_waits_for_its_verdict_and_a_rejection_plans_on_against_the_cor
     assert result["fired"][0] is False and result["steps"] >= 1  # not acted on: it planned on from the start
 
     unanswered = _sim_job(
-        EASY, {"method": "flo", "goal_id": start_goal("unanswered")}, budget | {"confirm_wait_s": 1}
+        EASY,
+        {"method": "flo", "goal_id": start_goal("unanswered")},
+        budget | {"confirm_wait_s": 1, "settle": 0},
     )
     result = _run(s, bus, unanswered)["result"]
     assert result["confirmations"] == [{"step": 0, "subgoal": 0, "verdict": "unanswered", "holds": False}]
