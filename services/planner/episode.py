@@ -488,10 +488,14 @@ class _Runner:
         episode.active.append(active)
         episode.fired.append(fired)
         episode.holds.append([goal_holds(spec.init, state, g) for g in spec.goals])
-        if fired and self.confirm_left > 0:
+        last = active == len(spec.goals) - 1
+        # with settle, the last subgoal's firings before the one that would end the episode are not acted on,
+        # so they do not spend a person's verdict
+        settling = last and bool(spec.settings.stop_on_goal) and episode.firing_run < spec.settings.settle
+        if fired and self.confirm_left > 0 and not settling:
             self.confirm_left -= 1
             fired = episode.fired[-1] = self.confirm(frame, version)
-        episode.done = fired and active == len(spec.goals) - 1
+        episode.done = fired and last
         episode.firing_run = episode.firing_run + 1 if episode.done else 0
         if fired and not episode.done:
             episode.position += 1

@@ -245,7 +245,15 @@ def test_a_firing_waits_for_its_verdict_and_a_rejection_plans_on_against_the_cor
         assert scored["fired"], "the goal must fire on its own example for this test"
         return goal_id
 
-    budget = {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 2, "confirm": 1}
+    budget = {
+        "iterations": 1,
+        "population": 8,
+        "elites": 2,
+        "horizon": 1,
+        "steps": 2,
+        "confirm": 1,
+        "settle": 0,
+    }
     goal_id = start_goal("rejected")
     job = _sim_job(EASY, {"method": "flo", "goal_id": goal_id}, budget)
     job_id = request(s, bus.keys.endpoint("planner", "jobs"), job)["job_id"]
@@ -272,13 +280,16 @@ def test_a_firing_waits_for_its_verdict_and_a_rejection_plans_on_against_the_cor
     assert result["fired"][0] is False and result["steps"] >= 1  # not acted on: it planned on from the start
 
     unanswered = _sim_job(
-        EASY,
-        {"method": "flo", "goal_id": start_goal("unanswered")},
-        budget | {"confirm_wait_s": 1, "settle": 0},
+        EASY, {"method": "flo", "goal_id": start_goal("unanswered")}, budget | {"confirm_wait_s": 1}
     )
     result = _run(s, bus, unanswered)["result"]
     assert result["confirmations"] == [{"step": 0, "subgoal": 0, "verdict": "unanswered", "holds": False}]
     assert result["steps"] == 0 and result["classifier_done"] and result["fault"] == "classifier"
+
+    # with settle, a firing that would not end the episode asks nobody: the push after it ends its run
+    settling = _sim_job(EASY, {"method": "flo", "goal_id": start_goal("settling")}, budget | {"settle": 1})
+    result = _run(s, bus, settling)["result"]
+    assert result["confirmations"] == [] and result["fired"][0] and result["steps"] == 2
 
 
 def test_bad_plan_and_job_requests_get_bad_request_and_the_planner_serves_on(
