@@ -100,7 +100,16 @@ def test_the_driver_answers_a_waiting_firing_with_the_truth_of_its_frame_once(
             "model": "sim",
             "task": {"init": episode["init"], "goal": episode["goals"]},
             "reward": {"method": "flo", "goal_id": goal_id},
-            "budget": {"iterations": 1, "population": 8, "elites": 2, "horizon": 1, "steps": 1, "confirm": 1},
+            # settle 0: the start's firing would end the episode, so it waits for its verdict
+            "budget": {
+                "iterations": 1,
+                "population": 8,
+                "elites": 2,
+                "horizon": 1,
+                "steps": 1,
+                "confirm": 1,
+                "settle": 0,
+            },
         }
         job_id = request(s, keys.endpoint("planner", "jobs"), job)["job_id"]
         answered: dict[tuple[int, int], dict[str, object]] = {}

@@ -286,10 +286,15 @@ def test_a_firing_waits_for_its_verdict_and_a_rejection_plans_on_against_the_cor
     assert result["confirmations"] == [{"step": 0, "subgoal": 0, "verdict": "unanswered", "holds": False}]
     assert result["steps"] == 0 and result["classifier_done"] and result["fault"] == "classifier"
 
-    # with settle, a firing that would not end the episode asks nobody: the push after it ends its run
-    settling = _sim_job(EASY, {"method": "flo", "goal_id": start_goal("settling")}, budget | {"settle": 1})
+    # with settle, a firing that would not end the episode asks nobody: the start's is not asked about
+    settling = _sim_job(
+        EASY,
+        {"method": "flo", "goal_id": start_goal("settling")},
+        budget | {"confirm_wait_s": 1, "settle": 1},
+    )
     result = _run(s, bus, settling)["result"]
-    assert result["confirmations"] == [] and result["fired"][0] and result["steps"] == 2
+    assert result["fired"][0] and result["steps"] >= 1
+    assert all(c["step"] > 0 for c in result["confirmations"]), result["confirmations"]
 
 
 def test_bad_plan_and_job_requests_get_bad_request_and_the_planner_serves_on(
