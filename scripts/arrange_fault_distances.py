@@ -71,6 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lookalikes", action="store_true", help="also look-alike pairs near the relation")
     parser.add_argument("--angles", action="store_true", help="also the ends' directions off the relation")
     parser.add_argument("--data", default="data/arrange-big", help="the dataset the evaluations ran on")
+    parser.add_argument("--method", help="only this method's episodes (flo, pixel, ae; default all)")
     args = parser.parse_args(argv)
     ds = Dataset.open(args.data) if args.lookalikes or args.angles else None
     angles: dict[tuple[str, bool], list[int]] = {}
@@ -84,6 +85,7 @@ def main(argv: list[str] | None = None) -> None:
                 key
                 for key, run in sorted(runs.items())
                 if key.split("/")[1] == setting
+                and args.method in (None, key.split("/")[2])
                 and run.get("fault") == "classifier"
                 and run.get("false_positive")
             ]
