@@ -21,6 +21,7 @@ running learner keeps its objective.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import hashlib
@@ -155,6 +156,8 @@ class ClassifierConfig:
 
 
 MAX_FEEDBACK_MARGIN = 10.0  # logits: p 0.5 -> 0.00005
+FORGOTTEN_KEPT = 1024
+"""Goal ids an instance remembers as forgotten (``forget`` answers ``{}`` for them, not ``not_found``)."""
 
 
 @dataclass
@@ -246,6 +249,8 @@ class ClassifierService(Service[ClassifierConfig]):
         self.score_cache = ScoreCache(self.config.score_cache)
         self._fetching: dict[str, list[tuple[ScoreRequest, Future[ScoreReply]]]] = {}
         self._adapting: dict[str, Future[AdaptReply]] = {}  # goal id -> its adaptation under way
+        self._forgotten: collections.OrderedDict[str, None] = collections.OrderedDict()
+        """Goal ids forgotten lately, here or by another instance (``forget`` is idempotent for them)."""
         self.queryable(self.keys.endpoint("classifier", "feedback"), self.feedback, request=FeedbackRequest)
         self.events = self.publisher(self.keys.events("classifier"), RELIABLE)
         self.queryable(self.keys.endpoint("classifier", "goals"), self.list_goals)
@@ -559,9 +564,18 @@ class ClassifierService(Service[ClassifierConfig]):
 
     def _on_forgotten(self, message: dict[str, Any], _key: str) -> None:
         goal_id = message.get("goal_id")
-        if isinstance(goal_id, str) and self.goals.pop(goal_id, None) is not None:
+        if not isinstance(goal_id, str):
+            return
+        self._remember_forgotten(goal_id)
+        if self.goals.pop(goal_id, None) is not None:
             (self.goals_dir / f"{goal_id}.npz").unlink(missing_ok=True)
             self.log.info("goal %s forgotten (by another instance)", goal_id)
+
+    def _remember_forgotten(self, goal_id: str) -> None:
+        self._forgotten[goal_id] = None
+        self._forgotten.move_to_end(goal_id)
+        while len(self._forgotten) > FORGOTTEN_KEPT:
+            self._forgotten.popitem(last=False)
 
     def _on_goal_event(self, message: dict[str, Any], _key: str) -> None:
         """Another instance made a new version (feedback): the copy held is stale, and the next score fetches
@@ -666,6 +680,7 @@ class ClassifierService(Service[ClassifierConfig]):
         goal_id = request.goal_id
         if self.goals.pop(goal_id, None) is not None:
             (self.goals_dir / f"{goal_id}.npz").unlink(missing_ok=True)
+            self._remember_forgotten(goal_id)
             self.forgotten.put(codec.encode({"goal_id": goal_id}))
             return {}
         reply: Future[dict[str, Any]] = Future()
@@ -673,6 +688,10 @@ class ClassifierService(Service[ClassifierConfig]):
         def asked(done: Future[list[Any]]) -> None:
             if any(isinstance(r, dict) for r in done.result()):
                 self.forgotten.put(codec.encode({"goal_id": goal_id}))
+                reply.set_result({})
+            elif goal_id in self._forgotten:
+                # a forget query reaches every instance: the one that held the goal may have dropped it
+                # (and said so) before this one looked, which is a goal forgotten, not an unknown one
                 reply.set_result({})
             else:
                 reply.set_exception(RequestError(NOT_FOUND, f"unknown goal {goal_id!r}"))

@@ -70,6 +70,12 @@ def test_a_goal_adapted_by_one_instance_is_scored_corrected_and_forgotten_by_bot
                 score(instance)
             assert err.value.code == NOT_FOUND
         assert not list(tmp_path.glob("goals-*/*.npz"))
+        # a forget query reaches every instance, and one that no longer held the goal when it looked must not
+        # answer not_found for it: forgetting a goal forgotten is no error, an unknown one still is
+        request(s, keys.endpoint("classifier", "forget"), {"goal_id": goal})  # raises on not_found
+        with pytest.raises(ServiceError) as err:
+            request(s, keys.endpoint("classifier", "forget"), {"goal_id": "0123abcd"})
+        assert err.value.code == NOT_FOUND
 
 
 def test_score_requests_spread_over_instances_and_survive_one_killed(router, tmp_path: Path) -> None:
