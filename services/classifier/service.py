@@ -157,7 +157,7 @@ class ClassifierConfig:
 
 MAX_FEEDBACK_MARGIN = 10.0  # logits: p 0.5 -> 0.00005
 FORGOTTEN_KEPT = 1024
-"""Goal ids an instance remembers as forgotten (``forget`` answers ``{}`` for them, not ``not_found``)."""
+"""Goal ids an instance remembers as forgotten (``forget`` answers ok for them, not ``not_found``)."""
 
 
 @dataclass

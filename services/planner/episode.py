@@ -7,11 +7,11 @@ actors' ``evaluate`` (execute pushes; the ``sim`` model) and the classifier's ``
 An episode (``run_episode``): observe the start scene, score it against the active subgoal (a start that
 already fires moves the cascade on), then until ``steps`` pushes are spent: plan (CEM over pushes, cost
 from the goal's scores on the frames the model predicts), execute the plan's first push, observe, score the
-observation. A subgoal that fires hands over to the next; the last one ends the episode when it fires and still
-fires after ``settle`` more pushes (``stop_on_goal``, the default) or stays active to the end, the planner
-raising its probability further;
-the final frame is what counts. A scene is not something an actor can hand back, so "execute" replays
-every push so far from the start scene: MuJoCo is deterministic, and a push costs about a millisecond.
+observation. A subgoal that fires hands over to the next; the last one ends the episode when it fires and
+still fires after ``settle`` more pushes (``stop_on_goal``, the default) or stays active to the end, the
+planner raising its probability further; the final frame is what counts. A scene is not something an
+actor can hand back, so "execute" replays every push so far from the start scene: MuJoCo is deterministic,
+and a push costs about a millisecond.
 
 Ground truth is judged from the executed states (``relation_holds``), never from the classifier. Each step
 records what the classifier said of the observation and what was true, which is what the evaluation's
@@ -409,8 +409,8 @@ def run_episode(
     progress: Callable[[Episode], None],
 ) -> Episode:
     """Plan, execute, observe until the steps are spent (or, with ``stop_on_goal``, the last subgoal
-    fired in ``settle`` + 1 observations in a row). ``check`` raises :class:`Cancelled` to stop between requests; ``progress`` is called after each
-    observation."""
+    fired in ``settle`` + 1 observations in a row). ``check`` raises :class:`Cancelled` to stop between
+    requests; ``progress`` is called after each observation."""
     return _Runner(spec, mesh, predictor, check, progress).run()
 
 
