@@ -6,8 +6,8 @@ goal is not. Here the simulator's ground truth answers the active queries that a
 1. **Mine.** On a mesh whose classifier holds the current checkpoint, CEM jobs with a FLO goal run on
    ``tasks`` *training* tasks not mined before, or with ``same_tasks`` on the same ones every round
    (``keep``: each iteration's best candidates come back). A candidate the goal accepts (P >= its threshold)
-   while its true shape lies ``NEGATIVE_MARGIN`` or more from the goal is a false positive. The **exploitation rate** is the share of jobs whose executed outcome
-   (the best-scored candidate) is one.
+   while its true shape lies ``NEGATIVE_MARGIN`` or more from the goal is a false positive. The
+   **exploitation rate** is the share of jobs whose executed outcome (the best-scored candidate) is one.
 2. **Add.** Up to ``per_task`` false positives a task (highest scored first, near-copies skipped), each as
    the frame CEM reached and ``renderings`` more of its shape drawn like a positive (anywhere, any
    colour), become that task's own negatives in a new dataset version (``common.dataset.extend_negatives``).
@@ -45,7 +45,7 @@ from common.dataset import Dataset, Task, extend_negatives
 from common.domains.rope import NEGATIVE_MARGIN, rope_distance, state_pearls
 from common.files import atomic_write_bytes
 from common.keys import Keys
-from services.learner.evaluate import goal_positives
+from services.learner.evaluate import goal_images
 
 NEAR_COPY = 0.005  # metres: a mined shape this close to one already taken adds nothing
 
@@ -119,11 +119,10 @@ def mine(
     while todo or running:
         while todo and len(running) < spec.concurrent:
             task = todo.pop(0)
-            images = np.ascontiguousarray(ds.images[goal_positives(task, spec.seed)])
             goal = request(
                 session,
                 keys.endpoint("classifier", "adapt"),
-                {"domain": "rope", "method": "flo", "images": images},
+                {"domain": "rope", "method": "flo", "images": goal_images(ds, task, spec.seed)},
                 timeout=60,
             )
             job: dict[str, Any] = {

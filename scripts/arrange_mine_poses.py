@@ -39,7 +39,7 @@ from common.domains.arrange import RELATION_ANGLE, relation_distance, relation_h
 from services.actors.datagen.arrange import DISTRACTOR_PROB, _scene
 from services.actors.envs.arrange import TEST_OBJECTS, TRAIN_OBJECTS, ArrangeEnv
 from services.classifier.service import load_flo
-from services.learner.evaluate import _goal_images
+from services.learner.evaluate import goal_images
 
 
 def placements(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
@@ -103,7 +103,7 @@ def main() -> None:
         pairs = [state_pair(s) for s in states]
         holds = np.array([relation_holds(goal["relation"], a, b) for a, b in pairs])
         clear = np.array([relation_distance(goal["relation"], a, b) >= args.margin for a, b in pairs])
-        adapted = classifier.adapt(_goal_images(ds, task, args.seed), args.steps)
+        adapted = classifier.adapt(goal_images(ds, task, args.seed), args.steps)
         probs = classifier.score(adapted, np.stack(frames))
         fired = probs >= classifier.threshold
         far = np.flatnonzero(fired & clear)  # the false positives a negative may be made of

@@ -36,7 +36,7 @@ from services.classifier.maml import augment
 from services.classifier.model import GoalNet, build, to_input
 from services.classifier.pretrain import feature_width
 from services.classifier.service import load_flo
-from services.learner.evaluate import _goal_images
+from services.learner.evaluate import goal_images
 
 GROUPS = ("same kind", "same colour", "same shape", "neither")
 PER_GROUP = 300  # training positives scored per group and goal
@@ -104,7 +104,7 @@ def main() -> None:
     shares: dict[str, list[float]] = {g: [] for g in GROUPS}
     for index, task in enumerate(ds.tasks(args.split)):
         concept = task.meta["concept"]
-        goal = metric.adapt(_goal_images(ds, task, args.seed))
+        goal = metric.adapt(goal_images(ds, task, args.seed))
         row = []
         for group in GROUPS:
             pool = np.concatenate(

@@ -31,7 +31,7 @@ from common.dataset import Dataset, Task, extend_negatives
 from flo.jobs import domain_mesh
 from services.actors.envs.navigate import HALF_ROOM, NavigateEnv
 from services.classifier.service import ClassifierConfig
-from services.learner.evaluate import _goal_images
+from services.learner.evaluate import goal_images
 
 CONCURRENT = 2  # jobs at once: one per navigation actor
 
@@ -46,7 +46,7 @@ def _start(session: Any, keys: Any, ds: Dataset, task: Task, args: argparse.Name
     goal = request(
         session,
         keys.endpoint("classifier", "adapt"),
-        {"domain": "nav", "method": "flo", "images": _goal_images(ds, task, args.seed), "name": task.task_id},
+        {"domain": "nav", "method": "flo", "images": goal_images(ds, task, args.seed), "name": task.task_id},
         timeout=60,
     )
     job = {

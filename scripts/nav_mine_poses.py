@@ -31,7 +31,7 @@ from services.actors.envs.navigate import NavigateEnv, random_free_pose, random_
 from services.classifier.baselines import FloMetric
 from services.classifier.cascade import goal_rewards
 from services.classifier.service import load_flo
-from services.learner.evaluate import _goal_images
+from services.learner.evaluate import goal_images
 
 
 def main() -> None:
@@ -68,7 +68,7 @@ def main() -> None:
             frames.append(env.set_pose(*pose).copy())
             states.append(env.state())
             success.append(env.success())
-        goal = metric.adapt(_goal_images(ds, task, args.seed))
+        goal = metric.adapt(goal_images(ds, task, args.seed))
         fired = goal_rewards(metric.score(goal, np.stack(frames)), classifier.threshold) > 0
         false = np.flatnonzero(fired & ~np.array(success))
         fired_total += int(fired.sum())

@@ -42,7 +42,7 @@ from services.actors.envs.navigate import Layout, NavigateEnv, pose_free, random
 from services.classifier.baselines import FloMetric
 from services.classifier.cascade import goal_rewards
 from services.classifier.service import load_flo
-from services.learner.evaluate import _goal_images
+from services.learner.evaluate import goal_images
 
 
 def _poses(
@@ -95,7 +95,7 @@ def main() -> None:
             poses[: args.poses] = random_walk_poses(env, task.init, task.goal, args.poses, rng)
         frames = np.stack([env.set_pose(*p).copy() for p in poses])
         success = np.array([_success(env, p) for p in poses])
-        examples = _goal_images(ds, task, args.seed)
+        examples = goal_images(ds, task, args.seed)
         goal = metric.adapt(examples)
         scores = metric.score(goal, frames)
         fired = goal_rewards(scores, classifier.threshold) > 0

@@ -34,7 +34,7 @@ from services.actors.envs.rope import RopeEnv
 from services.classifier.flo import FloEnsemble, _logit, load_classifier
 from services.classifier.service import FLO_FILE, PRETRAINED
 from services.learner.cem import CemSettings, RopeCem
-from services.learner.evaluate import _goal_images
+from services.learner.evaluate import goal_images
 
 K_SHOT = 5
 
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     for task in ds.tasks("test")[: args.tasks]:
         goal = np.asarray(task.goal["pearls"])
         start = rope_distance(np.asarray(task.init["pearls"]), goal)
-        adapted = clf.adapt(_goal_images(ds, task, args.seed))  # the 5 images `flo eval rope` shows
+        adapted = clf.adapt(goal_images(ds, task, args.seed))  # the 5 images `flo eval rope` shows
 
         def own(frames: np.ndarray, pearls=None, adapted=adapted) -> np.ndarray:
             return shifted_logits(clf, adapted, frames)

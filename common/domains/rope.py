@@ -35,11 +35,16 @@ def state_pearls(states: np.ndarray) -> np.ndarray:
 ROPE_CONTRAST = 60  # a ring pixel this far from the table's colour, in summed RGB levels, is rope
 
 
+def view_ring(image: np.ndarray) -> np.ndarray:
+    """The outermost ring of pixels of an [H, W, C] frame, [2 * (H + W) - 4, C]: the view's edge."""
+    return np.concatenate([image[0], image[-1], image[1:-1, 0], image[1:-1, -1]])
+
+
 def cut_by_view(image: np.ndarray) -> bool:
     """Whether a uint8 [H, W, 3] rope frame's outermost ring of pixels shows rope: part of the rope lies
     beyond the view (the table is the view), which is where CEM against a silhouette classifier ends when it
     is fooled (design notes, "Ropes cut by the view")."""
-    ring = np.concatenate([image[0], image[-1], image[1:-1, 0], image[1:-1, -1]]).astype(np.int32)
+    ring = view_ring(image).astype(np.int32)
     table = np.median(ring, axis=0)
     return bool((np.abs(ring - table).sum(axis=1) > ROPE_CONTRAST).any())
 

@@ -87,7 +87,8 @@ def goal_positives(task: Task, seed: int) -> np.ndarray:
     return np.sort(rng.choice(task.positives, K_SHOT, replace=False))
 
 
-def _goal_images(ds: Dataset, task: Task, seed: int) -> np.ndarray:
+def goal_images(ds: Dataset, task: Task, seed: int) -> np.ndarray:
+    """uint8 [K_SHOT, 64, 64, 3]: the images of ``goal_positives``, as a goal is adapted from them."""
     return np.ascontiguousarray(ds.images[goal_positives(task, seed)])
 
 
@@ -271,7 +272,7 @@ def _submit(
             {
                 "domain": "rope",
                 "method": "flo" if method == QUERIED else method,
-                "images": _goal_images(ds, task, spec.seed),
+                "images": goal_images(ds, task, spec.seed),
                 # a queried goal collects labels: one of its own per run, never a corrected one from before
                 "name": job["name"] + (f"/{RUN_TAG}" if method == QUERIED else ""),
             },
@@ -381,7 +382,7 @@ def _figure(
     cols = K_SHOT + len(columns)
     fig, axes = plt.subplots(len(shown), cols, figsize=(1.2 * cols, 1.3 * len(shown)), squeeze=False)
     for row, task in zip(axes, shown, strict=True):
-        for i, image in enumerate(_goal_images(ds, task, spec.seed)):
+        for i, image in enumerate(goal_images(ds, task, spec.seed)):
             row[i].imshow(image)
             row[i].set_title("goal" if i == 0 else "", fontsize=7)
         for j, name in enumerate(columns):

@@ -37,7 +37,7 @@ from common.keys import Keys
 from common.messages import FEEDBACK_WHOLE_NET, score_hits
 from common.runtime import UNAVAILABLE
 from services.learner.dqn import DqnSettings
-from services.learner.evaluate import K_SHOT, QUERIED, RUN_TAG, _goal_images
+from services.learner.evaluate import K_SHOT, QUERIED, RUN_TAG, goal_images
 from services.learner.results import DEFAULT_CHECKPOINTS, QUERY_DEFAULTS, open_results
 from services.learner.video import write_mp4
 
@@ -120,7 +120,7 @@ def _adapt(
         {
             "domain": "nav",
             "method": reward_method,
-            "images": _goal_images(ds, task, spec.seed),
+            "images": goal_images(ds, task, spec.seed),
             # a queried goal collects labels: one of its own per trial and run, never one corrected before
             "name": task.task_id + (f"/{trial}/{RUN_TAG}" if method == QUERIED else ""),
         },
@@ -453,7 +453,7 @@ def _figure(
     cols = K_SHOT + 1 + len(spec.methods)
     fig, axes = plt.subplots(len(shown), cols, figsize=(1.2 * cols, 1.3 * len(shown)), squeeze=False)
     for row, task in zip(axes, shown, strict=True):
-        for i, image in enumerate(_goal_images(ds, task, spec.seed)):
+        for i, image in enumerate(goal_images(ds, task, spec.seed)):
             row[i].imshow(image)
             row[i].set_title("goal" if i == 0 else "", fontsize=7)
         row[K_SHOT].imshow(starts[task.task_id])

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.numpy import save_file
 
+from common.domains.rope import view_ring
 from services.classifier.model import (
     NetConfig,
     PairHead,
@@ -258,7 +259,7 @@ def test_a_centred_silhouette_is_the_shape_alone_whatever_its_place_and_colour()
     # the table is one flat colour, so the ring's median background is its mean wherever the rope stays in view
     # (checkpoints trained with a mean background score such frames as before)
     for image in images:
-        ring = np.concatenate([image[0], image[-1], image[1:-1, 0], image[1:-1, -1]])
+        ring = view_ring(image)
         assert (ring == ring[0]).all()
     views = standardize_images(centre_silhouette(to_input(np.stack(images)), 1.5))
     assert torch.equal(views[:, 0], views[:, 2])  # one channel, repeated
