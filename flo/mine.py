@@ -7,7 +7,8 @@ goal is not. Here the simulator's ground truth answers the active queries that a
    ``tasks`` *training* tasks not mined before, or with ``same_tasks`` on the same ones every round
    (``keep``: each iteration's best candidates come back). A candidate the goal accepts (P >= its threshold)
    while its true shape lies ``NEGATIVE_MARGIN`` or more from the goal is a false positive. The
-   **exploitation rate** is the share of jobs whose executed outcome (the best-scored candidate) is one.
+   **exploitation rate** is the share of jobs whose executed outcome (the best-scored candidate) is one;
+   beside it, the shares of outcomes the goal accepts and of outcomes that are true successes.
 2. **Add.** Up to ``per_task`` false positives a task (highest scored first, near-copies skipped), each as
    the frame CEM reached and ``renderings`` more of its shape drawn like a positive (anywhere, any
    colour), become that task's own negatives in a new dataset version (``common.dataset.extend_negatives``).
@@ -182,13 +183,22 @@ def mine(
 
 
 def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
+    """A pass's figures. Exploitation alone can fall because the goal accepts less, not because CEM reaches
+    it more often, so the share of outcomes the goal accepts and the share that are true successes (the
+    oracle's verdict, within ``NEGATIVE_MARGIN``) are kept beside it."""
     done = [j for j in jobs.values() if j["state"] == "done"]
     ratios = [j["final_distance"] / j["start_distance"] for j in done]
     candidates = sum(j["candidates"] for j in done)
+
+    def share(pred: Any) -> float | None:
+        return float(np.mean([pred(j) for j in done])) if done else None
+
     return {
         "jobs": len(jobs),
         "done": len(done),
-        "exploitation_rate": float(np.mean([j["exploited"] for j in done])) if done else None,
+        "exploitation_rate": share(lambda j: j["exploited"]),
+        "outcome_accepted": share(lambda j: j["best_score"] >= j["threshold"]),
+        "outcome_success": share(lambda j: j["final_distance"] < NEGATIVE_MARGIN),
         "candidate_false_positive_rate": sum(j["false_positives"] for j in done) / max(1, candidates),
         "final_over_start_median": float(np.median(ratios)) if ratios else None,
     }
@@ -228,6 +238,11 @@ def _additions(
                 break
         added[task_id] = (np.stack(images).astype(np.uint8), np.stack(states).astype(np.float32))
     return added
+
+
+def _public(jobs: dict[str, Any]) -> dict[str, Any]:
+    """Jobs as written to disk: without the arrays (``_false``) the additions are made from."""
+    return {k: {f: v for f, v in j.items() if not f.startswith("_")} for k, j in jobs.items()}
 
 
 def _write_json(path: Path, value: Any) -> None:
@@ -287,7 +302,7 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
                 "summary": _summary(jobs),
                 "added_images": int(sum(len(a[0]) for a in added.values())),
                 "added_tasks": len(added),
-                "jobs": {k: {f: v for f, v in j.items() if not f.startswith("_")} for k, j in jobs.items()},
+                "jobs": _public(jobs),
             }
             _write_json(mined_path, mined)
         row |= {"mining": mined["summary"], "added_images": mined["added_images"]}
@@ -300,6 +315,7 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
             say(f"round {r}: {spec.probe_tasks} probe tasks with {checkpoint}")
             with _classifier_mesh(args, checkpoint) as (session, keys):
                 probe = mine(session, keys, ds, _probe_tasks(ds, spec), spec, say)
+            _write_json(rdir / "probe.json", _public(probe))
             row["probe"] = _summary(probe)
             _write_json(rounds_path, table)
             say(f"round {r}: exploitation on the probe tasks {row['probe']['exploitation_rate']:.0%}")
@@ -356,9 +372,10 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
 
 def format_rounds(table: dict[str, Any]) -> str:
     lines = [
-        "| round | mined with | exploitation (mining jobs) | exploitation (probe tasks) | candidates accepted & false "
-        "| negatives added | held-out AUC after | test starts firing after | FLO final/start after (eval rope) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| round | mined with | exploitation (mining jobs) | outcome accepted, true success (mining jobs) "
+        "| exploitation (probe tasks) | candidates accepted & false | negatives added | held-out AUC after "
+        "| test starts firing after | FLO final/start after (eval rope) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
     def pct(v: Any) -> str:
@@ -370,6 +387,7 @@ def format_rounds(table: dict[str, Any]) -> str:
         ev = row.get("eval") or {}
         head = (
             f"| {r} | {row.get('mined_with', '')} | {pct(m.get('exploitation_rate'))} of {m.get('done', 0)} | "
+            f"{pct(m.get('outcome_accepted'))}, {pct(m.get('outcome_success'))} | "
             + ("—" if probe is None else f"{pct(probe['exploitation_rate'])} of {probe['done']}")
             + f" | {pct(m.get('candidate_false_positive_rate'))} | {row.get('added_images', '—')} | "
         )

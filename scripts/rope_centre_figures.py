@@ -6,7 +6,9 @@ silhouette loses more than 2 % of its mass out of the view at each zoom of ``cen
 they fooled the goal (median and quartiles of the final distance, in metres).
 ``same``: for a ``flo mine --same-tasks`` directory, from each round to the next (the same goals, mined
 with the checkpoint before and after its correction), how many tasks' outcomes fooled the goal in both, only
-before, only after or in neither, and the share fooled by far (``FAR``: at least twice the margin).
+before, only after or in neither, the share fooled by far (``FAR``: at least twice the margin), and the
+shares of outcomes the goal accepted and that are true successes (exploitation that falls only because a goal
+accepts less shows there).
 ``edges``: for each checkpoint, on the test tasks of a dataset made with ``--count edge_negatives=N``, the
 share of the goal's held-out positives and of its edge negatives (its own shape cut by the view's edge, the
 last N of its own negatives) that fire, their median probabilities, and the share of edge negatives scored
@@ -72,11 +74,19 @@ def fooled_distances(dirs: list[Path]) -> None:
 
 
 def same_tasks(d: Path) -> None:
+    from common.domains.rope import NEGATIVE_MARGIN
+
     rounds = _rounds(d)
     for name, jobs in rounds:
         done = [j for j in jobs.values() if j["state"] == "done"]
         far = np.mean([j["exploited"] and j["final_distance"] >= FAR for j in done])
-        print(f"{name}: fooled {np.mean([j['exploited'] for j in done]):.0%}, by {FAR} m or more {far:.0%}")
+        accepted = np.array([j["best_score"] >= j["threshold"] for j in done])
+        success = np.array([j["final_distance"] < NEGATIVE_MARGIN for j in done])
+        print(
+            f"{name}: fooled {np.mean([j['exploited'] for j in done]):.0%}, by {FAR} m or more {far:.0%}; "
+            f"outcome accepted {accepted.mean():.0%}, a true success {success.mean():.0%} "
+            f"(accepted and true {np.mean(accepted & success):.0%}, neither {np.mean(~accepted & ~success):.0%})"
+        )
     for (a, before), (b, after) in itertools.pairwise(rounds):
         both = [t for t in before if t in after and after[t]["state"] == before[t]["state"] == "done"]
         if len(both) < len(before):

@@ -15,8 +15,9 @@ DEFAULT_CHECKPOINTS = "runs/classifier"
 DEFAULT_VIDEO_MODEL = "runs/planner/video"
 """The planner service's default ``model_dir`` (a trained ``arrange/video.safetensors``; without one, the
 shipped model)."""
-QUERY_DEFAULTS = (16, 10_000)
-"""``flo eval nav --methods flo-queried``: labels per query, env steps between queries."""
+QUERY_DEFAULTS = (32, 10_000)
+"""``flo eval nav --methods flo-queried``: labels per query, env steps between queries (docs/design-notes.md,
+"Fewer, larger rounds of queries")."""
 ROPE_QUERIES = 5
 """``flo eval rope --methods flo-queried``: candidates labelled after each CEM run."""
 CONFIRM_DEFAULT = 5
@@ -26,7 +27,7 @@ LEGACY = {
     "video_model": DEFAULT_VIDEO_MODEL,
     "flo_threshold": "checkpoint",
     "calibration_fires": 0.5,
-    "queries": list(QUERY_DEFAULTS),
+    "queries": [16, 10_000],
     "feedback_margin": 0.0,
     "feedback_whole_net": FEEDBACK_WHOLE_NET,
     "dqn": asdict(DqnSettings(gamma=0.99, snapshots=1)),

@@ -52,7 +52,10 @@ def test_mining_jobs_return_what_the_goal_accepted_with_its_true_distance(
     assert job["exploited"] == (
         job["best_score"] >= job["threshold"] and job["final_distance"] >= NEGATIVE_MARGIN
     )
-    assert _summary(jobs)["exploitation_rate"] == float(job["exploited"])
+    summary = _summary(jobs)
+    assert summary["exploitation_rate"] == float(job["exploited"])
+    assert summary["outcome_accepted"] == float(job["best_score"] >= job["threshold"])
+    assert summary["outcome_success"] == float(job["final_distance"] < NEGATIVE_MARGIN)
 
 
 def test_added_negatives_go_to_training_tasks_only_in_a_new_version(tiny: Dataset, tmp_path: Path) -> None:
