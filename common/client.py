@@ -60,6 +60,17 @@ def request(
     raise ServiceError(UNAVAILABLE, f"no service answered {key}")
 
 
+def forget_goal(session: zenoh.Session, keys: Keys, goal_id: str | None) -> None:
+    """Ask the classifiers to drop a goal a client is done with; a goal left behind costs the classifier's
+    disk and a place under its ``max_goals``, not the client's results, so a failure is not raised."""
+    if goal_id is None:
+        return
+    try:
+        request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
+    except ServiceError:
+        pass
+
+
 def request_all(
     session: zenoh.Session, key: str, message: Request | Record | None = None, timeout: float = 5.0
 ) -> list[Reply]:

@@ -27,13 +27,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.bus import add_bus_args
-from common.client import request
+from common.client import forget_goal, request
 from common.dataset import Dataset, Task, extend_negatives
 from common.messages import FEEDBACK_WHOLE_NET
 from services.actors.datagen.arrange import _init_scene
 from services.actors.envs.arrange import TRAIN_OBJECTS
 from services.learner.results import DEFAULT_CHECKPOINTS
-from services.planner.evaluate import ArrangeEval, _adapt, _forget
+from services.planner.evaluate import ArrangeEval, _adapt
 
 
 def spread(tasks: list[Task], n: int) -> list[Task]:
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
                 if status["state"] == "running":
                     continue
                 del running[job_id]
-                _forget(session, keys, goal_id)
+                forget_goal(session, keys, goal_id)
                 done += 1
                 if status["state"] != "done":
                     print(f"[{done}/{len(tasks)}] {task.task_id}: {status['state']}: {status.get('error')}")

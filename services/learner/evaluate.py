@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.client import ServiceError, request
+from common.client import ServiceError, forget_goal, request
 from common.dataset import Dataset, Task
 from common.domains.rope import NEGATIVE_MARGIN, cut_by_view, rope_distance
 from common.files import atomic_path, atomic_write_bytes
@@ -41,7 +41,7 @@ the true shape (standing in for a person) and sent as feedback, then CEM runs ag
 K_SHOT = 5
 EVALUATE_WAIT_S = 300.0
 """An actor answers an evaluate after the CEM shares queued before it (up to 256 rollouts each)."""
-RUN_TAG = uuid.uuid4().hex[:8]  # this process's runs: their queried goals are theirs alone
+RUN_TAG = uuid.uuid4().hex[:8]  # this process's runs: the goals they adapt are theirs alone
 VIDEO_TASKS = 3
 PAPER = {
     "pixel": (0.54, 0.34, 0.70),
@@ -129,67 +129,87 @@ def run_rope_eval(
     running: dict[str, tuple[Task, str, float]] = {}
     # flo-queried: job id -> (goal id, round, queries so far, [final/start, exploited] of each round so far)
     queried: dict[str, tuple[str, int, int, list[list[float]]]] = {}
+    own_goals: dict[str, str] = {}  # job id -> the goal of a job not queried, forgotten when the job ends
     started = time.monotonic()
-    while todo or running:
-        while todo and len(running) < spec.concurrent:
-            task, method = todo.pop(0)
-            frames = images.setdefault(task.task_id, {})
-            if "start" not in frames:
-                frames["start"] = _start_image(session, keys, task)
-            job_id, fires, goal_id = _submit(session, keys, ds, task, method, spec, frames["start"])
-            running[job_id] = (task, method, fires)
-            if method == QUERIED and goal_id is not None:
-                queried[job_id] = (goal_id, 0, 0, [])
-        time.sleep(0.5)
-        for job_id, (task, method, fires) in list(running.items()):
-            status = request(session, keys.endpoint("learner", "status"), {"job_id": job_id})
-            if status["state"] == "running":
-                continue
-            del running[job_id]
-            if job_id in queried and status["state"] == "done":
-                goal_id, round_, asked, rounds = queried.pop(job_id)
-                rounds = [*rounds, _round_record(status["result"], spec.queries)]
-                if round_ < spec.query_rounds:  # label its best candidates, correct the goal, run again
-                    try:
-                        asked += _query(session, keys, goal_id, status["result"]["candidates"], spec.queries)
-                    except ServiceError as exc:  # reported as this run's failure; the others go on
-                        runs[f"{task.task_id}/{method}"] = {"state": "failed", "error": f"feedback: {exc}"}
-                        continue
-                    again = _job(
-                        task, {"method": "flo", "goal_id": goal_id}, spec, f"{task.task_id}/{method}"
-                    )
-                    again["keep"] = spec.queries
-                    new_id = request(session, keys.endpoint("learner", "jobs"), again)["job_id"]
-                    running[new_id] = (task, method, fires)
-                    queried[new_id] = (goal_id, round_ + 1, asked, rounds)
+    try:
+        while todo or running:
+            while todo and len(running) < spec.concurrent:
+                task, method = todo.pop(0)
+                frames = images.setdefault(task.task_id, {})
+                if "start" not in frames:
+                    frames["start"] = _start_image(session, keys, task)
+                job_id, fires, goal_id = _submit(session, keys, ds, task, method, spec, frames["start"])
+                running[job_id] = (task, method, fires)
+                if method == QUERIED and goal_id is not None:
+                    queried[job_id] = (goal_id, 0, 0, [])
+                elif goal_id is not None:
+                    own_goals[job_id] = goal_id
+            time.sleep(0.5)
+            for job_id, (task, method, fires) in list(running.items()):
+                status = request(session, keys.endpoint("learner", "status"), {"job_id": job_id})
+                if status["state"] == "running":
                     continue
-                status["result"]["queries"] = asked
-                status["result"]["rounds"] = rounds
-                request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
-            record: dict[str, Any] = {"state": status["state"], "start_fires": fires}
-            if status["state"] == "done":
-                result = status["result"]
-                record |= {
-                    k: result[k] for k in ("start_distance", "final_distance", "final_over_start", "seconds")
-                }
-                record |= {k: result[k] for k in ("queries", "rounds") if k in result}
-                record["final_cut_by_view"] = cut_by_view(np.asarray(result["final_image"]))
-                images[task.task_id][method] = np.asarray(result["final_image"])
-                if len(episodes.setdefault(method, [])) < VIDEO_TASKS:
-                    episodes[method].append(_replay(session, keys, task, result["actions"], spec.seed))
-            else:
-                record["error"] = status.get("error")
-            runs[f"{task.task_id}/{method}"] = record
-            with atomic_path(spec.results_path) as tmp:
-                tmp.write_text(json.dumps(state, indent=1))
-            done = sum(1 for t in tasks for m in spec.methods if f"{t.task_id}/{m}" in runs)
-            say(
-                f"[{done}/{len(tasks) * len(spec.methods)}] {task.task_id} {method}: {record['state']}"
-                + (f", final/start {record['final_over_start']:.2f}" if "final_over_start" in record else "")
-                + f"  ({time.monotonic() - started:.0f} s)"
-            )
-        if time.monotonic() - started > spec.timeout_s:
-            raise TimeoutError(f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}")
+                del running[job_id]
+                forget_goal(session, keys, own_goals.pop(job_id, None))
+                if job_id in queried and status["state"] == "done":
+                    goal_id, round_, asked, rounds = queried.pop(job_id)
+                    rounds = [*rounds, _round_record(status["result"], spec.queries)]
+                    if round_ < spec.query_rounds:  # label its best candidates, correct the goal, run again
+                        try:
+                            asked += _query(
+                                session, keys, goal_id, status["result"]["candidates"], spec.queries
+                            )
+                        except ServiceError as exc:  # reported as this run's failure; the others go on
+                            runs[f"{task.task_id}/{method}"] = {
+                                "state": "failed",
+                                "error": f"feedback: {exc}",
+                            }
+                            continue
+                        again = _job(
+                            task, {"method": "flo", "goal_id": goal_id}, spec, f"{task.task_id}/{method}"
+                        )
+                        again["keep"] = spec.queries
+                        new_id = request(session, keys.endpoint("learner", "jobs"), again)["job_id"]
+                        running[new_id] = (task, method, fires)
+                        queried[new_id] = (goal_id, round_ + 1, asked, rounds)
+                        continue
+                    status["result"]["queries"] = asked
+                    status["result"]["rounds"] = rounds
+                    forget_goal(session, keys, goal_id)
+                record: dict[str, Any] = {"state": status["state"], "start_fires": fires}
+                if status["state"] == "done":
+                    result = status["result"]
+                    record |= {
+                        k: result[k]
+                        for k in ("start_distance", "final_distance", "final_over_start", "seconds")
+                    }
+                    record |= {k: result[k] for k in ("queries", "rounds") if k in result}
+                    record["final_cut_by_view"] = cut_by_view(np.asarray(result["final_image"]))
+                    images[task.task_id][method] = np.asarray(result["final_image"])
+                    if len(episodes.setdefault(method, [])) < VIDEO_TASKS:
+                        episodes[method].append(_replay(session, keys, task, result["actions"], spec.seed))
+                else:
+                    record["error"] = status.get("error")
+                runs[f"{task.task_id}/{method}"] = record
+                with atomic_path(spec.results_path) as tmp:
+                    tmp.write_text(json.dumps(state, indent=1))
+                done = sum(1 for t in tasks for m in spec.methods if f"{t.task_id}/{m}" in runs)
+                say(
+                    f"[{done}/{len(tasks) * len(spec.methods)}] {task.task_id} {method}: {record['state']}"
+                    + (
+                        f", final/start {record['final_over_start']:.2f}"
+                        if "final_over_start" in record
+                        else ""
+                    )
+                    + f"  ({time.monotonic() - started:.0f} s)"
+                )
+            if time.monotonic() - started > spec.timeout_s:
+                raise TimeoutError(
+                    f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}"
+                )
+    finally:
+        for goal_id in [*own_goals.values(), *(q[0] for q in queried.values())]:
+            forget_goal(session, keys, goal_id)
     table = summarise(runs, tasks, spec.methods)
     atomic_write_bytes(spec.out / f"rope-seed{spec.seed}.md", format_table(table).encode())
     if images:
@@ -273,8 +293,9 @@ def _submit(
                 "domain": "rope",
                 "method": "flo" if method == QUERIED else method,
                 "images": goal_images(ds, task, spec.seed),
-                # a queried goal collects labels: one of its own per run, never a corrected one from before
-                "name": job["name"] + (f"/{RUN_TAG}" if method == QUERIED else ""),
+                # every goal is this run's own, forgotten when its job ends (a queried goal collects labels:
+                # never one corrected before)
+                "name": f"{job['name']}/{RUN_TAG}",
             },
             timeout=60,
         )

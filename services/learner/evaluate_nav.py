@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.client import ServiceError, request
+from common.client import ServiceError, forget_goal, request
 from common.dataset import Dataset, Task
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
@@ -121,8 +121,9 @@ def _adapt(
             "domain": "nav",
             "method": reward_method,
             "images": goal_images(ds, task, spec.seed),
-            # a queried goal collects labels: one of its own per trial and run, never one corrected before
-            "name": task.task_id + (f"/{trial}/{RUN_TAG}" if method == QUERIED else ""),
+            # every goal is this run's own, forgotten when it ends; a queried goal collects labels, so it is
+            # one trial's alone, never one corrected before
+            "name": task.task_id + (f"/{trial}" if method == QUERIED else "") + f"/{RUN_TAG}",
         },
         timeout=60,
     )
@@ -169,13 +170,6 @@ def _query(session: zenoh.Session, keys: Keys, job_id: str, queried: _Queried, n
 def _goal_key(task: Task, method: str, trial: int) -> tuple[str, ...]:
     """One goal per task and method; a ``flo-queried`` goal is one trial's (its feedback changes it)."""
     return (task.task_id, method) + ((str(trial),) if method == QUERIED else ())
-
-
-def _forget(session: zenoh.Session, keys: Keys, goal_id: str) -> None:
-    try:
-        request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
-    except ServiceError:
-        pass  # a goal left behind costs the classifier's disk, not the evaluation
 
 
 def _fires(session: zenoh.Session, keys: Keys, goal_id: str, frames: Any) -> bool:
@@ -225,103 +219,114 @@ def run_nav_eval(
     episodes: dict[str, list[np.ndarray]] = {}  # method -> greedy episodes of trial 0
     running: dict[str, tuple[Task, str, int]] = {}
     started = time.monotonic()
-    while todo or running:
-        while todo and len(running) < spec.concurrent:
-            task, method, trial = todo.pop(0)
-            if task.task_id not in starts:
-                starts[task.task_id] = _start_image(session, keys, task)
-            goal_key = _goal_key(task, method, trial)
-            if goal_key not in rewards:
-                try:
-                    rewards[goal_key] = _adapt(
-                        session, keys, ds, task, method, spec, starts[task.task_id], trial
-                    )
-                except (
-                    ServiceError
-                ) as exc:  # e.g. no autoencoder checkpoint for this domain: reported, not fatal
-                    say(f"{task.task_id} {method}: cannot adapt the goal ({exc}); its trials fail")
-                    runs[f"{task.task_id}/{method}/{trial}"] = {"state": "failed", "error": str(exc)}
-                    continue
-            job = {
-                "domain": "nav",
-                "algorithm": "dqn",
-                "reward": rewards[goal_key][0],
-                "task": {"init": task.init, "goal": task.goal},
-                "seed": spec.seed + trial,
-                "name": f"{task.task_id}/{method}/{trial}",
-            }
-            if spec.budget:
-                job["budget"] = spec.budget
-            try:
-                job_id = request(session, keys.endpoint("learner", "jobs"), job)["job_id"]
-            except ServiceError as exc:
-                raise RuntimeError(f"the learner refused the job for {job['name']}: {exc}") from exc
-            running[job_id] = (task, method, trial)
-            if method == QUERIED:
-                queried[job_id] = _Queried(rewards[goal_key][0]["goal_id"], spec.query_every)
-        time.sleep(1.0)
-        for job_id, (task, method, trial) in list(running.items()):
-            status = _status(session, keys, job_id)
-            goal_key = _goal_key(task, method, trial)
-            if status["state"] == "running":
-                query = queried.get(job_id)
-                at = int(status["progress"]["env_steps"])
-                if query is not None and query.next_at <= min(at, steps - spec.query_every):
-                    progress = status["progress"]
-                    query.counters.append((int(progress["rewarded"]), int(progress["rewarded_false"])))
+    try:
+        while todo or running:
+            while todo and len(running) < spec.concurrent:
+                task, method, trial = todo.pop(0)
+                if task.task_id not in starts:
+                    starts[task.task_id] = _start_image(session, keys, task)
+                goal_key = _goal_key(task, method, trial)
+                if goal_key not in rewards:
                     try:
-                        _query(session, keys, job_id, query, spec.queries)
-                    except ServiceError as exc:  # this trial goes on without that query; said, not hidden
-                        say(f"{task.task_id} {method} trial {trial}: a query failed ({exc})")
-                    query.next_at = (at // spec.query_every + 1) * spec.query_every
-                continue
-            del running[job_id]
-            progress = status["progress"]
-            record: dict[str, Any] = {
-                "state": status["state"],
-                "start_fires": rewards[goal_key][1],
-                **{k: progress[k] for k in ("dropped_stale", "gaps", "steps_per_s")},
-            }
-            if method != "oracle":  # the oracle's reward is the truth: it cannot be exploited
-                record |= {k: progress[k] for k in ("rewarded", "rewarded_false") if k in progress}
-            if (query := queried.pop(job_id, None)) is not None:
-                record |= {"queries": query.asked, "queried_false": query.false}
-                if "rewarded" in progress:
-                    final = (int(progress["rewarded"]), int(progress["rewarded_false"]))
-                    record["rounds"] = _rounds(query.counters, final)
-                record |= {k: progress[k] for k in ("goal_version", "relabels", "withdrawn")}
-            if status["state"] == "done":
-                result = status["result"]
-                record |= {
-                    k: result[k]
-                    for k in ("success", "first_success_step", "min_target_distance", "training_success_rate")
+                        rewards[goal_key] = _adapt(
+                            session, keys, ds, task, method, spec, starts[task.task_id], trial
+                        )
+                    except (
+                        ServiceError
+                    ) as exc:  # e.g. no autoencoder checkpoint for this domain: reported, not fatal
+                        say(f"{task.task_id} {method}: cannot adapt the goal ({exc}); its trials fail")
+                        runs[f"{task.task_id}/{method}/{trial}"] = {"state": "failed", "error": str(exc)}
+                        continue
+                job = {
+                    "domain": "nav",
+                    "algorithm": "dqn",
+                    "reward": rewards[goal_key][0],
+                    "task": {"init": task.init, "goal": task.goal},
+                    "seed": spec.seed + trial,
+                    "name": f"{task.task_id}/{method}/{trial}",
                 }
-                record |= {"seconds": result["seconds"], "env_steps": result["env_steps"]}
-                record |= {
-                    k: result[k]
-                    for k in ("final_weights_success", "policy_env_steps", "snapshots")
-                    if k in result
+                if spec.budget:
+                    job["budget"] = spec.budget
+                try:
+                    job_id = request(session, keys.endpoint("learner", "jobs"), job)["job_id"]
+                except ServiceError as exc:
+                    raise RuntimeError(f"the learner refused the job for {job['name']}: {exc}") from exc
+                running[job_id] = (task, method, trial)
+                if method == QUERIED:
+                    queried[job_id] = _Queried(rewards[goal_key][0]["goal_id"], spec.query_every)
+            time.sleep(1.0)
+            for job_id, (task, method, trial) in list(running.items()):
+                status = _status(session, keys, job_id)
+                goal_key = _goal_key(task, method, trial)
+                if status["state"] == "running":
+                    query = queried.get(job_id)
+                    at = int(status["progress"]["env_steps"])
+                    if query is not None and query.next_at <= min(at, steps - spec.query_every):
+                        progress = status["progress"]
+                        query.counters.append((int(progress["rewarded"]), int(progress["rewarded_false"])))
+                        try:
+                            _query(session, keys, job_id, query, spec.queries)
+                        except ServiceError as exc:  # this trial goes on without that query; said, not hidden
+                            say(f"{task.task_id} {method} trial {trial}: a query failed ({exc})")
+                        query.next_at = (at // spec.query_every + 1) * spec.query_every
+                    continue
+                del running[job_id]
+                progress = status["progress"]
+                record: dict[str, Any] = {
+                    "state": status["state"],
+                    "start_fires": rewards[goal_key][1],
+                    **{k: progress[k] for k in ("dropped_stale", "gaps", "steps_per_s")},
                 }
-                reward = rewards[goal_key][0]
-                if "goal_id" in reward:  # where the learned reward fired on the greedy episode
-                    record["greedy_fires"] = _fires(session, keys, reward["goal_id"], result["frames"])
-                if trial == 0:
-                    finals.setdefault(task.task_id, {})[method] = np.asarray(result["final_image"])
-                    episodes.setdefault(method, []).append(np.asarray(result["frames"]))
-            else:
-                record["error"] = status.get("error")
-            if query is not None:  # its goal was this trial's alone
-                _forget(session, keys, query.goal_id)
-            runs[f"{task.task_id}/{method}/{trial}"] = record
-            with atomic_path(spec.results_path) as tmp:
-                tmp.write_text(json.dumps(state, indent=1))
-            say(
-                f"[{len(runs)}/{total}] {task.task_id} {method} trial {trial}: {record['state']}"
-                + (f", success {record['success']}" if "success" in record else "")
-                + f"  ({time.monotonic() - started:.0f} s)"
-            )
-        if time.monotonic() - started > spec.timeout_s:
-            raise TimeoutError(f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}")
+                if method != "oracle":  # the oracle's reward is the truth: it cannot be exploited
+                    record |= {k: progress[k] for k in ("rewarded", "rewarded_false") if k in progress}
+                if (query := queried.pop(job_id, None)) is not None:
+                    record |= {"queries": query.asked, "queried_false": query.false}
+                    if "rewarded" in progress:
+                        final = (int(progress["rewarded"]), int(progress["rewarded_false"]))
+                        record["rounds"] = _rounds(query.counters, final)
+                    record |= {k: progress[k] for k in ("goal_version", "relabels", "withdrawn")}
+                if status["state"] == "done":
+                    result = status["result"]
+                    record |= {
+                        k: result[k]
+                        for k in (
+                            "success",
+                            "first_success_step",
+                            "min_target_distance",
+                            "training_success_rate",
+                        )
+                    }
+                    record |= {"seconds": result["seconds"], "env_steps": result["env_steps"]}
+                    record |= {
+                        k: result[k]
+                        for k in ("final_weights_success", "policy_env_steps", "snapshots")
+                        if k in result
+                    }
+                    reward = rewards[goal_key][0]
+                    if "goal_id" in reward:  # where the learned reward fired on the greedy episode
+                        record["greedy_fires"] = _fires(session, keys, reward["goal_id"], result["frames"])
+                    if trial == 0:
+                        finals.setdefault(task.task_id, {})[method] = np.asarray(result["final_image"])
+                        episodes.setdefault(method, []).append(np.asarray(result["frames"]))
+                else:
+                    record["error"] = status.get("error")
+                if query is not None:  # its goal was this trial's alone
+                    forget_goal(session, keys, query.goal_id)
+                runs[f"{task.task_id}/{method}/{trial}"] = record
+                with atomic_path(spec.results_path) as tmp:
+                    tmp.write_text(json.dumps(state, indent=1))
+                say(
+                    f"[{len(runs)}/{total}] {task.task_id} {method} trial {trial}: {record['state']}"
+                    + (f", success {record['success']}" if "success" in record else "")
+                    + f"  ({time.monotonic() - started:.0f} s)"
+                )
+            if time.monotonic() - started > spec.timeout_s:
+                raise TimeoutError(
+                    f"evaluation still running after {spec.timeout_s:.0f} s: {sorted(running)}"
+                )
+    finally:
+        for reward, _start_fires in rewards.values():  # every goal this run adapted is its own (RUN_TAG)
+            forget_goal(session, keys, reward.get("goal_id"))
     # The table shows every method the file holds, also those a run into the same --out asked for earlier.
     held = {key.split("/")[1] for key in runs}
     shown = [*spec.methods, *(m for m in (*METHODS, QUERIED) if m in held and m not in spec.methods)]

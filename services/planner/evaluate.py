@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.client import ServiceError, request
+from common.client import ServiceError, forget_goal, request
 from common.dataset import Dataset, Task
 from common.files import atomic_path, atomic_write_bytes
 from common.keys import Keys
@@ -285,7 +285,7 @@ def run_arrange_eval(
             try:
                 job_id = request(session, keys.endpoint("planner", "jobs"), job)["job_id"]
             except ServiceError as exc:
-                _forget(session, keys, goal_id)
+                forget_goal(session, keys, goal_id)
                 runs[name] = {"state": "failed", "error": f"the planner refused the job: {exc}"}
                 _save(spec, state)
                 say(f"{name}: the planner refused the job: {exc}")
@@ -306,7 +306,7 @@ def run_arrange_eval(
                 continue
             del running[job_id]
             labels = answered.pop(job_id, {})
-            _forget(session, keys, goal_id)
+            forget_goal(session, keys, goal_id)
             name = f"{task.task_id}/{setting}/{method}"
             record: dict[str, Any] = {"state": status["state"]}
             if status["state"] == "done":
@@ -415,14 +415,6 @@ def _answer(
 def _save(spec: ArrangeEval, state: dict[str, Any]) -> None:
     with atomic_path(spec.results_path) as tmp:
         tmp.write_text(json.dumps(state, indent=1))
-
-
-def _forget(session: zenoh.Session, keys: Keys, goal_id: str | None) -> None:
-    if goal_id is not None:
-        try:
-            request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
-        except ServiceError:
-            pass  # a goal left behind costs disk, not results
 
 
 def summarise(runs: dict[str, Any], tasks: Sequence[Task], spec: ArrangeEval) -> dict[str, Any]:

@@ -34,3 +34,5 @@ def test_demo_runs_cem_jobs_and_prints_the_table(tmp_path: Path) -> None:
     assert "| pixel |" in out and "| oracle |" in out and "1/1" in out, out
     assert (tmp_path / "rope-seed2026.png").is_file() and (tmp_path / "rope-seed2026.json").is_file()
     assert (tmp_path / "rope-seed2026-oracle.mp4").stat().st_size > 0
+    # every goal the evaluation adapted was forgotten with its job: none is left to count against max_goals
+    assert (tmp_path / "runs" / "goals").is_dir() and not list((tmp_path / "runs" / "goals").glob("*.npz"))
