@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -41,7 +42,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common.client import request
+from common.client import forget_goal, request
 from common.dataset import Dataset, Task, extend_negatives
 from common.domains.rope import NEGATIVE_MARGIN, rope_distance, state_pearls
 from common.files import atomic_write_bytes
@@ -144,7 +145,7 @@ def mine(
             if status["state"] == "running":
                 continue
             del running[job_id]
-            request(session, keys.endpoint("classifier", "forget"), {"goal_id": goal_id})
+            forget_goal(session, keys, goal_id)
             if status["state"] != "done":
                 jobs[task.task_id] = {"state": status["state"], "error": status.get("error")}
                 say(f"  {task.task_id}: {status['state']} ({status.get('error')})")
@@ -190,7 +191,7 @@ def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
     ratios = [j["final_distance"] / j["start_distance"] for j in done]
     candidates = sum(j["candidates"] for j in done)
 
-    def share(pred: Any) -> float | None:
+    def share(pred: Callable[[dict[str, Any]], bool]) -> float | None:
         return float(np.mean([pred(j) for j in done])) if done else None
 
     return {

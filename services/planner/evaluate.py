@@ -193,7 +193,7 @@ def _adapt(
                 bounds.append(calibrated_threshold(scored["probs"], spec.calibration_fires))
             else:  # fires at distance <= threshold
                 bounds.append(float(np.quantile(scored["distances"], spec.calibration_fires)))
-            request(session, keys.endpoint("classifier", "forget"), {"goal_id": single["goal_id"]})
+            forget_goal(session, keys, single["goal_id"])
         threshold = float(np.mean(bounds))
     images: Any = list(shots) if len(shots) > 1 else shots[0]
     message: dict[str, Any] = {"domain": "arrange", "method": method, "images": images, "name": name}
