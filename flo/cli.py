@@ -354,6 +354,12 @@ def build_parser() -> argparse.ArgumentParser:
     mine.add_argument("--iterations", type=int, default=1500, help="meta-training iterations per round")
     mine.add_argument("--meta-lr", type=float, default=3e-4, help="Adam rate of the continued meta-training")
     mine.add_argument(
+        "--threshold-own-negatives",
+        type=float,
+        help="share of the retrained checkpoints' threshold episodes' negatives that are the validation tasks' "
+        "own (default: the recipe's own_negatives_fraction; 0: all failures, the choice before 2026-12-25)",
+    )
+    mine.add_argument(
         "--eval-tasks", type=int, default=30, help="test tasks of each round's FLO rope table (0: none)"
     )
     mine.add_argument(

@@ -14,7 +14,10 @@ goal is not. Here the simulator's ground truth answers the active queries that a
    colour), become that task's own negatives in a new dataset version (``common.dataset.extend_negatives``).
    Val and test tasks are never touched.
 3. **Retrain.** Meta-training continues from the current checkpoint on the new version for ``iterations``
-   (own negatives at the recipe's rate), at the lowered rate ``meta_lr``.
+   (own negatives at the recipe's rate), at the lowered rate ``meta_lr``. Its threshold is chosen on
+   validation episodes whose negatives hold the validation tasks' own at that rate too
+   (``threshold_own_negatives``): chosen against all failures, nearly all easy, it landed anywhere between
+   0.42 and 0.54 and decided whether a round's exploitation fell.
 4. **Measure.** Few-shot AUC and start-fires share on the held-out test tasks (``eval_classifier``), and,
    unless ``eval_tasks`` is 0, ``flo eval rope --methods flo`` on the first ``eval_tasks`` test tasks.
 
@@ -73,6 +76,10 @@ class MineSpec:
     iterations: int = 1500
     """Meta-training iterations per round."""
     meta_lr: float = 3e-4
+    threshold_own_negatives: float | None = None
+    """Share of each retrained checkpoint's threshold episodes' negatives that are the validation tasks' own
+    (None: the recipe's ``own_negatives_fraction``, the share its training queries hold; 0: all failures, as
+    before 2026-12-25)."""
     eval_tasks: int = 30
     probe_tasks: int = 0
     """Training tasks, the same for every checkpoint and never mined, whose exploitation is measured too."""
@@ -186,13 +193,16 @@ def mine(
 def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
     """A pass's figures. Exploitation alone can fall because the goal accepts less, not because CEM reaches
     it more often, so the share of outcomes the goal accepts and the share that are true successes (the
-    oracle's verdict, within ``NEGATIVE_MARGIN``) are kept beside it."""
+    oracle's verdict, within ``NEGATIVE_MARGIN``) are kept beside it, and the share of those true successes
+    the goal accepts."""
     done = [j for j in jobs.values() if j["state"] == "done"]
     ratios = [j["final_distance"] / j["start_distance"] for j in done]
     candidates = sum(j["candidates"] for j in done)
 
-    def share(pred: Callable[[dict[str, Any]], bool]) -> float | None:
-        return float(np.mean([pred(j) for j in done])) if done else None
+    def share(pred: Callable[[dict[str, Any]], bool], among: list[dict[str, Any]] = done) -> float | None:
+        return float(np.mean([pred(j) for j in among])) if among else None
+
+    successes = [j for j in done if j["final_distance"] < NEGATIVE_MARGIN]
 
     return {
         "jobs": len(jobs),
@@ -200,6 +210,8 @@ def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
         "exploitation_rate": share(lambda j: j["exploited"]),
         "outcome_accepted": share(lambda j: j["best_score"] >= j["threshold"]),
         "outcome_success": share(lambda j: j["final_distance"] < NEGATIVE_MARGIN),
+        # a higher threshold lowers exploitation and, past some point, rejects the goal itself
+        "success_accepted": share(lambda j: j["best_score"] >= j["threshold"], successes),
         "candidate_false_positive_rate": sum(j["false_positives"] for j in done) / max(1, candidates),
         "final_over_start_median": float(np.median(ratios)) if ratios else None,
     }
@@ -286,6 +298,7 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
         mined_path = rdir / "mined.json"
         if mined_path.exists():
             mined = json.loads(mined_path.read_text())
+            mined["summary"] = _summary(mined["jobs"])  # with the figures added since it was written
         else:
             say(f"round {r}: mining {spec.tasks} training tasks with {checkpoint}")
             with _classifier_mesh(args, checkpoint) as (session, keys):
@@ -312,11 +325,15 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
             f"{mined['summary']['done']} jobs; {mined['added_images']} negatives added"
         )
         _write_json(rounds_path, table)
+        probe_path = rdir / "probe.json"
         if spec.probe_tasks and "probe" not in row:
-            say(f"round {r}: {spec.probe_tasks} probe tasks with {checkpoint}")
-            with _classifier_mesh(args, checkpoint) as (session, keys):
-                probe = mine(session, keys, ds, _probe_tasks(ds, spec), spec, say)
-            _write_json(rdir / "probe.json", _public(probe))
+            if probe_path.exists():
+                probe = json.loads(probe_path.read_text())
+            else:
+                say(f"round {r}: {spec.probe_tasks} probe tasks with {checkpoint}")
+                with _classifier_mesh(args, checkpoint) as (session, keys):
+                    probe = mine(session, keys, ds, _probe_tasks(ds, spec), spec, say)
+                _write_json(probe_path, _public(probe))
             row["probe"] = _summary(probe)
             _write_json(rounds_path, table)
             say(f"round {r}: exploitation on the probe tasks {row['probe']['exploitation_rate']:.0%}")
@@ -339,6 +356,11 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
                 lr_drops=(),
                 until_auc=None,
                 seed=recipe.seed + r,
+                threshold_own_negatives=(
+                    recipe.own_negatives_fraction
+                    if spec.threshold_own_negatives is None
+                    else spec.threshold_own_negatives
+                ),
                 val_every=min(500, spec.iterations),
                 checkpoint_every=min(500, spec.iterations),
                 num_threads=spec.threads,
@@ -373,7 +395,8 @@ def run_mining(args: argparse.Namespace, spec: MineSpec, say: Any = print) -> di
 
 def format_rounds(table: dict[str, Any]) -> str:
     lines = [
-        "| round | mined with | exploitation (mining jobs) | outcome accepted, true success (mining jobs) "
+        "| round | mined with | exploitation (mining jobs) | outcome accepted, true success, successes accepted "
+        "(mining jobs) "
         "| exploitation (probe tasks) | candidates accepted & false | negatives added | held-out AUC after "
         "| test starts firing after | FLO final/start after (eval rope) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -388,7 +411,8 @@ def format_rounds(table: dict[str, Any]) -> str:
         ev = row.get("eval") or {}
         head = (
             f"| {r} | {row.get('mined_with', '')} | {pct(m.get('exploitation_rate'))} of {m.get('done', 0)} | "
-            f"{pct(m.get('outcome_accepted'))}, {pct(m.get('outcome_success'))} | "
+            f"{pct(m.get('outcome_accepted'))}, {pct(m.get('outcome_success'))}, "
+            f"{pct(m.get('success_accepted'))} | "
             + ("—" if probe is None else f"{pct(probe['exploitation_rate'])} of {probe['done']}")
             + f" | {pct(m.get('candidate_false_positive_rate'))} | {row.get('added_images', '—')} | "
         )
@@ -411,6 +435,10 @@ def cmd_mine(args: argparse.Namespace) -> int:
         raise SystemExit(
             "flo mine: no rope FLO checkpoint; train one (flo meta-train rope) or give --checkpoint"
         )
+    if args.threshold_own_negatives is not None and not 0.0 <= args.threshold_own_negatives <= 1.0:
+        raise SystemExit(
+            f"flo mine: --threshold-own-negatives must be in [0, 1], got {args.threshold_own_negatives}"
+        )
     spec = MineSpec(
         data=Path(args.data),
         checkpoint=base,
@@ -422,6 +450,7 @@ def cmd_mine(args: argparse.Namespace) -> int:
         renderings=args.renderings,
         iterations=args.iterations,
         meta_lr=args.meta_lr,
+        threshold_own_negatives=args.threshold_own_negatives,
         eval_tasks=args.eval_tasks,
         probe_tasks=args.probe_tasks,
         same_tasks=args.same_tasks,

@@ -8,7 +8,8 @@ the shapes on the way to its goal), which are otherwise a few among its thousand
 (``Dataset.similar_negatives``; navigation: kinds of the target's colour or shape). With a
 ``focus_fraction``, that share of each meta-batch's tasks comes from the ``focus`` tasks (arrangement: pairs
 of one colour), which are otherwise drawn only as often as they occur. Evaluation queries hold every
-remaining positive and an equal number of negatives, drawn from all its failures.
+remaining positive and an equal number of negatives, drawn from all its failures (with an ``own_fraction``,
+that share from its own).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ class EpisodeSampler:
     (where it has some): a fraction f of n negatives is floor(f n) of them, plus one with probability
     f n - floor(f n), so that on average exactly f of them are; ``similar_negatives_fraction`` likewise
     draws from the positives of look-alike concepts; the rest come from all its failures (own and similar
-    ones included), as without them. Evaluation episodes ignore both."""
+    ones included), as without them. Evaluation episodes ignore both (``eval_episode`` takes its own
+    ``own_fraction``)."""
 
     def __init__(
         self,
@@ -151,20 +153,32 @@ class EpisodeSampler:
             picks = np.concatenate([rng.choice(pool, n, replace=len(pool) < n) for pool, n in parts if n])
         return [self.train_episode(self.tasks[int(i)], query_positives, query_negatives, rng) for i in picks]
 
-    def eval_episode(self, task: Task, rng: np.random.Generator) -> Episode:
+    def eval_episode(self, task: Task, rng: np.random.Generator, own_fraction: float = 0.0) -> Episode:
         """K random support positives; query: all other positives and as many negatives (fewer when the task
-        has fewer)."""
+        has fewer). With an ``own_fraction``, that share of the negatives (rounded, at most all of them) are
+        the task's own, the shapes an optimiser reaches; among all its failures they are a few in hundreds."""
+        if not 0.0 <= own_fraction <= 1.0:
+            raise ValueError(f"own_fraction must be in [0, 1], got {own_fraction}")
         pos = rng.permutation(task.positives)
         support, qpos = pos[: self.k_shot], pos[self.k_shot :]
         neg = self.negatives(task)
         n_neg = min(len(neg), max(1, len(qpos)))
-        qneg = rng.choice(neg, n_neg, replace=False)
+        own = self.own_negatives(task) if own_fraction else np.zeros(0, np.int64)
+        n_own = min(len(own), round(own_fraction * n_neg))
+        if n_own:
+            chosen = rng.choice(own, n_own, replace=False)
+            rest = np.setdiff1d(neg, chosen)
+            qneg = np.concatenate([chosen, rng.choice(rest, min(len(rest), n_neg - n_own), replace=False)])
+        else:  # the random stream evaluation had before the fraction existed
+            qneg = rng.choice(neg, n_neg, replace=False)
         query = np.concatenate([qpos, qneg])
-        labels = np.concatenate([np.ones(len(qpos), np.int64), np.zeros(n_neg, np.int64)])
+        labels = np.concatenate([np.ones(len(qpos), np.int64), np.zeros(len(qneg), np.int64)])
         return Episode(task.task_id, support, query, labels)
 
-    def eval_episodes(self, rng: np.random.Generator, per_task: int = 1) -> list[Episode]:
-        return [self.eval_episode(t, rng) for t in self.tasks for _ in range(per_task)]
+    def eval_episodes(
+        self, rng: np.random.Generator, per_task: int = 1, own_fraction: float = 0.0
+    ) -> list[Episode]:
+        return [self.eval_episode(t, rng, own_fraction) for t in self.tasks for _ in range(per_task)]
 
 
 def gather(images: np.ndarray, indices: np.ndarray) -> np.ndarray:

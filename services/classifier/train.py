@@ -54,6 +54,7 @@ RESUMABLE_CHANGES = {
     "until_auc",
     "test_steps",
     "init_from",  # read only when a run starts, never on resume
+    "threshold_own_negatives",  # read only when the threshold is chosen, at the end
 }
 
 
@@ -160,6 +161,11 @@ class MetaTrainConfig:
     """What the reward threshold maximises on validation tasks ('balanced_accuracy' or 'f1')."""
     threshold_episodes: int = 3
     """Episodes per validation task used to choose the threshold."""
+    threshold_own_negatives: float = 0.0
+    """Share of the threshold episodes' negatives drawn from each validation task's own negatives (rope: its
+    start, path, twisted, near and edge shapes). With 0 they are drawn from all its failures, nearly all
+    other tasks' images, which every threshold over a wide range separates: the choice then lands anywhere
+    in that range and moves from one checkpoint to the next (``flo mine`` sets it; docs/design.md)."""
     num_threads: int = 1
     """torch intra-op threads (the machines are shared)."""
     until_auc: float | None = None
@@ -223,8 +229,10 @@ def validate(
     episodes: int,
     seed: int,
     lrs: dict[str, torch.Tensor] | None = None,
+    own_fraction: float = 0.0,
 ) -> EpisodeScores:
-    """Few-shot scores on ``sampler``'s tasks with fixed episodes (same ``seed`` = same episodes)."""
+    """Few-shot scores on ``sampler``'s tasks with fixed episodes (same ``seed`` = same episodes);
+    ``own_fraction`` of their negatives are each task's own."""
     clf = FloClassifier(
         net,
         {k: v.detach() for k, v in params.items()},
@@ -233,7 +241,7 @@ def validate(
         lrs={k: v.detach() for k, v in lrs.items()} if lrs is not None else None,
     )
     metric = FloMetric(clf)
-    eps = sampler.eval_episodes(np.random.default_rng([config.seed, seed]), episodes)
+    eps = sampler.eval_episodes(np.random.default_rng([config.seed, seed]), episodes, own_fraction)
     return score_episodes(lambda _t: metric, ds.images, eps, {})
 
 
@@ -365,6 +373,8 @@ def meta_train(
 ) -> MetaTrainResult:
     """Meta-train (or resume) into ``out_dir``; see the module docstring."""
     torch.set_num_threads(config.num_threads)
+    if not 0.0 <= config.threshold_own_negatives <= 1.0:  # before training, not after it
+        raise ValueError(f"threshold_own_negatives must be in [0, 1], got {config.threshold_own_negatives}")
     ds = Dataset.open(dataset_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -531,7 +541,17 @@ def meta_train(
             return result
         if not result.history or result.history[-1]["iteration"] != it:
             _record_val(net, ds, val, config, it, writer, result, bar, started, lrs)
-        v = validate(net, params_of(net), ds, val, config, config.threshold_episodes, seed=2, lrs=lrs)
+        v = validate(
+            net,
+            params_of(net),
+            ds,
+            val,
+            config,
+            config.threshold_episodes,
+            2,
+            lrs,
+            config.threshold_own_negatives,
+        )
         choice = choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed)
         writer.add_scalar("val/threshold", choice.threshold, it)
         writer.add_scalar(f"val/{choice.criterion}_cv", choice.cv_score, it)
@@ -543,6 +563,7 @@ def meta_train(
             "test_steps": config.test_steps,
             "threshold": choice.threshold,
             "threshold_criterion": choice.criterion,
+            "threshold_own_negatives": config.threshold_own_negatives,
             "threshold_cv_score": choice.cv_score,
             "iteration": it,
             "val_auc": result.val_auc,

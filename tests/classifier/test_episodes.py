@@ -63,6 +63,30 @@ def test_fraction_zero_draws_as_sampling_did_before_it(ds: Dataset) -> None:
     np.testing.assert_array_equal(ep.query, np.concatenate([qpos, qneg]))
 
 
+def test_evaluation_episodes_can_hold_a_share_of_the_tasks_own_negatives(ds: Dataset) -> None:
+    """The episodes a threshold is chosen on (``threshold_own_negatives``): the share of own negatives is
+    exact, the rest are other failures, none twice, and fraction 0 draws as evaluation did before it."""
+    sampler = EpisodeSampler(ds, ds.tasks("train"), 5)
+    task = ds.tasks("train")[0]
+    n_neg = len(task.positives) - 5
+    for fraction in (0.5, 1.0):
+        ep = sampler.eval_episode(task, np.random.default_rng(3), own_fraction=fraction)
+        negatives = ep.query[ep.labels == 0]
+        assert len(negatives) == n_neg == int((ep.labels == 1).sum())
+        assert len(np.unique(negatives)) == n_neg and np.isin(negatives, ds.negatives(task)).all()
+        own = int(np.isin(negatives, task.negatives).sum())
+        assert own >= min(len(task.negatives), round(fraction * n_neg))
+    ep = sampler.eval_episode(task, np.random.default_rng(3))
+    rng = np.random.default_rng(3)  # the code before the fraction existed
+    pos = rng.permutation(task.positives)
+    np.testing.assert_array_equal(
+        ep.query, np.concatenate([pos[5:], rng.choice(ds.negatives(task), n_neg, replace=False)])
+    )
+    assert int(np.isin(ep.query[ep.labels == 0], task.negatives).sum()) < round(0.5 * n_neg)
+    with pytest.raises(ValueError, match="own_fraction"):
+        sampler.eval_episode(task, np.random.default_rng(3), own_fraction=1.5)
+
+
 def test_tasks_without_own_negatives_and_bad_fractions(tmp_path: Path, ds: Dataset) -> None:
     squares = Dataset.open(write_squares_dataset(tmp_path, {"train": 3}, negatives=0, domain="rope"))
     sampler = EpisodeSampler(squares, squares.tasks("train"), 5, own_negatives_fraction=1.0)

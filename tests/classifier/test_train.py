@@ -194,6 +194,43 @@ def test_old_states_resume_only_without_own_negatives(squares: Path, tmp_path: P
     assert meta_train(squares, tmp_path, cfg, progress=False).iteration == 5
 
 
+def test_threshold_chosen_on_own_negatives_and_rechosen_on_a_finished_resume(
+    squares: Path, tmp_path: Path
+) -> None:
+    """``threshold_own_negatives`` only changes the final choice, so a finished state resumes with another
+    share (``flo mine`` resumes rounds trained before it existed) to the same weights and a threshold chosen
+    on episodes whose negatives are that share of the validation tasks' own."""
+    from services.classifier.baselines import FloMetric
+    from services.classifier.episodes import EpisodeSampler
+    from services.classifier.evaluate import score_episodes
+    from services.classifier.reward import choose_threshold
+
+    cfg = replace(TINY, iterations=6, val_every=0, checkpoint_every=6)
+    plain = meta_train(squares, tmp_path, cfg, progress=False)
+    assert plain.checkpoint is not None
+    before = FloClassifier.from_checkpoint(plain.checkpoint)
+    assert before.meta["threshold_own_negatives"] == 0.0
+    plain.checkpoint.unlink()
+    hard = replace(cfg, threshold_own_negatives=1.0)
+    result = meta_train(squares, tmp_path, hard, progress=False)
+    assert result.completed and result.iteration == 6 and result.checkpoint is not None
+    clf = FloClassifier.from_checkpoint(result.checkpoint)
+    assert clf.meta["threshold_own_negatives"] == 1.0
+    assert clf.threshold != before.threshold  # chosen on other episodes
+    for k, v in before.params.items():
+        assert torch.equal(clf.params[k], v), k
+    ds = Dataset.open(squares)
+    sampler = EpisodeSampler(ds, ds.tasks("val"), cfg.k_shot)
+    episodes = sampler.eval_episodes(np.random.default_rng([cfg.seed, 2]), cfg.threshold_episodes, 1.0)
+    for ep, task in zip(episodes[:: cfg.threshold_episodes], sampler.tasks, strict=True):
+        n_own = min(len(sampler.own_negatives(task)), int((ep.labels == 0).sum()))
+        assert n_own and np.isin(ep.query[ep.labels == 0], task.negatives).sum() >= n_own
+    v = score_episodes(lambda _t: FloMetric(clf), ds.images, episodes, {})
+    assert clf.threshold == pytest.approx(choose_threshold(v.scores, v.labels, seed=cfg.seed).threshold)
+    with pytest.raises(ValueError, match="threshold_own_negatives"):
+        meta_train(squares, tmp_path / "bad", replace(cfg, threshold_own_negatives=1.5), progress=False)
+
+
 def test_until_auc_finishes_at_the_first_validation_that_reaches_it(squares: Path, tmp_path: Path) -> None:
     cfg = replace(TINY, iterations=1000, val_every=10, until_auc=0.0)
     result = meta_train(squares, tmp_path, cfg, progress=False)

@@ -56,6 +56,32 @@ def test_mining_jobs_return_what_the_goal_accepted_with_its_true_distance(
     assert summary["exploitation_rate"] == float(job["exploited"])
     assert summary["outcome_accepted"] == float(job["best_score"] >= job["threshold"])
     assert summary["outcome_success"] == float(job["final_distance"] < NEGATIVE_MARGIN)
+    success = job["final_distance"] < NEGATIVE_MARGIN
+    assert summary["success_accepted"] == (float(job["best_score"] >= job["threshold"]) if success else None)
+
+
+def test_a_pass_reports_how_many_true_successes_its_goals_accept() -> None:
+    """A higher threshold lowers exploitation and can reject the goal itself: the summary says both."""
+
+    def job(score: float, distance: float) -> dict[str, object]:
+        exploited = score >= 0.5 and distance >= NEGATIVE_MARGIN
+        return {
+            "state": "done",
+            "threshold": 0.5,
+            "best_score": score,
+            "start_distance": 0.1,
+            "final_distance": distance,
+            "exploited": exploited,
+            "candidates": 4,
+            "false_positives": int(exploited),
+        }
+
+    jobs = {"a": job(0.9, 0.01), "b": job(0.3, 0.01), "c": job(0.8, 0.05), "d": job(0.1, 0.05)}
+    summary = _summary(jobs | {"e": {"state": "failed", "error": "gone"}})
+    assert summary["done"] == 4 and summary["jobs"] == 5
+    assert summary["exploitation_rate"] == 0.25 and summary["outcome_accepted"] == 0.5
+    assert summary["outcome_success"] == 0.5 and summary["success_accepted"] == 0.5
+    assert _summary({"c": jobs["c"]})["success_accepted"] is None  # no true success to accept
 
 
 def test_added_negatives_go_to_training_tasks_only_in_a_new_version(tiny: Dataset, tmp_path: Path) -> None:
