@@ -14,6 +14,11 @@ share of the goal's held-out positives and of its edge negatives (its own shape 
 last N of its own negatives) that fire, their median probabilities, and the share of edge negatives scored
 at least the median positive's probability (what CEM, which ranks, would take over a match), each goal
 adapted from 5 of its positives.
+``rethreshold``: for each pass of a ``flo mine`` directory, its goals' exploitation, outcomes accepted and
+true successes accepted at the threshold the checkpoint it mined with holds, and at the threshold chosen for
+that checkpoint as ``flo mine`` chooses it since 2026-12-25 (validation episodes whose negatives are
+``--own`` of each task's own; CEM ranks by probability, so its outcomes do not depend on the threshold and
+both columns describe the same outcomes). For the checkpoints trained that way the two agree.
 ``cut``: for each ``flo eval rope`` output directory, of all its tasks, of those whose final frame the view
 cuts and of the others, how many there are, their median and worst final/start, and how many ended at
 ``FAILED`` of the start's distance or farther.
@@ -22,6 +27,7 @@ cuts and of the others, how many there are, their median and worst final/start, 
     python scripts/rope_centre_figures.py fooled runs/mine/rope-c15 [runs/mine/rope-c20 ...]
     python scripts/rope_centre_figures.py same runs/mine/rope-c20-same
     python scripts/rope_centre_figures.py edges CHECKPOINT [...] [--data data/rope-twist-edge]
+    python scripts/rope_centre_figures.py rethreshold runs/mine/rope-em-same-96 [--own 0.5]
     python scripts/rope_centre_figures.py cut runs/eval/rope-c20em-s0 [...]
 """
 
@@ -100,6 +106,48 @@ def same_tasks(d: Path) -> None:
         )
 
 
+def own_negatives_threshold(checkpoint: Path, data: Path, own: float) -> float:
+    """The threshold ``meta_train`` chooses with ``threshold_own_negatives=own`` for ``checkpoint``."""
+    from common.dataset import Dataset
+    from services.classifier.baselines import FloMetric
+    from services.classifier.episodes import EpisodeSampler
+    from services.classifier.evaluate import score_episodes
+    from services.classifier.flo import FloClassifier
+    from services.classifier.reward import choose_threshold
+    from services.classifier.train import MetaTrainConfig
+
+    clf = FloClassifier.from_checkpoint(checkpoint)
+    config = MetaTrainConfig.from_json(clf.meta["train"])
+    ds = Dataset.open(data)
+    sampler = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
+    episodes = sampler.eval_episodes(np.random.default_rng([config.seed, 2]), config.threshold_episodes, own)
+    v = score_episodes(lambda _t: FloMetric(clf), ds.images, episodes, {})
+    return choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed).threshold
+
+
+def rethreshold(d: Path, own: float) -> None:
+    from common.domains.rope import NEGATIVE_MARGIN
+
+    table = json.loads((d / "rounds.json").read_text())
+    data = Path(table["spec"]["data"])  # every version holds the same validation tasks
+    for name, jobs in _rounds(d):
+        checkpoint = Path(table["rounds"][name.split("-")[1]]["mined_with"])
+        done = [j for j in jobs.values() if j["state"] == "done"]
+        score = np.array([j["best_score"] for j in done])
+        success = np.array([j["final_distance"] < NEGATIVE_MARGIN for j in done])
+        parts = []
+        for label, t in (
+            ("held", done[0]["threshold"]),
+            (f"own {own}", own_negatives_threshold(checkpoint, data, own)),
+        ):
+            accepted = score >= t
+            parts.append(
+                f"{label} {t:.3f}: fooled {np.mean(accepted & ~success):.0%}, outcome accepted "
+                f"{accepted.mean():.0%}, successes accepted {accepted[success].mean():.0%}"
+            )
+        print(f"{d / name} ({success.mean():.0%} true successes): " + "; ".join(parts))
+
+
 def edge_firing(data: Path, checkpoints: list[Path]) -> None:
     from common.dataset import Dataset
     from services.classifier.flo import load_classifier
@@ -167,6 +215,13 @@ def main() -> None:
     edges = sub.add_parser("edges", help="how often goals fire on their own shape cut by the view's edge")
     edges.add_argument("checkpoints", type=Path, nargs="+")
     edges.add_argument("--data", type=Path, default=Path("data/rope-twist-edge"))
+    rethr = sub.add_parser(
+        "rethreshold", help="a flo mine directory's passes at a threshold chosen on own negatives"
+    )
+    rethr.add_argument("dir", type=Path)
+    rethr.add_argument(
+        "--own", type=float, default=0.5, help="share of the threshold episodes' own negatives"
+    )
     cut = sub.add_parser("cut", help="how the tasks whose final frame the view cuts ended, per flo eval rope")
     cut.add_argument("dirs", type=Path, nargs="+")
     args = parser.parse_args()
@@ -176,6 +231,8 @@ def main() -> None:
         fooled_distances(args.dirs)
     elif args.check == "same":
         same_tasks(args.dir)
+    elif args.check == "rethreshold":
+        rethreshold(args.dir, args.own)
     elif args.check == "edges":
         edge_firing(args.data, args.checkpoints)
     else:
