@@ -108,6 +108,8 @@ def same_tasks(d: Path) -> None:
 
 def own_negatives_threshold(checkpoint: Path, data: Path, own: float) -> float:
     """The threshold ``meta_train`` chooses with ``threshold_own_negatives=own`` for ``checkpoint``."""
+    import torch
+
     from common.dataset import Dataset
     from services.classifier.baselines import FloMetric
     from services.classifier.episodes import EpisodeSampler
@@ -118,6 +120,7 @@ def own_negatives_threshold(checkpoint: Path, data: Path, own: float) -> float:
 
     clf = FloClassifier.from_checkpoint(checkpoint)
     config = MetaTrainConfig.from_json(clf.meta["train"])
+    torch.set_num_threads(config.num_threads)  # the thread count changes the scores' last digits
     ds = Dataset.open(data)
     sampler = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
     episodes = sampler.eval_episodes(np.random.default_rng([config.seed, 2]), config.threshold_episodes, own)
