@@ -193,8 +193,8 @@ def mine(
 def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
     """A pass's figures. Exploitation alone can fall because the goal accepts less, not because CEM reaches
     it more often, so the share of outcomes the goal accepts and the share that are true successes (the
-    oracle's verdict, within ``NEGATIVE_MARGIN``) are kept beside it, and the share of those true successes
-    the goal accepts."""
+    oracle's verdict, within ``NEGATIVE_MARGIN``) are kept beside it, with the goal's verdict on each kind:
+    the share of true successes it accepts and of the other outcomes it rejects."""
     done = [j for j in jobs.values() if j["state"] == "done"]
     ratios = [j["final_distance"] / j["start_distance"] for j in done]
     candidates = sum(j["candidates"] for j in done)
@@ -203,6 +203,7 @@ def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
         return float(np.mean([pred(j) for j in among])) if among else None
 
     successes = [j for j in done if j["final_distance"] < NEGATIVE_MARGIN]
+    failures = [j for j in done if j["final_distance"] >= NEGATIVE_MARGIN]
 
     return {
         "jobs": len(jobs),
@@ -212,6 +213,7 @@ def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
         "outcome_success": share(lambda j: j["final_distance"] < NEGATIVE_MARGIN),
         # a higher threshold lowers exploitation and, past some point, rejects the goal itself
         "success_accepted": share(lambda j: j["best_score"] >= j["threshold"], successes),
+        "failure_rejected": share(lambda j: j["best_score"] < j["threshold"], failures),
         "candidate_false_positive_rate": sum(j["false_positives"] for j in done) / max(1, candidates),
         "final_over_start_median": float(np.median(ratios)) if ratios else None,
     }

@@ -18,7 +18,8 @@ adapted from 5 of its positives.
 true successes accepted at the threshold the checkpoint it mined with holds, and at the threshold chosen for
 that checkpoint as ``flo mine`` chooses it since 2026-12-25 (validation episodes whose negatives are
 ``--own`` of each task's own; CEM ranks by probability, so its outcomes do not depend on the threshold and
-both columns describe the same outcomes). For the checkpoints trained that way the two agree.
+both columns describe the same outcomes; ``--at`` adds fixed thresholds). For the checkpoints trained that way
+the two agree.
 ``cut``: for each ``flo eval rope`` output directory, of all its tasks, of those whose final frame the view
 cuts and of the others, how many there are, their median and worst final/start, and how many ended at
 ``FAILED`` of the start's distance or farther.
@@ -27,7 +28,7 @@ cuts and of the others, how many there are, their median and worst final/start, 
     python scripts/rope_centre_figures.py fooled runs/mine/rope-c15 [runs/mine/rope-c20 ...]
     python scripts/rope_centre_figures.py same runs/mine/rope-c20-same
     python scripts/rope_centre_figures.py edges CHECKPOINT [...] [--data data/rope-twist-edge]
-    python scripts/rope_centre_figures.py rethreshold runs/mine/rope-em-same-96 [--own 0.5]
+    python scripts/rope_centre_figures.py rethreshold runs/mine/rope-em-same-96 [--own 0.5] [--at 0.2 0.5]
     python scripts/rope_centre_figures.py cut runs/eval/rope-c20em-s0 [...]
 """
 
@@ -91,7 +92,9 @@ def same_tasks(d: Path) -> None:
         print(
             f"{name}: fooled {np.mean([j['exploited'] for j in done]):.0%}, by {FAR} m or more {far:.0%}; "
             f"outcome accepted {accepted.mean():.0%}, a true success {success.mean():.0%} "
-            f"(accepted and true {np.mean(accepted & success):.0%}, neither {np.mean(~accepted & ~success):.0%})"
+            f"(accepted and true {np.mean(accepted & success):.0%}, neither {np.mean(~accepted & ~success):.0%}); "
+            f"true successes accepted {accepted[success].mean():.0%}, other outcomes rejected "
+            f"{(~accepted[~success]).mean():.0%}"
         )
     for (a, before), (b, after) in itertools.pairwise(rounds):
         both = [t for t in before if t in after and after[t]["state"] == before[t]["state"] == "done"]
@@ -128,7 +131,7 @@ def own_negatives_threshold(checkpoint: Path, data: Path, own: float) -> float:
     return choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed).threshold
 
 
-def rethreshold(d: Path, own: float) -> None:
+def rethreshold(d: Path, own: float, at: list[float]) -> None:
     from common.domains.rope import NEGATIVE_MARGIN
 
     table = json.loads((d / "rounds.json").read_text())
@@ -139,10 +142,11 @@ def rethreshold(d: Path, own: float) -> None:
         score = np.array([j["best_score"] for j in done])
         success = np.array([j["final_distance"] < NEGATIVE_MARGIN for j in done])
         parts = []
-        for label, t in (
+        chosen = [
             ("held", done[0]["threshold"]),
             (f"own {own}", own_negatives_threshold(checkpoint, data, own)),
-        ):
+        ]
+        for label, t in chosen + [("fixed", t) for t in at]:
             accepted = score >= t
             parts.append(
                 f"{label} {t:.3f}: fooled {np.mean(accepted & ~success):.0%}, outcome accepted "
@@ -225,6 +229,7 @@ def main() -> None:
     rethr.add_argument(
         "--own", type=float, default=0.5, help="share of the threshold episodes' own negatives"
     )
+    rethr.add_argument("--at", type=float, nargs="*", default=[], help="fixed thresholds to show too")
     cut = sub.add_parser("cut", help="how the tasks whose final frame the view cuts ended, per flo eval rope")
     cut.add_argument("dirs", type=Path, nargs="+")
     args = parser.parse_args()
@@ -235,7 +240,7 @@ def main() -> None:
     elif args.check == "same":
         same_tasks(args.dir)
     elif args.check == "rethreshold":
-        rethreshold(args.dir, args.own)
+        rethreshold(args.dir, args.own, args.at)
     elif args.check == "edges":
         edge_firing(args.data, args.checkpoints)
     else:

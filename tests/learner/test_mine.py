@@ -81,7 +81,9 @@ def test_a_pass_reports_how_many_true_successes_its_goals_accept() -> None:
     assert summary["done"] == 4 and summary["jobs"] == 5
     assert summary["exploitation_rate"] == 0.25 and summary["outcome_accepted"] == 0.5
     assert summary["outcome_success"] == 0.5 and summary["success_accepted"] == 0.5
+    assert summary["failure_rejected"] == 0.5
     assert _summary({"c": jobs["c"]})["success_accepted"] is None  # no true success to accept
+    assert _summary({"a": jobs["a"]})["failure_rejected"] is None
 
 
 def test_added_negatives_go_to_training_tasks_only_in_a_new_version(tiny: Dataset, tmp_path: Path) -> None:
