@@ -165,7 +165,7 @@ class MetaTrainConfig:
     """Share of the threshold episodes' negatives drawn from each validation task's own negatives (rope: its
     start, path, twisted, near and edge shapes). With 0 they are drawn from all its failures, nearly all
     other tasks' images, which every threshold over a wide range separates: the choice then lands anywhere
-    in that range and moves from one checkpoint to the next (``flo mine`` sets it; docs/design.md)."""
+    in that range and moves from one checkpoint to the next (``flo mine`` sets it; docs/design-notes.md)."""
     num_threads: int = 1
     """torch intra-op threads (the machines are shared)."""
     until_auc: float | None = None
