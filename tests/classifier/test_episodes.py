@@ -64,8 +64,9 @@ def test_fraction_zero_draws_as_sampling_did_before_it(ds: Dataset) -> None:
 
 
 def test_evaluation_episodes_can_hold_a_share_of_the_tasks_own_negatives(ds: Dataset) -> None:
-    """The episodes a threshold is chosen on (``threshold_own_negatives``): the share of own negatives is
-    exact, the rest are other failures, none twice, and fraction 0 draws as evaluation did before it."""
+    """The episodes a threshold is chosen on (``threshold_own_negatives``): at least that share of the
+    negatives are the task's own, the rest any other failures, none twice; fraction 0 draws as evaluation
+    did before it."""
     sampler = EpisodeSampler(ds, ds.tasks("train"), 5)
     task = ds.tasks("train")[0]
     n_neg = len(task.positives) - 5
