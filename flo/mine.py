@@ -202,6 +202,9 @@ def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
     def share(pred: Callable[[dict[str, Any]], bool], among: list[dict[str, Any]] = done) -> float | None:
         return float(np.mean([pred(j) for j in among])) if among else None
 
+    def accepted(j: dict[str, Any]) -> bool:
+        return bool(j["best_score"] >= j["threshold"])
+
     successes = [j for j in done if j["final_distance"] < NEGATIVE_MARGIN]
     failures = [j for j in done if j["final_distance"] >= NEGATIVE_MARGIN]
 
@@ -209,11 +212,11 @@ def _summary(jobs: dict[str, Any]) -> dict[str, Any]:
         "jobs": len(jobs),
         "done": len(done),
         "exploitation_rate": share(lambda j: j["exploited"]),
-        "outcome_accepted": share(lambda j: j["best_score"] >= j["threshold"]),
-        "outcome_success": share(lambda j: j["final_distance"] < NEGATIVE_MARGIN),
+        "outcome_accepted": share(accepted),
+        "outcome_success": len(successes) / len(done) if done else None,
         # a higher threshold lowers exploitation and, past some point, rejects the goal itself
-        "success_accepted": share(lambda j: j["best_score"] >= j["threshold"], successes),
-        "failure_rejected": share(lambda j: j["best_score"] < j["threshold"], failures),
+        "success_accepted": share(accepted, successes),
+        "failure_rejected": share(lambda j: not accepted(j), failures),
         "candidate_false_positive_rate": sum(j["false_positives"] for j in done) / max(1, candidates),
         "final_over_start_median": float(np.median(ratios)) if ratios else None,
     }

@@ -111,24 +111,18 @@ def same_tasks(d: Path) -> None:
 
 def own_negatives_threshold(checkpoint: Path, data: Path, own: float) -> float:
     """The threshold ``meta_train`` chooses with ``threshold_own_negatives=own`` for ``checkpoint``."""
+    from dataclasses import replace
+
     import torch
 
     from common.dataset import Dataset
-    from services.classifier.baselines import FloMetric
-    from services.classifier.episodes import EpisodeSampler
-    from services.classifier.evaluate import score_episodes
     from services.classifier.flo import FloClassifier
-    from services.classifier.reward import choose_threshold
-    from services.classifier.train import MetaTrainConfig
+    from services.classifier.train import MetaTrainConfig, reward_threshold
 
     clf = FloClassifier.from_checkpoint(checkpoint)
-    config = MetaTrainConfig.from_json(clf.meta["train"])
+    config = replace(MetaTrainConfig.from_json(clf.meta["train"]), threshold_own_negatives=own)
     torch.set_num_threads(config.num_threads)  # the thread count changes the scores' last digits
-    ds = Dataset.open(data)
-    sampler = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
-    episodes = sampler.eval_episodes(np.random.default_rng([config.seed, 2]), config.threshold_episodes, own)
-    v = score_episodes(lambda _t: FloMetric(clf), ds.images, episodes, {})
-    return choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed).threshold
+    return reward_threshold(clf, Dataset.open(data), config).threshold
 
 
 def rethreshold(d: Path, own: float, at: list[float]) -> None:

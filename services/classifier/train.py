@@ -29,13 +29,13 @@ from common.dataset import Dataset
 from common.domains.arrange import one_colour
 from services.classifier.baselines import FloMetric
 from services.classifier.checkpoint import CheckpointError, load_state, save_state, save_tensors
-from services.classifier.episodes import EpisodeSampler, gather
+from services.classifier.episodes import Episode, EpisodeSampler, gather
 from services.classifier.evaluate import EpisodeScores, pooled_auc, score_episodes, task_aucs
 from services.classifier.flo import INNER_LR_PREFIX, FloClassifier
 from services.classifier.maml import InnerConfig, MetaBatch, augment, meta_loss, permute_channels
 from services.classifier.model import GoalNet, NetConfig, build, params_of, to_input
 from services.classifier.pretrain import new_probe, pretrain_features, probe_loss, probe_target
-from services.classifier.reward import choose_threshold
+from services.classifier.reward import ThresholdChoice, choose_threshold
 
 log = logging.getLogger(__name__)
 
@@ -229,20 +229,39 @@ def validate(
     episodes: int,
     seed: int,
     lrs: dict[str, torch.Tensor] | None = None,
-    own_fraction: float = 0.0,
 ) -> EpisodeScores:
-    """Few-shot scores on ``sampler``'s tasks with fixed episodes (same ``seed`` = same episodes);
-    ``own_fraction`` of their negatives are each task's own."""
-    clf = FloClassifier(
+    """Few-shot scores on ``sampler``'s tasks with fixed episodes (same ``seed`` = same episodes)."""
+    clf = _frozen(net, params, config, lrs)
+    return _scores(clf, ds, sampler.eval_episodes(np.random.default_rng([config.seed, seed]), episodes))
+
+
+def reward_threshold(clf: FloClassifier, ds: Dataset, config: MetaTrainConfig) -> ThresholdChoice:
+    """The threshold meta-training stores in ``clf``'s checkpoint: chosen on ``threshold_episodes`` fixed
+    episodes per validation task, ``threshold_own_negatives`` of their negatives each task's own."""
+    val = EpisodeSampler(ds, ds.tasks("val"), config.k_shot)
+    rng = np.random.default_rng([config.seed, 2])
+    v = _scores(clf, ds, val.eval_episodes(rng, config.threshold_episodes, config.threshold_own_negatives))
+    return choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed)
+
+
+def _frozen(
+    net: GoalNet,
+    params: dict[str, torch.Tensor],
+    config: MetaTrainConfig,
+    lrs: dict[str, torch.Tensor] | None,
+) -> FloClassifier:
+    return FloClassifier(
         net,
         {k: v.detach() for k, v in params.items()},
         config.inner,
         config.test_steps,
         lrs={k: v.detach() for k, v in lrs.items()} if lrs is not None else None,
     )
+
+
+def _scores(clf: FloClassifier, ds: Dataset, episodes: list[Episode]) -> EpisodeScores:
     metric = FloMetric(clf)
-    eps = sampler.eval_episodes(np.random.default_rng([config.seed, seed]), episodes, own_fraction)
-    return score_episodes(lambda _t: metric, ds.images, eps, {})
+    return score_episodes(lambda _t: metric, ds.images, episodes, {})
 
 
 def _check_resume(saved: dict[str, Any], config: MetaTrainConfig, ds: Dataset, net_cfg: NetConfig) -> None:
@@ -541,18 +560,7 @@ def meta_train(
             return result
         if not result.history or result.history[-1]["iteration"] != it:
             _record_val(net, ds, val, config, it, writer, result, bar, started, lrs)
-        v = validate(
-            net,
-            params_of(net),
-            ds,
-            val,
-            config,
-            config.threshold_episodes,
-            2,
-            lrs,
-            config.threshold_own_negatives,
-        )
-        choice = choose_threshold(v.scores, v.labels, config.threshold_criterion, seed=config.seed)
+        choice = reward_threshold(_frozen(net, params_of(net), config, lrs), ds, config)
         writer.add_scalar("val/threshold", choice.threshold, it)
         writer.add_scalar(f"val/{choice.criterion}_cv", choice.cv_score, it)
         meta = {
